@@ -1,0 +1,515 @@
+//! The fast path: an MLP forward pass and input vector-Jacobian product written out by hand.
+//!
+//! candle's autograd pays per-op allocation, graph and threading costs that dominate on matrices
+//! this small (60→64→64→2), and it always computes the weight gradients an attack throws away.
+//! Here every layer is one padded, register-tiled matrix product (`y += x · M`), the activations
+//! are kept for the backward pass, and the whole pass is compiled three times (AVX-512, AVX2+FMA,
+//! portable) and picked at run time. Each row is computed by the same sequence of operations
+//! whatever the batch size or the row's position, so a row attacked in a batch gives the same
+//! bytes as that row attacked alone. Tests compare this path with candle autograd and with
+//! finite differences.
+
+use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, PolicyModel};
+use crate::error::{Error, Result};
+use std::cell::RefCell;
+
+const LANES: usize = 16;
+/// Rows per register tile.
+const ROWS: usize = 4;
+
+fn pad(n: usize) -> usize {
+    n.div_ceil(LANES) * LANES
+}
+
+/// One layer, stored twice: transposed for the forward product and as-is for the backward one.
+struct PaddedLayer {
+    in_dim: usize,
+    out_dim: usize,
+    in_pad: usize,
+    out_pad: usize,
+    /// `in_pad × out_pad`: forward `y[b] += x[b] · wt`.
+    wt: Vec<f32>,
+    /// `out_pad × in_pad`: backward `g_in[b] += g_out[b] · w`.
+    w: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl PaddedLayer {
+    fn new(d: &super::model::Dense) -> Self {
+        let (in_pad, out_pad) = (pad(d.in_dim), pad(d.out_dim));
+        let mut wt = vec![0.0; in_pad * out_pad];
+        let mut w = vec![0.0; out_pad * in_pad];
+        for o in 0..d.out_dim {
+            for i in 0..d.in_dim {
+                let v = d.weight[o * d.in_dim + i];
+                wt[i * out_pad + o] = v;
+                w[o * in_pad + i] = v;
+            }
+        }
+        let mut bias = vec![0.0; out_pad];
+        bias[..d.out_dim].copy_from_slice(&d.bias);
+        PaddedLayer { in_dim: d.in_dim, out_dim: d.out_dim, in_pad, out_pad, wt, w, bias }
+    }
+}
+
+/// A [`PolicyModel`] prepared for the fused kernels.
+pub struct FusedMlp {
+    model: PolicyModel,
+    layers: Vec<PaddedLayer>,
+    std_head: Option<PaddedLayer>,
+    fixed_log_std: Vec<f32>,
+    /// Normalizer as `(mean, 1/std, clip)`; identity when absent.
+    norm_mean: Vec<f32>,
+    norm_inv_std: Vec<f32>,
+    norm_clip: f32,
+    relu: bool,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+impl FusedMlp {
+    pub fn new(model: PolicyModel) -> Result<Self> {
+        model.validate()?;
+        let layers: Vec<PaddedLayer> = model.layers.iter().map(PaddedLayer::new).collect();
+        let (std_head, fixed_log_std) = match &model.head {
+            Head::Gaussian { log_std: LogStd::StateDependent(d), .. } => (Some(PaddedLayer::new(d)), vec![]),
+            Head::Gaussian { log_std: LogStd::StateIndependent(v), .. } => (None, v.clone()),
+            Head::Categorical => (None, vec![]),
+        };
+        let d = model.obs_dim();
+        let (norm_mean, norm_inv_std, norm_clip) = match &model.normalizer {
+            Some(n) => (n.mean.clone(), n.std.iter().map(|s| 1.0 / s).collect(), n.clip.unwrap_or(f32::INFINITY)),
+            None => (vec![0.0; d], vec![1.0; d], f32::INFINITY),
+        };
+        let relu = model.activation == Activation::Relu;
+        Ok(FusedMlp { model, layers, std_head, fixed_log_std, norm_mean, norm_inv_std, norm_clip, relu })
+    }
+
+    /// Floats of scratch one call needs for `rows` rows.
+    fn scratch_len(&self, rows: usize) -> usize {
+        let mut n = self.layers[0].in_pad * 2; // z0 and its derivative factor
+        for l in &self.layers {
+            n += l.out_pad * 2; // activation and its gradient
+        }
+        n += self.layers.last().unwrap().out_pad; // log-std head output / gradient
+        n += 64;
+        n * rows
+    }
+
+    fn run(&self, obs: &[f32], rows: usize, vjp: Vjp<'_>) -> Result<DistBatch> {
+        let d = self.model.obs_dim();
+        if obs.len() != rows * d {
+            return Err(Error::internal(format!("fused forward: {} values for {rows} rows of {d}", obs.len())));
+        }
+        SCRATCH.with(|cell| {
+            let mut buf = cell.borrow_mut();
+            let need = self.scratch_len(rows);
+            if buf.len() < need {
+                buf.resize(need, 0.0);
+            }
+            dispatch(self, obs, rows, &mut buf[..need], vjp)
+        })
+    }
+}
+
+impl DifferentiablePolicy for FusedMlp {
+    fn model(&self) -> &PolicyModel {
+        &self.model
+    }
+
+    fn forward(&self, obs: &[f32], rows: usize) -> Result<DistBatch> {
+        self.run(obs, rows, None)
+    }
+
+    fn forward_vjp(
+        &self,
+        obs: &[f32],
+        rows: usize,
+        upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch),
+        grad_obs: &mut [f32],
+    ) -> Result<DistBatch> {
+        if grad_obs.len() != obs.len() {
+            return Err(Error::internal("fused vjp: gradient buffer has the wrong size"));
+        }
+        self.run(obs, rows, Some((upstream, grad_obs)))
+    }
+}
+
+/// Which compiled variant of the kernels runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+    Portable,
+}
+
+/// The best variant this CPU supports, or the one `RLATTACK_ISA` (avx512, avx2, portable) asks
+/// for when the CPU has it (for benchmarks and for checking the variants against each other).
+pub fn isa_choice() -> Isa {
+    static CHOICE: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *CHOICE.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let avx512 = std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+                && std::arch::is_x86_feature_detected!("fma");
+            let avx2 = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+            let wanted = std::env::var("RLATTACK_ISA").ok();
+            match wanted.as_deref() {
+                Some("portable") => Isa::Portable,
+                Some("avx2") if avx2 => Isa::Avx2,
+                _ if avx512 && wanted.as_deref() != Some("avx2") => Isa::Avx512,
+                _ if avx2 => Isa::Avx2,
+                _ => Isa::Portable,
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            Isa::Portable
+        }
+    })
+}
+
+type Vjp<'a> = Option<(&'a mut (dyn FnMut(&DistBatch, &mut DistBatch) + 'a), &'a mut [f32])>;
+
+fn dispatch(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> Result<DistBatch> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let isa = isa_choice();
+        if isa == Isa::Avx512 {
+            // SAFETY: the features the function is compiled for were detected on this CPU.
+            return Ok(unsafe { pass_avx512(p, obs, rows, scratch, vjp) });
+        }
+        if isa == Isa::Avx2 {
+            // SAFETY: as above.
+            return Ok(unsafe { pass_avx2(p, obs, rows, scratch, vjp) });
+        }
+    }
+    Ok(pass::<false>(p, obs, rows, scratch, vjp))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+unsafe fn pass_avx512(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
+    pass::<true>(p, obs, rows, scratch, vjp)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pass_avx2(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
+    pass::<true>(p, obs, rows, scratch, vjp)
+}
+
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// `y[r][col..col+W] += Σ_k x[r][k] · m[k][col..col+W]` for `R` rows at once, accumulators in registers.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn tile<const W: usize, const R: usize, const FMA: bool>(
+    x: &[f32],
+    xs: usize,
+    k: usize,
+    m: &[f32],
+    ms: usize,
+    col: usize,
+    y: &mut [f32],
+    ys: usize,
+) {
+    let mut acc = [[0f32; W]; R];
+    for r in 0..R {
+        acc[r].copy_from_slice(&y[r * ys + col..r * ys + col + W]);
+    }
+    for kk in 0..k {
+        let mrow: &[f32; W] = m[kk * ms + col..kk * ms + col + W].try_into().unwrap();
+        for r in 0..R {
+            let xv = x[r * xs + kk];
+            for j in 0..W {
+                acc[r][j] = madd::<FMA>(xv, mrow[j], acc[r][j]);
+            }
+        }
+    }
+    for r in 0..R {
+        y[r * ys + col..r * ys + col + W].copy_from_slice(&acc[r]);
+    }
+}
+
+/// The hot 4-row × 64-column tile, written with AVX-512 intrinsics so the four weight vectors are
+/// loaded once per k and reused by all four rows (LLVM otherwise re-reads them per row).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tile_4x64_avx512(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize, col: usize, y: &mut [f32], ys: usize) {
+    use std::arch::x86_64::*;
+    assert!(k == 0 || (3 * xs + k <= x.len() && (k - 1) * ms + col + 64 <= m.len()));
+    assert!(3 * ys + col + 64 <= y.len());
+    let yp = y.as_mut_ptr().add(col);
+    let mut acc = [[_mm512_setzero_ps(); 4]; 4];
+    for r in 0..4 {
+        for j in 0..4 {
+            acc[r][j] = _mm512_loadu_ps(yp.add(r * ys + 16 * j));
+        }
+    }
+    let xp = x.as_ptr();
+    let mp = m.as_ptr().add(col);
+    for kk in 0..k {
+        let row = mp.add(kk * ms);
+        let w0 = _mm512_loadu_ps(row);
+        let w1 = _mm512_loadu_ps(row.add(16));
+        let w2 = _mm512_loadu_ps(row.add(32));
+        let w3 = _mm512_loadu_ps(row.add(48));
+        for r in 0..4 {
+            let b = _mm512_set1_ps(*xp.add(r * xs + kk));
+            acc[r][0] = _mm512_fmadd_ps(b, w0, acc[r][0]);
+            acc[r][1] = _mm512_fmadd_ps(b, w1, acc[r][1]);
+            acc[r][2] = _mm512_fmadd_ps(b, w2, acc[r][2]);
+            acc[r][3] = _mm512_fmadd_ps(b, w3, acc[r][3]);
+        }
+    }
+    for r in 0..4 {
+        for j in 0..4 {
+            _mm512_storeu_ps(yp.add(r * ys + 16 * j), acc[r][j]);
+        }
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn tile_cols<const R: usize, const FMA: bool>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], ys: usize) {
+    let mut col = 0;
+    #[cfg(target_arch = "x86_64")]
+    if R == 4 && FMA && isa_choice() == Isa::Avx512 {
+        while n - col >= 64 {
+            // SAFETY: Avx512 is only chosen when the CPU has it; bounds are asserted inside.
+            unsafe { tile_4x64_avx512(x, xs, k, m, n, col, y, ys) };
+            col += 64;
+        }
+    }
+    while col < n {
+        match (n - col).min(64) {
+            64 => tile::<64, R, FMA>(x, xs, k, m, n, col, y, ys),
+            48 => tile::<48, R, FMA>(x, xs, k, m, n, col, y, ys),
+            32 => tile::<32, R, FMA>(x, xs, k, m, n, col, y, ys),
+            _ => tile::<16, R, FMA>(x, xs, k, m, n, col, y, ys),
+        }
+        col += 64;
+    }
+}
+
+/// `y[b] += x[b] · m` for every row; `m` is `k × n` with row stride `n` (a multiple of 16).
+#[inline(always)]
+fn matmul_acc<const FMA: bool>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32]) {
+    let mut r = 0;
+    while r + ROWS <= rows {
+        tile_cols::<ROWS, FMA>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n);
+        r += ROWS;
+    }
+    while r < rows {
+        tile_cols::<1, FMA>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n);
+        r += 1;
+    }
+}
+
+/// tanh to within a few f32 ulps, branch-free so the loops over it vectorize.
+///
+/// tanh|x| = −expm1(−2|x|) / (2 + expm1(−2|x|)); expm1 by range reduction t = n·ln2 + r and
+/// expm1(t) = 2ⁿ·expm1(r) + (2ⁿ − 1), which keeps full relative accuracy near 0 (n = 0 there).
+#[inline(always)]
+pub(crate) fn tanh_f32(x: f32) -> f32 {
+    let t = -2.0 * x.abs().min(9.0);
+    // Round t·log2(e) to the nearest integer n with the 1.5·2²³ trick: the integer lands in the
+    // low mantissa bits, so 2ⁿ is built with integer ops (an `as i32` cast would not vectorize).
+    const MAGIC: f32 = 12_582_912.0;
+    let shifted = t * std::f32::consts::LOG2_E + MAGIC;
+    let n = shifted - MAGIC;
+    let r = t - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    // expm1(r) = r + r²/2 + ... + r⁸/8!, |r| ≤ ln2/2.
+    let mut q = 1.0 / 40320.0f32;
+    q = q * r + 1.0 / 5040.0;
+    q = q * r + 1.0 / 720.0;
+    q = q * r + 1.0 / 120.0;
+    q = q * r + 1.0 / 24.0;
+    q = q * r + 1.0 / 6.0;
+    q = q * r + 0.5;
+    q = q * r * r + r;
+    let two_n = f32::from_bits((shifted.to_bits().wrapping_sub(MAGIC.to_bits()).wrapping_add(127)) << 23);
+    let em1 = two_n * q + (two_n - 1.0);
+    (-em1 / (2.0 + em1)).copysign(x)
+}
+
+#[inline(always)]
+fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
+    let d = p.model.obs_dim();
+    let act = p.model.act_dim();
+    let p0 = p.layers[0].in_pad;
+    let (z0, rest) = scratch.split_at_mut(rows * p0);
+    let (dz0, mut rest) = rest.split_at_mut(rows * p0);
+
+    // Normalize; dz0 keeps dz/dx (1/std where not clipped, else 0).
+    for r in 0..rows {
+        let x = &obs[r * d..(r + 1) * d];
+        let z = &mut z0[r * p0..(r + 1) * p0];
+        let dz = &mut dz0[r * p0..(r + 1) * p0];
+        for i in 0..d {
+            let v = (x[i] - p.norm_mean[i]) * p.norm_inv_std[i];
+            let c = v.max(-p.norm_clip).min(p.norm_clip);
+            z[i] = c;
+            dz[i] = if c == v { p.norm_inv_std[i] } else { 0.0 };
+        }
+        z[d..].fill(0.0);
+        dz[d..].fill(0.0);
+    }
+
+    // Forward; acts[l] is the output of layer l (post-activation for hidden layers).
+    let n_layers = p.layers.len();
+    let mut acts: Vec<&mut [f32]> = Vec::with_capacity(n_layers);
+    let mut grads: Vec<&mut [f32]> = Vec::with_capacity(n_layers);
+    for l in &p.layers {
+        let (a, r2) = rest.split_at_mut(rows * l.out_pad);
+        let (g, r3) = r2.split_at_mut(rows * l.out_pad);
+        acts.push(a);
+        grads.push(g);
+        rest = r3;
+    }
+    let last = &p.layers[n_layers - 1];
+    let (ls_buf, _) = rest.split_at_mut(rows * last.out_pad);
+
+    for (li, l) in p.layers.iter().enumerate() {
+        let (before, after) = acts.split_at_mut(li);
+        let out = &mut *after[0];
+        for r in 0..rows {
+            out[r * l.out_pad..(r + 1) * l.out_pad].copy_from_slice(&l.bias);
+        }
+        let input: &[f32] = if li == 0 { z0 } else { before[li - 1] };
+        matmul_acc::<FMA>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out);
+        if li + 1 < n_layers {
+            if p.relu {
+                out.iter_mut().for_each(|v| *v = v.max(0.0));
+            } else {
+                out.iter_mut().for_each(|v| *v = tanh_f32(*v));
+            }
+        }
+    }
+    let hidden_last: &[f32] = if n_layers >= 2 { &*acts[n_layers - 2] } else { &*z0 };
+    if let Some(h) = &p.std_head {
+        for r in 0..rows {
+            ls_buf[r * h.out_pad..(r + 1) * h.out_pad].copy_from_slice(&h.bias);
+        }
+        matmul_acc::<FMA>(hidden_last, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, ls_buf);
+    }
+
+    let gaussian = matches!(p.model.head, Head::Gaussian { .. });
+    let mut dist = DistBatch {
+        rows,
+        act_dim: act,
+        primary: vec![0.0; rows * act],
+        log_std: if gaussian { vec![0.0; rows * act] } else { vec![] },
+    };
+    let out = &*acts[n_layers - 1];
+    for r in 0..rows {
+        dist.primary[r * act..(r + 1) * act].copy_from_slice(&out[r * last.out_pad..r * last.out_pad + act]);
+        if gaussian {
+            let dst = &mut dist.log_std[r * act..(r + 1) * act];
+            match &p.std_head {
+                Some(h) => dst.copy_from_slice(&ls_buf[r * h.out_pad..r * h.out_pad + act]),
+                None => dst.copy_from_slice(&p.fixed_log_std),
+            }
+        }
+    }
+
+    let Some((upstream, grad_obs)) = vjp else { return dist };
+    let mut g = DistBatch::zeros_like(&dist);
+    upstream(&dist, &mut g);
+
+    // Backward. grads[l] holds dL/d(pre-activation output of layer l).
+    for r in 0..rows {
+        let gl = &mut grads[n_layers - 1][r * last.out_pad..(r + 1) * last.out_pad];
+        gl.fill(0.0);
+        gl[..act].copy_from_slice(&g.primary[r * act..(r + 1) * act]);
+    }
+    if let Some(h) = &p.std_head {
+        for r in 0..rows {
+            let gl = &mut ls_buf[r * h.out_pad..(r + 1) * h.out_pad];
+            gl.fill(0.0);
+            gl[..act].copy_from_slice(&g.log_std[r * act..(r + 1) * act]);
+        }
+    }
+    backward::<FMA>(p, rows, z0, dz0, &mut acts, &mut grads, ls_buf, grad_obs);
+    dist
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn backward<const FMA: bool>(
+    p: &FusedMlp,
+    rows: usize,
+    z0: &mut [f32],
+    dz0: &[f32],
+    acts: &mut [&mut [f32]],
+    grads: &mut [&mut [f32]],
+    ls_grad: &[f32],
+    grad_obs: &mut [f32],
+) {
+    let d = p.model.obs_dim();
+    let p0 = p.layers[0].in_pad;
+    let n_layers = p.layers.len();
+    // z0 is no longer needed as an input; reuse it for dL/dz0.
+    for li in (0..n_layers).rev() {
+        let l = &p.layers[li];
+        let (gb, ga) = grads.split_at_mut(li);
+        let gout = &*ga[0];
+        let target: &mut [f32] = if li == 0 { &mut *z0 } else { &mut *gb[li - 1] };
+        target[..rows * l.in_pad].fill(0.0);
+        matmul_acc::<FMA>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, target);
+        if li == n_layers - 1 {
+            if let Some(h) = &p.std_head {
+                matmul_acc::<FMA>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, target);
+            }
+        }
+        if li > 0 {
+            // Through the activation of layer li-1.
+            let a = &*acts[li - 1];
+            let t = &mut target[..rows * l.in_pad];
+            if p.relu {
+                t.iter_mut().zip(a.iter()).for_each(|(g, a)| *g = if *a > 0.0 { *g } else { 0.0 });
+            } else {
+                t.iter_mut().zip(a.iter()).for_each(|(g, a)| *g *= 1.0 - a * a);
+            }
+        }
+    }
+    for r in 0..rows {
+        for i in 0..d {
+            grad_obs[r * d + i] = z0[r * p0 + i] * dz0[r * p0 + i];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tanh_f32;
+
+    #[test]
+    fn tanh_matches_std_to_a_few_ulps() {
+        let mut worst = 0.0f64;
+        let mut x = -12.0f32;
+        while x < 12.0 {
+            let want = (x as f64).tanh();
+            let got = tanh_f32(x) as f64;
+            let err = (got - want).abs() / want.abs().max(1e-30);
+            worst = worst.max(if want.abs() < 1e-30 { (got - want).abs() } else { err });
+            x += 0.000_37;
+        }
+        assert!(worst < 4e-7, "worst relative error {worst}");
+        assert_eq!(tanh_f32(0.0), 0.0);
+        assert_eq!(tanh_f32(1e-20), 1e-20);
+        assert_eq!(tanh_f32(50.0), 1.0);
+        assert_eq!(tanh_f32(-50.0), -1.0);
+    }
+}

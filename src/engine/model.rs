@@ -1,0 +1,273 @@
+//! The policy as plain data (weights in f32, row-major), and the differentiable-policy trait that
+//! the attacks run against.
+//!
+//! Two implementations of [`DifferentiablePolicy`] exist: [`crate::engine::fused::FusedMlp`]
+//! (hand-written forward and input vector-Jacobian product, the fast path) and
+//! [`crate::engine::autograd::CandleMlp`] (candle autograd, the generic path). Tests cross-check them.
+
+use crate::error::{Error, Result};
+use serde::Serialize;
+
+/// A Linear layer, `y = W x + b`, with `W` stored row-major as `out_dim × in_dim`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dense {
+    pub in_dim: usize,
+    pub out_dim: usize,
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+impl Dense {
+    pub fn new(in_dim: usize, out_dim: usize, weight: Vec<f32>, bias: Vec<f32>) -> Result<Self> {
+        if weight.len() != in_dim * out_dim || bias.len() != out_dim {
+            return Err(Error::internal("Dense: weight/bias sizes do not match the dimensions"));
+        }
+        Ok(Dense { in_dim, out_dim, weight, bias })
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    Tanh,
+    Relu,
+}
+
+impl Activation {
+    pub fn name(self) -> &'static str {
+        match self {
+            Activation::Tanh => "tanh",
+            Activation::Relu => "relu",
+        }
+    }
+}
+
+/// How a Gaussian policy's log standard deviation is produced.
+#[derive(Clone, Debug, PartialEq)]
+pub enum LogStd {
+    /// One learned vector for every state (OmniSafe's TRPO actor, SB3 PPO).
+    StateIndependent(Vec<f32>),
+    /// A Linear head on the last hidden layer (SAC-style).
+    StateDependent(Dense),
+}
+
+/// Action distribution family and its post-processing.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Head {
+    Gaussian {
+        log_std: LogStd,
+        /// `a = tanh(u)` (then scaled into the bounds when they are given).
+        squash: bool,
+        /// Without squash the environment clips to these bounds; with squash tanh's (-1, 1) maps onto them.
+        action_bounds: Option<(Vec<f32>, Vec<f32>)>,
+    },
+    /// The last mean layer gives the logits.
+    Categorical,
+}
+
+/// `z = clamp((x - mean) / std, -clip, clip)`, applied inside the policy.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Normalizer {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    pub clip: Option<f32>,
+}
+
+/// Where a policy came from and what its file said about it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Provenance {
+    /// `rlattack-safetensors`, `safetensors` (no metadata), `omnisafe-pt` or `sb3-pth`.
+    pub source_format: String,
+    /// Free-form metadata from the file (task, algorithm, steps, seed, ...).
+    pub metadata: std::collections::BTreeMap<String, String>,
+}
+
+/// A complete MLP policy as plain data.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PolicyModel {
+    /// Mean network: Linear layers with `activation` between them (not after the last).
+    pub layers: Vec<Dense>,
+    pub activation: Activation,
+    pub head: Head,
+    pub normalizer: Option<Normalizer>,
+    pub provenance: Provenance,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DistKind {
+    Gaussian,
+    Categorical,
+}
+
+impl PolicyModel {
+    pub fn obs_dim(&self) -> usize {
+        self.layers[0].in_dim
+    }
+    pub fn act_dim(&self) -> usize {
+        self.layers.last().map(|l| l.out_dim).unwrap_or(0)
+    }
+    pub fn kind(&self) -> DistKind {
+        match self.head {
+            Head::Gaussian { .. } => DistKind::Gaussian,
+            Head::Categorical => DistKind::Categorical,
+        }
+    }
+    pub fn hidden_sizes(&self) -> Vec<usize> {
+        self.layers[..self.layers.len() - 1].iter().map(|l| l.out_dim).collect()
+    }
+    pub fn squash(&self) -> bool {
+        matches!(self.head, Head::Gaussian { squash: true, .. })
+    }
+    pub fn state_dependent_std(&self) -> bool {
+        matches!(self.head, Head::Gaussian { log_std: LogStd::StateDependent(_), .. })
+    }
+    pub fn action_bounds(&self) -> Option<(&[f32], &[f32])> {
+        match &self.head {
+            Head::Gaussian { action_bounds: Some((lo, hi)), .. } => Some((lo, hi)),
+            _ => None,
+        }
+    }
+
+    /// Checks that the layer chain, heads and normalizer fit together; the message names the part.
+    pub fn validate(&self) -> Result<()> {
+        if self.layers.is_empty() {
+            return Err(Error::format("the mean network has no Linear layers"));
+        }
+        for (i, pair) in self.layers.windows(2).enumerate() {
+            if pair[0].out_dim != pair[1].in_dim {
+                return Err(Error::format(format!(
+                    "layer {} has {} outputs but layer {} takes {} inputs",
+                    i,
+                    pair[0].out_dim,
+                    i + 1,
+                    pair[1].in_dim
+                )));
+            }
+        }
+        let act = self.act_dim();
+        let last_hidden = self.layers.last().unwrap().in_dim;
+        if let Head::Gaussian { log_std, action_bounds, .. } = &self.head {
+            match log_std {
+                LogStd::StateIndependent(v) if v.len() != act => {
+                    return Err(Error::format(format!("log_std has {} entries, expected {act}", v.len())))
+                }
+                LogStd::StateDependent(d) if d.in_dim != last_hidden || d.out_dim != act => {
+                    return Err(Error::format(format!(
+                        "log_std head is {}→{}, expected {last_hidden}→{act}",
+                        d.in_dim, d.out_dim
+                    )))
+                }
+                _ => {}
+            }
+            if let Some((lo, hi)) = action_bounds {
+                if lo.len() != act || hi.len() != act {
+                    return Err(Error::format(format!("action bounds must have {act} entries")));
+                }
+                if lo.iter().zip(hi).any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h)) {
+                    return Err(Error::format("action bounds must be finite with low < high"));
+                }
+            }
+        }
+        if let Some(n) = &self.normalizer {
+            let d = self.obs_dim();
+            if n.mean.len() != d || n.std.len() != d {
+                return Err(Error::format(format!(
+                    "observation normalizer has {} means and {} stds, expected {d}",
+                    n.mean.len(),
+                    n.std.len()
+                )));
+            }
+            if n.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+                return Err(Error::format("observation normalizer std must be finite and > 0"));
+            }
+            if let Some(c) = n.clip {
+                if !(c.is_finite() && c > 0.0) {
+                    return Err(Error::format("obs_clip must be finite and > 0"));
+                }
+            }
+        }
+        let all_finite = self.layers.iter().all(|l| l.weight.iter().chain(&l.bias).all(|v| v.is_finite()));
+        if !all_finite {
+            return Err(Error::format("the mean network holds non-finite weights"));
+        }
+        Ok(())
+    }
+
+    /// Per-dimension observation scale of the normalized budget space (the normalizer's std, or 1).
+    pub fn obs_scale(&self) -> Vec<f32> {
+        match &self.normalizer {
+            Some(n) => n.std.clone(),
+            None => vec![1.0; self.obs_dim()],
+        }
+    }
+
+    /// Maps a pre-squash value to the action the environment receives, and its derivative.
+    pub fn action_of(&self, dim: usize, u: f32) -> (f32, f32) {
+        match &self.head {
+            Head::Gaussian { squash: true, action_bounds, .. } => {
+                let t = u.tanh();
+                let d = 1.0 - t * t;
+                match action_bounds {
+                    Some((lo, hi)) => {
+                        let half = 0.5 * (hi[dim] - lo[dim]);
+                        (lo[dim] + (t + 1.0) * half, d * half)
+                    }
+                    None => (t, d),
+                }
+            }
+            _ => (u, 1.0),
+        }
+    }
+}
+
+/// The distribution parameters a policy produced for a batch of rows.
+///
+/// Gaussian: `primary` is the mean (pre-squash), `log_std` the log standard deviation, both
+/// `rows × act_dim`. Categorical: `primary` holds the logits and `log_std` is empty.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct DistBatch {
+    pub rows: usize,
+    pub act_dim: usize,
+    pub primary: Vec<f32>,
+    pub log_std: Vec<f32>,
+}
+
+impl DistBatch {
+    pub fn zeros_like(other: &DistBatch) -> DistBatch {
+        DistBatch {
+            rows: other.rows,
+            act_dim: other.act_dim,
+            primary: vec![0.0; other.primary.len()],
+            log_std: vec![0.0; other.log_std.len()],
+        }
+    }
+    pub fn row_primary(&self, r: usize) -> &[f32] {
+        &self.primary[r * self.act_dim..(r + 1) * self.act_dim]
+    }
+    pub fn row_log_std(&self, r: usize) -> &[f32] {
+        if self.log_std.is_empty() {
+            &[]
+        } else {
+            &self.log_std[r * self.act_dim..(r + 1) * self.act_dim]
+        }
+    }
+}
+
+/// A policy whose input gradient can be taken: a forward pass and an input vector-Jacobian product.
+pub trait DifferentiablePolicy: Send + Sync {
+    fn model(&self) -> &PolicyModel;
+
+    /// Distribution parameters at `obs` (`rows × obs_dim`, row-major).
+    fn forward(&self, obs: &[f32], rows: usize) -> Result<DistBatch>;
+
+    /// Runs the forward pass at `obs`, asks `upstream` for dLoss/d(parameters) given the outputs, and
+    /// writes dLoss/d(obs) into `grad_obs`. Returns the forward outputs.
+    fn forward_vjp(
+        &self,
+        obs: &[f32],
+        rows: usize,
+        upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch),
+        grad_obs: &mut [f32],
+    ) -> Result<DistBatch>;
+}

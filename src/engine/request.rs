@@ -1,0 +1,473 @@
+//! The attack request and response as plain serde types (the CLI's input/output files and the
+//! HTTP API's bodies), and the validation that turns a request into an [`AttackConfig`].
+//!
+//! Validation runs before any work and every error names the field and the rule it broke.
+
+use super::attack::{AttackConfig, AttackKind, Norm};
+use super::catalogue::{self, ParamSpec};
+use super::diagnostics::Diagnostics;
+use super::divergence::Divergence;
+use super::model::{DistKind, PolicyModel};
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+
+/// A budget: one number, or one per observation dimension.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum NumberOrVec {
+    Scalar(f64),
+    PerDim(Vec<f64>),
+}
+
+/// An observation bound: one number for every dimension, or one per dimension (null = none).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Bound {
+    Scalar(f64),
+    PerDim(Vec<Option<f64>>),
+}
+
+/// `POST /v1/attack` and `rlattack attack --input`. Every parameter is optional but `observations`
+/// and `attack`; see `rlattack attacks` for which parameters each attack takes.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AttackRequest {
+    /// Policy id (HTTP API only; the CLI takes `--policy FILE`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy: Option<String>,
+    /// Clean observations, one row per observation.
+    pub observations: Vec<Vec<f64>>,
+    /// Attack name (`rlattack attacks` lists them).
+    pub attack: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epsilon: Option<NumberOrVec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iterations: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub norm: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_scale: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decay: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eot_samples: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diversity_prob: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resize_rate: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub divergence: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub budget_space: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obs_low: Option<Bound>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obs_high: Option<Bound>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub js_samples: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backend: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub include_actions: Option<bool>,
+}
+
+/// The values an attack ran with, defaults filled in (echoed in the response).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ResolvedParameters {
+    pub epsilon: NumberOrVec,
+    pub norm: String,
+    pub budget_space: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub obs_low: Option<Vec<Option<f64>>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub obs_high: Option<Vec<Option<f64>>>,
+    pub seed: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub iterations: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_scale: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub decay: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub eot_samples: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub diversity_prob: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub resize_rate: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub divergence: Option<String>,
+    pub js_samples: u64,
+    pub backend: String,
+}
+
+/// Action distribution and deterministic action of one observation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ActionInfo {
+    /// Gaussian: the mean (pre-squash) and standard deviation.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean: Option<Vec<f32>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub std: Option<Vec<f32>>,
+    /// Categorical: the action probabilities.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub probabilities: Option<Vec<f32>>,
+    /// The deterministic action: the mean mapped into the action space (squashed and scaled, or
+    /// clipped to the bounds), or `[index]` of the most probable discrete action.
+    pub action: Vec<f32>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ActionsPair {
+    pub clean: Vec<ActionInfo>,
+    pub adversarial: Vec<ActionInfo>,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Timings {
+    pub attack_ms: f64,
+    pub diagnostics_ms: f64,
+    pub total_ms: f64,
+}
+
+/// The answer to an [`AttackRequest`].
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct AttackResponse {
+    pub adversarial_observations: Vec<Vec<f32>>,
+    pub diagnostics: Diagnostics,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actions: Option<ActionsPair>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub policy: Option<String>,
+    pub attack: String,
+    pub parameters: ResolvedParameters,
+    pub timings: Timings,
+}
+
+/// Size limits a request is checked against before any work.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Limits {
+    pub max_rows: usize,
+    pub max_iterations: u64,
+    /// rows × iterations × eot samples.
+    pub max_work: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits { max_rows: 65_536, max_iterations: catalogue::MAX_ITERATIONS, max_work: 2_000_000_000 }
+    }
+}
+
+/// Which implementation of the policy the attack runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Fused,
+    Candle,
+}
+
+/// Everything needed to run and report one request.
+#[derive(Clone, Debug)]
+pub struct ResolvedRequest {
+    pub config: AttackConfig,
+    pub parameters: ResolvedParameters,
+    pub observations: Vec<f32>,
+    pub rows: usize,
+    pub js_samples: usize,
+    pub backend: Backend,
+    pub include_actions: bool,
+}
+
+fn check_range(spec: &ParamSpec, v: f64) -> Result<()> {
+    let name = spec.name;
+    if !v.is_finite() {
+        return Err(Error::invalid(name, "must be a finite number"));
+    }
+    if let Some(min) = spec.minimum {
+        if spec.exclusive_minimum && v <= min {
+            return Err(Error::invalid(name, format!("must be > {min}, got {v}")));
+        }
+        if v < min {
+            return Err(Error::invalid(name, format!("must be ≥ {min}, got {v}")));
+        }
+    }
+    if let Some(max) = spec.maximum {
+        if v > max {
+            return Err(Error::invalid(name, format!("must be ≤ {max}, got {v}")));
+        }
+    }
+    Ok(())
+}
+
+fn choice<'a>(spec: &ParamSpec, given: &'a Option<String>) -> Result<String> {
+    let choices = spec.choices.clone().unwrap_or_default();
+    match given {
+        None => Ok(spec.default.as_str().unwrap_or_default().to_string()),
+        Some(s) if choices.contains(&s.as_str()) => Ok(s.clone()),
+        Some(s) => Err(Error::unknown(spec.name, s.as_str(), &choices)),
+    }
+}
+
+fn to_f32(field: &str, v: f64) -> Result<f32> {
+    if !v.is_finite() {
+        return Err(Error::invalid(field, "must be a finite number"));
+    }
+    if v.abs() > f32::MAX as f64 {
+        return Err(Error::invalid(field, format!("{v} is outside the f32 range the policy computes in")));
+    }
+    Ok(v as f32)
+}
+
+fn resolve_bound(field: &str, b: &Option<Bound>, d: usize) -> Result<Option<Vec<Option<f64>>>> {
+    let v = match b {
+        None => return Ok(None),
+        Some(Bound::Scalar(x)) => vec![Some(*x); d],
+        Some(Bound::PerDim(v)) => {
+            if v.len() != d {
+                return Err(Error::invalid(field, format!("has {} entries, the policy's observations have {d}", v.len())));
+            }
+            v.clone()
+        }
+    };
+    for (i, x) in v.iter().enumerate() {
+        if let Some(x) = x {
+            to_f32(&format!("{field}[{i}]"), *x)?;
+        }
+    }
+    Ok(Some(v))
+}
+
+impl AttackRequest {
+    /// Validates the request against the catalogue, the policy and the limits.
+    pub fn resolve(&self, model: &PolicyModel, limits: &Limits) -> Result<ResolvedRequest> {
+        let kind = AttackKind::parse(&self.attack).ok_or_else(|| Error::unknown("attack", &self.attack, &AttackKind::NAMES))?;
+        let spec = catalogue::spec(kind);
+        let param = |name: &str| spec.parameters.iter().find(|p| p.name == name).cloned();
+        // Parameters the attack does not take are an error, not silently ignored.
+        let given: [(&str, bool); 8] = [
+            ("alpha", self.alpha.is_some()),
+            ("iterations", self.iterations.is_some()),
+            ("init_scale", self.init_scale.is_some()),
+            ("decay", self.decay.is_some()),
+            ("eot_samples", self.eot_samples.is_some()),
+            ("diversity_prob", self.diversity_prob.is_some()),
+            ("resize_rate", self.resize_rate.is_some()),
+            ("divergence", self.divergence.is_some()),
+        ];
+        for (name, present) in given {
+            if present && param(name).is_none() {
+                let takes: Vec<&str> = spec.parameters.iter().map(|p| p.name).collect();
+                return Err(Error::invalid(name, format!("does not apply to attack `{}` (it takes: {})", kind.name(), takes.join(", "))));
+            }
+        }
+
+        let d = model.obs_dim();
+        if self.observations.is_empty() {
+            return Err(Error::invalid("observations", "must hold at least one row"));
+        }
+        let rows = self.observations.len();
+        if rows > limits.max_rows {
+            return Err(Error::LimitExceeded {
+                field: "observations".into(),
+                message: format!("{rows} rows exceed the limit of {} per request", limits.max_rows),
+            });
+        }
+        let mut observations = Vec::with_capacity(rows * d);
+        for (r, row) in self.observations.iter().enumerate() {
+            if row.len() != d {
+                return Err(Error::invalid(format!("observations[{r}]"), format!("has {} values, the policy takes {d}", row.len())));
+            }
+            for (i, v) in row.iter().enumerate() {
+                observations.push(to_f32(&format!("observations[{r}][{i}]"), *v)?);
+            }
+        }
+
+        let common = catalogue::common_parameters();
+        let cp = |name: &str| common.iter().find(|p| p.name == name).unwrap().clone();
+        let norm_name = choice(&cp("norm"), &self.norm)?;
+        let norm = if norm_name == "l2" { Norm::L2 } else { Norm::Linf };
+        let budget_space = choice(&cp("budget_space"), &self.budget_space)?;
+        let eps_spec = cp("epsilon");
+        let epsilon = self.epsilon.clone().unwrap_or(NumberOrVec::Scalar(catalogue::DEFAULT_EPSILON));
+        let eps_vec: Vec<f32> = match &epsilon {
+            NumberOrVec::Scalar(e) => {
+                check_range(&eps_spec, *e)?;
+                vec![*e as f32; d]
+            }
+            NumberOrVec::PerDim(v) => {
+                if norm == Norm::L2 {
+                    return Err(Error::invalid("epsilon", "one value per dimension needs norm `linf`; l2 takes one number"));
+                }
+                if v.len() != d {
+                    return Err(Error::invalid("epsilon", format!("has {} entries, the policy's observations have {d}", v.len())));
+                }
+                for (i, e) in v.iter().enumerate() {
+                    check_range(&eps_spec, *e).map_err(|_| Error::invalid(format!("epsilon[{i}]"), format!("must be finite, ≥ 0 and ≤ {}, got {e}", catalogue::MAX_MAGNITUDE)))?;
+                }
+                v.iter().map(|e| *e as f32).collect()
+            }
+        };
+        let scale = if budget_space == "normalized" { model.obs_scale() } else { vec![1.0; d] };
+        let obs_low = resolve_bound("obs_low", &self.obs_low, d)?;
+        let obs_high = resolve_bound("obs_high", &self.obs_high, d)?;
+        let to_vec = |b: &Option<Vec<Option<f64>>>, fill: f32| {
+            b.as_ref().map(|v| v.iter().map(|x| x.map(|x| x as f32).unwrap_or(fill)).collect::<Vec<f32>>())
+        };
+        let low = to_vec(&obs_low, f32::NEG_INFINITY);
+        let high = to_vec(&obs_high, f32::INFINITY);
+        if let (Some(l), Some(h)) = (&low, &high) {
+            if let Some(i) = (0..d).find(|&i| l[i] > h[i]) {
+                return Err(Error::invalid("obs_low", format!("dimension {i}: obs_low {} > obs_high {}", l[i], h[i])));
+            }
+        }
+        for r in 0..rows {
+            for i in 0..d {
+                let v = observations[r * d + i];
+                if low.as_ref().is_some_and(|l| v < l[i]) || high.as_ref().is_some_and(|h| v > h[i]) {
+                    return Err(Error::invalid(format!("observations[{r}][{i}]"), format!("{v} lies outside obs_low/obs_high")));
+                }
+            }
+        }
+
+        let number = |name: &str, given: Option<f64>| -> Result<Option<f64>> {
+            match param(name) {
+                None => Ok(None),
+                Some(spec) => {
+                    let v = given.unwrap_or_else(|| spec.default.as_f64().unwrap());
+                    check_range(&spec, v)?;
+                    Ok(Some(v))
+                }
+            }
+        };
+        let integer = |name: &str, given: Option<u64>, cap: Option<u64>| -> Result<Option<u64>> {
+            match param(name) {
+                None => Ok(None),
+                Some(spec) => {
+                    let v = given.unwrap_or_else(|| spec.default.as_u64().unwrap());
+                    check_range(&spec, v as f64)?;
+                    if let Some(cap) = cap {
+                        if v > cap {
+                            return Err(Error::LimitExceeded { field: name.into(), message: format!("{v} exceeds the limit of {cap}") });
+                        }
+                    }
+                    Ok(Some(v))
+                }
+            }
+        };
+        let alpha = number("alpha", self.alpha)?;
+        let iterations = integer("iterations", self.iterations, Some(limits.max_iterations))?;
+        let init_scale = number("init_scale", self.init_scale)?;
+        let decay = number("decay", self.decay)?;
+        let eot_samples = integer("eot_samples", self.eot_samples, None)?;
+        let diversity_prob = number("diversity_prob", self.diversity_prob)?;
+        let resize_rate = number("resize_rate", self.resize_rate)?;
+        let divergence = match param("divergence") {
+            None => None,
+            Some(spec) => Some(choice(&spec, &self.divergence)?),
+        };
+        if divergence.as_deref() == Some("wasserstein") && model.kind() == DistKind::Categorical {
+            return Err(Error::invalid("divergence", "wasserstein needs a metric on actions; for a categorical policy use bhattacharyya, kl or js"));
+        }
+        let opts = catalogue::request_options();
+        let op = |name: &str| opts.iter().find(|p| p.name == name).unwrap().clone();
+        let js_spec = op("js_samples");
+        let js_samples = self.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
+        check_range(&js_spec, js_samples as f64)?;
+        let backend_name = choice(&op("backend"), &self.backend)?;
+
+        let work = rows as u64 * iterations.unwrap_or(1) * eot_samples.unwrap_or(1);
+        if work > limits.max_work {
+            return Err(Error::LimitExceeded {
+                field: "observations".into(),
+                message: format!(
+                    "rows × iterations × eot_samples = {work} exceeds the limit of {} per request",
+                    limits.max_work
+                ),
+            });
+        }
+        let seed = self.seed.unwrap_or(0);
+        let config = AttackConfig {
+            kind,
+            norm,
+            epsilon: eps_vec,
+            alpha: alpha.unwrap_or(catalogue::DEFAULT_ALPHA) as f32,
+            iterations: iterations.unwrap_or(1) as usize,
+            init_scale: init_scale.unwrap_or(0.0) as f32,
+            decay: decay.unwrap_or(0.0) as f32,
+            eot_samples: eot_samples.unwrap_or(1) as usize,
+            diversity_prob: diversity_prob.unwrap_or(0.0) as f32,
+            resize_rate: resize_rate.unwrap_or(1.0) as f32,
+            divergence: divergence.as_deref().and_then(Divergence::parse).unwrap_or(Divergence::Bhattacharyya),
+            scale,
+            obs_low: low,
+            obs_high: high,
+            seed,
+        };
+        let parameters = ResolvedParameters {
+            epsilon,
+            norm: norm_name,
+            budget_space,
+            obs_low,
+            obs_high,
+            seed,
+            alpha,
+            iterations,
+            init_scale,
+            decay,
+            eot_samples,
+            diversity_prob,
+            resize_rate,
+            divergence,
+            js_samples,
+            backend: backend_name.clone(),
+        };
+        Ok(ResolvedRequest {
+            config,
+            parameters,
+            observations,
+            rows,
+            js_samples: js_samples as usize,
+            backend: if backend_name == "candle" { Backend::Candle } else { Backend::Fused },
+            include_actions: self.include_actions.unwrap_or(false),
+        })
+    }
+}
+
+/// Parses a JSON attack request; errors name the offending field path.
+pub fn parse_attack_request(bytes: &[u8]) -> Result<AttackRequest> {
+    parse_json(bytes)
+}
+
+/// Deserializes JSON with the path of the first bad field in the error.
+pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        let msg = inner.to_string();
+        // serde reports a missing field at its parent; name the field itself.
+        let root = path == "." || path.is_empty();
+        let field = match extract_backticked(&msg).filter(|_| msg.starts_with("missing field")) {
+            Some(f) if root => f,
+            Some(f) => format!("{path}.{f}"),
+            None if root => "body".into(),
+            None => path,
+        };
+        let msg = match msg.find(" at line ") {
+            Some(i) => msg[..i].to_string(),
+            None => msg,
+        };
+        Error::invalid(field, msg)
+    })
+}
+
+fn extract_backticked(msg: &str) -> Option<String> {
+    let start = msg.find('`')? + 1;
+    let end = msg[start..].find('`')? + start;
+    Some(msg[start..end].to_string())
+}

@@ -1,0 +1,27 @@
+//! # rlattack
+//!
+//! Adversarial observation attacks on reinforcement-learning policies: DAPGD (projected
+//! sign-gradient ascent on the Bhattacharyya distance between the policy's action distributions
+//! at the clean and the perturbed observation) and the baselines FGSM, DI²-FGSM, MI-FGSM,
+//! NI-FGSM, PGD, TPGD and EOT-PGD, with divergence diagnostics.
+//!
+//! ## Layout
+//!
+//! - [`engine`]: everything numerical, and nothing about HTTP.
+//!   - [`engine::model`]: the policy as plain data and the [`engine::model::DifferentiablePolicy`]
+//!     trait (forward + input vector-Jacobian product).
+//!   - [`engine::fused`]: hand-written MLP forward/backward (the fast path);
+//!     [`engine::autograd`]: the same through candle autograd (the reference path).
+//!   - [`engine::loader`]: safetensors, OmniSafe `.pt`, SB3 `policy.pth`.
+//!   - [`engine::divergence`]: closed forms, Monte-Carlo JS, and their gradients.
+//!   - [`engine::attack`]: the attack loops, projections and the budget check.
+//!   - [`engine::catalogue`]: attacks, parameters, defaults and ranges as data.
+//!   - [`engine::request`]: request/response types and validation.
+//!   - [`engine::diagnostics`]: per-observation divergences and perturbation sizes.
+//! - [`error`]: the one domain error enum every layer shares.
+//! - `src/main.rs`: the `rlattack` binary (offline commands).
+
+pub mod engine;
+pub mod error;
+
+pub use error::{Error, Result};

@@ -1,0 +1,315 @@
+//! The `rlattack` binary: offline commands over policy files.
+
+use clap::{Parser, Subcommand, ValueEnum};
+use rlattack::engine::{self, attack, catalogue, init, loader, model::Activation, request, LoadedPolicy};
+use rlattack::Error;
+use serde_json::json;
+use std::io::{Read, Write};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(name = "rlattack", version, about = "Adversarial observation attacks (DAPGD and baselines) on RL policies")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum BackendArg {
+    Fused,
+    Candle,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Attack a batch of observations: the input is the HTTP request body, the output its answer.
+    Attack {
+        #[arg(long)]
+        policy: PathBuf,
+        /// JSON request file, or - for stdin.
+        #[arg(long, default_value = "-")]
+        input: String,
+        /// JSON answer file, or - for stdout.
+        #[arg(long, default_value = "-")]
+        output: String,
+        /// Worker threads for large batches (default: the number of cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// The attack catalogue: parameters, defaults, ranges.
+    Attacks {
+        #[arg(long)]
+        json: bool,
+    },
+    /// What a policy file holds.
+    Inspect {
+        file: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Attack throughput in observation-iterations per second.
+    Bench {
+        #[arg(long)]
+        policy: PathBuf,
+        #[arg(long, default_value = "dapgd")]
+        attack: String,
+        #[arg(long, default_value_t = 100)]
+        iterations: u64,
+        /// Comma-separated batch sizes.
+        #[arg(long, default_value = "1,64,1024", value_delimiter = ',')]
+        batch: Vec<usize>,
+        #[arg(long, value_enum, default_value = "fused")]
+        backend: BackendArg,
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Keep calling the attack for at least this long per batch size.
+        #[arg(long, default_value_t = 2.0)]
+        min_seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write a freshly initialised MLP policy (PyTorch's default Linear init).
+    InitPolicy {
+        #[arg(long)]
+        obs: usize,
+        #[arg(long, value_delimiter = ',', default_value = "64,64")]
+        hidden: Vec<usize>,
+        #[arg(long)]
+        act: usize,
+        #[arg(long, default_value = "tanh")]
+        activation: String,
+        #[arg(long)]
+        categorical: bool,
+        #[arg(long, default_value_t = -0.5, allow_hyphen_values = true)]
+        log_std: f32,
+        #[arg(long)]
+        state_dependent_std: bool,
+        #[arg(long)]
+        squash: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        output: PathBuf,
+    },
+}
+
+fn threads_default() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
+fn read_input(path: &str) -> Result<Vec<u8>, Error> {
+    let mut buf = Vec::new();
+    if path == "-" {
+        std::io::stdin().read_to_end(&mut buf).map_err(|e| Error::internal(format!("reading stdin: {e}")))?;
+    } else {
+        buf = std::fs::read(path).map_err(|e| Error::invalid("--input", format!("cannot read {path}: {}", e.kind())))?;
+    }
+    Ok(buf)
+}
+
+fn write_output(path: &str, text: &str) -> Result<(), Error> {
+    if path == "-" {
+        let mut out = std::io::stdout().lock();
+        out.write_all(text.as_bytes()).and_then(|_| out.write_all(b"\n")).map_err(|e| Error::internal(format!("writing stdout: {e}")))
+    } else {
+        std::fs::write(path, format!("{text}\n")).map_err(|e| Error::invalid("--output", format!("cannot write {path}: {}", e.kind())))
+    }
+}
+
+fn inspect_json(path: &std::path::Path) -> Result<serde_json::Value, Error> {
+    use sha2::Digest;
+    let bytes = std::fs::read(path).map_err(|e| Error::format(format!("cannot read {}: {}", path.display(), e.kind())))?;
+    let model = loader::load_policy_bytes(&bytes)?;
+    let mut v = describe(&model);
+    v["file_size"] = json!(bytes.len());
+    v["sha256"] = json!(format!("{:x}", sha2::Sha256::digest(&bytes)));
+    Ok(v)
+}
+
+/// A policy's structure as JSON (shared by `inspect`).
+fn describe(m: &engine::model::PolicyModel) -> serde_json::Value {
+    use engine::model::{Head, LogStd};
+    let (log_std, squash, bounds) = match &m.head {
+        Head::Gaussian { log_std, squash, action_bounds } => (
+            Some(match log_std {
+                LogStd::StateIndependent(_) => "state_independent",
+                LogStd::StateDependent(_) => "state_dependent",
+            }),
+            *squash,
+            action_bounds.clone(),
+        ),
+        Head::Categorical => (None, false, None),
+    };
+    json!({
+        "source_format": m.provenance.source_format,
+        "obs_dim": m.obs_dim(),
+        "act_dim": m.act_dim(),
+        "hidden": m.hidden_sizes(),
+        "activation": m.activation.name(),
+        "distribution": m.kind(),
+        "log_std": log_std,
+        "squash": squash,
+        "action_low": bounds.as_ref().map(|b| b.0.clone()),
+        "action_high": bounds.as_ref().map(|b| b.1.clone()),
+        "normalizer": m.normalizer.as_ref().map(|n| json!({"clip": n.clip, "mean": n.mean, "std": n.std})),
+        "metadata": m.provenance.metadata,
+    })
+}
+
+fn bench(
+    policy: &LoadedPolicy,
+    attack_name: &str,
+    iterations: u64,
+    batches: &[usize],
+    backend: request::Backend,
+    threads: usize,
+    min_seconds: f64,
+) -> Result<serde_json::Value, Error> {
+    let d = policy.model.obs_dim();
+    let mut results = Vec::new();
+    for &b in batches {
+        let mut rng = engine::rng::Rng::new(b as u64);
+        let scale = policy.model.obs_scale();
+        let mean = policy.model.normalizer.as_ref().map(|n| n.mean.clone()).unwrap_or(vec![0.0; d]);
+        let obs: Vec<Vec<f64>> =
+            (0..b).map(|_| (0..d).map(|i| mean[i] as f64 + scale[i] as f64 * rng.normal()).collect()).collect();
+        let kind = attack::AttackKind::parse(attack_name).ok_or_else(|| Error::unknown("attack", attack_name, &attack::AttackKind::NAMES))?;
+        let req = request::AttackRequest {
+            observations: obs,
+            attack: attack_name.to_string(),
+            iterations: kind.iterative().then_some(iterations),
+            ..Default::default()
+        };
+        let limits = request::Limits { max_rows: usize::MAX, max_iterations: u64::MAX, max_work: u64::MAX };
+        let resolved = req.resolve(&policy.model, &limits)?;
+        let net = policy.backend(backend);
+        let never = || false;
+        // Warm-up (page faults, thread-local scratch).
+        attack::run_attack(net, &resolved.observations, b, &resolved.config, threads, &never)?;
+        let start = Instant::now();
+        let mut calls = 0u64;
+        while calls == 0 || start.elapsed().as_secs_f64() < min_seconds {
+            attack::run_attack(net, &resolved.observations, b, &resolved.config, threads, &never)?;
+            calls += 1;
+        }
+        let secs = start.elapsed().as_secs_f64();
+        let steps = if kind.iterative() { iterations } else { 1 };
+        results.push(json!({
+            "batch": b,
+            "iterations": steps,
+            "calls": calls,
+            "ms_per_call": secs * 1e3 / calls as f64,
+            "obs_iters_per_s": (b as u64 * steps * calls) as f64 / secs,
+        }));
+    }
+    Ok(json!({
+        "attack": attack_name,
+        "backend": match backend { request::Backend::Fused => "fused", request::Backend::Candle => "candle" },
+        "threads": threads,
+        "rayon_num_threads": std::env::var("RAYON_NUM_THREADS").ok(),
+        "obs_dim": d,
+        "hidden": policy.model.hidden_sizes(),
+        "act_dim": policy.model.act_dim(),
+        "results": results,
+    }))
+}
+
+fn run(cli: Cli) -> Result<(), Error> {
+    match cli.command {
+        Command::Attack { policy, input, output, threads } => {
+            let policy = LoadedPolicy::from_file(&policy)?;
+            let req = request::parse_attack_request(&read_input(&input)?)?;
+            let never = || false;
+            let resp = engine::run_attack_request(&policy, &req, &request::Limits::default(), threads.unwrap_or_else(threads_default), &never)?;
+            write_output(&output, &serde_json::to_string(&resp).map_err(|e| Error::internal(e.to_string()))?)
+        }
+        Command::Attacks { json } => {
+            let cat = catalogue::catalogue();
+            if json {
+                let v = json!({"attacks": cat, "request_options": catalogue::request_options()});
+                println!("{}", serde_json::to_string_pretty(&v).unwrap());
+            } else {
+                for a in cat {
+                    println!("{:<8} {}", a.name, a.description);
+                    for p in a.parameters {
+                        let range = match (p.minimum, p.maximum) {
+                            (Some(lo), Some(hi)) => format!(" [{}{lo}, {hi}]", if p.exclusive_minimum { ">" } else { "" }),
+                            _ => p.choices.map(|c| format!(" {{{}}}", c.join("|"))).unwrap_or_default(),
+                        };
+                        println!("         --{:<15} default {}{range}", p.name, p.default);
+                    }
+                }
+            }
+            Ok(())
+        }
+        Command::Inspect { file, json } => {
+            let v = inspect_json(&file)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&v).unwrap());
+            } else {
+                for key in ["source_format", "distribution", "obs_dim", "hidden", "act_dim", "activation", "log_std", "squash", "action_low", "action_high", "file_size", "sha256"] {
+                    println!("{key:<14} {}", v[key]);
+                }
+                match &v["normalizer"] {
+                    serde_json::Value::Null => println!("{:<14} none", "normalizer"),
+                    n => println!("{:<14} clip {}", "normalizer", n["clip"]),
+                }
+                println!("{:<14} {}", "metadata", v["metadata"]);
+            }
+            Ok(())
+        }
+        Command::Bench { policy, attack, iterations, batch, backend, threads, min_seconds, json } => {
+            let policy = LoadedPolicy::from_file(&policy)?;
+            let backend = match backend {
+                BackendArg::Fused => request::Backend::Fused,
+                BackendArg::Candle => request::Backend::Candle,
+            };
+            let v = bench(&policy, &attack, iterations, &batch, backend, threads.unwrap_or_else(threads_default), min_seconds)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&v).unwrap());
+            } else {
+                println!("{} on {}→{:?}→{} ({} backend, {} threads)", attack, v["obs_dim"], v["hidden"], v["act_dim"], v["backend"], v["threads"]);
+                println!("{:>6} {:>12} {:>16}", "batch", "ms/call", "obs-iter/s");
+                for r in v["results"].as_array().unwrap() {
+                    println!("{:>6} {:>12.3} {:>16.0}", r["batch"], r["ms_per_call"].as_f64().unwrap(), r["obs_iters_per_s"].as_f64().unwrap());
+                }
+            }
+            Ok(())
+        }
+        Command::InitPolicy { obs, hidden, act, activation, categorical, log_std, state_dependent_std, squash, seed, output } => {
+            let activation = match activation.as_str() {
+                "tanh" => Activation::Tanh,
+                "relu" => Activation::Relu,
+                other => return Err(Error::unknown("--activation", other, &["tanh", "relu"])),
+            };
+            if obs == 0 || act == 0 || hidden.contains(&0) {
+                return Err(Error::invalid("--obs/--hidden/--act", "dimensions must be ≥ 1"));
+            }
+            let spec = init::InitSpec {
+                obs_dim: obs, hidden, act_dim: act, activation, categorical, log_std, state_dependent_std, squash,
+                action_bounds: None, normalizer: None, seed,
+            };
+            let model = init::init_policy(&spec);
+            let mut meta = std::collections::BTreeMap::new();
+            meta.insert("algorithm".to_string(), "untrained (rlattack init-policy)".to_string());
+            meta.insert("seed".to_string(), seed.to_string());
+            let bytes = loader::to_safetensors(&model, &meta)?;
+            std::fs::write(&output, bytes).map_err(|e| Error::invalid("--output", format!("cannot write: {}", e.kind())))
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let body = json!({"error": e.to_string(), "error_type": e.error_type(), "field": e.field()});
+            eprintln!("rlattack: {e}");
+            eprintln!("{body}");
+            ExitCode::from(2)
+        }
+    }
+}
