@@ -1,0 +1,53 @@
+//! Shared helpers: small policies built in code.
+
+use rlattack::engine::init::{init_policy, InitSpec};
+use rlattack::engine::model::{Activation, PolicyModel};
+
+pub fn spec(obs: usize, hidden: &[usize], act: usize) -> InitSpec {
+    InitSpec {
+        obs_dim: obs,
+        hidden: hidden.to_vec(),
+        act_dim: act,
+        activation: Activation::Tanh,
+        categorical: false,
+        log_std: -0.5,
+        state_dependent_std: false,
+        squash: false,
+        action_bounds: None,
+        normalizer: None,
+        seed: 1,
+    }
+}
+
+/// The paper's shape: 60→64→64→2 tanh, state-independent log-std −0.5.
+pub fn paper_policy() -> PolicyModel {
+    init_policy(&spec(60, &[64, 64], 2))
+}
+
+/// Every architecture the engine supports, small, with a name for messages.
+pub fn architectures() -> Vec<(&'static str, PolicyModel)> {
+    let mut out = Vec::new();
+    out.push(("tanh gaussian, state-independent std", init_policy(&spec(7, &[16, 12], 3))));
+    out.push(("relu gaussian", init_policy(&InitSpec { activation: Activation::Relu, ..spec(7, &[16, 12], 3) })));
+    out.push(("state-dependent std", init_policy(&InitSpec { state_dependent_std: true, ..spec(7, &[16, 12], 3) })));
+    out.push(("squashed with bounds", init_policy(&InitSpec {
+        squash: true,
+        state_dependent_std: true,
+        action_bounds: Some((vec![-2.0, -1.0, 0.0], vec![2.0, 1.0, 3.0])),
+        ..spec(7, &[16], 3)
+    })));
+    out.push(("normalizer", init_policy(&InitSpec {
+        normalizer: Some(((0..7).map(|i| 0.5 + 0.3 * i as f32).collect(), Some(5.0))),
+        ..spec(7, &[16, 12], 3)
+    })));
+    out.push(("categorical", init_policy(&InitSpec { categorical: true, ..spec(7, &[16, 12], 4) })));
+    out.push(("no hidden layer", init_policy(&spec(5, &[], 2))));
+    out.push(("wide and deep", init_policy(&spec(70, &[80, 40, 33], 2))));
+    out
+}
+
+/// Deterministic pseudo-random observations.
+pub fn observations(rows: usize, dim: usize, seed: u64) -> Vec<f32> {
+    let mut rng = rlattack::engine::rng::Rng::new(seed);
+    (0..rows * dim).map(|_| rng.normal() as f32).collect()
+}
