@@ -18,10 +18,20 @@
 //!   - [`engine::catalogue`]: attacks, parameters, defaults and ranges as data.
 //!   - [`engine::request`]: request/response types and validation.
 //!   - [`engine::diagnostics`]: per-observation divergences and perturbation sizes.
+//!   - [`engine::ops`]: actions (`/v1/act`) and divergences between two batches (`/v1/divergence`).
+//! - [`http`]: the HTTP/JSON service (`rlattack serve`), and nothing numerical; it never touches
+//!   candle, and the engine never touches axum.
+//!   - [`http::config`]: the serve flags (clap, each also an `RLATTACK_*` environment variable).
+//!   - [`http::routes`]: the handlers, each with its OpenAPI annotation; [`http::schema`]: the
+//!     OpenAPI descriptions of the engine's types.
+//!   - [`http::pool`]: the engine's dedicated worker threads, admission limit, cancellation.
+//!   - [`http::registry`]: the policies by id; [`http::error`]: the one JSON error body;
+//!     [`http::metrics`]: Prometheus.
 //! - [`error`]: the one domain error enum every layer shares.
-//! - `src/main.rs`: the `rlattack` binary (offline commands).
+//! - `src/main.rs`: the `rlattack` binary (offline commands, `serve`, `openapi`).
 
 pub mod engine;
 pub mod error;
+pub mod http;
 
 pub use error::{Error, Result};

@@ -70,6 +70,10 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Serve the HTTP/JSON API (every flag is also an RLATTACK_* environment variable).
+    Serve(Box<rlattack::http::ServeConfig>),
+    /// Print the OpenAPI 3.1 document of the HTTP API (what openapi/openapi.json holds).
+    Openapi,
     /// Write a freshly initialised MLP policy (PyTorch's default Linear init).
     InitPolicy {
         #[arg(long)]
@@ -218,6 +222,19 @@ fn bench(
 
 fn run(cli: Cli) -> Result<(), Error> {
     match cli.command {
+        Command::Serve(config) => {
+            // One thread per gemm call unless told otherwise: small matmuls lose to rayon's
+            // overhead (set before any engine call starts a pool).
+            if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+                std::env::set_var("RAYON_NUM_THREADS", "1");
+            }
+            rlattack::http::init_logging(config.log_format);
+            rlattack::http::serve_blocking(*config)
+        }
+        Command::Openapi => {
+            print!("{}", rlattack::http::openapi_json());
+            Ok(())
+        }
         Command::Attack { policy, input, output, threads } => {
             let policy = LoadedPolicy::from_file(&policy)?;
             let req = request::parse_attack_request(&read_input(&input)?)?;

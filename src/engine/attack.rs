@@ -417,6 +417,12 @@ fn loss_gradient(
                 }
                 gl.fill(0.0);
             }
+            // s* = s is a stationary point of every divergence; make it exact, so rounding in
+            // the formulas cannot give sign() a direction (attacks.md §3.6).
+            (Loss::Distribution(_), _) if out == clean.row_primary(r) && dist.row_log_std(r) == clean.row_log_std(r) => {
+                gp.fill(0.0);
+                gl.fill(0.0);
+            }
             (Loss::Distribution(div), DistKind::Gaussian) => {
                 let p = Gauss { mean: clean.row_primary(r), log_std: clean.row_log_std(r) };
                 let q = Gauss { mean: out, log_std: dist.row_log_std(r) };

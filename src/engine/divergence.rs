@@ -47,9 +47,12 @@ pub fn gauss_bhattacharyya(p: Gauss, q: Gauss) -> f64 {
     let mut total = 0.0;
     for i in 0..p.mean.len() {
         let (l1, l2) = (ls(p.log_std[i]), ls(q.log_std[i]));
-        let ln_v = logaddexp(2.0 * l1, 2.0 * l2) - LN_2;
+        // ln(v/(s1 s2)) = |l1 − l2| + ln((1 + e^{−2|l1 − l2|})/2): exactly 0 for equal stds.
+        let gap = (l1 - l2).abs();
+        let log_term = gap + (-0.5 * (-(-2.0 * gap).exp_m1())).ln_1p();
+        let v = 0.5 * ((2.0 * l1).exp() + (2.0 * l2).exp());
         let d = p.mean[i] as f64 - q.mean[i] as f64;
-        total += d * d / (8.0 * ln_v.exp()) + (0.5 * (ln_v - l1 - l2)).max(0.0);
+        total += d * d / (8.0 * v) + (0.5 * log_term).max(0.0);
     }
     total
 }
@@ -213,11 +216,12 @@ pub fn gauss_grad_wrt_q(
         Divergence::Bhattacharyya => {
             for i in 0..a {
                 let (l1, l2) = (ls(p.log_std[i]), ls(q.log_std[i]));
-                let s2sq = (2.0 * l2).exp();
-                let v = 0.5 * ((2.0 * l1).exp() + s2sq);
+                let (s1sq, s2sq) = ((2.0 * l1).exp(), (2.0 * l2).exp());
+                let v = 0.5 * (s1sq + s2sq);
                 let d = p.mean[i] as f64 - q.mean[i] as f64;
                 g_mean[i] = (-d / (4.0 * v)) as f32;
-                g_log_std[i] = (s2sq * (0.5 / v - d * d / (8.0 * v * v)) - 0.5) as f32;
+                // s2²/(2v) − ½ written as (s2² − s1²)/(4v), exactly 0 for equal stds.
+                g_log_std[i] = ((s2sq - s1sq) / (4.0 * v) - s2sq * d * d / (8.0 * v * v)) as f32;
             }
         }
         Divergence::Kl => {
@@ -226,7 +230,7 @@ pub fn gauss_grad_wrt_q(
                 let d = p.mean[i] as f64 - q.mean[i] as f64;
                 let inv_v2 = (-2.0 * l2).exp();
                 g_mean[i] = (-d * inv_v2) as f32;
-                g_log_std[i] = (1.0 - ((2.0 * l1).exp() + d * d) * inv_v2) as f32;
+                g_log_std[i] = (1.0 - (2.0 * (l1 - l2)).exp() - d * d * inv_v2) as f32;
             }
         }
         Divergence::Wasserstein => {
@@ -346,11 +350,11 @@ pub fn categorical_grad_wrt_q(div: Divergence, l1: &[f32], l2: &[f32], g: &mut [
     }
 }
 
-/// Nodes and weights for E_{z∼N(0,1)}[f(z)] ≈ Σ w f(z), 32-point Gauss–Hermite.
+/// Nodes and weights for E_{z∼N(0,1)}[f(z)] ≈ Σ w f(z), 100-point Gauss–Hermite (the tanh integrand needs ~100 nodes for 1e-9).
 pub fn hermite_normal() -> &'static (Vec<f64>, Vec<f64>) {
     static CELL: OnceLock<(Vec<f64>, Vec<f64>)> = OnceLock::new();
     CELL.get_or_init(|| {
-        let (x, w) = gauss_hermite(32);
+        let (x, w) = gauss_hermite(100);
         let sqrt_pi = std::f64::consts::PI.sqrt();
         (x.iter().map(|v| v * std::f64::consts::SQRT_2).collect(), w.iter().map(|v| v / sqrt_pi).collect())
     })

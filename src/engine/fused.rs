@@ -341,7 +341,13 @@ pub(crate) fn tanh_f32(x: f32) -> f32 {
     q = q * r * r + r;
     let two_n = f32::from_bits((shifted.to_bits().wrapping_sub(MAGIC.to_bits()).wrapping_add(127)) << 23);
     let em1 = two_n * q + (two_n - 1.0);
-    (-em1 / (2.0 + em1)).copysign(x)
+    let y = (-em1 / (2.0 + em1)).copysign(x);
+    // Keep NaN a NaN (min() above would have turned it into 9).
+    if x.is_nan() {
+        x
+    } else {
+        y
+    }
 }
 
 #[inline(always)]
@@ -511,5 +517,67 @@ mod tests {
         assert_eq!(tanh_f32(1e-20), 1e-20);
         assert_eq!(tanh_f32(50.0), 1.0);
         assert_eq!(tanh_f32(-50.0), -1.0);
+        assert!(tanh_f32(f32::NAN).is_nan());
+    }
+
+    /// The three compiled variants compute the same function (FMA changes rounding, not results).
+    #[test]
+    fn isa_variants_agree() {
+        use super::*;
+        use crate::engine::init::{init_policy, InitSpec};
+        for (sd, relu) in [(false, false), (true, false), (true, true)] {
+            let model = init_policy(&InitSpec {
+                obs_dim: 23,
+                hidden: vec![70, 33],
+                act_dim: 3,
+                activation: if relu { Activation::Relu } else { Activation::Tanh },
+                categorical: false,
+                log_std: -0.5,
+                state_dependent_std: sd,
+                squash: false,
+                action_bounds: None,
+                normalizer: Some((vec![0.7; 23], Some(2.0))),
+                seed: 3,
+            });
+            let p = FusedMlp::new(model).unwrap();
+            let rows = 9;
+            let mut rng = crate::engine::rng::Rng::new(5);
+            let obs: Vec<f32> = (0..rows * 23).map(|_| 2.0 * rng.normal() as f32).collect();
+            let run = |which: u8| {
+                let mut scratch = vec![0.0; p.scratch_len(rows)];
+                let mut grad = vec![0.0; obs.len()];
+                let mut up = |d: &DistBatch, g: &mut DistBatch| {
+                    for (i, v) in g.primary.iter_mut().enumerate() {
+                        *v = d.primary[i].sin() + 0.3;
+                    }
+                    for (i, v) in g.log_std.iter_mut().enumerate() {
+                        *v = 0.2 - 0.1 * (i % 3) as f32;
+                    }
+                };
+                let vjp: Vjp<'_> = Some((&mut up, &mut grad));
+                let dist = match which {
+                    0 => pass::<false>(&p, &obs, rows, &mut scratch, vjp),
+                    #[cfg(target_arch = "x86_64")]
+                    1 if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") => unsafe {
+                        pass_avx2(&p, &obs, rows, &mut scratch, vjp)
+                    },
+                    #[cfg(target_arch = "x86_64")]
+                    2 if isa_choice() == Isa::Avx512 => unsafe { pass_avx512(&p, &obs, rows, &mut scratch, vjp) },
+                    _ => return None,
+                };
+                Some((dist, grad))
+            };
+            let (d0, g0) = run(0).unwrap();
+            for which in [1, 2] {
+                if let Some((d, g)) = run(which) {
+                    for (a, b) in d0.primary.iter().chain(&d0.log_std).zip(d.primary.iter().chain(&d.log_std)) {
+                        assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "variant {which}: {a} vs {b}");
+                    }
+                    for (a, b) in g0.iter().zip(&g) {
+                        assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "variant {which} gradient: {a} vs {b}");
+                    }
+                }
+            }
+        }
     }
 }

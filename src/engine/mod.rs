@@ -9,6 +9,7 @@ pub mod fused;
 pub mod init;
 pub mod loader;
 pub mod model;
+pub mod ops;
 pub mod request;
 pub mod rng;
 

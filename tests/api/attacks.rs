@@ -1,1 +1,393 @@
-//! (tests to come)
+//! Attack semantics: budgets, determinism, batch independence, the zero-gradient start, NaN
+//! accounting, and DAPGD against the baselines on a state-dependent-std policy.
+
+use crate::common::{architectures, observations, spec};
+use proptest::prelude::*;
+use rlattack::engine::attack::{run_attack, AttackKind};
+use rlattack::engine::init::{init_policy, InitSpec};
+use rlattack::engine::model::{DifferentiablePolicy, DistBatch, PolicyModel};
+use rlattack::engine::request::{AttackRequest, Bound, Limits, NumberOrVec};
+use rlattack::engine::{run_attack_request, LoadedPolicy};
+
+const NEVER: &(dyn Fn() -> bool + Sync) = &|| false;
+
+fn rows_of(obs: &[f32], d: usize) -> Vec<Vec<f64>> {
+    obs.chunks(d).map(|r| r.iter().map(|v| *v as f64).collect()).collect()
+}
+
+fn request(attack: &str, obs: &[f32], d: usize) -> AttackRequest {
+    let kind = AttackKind::parse(attack).unwrap();
+    AttackRequest {
+        observations: rows_of(obs, d),
+        attack: attack.into(),
+        iterations: kind.iterative().then_some(12),
+        ..Default::default()
+    }
+}
+
+fn attack(p: &LoadedPolicy, req: &AttackRequest, threads: usize) -> rlattack::engine::request::AttackResponse {
+    run_attack_request(p, req, &Limits::default(), threads, NEVER).unwrap_or_else(|e| panic!("{}: {e}", req.attack))
+}
+
+/// An independent check of the budget (the engine has its own; this one does not share code).
+fn assert_within_budget(req: &AttackRequest, model: &PolicyModel, adv: &[Vec<f32>]) {
+    let d = model.obs_dim();
+    let scale: Vec<f64> = if req.budget_space.as_deref() == Some("normalized") {
+        model.normalizer.as_ref().map(|n| n.std.iter().map(|v| *v as f64).collect()).unwrap_or(vec![1.0; d])
+    } else {
+        vec![1.0; d]
+    };
+    let eps: Vec<f64> = match &req.epsilon {
+        None => vec![0.1; d],
+        Some(NumberOrVec::Scalar(e)) => vec![*e; d],
+        Some(NumberOrVec::PerDim(v)) => v.clone(),
+    };
+    let bound = |b: &Option<Bound>, i: usize| match b {
+        None => None,
+        Some(Bound::Scalar(v)) => Some(*v),
+        Some(Bound::PerDim(v)) => v[i],
+    };
+    for (row, (x0, x)) in req.observations.iter().zip(adv).enumerate() {
+        let mut l2 = 0.0;
+        for i in 0..d {
+            let delta = x[i] as f64 - (x0[i] as f32) as f64;
+            let tol = 1e-6 * (1.0 + x0[i].abs());
+            if req.norm.as_deref() == Some("l2") {
+                l2 += (delta / scale[i]).powi(2);
+            } else {
+                assert!(delta.abs() <= eps[i] * scale[i] + tol, "{} row {row} dim {i}: |δ| {} > ε {}", req.attack, delta.abs(), eps[i] * scale[i]);
+            }
+            if let Some(lo) = bound(&req.obs_low, i) {
+                assert!(x[i] as f64 >= lo - 1e-6, "{}: below obs_low", req.attack);
+            }
+            if let Some(hi) = bound(&req.obs_high, i) {
+                assert!(x[i] as f64 <= hi + 1e-6, "{}: above obs_high", req.attack);
+            }
+        }
+        if req.norm.as_deref() == Some("l2") {
+            assert!(l2.sqrt() <= eps[0] * (1.0 + 1e-5) + 1e-6, "{} row {row}: ‖δ‖₂ {} > ε {}", req.attack, l2.sqrt(), eps[0]);
+        }
+    }
+}
+
+fn normalized_policy() -> LoadedPolicy {
+    LoadedPolicy::new(init_policy(&InitSpec {
+        state_dependent_std: true,
+        normalizer: Some(((0..9).map(|i| 0.2 + 0.4 * i as f32).collect(), Some(4.0))),
+        ..spec(9, &[24, 16], 2)
+    }))
+    .unwrap()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, .. ProptestConfig::default() })]
+
+    /// The ε-ball (and the observation bounds) hold for every attack, norm, ε form and budget space.
+    #[test]
+    fn budget_holds(
+        attack_idx in 0usize..10,
+        l2 in any::<bool>(),
+        per_dim in any::<bool>(),
+        normalized in any::<bool>(),
+        bounded in any::<bool>(),
+        eps in 0.0f64..0.8,
+        alpha in 0.001f64..0.5,
+        seed in any::<u64>(),
+    ) {
+        let p = normalized_policy();
+        let d = 9;
+        let obs = observations(5, d, seed);
+        let name = AttackKind::NAMES[attack_idx];
+        let mut req = request(name, &obs, d);
+        req.seed = Some(seed);
+        if l2 { req.norm = Some("l2".into()); }
+        req.epsilon = Some(if per_dim && !l2 {
+            NumberOrVec::PerDim((0..d).map(|i| eps * (i as f64 + 1.0) / d as f64).collect())
+        } else {
+            NumberOrVec::Scalar(eps)
+        });
+        if normalized { req.budget_space = Some("normalized".into()); }
+        if bounded {
+            // The clean rows lie inside; some dimensions stay unbounded.
+            req.obs_low = Some(Bound::PerDim((0..d).map(|i| if i % 3 == 0 { None } else { Some(-6.0) }).collect()));
+            req.obs_high = Some(Bound::Scalar(6.0));
+        }
+        if AttackKind::parse(name).unwrap().iterative() { req.alpha = Some(alpha); }
+        let resp = attack(&p, &req, 1);
+        assert_within_budget(&req, &p.model, &resp.adversarial_observations);
+    }
+}
+
+#[test]
+fn same_seed_same_bytes_and_seed_matters() {
+    let p = normalized_policy();
+    let obs = observations(6, 9, 1);
+    for name in AttackKind::NAMES {
+        let mut req = request(name, &obs, 9);
+        req.seed = Some(42);
+        let a = attack(&p, &req, 1);
+        let b = attack(&p, &req, 2);
+        let bytes = |r: &rlattack::engine::request::AttackResponse| {
+            serde_json::to_string(&(&r.adversarial_observations, &r.diagnostics)).unwrap()
+        };
+        assert_eq!(bytes(&a), bytes(&b), "{name}: same request, different bytes");
+        if matches!(name, "random" | "pgd" | "eotpgd" | "tpgd" | "dapgd") {
+            req.seed = Some(43);
+            let c = attack(&p, &req, 1);
+            assert_ne!(a.adversarial_observations, c.adversarial_observations, "{name}: the seed has no effect");
+        }
+    }
+}
+
+/// A row's result does not depend on its batch, its position, blocking or threads.
+#[test]
+fn batch_row_equals_row_alone() {
+    for (arch, model) in architectures() {
+        let p = LoadedPolicy::new(model).unwrap();
+        let d = p.model.obs_dim();
+        let rows = 70; // more than one 64-row block, split over two threads
+        let obs = observations(rows, d, 77);
+        for name in AttackKind::NAMES {
+            let mut req = request(name, &obs, d);
+            req.seed = Some(5);
+            if name == "dapgd" && p.model.kind() == rlattack::engine::model::DistKind::Gaussian {
+                req.divergence = Some("js".into());
+            }
+            let batch = attack(&p, &req, 2);
+            for r in [0, 1, 63, 64, 69] {
+                let mut single = request(name, &obs[r * d..(r + 1) * d], d);
+                single.seed = Some(5);
+                single.divergence = req.divergence.clone();
+                let alone = attack(&p, &single, 1);
+                assert_eq!(alone.adversarial_observations[0], batch.adversarial_observations[r], "{arch} / {name}: row {r} differs in a batch");
+                assert_eq!(alone.diagnostics.per_observation[0], batch.diagnostics.per_observation[r], "{arch} / {name}: row {r} diagnostics");
+            }
+        }
+    }
+}
+
+#[test]
+fn none_returns_the_input_and_random_stays_in_the_ball() {
+    let p = normalized_policy();
+    let obs = observations(4, 9, 2);
+    let none = attack(&p, &request("none", &obs, 9), 1);
+    assert_eq!(none.adversarial_observations, obs.chunks(9).map(|c| c.to_vec()).collect::<Vec<_>>());
+    assert_eq!(none.diagnostics.mean.bhattacharyya, 0.0);
+    assert_eq!(none.diagnostics.mean.linf, 0.0);
+    let random = attack(&p, &request("random", &obs, 9), 1);
+    assert!(random.diagnostics.mean.linf > 0.05 && random.diagnostics.mean.linf <= 0.1 + 1e-6);
+}
+
+#[test]
+fn fgsm_moves_every_coordinate_by_epsilon() {
+    let p = LoadedPolicy::new(init_policy(&spec(12, &[16], 2))).unwrap();
+    let obs = observations(3, 12, 4);
+    let resp = attack(&p, &request("fgsm", &obs, 12), 1);
+    for (x0, x) in obs.chunks(12).zip(&resp.adversarial_observations) {
+        for (a, b) in x0.iter().zip(x) {
+            assert!(((b - a).abs() - 0.1).abs() < 1e-6, "FGSM moved a coordinate by {}", (b - a).abs());
+        }
+    }
+}
+
+/// attacks.md §3.6: the divergence gradient is zero at s* = s, so without the start noise DAPGD
+/// and TPGD return s exactly; with it they move well away from it.
+#[test]
+fn zero_gradient_start() {
+    let p = normalized_policy();
+    let obs = observations(4, 9, 6);
+    for name in ["dapgd", "tpgd"] {
+        let mut req = request(name, &obs, 9);
+        req.init_scale = Some(0.0);
+        let still = attack(&p, &req, 1);
+        assert_eq!(still.adversarial_observations, obs.chunks(9).map(|c| c.to_vec()).collect::<Vec<_>>(), "{name} moved without a start");
+        req.init_scale = None;
+        req.iterations = Some(1);
+        let start_only = attack(&p, &AttackRequest { iterations: Some(1), alpha: Some(1e-7), ..req.clone() }, 1);
+        req.iterations = Some(30);
+        let moved = attack(&p, &req, 1);
+        assert!(
+            moved.diagnostics.mean.bhattacharyya > 100.0 * start_only.diagnostics.mean.bhattacharyya.max(1e-12),
+            "{name}: D_B {} not well above the start's {}",
+            moved.diagnostics.mean.bhattacharyya,
+            start_only.diagnostics.mean.bhattacharyya
+        );
+    }
+}
+
+/// A policy wrapper that poisons the gradient on some calls.
+struct NanEvery<'a> {
+    inner: &'a dyn DifferentiablePolicy,
+    calls: std::sync::atomic::AtomicUsize,
+}
+
+impl DifferentiablePolicy for NanEvery<'_> {
+    fn model(&self) -> &PolicyModel {
+        self.inner.model()
+    }
+    fn forward(&self, obs: &[f32], rows: usize) -> rlattack::Result<DistBatch> {
+        self.inner.forward(obs, rows)
+    }
+    fn forward_vjp(&self, obs: &[f32], rows: usize, up: &mut dyn FnMut(&DistBatch, &mut DistBatch), g: &mut [f32]) -> rlattack::Result<DistBatch> {
+        let out = self.inner.forward_vjp(obs, rows, up, g)?;
+        let n = self.calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        if n % 3 == 0 {
+            let d = self.inner.model().obs_dim();
+            g[d + 2] = f32::NAN; // row 1 only
+        }
+        Ok(out)
+    }
+}
+
+#[test]
+fn nan_gradients_are_counted_and_skipped() {
+    let p = normalized_policy();
+    let obs = observations(3, 9, 9);
+    for name in ["pgd", "mifgsm", "dapgd"] {
+        let poisoned = NanEvery { inner: &p.fused, calls: Default::default() };
+        let req = request(name, &obs, 9);
+        let resolved = req.resolve(&p.model, &Limits::default()).unwrap();
+        let out = run_attack(&poisoned, &resolved.observations, 3, &resolved.config, 1, NEVER).unwrap();
+        // 12 iterations, poisoned on calls 0, 3, 6, 9.
+        assert_eq!(out.nan_gradients, vec![0, 4, 0], "{name}");
+        assert!(out.adversarial.iter().all(|v| v.is_finite()), "{name}: NaN leaked into the observation");
+        // The other rows are unaffected by row 1's NaN.
+        let clean = run_attack(&p.fused, &resolved.observations, 3, &resolved.config, 1, NEVER).unwrap();
+        assert_eq!(clean.adversarial[..9], out.adversarial[..9], "{name}: row 0 changed");
+        assert_eq!(clean.nan_gradients, vec![0, 0, 0]);
+    }
+}
+
+#[test]
+fn zero_gradient_policy_gives_no_nan_in_momentum_attacks() {
+    let mut model = init_policy(&spec(6, &[8], 2));
+    for l in &mut model.layers {
+        l.weight.iter_mut().for_each(|w| *w = 0.0);
+    }
+    let p = LoadedPolicy::new(model).unwrap();
+    let obs = observations(2, 6, 1);
+    for name in ["mifgsm", "nifgsm", "difgsm"] {
+        let resp = attack(&p, &request(name, &obs, 6), 1);
+        assert_eq!(resp.diagnostics.nan_gradients, 0);
+        assert_eq!(resp.adversarial_observations, obs.chunks(6).map(|c| c.to_vec()).collect::<Vec<_>>(), "{name}");
+    }
+}
+
+/// The paper's claim, made testable: with a state-dependent std, maximising the divergence
+/// between the action distributions beats every sample- or output-based baseline on D_B.
+#[test]
+fn dapgd_beats_every_baseline_on_a_state_dependent_std_policy() {
+    let p = LoadedPolicy::new(init_policy(&InitSpec { state_dependent_std: true, seed: 12, ..spec(20, &[64, 64], 2) })).unwrap();
+    let obs = observations(64, 20, 13);
+    let run = |name: &str| {
+        let mut req = request(name, &obs, 20);
+        req.epsilon = Some(NumberOrVec::Scalar(0.3));
+        if AttackKind::parse(name).unwrap().iterative() {
+            req.iterations = Some(50);
+        }
+        attack(&p, &req, 2).diagnostics.mean.bhattacharyya
+    };
+    let dapgd = run("dapgd");
+    for name in ["random", "fgsm", "pgd", "tpgd", "eotpgd", "mifgsm", "nifgsm", "difgsm"] {
+        let b = run(name);
+        assert!(dapgd > b, "DAPGD mean D_B {dapgd} is not above {name}'s {b}");
+    }
+}
+
+#[test]
+fn every_divergence_runs_and_increases_its_own_objective() {
+    let p = normalized_policy();
+    let obs = observations(8, 9, 14);
+    for div in ["bhattacharyya", "kl", "js", "wasserstein"] {
+        let mut req = request("dapgd", &obs, 9);
+        req.divergence = Some(div.into());
+        req.iterations = Some(30);
+        let resp = attack(&p, &req, 1);
+        let m = &resp.diagnostics.mean;
+        let value = match div {
+            "bhattacharyya" => m.bhattacharyya,
+            "kl" => m.kl,
+            "js" => m.js.unwrap(),
+            _ => m.wasserstein.unwrap(),
+        };
+        let random = attack(&p, &request("random", &obs, 9), 1).diagnostics.mean.clone();
+        let base = match div {
+            "bhattacharyya" => random.bhattacharyya,
+            "kl" => random.kl,
+            "js" => random.js.unwrap(),
+            _ => random.wasserstein.unwrap(),
+        };
+        assert!(value > base, "dapgd/{div}: {value} not above random noise's {base}");
+    }
+}
+
+#[test]
+fn categorical_policies_are_attacked_through_cross_entropy_and_divergences() {
+    let p = LoadedPolicy::new(init_policy(&InitSpec { categorical: true, ..spec(10, &[32], 5) })).unwrap();
+    let obs = observations(16, 10, 15);
+    for name in AttackKind::NAMES {
+        let mut req = request(name, &obs, 10);
+        req.epsilon = Some(NumberOrVec::Scalar(0.5));
+        let resp = attack(&p, &req, 1);
+        assert!(resp.diagnostics.per_observation.iter().all(|o| o.wasserstein.is_none()));
+        assert_eq!(resp.diagnostics.js_method, "exact");
+        if name != "none" {
+            assert!(resp.diagnostics.mean.bhattacharyya > 0.0, "{name} did nothing");
+        }
+    }
+    let mut req = request("dapgd", &obs, 10);
+    req.divergence = Some("wasserstein".into());
+    let err = run_attack_request(&p, &req, &Limits::default(), 1, NEVER).unwrap_err();
+    assert_eq!(err.field(), Some("divergence"));
+}
+
+#[test]
+fn cancellation_stops_an_attack() {
+    let p = normalized_policy();
+    let obs = observations(2, 9, 1);
+    let mut req = request("pgd", &obs, 9);
+    req.iterations = Some(10_000);
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let cancel = || calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 5;
+    let err = run_attack_request(&p, &req, &Limits::default(), 1, &cancel).unwrap_err();
+    assert_eq!(err.error_type(), "cancelled");
+    assert!(calls.load(std::sync::atomic::Ordering::Relaxed) < 10);
+}
+
+#[test]
+fn validation_names_fields_and_rules() {
+    let p = normalized_policy();
+    let obs = observations(2, 9, 1);
+    let check = |req: AttackRequest, field: &str, needle: &str| {
+        let err = run_attack_request(&p, &req, &Limits::default(), 1, NEVER).unwrap_err();
+        assert_eq!(err.field(), Some(field), "{err}");
+        assert!(err.to_string().contains(needle), "{err} lacks {needle:?}");
+    };
+    let base = request("pgd", &obs, 9);
+    check(AttackRequest { attack: "pgdx".into(), ..base.clone() }, "attack", "dapgd");
+    check(AttackRequest { alpha: Some(0.0), ..base.clone() }, "alpha", "> 0");
+    check(AttackRequest { epsilon: Some(NumberOrVec::Scalar(-1.0)), ..base.clone() }, "epsilon", "≥ 0");
+    check(AttackRequest { epsilon: Some(NumberOrVec::PerDim(vec![0.1; 3])), ..base.clone() }, "epsilon", "9");
+    check(AttackRequest { iterations: Some(0), ..base.clone() }, "iterations", "≥ 1");
+    check(AttackRequest { decay: Some(1.0), ..base.clone() }, "decay", "does not apply");
+    check(AttackRequest { norm: Some("l1".into()), ..base.clone() }, "norm", "linf");
+    check(AttackRequest { budget_space: Some("whitened".into()), ..base.clone() }, "budget_space", "normalized");
+    check(AttackRequest { divergence: Some("kl".into()), ..base.clone() }, "divergence", "does not apply");
+    check(AttackRequest { observations: vec![], ..base.clone() }, "observations", "at least one");
+    let mut bad = base.clone();
+    bad.observations[1].pop();
+    check(bad, "observations[1]", "9");
+    let mut huge = base.clone();
+    huge.observations[0][3] = 1e39;
+    check(huge, "observations[0][3]", "f32");
+    check(AttackRequest { obs_high: Some(Bound::Scalar(-100.0)), ..base.clone() }, "observations[0][0]", "outside");
+    let limits = Limits { max_rows: 1, max_iterations: 5, max_work: 1000 };
+    let err = run_attack_request(&p, &base, &limits, 1, NEVER).unwrap_err();
+    assert_eq!((err.error_type(), err.field()), ("limit_exceeded", Some("observations")));
+    let one = AttackRequest { observations: base.observations[..1].to_vec(), ..base.clone() };
+    let err = run_attack_request(&p, &AttackRequest { iterations: Some(6), ..one.clone() }, &limits, 1, NEVER).unwrap_err();
+    assert_eq!((err.error_type(), err.field()), ("limit_exceeded", Some("iterations")));
+    let limits = Limits { max_rows: 10, max_iterations: 100, max_work: 20 };
+    let err = run_attack_request(&p, &AttackRequest { iterations: Some(11), ..base.clone() }, &limits, 1, NEVER).unwrap_err();
+    assert!(err.to_string().contains("rows × iterations"), "{err}");
+}

@@ -1,0 +1,256 @@
+//! The HTTP/JSON service over the engine (`rlattack serve`): axum + tokio, OpenAPI from utoipa.
+//!
+//! Layering: this module never touches candle, and the engine never touches axum. Handlers see
+//! the engine's plain request/response types and [`crate::Error`]; the numerical work runs on
+//! the [`pool::WorkerPool`]'s own threads.
+//!
+//! - [`config`]: `ServeConfig`, the clap flags (each also an `RLATTACK_*` environment variable).
+//! - [`error`]: the one JSON error body and the status of each error class.
+//! - [`pool`]: dedicated worker threads, admission limit (429), cancellation, panic capture.
+//! - [`registry`]: policies by id; uploads are validated before they are swapped in.
+//! - [`routes`]: the handlers, each with its `#[utoipa::path]`.
+//! - [`schema`]: OpenAPI descriptions of the engine's attack types.
+//! - [`metrics`]: the Prometheus recorder and the per-route request metrics.
+
+pub mod config;
+pub mod error;
+pub mod metrics;
+pub mod pool;
+pub mod registry;
+pub mod routes;
+pub mod schema;
+
+use crate::engine::request::Limits;
+use crate::error::{Error, Result};
+pub use config::{LogFormat, ServeConfig};
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "rlattack",
+        description = "Adversarial observation attacks (DAPGD and baselines) on RL policies, over HTTP/JSON.\n\n\
+Every error answers `{\"error\", \"error_type\", \"field\"?}`. Limits are listed by `GET /info`.",
+        license(name = "Apache-2.0", identifier = "Apache-2.0"),
+    ),
+    tags(
+        (name = "engine", description = "Attacks, actions, divergences"),
+        (name = "policies", description = "The policies the service holds"),
+        (name = "service", description = "Health, readiness, info, metrics, this document"),
+    ),
+    components(schemas(error::ErrorBody)),
+    modifiers(&SecurityAddon),
+)]
+struct ApiDoc;
+
+struct SecurityAddon;
+
+impl utoipa::Modify for SecurityAddon {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "api_key",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .description(Some("The server's --api-key, as `Authorization: Bearer KEY` (or `X-API-Key: KEY`); only PUT/DELETE need it"))
+                    .build(),
+            ),
+        );
+    }
+}
+
+/// What every handler shares.
+pub struct Inner {
+    pub config: ServeConfig,
+    pub limits: Limits,
+    pub timeout: Duration,
+    pub api_key: Option<String>,
+    pub registry: registry::Registry,
+    pub pool: Arc<pool::WorkerPool>,
+    pub openapi_json: Arc<String>,
+}
+
+#[derive(Clone)]
+pub struct AppState(Arc<Inner>);
+
+impl std::ops::Deref for AppState {
+    type Target = Inner;
+    fn deref(&self) -> &Inner {
+        &self.0
+    }
+}
+
+fn api_router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(routes::post_attack))
+        .routes(routes!(routes::post_act))
+        .routes(routes!(routes::post_divergence))
+        .routes(routes!(routes::get_attacks))
+        .routes(routes!(routes::list_policies))
+        .routes(routes!(routes::get_policy, routes::put_policy, routes::delete_policy))
+        .routes(routes!(routes::health))
+        .routes(routes!(routes::ready))
+        .routes(routes!(routes::info))
+        .routes(routes!(routes::get_metrics))
+        .routes(routes!(routes::get_openapi))
+}
+
+/// The OpenAPI document (what `rlattack openapi` prints and `openapi/openapi.json` holds).
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    let (_, api) = api_router().split_for_parts();
+    api
+}
+
+/// `openapi()` as the pretty JSON that is committed.
+pub fn openapi_json() -> String {
+    openapi().to_pretty_json().expect("the OpenAPI document serializes") + "\n"
+}
+
+/// A configured service: policies loaded, workers started, not yet listening.
+pub struct Server {
+    state: AppState,
+    router: axum::Router,
+}
+
+impl Server {
+    /// Loads the policies and starts the worker pool. Fails (naming the flag or file) on a bad
+    /// configuration or a policy file that does not load.
+    pub fn build(config: ServeConfig) -> Result<Server> {
+        config.validate()?;
+        let registry = registry::Registry::default();
+        match &config.policy_dir {
+            Some(dir) => {
+                registry.load_dir(dir)?;
+            }
+            None => {
+                let dir = std::path::Path::new("policies");
+                if dir.is_dir() {
+                    registry.load_dir(dir)?;
+                } else {
+                    tracing::warn!("no policies/ folder here; serving only --policy files and uploads");
+                }
+            }
+        }
+        for (id, path) in config.policy_pairs()? {
+            registry.load_file(&id, &path)?;
+        }
+        let api_key = config.resolved_api_key()?;
+        let pool = pool::WorkerPool::new(config.workers(), config.max_concurrent());
+        let (router, api) = api_router().split_for_parts();
+        let openapi_json = Arc::new(api.to_pretty_json().map_err(|e| Error::internal(e.to_string()))?);
+        let state = AppState(Arc::new(Inner {
+            limits: config.limits(),
+            timeout: config.timeout(),
+            api_key,
+            registry,
+            pool,
+            openapi_json,
+            config,
+        }));
+        let _ = metrics::handle();
+        let swagger: axum::Router<AppState> =
+            utoipa_swagger_ui::SwaggerUi::new("/docs").config(utoipa_swagger_ui::Config::from("/openapi.json")).into();
+        let router = router
+            .route_layer(axum::middleware::from_fn(metrics::track))
+            .merge(swagger)
+            .fallback(routes::not_found)
+            .method_not_allowed_fallback(routes::method_not_allowed)
+            .with_state(state.clone());
+        Ok(Server { state, router })
+    }
+
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// The router, for in-process use.
+    pub fn router(&self) -> axum::Router {
+        self.router.clone()
+    }
+
+    /// Serves on `listener` until `shutdown` resolves; then stops accepting, lets the requests in
+    /// flight finish, and stops the workers.
+    pub async fn run(self, listener: tokio::net::TcpListener, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
+        let Server { state, router } = self;
+        tracing::info!(
+            addr = %listener.local_addr()?,
+            policies = ?state.registry.ids(),
+            workers = state.config.workers(),
+            max_concurrent = state.pool.limit(),
+            "rlattack serving"
+        );
+        let result = axum::serve(listener, router).with_graceful_shutdown(shutdown).await;
+        let pool = state.pool.clone();
+        drop(state);
+        tokio::task::spawn_blocking(move || pool.join()).await.ok();
+        tracing::info!("rlattack stopped");
+        result
+    }
+}
+
+/// SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+    tracing::info!("shutdown signal: finishing the requests in flight");
+}
+
+/// Sets up logging on stderr (`RUST_LOG`, default `info`) in the chosen format.
+pub fn init_logging(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
+    };
+}
+
+/// `rlattack serve`: binds, prints `listening on http://ADDR` on stdout, serves until SIGINT or
+/// SIGTERM.
+pub fn serve_blocking(config: ServeConfig) -> Result<()> {
+    let addr = format!("{}:{}", config.host, config.port);
+    let server = Server::build(config)?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("rlattack-io")
+        .enable_all()
+        .build()
+        .map_err(|e| Error::internal(format!("tokio runtime: {e}")))?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&addr)
+            .await
+            .map_err(|e| Error::invalid("--host/--port", format!("cannot bind {addr}: {}", e.kind())))?;
+        let local = listener.local_addr().map_err(|e| Error::internal(e.to_string()))?;
+        {
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "rlattack: listening on http://{local}");
+            let _ = out.flush();
+        }
+        server.run(listener, shutdown_signal()).await.map_err(|e| Error::internal(format!("server: {e}")))
+    })
+}

@@ -1,0 +1,245 @@
+//! The policies the service holds, by id: loaded at start from `--policy-dir` and `--policy
+//! ID=FILE`, replaced or added by `PUT /v1/policies/{id}`, removed by `DELETE`.
+//!
+//! A policy is fully loaded and validated before it is swapped in, so a failed upload leaves the
+//! registry exactly as it was. Requests hold an `Arc` to the entry they resolved, so a policy
+//! deleted or replaced mid-request finishes on the version it started with.
+
+use crate::engine::model::{Head, LogStd, PolicyModel};
+use crate::engine::{loader, LoadedPolicy};
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use sha2::Digest;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::{Arc, RwLock};
+use utoipa::ToSchema;
+
+/// Longest policy id accepted.
+pub const MAX_ID_LEN: usize = 128;
+
+/// File extensions `--policy-dir` serves.
+pub const POLICY_EXTENSIONS: [&str; 3] = ["safetensors", "pt", "pth"];
+
+/// The normalizer inside a policy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct NormalizerInfo {
+    pub clip: Option<f32>,
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+/// What `GET /v1/policies/{id}` says about a policy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+#[schema(example = json!({
+    "id": "paper-shape-untrained", "source": "file", "source_format": "rlattack-safetensors",
+    "obs_dim": 60, "act_dim": 2, "hidden": [64, 64], "activation": "tanh", "distribution": "gaussian",
+    "log_std": "state_independent", "squash": false, "action_low": null, "action_high": null,
+    "normalizer": null, "sha256": "5f1c…", "file_size": 34208, "metadata": {"algorithm": "untrained"}
+}))]
+pub struct PolicyInfo {
+    pub id: String,
+    /// `file` (loaded at start) or `upload`.
+    pub source: String,
+    /// `rlattack-safetensors`, `safetensors`, `omnisafe-pt` or `sb3-pth`.
+    pub source_format: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub hidden: Vec<usize>,
+    /// `tanh` or `relu`.
+    pub activation: String,
+    /// `gaussian` or `categorical`.
+    pub distribution: String,
+    /// `state_independent`, `state_dependent`, or null (categorical).
+    pub log_std: Option<String>,
+    pub squash: bool,
+    pub action_low: Option<Vec<f32>>,
+    pub action_high: Option<Vec<f32>>,
+    pub normalizer: Option<NormalizerInfo>,
+    /// Hex SHA-256 of the policy file's bytes.
+    pub sha256: String,
+    pub file_size: u64,
+    pub metadata: BTreeMap<String, String>,
+}
+
+pub struct PolicyEntry {
+    pub info: PolicyInfo,
+    pub policy: LoadedPolicy,
+}
+
+/// Checks a policy id: 1..=128 of `[A-Za-z0-9_.-]`, not starting with `.` (no `.`/`..`, no
+/// hidden names, no path meaning).
+pub fn validate_id(field: &str, id: &str) -> Result<()> {
+    if id.is_empty() || id.len() > MAX_ID_LEN {
+        return Err(Error::invalid(field, format!("must be 1 to {MAX_ID_LEN} characters, got {}", id.len())));
+    }
+    if let Some(c) = id.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'))) {
+        return Err(Error::invalid(field, format!("may hold only A-Z a-z 0-9 _ . - (found {c:?})")));
+    }
+    if id.starts_with('.') {
+        return Err(Error::invalid(field, "must not start with `.`"));
+    }
+    Ok(())
+}
+
+fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> PolicyInfo {
+    let (log_std, squash, bounds) = match &model.head {
+        Head::Gaussian { log_std, squash, action_bounds } => (
+            Some(match log_std {
+                LogStd::StateIndependent(_) => "state_independent".to_string(),
+                LogStd::StateDependent(_) => "state_dependent".to_string(),
+            }),
+            *squash,
+            action_bounds.clone(),
+        ),
+        Head::Categorical => (None, false, None),
+    };
+    PolicyInfo {
+        id: id.to_string(),
+        source: source.to_string(),
+        source_format: model.provenance.source_format.clone(),
+        obs_dim: model.obs_dim(),
+        act_dim: model.act_dim(),
+        hidden: model.hidden_sizes(),
+        activation: model.activation.name().to_string(),
+        distribution: match model.kind() {
+            crate::engine::model::DistKind::Gaussian => "gaussian".into(),
+            crate::engine::model::DistKind::Categorical => "categorical".into(),
+        },
+        log_std,
+        squash,
+        action_low: bounds.as_ref().map(|b| b.0.clone()),
+        action_high: bounds.as_ref().map(|b| b.1.clone()),
+        normalizer: model.normalizer.as_ref().map(|n| NormalizerInfo { clip: n.clip, mean: n.mean.clone(), std: n.std.clone() }),
+        sha256: format!("{:x}", sha2::Sha256::digest(bytes)),
+        file_size: bytes.len() as u64,
+        metadata: model.provenance.metadata.clone(),
+    }
+}
+
+/// Loads and validates a policy from a file's bytes (CPU work: call it off the async threads).
+pub fn load_entry(id: &str, source: &str, bytes: &[u8]) -> Result<PolicyEntry> {
+    validate_id("id", id)?;
+    let model = loader::load_policy_bytes(bytes)?;
+    let info = describe(id, source, &model, bytes);
+    let policy = LoadedPolicy::new(model)?;
+    Ok(PolicyEntry { info, policy })
+}
+
+#[derive(Default)]
+pub struct Registry {
+    map: RwLock<BTreeMap<String, Arc<PolicyEntry>>>,
+}
+
+impl Registry {
+    pub fn ids(&self) -> Vec<String> {
+        self.map.read().map(|m| m.keys().cloned().collect()).unwrap_or_default()
+    }
+
+    pub fn list(&self) -> Vec<PolicyInfo> {
+        self.map.read().map(|m| m.values().map(|e| e.info.clone()).collect()).unwrap_or_default()
+    }
+
+    pub fn entries(&self) -> Vec<Arc<PolicyEntry>> {
+        self.map.read().map(|m| m.values().cloned().collect()).unwrap_or_default()
+    }
+
+    pub fn len(&self) -> usize {
+        self.map.read().map(|m| m.len()).unwrap_or(0)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The entry a path names (`GET/DELETE /v1/policies/{id}`): 404 when absent.
+    pub fn get(&self, id: &str) -> Result<Arc<PolicyEntry>> {
+        self.map
+            .read()
+            .ok()
+            .and_then(|m| m.get(id).cloned())
+            .ok_or_else(|| Error::PolicyNotFound { id: id.to_string() })
+    }
+
+    /// The policy a request body names: the `policy` field, or the only policy when exactly one is
+    /// loaded. An unknown id is a 422 that lists the loaded ones.
+    pub fn resolve(&self, requested: Option<&str>) -> Result<Arc<PolicyEntry>> {
+        let map = self.map.read().map_err(|_| Error::internal("policy registry lock poisoned"))?;
+        match requested {
+            Some(id) => {
+                validate_id("policy", id)?;
+                map.get(id).cloned().ok_or_else(|| {
+                    let valid: Vec<&str> = map.keys().map(String::as_str).collect();
+                    Error::unknown("policy", id, &valid)
+                })
+            }
+            None if map.len() == 1 => Ok(map.values().next().cloned().expect("one entry")),
+            None => Err(Error::invalid(
+                "policy",
+                format!(
+                    "is required when the service holds {} policies (loaded: {})",
+                    map.len(),
+                    map.keys().cloned().collect::<Vec<_>>().join(", ")
+                ),
+            )),
+        }
+    }
+
+    /// Adds or replaces; returns true when an entry was replaced.
+    pub fn insert(&self, entry: PolicyEntry) -> bool {
+        let mut map = self.map.write().unwrap_or_else(|p| p.into_inner());
+        map.insert(entry.info.id.clone(), Arc::new(entry)).is_some()
+    }
+
+    pub fn remove(&self, id: &str) -> Result<()> {
+        let mut map = self.map.write().unwrap_or_else(|p| p.into_inner());
+        map.remove(id).map(|_| ()).ok_or_else(|| Error::PolicyNotFound { id: id.to_string() })
+    }
+
+    /// Loads every `*.safetensors|*.pt|*.pth` file in `dir` under its file stem. Any file that
+    /// does not load stops the start, naming the file.
+    pub fn load_dir(&self, dir: &Path) -> Result<usize> {
+        let rd = std::fs::read_dir(dir)
+            .map_err(|e| Error::invalid("--policy-dir", format!("cannot read {}: {}", dir.display(), e.kind())))?;
+        let mut paths: Vec<_> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file())
+            .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| POLICY_EXTENSIONS.contains(&e)))
+            .collect();
+        paths.sort();
+        let mut seen = std::collections::BTreeSet::new();
+        for p in &paths {
+            let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
+            if !seen.insert(stem.clone()) {
+                return Err(Error::invalid("--policy-dir", format!("two files have the stem {stem:?}; ids must be unique")));
+            }
+            self.load_file(&stem, p)?;
+        }
+        Ok(paths.len())
+    }
+
+    pub fn load_file(&self, id: &str, path: &Path) -> Result<()> {
+        validate_id("--policy", id)?;
+        let bytes = std::fs::read(path)
+            .map_err(|e| Error::invalid("--policy", format!("cannot read {}: {}", path.display(), e.kind())))?;
+        let entry = load_entry(id, "file", &bytes)
+            .map_err(|e| Error::format(format!("{} (id {id:?}): {e}", path.display())))?;
+        self.insert(entry);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_with_path_meaning_are_refused() {
+        for bad in ["", ".", "..", "../x", "a/b", "a\\b", ".hidden", "sp ace", "é", &"x".repeat(129)] {
+            assert!(validate_id("id", bad).is_err(), "{bad:?} must be refused");
+        }
+        for good in ["a", "paper-shape-untrained", "v1.2_final", "A-Z.09"] {
+            assert!(validate_id("id", good).is_ok(), "{good:?} must pass");
+        }
+    }
+}

@@ -1,0 +1,376 @@
+//! The handlers, one `#[utoipa::path]` each; the OpenAPI document is generated from these.
+//!
+//! Handlers parse and validate on the async thread (cheap: JSON and range checks), then hand
+//! the engine work to the [`super::pool::WorkerPool`]; nothing numerical runs on a tokio worker.
+
+use super::error::{ApiError, ApiResult, ErrorBody};
+use super::registry::{self, PolicyInfo};
+use super::schema::{self, AttackRequestSchema, AttackResponseSchema, CatalogueSchema, Info, LimitsInfo, PolicyList, Status};
+use super::AppState;
+use crate::engine::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
+use crate::engine::request::{parse_json, AttackRequest, AttackResponse};
+use crate::engine::{attack::AttackKind, catalogue, model::DifferentiablePolicy};
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::de::DeserializeOwned;
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+pub const TAG_ENGINE: &str = "engine";
+pub const TAG_POLICIES: &str = "policies";
+pub const TAG_SERVICE: &str = "service";
+
+/// Reads at most `limit` bytes of body; 413 past it.
+pub async fn read_body(headers: &HeaderMap, body: Body, limit: usize) -> ApiResult<Bytes> {
+    use http_body_util::{BodyExt, LengthLimitError, Limited};
+    let too_large = || {
+        ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "body_too_large",
+            format!("the request body exceeds the limit of {limit} bytes"),
+            Some("body"),
+        )
+    };
+    let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(too_large());
+    }
+    match Limited::new(body, limit).collect().await {
+        Ok(c) => Ok(c.to_bytes()),
+        Err(e) if e.downcast_ref::<LengthLimitError>().is_some() => Err(too_large()),
+        Err(_) => Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body could not be read", Some("body"))),
+    }
+}
+
+/// Checks `Content-Type: application/json` (415 otherwise), reads and parses the body (400 with
+/// the field path on malformed JSON, wrong types or unknown fields).
+pub async fn read_json<T: DeserializeOwned>(headers: &HeaderMap, body: Body, limit: usize) -> ApiResult<T> {
+    let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
+    let mime = ct.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+    if mime != "application/json" {
+        return Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            format!("expected Content-Type: application/json, got {:?}", if ct.is_empty() { "nothing" } else { ct }),
+            Some("content-type"),
+        ));
+    }
+    let bytes = read_body(headers, body, limit).await?;
+    if bytes.is_empty() {
+        return Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body is empty; expected a JSON object", Some("body")));
+    }
+    parse_json(&bytes).map_err(ApiError::from_parse)
+}
+
+fn check_api_key(st: &AppState, headers: &HeaderMap) -> ApiResult<()> {
+    let Some(key) = &st.api_key else { return Ok(()) };
+    let bearer = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(str::trim);
+    let given = bearer.or_else(|| headers.get("x-api-key").and_then(|v| v.to_str().ok()).map(str::trim));
+    let ok = given.is_some_and(|g| {
+        // Compare without an early exit on the first differing byte.
+        g.len() == key.len() && g.bytes().zip(key.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+    });
+    if ok {
+        Ok(())
+    } else {
+        let mut e = ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "this operation needs the API key: send `Authorization: Bearer KEY` or `X-API-Key: KEY`",
+            Some("authorization"),
+        );
+        e.retry_after_s = None;
+        Err(e)
+    }
+}
+
+fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
+    st.config.test_hooks && headers.get("x-rlattack-test-fault").is_some_and(|v| v == "panic")
+}
+
+/// Run an adversarial attack on a batch of observations.
+///
+/// Validated before any work against the catalogue (`GET /v1/attacks`), the policy and the limits
+/// (`GET /info`). The work runs on the engine's worker threads; past the concurrency limit the
+/// answer is 429 with `Retry-After`; a request whose client disconnects stops within one iteration.
+#[utoipa::path(
+    post, path = "/v1/attack", tag = TAG_ENGINE, operation_id = "attack",
+    request_body(content = AttackRequestSchema, content_type = "application/json", example = schema::attack_example),
+    responses(
+        (status = 200, description = "Adversarial observations and diagnostics", body = AttackResponseSchema, example = schema::attack_response_example),
+        (status = 400, description = "Malformed JSON, a wrong type or an unknown field (`invalid_json`)", body = ErrorBody,
+            example = json!({"error": "`observations[0][1]`: invalid type: string \"x\", expected f64", "error_type": "invalid_json", "field": "observations[0][1]"})),
+        (status = 413, description = "Body over `max_body_bytes` (`body_too_large`), or rows, iterations or work over a limit (`limit_exceeded`)", body = ErrorBody,
+            example = json!({"error": "`iterations`: 20000 exceeds the limit of 10000", "error_type": "limit_exceeded", "field": "iterations"})),
+        (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
+        (status = 422, description = "A value breaks a rule (`invalid_input`) or names an unknown attack, norm, divergence or policy (`unknown_name`, the message lists the valid ones)", body = ErrorBody,
+            example = json!({"error": "`attack`: unknown value \"dapgdd\"; valid values: none, random, fgsm, pgd, tpgd, eotpgd, mifgsm, nifgsm, difgsm, dapgd", "error_type": "unknown_name", "field": "attack"})),
+        (status = 429, description = "At the concurrency limit (`overloaded`); retry after `Retry-After` seconds", body = ErrorBody,
+            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
+        (status = 500, description = "The engine failed on this request (`internal`); the service goes on", body = ErrorBody),
+        (status = 503, description = "The request ran past the deadline (`deadline_exceeded`)", body = ErrorBody),
+    )
+)]
+pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<AttackResponse>> {
+    let req: AttackRequest = read_json(&headers, body, st.config.max_body_bytes).await?;
+    let entry = st.registry.resolve(req.policy.as_deref())?;
+    // Validate here so a bad request is a 4xx even when the pool is full.
+    req.resolve(&entry.policy.model, &st.limits)?;
+    let mut req = req;
+    if req.policy.is_none() {
+        req.policy = Some(entry.info.id.clone());
+    }
+    let limits = st.limits.clone();
+    let threads = st.config.attack_threads;
+    let panic = wants_test_panic(&st, &headers);
+    let attack = req.attack.clone();
+    let fut = st.pool.submit(st.timeout, move |cancel| {
+        if panic {
+            panic!("test fault injected by X-Rlattack-Test-Fault");
+        }
+        crate::engine::run_attack_request(&entry.policy, &req, &limits, threads, cancel)
+    })?;
+    let resp = fut.await?;
+    metrics::histogram!("rlattack_attack_duration_seconds", "attack" => attack).record(resp.timings.attack_ms / 1e3);
+    Ok(Json(resp))
+}
+
+/// The policy's action distribution and action for a batch: deterministic, or sampled with a seed.
+#[utoipa::path(
+    post, path = "/v1/act", tag = TAG_ENGINE, operation_id = "act",
+    request_body(content = ActRequest, content_type = "application/json", example = schema::act_example),
+    responses(
+        (status = 200, description = "One action and distribution per observation", body = ActResponse),
+        (status = 400, description = "Malformed JSON, a wrong type or an unknown field", body = ErrorBody),
+        (status = 413, description = "Body or rows over a limit", body = ErrorBody),
+        (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
+        (status = 422, description = "A value breaks a rule or names an unknown mode or policy", body = ErrorBody),
+        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+    )
+)]
+pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<ActResponse>> {
+    let mut req: ActRequest = read_json(&headers, body, st.config.max_body_bytes).await?;
+    let entry = st.registry.resolve(req.policy.as_deref())?;
+    if req.policy.is_none() {
+        req.policy = Some(entry.info.id.clone());
+    }
+    // Row checks first (cheap), so a bad request never waits for a worker.
+    ops::validate_batch("observations", &req.observations, &entry.policy.model, &st.limits)?;
+    let limits = st.limits.clone();
+    let fut = st.pool.submit(st.timeout, move |_cancel| ops::act(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &limits))?;
+    Ok(Json(fut.await?))
+}
+
+/// Divergences between the policy's distributions at two batches, row by row (P → Q).
+#[utoipa::path(
+    post, path = "/v1/divergence", tag = TAG_ENGINE, operation_id = "divergence",
+    request_body(content = DivergenceRequest, content_type = "application/json", example = schema::divergence_example),
+    responses(
+        (status = 200, description = "Per-row divergences and their means", body = DivergenceResponse),
+        (status = 400, description = "Malformed JSON, a wrong type or an unknown field", body = ErrorBody),
+        (status = 413, description = "Body, rows or rows × js_samples over a limit", body = ErrorBody),
+        (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
+        (status = 422, description = "A value breaks a rule (row counts differ, a dimension is wrong, ...) or names an unknown policy", body = ErrorBody),
+        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+    )
+)]
+pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<DivergenceResponse>> {
+    let mut req: DivergenceRequest = read_json(&headers, body, st.config.max_body_bytes).await?;
+    let entry = st.registry.resolve(req.policy.as_deref())?;
+    if req.policy.is_none() {
+        req.policy = Some(entry.info.id.clone());
+    }
+    ops::validate_batch("p_observations", &req.p_observations, &entry.policy.model, &st.limits)?;
+    ops::validate_batch("q_observations", &req.q_observations, &entry.policy.model, &st.limits)?;
+    let limits = st.limits.clone();
+    let fut =
+        st.pool.submit(st.timeout, move |_cancel| ops::divergence(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &limits))?;
+    Ok(Json(fut.await?))
+}
+
+/// The attack catalogue: every attack, its parameters, defaults and ranges (same content as `rlattack attacks --json`).
+#[utoipa::path(get, path = "/v1/attacks", tag = TAG_ENGINE, operation_id = "list_attacks",
+    responses((status = 200, description = "The catalogue", body = CatalogueSchema)))]
+pub async fn get_attacks() -> Json<serde_json::Value> {
+    Json(serde_json::json!({"attacks": catalogue::catalogue(), "request_options": catalogue::request_options()}))
+}
+
+/// The loaded policies.
+#[utoipa::path(get, path = "/v1/policies", tag = TAG_POLICIES, operation_id = "list_policies",
+    responses((status = 200, description = "Every loaded policy", body = PolicyList)))]
+pub async fn list_policies(State(st): State<AppState>) -> Json<PolicyList> {
+    Json(PolicyList { policies: st.registry.list() })
+}
+
+/// One policy: dimensions, distribution, normalizer, source format, sha256, file size.
+#[utoipa::path(get, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "get_policy",
+    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`")),
+    responses(
+        (status = 200, description = "The policy", body = PolicyInfo),
+        (status = 404, description = "No policy with that id (`policy_not_found`)", body = ErrorBody),
+        (status = 422, description = "The id breaks the id rule", body = ErrorBody),
+    ))]
+pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<PolicyInfo>> {
+    registry::validate_id("id", &id)?;
+    Ok(Json(st.registry.get(&id)?.info.clone()))
+}
+
+/// Upload a policy file (rlattack safetensors, OmniSafe `.pt` or SB3 `policy.pth`; the format is
+/// detected from the content) under `id`, adding it or replacing the one there. Any Content-Type.
+///
+/// The file is loaded and validated before it is swapped in: an upload that does not load leaves
+/// the registry as it was. Needs the API key when the server has one.
+#[utoipa::path(put, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "put_policy",
+    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The policy file's bytes"),
+    responses(
+        (status = 200, description = "Replaced", body = PolicyInfo),
+        (status = 201, description = "Added", body = PolicyInfo),
+        (status = 401, description = "The API key is missing or wrong (`unauthorized`)", body = ErrorBody),
+        (status = 413, description = "Upload over `max_upload_bytes`", body = ErrorBody),
+        (status = 422, description = "The file does not load (`policy_format`) or the id breaks the id rule", body = ErrorBody),
+        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+    ),
+    security((), ("api_key" = [])))]
+pub async fn put_policy(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
+    check_api_key(&st, &headers)?;
+    registry::validate_id("id", &id)?;
+    let bytes = read_body(&headers, body, st.config.max_upload_bytes).await?;
+    if bytes.is_empty() {
+        return Err(ApiError::from(crate::Error::format("the upload is empty")));
+    }
+    let id2 = id.clone();
+    let entry = st.pool.submit(st.timeout, move |_c| registry::load_entry(&id2, "upload", &bytes))?.await?;
+    let info = entry.info.clone();
+    let replaced = st.registry.insert(entry);
+    tracing::info!(policy = %id, replaced, sha256 = %info.sha256, "policy uploaded");
+    let status = if replaced { StatusCode::OK } else { StatusCode::CREATED };
+    Ok((status, Json(info)).into_response())
+}
+
+/// Remove a policy. Requests already running on it finish. Needs the API key when the server has one.
+#[utoipa::path(delete, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "delete_policy",
+    params(("id" = String, Path, description = "Policy id")),
+    responses(
+        (status = 204, description = "Removed"),
+        (status = 401, description = "The API key is missing or wrong", body = ErrorBody),
+        (status = 404, description = "No policy with that id", body = ErrorBody),
+        (status = 422, description = "The id breaks the id rule", body = ErrorBody),
+    ),
+    security((), ("api_key" = [])))]
+pub async fn delete_policy(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap) -> ApiResult<StatusCode> {
+    check_api_key(&st, &headers)?;
+    registry::validate_id("id", &id)?;
+    st.registry.remove(&id)?;
+    tracing::info!(policy = %id, "policy deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/health", tag = TAG_SERVICE, operation_id = "health",
+    responses((status = 200, description = "Alive", body = Status, example = json!({"status": "ok"}))))]
+pub async fn health() -> Json<Status> {
+    Json(Status { status: "ok".into(), checked: None })
+}
+
+/// Readiness: runs a real one-row forward pass of every policy (both backends) and checks the
+/// outputs are finite. 503 when no policy is loaded or one fails.
+#[utoipa::path(get, path = "/ready", tag = TAG_SERVICE, operation_id = "ready",
+    responses(
+        (status = 200, description = "Every policy ran", body = Status),
+        (status = 503, description = "No policy loaded, or a forward pass failed (`not_ready`)", body = ErrorBody),
+    ))]
+pub async fn ready(State(st): State<AppState>) -> ApiResult<Json<Status>> {
+    let entries = st.registry.entries();
+    if entries.is_empty() {
+        return Err(ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", "no policy is loaded", None));
+    }
+    let checked = tokio::task::spawn_blocking(move || -> Result<BTreeMap<String, f64>, String> {
+        let mut out = BTreeMap::new();
+        for e in entries {
+            let t = Instant::now();
+            let m = &e.policy.model;
+            let obs: Vec<f32> = m.normalizer.as_ref().map(|n| n.mean.clone()).unwrap_or_else(|| vec![0.0; m.obs_dim()]);
+            for net in [&e.policy.fused as &dyn DifferentiablePolicy, &e.policy.candle as &dyn DifferentiablePolicy] {
+                let d = net.forward(&obs, 1).map_err(|err| format!("policy {:?}: {err}", e.info.id))?;
+                if d.primary.iter().chain(&d.log_std).any(|v| !v.is_finite()) {
+                    return Err(format!("policy {:?}: the forward pass gave a non-finite output", e.info.id));
+                }
+            }
+            out.insert(e.info.id.clone(), t.elapsed().as_secs_f64() * 1e3);
+        }
+        Ok(out)
+    })
+    .await
+    .map_err(|_| ApiError::internal("the readiness check panicked"))?
+    .map_err(|m| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", m, None))?;
+    Ok(Json(Status { status: "ok".into(), checked: Some(checked) }))
+}
+
+/// Version, limits, policies and attacks.
+#[utoipa::path(get, path = "/info", tag = TAG_SERVICE, operation_id = "info",
+    responses((status = 200, description = "Service information", body = Info)))]
+pub async fn info(State(st): State<AppState>) -> Json<Info> {
+    Json(build_info(&st))
+}
+
+pub fn build_info(st: &AppState) -> Info {
+    let c = &st.config;
+    Info {
+        name: "rlattack".into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        limits: LimitsInfo {
+            max_body_bytes: c.max_body_bytes,
+            max_upload_bytes: c.max_upload_bytes,
+            max_rows: c.max_rows,
+            max_iterations: c.max_iterations,
+            max_work: c.max_work,
+            max_concurrent: st.pool.limit(),
+            workers: c.workers(),
+            attack_threads: c.attack_threads,
+            request_timeout_s: c.request_timeout,
+            rayon_num_threads: std::env::var("RAYON_NUM_THREADS").ok(),
+        },
+        policies: st.registry.ids(),
+        attacks: AttackKind::NAMES.iter().map(|s| s.to_string()).collect(),
+        api_key_required: st.api_key.is_some(),
+    }
+}
+
+/// Prometheus metrics (text exposition format).
+#[utoipa::path(get, path = "/metrics", tag = TAG_SERVICE, operation_id = "metrics",
+    responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
+pub async fn get_metrics(State(st): State<AppState>) -> Response {
+    use std::sync::atomic::Ordering;
+    metrics::gauge!("rlattack_queue_depth").set(st.pool.stats.queued.load(Ordering::SeqCst) as f64);
+    metrics::gauge!("rlattack_in_flight").set(st.pool.stats.running.load(Ordering::SeqCst) as f64);
+    metrics::gauge!("rlattack_policies_loaded").set(st.registry.len() as f64);
+    let mut resp = super::metrics::render().into_response();
+    resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"));
+    resp
+}
+
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = TAG_SERVICE, operation_id = "openapi",
+    responses((status = 200, description = "The OpenAPI 3.1 document", content_type = "application/json", body = Object)))]
+pub async fn get_openapi(State(st): State<AppState>) -> Response {
+    let mut resp = st.openapi_json.as_ref().clone().into_response();
+    resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/json"));
+    resp
+}
+
+pub async fn not_found() -> ApiError {
+    metrics::counter!("rlattack_http_requests_total", "route" => "unmatched", "method" => "any", "status" => "404").increment(1);
+    ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route; GET /openapi.json lists them", None)
+}
+
+pub async fn method_not_allowed() -> ApiError {
+    ApiError::new(StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed", "this route does not take that method; GET /openapi.json lists them", None)
+}
