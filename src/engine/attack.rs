@@ -249,6 +249,18 @@ fn run_rows(
     }
     project(x, x0, &lo, &hi, rows, d, cfg);
 
+    let raw_units = cfg.scale.iter().all(|s| *s == 1.0);
+    // Per-dimension step in raw units: α·scale (FGSM: its one step is ε; l2 uses entry 0 of ε).
+    let step_raw: Vec<f32> = (0..d)
+        .map(|i| {
+            let size = match (cfg.kind, cfg.norm) {
+                (AttackKind::Fgsm, Norm::Linf) => cfg.epsilon[i],
+                (AttackKind::Fgsm, Norm::L2) => cfg.epsilon[0],
+                _ => cfg.alpha,
+            };
+            size * cfg.scale[i]
+        })
+        .collect();
     let mut grad = vec![0.0f32; rows * d];
     let mut momentum = vec![0.0f32; rows * d];
     let mut probe = vec![0.0f32; rows * d];
@@ -295,13 +307,14 @@ fn run_rows(
                 t.transpose(gr, &mut back);
                 gr.copy_from_slice(&back);
             }
-            if gr.iter().any(|v| !v.is_finite()) {
+            // v·0 is NaN exactly when v is NaN or infinite; a sum instead of an early exit vectorizes.
+            if gr.iter().fold(0.0f32, |acc, v| acc + v * 0.0) != 0.0 {
                 out.nan_gradients[r] += 1;
                 gr.fill(0.0);
             }
             // Gradient in budget coordinates.
-            for i in 0..d {
-                gr[i] *= cfg.scale[i];
+            if !raw_units {
+                gr.iter_mut().zip(&cfg.scale).for_each(|(g, s)| *g *= s);
             }
         }
 
@@ -322,27 +335,28 @@ fn run_rows(
             _ => &grad,
         };
 
-        let step = if cfg.kind == AttackKind::Fgsm { None } else { Some(cfg.alpha) };
         for r in 0..rows {
             let dr = &dir[r * d..(r + 1) * d];
             let xr = &mut x[r * d..(r + 1) * d];
             match cfg.norm {
                 Norm::Linf => {
+                    // Step and L∞ projection in one pass.
+                    let (lr, hr) = (&lo[r * d..(r + 1) * d], &hi[r * d..(r + 1) * d]);
                     for i in 0..d {
-                        let size = step.unwrap_or(cfg.epsilon[i]);
-                        xr[i] += size * cfg.scale[i] * sign(dr[i]);
+                        xr[i] = (xr[i] + step_raw[i] * sign(dr[i])).max(lr[i]).min(hr[i]);
                     }
                 }
                 Norm::L2 => {
                     let n = dr.iter().map(|v| v * v).sum::<f32>().sqrt() + 1e-10;
-                    let size = step.unwrap_or(cfg.epsilon[0]);
                     for i in 0..d {
-                        xr[i] += size * cfg.scale[i] * dr[i] / n;
+                        xr[i] += step_raw[i] * dr[i] / n;
                     }
                 }
             }
         }
-        project(x, x0, &lo, &hi, rows, d, cfg);
+        if cfg.norm == Norm::L2 {
+            project(x, x0, &lo, &hi, rows, d, cfg);
+        }
     }
     finish(out, x0, rows, d, cfg)
 }

@@ -350,6 +350,56 @@ pub(crate) fn tanh_f32(x: f32) -> f32 {
     }
 }
 
+/// tanh over a padded buffer (length a multiple of 16).
+#[inline(always)]
+fn tanh_slice<const FMA: bool>(v: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if FMA && isa_choice() == Isa::Avx512 {
+        // SAFETY: AVX-512 was detected; the buffer length is a multiple of 16 (padded layers).
+        unsafe { tanh_slice_avx512(v) };
+        return;
+    }
+    v.iter_mut().for_each(|x| *x = tanh_f32(*x));
+}
+
+/// [`tanh_f32`] 16 lanes at a time, with the division replaced by a refined reciprocal
+/// (rcp14 + one Newton step, relative error ~1e-8): vdivps is the slowest instruction here.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tanh_slice_avx512(v: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(v.len() % 16 == 0);
+    let magic = _mm512_set1_ps(12_582_912.0);
+    let magic_bits = _mm512_set1_epi32(12_582_912.0f32.to_bits() as i32);
+    let sign_mask = _mm512_set1_epi32(i32::MIN);
+    let coeffs = [1.0 / 40320.0f32, 1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
+    for chunk in v.chunks_exact_mut(16) {
+        let x = _mm512_loadu_ps(chunk.as_ptr());
+        let sign = _mm512_and_si512(_mm512_castps_si512(x), sign_mask);
+        let ax = _mm512_castsi512_ps(_mm512_andnot_si512(sign_mask, _mm512_castps_si512(x)));
+        let t = _mm512_mul_ps(_mm512_set1_ps(-2.0), _mm512_min_ps(ax, _mm512_set1_ps(9.0)));
+        let shifted = _mm512_fmadd_ps(t, _mm512_set1_ps(std::f32::consts::LOG2_E), magic);
+        let n = _mm512_sub_ps(shifted, magic);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), t));
+        let mut q = _mm512_set1_ps(coeffs[0]);
+        for c in &coeffs[1..] {
+            q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(*c));
+        }
+        q = _mm512_fmadd_ps(_mm512_mul_ps(q, r), r, r);
+        let e = _mm512_add_epi32(_mm512_sub_epi32(_mm512_castps_si512(shifted), magic_bits), _mm512_set1_epi32(127));
+        let two_n = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(e));
+        let em1 = _mm512_fmadd_ps(two_n, q, _mm512_sub_ps(two_n, _mm512_set1_ps(1.0)));
+        let den = _mm512_add_ps(_mm512_set1_ps(2.0), em1);
+        let inv0 = _mm512_rcp14_ps(den);
+        let inv = _mm512_mul_ps(inv0, _mm512_fnmadd_ps(den, inv0, _mm512_set1_ps(2.0)));
+        let y = _mm512_mul_ps(_mm512_sub_ps(_mm512_setzero_ps(), em1), inv);
+        let y = _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(y), sign));
+        // NaN stays NaN.
+        let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
+        _mm512_storeu_ps(chunk.as_mut_ptr(), _mm512_mask_blend_ps(nan, y, x));
+    }
+}
+
 #[inline(always)]
 fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
     let d = p.model.obs_dim();
@@ -399,7 +449,7 @@ fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [
             if p.relu {
                 out.iter_mut().for_each(|v| *v = v.max(0.0));
             } else {
-                out.iter_mut().for_each(|v| *v = tanh_f32(*v));
+                tanh_slice::<FMA>(out);
             }
         }
     }
@@ -518,6 +568,22 @@ mod tests {
         assert_eq!(tanh_f32(50.0), 1.0);
         assert_eq!(tanh_f32(-50.0), -1.0);
         assert!(tanh_f32(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn vector_tanh_matches_std() {
+        let mut v: Vec<f32> = (0..16 * 4000).map(|i| (i as f32 - 32000.0) * 0.000_37).collect();
+        v[5] = f32::NAN;
+        let want: Vec<f64> = v.iter().map(|x| (*x as f64).tanh()).collect();
+        super::tanh_slice::<true>(&mut v);
+        assert!(v[5].is_nan());
+        for (i, (got, want)) in v.iter().zip(&want).enumerate() {
+            if i == 5 {
+                continue;
+            }
+            let err = (*got as f64 - want).abs() / want.abs().max(1e-30);
+            assert!(err < 5e-7 || (*got as f64 - want).abs() < 1e-37, "x index {i}: {got} vs {want}");
+        }
     }
 
     /// The three compiled variants compute the same function (FMA changes rounding, not results).
