@@ -287,7 +287,15 @@ fn run(cli: Cli) -> Result<(), Error> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&v).unwrap());
             } else {
-                println!("{} on {}→{:?}→{} ({} backend, {} threads)", attack, v["obs_dim"], v["hidden"], v["act_dim"], v["backend"], v["threads"]);
+                let hidden: Vec<String> = policy.model.hidden_sizes().iter().map(|h| h.to_string()).collect();
+                println!(
+                    "{attack} on {}→{}→{} ({} backend, {} threads)",
+                    policy.model.obs_dim(),
+                    hidden.join("→"),
+                    policy.model.act_dim(),
+                    v["backend"].as_str().unwrap_or(""),
+                    v["threads"]
+                );
                 println!("{:>6} {:>12} {:>16}", "batch", "ms/call", "obs-iter/s");
                 for r in v["results"].as_array().unwrap() {
                     println!("{:>6} {:>12.3} {:>16.0}", r["batch"], r["ms_per_call"].as_f64().unwrap(), r["obs_iters_per_s"].as_f64().unwrap());

@@ -282,8 +282,11 @@ fn from_named(
             Some(Normalizer { mean: mv.clone(), std: sv.clone(), clip })
         }
     };
+    // Structural keys live in the model itself; keep the free-form rest (task, algorithm, ...).
     let mut metadata = meta.clone();
-    metadata.remove("format");
+    for key in ["format", "distribution", "activation", "squash", "action_low", "action_high", "obs_clip"] {
+        metadata.remove(key);
+    }
     let model = PolicyModel {
         layers,
         activation,

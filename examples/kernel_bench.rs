@@ -1,3 +1,5 @@
+//! Micro-benchmark of the fused forward and forward+VJP passes alone (no attack loop):
+//! `cargo run --release --example kernel_bench`.
 use rlattack::engine::{fused::FusedMlp, init, model::{Activation, DifferentiablePolicy, DistBatch}};
 use std::time::Instant;
 fn main() {
