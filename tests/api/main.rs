@@ -6,3 +6,4 @@ mod gradients;
 mod attacks;
 mod loaders;
 mod cli;
+mod http;
