@@ -34,7 +34,13 @@ pub fn load_policy_bytes(bytes: &[u8]) -> Result<PolicyModel> {
     static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let path = std::env::temp_dir().join(format!("rlattack-upload-{}-{n}.pth", std::process::id()));
-    std::fs::write(&path, bytes).map_err(|e| Error::internal(format!("cannot stage upload: {}", e.kind())))?;
+    // create_new: never follow or reuse something already at that path.
+    let staged = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&path)
+        .and_then(|mut f| std::io::Write::write_all(&mut f, bytes));
+    staged.map_err(|e| Error::internal(format!("cannot stage upload: {}", e.kind())))?;
     let result = load_pth(&path);
     let _ = std::fs::remove_file(&path);
     result
@@ -65,7 +71,7 @@ pub fn load_safetensors(bytes: &[u8]) -> Result<PolicyModel> {
         tensors.insert(name, (view.shape().to_vec(), values));
     }
     let source = if metadata.is_empty() { "safetensors" } else { "rlattack-safetensors" };
-    from_named(&tensors, "mean.", "log_std", "obs_normalizer.", &metadata, source)
+    from_named(&tensors, "mean.", "log_std", "obs_normalizer._", &metadata, source)
 }
 
 fn pth_tensors(path: &Path, key: Option<&str>) -> Result<Option<TensorMap>> {
@@ -120,7 +126,7 @@ pub fn load_pth(path: &Path) -> Result<PolicyModel> {
         return from_sb3(&flat);
     }
     if flat.keys().any(|k| k.starts_with("mean.")) {
-        return from_named(&flat, "mean.", "log_std", "obs_normalizer.", &meta, "omnisafe-pt");
+        return from_named(&flat, "mean.", "log_std", "obs_normalizer._", &meta, "omnisafe-pt");
     }
     let mut names: Vec<&String> = flat.keys().collect();
     names.sort();
