@@ -1,0 +1,146 @@
+"""The client: one method per endpoint, JSON in and out, standard library only."""
+
+from __future__ import annotations
+
+import json
+import time
+import urllib.error
+import urllib.request
+from typing import Any, Dict, List, Optional, Sequence
+
+Rows = Sequence[Sequence[float]]
+
+
+class ApiError(Exception):
+    """A non-2xx answer: ``status``, ``error_type``, ``field`` and ``message`` from the body."""
+
+    def __init__(self, status: int, body: Dict[str, Any], retry_after: Optional[float] = None):
+        self.status = status
+        self.body = body
+        self.error_type: str = body.get("error_type", "unknown")
+        self.field: Optional[str] = body.get("field")
+        self.message: str = body.get("error", "")
+        self.retry_after = retry_after
+        super().__init__(f"HTTP {status} {self.error_type}: {self.message}")
+
+
+class Client:
+    """Talks to one rlattack server.
+
+    ``api_key`` is sent as ``Authorization: Bearer KEY`` (only PUT/DELETE need it).
+    ``retries`` re-sends a request answered 429 after its ``Retry-After`` (0: raise at once).
+    """
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8080", api_key: Optional[str] = None,
+                 timeout: float = 60.0, retries: int = 0):
+        self.base_url = base_url.rstrip("/")
+        self.api_key = api_key
+        self.timeout = timeout
+        self.retries = retries
+
+    # -- transport ----------------------------------------------------------------------------
+
+    def _request(self, method: str, path: str, body: Optional[bytes] = None,
+                 content_type: Optional[str] = None, auth: bool = False) -> Any:
+        headers = {"Accept": "application/json"}
+        if content_type:
+            headers["Content-Type"] = content_type
+        if auth and self.api_key:
+            headers["Authorization"] = f"Bearer {self.api_key}"
+        attempt = 0
+        while True:
+            req = urllib.request.Request(self.base_url + path, data=body, method=method, headers=headers)
+            try:
+                with urllib.request.urlopen(req, timeout=self.timeout) as resp:
+                    raw = resp.read()
+                    if not raw:
+                        return None
+                    if resp.headers.get_content_type() == "application/json":
+                        return json.loads(raw)
+                    return raw.decode("utf-8")
+            except urllib.error.HTTPError as e:
+                raw = e.read()
+                try:
+                    parsed = json.loads(raw) if raw else {}
+                except ValueError:
+                    parsed = {"error": raw.decode("utf-8", "replace"), "error_type": "unknown"}
+                retry_after = e.headers.get("Retry-After")
+                err = ApiError(e.code, parsed, float(retry_after) if retry_after else None)
+                if e.code == 429 and attempt < self.retries:
+                    attempt += 1
+                    time.sleep(err.retry_after or 1.0)
+                    continue
+                raise err from None
+
+    def _post(self, path: str, payload: Dict[str, Any]) -> Any:
+        body = json.dumps({k: v for k, v in payload.items() if v is not None}).encode("utf-8")
+        return self._request("POST", path, body, "application/json")
+
+    # -- engine -------------------------------------------------------------------------------
+
+    def attack(self, observations: Rows, attack: str = "dapgd", policy: Optional[str] = None,
+               **parameters: Any) -> Dict[str, Any]:
+        """POST /v1/attack. ``parameters``: epsilon, alpha, iterations, norm, seed, include_actions, ..."""
+        return self._post("/v1/attack", {"policy": policy, "observations": [list(r) for r in observations],
+                                         "attack": attack, **parameters})
+
+    def act(self, observations: Rows, policy: Optional[str] = None, mode: Optional[str] = None,
+            seed: Optional[int] = None) -> Dict[str, Any]:
+        """POST /v1/act: actions and distributions (mode ``deterministic`` or ``sample``)."""
+        return self._post("/v1/act", {"policy": policy, "observations": [list(r) for r in observations],
+                                      "mode": mode, "seed": seed})
+
+    def divergence(self, p_observations: Rows, q_observations: Rows, policy: Optional[str] = None,
+                   js_samples: Optional[int] = None, seed: Optional[int] = None) -> Dict[str, Any]:
+        """POST /v1/divergence: divergences from π(·|p) to π(·|q), row by row."""
+        return self._post("/v1/divergence", {"policy": policy, "p_observations": [list(r) for r in p_observations],
+                                             "q_observations": [list(r) for r in q_observations],
+                                             "js_samples": js_samples, "seed": seed})
+
+    def attacks(self) -> Dict[str, Any]:
+        """GET /v1/attacks: the catalogue."""
+        return self._request("GET", "/v1/attacks")
+
+    # -- policies -----------------------------------------------------------------------------
+
+    def policies(self) -> List[Dict[str, Any]]:
+        return self._request("GET", "/v1/policies")["policies"]
+
+    def policy(self, policy_id: str) -> Dict[str, Any]:
+        return self._request("GET", f"/v1/policies/{policy_id}")
+
+    def upload_policy(self, policy_id: str, data: bytes) -> Dict[str, Any]:
+        """PUT /v1/policies/{id} with a policy file's bytes (any format the engine loads)."""
+        return self._request("PUT", f"/v1/policies/{policy_id}", data, "application/octet-stream", auth=True)
+
+    def delete_policy(self, policy_id: str) -> None:
+        self._request("DELETE", f"/v1/policies/{policy_id}", auth=True)
+
+    # -- service ------------------------------------------------------------------------------
+
+    def health(self) -> Dict[str, Any]:
+        return self._request("GET", "/health")
+
+    def ready(self) -> Dict[str, Any]:
+        return self._request("GET", "/ready")
+
+    def info(self) -> Dict[str, Any]:
+        return self._request("GET", "/info")
+
+    def metrics(self) -> str:
+        return self._request("GET", "/metrics")
+
+    def openapi(self) -> Dict[str, Any]:
+        return self._request("GET", "/openapi.json")
+
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        """Polls /health until it answers 200 or ``timeout`` seconds pass."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self.health()
+                return
+            except (OSError, ApiError):
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)

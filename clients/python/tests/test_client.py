@@ -1,0 +1,121 @@
+"""Tests of the Python client against a real rlattack server.
+
+The server is the one at $RLATTACK_URL (what .ci/run starts, with $RLATTACK_CLIENT_API_KEY as its
+--api-key); without it, these tests start ../../target/release/rlattack themselves on a free port.
+Run from clients/python: python3 -m unittest
+"""
+
+import os
+import pathlib
+import subprocess
+import unittest
+
+from rlattack_client import ApiError, Client
+
+REPO = pathlib.Path(__file__).resolve().parents[3]
+BUNDLED = REPO / "policies" / "paper-shape-untrained.safetensors"
+POLICY = "paper-shape-untrained"
+_proc = None
+
+
+def setUpModule():
+    global _proc, URL, KEY
+    URL = os.environ.get("RLATTACK_URL")
+    KEY = os.environ.get("RLATTACK_CLIENT_API_KEY")
+    if not URL:
+        KEY = "unittest-key"
+        binary = REPO / "target" / "release" / "rlattack"
+        _proc = subprocess.Popen(
+            [str(binary), "serve", "--port", "0", "--policy-dir", str(REPO / "policies"), "--api-key", KEY],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        line = _proc.stdout.readline()
+        URL = line.strip().rsplit(" ", 1)[-1]
+    Client(URL).wait_ready(30)
+
+
+def tearDownModule():
+    if _proc is not None:
+        _proc.terminate()
+        _proc.wait(10)
+
+
+def obs(rows, dim=60, scale=0.3):
+    return [[scale * (((r * 31 + i * 17) % 13) / 6.0 - 1.0) for i in range(dim)] for r in range(rows)]
+
+
+class ClientTest(unittest.TestCase):
+    def setUp(self):
+        self.c = Client(URL, api_key=KEY)
+
+    def test_service_endpoints(self):
+        self.assertEqual(self.c.health()["status"], "ok")
+        self.assertIn(POLICY, self.c.ready()["checked"])
+        info = self.c.info()
+        self.assertIn(POLICY, info["policies"])
+        self.assertGreater(info["limits"]["max_rows"], 0)
+        self.assertIn("dapgd", [a["name"] for a in self.c.attacks()["attacks"]])
+        self.assertIn("rlattack_http_requests_total", self.c.metrics())
+        self.assertTrue(self.c.openapi()["openapi"].startswith("3.1"))
+        p = self.c.policy(POLICY)
+        self.assertEqual((p["obs_dim"], p["act_dim"]), (60, 2))
+
+    def test_attack_keeps_the_budget_and_returns_actions(self):
+        x = obs(4)
+        out = self.c.attack(x, attack="dapgd", policy=POLICY, epsilon=0.05, iterations=20, include_actions=True)
+        adv = out["adversarial_observations"]
+        self.assertEqual(len(adv), 4)
+        for r in range(4):
+            self.assertLessEqual(max(abs(a - b) for a, b in zip(adv[r], x[r])), 0.05 + 1e-6)
+        self.assertGreater(out["diagnostics"]["mean"]["bhattacharyya"], 0.0)
+        self.assertEqual(out["parameters"]["iterations"], 20)
+        self.assertEqual(len(out["actions"]["adversarial"]), 4)
+
+    def test_act_and_divergence(self):
+        x = obs(3)
+        det = self.c.act(x, policy=POLICY)
+        self.assertEqual(det["mode"], "deterministic")
+        s1 = self.c.act(x, policy=POLICY, mode="sample", seed=5)
+        s2 = self.c.act(x, policy=POLICY, mode="sample", seed=5)
+        self.assertEqual(s1["actions"], s2["actions"])
+        self.assertNotEqual(s1["actions"], det["actions"])
+        same = self.c.divergence(x, x, policy=POLICY, js_samples=0)
+        self.assertAlmostEqual(same["mean"]["bhattacharyya"], 0.0, places=12)
+        moved = self.c.divergence(x, obs(3, scale=0.5), policy=POLICY)
+        self.assertGreater(moved["mean"]["kl"], 0.0)
+
+    def test_errors_carry_the_field(self):
+        with self.assertRaises(ApiError) as e:
+            self.c.attack(obs(1), attack="nope", policy=POLICY)
+        self.assertEqual((e.exception.status, e.exception.error_type, e.exception.field), (422, "unknown_name", "attack"))
+        self.assertIn("dapgd", e.exception.message)
+        with self.assertRaises(ApiError) as e:
+            self.c.attack(obs(1, dim=3), policy=POLICY)
+        self.assertEqual((e.exception.status, e.exception.field), (422, "observations[0]"))
+        with self.assertRaises(ApiError) as e:
+            self.c.attack(obs(1), policy=POLICY, alpha=0)
+        self.assertEqual(e.exception.field, "alpha")
+        with self.assertRaises(ApiError) as e:
+            self.c.policy("does-not-exist")
+        self.assertEqual((e.exception.status, e.exception.error_type), (404, "policy_not_found"))
+
+    def test_upload_and_delete(self):
+        data = BUNDLED.read_bytes()
+        if KEY:
+            with self.assertRaises(ApiError) as e:
+                Client(URL).upload_policy("py-upload", data)
+            self.assertEqual(e.exception.status, 401)
+        with self.assertRaises(ApiError) as e:
+            self.c.upload_policy("py-upload", b"not a policy")
+        self.assertEqual((e.exception.status, e.exception.error_type), (422, "policy_format"))
+        self.assertNotIn("py-upload", [p["id"] for p in self.c.policies()])
+        info = self.c.upload_policy("py-upload", data)
+        self.assertEqual(info["file_size"], len(data))
+        self.assertEqual(self.c.policy("py-upload")["sha256"], self.c.policy(POLICY)["sha256"])
+        out = self.c.attack(obs(1), policy="py-upload", attack="fgsm")
+        self.assertEqual(out["policy"], "py-upload")
+        self.c.delete_policy("py-upload")
+        self.assertNotIn("py-upload", [p["id"] for p in self.c.policies()])
+
+
+if __name__ == "__main__":
+    unittest.main()
