@@ -174,7 +174,37 @@ enum Loss {
     Distribution(Divergence),
 }
 
+/// The attack loop, compiled with AVX2 where the CPU has it (the per-row loops are plain +, ×,
+/// comparisons: the same results either way, only wider).
 fn run_rows(
+    policy: &dyn DifferentiablePolicy,
+    obs: &[f32],
+    rows: usize,
+    cfg: &AttackConfig,
+    cancel: CancelCheck<'_>,
+) -> Result<AttackOutput> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 was detected on this CPU.
+        return unsafe { run_rows_avx2(policy, obs, rows, cfg, cancel) };
+    }
+    run_rows_impl(policy, obs, rows, cfg, cancel)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn run_rows_avx2(
+    policy: &dyn DifferentiablePolicy,
+    obs: &[f32],
+    rows: usize,
+    cfg: &AttackConfig,
+    cancel: CancelCheck<'_>,
+) -> Result<AttackOutput> {
+    run_rows_impl(policy, obs, rows, cfg, cancel)
+}
+
+#[inline(always)]
+fn run_rows_impl(
     policy: &dyn DifferentiablePolicy,
     obs: &[f32],
     rows: usize,
@@ -343,7 +373,8 @@ fn run_rows(
                     // Step and L∞ projection in one pass.
                     let (lr, hr) = (&lo[r * d..(r + 1) * d], &hi[r * d..(r + 1) * d]);
                     for i in 0..d {
-                        xr[i] = (xr[i] + step_raw[i] * sign(dr[i])).max(lr[i]).min(hr[i]);
+                        let v = xr[i] + step_raw[i] * sign(dr[i]);
+                        xr[i] = if v < lr[i] { lr[i] } else if v > hr[i] { hr[i] } else { v };
                     }
                 }
                 Norm::L2 => {

@@ -409,15 +409,22 @@ fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [
     let (dz0, mut rest) = rest.split_at_mut(rows * p0);
 
     // Normalize; dz0 keeps dz/dx (1/std where not clipped, else 0).
+    let clip = p.norm_clip;
     for r in 0..rows {
         let x = &obs[r * d..(r + 1) * d];
         let z = &mut z0[r * p0..(r + 1) * p0];
         let dz = &mut dz0[r * p0..(r + 1) * p0];
-        for i in 0..d {
-            let v = (x[i] - p.norm_mean[i]) * p.norm_inv_std[i];
-            let c = v.max(-p.norm_clip).min(p.norm_clip);
-            z[i] = c;
-            dz[i] = if c == v { p.norm_inv_std[i] } else { 0.0 };
+        if p.model.normalizer.is_none() {
+            z[..d].copy_from_slice(x);
+            dz[..d].fill(1.0);
+        } else {
+            for i in 0..d {
+                let v = (x[i] - p.norm_mean[i]) * p.norm_inv_std[i];
+                // Comparisons and selects (not f32::max/min, whose NaN rules keep this scalar).
+                let inside = v >= -clip && v <= clip;
+                z[i] = if v < -clip { -clip } else if v > clip { clip } else { v };
+                dz[i] = if inside { p.norm_inv_std[i] } else { 0.0 };
+            }
         }
         z[d..].fill(0.0);
         dz[d..].fill(0.0);
