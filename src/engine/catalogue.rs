@@ -2,7 +2,7 @@
 //! Requests are validated against it, and `rlattack attacks` / `GET /v1/attacks` print it.
 
 use super::attack::AttackKind;
-use super::divergence::{Divergence, JS_LOSS_SAMPLES};
+use super::divergence::Divergence;
 use serde::Serialize;
 use serde_json::{json, Value};
 
@@ -144,7 +144,6 @@ pub fn spec(kind: AttackKind) -> AttackSpec {
             ("DAPGD (the paper's Algorithm 1): PGD on the divergence between the action distributions at s and s*", "divergence between action distributions (default Bhattacharyya)", "s + init_scale·N(0, I)")
         }
     };
-    let _ = JS_LOSS_SAMPLES;
     AttackSpec { name: kind.name(), description, loss, start, action_spaces: both, parameters: params }
 }
 
