@@ -80,14 +80,12 @@ fn check_api_key(st: &AppState, headers: &HeaderMap) -> ApiResult<()> {
     if ok {
         Ok(())
     } else {
-        let mut e = ApiError::new(
+        Err(ApiError::new(
             StatusCode::UNAUTHORIZED,
             "unauthorized",
             "this operation needs the API key: send `Authorization: Bearer KEY` or `X-API-Key: KEY`",
             Some("authorization"),
-        );
-        e.retry_after_s = None;
-        Err(e)
+        ))
     }
 }
 
@@ -348,11 +346,19 @@ pub fn build_info(st: &AppState) -> Info {
 #[utoipa::path(get, path = "/metrics", tag = TAG_SERVICE, operation_id = "metrics",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
 pub async fn get_metrics(State(st): State<AppState>) -> Response {
+    use std::fmt::Write;
     use std::sync::atomic::Ordering;
-    metrics::gauge!("rlattack_queue_depth").set(st.pool.stats.queued.load(Ordering::SeqCst) as f64);
-    metrics::gauge!("rlattack_in_flight").set(st.pool.stats.running.load(Ordering::SeqCst) as f64);
-    metrics::gauge!("rlattack_policies_loaded").set(st.registry.len() as f64);
-    let mut resp = super::metrics::render().into_response();
+    // The gauges come from this server's own state (a process may run several servers, tests do,
+    // and the recorder is process-wide); the counters and histograms from the recorder.
+    let mut text = super::metrics::render();
+    for (name, help, v) in [
+        ("rlattack_queue_depth", "engine requests admitted and waiting for a worker", st.pool.stats.queued.load(Ordering::SeqCst)),
+        ("rlattack_in_flight", "engine requests running on a worker", st.pool.stats.running.load(Ordering::SeqCst)),
+        ("rlattack_policies_loaded", "policies in the registry", st.registry.len()),
+    ] {
+        let _ = write!(text, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}\n\n");
+    }
+    let mut resp = text.into_response();
     resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"));
     resp
 }

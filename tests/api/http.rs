@@ -95,6 +95,7 @@ impl TestServer {
 impl Drop for TestServer {
     fn drop(&mut self) {
         let _ = self.shutdown();
+        let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
 
