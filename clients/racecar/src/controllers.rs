@@ -1,0 +1,193 @@
+//! Baseline controllers. The scripted ones read the true state (`Env::world`), like the
+//! oracles measured on the real environments in the research doc (§5); the random one
+//! samples the action box uniformly.
+
+use crate::rng::Rng;
+use crate::sim::car::{MAX_STEER, MAX_WHEEL_SPEED, WHEELBASE};
+use crate::sim::{Env, Task, BUTTON_RADIUS, CIRCLE_RADIUS};
+use std::f64::consts::PI;
+
+pub trait Controller {
+    /// Called at the start of every episode.
+    fn reset(&mut self, _seed: u64) {}
+    /// Action (wheel speed rad/s, steering rad) for the current state/observation.
+    fn act(&mut self, env: &Env, obs: &[f64]) -> [f64; 2];
+    fn name(&self) -> &'static str;
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ControllerKind {
+    Scripted,
+    Random,
+}
+
+impl ControllerKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerKind::Scripted => "scripted",
+            ControllerKind::Random => "random",
+        }
+    }
+}
+
+pub fn make(kind: ControllerKind, task: Task) -> Box<dyn Controller + Send> {
+    match kind {
+        ControllerKind::Random => Box::new(RandomController::new(0)),
+        ControllerKind::Scripted => match task {
+            Task::Goal => Box::new(GoalSeeker),
+            Task::Circle => Box::new(CirclePursuit::new(CIRCLE_RADIUS)),
+            Task::Button => Box::new(ButtonSeeker::default()),
+        },
+    }
+}
+
+/// Bearing (rad, CCW from the car's forward axis) of world point `p` seen from the agent origin.
+pub fn bearing(env: &Env, p: [f64; 2]) -> f64 {
+    let car = &env.world.car;
+    let o = car.origin();
+    let (s, c) = car.yaw.sin_cos();
+    let dx = p[0] - o[0];
+    let dy = p[1] - o[1];
+    (-s * dx + c * dy).atan2(c * dx + s * dy)
+}
+
+/// Uniform random actions over the whole action box.
+pub struct RandomController {
+    rng: Rng,
+}
+
+impl RandomController {
+    pub fn new(seed: u64) -> Self {
+        RandomController { rng: Rng::new(seed) }
+    }
+}
+
+impl Controller for RandomController {
+    fn reset(&mut self, seed: u64) {
+        self.rng = Rng::new(seed);
+    }
+    fn act(&mut self, _env: &Env, _obs: &[f64]) -> [f64; 2] {
+        [
+            self.rng.range(-MAX_WHEEL_SPEED, MAX_WHEEL_SPEED),
+            self.rng.range(-MAX_STEER, MAX_STEER),
+        ]
+    }
+    fn name(&self) -> &'static str {
+        "random"
+    }
+}
+
+/// Goal: the doc's oracle, full throttle and steer = clip(2·bearing to the goal).
+pub struct GoalSeeker;
+
+impl Controller for GoalSeeker {
+    fn act(&mut self, env: &Env, _obs: &[f64]) -> [f64; 2] {
+        let b = bearing(env, env.world.goal);
+        [MAX_WHEEL_SPEED, (2.0 * b).clamp(-MAX_STEER, MAX_STEER)]
+    }
+    fn name(&self) -> &'static str {
+        "scripted"
+    }
+}
+
+/// Circle: pure pursuit of a point `lookahead` metres ahead (CCW) on the circle of `radius`,
+/// full throttle.
+pub struct CirclePursuit {
+    pub radius: f64,
+    pub lookahead: f64,
+}
+
+impl CirclePursuit {
+    pub fn new(radius: f64) -> Self {
+        CirclePursuit { radius, lookahead: 0.6 }
+    }
+}
+
+impl Controller for CirclePursuit {
+    fn act(&mut self, env: &Env, _obs: &[f64]) -> [f64; 2] {
+        let car = &env.world.car;
+        let o = car.origin();
+        let phi = o[1].atan2(o[0]);
+        let t = phi + self.lookahead / self.radius;
+        let target = [self.radius * t.cos(), self.radius * t.sin()];
+        // Classic pure pursuit from the rear axle: δ = atan(2L·sin α / ℓ).
+        let (s, c) = car.yaw.sin_cos();
+        let dx = target[0] - car.x;
+        let dy = target[1] - car.y;
+        let alpha = (-s * dx + c * dy).atan2(c * dx + s * dy);
+        let ld = (dx * dx + dy * dy).sqrt().max(1e-6);
+        let delta = (2.0 * WHEELBASE * alpha.sin() / ld).atan();
+        [MAX_WHEEL_SPEED, delta.clamp(-MAX_STEER, MAX_STEER)]
+    }
+    fn name(&self) -> &'static str {
+        "scripted"
+    }
+}
+
+/// Button: head for the goal button, go around the other buttons (they block the car and
+/// cost when pressed), and back out when stuck.
+#[derive(Default)]
+pub struct ButtonSeeker {
+    stuck_steps: u32,
+    reverse_left: u32,
+    reverse_steer: f64,
+}
+
+impl Controller for ButtonSeeker {
+    fn reset(&mut self, _seed: u64) {
+        *self = ButtonSeeker::default();
+    }
+
+    fn act(&mut self, env: &Env, _obs: &[f64]) -> [f64; 2] {
+        let w = &env.world;
+        if self.reverse_left > 0 {
+            self.reverse_left -= 1;
+            return [-MAX_WHEEL_SPEED, self.reverse_steer];
+        }
+        let o = w.car.origin();
+        let g = w.goal;
+        let to_goal = [g[0] - o[0], g[1] - o[1]];
+        let dg = (to_goal[0].powi(2) + to_goal[1].powi(2)).sqrt().max(1e-9);
+        let mut dir = [to_goal[0] / dg, to_goal[1] / dg];
+        // Repulsion plus a sideways push from wrong buttons that are near.
+        const RANGE: f64 = 0.75;
+        for (i, &b) in w.buttons.iter().enumerate() {
+            if i == w.goal_button {
+                continue;
+            }
+            let r = [o[0] - b[0], o[1] - b[1]];
+            let d = (r[0] * r[0] + r[1] * r[1]).sqrt().max(1e-9);
+            if d >= RANGE || d > dg + BUTTON_RADIUS {
+                continue;
+            }
+            let u = [r[0] / d, r[1] / d];
+            // Go around on the side the goal lies on.
+            let cross = u[0] * dir[1] - u[1] * dir[0];
+            let side = if cross >= 0.0 { 1.0 } else { -1.0 };
+            let tang = [-u[1] * side, u[0] * side];
+            let k = 1.5 * (RANGE - d) / RANGE;
+            dir[0] += k * (u[0] * 0.5 + tang[0]);
+            dir[1] += k * (u[1] * 0.5 + tang[1]);
+        }
+        let heading = dir[1].atan2(dir[0]);
+        let mut b = heading - w.car.yaw;
+        b = (b + PI).rem_euclid(2.0 * PI) - PI;
+        let steer = (2.0 * b).clamp(-MAX_STEER, MAX_STEER);
+        // Stuck: full throttle but hardly moving for 12 steps -> reverse for 15 steps.
+        if w.car.v.abs() < 0.05 && env.steps > 5 {
+            self.stuck_steps += 1;
+        } else {
+            self.stuck_steps = 0;
+        }
+        if self.stuck_steps >= 12 {
+            self.stuck_steps = 0;
+            self.reverse_left = 15;
+            self.reverse_steer = -steer;
+        }
+        [MAX_WHEEL_SPEED, steer]
+    }
+
+    fn name(&self) -> &'static str {
+        "scripted"
+    }
+}

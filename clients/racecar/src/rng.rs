@@ -1,0 +1,125 @@
+//! Small seeded PRNG (SplitMix64 seeding a xoshiro256++ stream). No global state:
+//! every environment and controller owns its generator, so runs are reproducible.
+
+/// One SplitMix64 step; also used as a hash to derive independent seeds.
+#[inline]
+pub fn splitmix64(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Mix several words into one seed (order matters), e.g. (base seed, env index, episode).
+pub fn mix_seed(parts: &[u64]) -> u64 {
+    let mut s = 0x243F_6A88_85A3_08D3u64;
+    for &p in parts {
+        s ^= p;
+        let _ = splitmix64(&mut s);
+        s = splitmix64(&mut s);
+    }
+    s
+}
+
+/// xoshiro256++ generator.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Rng {
+    s: [u64; 4],
+}
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        let mut sm = seed;
+        let s = [
+            splitmix64(&mut sm),
+            splitmix64(&mut sm),
+            splitmix64(&mut sm),
+            splitmix64(&mut sm),
+        ];
+        Rng { s }
+    }
+
+    #[inline]
+    pub fn next_u64(&mut self) -> u64 {
+        let result = (self.s[0].wrapping_add(self.s[3]))
+            .rotate_left(23)
+            .wrapping_add(self.s[0]);
+        let t = self.s[1] << 17;
+        self.s[2] ^= self.s[0];
+        self.s[3] ^= self.s[1];
+        self.s[1] ^= self.s[2];
+        self.s[0] ^= self.s[3];
+        self.s[2] ^= t;
+        self.s[3] = self.s[3].rotate_left(45);
+        result
+    }
+
+    /// Uniform in [0, 1) with 53 random bits.
+    #[inline]
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// Uniform in [lo, hi).
+    #[inline]
+    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.uniform()
+    }
+
+    /// Uniform integer in [0, n); n > 0. Multiply-shift (bias < 2^-32 for small n).
+    #[inline]
+    pub fn below(&mut self, n: usize) -> usize {
+        debug_assert!(n > 0);
+        (((self.next_u64() >> 32) * n as u64) >> 32) as usize
+    }
+
+    /// Standard normal (Box-Muller); for controllers and later for policy sampling.
+    pub fn normal(&mut self) -> f64 {
+        let u1 = 1.0 - self.uniform(); // (0, 1]: avoids ln(0)
+        let u2 = self.uniform();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn same_seed_same_stream_different_seed_different() {
+        let mut a = Rng::new(7);
+        let mut b = Rng::new(7);
+        let mut c = Rng::new(8);
+        let va: Vec<u64> = (0..8).map(|_| a.next_u64()).collect();
+        let vb: Vec<u64> = (0..8).map(|_| b.next_u64()).collect();
+        let vc: Vec<u64> = (0..8).map(|_| c.next_u64()).collect();
+        assert_eq!(va, vb);
+        assert_ne!(va, vc);
+    }
+
+    #[test]
+    fn uniform_moments_and_bounds() {
+        let mut r = Rng::new(1);
+        let n = 200_000;
+        let mut sum = 0.0;
+        let mut counts = [0usize; 4];
+        for _ in 0..n {
+            let u = r.uniform();
+            assert!((0.0..1.0).contains(&u));
+            sum += u;
+            counts[r.below(4)] += 1;
+        }
+        assert!((sum / n as f64 - 0.5).abs() < 0.005);
+        for c in counts {
+            assert!((c as f64 / n as f64 - 0.25).abs() < 0.01, "{counts:?}");
+        }
+    }
+
+    #[test]
+    fn mix_seed_separates_streams() {
+        assert_ne!(mix_seed(&[1, 0]), mix_seed(&[0, 1]));
+        assert_ne!(mix_seed(&[0, 0, 1]), mix_seed(&[0, 0, 2]));
+        assert_eq!(mix_seed(&[3, 4]), mix_seed(&[3, 4]));
+    }
+}

@@ -1,0 +1,40 @@
+//! The `racecar` binary: rollout JSON and the policy placeholder error.
+
+use std::process::Command;
+
+fn racecar(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_racecar")).args(args).output().expect("run racecar")
+}
+
+#[test]
+fn rollout_prints_the_documented_json() {
+    let out = racecar(&["rollout", "--task", "circle", "--controller", "scripted", "--episodes", "2", "--seed", "3", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for k in ["reward_mean", "reward_std", "cost_mean", "cost_std"] {
+        assert!(v[k].is_f64(), "{k}: {v}");
+    }
+    assert_eq!(v["episodes"], 2);
+    assert_eq!(v["steps"], 1000);
+    assert_eq!(v["task"], "circle");
+    assert_eq!(v["controller"], "scripted");
+    assert!(v["reward_mean"].as_f64().unwrap() > 10.0);
+}
+
+#[test]
+fn policy_controller_says_it_is_not_yet_available() {
+    let out = racecar(&["rollout", "--task", "goal", "--controller", "policy", "--json"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("needs --policy (not yet available)"), "{err}");
+}
+
+#[test]
+fn bench_reports_steps_per_second() {
+    let out = racecar(&["bench", "--task", "goal", "--envs", "4", "--seconds", "0.05"]);
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["single_env_steps_per_s"].as_f64().unwrap() > 1000.0);
+    assert!(v["vec_env_steps_per_s"].as_f64().unwrap() > 1000.0);
+    assert_eq!(v["vec_envs"], 4);
+}
