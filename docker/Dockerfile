@@ -7,7 +7,8 @@
 # cooked in their own cached layer, then the crate, `--locked` release) → runtime (debian slim,
 # non-root, the bundled policies inside). No `target-cpu=native`: the image runs on any x86-64.
 
-ARG RUST_VERSION=1.88
+# zip 9.9 (via candle-core) needs Rust ≥ 1.89; CI and development use 1.95.
+ARG RUST_VERSION=1.95
 
 FROM rust:${RUST_VERSION}-slim-bookworm AS chef
 RUN cargo install cargo-chef --locked --version 0.1.78
