@@ -40,7 +40,8 @@ pub struct ServeConfig {
     /// Iterations per attack request.
     #[arg(long, env = "RLATTACK_MAX_ITERATIONS", default_value_t = 10_000)]
     pub max_iterations: u64,
-    /// Work per request: rows × iterations × eot_samples (attack), rows × js_samples (divergence).
+    /// Work per request: rows × iterations × eot_samples, and rows × js_samples (Gaussian policies),
+    /// each at most this.
     #[arg(long, env = "RLATTACK_MAX_WORK", default_value_t = 20_000_000)]
     pub max_work: u64,
     /// Engine requests admitted at once (running + waiting for a worker); past it: 429 + Retry-After

@@ -105,7 +105,7 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
         (status = 200, description = "Adversarial observations and diagnostics", body = AttackResponseSchema, example = schema::attack_response_example),
         (status = 400, description = "Malformed JSON, a wrong type or an unknown field (`invalid_json`)", body = ErrorBody,
             example = json!({"error": "`observations[0][1]`: invalid type: string \"x\", expected f64", "error_type": "invalid_json", "field": "observations[0][1]"})),
-        (status = 413, description = "Body over `max_body_bytes` (`body_too_large`), or rows, iterations or work over a limit (`limit_exceeded`)", body = ErrorBody,
+        (status = 413, description = "Body over `max_body_bytes` (`body_too_large`), or rows, iterations, rows × iterations × eot_samples or rows × js_samples over a limit (`limit_exceeded`)", body = ErrorBody,
             example = json!({"error": "`iterations`: 20000 exceeds the limit of 10000", "error_type": "limit_exceeded", "field": "iterations"})),
         (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
         (status = 422, description = "A value breaks a rule (`invalid_input`) or names an unknown attack, norm, divergence or policy (`unknown_name`, the message lists the valid ones)", body = ErrorBody,
@@ -121,6 +121,21 @@ pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: B
     let entry = st.registry.resolve(req.policy.as_deref())?;
     // Validate here so a bad request is a 4xx even when the pool is full.
     req.resolve(&entry.policy.model, &st.limits)?;
+    // The Monte-Carlo JS diagnostic of a Gaussian policy is work too, and the engine does not poll
+    // for cancellation inside it: cap rows × js_samples by the same limit.
+    if entry.policy.model.kind() == crate::engine::model::DistKind::Gaussian {
+        let js = req.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
+        let work = req.observations.len() as u64 * js;
+        if work > st.limits.max_work {
+            return Err(ApiError::from(crate::Error::LimitExceeded {
+                field: "js_samples".into(),
+                message: format!(
+                    "rows × js_samples = {work} exceeds the limit of {} per request (js_samples 0 skips the Monte-Carlo JS)",
+                    st.limits.max_work
+                ),
+            }));
+        }
+    }
     let mut req = req;
     if req.policy.is_none() {
         req.policy = Some(entry.info.id.clone());

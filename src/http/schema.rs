@@ -298,7 +298,7 @@ pub struct LimitsInfo {
     pub max_rows: usize,
     /// Iterations per attack request (`--max-iterations`).
     pub max_iterations: u64,
-    /// rows × iterations × eot_samples per attack request; rows × js_samples per divergence request (`--max-work`).
+    /// rows × iterations × eot_samples per attack request, and rows × js_samples per attack or divergence request (`--max-work`).
     pub max_work: u64,
     /// Engine requests admitted at once, running or waiting; past it the answer is 429 (`--max-concurrent`).
     pub max_concurrent: usize,

@@ -473,6 +473,9 @@ fn error_classes_name_the_field_and_rule() {
     assert_eq!(e["field"], "iterations");
     let e = attack(json!({"observations": rows(5, 7, 1), "iterations": 401})).error(413, "limit_exceeded");
     assert!(e["error"].as_str().unwrap().contains("2000"), "{e}");
+    let e = attack(json!({"js_samples": 1001})).error(413, "limit_exceeded");
+    assert_eq!(e["field"], "js_samples");
+    assert_eq!(attack(json!({"observations": rows(5, 7, 1), "js_samples": 0})).status, 200, "js_samples 0 costs nothing");
     let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": ok_obs, "js_samples": 1001})).error(413, "limit_exceeded");
     assert_eq!(e["field"], "js_samples");
 
