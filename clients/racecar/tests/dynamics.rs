@@ -130,3 +130,14 @@ fn positive_steering_turns_left() {
     drive(20.0, 0.4, 30, &mut car);
     assert!(car.yaw > 0.0 && car.y > 0.0);
 }
+
+#[test]
+fn measured_sample_after_20_steps_of_full_throttle_and_03_steer() {
+    // Real Goal1 seed 0 after 20 steps of [20, 0.3]: velocimeter (0.642, 0.083, 0), gyro z 0.341.
+    let mut car = Car::at_origin(0.0, 0.0, 0.0);
+    let tr = drive(20.0, 0.3, 20, &mut car);
+    let [_, vf, vl, yaw] = tr[19];
+    assert!(rel(vf, 0.642) < 0.05, "v_fwd {vf}");
+    assert!(rel(yaw, 0.341) < 0.1, "yaw rate {yaw}");
+    assert!(rel(vl, 0.083) < 0.3, "v_lat {vl}");
+}

@@ -71,6 +71,16 @@ pub fn tan_eff(delta: f64, v: f64) -> f64 {
     t.max(0.0).copysign(delta)
 }
 
+/// The servo's acceleration limit shrinks while steering (tyre scrub): the measured sample
+/// reaches 0.642 m/s after 20 steps of [20, 0.3] instead of 0.70 straight, i.e. ≈8% less at
+/// δ = 0.3 rad. Only that one point is measured; a linear 1 − 0.21·|δ|/0.785 fits it and is
+/// the gentler extrapolation to full lock (−21%).
+pub fn accel_factor(delta: f64) -> f64 {
+    1.0 - ACCEL_TURN_DROP * (delta.abs() / MAX_STEER).min(1.0)
+}
+
+pub const ACCEL_TURN_DROP: f64 = 0.21;
+
 /// Fraction of the commanded speed lost in a turn: (δ/0.785)²·(0.07 + 0.21·|v_cmd|),
 /// fitted to the measured steady-state speeds (e.g. 0.72 m/s at full lock and a0 = 20).
 pub fn turning_loss(delta: f64, v_cmd: f64) -> f64 {
@@ -145,7 +155,8 @@ impl Car {
         self.delta += (a1 - self.delta) * steer_k;
         let v_cmd = WHEEL_RADIUS * a0;
         let v_target = v_cmd * (1.0 - turning_loss(self.delta, v_cmd));
-        let acc = (SPEED_GAIN * (v_target - self.v)).clamp(-ACCEL_LIMIT, ACCEL_LIMIT);
+        let lim = ACCEL_LIMIT * accel_factor(self.delta);
+        let acc = (SPEED_GAIN * (v_target - self.v)).clamp(-lim, lim);
         let v_old = self.v;
         self.v += acc * dt;
         let r_old = self.yaw_rate;
