@@ -6,6 +6,7 @@
 
 use racecar::controllers::{CirclePursuit, Controller, GoalSeeker, RandomController};
 use racecar::rollout::rollout_with;
+use racecar::sim::car::{steer_gain, Car, SITE_AHEAD, SUBSTEPS};
 use racecar::{Env, Task};
 
 fn row(name: &str, task: Task, ctrl: &mut dyn Controller, real: &str) {
@@ -17,7 +18,40 @@ fn row(name: &str, task: Task, ctrl: &mut dyn Controller, real: &str) {
     );
 }
 
+/// Steady state (mean of steps 110–150 from rest): (speed at site, v_fwd, yaw rate).
+fn steady(a0: f64, a1: f64) -> (f64, f64, f64) {
+    let mut car = Car::at_origin(0.0, 0.0, 0.0);
+    let k = steer_gain();
+    let (mut s, mut f, mut r) = (0.0, 0.0, 0.0);
+    for t in 0..150 {
+        for _ in 0..SUBSTEPS {
+            car.substep(a0, a1, k);
+        }
+        if t >= 110 {
+            s += car.v.hypot(car.yaw_rate * SITE_AHEAD) / 40.0;
+            f += car.v / 40.0;
+            r += car.yaw_rate / 40.0;
+        }
+    }
+    (s, f, r)
+}
+
 fn main() {
+    println!("| a0 | steer | real speed | sim speed | real yaw rate | sim yaw rate | real R | sim R |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let rows: [(f64, f64, f64, f64); 16] = [
+        (20.0, 0.1, 0.992, 0.085), (20.0, 0.2, 0.992, 0.232), (20.0, 0.4, 0.940, 0.778),
+        (20.0, 0.6, 0.831, 1.624), (20.0, 0.785, 0.781, 1.955), (15.0, 0.4, 0.726, 0.585),
+        (15.0, 0.785, 0.628, 1.383), (10.0, 0.1, 0.496, 0.055), (10.0, 0.2, 0.500, 0.127),
+        (10.0, 0.4, 0.487, 0.384), (10.0, 0.6, 0.464, 0.672), (10.0, 0.785, 0.460, 0.797),
+        (5.0, 0.4, 0.252, 0.203), (5.0, 0.785, 0.242, 0.394), (-10.0, 0.4, 0.480, -0.539),
+        (-20.0, 0.4, 0.852, -1.446),
+    ];
+    for (a0, c, sp, yaw) in rows {
+        let (s, _, r) = steady(a0, c);
+        println!("| {a0} | {c} | {sp:.3} | {s:.3} | {yaw:.3} | {r:.3} | {:.2} | {:.2} |", sp / yaw.abs(), s / r.abs());
+    }
+    println!();
     println!("| controller | task | real R / C (seeds 0-4) | this sim R / C (seeds 0-4) | this sim, 50 episodes |");
     println!("|---|---|---|---|---|");
     row("random", Task::Goal, &mut RandomController::new(0), "≈0.4 / 0");
