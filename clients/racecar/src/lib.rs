@@ -3,9 +3,12 @@
 //! See README.md for what is simulated and how it differs from MuJoCo.
 
 pub mod controllers;
+pub mod eval;
+pub mod policy_io;
 pub mod rng;
 pub mod rollout;
 pub mod sim;
+pub mod train;
 pub mod vec_env;
 
 pub use sim::{Config, Env, Info, StepOutcome, Task, World};

@@ -1,0 +1,1 @@
+//! Closed-loop evaluation through the attack service, and the divergence ablation.
