@@ -192,7 +192,7 @@ pub struct ParamSpecSchema {
     /// `number`, `integer`, `number_or_array`, `bound`, `string`, `boolean`.
     #[serde(rename = "type")]
     pub kind: String,
-    #[schema(value_type = Object)]
+    #[schema(value_type = Value)]
     pub default: Value,
     pub minimum: Option<f64>,
     /// Present (true) when the minimum itself is not allowed.
