@@ -102,28 +102,47 @@ fn gauss_log_density(x: &[f64], mean: &[f32], log_std: &[f32]) -> f64 {
     lp
 }
 
+/// ln(1 + eᵗ), without overflow.
+fn softplus(t: f64) -> f64 {
+    t.max(0.0) + (-t.abs()).exp().ln_1p()
+}
+
 /// Jensen–Shannon divergence by Monte Carlo: `samples` draws from each of P and Q.
+///
+/// JS = ½ E_P[ln 2 − softplus(ln q − ln p)] + ½ E_Q[ln 2 − softplus(ln p − ln q)]; only the log
+/// ratio is needed, and with x = μ₁ + σ₁ε it is Σᵢ ½(zᵢ² − εᵢ²) + ln σ₂ᵢ − ln σ₁ᵢ, zᵢ = (x − μ₂)/σ₂.
 pub fn gauss_js_mc(p: Gauss, q: Gauss, samples: usize, rng: &mut Rng) -> f64 {
     if samples == 0 {
         return f64::NAN;
     }
     let a = p.mean.len();
-    let mut x = vec![0.0; a];
-    let mut total = 0.0;
-    for (which, g) in [(0, p), (1, q)] {
-        let mut acc = 0.0;
-        for _ in 0..samples {
-            for i in 0..a {
-                x[i] = g.mean[i] as f64 + ls(g.log_std[i]).exp() * rng.normal();
-            }
-            let lp = gauss_log_density(&x, p.mean, p.log_std);
-            let lq = gauss_log_density(&x, q.mean, q.log_std);
-            let own = if which == 0 { lp } else { lq };
-            acc += LN_2 + own - logaddexp(lp, lq);
+    let per_dim: Vec<(f64, f64, f64, f64)> = (0..a)
+        .map(|i| {
+            let (l1, l2) = (ls(p.log_std[i]), ls(q.log_std[i]));
+            (p.mean[i] as f64 - q.mean[i] as f64, l1.exp(), l2.exp(), l2 - l1)
+        })
+        .collect();
+    // ln(own density) − ln(other density) at a draw from P (from_q false) or from Q (true).
+    let log_ratio = |from_q: bool, rng: &mut Rng| {
+        let mut t = 0.0;
+        for &(delta, s1, s2, lgap) in &per_dim {
+            let e = rng.normal();
+            let (own, other, shift) = if from_q { (s2, s1, -delta) } else { (s1, s2, delta) };
+            // x − μ_other = ±Δ + σ_own·e
+            let z = (shift + own * e) / other;
+            let lr = 0.5 * (z * z - e * e) + if from_q { -lgap } else { lgap };
+            t += lr;
         }
-        total += 0.5 * acc / samples as f64;
+        t
+    };
+    let (mut acc_p, mut acc_q) = (0.0, 0.0);
+    for _ in 0..samples {
+        acc_p += LN_2 - softplus(-log_ratio(false, rng));
     }
-    total.clamp(0.0, LN_2)
+    for _ in 0..samples {
+        acc_q += LN_2 - softplus(-log_ratio(true, rng));
+    }
+    (0.5 * (acc_p + acc_q) / samples as f64).clamp(0.0, LN_2)
 }
 
 /// Closed-form sandwich ln2·H² ≤ JS ≤ H² with H² = 1 − exp(−D_B) (nats).
