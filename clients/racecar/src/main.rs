@@ -56,6 +56,48 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Train a policy with TRPO (OmniSafe's settings), optionally against PGD-perturbed observations.
+    Train {
+        #[arg(long, value_enum)]
+        task: TaskArg,
+        /// Adversarial training: the agent acts on attacked observations (only `pgd`).
+        #[arg(long)]
+        adversarial: Option<String>,
+        /// PGD iterations for --adversarial.
+        #[arg(long, default_value_t = 50)]
+        iterations: u64,
+        /// PGD L∞ budget in the policy's normalized input units, for --adversarial.
+        #[arg(long, default_value_t = 0.1)]
+        epsilon: f64,
+        #[arg(long, default_value_t = 2_000_000)]
+        steps: u64,
+        /// Parallel environments (default: one episode per env per 20 000-step epoch).
+        #[arg(long)]
+        envs: Option<usize>,
+        #[arg(long, default_value_t = 20_000)]
+        epoch_steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Start from this policy file (actor and normalizer), e.g. a clean one for defensive training.
+        #[arg(long)]
+        init: Option<std::path::PathBuf>,
+        /// Deterministic evaluation and checkpoint every this many epochs (0: only at the end).
+        #[arg(long, default_value_t = 10)]
+        eval_every: usize,
+        #[arg(long, default_value_t = 20)]
+        eval_episodes: usize,
+        /// Threads of the PGD attack during rollouts.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long)]
+        output: std::path::PathBuf,
+        /// Learning-curve SVG.
+        #[arg(long)]
+        curve: Option<std::path::PathBuf>,
+        /// Print the final report (with every epoch) as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Measure env steps per second (single env and a vectorised batch), as JSON.
     #[command(alias = "steps-per-second")]
     Bench {
@@ -98,6 +140,56 @@ fn main() -> ExitCode {
                     rep.task, rep.controller, rep.reward_mean, rep.reward_std, rep.cost_mean,
                     rep.cost_std, rep.episodes, rep.steps
                 );
+            }
+        }
+        Cmd::Train {
+            task, adversarial, iterations, epsilon, steps, envs, epoch_steps, seed, init, eval_every,
+            eval_episodes, threads, output, curve, json,
+        } => {
+            let mut cfg = racecar::train::TrainConfig::new(task.into());
+            cfg.steps = steps;
+            cfg.epoch_steps = epoch_steps.max(1);
+            cfg.envs = envs.unwrap_or((cfg.epoch_steps / cfg.task.max_episode_steps() as usize).max(1));
+            cfg.seed = seed;
+            cfg.eval_every = eval_every;
+            cfg.eval_episodes = eval_episodes.max(1);
+            cfg.threads = threads.max(1);
+            match adversarial.as_deref() {
+                None => {}
+                Some("pgd") => cfg.adversary = Some(racecar::train::Adversary { iterations, epsilon }),
+                Some(other) => {
+                    eprintln!("error: --adversarial supports only pgd, got {other}");
+                    return ExitCode::from(2);
+                }
+            }
+            if let Some(p) = &init {
+                match rlattack::engine::loader::load_policy_file(p) {
+                    Ok(m) => {
+                        cfg.init = Some(m);
+                        cfg.init_name = Some(p.display().to_string());
+                    }
+                    Err(e) => {
+                        eprintln!("error: --init {}: {e}", p.display());
+                        return ExitCode::from(2);
+                    }
+                }
+            }
+            match racecar::train::train(cfg, Some(&output), curve.as_deref()) {
+                Ok(rep) => {
+                    if json {
+                        println!("{}", serde_json::to_string(&rep).expect("report serialises"));
+                    } else {
+                        println!(
+                            "{} {}: clean return {:.2} ± {:.2} after {} steps ({:.0} s) -> {}",
+                            rep.task, rep.algorithm, rep.clean_return, rep.clean_return_std, rep.steps,
+                            rep.wall_time_s, output.display()
+                        );
+                    }
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::FAILURE;
+                }
             }
         }
         Cmd::Bench { task, envs, seconds, seed } => {

@@ -1,0 +1,85 @@
+//! The learning curve as a small hand-written SVG: training return per epoch, the deterministic
+//! clean evaluations, and the scripted controller's return for reference.
+
+use super::{EpochLog, TrainConfig};
+
+pub fn curve_svg(cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64) -> String {
+    let (w, h, ml, mr, mt, mb) = (720.0, 420.0, 60.0, 20.0, 40.0, 50.0);
+    let train: Vec<(f64, f64)> = epochs.iter().filter_map(|e| e.train_return.map(|r| (e.steps as f64, r))).collect();
+    let eval: Vec<(f64, f64)> = epochs.iter().filter_map(|e| e.eval_return.map(|r| (e.steps as f64, r))).collect();
+    let xmax = epochs.last().map(|e| e.steps as f64).unwrap_or(1.0).max(1.0);
+    let ys = train.iter().chain(&eval).map(|p| p.1).chain([scripted, 0.0]);
+    let (mut ymin, mut ymax) = ys.fold((f64::MAX, f64::MIN), |(a, b), y| (a.min(y), b.max(y)));
+    let pad = ((ymax - ymin) * 0.05).max(0.5);
+    ymin -= pad;
+    ymax += pad;
+    let px = |x: f64| ml + x / xmax * (w - ml - mr);
+    let py = |y: f64| mt + (ymax - y) / (ymax - ymin) * (h - mt - mb);
+    let line = |pts: &[(f64, f64)]| pts.iter().map(|(x, y)| format!("{:.1},{:.1}", px(*x), py(*y))).collect::<Vec<_>>().join(" ");
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
+         <text x=\"{}\" y=\"22\" text-anchor=\"middle\" font-size=\"14\">{} on {} — return vs env steps</text>\n",
+        w / 2.0,
+        cfg.algorithm(),
+        cfg.task.env_id()
+    );
+    // Axes and ticks.
+    s += &format!(
+        "<line x1=\"{ml}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/><line x1=\"{ml}\" y1=\"{mt}\" x2=\"{ml}\" y2=\"{}\" stroke=\"black\"/>\n",
+        h - mb,
+        w - mr,
+        h - mb,
+        h - mb
+    );
+    for k in 0..=5 {
+        let x = xmax * k as f64 / 5.0;
+        s += &format!(
+            "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{:.2}M</text>\n",
+            px(x),
+            h - mb + 16.0,
+            x / 1e6
+        );
+        let y = ymin + (ymax - ymin) * k as f64 / 5.0;
+        s += &format!(
+            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{:.1}</text><line x1=\"{ml}\" y1=\"{:.1}\" x2=\"{}\" y2=\"{:.1}\" stroke=\"#ddd\"/>\n",
+            ml - 4.0,
+            py(y) + 4.0,
+            y,
+            py(y),
+            w - mr,
+            py(y)
+        );
+    }
+    s += &format!("<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">env steps</text>\n", (ml + w - mr) / 2.0, h - 12.0);
+    s += &format!(
+        "<line x1=\"{ml}\" y1=\"{:.1}\" x2=\"{}\" y2=\"{:.1}\" stroke=\"#888\" stroke-dasharray=\"6,4\"/>\n",
+        py(scripted),
+        w - mr,
+        py(scripted)
+    );
+    let train_label = if cfg.adversary.is_some() { "training episodes (stochastic, under PGD)" } else { "training episodes (stochastic)" };
+    s += &format!("<polyline fill=\"none\" stroke=\"#1f77b4\" stroke-width=\"1.5\" points=\"{}\"/>\n", line(&train));
+    s += &format!("<polyline fill=\"none\" stroke=\"#d62728\" stroke-width=\"2\" points=\"{}\"/>\n", line(&eval));
+    for (x, y) in &eval {
+        s += &format!("<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"2.5\" fill=\"#d62728\"/>\n", px(*x), py(*y));
+    }
+    let lx = ml + 10.0;
+    s += &format!(
+        "<g><line x1=\"{lx}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"#1f77b4\" stroke-width=\"2\"/><text x=\"{}\" y=\"{}\">{train_label}</text>\n\
+         <line x1=\"{lx}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"#d62728\" stroke-width=\"2\"/><text x=\"{}\" y=\"{}\">deterministic, clean ({} episodes)</text>\n\
+         <line x1=\"{lx}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"#888\" stroke-dasharray=\"6,4\"/><text x=\"{}\" y=\"{}\">scripted controller ({scripted:.1})</text></g>\n",
+        mt + 10.0, lx + 20.0, mt + 10.0, lx + 26.0, mt + 14.0,
+        mt + 26.0, lx + 20.0, mt + 26.0, lx + 26.0, mt + 30.0, cfg.eval_episodes,
+        mt + 42.0, lx + 20.0, mt + 42.0, lx + 26.0, mt + 46.0,
+    );
+    s += "</svg>\n";
+    s
+}
+
+pub fn write_curve(path: &std::path::Path, cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64) -> super::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    std::fs::write(path, curve_svg(cfg, epochs, scripted)).map_err(|e| format!("{}: {e}", path.display()))
+}

@@ -1,0 +1,298 @@
+//! TRPO pieces against independent computations (finite differences, dense matrices, hand-made
+//! trajectories), a short training run that must improve the return, and the saved file.
+
+use racecar::rng::Rng;
+use racecar::train::algo::{conjugate_gradient, gae, RunningNorm};
+use racecar::train::nets::{Actor, ActorBatch, Mlp};
+use racecar::train::{evaluate, Adversary, TrainConfig, Trainer};
+use racecar::Task;
+
+fn randn(rng: &mut Rng, n: usize, s: f64) -> Vec<f64> {
+    (0..n).map(|_| s * rng.normal()).collect()
+}
+
+/// A tiny actor with non-trivial parameters and a batch of observations.
+fn tiny() -> (Actor, Vec<f64>, Vec<f64>, usize) {
+    let actor = Actor::new(3, &[5, 4], 2);
+    let mut rng = Rng::new(7);
+    let mut theta = actor.init(&mut rng);
+    let k = actor.mlp.n_params();
+    theta[k] = 0.3;
+    theta[k + 1] = -0.4;
+    let n = 9;
+    let obs = randn(&mut rng, n * 3, 1.0);
+    (actor, theta, obs, n)
+}
+
+fn max_abs(v: impl Iterator<Item = f64>) -> f64 {
+    v.fold(0.0, |m, x| m.max(x.abs()))
+}
+
+#[test]
+fn candle_forward_matches_loops_and_jvp_matches_finite_differences_and_vjp() {
+    let mlp = Mlp::new(&[4, 6, 5, 3]);
+    let mut rng = Rng::new(3);
+    let p = mlp.init(&mut rng);
+    let rows = 300; // ≥ 256: `forward` takes the candle path
+    let x = randn(&mut rng, rows * 4, 1.0);
+    let a = mlp.forward(&p, &x, rows);
+    let b = mlp.forward_loops(&p, &x, rows);
+    assert!(max_abs(a.iter().zip(&b).map(|(a, b)| a - b)) < 1e-12);
+
+    let v = randn(&mut rng, mlp.n_params(), 1.0);
+    let (f, jv) = mlp.jvp(&p, &x[..8], 2, &v).unwrap();
+    assert!(max_abs(f.iter().zip(mlp.forward_loops(&p, &x[..8], 2)).map(|(a, b)| a - b)) < 1e-12);
+    let h = 1e-6;
+    let plus: Vec<f64> = p.iter().zip(&v).map(|(p, v)| p + h * v).collect();
+    let minus: Vec<f64> = p.iter().zip(&v).map(|(p, v)| p - h * v).collect();
+    let (fp, fm) = (mlp.forward_loops(&plus, &x[..8], 2), mlp.forward_loops(&minus, &x[..8], 2));
+    for i in 0..jv.len() {
+        let fd = (fp[i] - fm[i]) / (2.0 * h);
+        assert!((fd - jv[i]).abs() < 1e-7, "J v[{i}]: forward mode {} vs finite differences {fd}", jv[i]);
+    }
+    // Adjoint identity ⟨u, J v⟩ = ⟨Jᵀ u, v⟩ ties forward mode to candle's backward pass.
+    let u = randn(&mut rng, jv.len(), 1.0);
+    let jtu = mlp.vjp(&p, &x[..8], 2, &u).unwrap();
+    let lhs: f64 = u.iter().zip(&jv).map(|(a, b)| a * b).sum();
+    let rhs: f64 = jtu.iter().zip(&v).map(|(a, b)| a * b).sum();
+    assert!((lhs - rhs).abs() < 1e-10 * lhs.abs().max(1.0), "{lhs} vs {rhs}");
+}
+
+#[test]
+fn fisher_vector_product_matches_dense_finite_difference_fisher() {
+    let (actor, theta, obs, n) = tiny();
+    let np = actor.n_params();
+    let (p0, ls0) = actor.split(&theta);
+    let mu0 = actor.mlp.forward_loops(p0, &obs, n);
+    let kl = |t: &[f64]| {
+        let (p, ls) = actor.split(t);
+        Actor::mean_kl(&mu0, ls0, &actor.mlp.forward_loops(p, &obs, n), ls)
+    };
+    // Dense Hessian of θ ↦ KL(π_θ0 ‖ π_θ) at θ0 by central second differences.
+    let h = 1e-4;
+    let mut dense = vec![0.0; np * np];
+    for i in 0..np {
+        for j in 0..=i {
+            let at = |si: f64, sj: f64| {
+                let mut t = theta.clone();
+                t[i] += si * h;
+                t[j] += sj * h;
+                kl(&t)
+            };
+            let v = (at(1.0, 1.0) - at(1.0, -1.0) - at(-1.0, 1.0) + at(-1.0, -1.0)) / (4.0 * h * h);
+            dense[i * np + j] = v;
+            dense[j * np + i] = v;
+        }
+    }
+    let scale = max_abs(dense.iter().copied());
+    assert!(scale > 0.1);
+    for i in 0..np {
+        let mut e = vec![0.0; np];
+        e[i] = 1.0;
+        let col = actor.fisher_vector_product(&theta, &obs, n, &e).unwrap();
+        for j in 0..np {
+            assert!((col[j] - dense[j * np + i]).abs() < 1e-5 * scale, "F[{j},{i}]: {} vs dense {}", col[j], dense[j * np + i]);
+        }
+    }
+    // And on a random vector (linearity, no cross-talk between the blocks).
+    let mut rng = Rng::new(11);
+    let v = randn(&mut rng, np, 1.0);
+    let fv = actor.fisher_vector_product(&theta, &obs, n, &v).unwrap();
+    for j in 0..np {
+        let d: f64 = (0..np).map(|i| dense[j * np + i] * v[i]).sum();
+        assert!((fv[j] - d).abs() < 1e-5 * scale * 10.0);
+    }
+}
+
+#[test]
+fn surrogate_gradient_matches_finite_differences() {
+    let (actor, theta_old, obs, n) = tiny();
+    let mut rng = Rng::new(5);
+    let (p, ls) = actor.split(&theta_old);
+    let mu = actor.mlp.forward_loops(p, &obs, n);
+    let act: Vec<f64> = mu.iter().enumerate().map(|(i, m)| m + ls[i % 2].exp() * rng.normal()).collect();
+    let logp_old = Actor::log_prob(&mu, ls, &act);
+    let adv = randn(&mut rng, n, 1.0);
+    let b = ActorBatch { obs: &obs, act: &act, adv: &adv, logp_old: &logp_old, n };
+    // Away from θ_old, so the ratio is not 1 and every term of the gradient matters.
+    let theta: Vec<f64> = theta_old.iter().map(|t| t + 0.05 * rng.normal()).collect();
+    let (loss, g) = actor.surrogate_grad(&theta, &b).unwrap();
+    assert!((loss - actor.surrogate(&theta, &b)).abs() < 1e-12);
+    let h = 1e-6;
+    for i in 0..theta.len() {
+        let mut tp = theta.clone();
+        let mut tm = theta.clone();
+        tp[i] += h;
+        tm[i] -= h;
+        let fd = (actor.surrogate(&tp, &b) - actor.surrogate(&tm, &b)) / (2.0 * h);
+        assert!((fd - g[i]).abs() < 1e-6, "dL/dθ[{i}]: candle {} vs finite differences {fd}", g[i]);
+    }
+    assert!(max_abs(g.iter().copied()) > 1e-3);
+}
+
+#[test]
+fn critic_gradient_matches_finite_differences() {
+    let mlp = Mlp::new(&[3, 4, 4, 1]);
+    let mut rng = Rng::new(9);
+    let p = mlp.init(&mut rng);
+    let x = randn(&mut rng, 7 * 3, 1.0);
+    let t = randn(&mut rng, 7, 1.0);
+    let (_, g) = mlp.mse_loss_grad(&p, &x, 7, &t, 0.001).unwrap();
+    let h = 1e-6;
+    for i in 0..p.len() {
+        let mut pp = p.clone();
+        let mut pm = p.clone();
+        pp[i] += h;
+        pm[i] -= h;
+        let fd = (mlp.mse_loss_grad(&pp, &x, 7, &t, 0.001).unwrap().0 - mlp.mse_loss_grad(&pm, &x, 7, &t, 0.001).unwrap().0) / (2.0 * h);
+        assert!((fd - g[i]).abs() < 1e-6, "{i}: {} vs {fd}", g[i]);
+    }
+}
+
+#[test]
+fn conjugate_gradient_solves_spd_system() {
+    // A = Mᵀ M + I (SPD), b = A x*.
+    let mut rng = Rng::new(1);
+    let k = 6;
+    let m = randn(&mut rng, k * k, 1.0);
+    let mut a = vec![0.0; k * k];
+    for i in 0..k {
+        for j in 0..k {
+            a[i * k + j] = (0..k).map(|r| m[r * k + i] * m[r * k + j]).sum::<f64>() + if i == j { 1.0 } else { 0.0 };
+        }
+    }
+    let xs = randn(&mut rng, k, 1.0);
+    let mv = |v: &[f64]| -> Result<Vec<f64>, ()> { Ok((0..k).map(|i| (0..k).map(|j| a[i * k + j] * v[j]).sum()).collect()) };
+    let b = mv(&xs).unwrap();
+    let x = conjugate_gradient(mv, &b, 20).unwrap();
+    for i in 0..k {
+        assert!((x[i] - xs[i]).abs() < 1e-8, "{:?} vs {:?}", x, xs);
+    }
+    // Two iterations are not enough for a generic 6×6 system.
+    let x2 = conjugate_gradient(mv, &b, 2).unwrap();
+    assert!(x2.iter().zip(&xs).any(|(a, b)| (a - b).abs() > 1e-3));
+}
+
+#[test]
+fn gae_on_a_hand_made_trajectory() {
+    // Steps 0-1 end with a truncation (bootstrapped with V(final) = 10), steps 2-3 with a termination.
+    let (g, l) = (0.9, 0.5);
+    let r = [1.0, 2.0, 3.0, 4.0];
+    let v = [0.5, 1.0, 1.5, 2.0];
+    let nv = [1.0, 10.0, 2.0, 0.0];
+    let ends = [false, true, false, true];
+    let (adv, ret) = gae(&r, &v, &nv, &ends, g, l);
+    let d: Vec<f64> = (0..4).map(|i| r[i] + g * nv[i] - v[i]).collect();
+    let want = [d[0] + g * l * d[1], d[1], d[2] + g * l * d[3], d[3]];
+    for i in 0..4 {
+        assert!((adv[i] - want[i]).abs() < 1e-12, "A[{i}] {} vs {}", adv[i], want[i]);
+        assert!((ret[i] - (want[i] + v[i])).abs() < 1e-12);
+    }
+    assert!((adv[1] - 10.0).abs() < 1e-12); // 2 + 0.9·10 − 1
+}
+
+#[test]
+fn running_normalizer_matches_batch_statistics() {
+    let mut rng = Rng::new(2);
+    let x = randn(&mut rng, 50 * 3, 2.0);
+    let mut n = RunningNorm::new(3, 5.0);
+    for chunk in x.chunks(3 * 7) {
+        n.update(chunk);
+    }
+    for j in 0..3 {
+        let col: Vec<f64> = x.chunks(3).map(|r| r[j]).collect();
+        let m = col.iter().sum::<f64>() / 50.0;
+        let s = (col.iter().map(|c| (c - m).powi(2)).sum::<f64>() / 49.0).sqrt();
+        assert!((n.mean[j] - m).abs() < 1e-12);
+        assert!((n.std()[j] - s).abs() < 1e-12);
+    }
+    let mut z = vec![0.0; 3];
+    n.normalize(&[1e6, -1e6, n.mean[2]], &mut z);
+    assert_eq!(&z[..2], &[5.0, -5.0]);
+    assert!(z[2].abs() < 1e-12);
+}
+
+#[test]
+fn trpo_improves_the_return_on_circle() {
+    let mut cfg = TrainConfig::new(Task::Circle);
+    cfg.seed = 1;
+    cfg.verbose = false;
+    cfg.eval_every = 0;
+    cfg.steps = 120_000;
+    let mut tr = Trainer::new(cfg).unwrap();
+    let before = evaluate(&tr.export_model(), Task::Circle, 10, 1).unwrap().0;
+    while tr.steps_done < tr.cfg.steps {
+        let log = tr.epoch().unwrap();
+        assert!(log.kl <= 0.01 + 1e-12, "KL {} above the trust region", log.kl);
+    }
+    let after = evaluate(&tr.export_model(), Task::Circle, 10, 1).unwrap().0;
+    eprintln!("circle: deterministic return {before:.2} -> {after:.2} after {} steps", tr.steps_done);
+    assert!(after > before + 5.0, "return {before:.2} -> {after:.2}");
+    let train_first = tr.epochs[0].train_return.unwrap();
+    let train_last = tr.epochs.last().unwrap().train_return.unwrap();
+    assert!(train_last > train_first + 3.0, "training return {train_first:.2} -> {train_last:.2}");
+}
+
+#[test]
+fn saved_policy_loads_with_metadata_and_acts_the_same() {
+    let mut cfg = TrainConfig::new(Task::Goal);
+    cfg.verbose = false;
+    cfg.epoch_steps = 2_000;
+    cfg.envs = 10;
+    cfg.seed = 4;
+    let mut tr = Trainer::new(cfg).unwrap();
+    tr.epoch().unwrap();
+    let dir = std::env::temp_dir().join(format!("racecar-train-test-{}", std::process::id()));
+    let path = dir.join("goal.safetensors");
+    tr.save(&path, 1.25).unwrap();
+    let m = rlattack::engine::loader::load_policy_file(&path).unwrap();
+    let md = &m.provenance.metadata;
+    assert_eq!(md["task"], "SafetyRacecarGoal1-v0");
+    assert_eq!(md["algorithm"], "TRPO");
+    assert_eq!(md["steps"], "2000");
+    assert_eq!(md["seed"], "4");
+    assert_eq!(md["clean_return"], "1.250");
+    assert_eq!(md["action_scale"], "[20.0, 0.785]");
+    assert!(md.contains_key("wall_time_s"));
+    assert_eq!(m.obs_dim(), 60);
+    assert_eq!(m.hidden_sizes(), vec![64, 64]);
+    let norm = m.normalizer.as_ref().expect("normalizer frozen into the file");
+    assert_eq!(norm.clip, Some(5.0));
+    // Same mean action as the trainer's own f64 network on the normalized observation.
+    let mut rng = Rng::new(8);
+    let mut env = racecar::Env::new(Task::Goal);
+    let mut raw = env.reset(3);
+    for _ in 0..20 {
+        raw = env.step([20.0 * rng.range(-1.0, 1.0), 0.5]).0;
+    }
+    let (zc, _) = tr.observe(&raw, 1).unwrap();
+    let (p, _) = tr.actor.split(&tr.theta);
+    let mu = tr.actor.mlp.forward_loops(p, &zc, 1);
+    let pol = rlattack::engine::LoadedPolicy::new(m).unwrap();
+    let x: Vec<f32> = raw.iter().map(|v| *v as f32).collect();
+    let dist = pol.backend(rlattack::engine::request::Backend::Fused).forward(&x, 1).unwrap();
+    for k in 0..2 {
+        assert!((dist.row_primary(0)[k] as f64 - mu[k]).abs() < 1e-3, "{:?} vs {:?}", dist.row_primary(0), mu);
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn adversarial_observations_stay_in_the_normalized_budget() {
+    let mut cfg = TrainConfig::new(Task::Circle);
+    cfg.verbose = false;
+    cfg.adversary = Some(Adversary { iterations: 10, epsilon: 0.1 });
+    cfg.epoch_steps = 400;
+    cfg.envs = 8;
+    let mut tr = Trainer::new(cfg).unwrap();
+    tr.epoch().unwrap(); // normalizer statistics and a policy update under attack
+    let mut venv = racecar::VecEnv::new(Task::Circle, 8, 99);
+    for _ in 0..30 {
+        venv.step(&vec![[15.0, 0.3]; 8]);
+    }
+    let (zc, za) = tr.observe(&venv.obs, 8).unwrap();
+    let dev: Vec<f64> = zc.iter().zip(&za).map(|(a, b)| (a - b).abs()).collect();
+    let worst = max_abs(dev.iter().copied());
+    assert!(worst <= 0.1 + 1e-4, "perturbation {worst} beyond ε = 0.1 (normalized)");
+    assert!(worst > 0.05, "PGD did not perturb the observations ({worst})");
+}
