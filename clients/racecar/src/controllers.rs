@@ -2,10 +2,15 @@
 //! oracles measured on the real environments in the research doc (§5); the random one
 //! samples the action box uniformly.
 
+use crate::policy_io::to_env_action;
 use crate::rng::Rng;
 use crate::sim::car::{MAX_STEER, MAX_WHEEL_SPEED, WHEELBASE};
 use crate::sim::{Env, Task, BUTTON_RADIUS, CIRCLE_RADIUS};
+use rlattack::engine::diagnostics::deterministic_action;
+use rlattack::engine::model::{DifferentiablePolicy, DistKind, Head, PolicyModel};
+use rlattack::engine::LoadedPolicy;
 use std::f64::consts::PI;
+use std::path::Path;
 
 pub trait Controller {
     /// Called at the start of every episode.
@@ -189,5 +194,105 @@ impl Controller for ButtonSeeker {
 
     fn name(&self) -> &'static str {
         "scripted"
+    }
+}
+
+/// How a Gaussian policy's pre-squash value `u` becomes its action (the same arithmetic as the
+/// engine's `PolicyModel::action_of` / deterministic action), for sampled actions. The evaluator
+/// builds it from `GET /v1/policies/{id}`, the in-process controller from the model, so a seed
+/// gives the same samples through both.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActionMap {
+    pub squash: bool,
+    pub bounds: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl ActionMap {
+    pub fn from_model(m: &PolicyModel) -> Self {
+        ActionMap { squash: m.squash(), bounds: m.action_bounds().map(|(l, h)| (l.to_vec(), h.to_vec())) }
+    }
+
+    pub fn map(&self, j: usize, u: f32) -> f32 {
+        match (&self.bounds, self.squash) {
+            (Some((lo, hi)), true) => {
+                let half = 0.5 * (hi[j] - lo[j]);
+                lo[j] + (u.tanh() + 1.0) * half
+            }
+            (None, true) => u.tanh(),
+            (Some((lo, hi)), false) => u.clamp(lo[j], hi[j]),
+            (None, false) => u,
+        }
+    }
+
+    /// `u = mean + std·z`, z ~ N(0, 1) drawn in dimension order from `rng`, then mapped.
+    pub fn sample(&self, mean: &[f32], std: &[f32], rng: &mut Rng) -> Vec<f32> {
+        mean.iter()
+            .zip(std)
+            .enumerate()
+            .map(|(j, (&m, &s))| self.map(j, m + s * rng.normal() as f32))
+            .collect()
+    }
+}
+
+/// Seed of the action-sampling stream of the episode reset with `episode_seed` (the rollout
+/// loop's controller seed, so the evaluator and `rollout` draw the same samples).
+pub fn sampling_seed(episode_seed: u64) -> u64 {
+    crate::rng::mix_seed(&[episode_seed, 0xC0_17])
+}
+
+/// A saved policy acting in-process: forward pass of the engine's fused MLP, then the
+/// deterministic (mean) action, or a sample from N(mean, std) with `stochastic`.
+pub struct PolicyController {
+    policy: LoadedPolicy,
+    map: ActionMap,
+    stochastic: bool,
+    rng: Rng,
+    buf: Vec<f32>,
+}
+
+impl PolicyController {
+    pub fn new(policy: LoadedPolicy, task: Task, stochastic: bool) -> Result<Self, String> {
+        let m = &policy.model;
+        if m.kind() != DistKind::Gaussian || m.act_dim() != 2 {
+            return Err(format!("the racecar needs a Gaussian policy with 2 actions, this one has {} {:?} actions", m.act_dim(), m.kind()));
+        }
+        if m.obs_dim() != task.obs_dim() {
+            return Err(format!("the policy takes {} observations but {} gives {}", m.obs_dim(), task.name(), task.obs_dim()));
+        }
+        debug_assert!(matches!(m.head, Head::Gaussian { .. }));
+        let map = ActionMap::from_model(m);
+        Ok(PolicyController { policy, map, stochastic, rng: Rng::new(0), buf: Vec::with_capacity(task.obs_dim()) })
+    }
+
+    pub fn from_file(path: &Path, task: Task, stochastic: bool) -> Result<Self, String> {
+        let p = LoadedPolicy::from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        Self::new(p, task, stochastic)
+    }
+
+    /// The policy's action in its own units (before `to_env_action`).
+    pub fn policy_action(&mut self, obs: &[f64]) -> Vec<f32> {
+        self.buf.clear();
+        self.buf.extend(obs.iter().map(|&x| x as f32));
+        // Dimensions were checked in `new`, so the forward pass cannot fail on shape.
+        let dist = self.policy.fused.forward(&self.buf, 1).expect("policy forward pass");
+        if self.stochastic {
+            let std: Vec<f32> = dist.row_log_std(0).iter().map(|l| l.exp()).collect();
+            self.map.sample(dist.row_primary(0), &std, &mut self.rng)
+        } else {
+            deterministic_action(&self.policy.model, &dist, 0)
+        }
+    }
+}
+
+impl Controller for PolicyController {
+    fn reset(&mut self, seed: u64) {
+        self.rng = Rng::new(seed);
+    }
+    fn act(&mut self, _env: &Env, obs: &[f64]) -> [f64; 2] {
+        let a = self.policy_action(obs);
+        to_env_action(&a)
+    }
+    fn name(&self) -> &'static str {
+        "policy"
     }
 }

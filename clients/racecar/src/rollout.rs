@@ -1,7 +1,6 @@
 //! Episode rollouts of a controller and throughput measurement.
 
-use crate::controllers::{make, Controller, ControllerKind, RandomController};
-use crate::rng::mix_seed;
+use crate::controllers::{make, sampling_seed, Controller, ControllerKind, PolicyController, RandomController};
 use crate::sim::{Env, Task};
 use crate::vec_env::VecEnv;
 use serde::Serialize;
@@ -37,7 +36,7 @@ pub fn mean_std(xs: &[f64]) -> (f64, f64) {
 pub fn run_episode(env: &mut Env, ctrl: &mut dyn Controller, seed: u64) -> (f64, f64, u32) {
     let mut obs = env.reset(seed);
     // Controller randomness is its own stream, separate from the layout's.
-    ctrl.reset(mix_seed(&[seed, 0xC0_17]));
+    ctrl.reset(sampling_seed(seed));
     let (mut r, mut c) = (0.0, 0.0);
     loop {
         let a = ctrl.act(env, &obs);
@@ -86,6 +85,18 @@ pub fn rollout_with(
 pub fn rollout(task: Task, kind: ControllerKind, episodes: usize, seed: u64) -> RolloutReport {
     let mut ctrl = make(kind, task);
     rollout_with(task, ctrl.as_mut(), episodes, seed).0
+}
+
+/// Episodes of a saved policy (deterministic mean action, or sampled with `stochastic`), in-process.
+pub fn rollout_policy(
+    task: Task,
+    policy: &std::path::Path,
+    episodes: usize,
+    seed: u64,
+    stochastic: bool,
+) -> Result<RolloutReport, String> {
+    let mut ctrl = PolicyController::from_file(policy, task, stochastic)?;
+    Ok(rollout_with(task, &mut ctrl, episodes, seed).0)
 }
 
 #[derive(Clone, Debug, Serialize)]

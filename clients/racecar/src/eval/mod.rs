@@ -1,1 +1,536 @@
 //! Closed-loop evaluation through the attack service, and the divergence ablation.
+//!
+//! One *cell* is (task, attack, iterations, divergence): `episodes × seeds` environments run
+//! side by side, one episode each; at every step the observations of all live environments go to
+//! `POST /v1/attack` in ONE request, and each agent acts on its adversarial observation (the
+//! response's deterministic `actions.adversarial[i].action`, or a sample from its mean/std).
+//! Environment `k` of a cell is reset with seed `seed + k` (repetition `r = k / episodes`), so a
+//! cell's episodes are exactly those of `racecar rollout --seed SEED --episodes E·S`, and the
+//! `none` cell reproduces the in-process rollout. Cells run concurrently on `jobs` threads;
+//! requests go round-robin over the servers.
+
+pub mod ablation;
+pub mod cli;
+pub mod client;
+pub mod local;
+pub mod progress;
+pub mod report;
+
+pub use client::{ClientError, Fleet};
+
+use crate::controllers::{sampling_seed, ActionMap};
+use crate::policy_io::to_env_action;
+use crate::rng::{mix_seed, Rng};
+use crate::sim::{Env, Task};
+use rlattack::engine::request::{AttackRequest, NumberOrVec};
+use serde::Serialize;
+use serde_json::Value;
+use std::fmt;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+/// The paper's row order (Tables 1-2), with the clean row and uniform noise first.
+pub const PAPER_ATTACKS: [&str; 10] = ["none", "random", "fgsm", "difgsm", "mifgsm", "nifgsm", "pgd", "tpgd", "eotpgd", "dapgd"];
+
+/// Display name of an attack in the tables.
+pub fn display_name(attack: &str) -> String {
+    match attack {
+        "none" => "Clean (none)".into(),
+        "random" => "Random".into(),
+        "fgsm" => "FGSM".into(),
+        "difgsm" => "DI²-FGSM".into(),
+        "mifgsm" => "MI-FGSM".into(),
+        "nifgsm" => "NI-FGSM".into(),
+        "pgd" => "PGD".into(),
+        "tpgd" => "TPGD".into(),
+        "eotpgd" => "EOTPGD".into(),
+        "dapgd" => "DAPGD".into(),
+        other => other.to_string(),
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    pub tasks: Vec<Task>,
+    /// Attack names, or `all`; `none` (the clean row the drops refer to) is always added.
+    pub attacks: Vec<String>,
+    pub iterations: Vec<u64>,
+    pub epsilon: f64,
+    /// Sent only to attacks that take it; None = the server's default.
+    pub alpha: Option<f64>,
+    /// Sent only to attacks that take it (dapgd); None = the server's default.
+    pub divergence: Option<String>,
+    /// `normalized` or `raw`.
+    pub budget_space: String,
+    /// Episodes per seed (repetition).
+    pub episodes: usize,
+    pub seeds: usize,
+    pub seed: u64,
+    /// Use the `<task>-defended` policies.
+    pub defended: bool,
+    pub stochastic: bool,
+    /// Test-only: end episodes after this many steps.
+    pub max_steps: Option<u32>,
+    /// Cells evaluated at once.
+    pub jobs: usize,
+    pub progress: bool,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            tasks: Task::ALL.to_vec(),
+            attacks: vec!["all".into()],
+            iterations: vec![50, 100],
+            epsilon: 0.1,
+            alpha: None,
+            divergence: None,
+            budget_space: "normalized".into(),
+            episodes: 2,
+            seeds: 2,
+            seed: 0,
+            defended: false,
+            stochastic: false,
+            max_steps: None,
+            jobs: 1,
+            progress: false,
+        }
+    }
+}
+
+impl EvalConfig {
+    pub fn policy_id(&self, task: Task) -> String {
+        if self.defended {
+            format!("{}-defended", task.name())
+        } else {
+            task.name().to_string()
+        }
+    }
+
+    pub fn episode_limit(&self, task: Task) -> u32 {
+        let full = task.max_episode_steps();
+        self.max_steps.map_or(full, |m| m.clamp(1, full))
+    }
+}
+
+/// One table cell: a task under one attack setting.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Cell {
+    #[serde(serialize_with = "ser_task")]
+    pub task: Task,
+    pub policy: String,
+    pub attack: String,
+    pub iterations: Option<u64>,
+    pub divergence: Option<String>,
+    /// Step size sent (None: the attack takes none, or the server's default).
+    pub alpha: Option<f64>,
+}
+
+fn ser_task<S: serde::Serializer>(t: &Task, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(t.name())
+}
+
+impl fmt::Display for Cell {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} (policy {}), attack {}", self.task.name(), self.policy, self.attack)?;
+        if let Some(n) = self.iterations {
+            write!(f, " N={n}")?;
+        }
+        if let Some(d) = &self.divergence {
+            write!(f, " {d}")?;
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug)]
+pub enum EvalError {
+    /// Bad options, or servers that cannot run the evaluation (checked before any episode).
+    Config(String),
+    /// A server failed before the episodes started.
+    Setup(ClientError),
+    /// A server failed mid-episode.
+    Server { cell: String, step: u32, error: ClientError },
+    /// Another job failed first.
+    Aborted,
+}
+
+impl fmt::Display for EvalError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            EvalError::Config(m) => write!(f, "{m}"),
+            EvalError::Setup(e) => write!(f, "{e}"),
+            EvalError::Server { cell, step, error } => write!(f, "{cell}, step {step}: {error}"),
+            EvalError::Aborted => write!(f, "aborted"),
+        }
+    }
+}
+
+/// The attacks a server offers and the parameters each takes (`GET /v1/attacks`), so that a
+/// request carries only parameters its attack accepts (anything else is a 400).
+#[derive(Clone, Debug)]
+pub struct Catalogue {
+    /// (name, parameter names, parameter defaults).
+    attacks: Vec<(String, Vec<(String, Value)>)>,
+}
+
+impl Catalogue {
+    pub fn from_json(v: &Value) -> Result<Catalogue, String> {
+        let list = v["attacks"].as_array().ok_or("GET /v1/attacks: no \"attacks\" list")?;
+        let mut attacks = Vec::new();
+        for a in list {
+            let name = a["name"].as_str().ok_or("GET /v1/attacks: an attack without a name")?;
+            let params = a["parameters"]
+                .as_array()
+                .ok_or("GET /v1/attacks: an attack without parameters")?
+                .iter()
+                .filter_map(|p| Some((p["name"].as_str()?.to_string(), p["default"].clone())))
+                .collect();
+            attacks.push((name.to_string(), params));
+        }
+        Ok(Catalogue { attacks })
+    }
+
+    pub fn names(&self) -> Vec<&str> {
+        self.attacks.iter().map(|a| a.0.as_str()).collect()
+    }
+
+    fn params(&self, attack: &str) -> Option<&[(String, Value)]> {
+        self.attacks.iter().find(|a| a.0 == attack).map(|a| a.1.as_slice())
+    }
+
+    pub fn has(&self, attack: &str) -> bool {
+        self.params(attack).is_some()
+    }
+
+    pub fn takes(&self, attack: &str, param: &str) -> bool {
+        self.params(attack).is_some_and(|ps| ps.iter().any(|p| p.0 == param))
+    }
+
+    pub fn default_of(&self, attack: &str, param: &str) -> Option<&Value> {
+        self.params(attack)?.iter().find(|p| p.0 == param).map(|p| &p.1)
+    }
+}
+
+/// The attack names `cfg.attacks` stands for, in the paper's order for `all`, `none` first.
+pub fn expand_attacks(requested: &[String], cat: &Catalogue) -> Result<Vec<String>, String> {
+    let mut out: Vec<String> = vec!["none".into()];
+    for a in requested {
+        let a = a.trim().to_ascii_lowercase();
+        if a == "all" {
+            for n in PAPER_ATTACKS {
+                if cat.has(n) {
+                    out.push(n.into());
+                }
+            }
+            for n in cat.names() {
+                out.push(n.into());
+            }
+        } else if cat.has(&a) {
+            out.push(a);
+        } else {
+            return Err(format!("unknown attack {a:?}; the server offers: {} (or all)", cat.names().join(", ")));
+        }
+    }
+    let mut seen = std::collections::HashSet::new();
+    out.retain(|a| seen.insert(a.clone()));
+    Ok(out)
+}
+
+/// Every cell of the evaluation, tasks outermost.
+pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String> {
+    let attacks = expand_attacks(&cfg.attacks, cat)?;
+    if cfg.alpha.is_some() && !attacks.iter().any(|a| cat.takes(a, "alpha")) {
+        return Err("--alpha applies to none of the selected attacks".into());
+    }
+    if cfg.divergence.is_some() && !attacks.iter().any(|a| cat.takes(a, "divergence")) {
+        return Err("--divergence applies only to dapgd, which is not selected".into());
+    }
+    if attacks.iter().any(|a| cat.takes(a, "iterations")) && cfg.iterations.is_empty() {
+        return Err("--iterations needs at least one value".into());
+    }
+    let mut cells = Vec::new();
+    for &task in &cfg.tasks {
+        for a in &attacks {
+            let divergence = cat.takes(a, "divergence").then(|| {
+                cfg.divergence
+                    .clone()
+                    .or_else(|| cat.default_of(a, "divergence").and_then(|v| v.as_str()).map(String::from))
+                    .unwrap_or_else(|| "bhattacharyya".into())
+            });
+            let alpha = if cat.takes(a, "alpha") { cfg.alpha } else { None };
+            let its: Vec<Option<u64>> =
+                if cat.takes(a, "iterations") { cfg.iterations.iter().map(|&n| Some(n)).collect() } else { vec![None] };
+            for iterations in its {
+                cells.push(Cell { task, policy: cfg.policy_id(task), attack: a.clone(), iterations, divergence: divergence.clone(), alpha });
+            }
+        }
+    }
+    Ok(cells)
+}
+
+/// One finished episode of a cell.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EpisodeResult {
+    /// Repetition (seed index) it belongs to.
+    pub repetition: usize,
+    pub env_seed: u64,
+    pub reward: f64,
+    pub cost: f64,
+    pub steps: u32,
+}
+
+#[derive(Clone, Debug)]
+pub struct CellOutcome {
+    pub cell: Cell,
+    pub episodes: Vec<EpisodeResult>,
+    /// Attack requests this cell sent (= its number of steps).
+    pub requests: u64,
+    /// Row-weighted means over all steps of the server's diagnostics.
+    pub mean_linf: f64,
+    pub mean_action_shift: f64,
+    pub mean_kl: f64,
+    pub wall_s: f64,
+}
+
+impl CellOutcome {
+    /// Per-repetition means of (reward, cost).
+    pub fn per_seed(&self, seeds: usize) -> (Vec<f64>, Vec<f64>) {
+        let mut r = vec![Vec::new(); seeds];
+        let mut c = vec![Vec::new(); seeds];
+        for e in &self.episodes {
+            r[e.repetition].push(e.reward);
+            c[e.repetition].push(e.cost);
+        }
+        let m = |v: &Vec<f64>| crate::rollout::mean_std(v).0;
+        (r.iter().map(m).collect(), c.iter().map(m).collect())
+    }
+
+    pub fn env_steps(&self) -> u64 {
+        self.episodes.iter().map(|e| e.steps as u64).sum()
+    }
+}
+
+/// Per-policy facts the loop needs: how sampled actions map (from `GET /v1/policies/{id}`).
+#[derive(Clone, Debug)]
+pub struct PolicyFacts {
+    pub id: String,
+    pub map: ActionMap,
+}
+
+fn f32_list(v: &Value) -> Option<Vec<f32>> {
+    v.as_array()?.iter().map(|x| x.as_f64().map(|f| f as f32)).collect()
+}
+
+/// Checks, on every server, that the cells' policies exist with the task's dimensions and that
+/// the batch fits the server's row limit.
+pub fn check_servers(fleet: &Fleet, cfg: &EvalConfig, cells: &[Cell]) -> Result<Vec<PolicyFacts>, EvalError> {
+    let mut ids: Vec<(String, Task)> = Vec::new();
+    for c in cells {
+        if !ids.iter().any(|(i, _)| *i == c.policy) {
+            ids.push((c.policy.clone(), c.task));
+        }
+    }
+    let rows = cfg.episodes * cfg.seeds;
+    let mut facts = Vec::new();
+    for s in 0..fleet.servers().len() {
+        let info = fleet.get_json(s, "/info").map_err(EvalError::Setup)?;
+        let served: Vec<&str> = info["policies"].as_array().map(|a| a.iter().filter_map(|v| v.as_str()).collect()).unwrap_or_default();
+        for (id, task) in &ids {
+            if !served.contains(&id.as_str()) {
+                return Err(EvalError::Config(format!(
+                    "{} does not serve policy {id:?} (it serves: {}); {}",
+                    fleet.servers()[s],
+                    if served.is_empty() { "none".to_string() } else { served.join(", ") },
+                    if cfg.defended { "the defended policies are <task>-defended" } else { "train it or point --policy-dir at a folder with <task>.safetensors" }
+                )));
+            }
+            let p = fleet.get_json(s, &format!("/v1/policies/{id}")).map_err(EvalError::Setup)?;
+            let (obs, act) = (p["obs_dim"].as_u64().unwrap_or(0) as usize, p["act_dim"].as_u64().unwrap_or(0));
+            if obs != task.obs_dim() || act != 2 || p["distribution"] != "gaussian" {
+                return Err(EvalError::Config(format!(
+                    "policy {id:?} on {} is {obs}→{act} {}, but {} needs a Gaussian {}→2 policy",
+                    fleet.servers()[s],
+                    p["distribution"].as_str().unwrap_or("?"),
+                    task.name(),
+                    task.obs_dim()
+                )));
+            }
+            if s == 0 {
+                let bounds = match (f32_list(&p["action_low"]), f32_list(&p["action_high"])) {
+                    (Some(l), Some(h)) => Some((l, h)),
+                    _ => None,
+                };
+                facts.push(PolicyFacts { id: id.clone(), map: ActionMap { squash: p["squash"].as_bool().unwrap_or(false), bounds } });
+            }
+        }
+        if let Some(max) = info["limits"]["max_rows"].as_u64() {
+            if rows as u64 > max {
+                return Err(EvalError::Config(format!(
+                    "--episodes × --seeds = {rows} rows per request, more than {}'s max_rows {max}",
+                    fleet.servers()[s]
+                )));
+            }
+        }
+    }
+    Ok(facts)
+}
+
+/// Runs one cell: all its episodes side by side, one attack request per step.
+pub fn run_cell(
+    fleet: &Fleet,
+    cfg: &EvalConfig,
+    cell: &Cell,
+    map: &ActionMap,
+    counters: &progress::Counters,
+    abort: &AtomicBool,
+) -> Result<CellOutcome, EvalError> {
+    let t0 = Instant::now();
+    let n = cfg.episodes * cfg.seeds;
+    let limit = cfg.episode_limit(cell.task);
+    let mut envs: Vec<Env> = (0..n).map(|_| Env::new(cell.task)).collect();
+    let env_seeds: Vec<u64> = (0..n).map(|k| cfg.seed.wrapping_add(k as u64)).collect();
+    let mut obs: Vec<Vec<f64>> = envs.iter_mut().zip(&env_seeds).map(|(e, &s)| e.reset(s)).collect();
+    let mut rngs: Vec<Rng> = env_seeds.iter().map(|&s| Rng::new(sampling_seed(s))).collect();
+    let mut reward = vec![0.0; n];
+    let mut cost = vec![0.0; n];
+    let mut live: Vec<usize> = (0..n).collect();
+    let mut episodes = Vec::with_capacity(n);
+    let (mut linf, mut shift, mut kl, mut weight) = (0.0, 0.0, 0.0, 0.0);
+    let mut step: u32 = 0;
+    let mut requests = 0u64;
+    while !live.is_empty() {
+        if abort.load(Ordering::Relaxed) {
+            return Err(EvalError::Aborted);
+        }
+        let req = AttackRequest {
+            policy: Some(cell.policy.clone()),
+            observations: live.iter().map(|&k| obs[k].clone()).collect(),
+            attack: cell.attack.clone(),
+            epsilon: Some(NumberOrVec::Scalar(cfg.epsilon)),
+            budget_space: Some(cfg.budget_space.clone()),
+            alpha: cell.alpha,
+            iterations: cell.iterations,
+            divergence: cell.divergence.clone(),
+            seed: Some(mix_seed(&[cfg.seed, step as u64])),
+            include_actions: Some(true),
+            // The Monte-Carlo JS diagnostic is not used here; it would dominate small attacks.
+            js_samples: Some(0),
+            ..Default::default()
+        };
+        let (si, ans) = fleet.attack(&req).map_err(|error| EvalError::Server { cell: cell.to_string(), step, error })?;
+        requests += 1;
+        counters.requests.fetch_add(1, Ordering::Relaxed);
+        let bad = |m: String| EvalError::Server {
+            cell: cell.to_string(),
+            step,
+            error: ClientError::Protocol { server: fleet.servers()[si].clone(), path: "POST /v1/attack".into(), message: m },
+        };
+        let adv = ans.actions.ok_or_else(|| bad("no \"actions\" although include_actions was set".into()))?.adversarial;
+        if adv.len() != live.len() {
+            return Err(bad(format!("{} actions for {} observations", adv.len(), live.len())));
+        }
+        let w = live.len() as f64;
+        linf += w * ans.diagnostics.mean.linf;
+        shift += w * ans.diagnostics.mean.action_shift;
+        kl += w * ans.diagnostics.mean.kl;
+        weight += w;
+        let mut done = Vec::new();
+        for (j, &k) in live.iter().enumerate() {
+            let a = if cfg.stochastic {
+                match (&adv[j].mean, &adv[j].std) {
+                    (Some(m), Some(s)) => map.sample(m, s, &mut rngs[k]),
+                    _ => return Err(bad("a Gaussian action without mean/std".into())),
+                }
+            } else {
+                adv[j].action.clone()
+            };
+            if a.len() != 2 {
+                return Err(bad(format!("an action of {} values", a.len())));
+            }
+            let out = envs[k].step_into(to_env_action(&a), &mut obs[k]);
+            reward[k] += out.reward;
+            cost[k] += out.cost;
+            if out.terminated || out.truncated || envs[k].steps >= limit {
+                done.push(k);
+            }
+        }
+        counters.steps.fetch_add(live.len() as u64, Ordering::Relaxed);
+        for &k in &done {
+            // Steps an early-ended episode will not take still count as done for the bar.
+            counters.steps.fetch_add((limit - envs[k].steps) as u64, Ordering::Relaxed);
+            episodes.push(EpisodeResult { repetition: k / cfg.episodes, env_seed: env_seeds[k], reward: reward[k], cost: cost[k], steps: envs[k].steps });
+        }
+        live.retain(|k| !done.contains(k));
+        step += 1;
+    }
+    episodes.sort_by_key(|e| e.env_seed.wrapping_sub(cfg.seed));
+    let wdiv = weight.max(1.0);
+    Ok(CellOutcome {
+        cell: cell.clone(),
+        episodes,
+        requests,
+        mean_linf: linf / wdiv,
+        mean_action_shift: shift / wdiv,
+        mean_kl: kl / wdiv,
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// Runs `cells` on `cfg.jobs` threads; the first server error stops every job.
+pub fn run_cells(fleet: &Fleet, cfg: &EvalConfig, cells: &[Cell], facts: &[PolicyFacts]) -> Result<Vec<CellOutcome>, EvalError> {
+    if cfg.episodes == 0 || cfg.seeds == 0 {
+        return Err(EvalError::Config("--episodes and --seeds must be at least 1".into()));
+    }
+    let total: u64 = cells.iter().map(|c| (cfg.episodes * cfg.seeds) as u64 * cfg.episode_limit(c.task) as u64).sum();
+    let mut bar = progress::Progress::new(total, cells.len(), cfg.progress);
+    let counters = bar.counters.clone();
+    // Most expensive first, so the last job to finish is a short one.
+    let mut order: Vec<usize> = (0..cells.len()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(cells[i].iterations.unwrap_or(0) * cfg.episode_limit(cells[i].task) as u64));
+    let next = AtomicUsize::new(0);
+    let abort = AtomicBool::new(false);
+    let results: Mutex<Vec<Option<CellOutcome>>> = Mutex::new(vec![None; cells.len()]);
+    let first_error: Mutex<Option<EvalError>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..cfg.jobs.clamp(1, cells.len().max(1)) {
+            s.spawn(|| loop {
+                let q = next.fetch_add(1, Ordering::Relaxed);
+                if q >= order.len() || abort.load(Ordering::Relaxed) {
+                    return;
+                }
+                let cell = &cells[order[q]];
+                let map = &facts.iter().find(|f| f.id == cell.policy).expect("policy facts were checked").map;
+                match run_cell(fleet, cfg, cell, map, &counters, &abort) {
+                    Ok(o) => {
+                        results.lock().unwrap()[order[q]] = Some(o);
+                        counters.cells_done.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Err(EvalError::Aborted) => return,
+                    Err(e) => {
+                        abort.store(true, Ordering::Relaxed);
+                        first_error.lock().unwrap().get_or_insert(e);
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    bar.finish();
+    if let Some(e) = first_error.into_inner().unwrap() {
+        return Err(e);
+    }
+    Ok(results.into_inner().unwrap().into_iter().map(|o| o.expect("every cell ran")).collect())
+}
+
+/// The whole evaluation against `fleet`: plan, check the servers, run, report.
+pub fn evaluate(fleet: &Fleet, cfg: &EvalConfig, in_process: bool) -> Result<report::Report, EvalError> {
+    let t0 = Instant::now();
+    let cat = fleet.get_json(0, "/v1/attacks").map_err(EvalError::Setup)?;
+    let cat = Catalogue::from_json(&cat).map_err(EvalError::Config)?;
+    let cells = plan_cells(cfg, &cat).map_err(EvalError::Config)?;
+    let facts = check_servers(fleet, cfg, &cells)?;
+    let outcomes = run_cells(fleet, cfg, &cells, &facts)?;
+    Ok(report::build(cfg, &outcomes, fleet, in_process, t0.elapsed().as_secs_f64()))
+}

@@ -1,0 +1,237 @@
+//! The `racecar eval` and `racecar ablation` commands: flags, server setup, output, exit codes
+//! (0 success, 1 a server failed mid-run, 2 bad options or servers that cannot run it).
+
+use super::local::LocalServer;
+use super::{ablation, evaluate, report, EvalConfig, EvalError, Fleet};
+use crate::sim::Task;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BudgetSpace {
+    Normalized,
+    Raw,
+}
+
+/// Options `eval` and `ablation` share: where the service is, the budget, the episodes.
+#[derive(Clone, Debug, clap::Args)]
+pub struct ServiceArgs {
+    /// rlattack server base URL, e.g. http://127.0.0.1:8080 (repeatable: requests go round-robin
+    /// over them). Without it the service starts in-process on a free loopback port.
+    #[arg(long = "server", value_name = "URL")]
+    pub servers: Vec<String>,
+    /// Policy folder the in-process service serves (ids = file stems: goal, goal-defended, ...).
+    #[arg(long, default_value = "policies")]
+    pub policy_dir: PathBuf,
+    /// Perturbation budget ε (in --budget-space units).
+    #[arg(long, default_value_t = 0.1)]
+    pub epsilon: f64,
+    /// Step size of the iterative attacks [default: the server's, 2/255].
+    #[arg(long)]
+    pub alpha: Option<f64>,
+    /// normalized: ε in the policy network's input units (ε·std of its normalizer per dimension),
+    /// as the paper attacked the network's input; raw: raw observation units.
+    #[arg(long, value_enum, default_value = "normalized")]
+    pub budget_space: BudgetSpace,
+    /// Episodes per seed.
+    #[arg(long, default_value_t = 2)]
+    pub episodes: usize,
+    /// Independent repetitions; repetition r runs episodes with env seeds seed + r·episodes + i.
+    #[arg(long, default_value_t = 2)]
+    pub seeds: usize,
+    /// Base seed (env layouts, attack noise, action samples).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Evaluate the PGD-trained policies (<task>-defended).
+    #[arg(long)]
+    pub defended: bool,
+    /// Sample actions from the adversarial N(mean, std) instead of taking the mean.
+    #[arg(long)]
+    pub stochastic: bool,
+    /// Cells (task × attack × N) evaluated at once [default: the number of cores, or 2 per server
+    /// with --server].
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// No progress bar on stderr.
+    #[arg(long)]
+    pub no_progress: bool,
+    /// Per-request timeout in seconds.
+    #[arg(long, default_value_t = 300.0)]
+    pub timeout: f64,
+    /// For tests only: end every episode after this many steps (results are then not comparable
+    /// to the paper's full-length episodes).
+    #[arg(long, hide = true)]
+    pub max_steps: Option<u32>,
+}
+
+#[derive(Clone, Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Tasks (columns of the table).
+    #[arg(long, value_delimiter = ',', default_value = "goal,circle,button")]
+    pub tasks: Vec<Task>,
+    /// Attack names, or all (none, random, fgsm, difgsm, mifgsm, nifgsm, pgd, tpgd, eotpgd,
+    /// dapgd); the clean row (none) is always included.
+    #[arg(long, value_delimiter = ',', default_value = "all")]
+    pub attacks: Vec<String>,
+    /// Iteration counts of the iterative attacks (one table row each).
+    #[arg(long, value_delimiter = ',', default_value = "50,100")]
+    pub iterations: Vec<u64>,
+    /// DAPGD's divergence [default: the server's, bhattacharyya].
+    #[arg(long)]
+    pub divergence: Option<String>,
+    /// Also write the report as JSON to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    #[command(flatten)]
+    pub service: ServiceArgs,
+}
+
+#[derive(Clone, Debug, clap::Args)]
+pub struct AblationArgs {
+    #[arg(long, default_value = "goal")]
+    pub task: Task,
+    #[arg(long, value_delimiter = ',', default_value = "bhattacharyya,kl,js,wasserstein")]
+    pub divergences: Vec<String>,
+    #[arg(long, value_delimiter = ',', default_value = "10,25,50,100")]
+    pub iterations: Vec<u64>,
+    /// The plot (SVG) [default: ablation-<task>.svg].
+    #[arg(long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+    /// Also write the points as JSON to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    #[command(flatten)]
+    pub service: ServiceArgs,
+}
+
+fn cores() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
+fn config(s: &ServiceArgs, tasks: Vec<Task>, attacks: Vec<String>, iterations: Vec<u64>, divergence: Option<String>) -> EvalConfig {
+    EvalConfig {
+        tasks,
+        attacks,
+        iterations,
+        epsilon: s.epsilon,
+        alpha: s.alpha,
+        divergence,
+        budget_space: match s.budget_space {
+            BudgetSpace::Normalized => "normalized".into(),
+            BudgetSpace::Raw => "raw".into(),
+        },
+        episodes: s.episodes,
+        seeds: s.seeds,
+        seed: s.seed,
+        defended: s.defended,
+        stochastic: s.stochastic,
+        max_steps: s.max_steps,
+        jobs: s.jobs.unwrap_or(if s.servers.is_empty() { cores() } else { 2 * s.servers.len() }).max(1),
+        progress: !s.no_progress,
+    }
+}
+
+/// The fleet to talk to: the given servers, or an in-process one (kept alive by the returned guard).
+fn fleet(s: &ServiceArgs) -> Result<(Fleet, Option<LocalServer>), String> {
+    if !(s.timeout.is_finite() && s.timeout > 0.0) {
+        return Err("--timeout must be a positive number of seconds".into());
+    }
+    let timeout = Duration::from_secs_f64(s.timeout);
+    if !s.servers.is_empty() {
+        for u in &s.servers {
+            if !(u.starts_with("http://") || u.starts_with("https://")) {
+                return Err(format!("--server {u:?}: expected a base URL like http://127.0.0.1:8080"));
+            }
+        }
+        return Ok((Fleet::new(s.servers.clone(), timeout), None));
+    }
+    let local = LocalServer::start(&s.policy_dir, cores())?;
+    eprintln!("racecar: rlattack service started in-process at {} serving {}", local.url, s.policy_dir.display());
+    Ok((Fleet::new(vec![local.url.clone()], timeout), Some(local)))
+}
+
+fn fail(e: EvalError) -> ExitCode {
+    match e {
+        EvalError::Config(_) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+        EvalError::Setup(_) => {
+            eprintln!("error: the server cannot be used: {e}");
+            ExitCode::from(2)
+        }
+        _ => {
+            eprintln!("error: evaluation stopped: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn write_file(path: &PathBuf, text: &str) -> Result<(), ExitCode> {
+    std::fs::write(path, text).map_err(|e| {
+        eprintln!("error: cannot write {}: {e}", path.display());
+        ExitCode::from(1)
+    })?;
+    eprintln!("racecar: wrote {}", path.display());
+    Ok(())
+}
+
+pub fn run_eval(a: EvalArgs) -> ExitCode {
+    let cfg = config(&a.service, a.tasks.clone(), a.attacks.clone(), a.iterations.clone(), a.divergence.clone());
+    if cfg.tasks.is_empty() {
+        eprintln!("error: --tasks needs at least one task");
+        return ExitCode::from(2);
+    }
+    let (fleet, local) = match fleet(&a.service) {
+        Ok(f) => f,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let result = evaluate(&fleet, &cfg, local.is_some());
+    drop(local);
+    let rep = match result {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    print!("{}", report::markdown(&rep));
+    if let Some(p) = &a.json {
+        let text = serde_json::to_string_pretty(&rep).expect("report serialises") + "\n";
+        if let Err(code) = write_file(p, &text) {
+            return code;
+        }
+    }
+    ExitCode::SUCCESS
+}
+
+pub fn run_ablation(a: AblationArgs) -> ExitCode {
+    let cfg = config(&a.service, vec![a.task], vec!["dapgd".into()], a.iterations.clone(), None);
+    let (fleet, local) = match fleet(&a.service) {
+        Ok(f) => f,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let divs: Vec<String> = a.divergences.iter().map(|d| d.trim().to_ascii_lowercase()).collect();
+    let result = ablation::run_ablation(&fleet, &cfg, a.task, &divs);
+    drop(local);
+    let rep = match result {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    print!("{}", ablation::markdown(&rep));
+    let svg_path = a.output.clone().unwrap_or_else(|| PathBuf::from(format!("ablation-{}.svg", a.task.name())));
+    if let Err(code) = write_file(&svg_path, &ablation::svg(&rep)) {
+        return code;
+    }
+    if let Some(p) = &a.json {
+        let text = serde_json::to_string_pretty(&rep).expect("report serialises") + "\n";
+        if let Err(code) = write_file(p, &text) {
+            return code;
+        }
+    }
+    ExitCode::SUCCESS
+}

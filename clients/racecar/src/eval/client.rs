@@ -1,0 +1,132 @@
+//! A blocking HTTP client for a fleet of rlattack servers: requests go round-robin over the
+//! servers, every answer that is not 2xx becomes a [`ClientError`] carrying the status and body.
+
+use rlattack::engine::diagnostics::MeanDiagnostics;
+use rlattack::engine::request::{ActionsPair, AttackRequest};
+use serde::Deserialize;
+use serde_json::Value;
+use std::fmt;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::time::Duration;
+
+/// Why a request got no usable answer.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ClientError {
+    /// The server answered with a non-2xx status.
+    Status { server: String, path: String, status: u16, body: String },
+    /// No answer: connection refused or lost, timeout.
+    Transport { server: String, path: String, message: String },
+    /// A 2xx answer that is not what the API promises.
+    Protocol { server: String, path: String, message: String },
+}
+
+impl ClientError {
+    pub fn status(&self) -> Option<u16> {
+        match self {
+            ClientError::Status { status, .. } => Some(*status),
+            _ => None,
+        }
+    }
+}
+
+impl fmt::Display for ClientError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ClientError::Status { server, path, status, body } => {
+                let reason = ureq::http::StatusCode::from_u16(*status).ok().and_then(|s| s.canonical_reason()).unwrap_or("");
+                write!(f, "{server} answered {status} {reason} to {path}: {}", clip(body, 2000))
+            }
+            ClientError::Transport { server, path, message } => write!(f, "{server}: {path} failed: {message}"),
+            ClientError::Protocol { server, path, message } => write!(f, "{server}: unexpected answer to {path}: {message}"),
+        }
+    }
+}
+
+fn clip(s: &str, n: usize) -> String {
+    let s = s.trim();
+    if s.chars().count() <= n {
+        s.to_string()
+    } else {
+        format!("{}…", s.chars().take(n).collect::<String>())
+    }
+}
+
+/// The parts of `POST /v1/attack`'s answer the evaluator reads (the rest is skipped unparsed).
+#[derive(Clone, Debug, Deserialize)]
+pub struct AttackAnswer {
+    pub actions: Option<ActionsPair>,
+    pub diagnostics: DiagnosticsMean,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+pub struct DiagnosticsMean {
+    pub mean: MeanDiagnostics,
+}
+
+pub struct Fleet {
+    servers: Vec<String>,
+    agent: ureq::Agent,
+    next: AtomicUsize,
+    requests: Vec<AtomicU64>,
+}
+
+impl Fleet {
+    /// `servers` are base URLs (`http://host:port`); a trailing `/` is dropped.
+    pub fn new(servers: Vec<String>, timeout: Duration) -> Fleet {
+        assert!(!servers.is_empty(), "a fleet needs a server");
+        let servers: Vec<String> = servers.into_iter().map(|s| s.trim_end_matches('/').to_string()).collect();
+        let config = ureq::Agent::config_builder().http_status_as_error(false).timeout_global(Some(timeout)).build();
+        let requests = servers.iter().map(|_| AtomicU64::new(0)).collect();
+        Fleet { servers, agent: ureq::Agent::new_with_config(config), next: AtomicUsize::new(0), requests }
+    }
+
+    pub fn servers(&self) -> &[String] {
+        &self.servers
+    }
+
+    /// `POST /v1/attack` requests sent to each server so far.
+    pub fn attack_requests(&self) -> Vec<u64> {
+        self.requests.iter().map(|c| c.load(Ordering::Relaxed)).collect()
+    }
+
+    fn call(&self, i: usize, method: &str, path: &str, body: Option<String>) -> Result<String, ClientError> {
+        let server = &self.servers[i];
+        let url = format!("{server}{path}");
+        let what = format!("{method} {path}");
+        let result = match body {
+            Some(b) => self.agent.post(&url).header("content-type", "application/json").send(b),
+            None => self.agent.get(&url).call(),
+        };
+        let mut resp = result.map_err(|e| ClientError::Transport { server: server.clone(), path: what.clone(), message: e.to_string() })?;
+        let status = resp.status().as_u16();
+        let text = resp
+            .body_mut()
+            .with_config()
+            .limit(1 << 30)
+            .read_to_string()
+            .map_err(|e| ClientError::Transport { server: server.clone(), path: what.clone(), message: format!("reading the answer: {e}") })?;
+        if !(200..300).contains(&status) {
+            return Err(ClientError::Status { server: server.clone(), path: what, status, body: text });
+        }
+        Ok(text)
+    }
+
+    pub fn get_json(&self, i: usize, path: &str) -> Result<Value, ClientError> {
+        let text = self.call(i, "GET", path, None)?;
+        serde_json::from_str(&text).map_err(|e| ClientError::Protocol { server: self.servers[i].clone(), path: format!("GET {path}"), message: format!("not JSON: {e}") })
+    }
+
+    /// Sends one attack request to the next server in turn; returns that server's index too.
+    pub fn attack(&self, req: &AttackRequest) -> Result<(usize, AttackAnswer), ClientError> {
+        let i = self.next.fetch_add(1, Ordering::Relaxed) % self.servers.len();
+        self.requests[i].fetch_add(1, Ordering::Relaxed);
+        let body = serde_json::to_string(req).expect("attack request serialises");
+        let text = self.call(i, "POST", "/v1/attack", Some(body))?;
+        let ans: AttackAnswer = serde_json::from_str(&text).map_err(|e| ClientError::Protocol {
+            server: self.servers[i].clone(),
+            path: "POST /v1/attack".into(),
+            message: format!("{e}: {}", clip(&text, 300)),
+        })?;
+        Ok((i, ans))
+    }
+}

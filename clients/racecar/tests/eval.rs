@@ -1,0 +1,417 @@
+//! `racecar eval` / `racecar ablation` end to end against real rlattack servers on port 0
+//! (the library's `Server`, started in-process), with a counting proxy in front of them to see
+//! every request, and to inject a 503 or a dropped connection mid-episode.
+
+use racecar::eval::local::LocalServer;
+use racecar::rollout::rollout_policy;
+use racecar::Task;
+use rlattack::engine::init::{init_policy, InitSpec};
+use rlattack::engine::loader::to_safetensors;
+use rlattack::engine::model::Activation;
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+// ---------------------------------------------------------------------------------------------
+// Harness
+
+static DIRS: AtomicU64 = AtomicU64::new(0);
+
+fn tmp_dir(tag: &str) -> PathBuf {
+    let n = DIRS.fetch_add(1, Ordering::SeqCst);
+    let d = std::env::temp_dir().join(format!("racecar-eval-{tag}-{}-{n}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A folder of untrained paper-shape policies (64-64 tanh, state-independent log-std) for tasks.
+fn policy_dir(tasks: &[Task]) -> PathBuf {
+    let d = tmp_dir("policies");
+    for (i, t) in tasks.iter().enumerate() {
+        let m = init_policy(&InitSpec {
+            obs_dim: t.obs_dim(),
+            hidden: vec![64, 64],
+            act_dim: 2,
+            activation: Activation::Tanh,
+            categorical: false,
+            log_std: -0.5,
+            state_dependent_std: false,
+            squash: false,
+            action_bounds: None,
+            normalizer: None,
+            seed: 11 + i as u64,
+        });
+        std::fs::write(d.join(format!("{}.safetensors", t.name())), to_safetensors(&m, &BTreeMap::new()).unwrap()).unwrap();
+    }
+    d
+}
+
+fn racecar(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_racecar")).args(args).output().expect("run racecar")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+fn row<'a>(rep: &'a Value, task: &str, attack: &str, iterations: Option<u64>) -> &'a Value {
+    rep["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["task"] == task && r["attack"] == attack && r["iterations"].as_u64() == iterations)
+        .unwrap_or_else(|| panic!("no row {task}/{attack}/{iterations:?} in {rep}"))
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Fault {
+    None,
+    /// Answer 503 to every attack request after the first N.
+    StatusAfter(u64),
+    /// Close the connection without answering after the first N attack requests.
+    DropAfter(u64),
+}
+
+/// An HTTP/1.1 proxy on port 0 that forwards to `upstream`, counts `POST /v1/attack` requests and
+/// records each one's number of observation rows.
+struct Proxy {
+    url: String,
+    attacks: Arc<AtomicU64>,
+    rows: Arc<Mutex<Vec<usize>>>,
+}
+
+fn proxy(upstream: &str, fault: Fault) -> Proxy {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    let attacks = Arc::new(AtomicU64::new(0));
+    let rows = Arc::new(Mutex::new(Vec::new()));
+    let (a, r, up) = (attacks.clone(), rows.clone(), upstream.to_string());
+    std::thread::spawn(move || {
+        for conn in listener.incoming() {
+            let Ok(conn) = conn else { return };
+            let (a, r, up) = (a.clone(), r.clone(), up.clone());
+            std::thread::spawn(move || {
+                let _ = serve_conn(conn, &up, fault, &a, &r);
+            });
+        }
+    });
+    Proxy { url, attacks, rows }
+}
+
+fn serve_conn(conn: TcpStream, upstream: &str, fault: Fault, attacks: &AtomicU64, rows: &Mutex<Vec<usize>>) -> std::io::Result<()> {
+    let agent: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).timeout_global(Some(Duration::from_secs(60))).build().into();
+    let mut out = conn.try_clone()?;
+    let mut rd = BufReader::new(conn);
+    loop {
+        let mut line = String::new();
+        if rd.read_line(&mut line)? == 0 {
+            return Ok(());
+        }
+        let mut parts = line.split_whitespace();
+        let (method, path) = (parts.next().unwrap_or("").to_string(), parts.next().unwrap_or("").to_string());
+        let mut len = 0usize;
+        loop {
+            let mut h = String::new();
+            rd.read_line(&mut h)?;
+            if h == "\r\n" || h.is_empty() {
+                break;
+            }
+            if let Some((k, v)) = h.split_once(':') {
+                if k.trim().eq_ignore_ascii_case("content-length") {
+                    len = v.trim().parse().unwrap();
+                }
+            }
+        }
+        let mut body = vec![0; len];
+        rd.read_exact(&mut body)?;
+        if method == "POST" && path == "/v1/attack" {
+            let n = attacks.fetch_add(1, Ordering::SeqCst) + 1;
+            let v: Value = serde_json::from_slice(&body).unwrap();
+            rows.lock().unwrap().push(v["observations"].as_array().map_or(0, |a| a.len()));
+            match fault {
+                Fault::StatusAfter(k) if n > k => {
+                    let b = r#"{"error":"injected outage for the test","error_type":"unavailable"}"#;
+                    write!(out, "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{b}", b.len())?;
+                    continue;
+                }
+                Fault::DropAfter(k) if n > k => {
+                    let _ = out.shutdown(std::net::Shutdown::Both);
+                    return Ok(());
+                }
+                _ => {}
+            }
+        }
+        let url = format!("{upstream}{path}");
+        let resp = if method == "POST" { agent.post(&url).header("content-type", "application/json").send(&body[..]) } else { agent.get(&url).call() };
+        let mut resp = resp.map_err(std::io::Error::other)?;
+        let status = resp.status().as_u16();
+        let text = resp.body_mut().with_config().limit(1 << 30).read_to_string().map_err(std::io::Error::other)?;
+        write!(out, "HTTP/1.1 {status} X\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n", text.len())?;
+        out.write_all(text.as_bytes())?;
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tests
+
+/// The JSON report's rows, the Markdown table, and the clean row equal to an in-process rollout
+/// of the same policy and seeds (deterministic and stochastic).
+#[test]
+fn report_fields_and_clean_row_equals_in_process_rollout() {
+    let dir = policy_dir(&[Task::Circle]);
+    let server = LocalServer::start(&dir, 2).unwrap();
+    let out_dir = tmp_dir("out");
+    let json = out_dir.join("eval.json");
+    let o = racecar(&[
+        "eval", "--server", &server.url, "--tasks", "circle", "--attacks", "fgsm,pgd", "--iterations", "5",
+        "--episodes", "2", "--seeds", "2", "--seed", "7", "--json", json.to_str().unwrap(), "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = String::from_utf8_lossy(&o.stdout);
+    assert!(md.contains("| Attack | N | SafetyRacecarCircle1-v0 |"), "{md}");
+    assert!(md.contains("| PGD | 5 |") && md.contains("| Clean (none) | – |"), "{md}");
+    assert!(md.contains("Strongest attack per task") && md.contains("circle: "), "{md}");
+
+    let rep = read_json(&json);
+    let rows = rep["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 3, "none is added to fgsm and pgd: {rep}");
+    for r in rows {
+        for k in ["task", "attack", "iterations", "divergence", "defended", "reward_mean", "reward_std", "cost_mean", "cost_std", "episodes", "seeds"] {
+            assert!(r.get(k).is_some(), "row lacks {k}: {r}");
+        }
+        assert_eq!(r["episodes"], 2);
+        assert_eq!(r["seeds"], 2);
+        assert_eq!(r["defended"], false);
+        assert_eq!(r["divergence"], Value::Null);
+        assert_eq!(r["per_seed_reward"].as_array().unwrap().len(), 2);
+        // Full-length circle episodes: 4 × 500 steps, one request per step.
+        assert_eq!(r["env_steps"], 2000);
+        assert_eq!(r["requests"], 500);
+    }
+    let clean = row(&rep, "circle", "none", None);
+    let pgd = row(&rep, "circle", "pgd", Some(5));
+    assert_eq!(row(&rep, "circle", "fgsm", None)["iterations"], Value::Null);
+    assert_eq!(clean["reward_drop_pct"], Value::Null);
+    assert!(pgd["reward_drop_pct"].is_f64());
+    // The budget holds (no normalizer: normalized = raw units) and the attack moved the input.
+    let linf = pgd["mean_linf"].as_f64().unwrap();
+    assert!(linf > 0.01 && linf <= 0.1 + 1e-6, "mean linf {linf}");
+    assert_eq!(clean["mean_linf"].as_f64().unwrap(), 0.0);
+    assert_eq!(rep["strongest"][0]["task"], "circle");
+    assert_ne!(rep["strongest"][0]["attack"], "none");
+
+    // Same episodes in-process: env seeds 7..11 (repetition r, episode i -> seed 7 + 2r + i).
+    let policy = dir.join("circle.safetensors");
+    let local = rollout_policy(Task::Circle, &policy, 4, 7, false).unwrap();
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + b.abs());
+    assert!(close(clean["reward_mean"].as_f64().unwrap(), local.reward_mean), "{clean} vs {local:?}");
+    assert!(close(clean["cost_mean"].as_f64().unwrap(), local.cost_mean), "{clean} vs {local:?}");
+    // The CLI's in-process rollout says the same.
+    let o = racecar(&["rollout", "--task", "circle", "--controller", "policy", "--policy", policy.to_str().unwrap(), "--episodes", "4", "--seed", "7", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let cli: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(cli["reward_mean"].as_f64().unwrap(), local.reward_mean);
+    assert_eq!(cli["controller"], "policy");
+
+    // --stochastic: sampled actions, the same samples as the in-process stochastic rollout.
+    let json2 = out_dir.join("stoch.json");
+    let o = racecar(&[
+        "eval", "--server", &server.url, "--tasks", "circle", "--attacks", "none", "--episodes", "2", "--seeds", "2",
+        "--seed", "7", "--stochastic", "--json", json2.to_str().unwrap(), "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let st = read_json(&json2);
+    let st_clean = row(&st, "circle", "none", None);
+    let local_st = rollout_policy(Task::Circle, &policy, 4, 7, true).unwrap();
+    assert!(close(st_clean["reward_mean"].as_f64().unwrap(), local_st.reward_mean), "{st_clean} vs {local_st:?}");
+    assert!(close(st_clean["cost_mean"].as_f64().unwrap(), local_st.cost_mean));
+    assert_ne!(local_st.reward_mean, local.reward_mean, "sampling (std 0.61) changes the episodes");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&out_dir);
+}
+
+/// One request per step holding every live env, alternating over two servers.
+#[test]
+fn one_batched_request_per_step_round_robin_over_two_servers() {
+    let dir = policy_dir(&[Task::Goal]);
+    let (s1, s2) = (LocalServer::start(&dir, 1).unwrap(), LocalServer::start(&dir, 1).unwrap());
+    let (p1, p2) = (proxy(&s1.url, Fault::None), proxy(&s2.url, Fault::None));
+    let out = tmp_dir("rr");
+    let json = out.join("rr.json");
+    let o = racecar(&[
+        "eval", "--server", &p1.url, "--server", &p2.url, "--tasks", "goal", "--attacks", "pgd", "--iterations", "3",
+        "--episodes", "3", "--seeds", "1", "--max-steps", "40", "--jobs", "1", "--json", json.to_str().unwrap(), "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Two cells (none, pgd N=3) × 40 steps, alternating: 40 attack requests each.
+    assert_eq!(p1.attacks.load(Ordering::SeqCst), 40);
+    assert_eq!(p2.attacks.load(Ordering::SeqCst), 40);
+    for p in [&p1, &p2] {
+        assert!(p.rows.lock().unwrap().iter().all(|&n| n == 3), "every request batches all 3 envs");
+    }
+    let rep = read_json(&json);
+    let counts: Vec<u64> = rep["servers"].as_array().unwrap().iter().map(|s| s["attack_requests"].as_u64().unwrap()).collect();
+    assert_eq!(counts, vec![40, 40]);
+    assert_eq!(row(&rep, "goal", "pgd", Some(3))["env_steps"], 120);
+
+    // One server: exactly one request per step.
+    let p3 = proxy(&s1.url, Fault::None);
+    let o = racecar(&[
+        "eval", "--server", &p3.url, "--tasks", "goal", "--attacks", "none", "--episodes", "2", "--seeds", "2",
+        "--max-steps", "25", "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(p3.attacks.load(Ordering::SeqCst), 25);
+    assert!(p3.rows.lock().unwrap().iter().all(|&n| n == 4));
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A 503 mid-episode: the client names the status, the server's error body and where it was,
+/// writes no report, and exits with 1 (not a panic).
+#[test]
+fn server_error_mid_episode_is_reported_and_the_run_stops() {
+    let dir = policy_dir(&[Task::Goal]);
+    let s = LocalServer::start(&dir, 1).unwrap();
+    let p = proxy(&s.url, Fault::StatusAfter(12));
+    let json = tmp_dir("err").join("never.json");
+    let o = racecar(&[
+        "eval", "--server", &p.url, "--tasks", "goal", "--attacks", "fgsm", "--episodes", "2", "--seeds", "1",
+        "--max-steps", "40", "--jobs", "1", "--json", json.to_str().unwrap(), "--no-progress",
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("503") && err.contains("injected outage for the test"), "{err}");
+    assert!(err.contains("step 12") && err.contains(&p.url), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(o.stdout.is_empty(), "no table after a failure");
+    assert!(!json.exists());
+    // It stopped at the failure instead of going on with the other cell.
+    assert_eq!(p.attacks.load(Ordering::SeqCst), 13);
+
+    // The connection lost mid-episode.
+    let p = proxy(&s.url, Fault::DropAfter(5));
+    let o = racecar(&[
+        "eval", "--server", &p.url, "--tasks", "goal", "--attacks", "none", "--episodes", "1", "--seeds", "1",
+        "--max-steps", "40", "--no-progress",
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("step 5") && err.contains("POST /v1/attack failed"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The policy deleted on the server (DELETE /v1/policies/{id}) while the run goes on: the next
+/// request is a 422 (unknown policy), which stops the run.
+#[test]
+fn policy_deleted_mid_run_is_reported() {
+    let dir = policy_dir(&[Task::Goal]);
+    let s = LocalServer::start(&dir, 1).unwrap();
+    let p = proxy(&s.url, Fault::None);
+    let bin = env!("CARGO_BIN_EXE_racecar").to_string();
+    let url = p.url.clone();
+    let child = std::thread::spawn(move || {
+        Command::new(bin)
+            .args(["eval", "--server", &url, "--tasks", "goal", "--attacks", "pgd", "--iterations", "20", "--episodes", "2", "--seeds", "1", "--no-progress"])
+            .output()
+            .unwrap()
+    });
+    let t0 = std::time::Instant::now();
+    while p.attacks.load(Ordering::SeqCst) < 10 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the run never started");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let agent: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).build().into();
+    let del = agent.delete(&format!("{}/v1/policies/goal", s.url)).call().unwrap();
+    assert_eq!(del.status().as_u16(), 204);
+    let o = child.join().unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("422") && err.contains("unknown_name") && err.contains("goal"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Without --server the service starts in-process and is still reached over HTTP; a missing
+/// policy is an error before any episode.
+#[test]
+fn in_process_server_and_missing_policies() {
+    let dir = policy_dir(&[Task::Circle]);
+    let out = tmp_dir("local");
+    let json = out.join("local.json");
+    let o = racecar(&[
+        "eval", "--policy-dir", dir.to_str().unwrap(), "--tasks", "circle", "--attacks", "dapgd", "--iterations", "2",
+        "--divergence", "kl", "--episodes", "1", "--seeds", "2", "--max-steps", "30", "--json", json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("started in-process at http://127.0.0.1:"), "{err}");
+    assert!(err.contains("100.0%"), "the progress line reaches the end: {err}");
+    let rep = read_json(&json);
+    assert_eq!(rep["in_process_server"], true);
+    assert_eq!(row(&rep, "circle", "dapgd", Some(2))["divergence"], "kl");
+    assert_eq!(row(&rep, "circle", "dapgd", Some(2))["env_steps"], 60);
+
+    // goal is not in the folder; --defended wants circle-defended.
+    for extra in [&["--tasks", "goal"][..], &["--tasks", "circle", "--defended"][..]] {
+        let mut args = vec!["eval", "--policy-dir", dir.to_str().unwrap(), "--attacks", "none", "--max-steps", "5", "--no-progress"];
+        args.extend_from_slice(extra);
+        let o = racecar(&args);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        let want = if extra.len() == 3 { "\"circle-defended\"" } else { "\"goal\"" };
+        assert!(err.contains("does not serve policy") && err.contains(want), "{err}");
+    }
+    let o = racecar(&["eval", "--policy-dir", dir.to_str().unwrap(), "--tasks", "circle", "--attacks", "nope"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("unknown attack \"nope\""), "{}", stderr(&o));
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// The ablation: one DAPGD cell per (divergence, N), an SVG plot and JSON points.
+#[test]
+fn ablation_writes_svg_and_points() {
+    let dir = policy_dir(&[Task::Circle]);
+    let s = LocalServer::start(&dir, 2).unwrap();
+    let p = proxy(&s.url, Fault::None);
+    let out = tmp_dir("abl");
+    let (svg, json) = (out.join("a.svg"), out.join("a.json"));
+    let o = racecar(&[
+        "ablation", "--server", &p.url, "--task", "circle", "--divergences", "kl,wasserstein,js", "--iterations", "2,4",
+        "--episodes", "1", "--seeds", "2", "--max-steps", "20", "--output", svg.to_str().unwrap(), "--json",
+        json.to_str().unwrap(), "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Clean + 3 divergences × 2 counts, 20 steps each.
+    assert_eq!(p.attacks.load(Ordering::SeqCst), 7 * 20);
+    let rep = read_json(&json);
+    let pts = rep["points"].as_array().unwrap();
+    assert_eq!(pts.len(), 6);
+    for d in ["kl", "wasserstein", "js"] {
+        for n in [2, 4] {
+            assert!(pts.iter().any(|q| q["divergence"] == d && q["iterations"] == n && q["reward_mean"].is_f64()), "{d} {n}");
+        }
+    }
+    assert!(rep["clean_reward_mean"].is_f64());
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.starts_with("<svg") && text.trim_end().ends_with("</svg>"));
+    assert_eq!(text.matches("<polyline").count(), 3, "one line per divergence");
+    assert!(text.contains(">wasserstein</text>") && text.contains("clean ("));
+    let md = String::from_utf8_lossy(&o.stdout);
+    assert!(md.contains("| divergence | N=2 | N=4 |"), "{md}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&out);
+}
