@@ -1,6 +1,6 @@
 use clap::{Parser, Subcommand, ValueEnum};
 use racecar::controllers::ControllerKind;
-use racecar::rollout::{bench, rollout};
+use racecar::rollout::{bench, rollout, rollout_policy};
 use racecar::Task;
 use std::process::ExitCode;
 
@@ -32,7 +32,7 @@ impl From<TaskArg> for Task {
 enum ControllerArg {
     Scripted,
     Random,
-    /// A trained policy (needs --policy; not yet available).
+    /// A saved policy, in-process (--policy FILE, default policies/<task>.safetensors).
     Policy,
 }
 
@@ -44,9 +44,12 @@ enum Cmd {
         task: TaskArg,
         #[arg(long, value_enum, default_value = "scripted")]
         controller: ControllerArg,
-        /// Policy file for --controller policy.
+        /// Policy file for --controller policy [default: policies/<task>.safetensors].
         #[arg(long)]
         policy: Option<String>,
+        /// --controller policy: sample from N(mean, std) (seeded per episode) instead of the mean.
+        #[arg(long)]
+        stochastic: bool,
         #[arg(long, default_value_t = 10)]
         episodes: usize,
         /// Episode i is reset with seed + i.
@@ -112,26 +115,42 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Closed-loop evaluation through POST /v1/attack (the paper's Tables 1-2).
+    Eval(racecar::eval::cli::EvalArgs),
+    /// DAPGD with each divergence across iteration counts (the paper's Figure 2), as an SVG plot.
+    Ablation(racecar::eval::cli::AblationArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.cmd {
-        Cmd::Rollout { task, controller, policy, episodes, seed, json } => {
-            let kind = match controller {
-                ControllerArg::Scripted => ControllerKind::Scripted,
-                ControllerArg::Random => ControllerKind::Random,
-                ControllerArg::Policy => {
-                    let _ = policy;
-                    eprintln!("error: --controller policy needs --policy (not yet available)");
-                    return ExitCode::from(2);
-                }
-            };
+        Cmd::Eval(args) => return racecar::eval::cli::run_eval(args),
+        Cmd::Ablation(args) => return racecar::eval::cli::run_ablation(args),
+        Cmd::Rollout { task, controller, policy, stochastic, episodes, seed, json } => {
             if episodes == 0 {
                 eprintln!("error: --episodes must be at least 1");
                 return ExitCode::from(2);
             }
-            let rep = rollout(task.into(), kind, episodes, seed);
+            let task: Task = task.into();
+            let rep = match controller {
+                ControllerArg::Scripted => rollout(task, ControllerKind::Scripted, episodes, seed),
+                ControllerArg::Random => rollout(task, ControllerKind::Random, episodes, seed),
+                ControllerArg::Policy => {
+                    let path = policy.unwrap_or_else(|| format!("policies/{}.safetensors", task.name()));
+                    if !std::path::Path::new(&path).is_file() {
+                        // The default file appears once the trained policies are committed.
+                        eprintln!("error: --controller policy needs --policy (not yet available): {path} does not exist");
+                        return ExitCode::from(2);
+                    }
+                    match rollout_policy(task, std::path::Path::new(&path), episodes, seed, stochastic) {
+                        Ok(r) => r,
+                        Err(e) => {
+                            eprintln!("error: {e}");
+                            return ExitCode::from(2);
+                        }
+                    }
+                }
+            };
             if json {
                 println!("{}", serde_json::to_string(&rep).expect("report serialises"));
             } else {
