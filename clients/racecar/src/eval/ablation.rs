@@ -172,6 +172,10 @@ pub fn svg(rep: &AblationReport) -> String {
     }
     for (i, d) in divs.iter().enumerate() {
         let c = COLORS[i % COLORS.len()];
+        // Series are dodged sideways a few pixels so that identical ones (Bhattacharyya and KL
+        // coincide for a state-independent std) stay visible.
+        let dx = (i as f64 - (divs.len() as f64 - 1.0) / 2.0) * 4.0;
+        let sx = |x: f64| sx(x) + dx;
         let mut pts: Vec<&Point> = rep.points.iter().filter(|p| p.divergence == *d).collect();
         pts.sort_by_key(|p| p.iterations);
         let path: Vec<String> = pts.iter().map(|p| format!("{:.1},{:.1}", sx(p.iterations as f64), sy(p.reward_mean))).collect();

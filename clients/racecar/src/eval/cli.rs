@@ -38,7 +38,7 @@ pub struct ServiceArgs {
     #[arg(long, default_value_t = 2)]
     pub episodes: usize,
     /// Independent repetitions; repetition r runs episodes with env seeds seed + r·episodes + i.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 3)]
     pub seeds: usize,
     /// Base seed (env layouts, attack noise, action samples).
     #[arg(long, default_value_t = 0)]
