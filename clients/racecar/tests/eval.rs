@@ -377,6 +377,10 @@ fn in_process_server_and_missing_policies() {
     let o = racecar(&["eval", "--policy-dir", dir.to_str().unwrap(), "--tasks", "circle", "--attacks", "nope"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("unknown attack \"nope\""), "{}", stderr(&o));
+    // A divergence the server does not offer is refused before any episode, from the catalogue.
+    let o = racecar(&["eval", "--policy-dir", dir.to_str().unwrap(), "--tasks", "circle", "--attacks", "dapgd", "--divergence", "hellinger"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("\"hellinger\" is not one of: bhattacharyya, kl, js, wasserstein"), "{}", stderr(&o));
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&out);
 }

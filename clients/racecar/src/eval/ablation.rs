@@ -47,6 +47,9 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
     if divergences.is_empty() || cfg.iterations.is_empty() {
         return Err(EvalError::Config("--divergences and --iterations need at least one value each".into()));
     }
+    for d in divergences {
+        cat.check_choice("dapgd", "divergence", d).map_err(EvalError::Config)?;
+    }
     let policy = cfg.policy_id(task);
     let mut cells = vec![Cell { task, policy: policy.clone(), attack: "none".into(), iterations: None, divergence: None, alpha: None }];
     for d in divergences {

@@ -173,14 +173,22 @@ impl fmt::Display for EvalError {
 pub struct Catalogue {
     /// (name, parameter names, parameter defaults).
     attacks: Vec<(String, Vec<(String, Value)>)>,
+    /// (attack, parameter, allowed values) of the parameters that list choices.
+    choices: Vec<(String, String, Vec<String>)>,
 }
 
 impl Catalogue {
     pub fn from_json(v: &Value) -> Result<Catalogue, String> {
         let list = v["attacks"].as_array().ok_or("GET /v1/attacks: no \"attacks\" list")?;
         let mut attacks = Vec::new();
+        let mut choices = Vec::new();
         for a in list {
             let name = a["name"].as_str().ok_or("GET /v1/attacks: an attack without a name")?;
+            for p in a["parameters"].as_array().into_iter().flatten() {
+                if let (Some(pn), Some(cs)) = (p["name"].as_str(), p["choices"].as_array()) {
+                    choices.push((name.to_string(), pn.to_string(), cs.iter().filter_map(|c| c.as_str().map(String::from)).collect()));
+                }
+            }
             let params = a["parameters"]
                 .as_array()
                 .ok_or("GET /v1/attacks: an attack without parameters")?
@@ -189,7 +197,7 @@ impl Catalogue {
                 .collect();
             attacks.push((name.to_string(), params));
         }
-        Ok(Catalogue { attacks })
+        Ok(Catalogue { attacks, choices })
     }
 
     pub fn names(&self) -> Vec<&str> {
@@ -210,6 +218,17 @@ impl Catalogue {
 
     pub fn default_of(&self, attack: &str, param: &str) -> Option<&Value> {
         self.params(attack)?.iter().find(|p| p.0 == param).map(|p| &p.1)
+    }
+
+    /// Checks a value of a parameter with `choices` before any episode runs (the server would
+    /// answer a 422 at the first step).
+    pub fn check_choice(&self, attack: &str, param: &str, value: &str) -> Result<(), String> {
+        match self.choices.iter().find(|c| c.0 == attack && c.1 == param) {
+            Some((_, _, allowed)) if !allowed.iter().any(|a| a == value) => {
+                Err(format!("{attack} {param} {value:?} is not one of: {}", allowed.join(", ")))
+            }
+            _ => Ok(()),
+        }
     }
 }
 
@@ -249,6 +268,11 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
     }
     if attacks.iter().any(|a| cat.takes(a, "iterations")) && cfg.iterations.is_empty() {
         return Err("--iterations needs at least one value".into());
+    }
+    if let Some(d) = &cfg.divergence {
+        for a in attacks.iter().filter(|a| cat.takes(a, "divergence")) {
+            cat.check_choice(a, "divergence", d)?;
+        }
     }
     let mut cells = Vec::new();
     for &task in &cfg.tasks {
