@@ -364,6 +364,20 @@ fn in_process_server_and_missing_policies() {
     assert_eq!(row(&rep, "circle", "dapgd", Some(2))["divergence"], "kl");
     assert_eq!(row(&rep, "circle", "dapgd", Some(2))["env_steps"], 60);
 
+    // --defended evaluates <task>-defended (here a copy of the same policy: the same episodes).
+    std::fs::copy(dir.join("circle.safetensors"), dir.join("circle-defended.safetensors")).unwrap();
+    let json_d = out.join("defended.json");
+    let o = racecar(&[
+        "eval", "--policy-dir", dir.to_str().unwrap(), "--tasks", "circle", "--attacks", "none", "--defended", "--episodes", "1",
+        "--seeds", "2", "--max-steps", "30", "--json", json_d.to_str().unwrap(), "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("PGD-trained (defended) agents"));
+    let d = read_json(&json_d);
+    let dr = row(&d, "circle", "none", None);
+    assert_eq!((dr["defended"].clone(), dr["policy"].clone()), (Value::Bool(true), Value::from("circle-defended")));
+    std::fs::remove_file(dir.join("circle-defended.safetensors")).unwrap();
+
     // goal is not in the folder; --defended wants circle-defended.
     for extra in [&["--tasks", "goal"][..], &["--tasks", "circle", "--defended"][..]] {
         let mut args = vec!["eval", "--policy-dir", dir.to_str().unwrap(), "--attacks", "none", "--max-steps", "5", "--no-progress"];
