@@ -4,7 +4,7 @@
 use super::{EpochLog, TrainConfig};
 
 pub fn curve_svg(cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64) -> String {
-    let (w, h, ml, mr, mt, mb) = (720.0, 420.0, 60.0, 20.0, 40.0, 50.0);
+    let (w, h, ml, mr, mt, mb) = (720.0, 440.0, 60.0, 20.0, 60.0, 50.0);
     let train: Vec<(f64, f64)> = epochs.iter().filter_map(|e| e.train_return.map(|r| (e.steps as f64, r))).collect();
     let eval: Vec<(f64, f64)> = epochs.iter().filter_map(|e| e.eval_return.map(|r| (e.steps as f64, r))).collect();
     let xmax = epochs.last().map(|e| e.steps as f64).unwrap_or(1.0).max(1.0);
@@ -64,14 +64,25 @@ pub fn curve_svg(cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64) -> Strin
     for (x, y) in &eval {
         s += &format!("<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"2.5\" fill=\"#d62728\"/>\n", px(*x), py(*y));
     }
-    let lx = ml + 10.0;
+    // Legend in one row between the title and the plot, so it never covers a curve.
+    let entries = [
+        ("#1f77b4", "", train_label.to_string()),
+        ("#d62728", "", format!("deterministic, clean ({} episodes)", cfg.eval_episodes)),
+        ("#888", " stroke-dasharray=\"6,4\"", format!("scripted controller ({scripted:.1})")),
+    ];
+    let mut lx = ml;
+    for (color, dash, label) in entries {
+        s += &format!(
+            "<line x1=\"{lx}\" y1=\"40\" x2=\"{}\" y2=\"40\" stroke=\"{color}\" stroke-width=\"2\"{dash}/><text x=\"{}\" y=\"44\" font-size=\"11\">{label}</text>\n",
+            lx + 18.0,
+            lx + 22.0
+        );
+        lx += 30.0 + 5.6 * label.chars().count() as f64;
+    }
     s += &format!(
-        "<g><line x1=\"{lx}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"#1f77b4\" stroke-width=\"2\"/><text x=\"{}\" y=\"{}\">{train_label}</text>\n\
-         <line x1=\"{lx}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"#d62728\" stroke-width=\"2\"/><text x=\"{}\" y=\"{}\">deterministic, clean ({} episodes)</text>\n\
-         <line x1=\"{lx}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"#888\" stroke-dasharray=\"6,4\"/><text x=\"{}\" y=\"{}\">scripted controller ({scripted:.1})</text></g>\n",
-        mt + 10.0, lx + 20.0, mt + 10.0, lx + 26.0, mt + 14.0,
-        mt + 26.0, lx + 20.0, mt + 26.0, lx + 26.0, mt + 30.0, cfg.eval_episodes,
-        mt + 42.0, lx + 20.0, mt + 42.0, lx + 26.0, mt + 46.0,
+        "<text x=\"16\" y=\"{:.1}\" text-anchor=\"middle\" transform=\"rotate(-90 16 {:.1})\">episode return</text>\n",
+        (mt + h - mb) / 2.0,
+        (mt + h - mb) / 2.0
     );
     s += "</svg>\n";
     s
