@@ -116,7 +116,11 @@ fn read_input(path: &str) -> Result<Vec<u8>, Error> {
 fn write_output(path: &str, text: &str) -> Result<(), Error> {
     if path == "-" {
         let mut out = std::io::stdout().lock();
-        out.write_all(text.as_bytes()).and_then(|_| out.write_all(b"\n")).map_err(|e| Error::internal(format!("writing stdout: {e}")))
+        match out.write_all(text.as_bytes()).and_then(|_| out.write_all(b"\n")) {
+            // A reader that stopped early (`| head`) is not an error of ours.
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+            r => r.map_err(|e| Error::internal(format!("writing stdout: {e}"))),
+        }
     } else {
         std::fs::write(path, format!("{text}\n")).map_err(|e| Error::invalid("--output", format!("cannot write {path}: {}", e.kind())))
     }
