@@ -89,6 +89,9 @@ enum Cmd {
         eval_every: usize,
         #[arg(long, default_value_t = 20)]
         eval_episodes: usize,
+        /// Keep the best evaluated checkpoint in --output instead of the last one.
+        #[arg(long)]
+        keep_best: bool,
         /// Threads of the PGD attack during rollouts.
         #[arg(long, default_value_t = 1)]
         threads: usize,
@@ -163,7 +166,7 @@ fn main() -> ExitCode {
         }
         Cmd::Train {
             task, adversarial, iterations, epsilon, steps, envs, epoch_steps, seed, init, eval_every,
-            eval_episodes, threads, output, curve, json,
+            eval_episodes, keep_best, threads, output, curve, json,
         } => {
             let mut cfg = racecar::train::TrainConfig::new(task.into());
             cfg.steps = steps;
@@ -173,6 +176,7 @@ fn main() -> ExitCode {
             cfg.eval_every = eval_every;
             cfg.eval_episodes = eval_episodes.max(1);
             cfg.threads = threads.max(1);
+            cfg.keep_best = keep_best;
             match adversarial.as_deref() {
                 None => {}
                 Some("pgd") => cfg.adversary = Some(racecar::train::Adversary { iterations, epsilon }),

@@ -296,3 +296,33 @@ fn adversarial_observations_stay_in_the_normalized_budget() {
     assert!(worst <= 0.1 + 1e-4, "perturbation {worst} beyond ε = 0.1 (normalized)");
     assert!(worst > 0.05, "PGD did not perturb the observations ({worst})");
 }
+
+#[test]
+fn continued_run_starts_from_the_saved_policy_and_warms_up_the_critic() {
+    let mut cfg = TrainConfig::new(Task::Circle);
+    cfg.verbose = false;
+    cfg.epoch_steps = 1_000;
+    cfg.envs = 4;
+    let mut first = Trainer::new(cfg.clone()).unwrap();
+    first.epoch().unwrap();
+    let dir = std::env::temp_dir().join(format!("racecar-train-init-{}", std::process::id()));
+    let path = dir.join("circle.safetensors");
+    first.save(&path, 0.5).unwrap();
+    cfg.init = Some(rlattack::engine::loader::load_policy_file(&path).unwrap());
+    cfg.init_name = Some("circle.safetensors".into());
+    cfg.seed = 3;
+    let mut next = Trainer::new(cfg).unwrap();
+    assert!(max_abs(next.theta.iter().zip(&first.theta).map(|(a, b)| a - b)) < 1e-6);
+    let before = next.theta.clone();
+    let log = next.epoch().unwrap(); // critic warm-up: the actor does not move
+    assert_eq!((log.kl, log.step_frac), (0.0, 0.0));
+    assert_eq!(next.theta, before);
+    next.epoch().unwrap();
+    next.epoch().unwrap(); // now it does
+    assert_ne!(next.theta, before);
+    let md = next.metadata(1.0);
+    assert_eq!(md["init_steps"], "1000");
+    assert_eq!(md["init_algorithm"], "TRPO");
+    assert_eq!(md["steps"], "3000");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -72,6 +72,10 @@ pub struct TrainConfig {
     /// Continue from this policy (actor and normalizer; the critic starts fresh).
     pub init: Option<PolicyModel>,
     pub init_name: Option<String>,
+    /// Epochs at the start of a continued run (`init`) that train only the fresh critic.
+    pub critic_warmup_epochs: usize,
+    /// Write `output` only when an evaluation beats the best so far (checkpoint selection).
+    pub keep_best: bool,
     pub verbose: bool,
 }
 
@@ -106,6 +110,8 @@ impl TrainConfig {
             obs_clip: 5.0,
             init: None,
             init_name: None,
+            critic_warmup_epochs: 2,
+            keep_best: false,
             verbose: true,
         }
     }
@@ -396,7 +402,10 @@ impl Trainer {
         let adv_n: Vec<f64> = adv.iter().map(|a| (a - m) / (s + 1e-8)).collect();
 
         let t1 = Instant::now();
-        let (kl, step_frac) = self.update_actor(&ro.z_act, &ro.act, &adv_n, &ro.logp, rows)?;
+        // A continued run starts with a fresh critic: let it fit before it steers the actor.
+        let warmup = self.cfg.init.is_some() && self.epochs.len() < self.cfg.critic_warmup_epochs;
+        let (kl, step_frac) =
+            if warmup { (0.0, 0.0) } else { self.update_actor(&ro.z_act, &ro.act, &adv_n, &ro.logp, rows)? };
         let t_actor = t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
         let value_loss = self.update_critic(&ro.z_clean, &target, rows, d)?;
@@ -507,12 +516,26 @@ impl Trainer {
         m.insert("action_scale".into(), "[20.0, 0.785]".into());
         m.insert("wall_time_s".into(), format!("{:.1}", self.started.elapsed().as_secs_f64()));
         m.insert("trainer".into(), "racecar train (rlattack workspace)".into());
+        if self.cfg.keep_best {
+            m.insert(
+                "selection".into(),
+                format!("best of the evaluations every {} epochs ({} episodes each)", self.cfg.eval_every, self.cfg.eval_episodes),
+            );
+        }
         if let Some(a) = &self.cfg.adversary {
             m.insert("adversarial_epsilon".into(), format!("{}", a.epsilon));
             m.insert("adversarial_budget_space".into(), "normalized".into());
         }
         if let Some(i) = &self.cfg.init_name {
             m.insert("init".into(), i.clone());
+        }
+        // A continued run says what it started from; `steps` counts this run's steps only.
+        if let Some(md) = self.cfg.init.as_ref().map(|p| &p.provenance.metadata) {
+            for k in ["steps", "algorithm", "seed"] {
+                if let Some(v) = md.get(k) {
+                    m.insert(format!("init_{k}"), v.clone());
+                }
+            }
         }
         m
     }
@@ -599,6 +622,7 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
         );
     }
     let scripted = crate::rollout::rollout(tr.cfg.task, crate::controllers::ControllerKind::Scripted, 20, 0).reward_mean;
+    let mut best = f64::NEG_INFINITY;
     while tr.steps_done < tr.cfg.steps {
         let log = tr.epoch()?;
         if verbose {
@@ -622,7 +646,10 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
             );
         }
         if let (Some(ev), Some(out)) = (log.eval_return, output) {
-            tr.save(out, ev)?;
+            if !tr.cfg.keep_best || ev > best {
+                best = ev;
+                tr.save(out, ev)?;
+            }
             if let Some(c) = curve {
                 plot::write_curve(c, &tr.cfg, &tr.epochs, scripted)?;
             }
@@ -635,7 +662,11 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
         last.eval_return = Some(rm);
     }
     if let Some(out) = output {
-        tr.save(out, rm)?;
+        if !tr.cfg.keep_best || rm > best {
+            tr.save(out, rm)?;
+        } else if verbose {
+            eprintln!("kept the best checkpoint ({best:.2}) in {}; the final policy evaluates to {rm:.2}", out.display());
+        }
     }
     if let Some(c) = curve {
         plot::write_curve(c, &tr.cfg, &tr.epochs, scripted)?;
