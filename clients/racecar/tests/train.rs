@@ -288,7 +288,7 @@ fn adversarial_observations_stay_in_the_normalized_budget() {
     tr.epoch().unwrap(); // normalizer statistics and a policy update under attack
     let mut venv = racecar::VecEnv::new(Task::Circle, 8, 99);
     for _ in 0..30 {
-        venv.step(&vec![[15.0, 0.3]; 8]);
+        venv.step(&[[15.0, 0.3]; 8]);
     }
     let (zc, za) = tr.observe(&venv.obs, 8).unwrap();
     let dev: Vec<f64> = zc.iter().zip(&za).map(|(a, b)| (a - b).abs()).collect();

@@ -198,7 +198,7 @@ impl Trainer {
         cs.extend_from_slice(&cfg.hidden);
         cs.push(1);
         let critic = Mlp::new(&cs);
-        let mut rng = Rng::new(crate::rng::mix_seed(&[cfg.seed, 0x7270_6f]));
+        let mut rng = Rng::new(crate::rng::mix_seed(&[cfg.seed, 0x0072_706f]));
         let mut theta = actor.init(&mut rng);
         let phi = critic.init(&mut rng);
         let mut norm = RunningNorm::new(d, cfg.obs_clip);
@@ -414,7 +414,7 @@ impl Trainer {
         let epoch = self.epochs.len() + 1;
         let mut eval_return = None;
         let last = self.steps_done >= self.cfg.steps;
-        if self.cfg.eval_every > 0 && (epoch % self.cfg.eval_every == 0) && !last {
+        if self.cfg.eval_every > 0 && epoch.is_multiple_of(self.cfg.eval_every) && !last {
             eval_return = Some(evaluate(&self.export_model(), self.cfg.task, self.cfg.eval_episodes, self.cfg.seed)?.0);
         }
         let ls = self.actor.split(&self.theta).1;
