@@ -204,7 +204,7 @@ fn check_range(spec: &ParamSpec, v: f64) -> Result<()> {
     Ok(())
 }
 
-fn choice<'a>(spec: &ParamSpec, given: &'a Option<String>) -> Result<String> {
+fn choice(spec: &ParamSpec, given: &Option<String>) -> Result<String> {
     let choices = spec.choices.clone().unwrap_or_default();
     match given {
         None => Ok(spec.default.as_str().unwrap_or_default().to_string()),
