@@ -105,35 +105,7 @@ pub struct DivergenceResponse {
 /// The two action modes `POST /v1/act` takes.
 pub const ACT_MODES: [&str; 2] = ["deterministic", "sample"];
 
-/// Validates a batch of observations against the policy and the row limit; errors name `field[r][i]`.
-pub fn validate_batch(field: &str, rows: &[Vec<f64>], model: &PolicyModel, limits: &Limits) -> Result<Vec<f32>> {
-    let d = model.obs_dim();
-    if rows.is_empty() {
-        return Err(Error::invalid(field, "must hold at least one row"));
-    }
-    if rows.len() > limits.max_rows {
-        return Err(Error::LimitExceeded {
-            field: field.into(),
-            message: format!("{} rows exceed the limit of {} per request", rows.len(), limits.max_rows),
-        });
-    }
-    let mut out = Vec::with_capacity(rows.len() * d);
-    for (r, row) in rows.iter().enumerate() {
-        if row.len() != d {
-            return Err(Error::invalid(format!("{field}[{r}]"), format!("has {} values, the policy takes {d}", row.len())));
-        }
-        for (i, v) in row.iter().enumerate() {
-            if !v.is_finite() {
-                return Err(Error::invalid(format!("{field}[{r}][{i}]"), "must be a finite number"));
-            }
-            if v.abs() > f32::MAX as f64 {
-                return Err(Error::invalid(format!("{field}[{r}][{i}]"), format!("{v} is outside the f32 range the policy computes in")));
-            }
-            out.push(*v as f32);
-        }
-    }
-    Ok(out)
-}
+pub use super::request::validate_batch;
 
 /// Runs `POST /v1/act` on `net` (any implementation of the policy).
 pub fn act(net: &dyn DifferentiablePolicy, req: &ActRequest, limits: &Limits) -> Result<ActResponse> {

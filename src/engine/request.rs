@@ -267,25 +267,8 @@ impl AttackRequest {
         }
 
         let d = model.obs_dim();
-        if self.observations.is_empty() {
-            return Err(Error::invalid("observations", "must hold at least one row"));
-        }
+        let observations = validate_batch("observations", &self.observations, model, limits)?;
         let rows = self.observations.len();
-        if rows > limits.max_rows {
-            return Err(Error::LimitExceeded {
-                field: "observations".into(),
-                message: format!("{rows} rows exceed the limit of {} per request", limits.max_rows),
-            });
-        }
-        let mut observations = Vec::with_capacity(rows * d);
-        for (r, row) in self.observations.iter().enumerate() {
-            if row.len() != d {
-                return Err(Error::invalid(format!("observations[{r}]"), format!("has {} values, the policy takes {d}", row.len())));
-            }
-            for (i, v) in row.iter().enumerate() {
-                observations.push(to_f32(&format!("observations[{r}][{i}]"), *v)?);
-            }
-        }
 
         let common = catalogue::common_parameters();
         let cp = |name: &str| common.iter().find(|p| p.name == name).unwrap().clone();
@@ -436,6 +419,36 @@ impl AttackRequest {
             include_actions: self.include_actions.unwrap_or(false),
         })
     }
+}
+
+/// Validates a batch of observations against the policy and the row limit; errors name `field[r][i]`.
+pub fn validate_batch(field: &str, rows: &[Vec<f64>], model: &PolicyModel, limits: &Limits) -> Result<Vec<f32>> {
+    let d = model.obs_dim();
+    if rows.is_empty() {
+        return Err(Error::invalid(field, "must hold at least one row"));
+    }
+    if rows.len() > limits.max_rows {
+        return Err(Error::LimitExceeded {
+            field: field.into(),
+            message: format!("{} rows exceed the limit of {} per request", rows.len(), limits.max_rows),
+        });
+    }
+    let mut out = Vec::with_capacity(rows.len() * d);
+    for (r, row) in rows.iter().enumerate() {
+        if row.len() != d {
+            return Err(Error::invalid(format!("{field}[{r}]"), format!("has {} values, the policy takes {d}", row.len())));
+        }
+        for (i, v) in row.iter().enumerate() {
+            if !v.is_finite() {
+                return Err(Error::invalid(format!("{field}[{r}][{i}]"), "must be a finite number"));
+            }
+            if v.abs() > f32::MAX as f64 {
+                return Err(Error::invalid(format!("{field}[{r}][{i}]"), format!("{v} is outside the f32 range the policy computes in")));
+            }
+            out.push(*v as f32);
+        }
+    }
+    Ok(out)
 }
 
 /// Parses a JSON attack request; errors name the offending field path.
