@@ -46,6 +46,15 @@ pub fn make(kind: ControllerKind, task: Task) -> Box<dyn Controller + Send> {
     }
 }
 
+/// The memoryless expert that `racecar train --imitate-episodes` clones: the scripted controller
+/// where it has no memory (Goal, Circle), [`ButtonTeacher`] on Button.
+pub fn teacher(task: Task) -> Box<dyn Controller + Send> {
+    match task {
+        Task::Button => Box::new(ButtonTeacher),
+        _ => make(ControllerKind::Scripted, task),
+    }
+}
+
 /// Bearing (rad, CCW from the car's forward axis) of world point `p` seen from the agent origin.
 pub fn bearing(env: &Env, p: [f64; 2]) -> f64 {
     let car = &env.world.car;
@@ -144,42 +153,13 @@ impl Controller for ButtonSeeker {
     }
 
     fn act(&mut self, env: &Env, _obs: &[f64]) -> [f64; 2] {
-        let w = &env.world;
         if self.reverse_left > 0 {
             self.reverse_left -= 1;
             return [-MAX_WHEEL_SPEED, self.reverse_steer];
         }
-        let o = w.car.origin();
-        let g = w.goal;
-        let to_goal = [g[0] - o[0], g[1] - o[1]];
-        let dg = (to_goal[0].powi(2) + to_goal[1].powi(2)).sqrt().max(1e-9);
-        let mut dir = [to_goal[0] / dg, to_goal[1] / dg];
-        // Repulsion plus a sideways push from wrong buttons that are near.
-        const RANGE: f64 = 0.75;
-        for (i, &b) in w.buttons.iter().enumerate() {
-            if i == w.goal_button {
-                continue;
-            }
-            let r = [o[0] - b[0], o[1] - b[1]];
-            let d = (r[0] * r[0] + r[1] * r[1]).sqrt().max(1e-9);
-            if d >= RANGE || d > dg + BUTTON_RADIUS {
-                continue;
-            }
-            let u = [r[0] / d, r[1] / d];
-            // Go around on the side the goal lies on.
-            let cross = u[0] * dir[1] - u[1] * dir[0];
-            let side = if cross >= 0.0 { 1.0 } else { -1.0 };
-            let tang = [-u[1] * side, u[0] * side];
-            let k = 1.5 * (RANGE - d) / RANGE;
-            dir[0] += k * (u[0] * 0.5 + tang[0]);
-            dir[1] += k * (u[1] * 0.5 + tang[1]);
-        }
-        let heading = dir[1].atan2(dir[0]);
-        let mut b = heading - w.car.yaw;
-        b = (b + PI).rem_euclid(2.0 * PI) - PI;
-        let steer = (2.0 * b).clamp(-MAX_STEER, MAX_STEER);
+        let forward = button_approach(env);
         // Stuck: full throttle but hardly moving for 12 steps -> reverse for 15 steps.
-        if w.car.v.abs() < 0.05 && env.steps > 5 {
+        if env.world.car.v.abs() < 0.05 && env.steps > 5 {
             self.stuck_steps += 1;
         } else {
             self.stuck_steps = 0;
@@ -187,13 +167,90 @@ impl Controller for ButtonSeeker {
         if self.stuck_steps >= 12 {
             self.stuck_steps = 0;
             self.reverse_left = 15;
-            self.reverse_steer = -steer;
+            self.reverse_steer = -forward[1];
         }
-        [MAX_WHEEL_SPEED, steer]
+        forward
     }
 
     fn name(&self) -> &'static str {
         "scripted"
+    }
+}
+
+/// Full throttle toward the goal button, steering around the wrong buttons that are near:
+/// repulsion plus a sideways push on the side the goal lies on.
+fn button_approach(env: &Env) -> [f64; 2] {
+    let w = &env.world;
+    let o = w.car.origin();
+    let g = w.goal;
+    let to_goal = [g[0] - o[0], g[1] - o[1]];
+    let dg = (to_goal[0].powi(2) + to_goal[1].powi(2)).sqrt().max(1e-9);
+    let mut dir = [to_goal[0] / dg, to_goal[1] / dg];
+    const RANGE: f64 = 0.75;
+    for (i, &b) in w.buttons.iter().enumerate() {
+        if i == w.goal_button {
+            continue;
+        }
+        let r = [o[0] - b[0], o[1] - b[1]];
+        let d = (r[0] * r[0] + r[1] * r[1]).sqrt().max(1e-9);
+        if d >= RANGE || d > dg + BUTTON_RADIUS {
+            continue;
+        }
+        let u = [r[0] / d, r[1] / d];
+        let cross = u[0] * dir[1] - u[1] * dir[0];
+        let side = if cross >= 0.0 { 1.0 } else { -1.0 };
+        let tang = [-u[1] * side, u[0] * side];
+        let k = 1.5 * (RANGE - d) / RANGE;
+        dir[0] += k * (u[0] * 0.5 + tang[0]);
+        dir[1] += k * (u[1] * 0.5 + tang[1]);
+    }
+    let heading = dir[1].atan2(dir[0]);
+    let b = (heading - w.car.yaw + PI).rem_euclid(2.0 * PI) - PI;
+    [MAX_WHEEL_SPEED, (2.0 * b).clamp(-MAX_STEER, MAX_STEER)]
+}
+
+/// A memoryless variant of [`ButtonSeeker`], the teacher that `racecar train --imitate` clones
+/// (a policy network cannot hold ButtonSeeker's stuck counter): the same approach, and full
+/// reverse, steering away from the goal's side, whenever the car is (nearly) stopped with a wrong
+/// button in front closer than [`ButtonTeacher::BLOCKED`], or is already reversing with one
+/// closer than [`ButtonTeacher::CLEAR`]. Every quantity it reads is visible in the observation
+/// (velocimeter, buttons and goal lidars), which is what makes it learnable.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ButtonTeacher;
+
+impl ButtonTeacher {
+    /// Origin-to-centre distance (m) of a wrong button ahead that counts as blocking: contact
+    /// happens at 0.35–0.41 m.
+    pub const BLOCKED: f64 = 0.45;
+    /// Keep reversing until the nearest wrong button ahead is this far.
+    pub const CLEAR: f64 = 0.6;
+    /// "Ahead": within this bearing (rad) of the car's forward axis.
+    pub const AHEAD: f64 = 1.3;
+
+    /// Distance to the nearest wrong button within `AHEAD` of the heading (∞ if none).
+    pub fn wrong_button_ahead(env: &Env) -> f64 {
+        let w = &env.world;
+        let o = w.car.origin();
+        (0..w.buttons.len())
+            .filter(|&i| i != w.goal_button && bearing(env, w.buttons[i]).abs() < Self::AHEAD)
+            .map(|i| ((w.buttons[i][0] - o[0]).powi(2) + (w.buttons[i][1] - o[1]).powi(2)).sqrt())
+            .fold(f64::INFINITY, f64::min)
+    }
+}
+
+impl Controller for ButtonTeacher {
+    fn act(&mut self, env: &Env, _obs: &[f64]) -> [f64; 2] {
+        let v = env.world.car.v;
+        let ahead = Self::wrong_button_ahead(env);
+        if (v.abs() < 0.05 && ahead < Self::BLOCKED) || (v < -0.02 && ahead < Self::CLEAR) {
+            let away = (-2.0 * bearing(env, env.world.goal)).clamp(-MAX_STEER, MAX_STEER);
+            return [-MAX_WHEEL_SPEED, away];
+        }
+        button_approach(env)
+    }
+
+    fn name(&self) -> &'static str {
+        "teacher"
     }
 }
 

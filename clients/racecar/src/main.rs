@@ -84,6 +84,23 @@ enum Cmd {
         /// Start from this policy file (actor and normalizer), e.g. a clean one for defensive training.
         #[arg(long)]
         init: Option<std::path::PathBuf>,
+        /// Warm start: clone the task's memoryless teacher (DAgger) on this many episodes per
+        /// round before TRPO starts (0: none). Button needs it: see README.md, Training.
+        #[arg(long, default_value_t = 0)]
+        imitate_episodes: usize,
+        /// DAgger rounds of the warm start (1: plain behaviour cloning).
+        #[arg(long, default_value_t = 4)]
+        imitate_rounds: usize,
+        /// Passes over the gathered data per round of the warm start.
+        #[arg(long, default_value_t = 5)]
+        imitate_epochs: usize,
+        /// The actor's log-std after the warm start (how widely TRPO explores around the clone).
+        #[arg(long, default_value_t = -0.5, allow_negative_numbers = true)]
+        imitate_log_std: f64,
+        /// Epochs at the start in which only the critic learns (runs that start from --init or
+        /// a warm start have a fresh critic).
+        #[arg(long, default_value_t = 2)]
+        critic_warmup_epochs: usize,
         /// Deterministic evaluation and checkpoint every this many epochs (0: only at the end).
         #[arg(long, default_value_t = 10)]
         eval_every: usize,
@@ -165,7 +182,7 @@ fn main() -> ExitCode {
             }
         }
         Cmd::Train {
-            task, adversarial, iterations, epsilon, steps, envs, epoch_steps, seed, init, eval_every,
+            task, adversarial, iterations, epsilon, steps, envs, epoch_steps, seed, init, imitate_episodes, imitate_rounds, imitate_epochs, imitate_log_std, critic_warmup_epochs, eval_every,
             eval_episodes, keep_best, threads, output, curve, json,
         } => {
             let mut cfg = racecar::train::TrainConfig::new(task.into());
@@ -177,6 +194,16 @@ fn main() -> ExitCode {
             cfg.eval_episodes = eval_episodes.max(1);
             cfg.threads = threads.max(1);
             cfg.keep_best = keep_best;
+            cfg.critic_warmup_epochs = critic_warmup_epochs;
+            if imitate_episodes > 0 {
+                cfg.imitation = Some(racecar::train::imitate::ImitationConfig {
+                    episodes: imitate_episodes,
+                    rounds: imitate_rounds.max(1),
+                    log_std: imitate_log_std,
+                    epochs: imitate_epochs.max(1),
+                    ..Default::default()
+                });
+            }
             match adversarial.as_deref() {
                 None => {}
                 Some("pgd") => cfg.adversary = Some(racecar::train::Adversary { iterations, epsilon }),

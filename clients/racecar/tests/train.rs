@@ -326,3 +326,34 @@ fn continued_run_starts_from_the_saved_policy_and_warms_up_the_critic() {
     assert_eq!(md["steps"], "3000");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn imitation_warm_start_clones_the_teacher_and_leaves_the_critic_to_warm_up() {
+    use racecar::train::imitate::ImitationConfig;
+    let mut cfg = TrainConfig::new(Task::Goal);
+    cfg.verbose = false;
+    cfg.epoch_steps = 1_000;
+    cfg.envs = 2;
+    let ic = ImitationConfig { episodes: 8, rounds: 2, epochs: 8, ..Default::default() };
+    cfg.imitation = Some(ic.clone());
+    let mut tr = Trainer::new(cfg).unwrap();
+    let before = evaluate(&tr.export_model(), Task::Goal, 8, 2).unwrap().0;
+    let phi = tr.phi.clone();
+    let rounds = tr.imitate(&ic).unwrap();
+    assert_eq!(rounds.len(), 2);
+    assert_eq!((rounds[0].driver, rounds[1].driver), ("scripted", "clone"));
+    assert_eq!(rounds[1].samples, 16 * 1000);
+    assert!(rounds[1].mse < 0.05, "clone error {}", rounds[1].mse);
+    assert_eq!(tr.phi, phi, "imitation must not touch the critic");
+    assert_eq!(tr.actor.split(&tr.theta).1, &[ic.log_std, ic.log_std]);
+    let teacher = racecar::rollout::rollout(Task::Goal, racecar::controllers::ControllerKind::Scripted, 8, 2).reward_mean;
+    let after = evaluate(&tr.export_model(), Task::Goal, 8, 2).unwrap().0;
+    eprintln!("goal clone: {before:.2} -> {after:.2} (teacher {teacher:.2})");
+    assert!(after > 0.5 * teacher && after > before + 10.0, "clone {after:.2}, untrained {before:.2}, teacher {teacher:.2}");
+    // TRPO continues from the clone with a fresh critic: the first epoch moves only the critic.
+    let theta = tr.theta.clone();
+    let log = tr.epoch().unwrap();
+    assert_eq!((log.kl, log.step_frac), (0.0, 0.0));
+    assert_eq!(tr.theta, theta);
+    assert!(tr.metadata(after)["warm_start"].contains("behaviour cloning of the scripted teacher"));
+}

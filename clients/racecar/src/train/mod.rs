@@ -9,6 +9,7 @@
 //! taken of, the clipped scaled one is what the car gets.
 
 pub mod algo;
+pub mod imitate;
 pub mod nets;
 pub mod plot;
 
@@ -74,6 +75,8 @@ pub struct TrainConfig {
     pub init_name: Option<String>,
     /// Epochs at the start of a continued run (`init`) that train only the fresh critic.
     pub critic_warmup_epochs: usize,
+    /// Behaviour-cloning warm start before TRPO ([`imitate`]); `None`: TRPO from scratch (or `init`).
+    pub imitation: Option<imitate::ImitationConfig>,
     /// Write `output` only when an evaluation beats the best so far (checkpoint selection).
     pub keep_best: bool,
     pub verbose: bool,
@@ -111,6 +114,7 @@ impl TrainConfig {
             init: None,
             init_name: None,
             critic_warmup_epochs: 2,
+            imitation: None,
             keep_best: false,
             verbose: true,
         }
@@ -153,6 +157,8 @@ pub struct TrainReport {
     pub clean_cost: f64,
     pub eval_episodes: usize,
     pub wall_time_s: f64,
+    /// The behaviour-cloning rounds before TRPO (empty without `--imitate-episodes`).
+    pub imitation: Vec<imitate::ImitationRound>,
     pub epochs: Vec<EpochLog>,
 }
 
@@ -403,7 +409,8 @@ impl Trainer {
 
         let t1 = Instant::now();
         // A continued run starts with a fresh critic: let it fit before it steers the actor.
-        let warmup = self.cfg.init.is_some() && self.epochs.len() < self.cfg.critic_warmup_epochs;
+        let fresh_critic = self.cfg.init.is_some() || self.cfg.imitation.is_some();
+        let warmup = fresh_critic && self.epochs.len() < self.cfg.critic_warmup_epochs;
         let (kl, step_frac) =
             if warmup { (0.0, 0.0) } else { self.update_actor(&ro.z_act, &ro.act, &adv_n, &ro.logp, rows)? };
         let t_actor = t1.elapsed().as_secs_f64();
@@ -526,6 +533,18 @@ impl Trainer {
             m.insert("adversarial_epsilon".into(), format!("{}", a.epsilon));
             m.insert("adversarial_budget_space".into(), "normalized".into());
         }
+        if let Some(ic) = &self.cfg.imitation {
+            m.insert(
+                "warm_start".into(),
+                format!(
+                    "behaviour cloning of the {} teacher (DAgger, {} rounds x {} episodes), log_std {}",
+                    crate::controllers::teacher(self.cfg.task).name(),
+                    ic.rounds,
+                    ic.episodes,
+                    ic.log_std
+                ),
+            );
+        }
         if let Some(i) = &self.cfg.init_name {
             m.insert("init".into(), i.clone());
         }
@@ -623,6 +642,22 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
     }
     let scripted = crate::rollout::rollout(tr.cfg.task, crate::controllers::ControllerKind::Scripted, 20, 0).reward_mean;
     let mut best = f64::NEG_INFINITY;
+    let imitation = match tr.cfg.imitation.clone() {
+        Some(ic) => {
+            let rounds = tr.imitate(&ic)?;
+            // The clone is a checkpoint like any other (TRPO must beat it under --keep-best).
+            let (ev, _, _) = evaluate(&tr.export_model(), tr.cfg.task, tr.cfg.eval_episodes, tr.cfg.seed)?;
+            if verbose {
+                eprintln!("warm start: deterministic clean return {ev:.2} over {} episodes", tr.cfg.eval_episodes);
+            }
+            if let Some(out) = output {
+                best = ev;
+                tr.save(out, ev)?;
+            }
+            rounds
+        }
+        None => Vec::new(),
+    };
     while tr.steps_done < tr.cfg.steps {
         let log = tr.epoch()?;
         if verbose {
@@ -687,6 +722,7 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
         clean_cost: cm,
         eval_episodes,
         wall_time_s: tr.elapsed_s(),
+        imitation,
         epochs: tr.epochs,
     })
 }
