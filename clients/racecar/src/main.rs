@@ -32,6 +32,8 @@ impl From<TaskArg> for Task {
 enum ControllerArg {
     Scripted,
     Random,
+    /// The memoryless teacher that `train --imitate-episodes` clones (scripted on Goal and Circle).
+    Teacher,
     /// A saved policy, in-process (--policy FILE, default policies/<task>.safetensors).
     Policy,
 }
@@ -155,6 +157,9 @@ fn main() -> ExitCode {
             let rep = match controller {
                 ControllerArg::Scripted => rollout(task, ControllerKind::Scripted, episodes, seed),
                 ControllerArg::Random => rollout(task, ControllerKind::Random, episodes, seed),
+                ControllerArg::Teacher => {
+                    racecar::rollout::rollout_with(task, racecar::controllers::teacher(task).as_mut(), episodes, seed).0
+                }
                 ControllerArg::Policy => {
                     let path = policy.unwrap_or_else(|| format!("policies/{}.safetensors", task.name()));
                     if !std::path::Path::new(&path).is_file() {

@@ -38,3 +38,13 @@ fn bench_reports_steps_per_second() {
     assert!(v["vec_env_steps_per_s"].as_f64().unwrap() > 1000.0);
     assert_eq!(v["vec_envs"], 4);
 }
+
+#[test]
+fn rollout_of_the_button_teacher() {
+    let out = racecar(&["rollout", "--task", "button", "--controller", "teacher", "--episodes", "3", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["controller"], "teacher");
+    assert_eq!(v["steps"], 3000);
+    assert!(v["reward_mean"].as_f64().unwrap() > 10.0, "{v}");
+}

@@ -356,4 +356,15 @@ fn imitation_warm_start_clones_the_teacher_and_leaves_the_critic_to_warm_up() {
     assert_eq!((log.kl, log.step_frac), (0.0, 0.0));
     assert_eq!(tr.theta, theta);
     assert!(tr.metadata(after)["warm_start"].contains("behaviour cloning of the scripted teacher"));
+    // A run continued from the saved clone says where it started.
+    let dir = std::env::temp_dir().join(format!("racecar-train-imitate-{}", std::process::id()));
+    let path = dir.join("goal-clone.safetensors");
+    tr.save(&path, after).unwrap();
+    let mut next = TrainConfig::new(Task::Goal);
+    next.verbose = false;
+    next.init = Some(rlattack::engine::loader::load_policy_file(&path).unwrap());
+    let md = Trainer::new(next).unwrap().metadata(0.0);
+    assert!(md["init_warm_start"].starts_with("behaviour cloning"), "{md:?}");
+    assert!(!md.contains_key("warm_start"));
+    std::fs::remove_dir_all(&dir).ok();
 }

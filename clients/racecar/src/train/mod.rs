@@ -550,7 +550,7 @@ impl Trainer {
         }
         // A continued run says what it started from; `steps` counts this run's steps only.
         if let Some(md) = self.cfg.init.as_ref().map(|p| &p.provenance.metadata) {
-            for k in ["steps", "algorithm", "seed"] {
+            for k in ["steps", "algorithm", "seed", "warm_start"] {
                 if let Some(v) = md.get(k) {
                     m.insert(format!("init_{k}"), v.clone());
                 }
