@@ -355,7 +355,7 @@ fn imitation_warm_start_clones_the_teacher_and_leaves_the_critic_to_warm_up() {
     let log = tr.epoch().unwrap();
     assert_eq!((log.kl, log.step_frac), (0.0, 0.0));
     assert_eq!(tr.theta, theta);
-    assert!(tr.metadata(after)["warm_start"].contains("behaviour cloning of the scripted teacher"));
+    assert!(tr.metadata(after)["warm_start"].contains("behaviour cloning of the scripted controller"));
     // A run continued from the saved clone says where it started.
     let dir = std::env::temp_dir().join(format!("racecar-train-imitate-{}", std::process::id()));
     let path = dir.join("goal-clone.safetensors");

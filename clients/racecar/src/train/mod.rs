@@ -537,7 +537,7 @@ impl Trainer {
             m.insert(
                 "warm_start".into(),
                 format!(
-                    "behaviour cloning of the {} teacher (DAgger, {} rounds x {} episodes), log_std {}",
+                    "behaviour cloning of the {} controller (DAgger, {} rounds x {} episodes), log_std {}",
                     crate::controllers::teacher(self.cfg.task).name(),
                     ic.rounds,
                     ic.episodes,
