@@ -368,3 +368,30 @@ fn imitation_warm_start_clones_the_teacher_and_leaves_the_critic_to_warm_up() {
     assert!(!md.contains_key("warm_start"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn train_with_a_warm_start_reports_the_rounds_and_writes_the_clone_first() {
+    use racecar::train::imitate::ImitationConfig;
+    let mut cfg = TrainConfig::new(Task::Goal);
+    cfg.verbose = false;
+    cfg.epoch_steps = 500;
+    cfg.envs = 1;
+    cfg.steps = 500;
+    cfg.eval_every = 0;
+    cfg.eval_episodes = 2;
+    cfg.keep_best = true;
+    cfg.imitation = Some(ImitationConfig { episodes: 3, rounds: 1, epochs: 4, ..Default::default() });
+    let dir = std::env::temp_dir().join(format!("racecar-train-warm-{}", std::process::id()));
+    let out = dir.join("goal.safetensors");
+    let rep = racecar::train::train(cfg, Some(&out), None).unwrap();
+    assert_eq!(rep.imitation.len(), 1);
+    assert_eq!(rep.imitation[0].samples, 3000);
+    // The clone was written right after the warm start; one critic-only epoch later the file is
+    // still a warm-started policy (the clone, or the same actor if it now evaluates higher).
+    let saved = rlattack::engine::loader::load_policy_file(&out).unwrap();
+    let md = &saved.provenance.metadata;
+    assert!(md["warm_start"].contains("1 rounds x 3 episodes"), "{md:?}");
+    let clone_return: f64 = md["clean_return"].parse().unwrap();
+    assert!(clone_return > 10.0, "the Goal clone should drive to goals: {clone_return}");
+    std::fs::remove_dir_all(&dir).ok();
+}
