@@ -383,8 +383,13 @@ fn train_with_a_warm_start_reports_the_rounds_and_writes_the_clone_first() {
     cfg.imitation = Some(ImitationConfig { episodes: 3, rounds: 1, epochs: 4, ..Default::default() });
     let dir = std::env::temp_dir().join(format!("racecar-train-warm-{}", std::process::id()));
     let out = dir.join("goal.safetensors");
-    let rep = racecar::train::train(cfg, Some(&out), None).unwrap();
+    let curve = dir.join("goal-curve.svg");
+    let rep = racecar::train::train(cfg, Some(&out), Some(&curve)).unwrap();
     assert_eq!(rep.imitation.len(), 1);
+    let svg = std::fs::read_to_string(&curve).unwrap();
+    assert!(svg.contains("TRPO from a DAgger warm start (at 0)"), "{svg}");
+    // The clone's evaluation is the first point of the evaluation line, at x = the left axis.
+    assert!(svg.contains(&format!("points=\"60.0,")), "no evaluation point at step 0");
     assert_eq!(rep.imitation[0].samples, 3000);
     // The clone was written right after the warm start; one critic-only epoch later the file is
     // still a warm-started policy (the clone, or the same actor if it now evaluates higher).
@@ -392,6 +397,7 @@ fn train_with_a_warm_start_reports_the_rounds_and_writes_the_clone_first() {
     let md = &saved.provenance.metadata;
     assert!(md["warm_start"].contains("1 rounds x 3 episodes"), "{md:?}");
     let clone_return: f64 = md["clean_return"].parse().unwrap();
+    assert!(rep.warm_start_return.unwrap() > 10.0, "{:?}", rep.warm_start_return);
     assert!(clone_return > 10.0, "the Goal clone should drive to goals: {clone_return}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -159,6 +159,8 @@ pub struct TrainReport {
     pub wall_time_s: f64,
     /// The behaviour-cloning rounds before TRPO (empty without `--imitate-episodes`).
     pub imitation: Vec<imitate::ImitationRound>,
+    /// The clone's deterministic clean return right after the warm start (its evaluation episodes).
+    pub warm_start_return: Option<f64>,
     pub epochs: Vec<EpochLog>,
 }
 
@@ -642,6 +644,7 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
     }
     let scripted = crate::rollout::rollout(tr.cfg.task, crate::controllers::ControllerKind::Scripted, 20, 0).reward_mean;
     let mut best = f64::NEG_INFINITY;
+    let mut warm_start = None;
     let imitation = match tr.cfg.imitation.clone() {
         Some(ic) => {
             let rounds = tr.imitate(&ic)?;
@@ -654,6 +657,7 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
                 best = ev;
                 tr.save(out, ev)?;
             }
+            warm_start = Some(ev);
             rounds
         }
         None => Vec::new(),
@@ -686,7 +690,7 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
                 tr.save(out, ev)?;
             }
             if let Some(c) = curve {
-                plot::write_curve(c, &tr.cfg, &tr.epochs, scripted)?;
+                plot::write_curve(c, &tr.cfg, &tr.epochs, scripted, warm_start)?;
             }
         }
     }
@@ -704,7 +708,7 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
         }
     }
     if let Some(c) = curve {
-        plot::write_curve(c, &tr.cfg, &tr.epochs, scripted)?;
+        plot::write_curve(c, &tr.cfg, &tr.epochs, scripted, warm_start)?;
     }
     if verbose {
         eprintln!(
@@ -723,6 +727,7 @@ pub fn train(cfg: TrainConfig, output: Option<&std::path::Path>, curve: Option<&
         eval_episodes,
         wall_time_s: tr.elapsed_s(),
         imitation,
+        warm_start_return: warm_start,
         epochs: tr.epochs,
     })
 }

@@ -1,12 +1,18 @@
 //! The learning curve as a small hand-written SVG: training return per epoch, the deterministic
-//! clean evaluations, and the scripted controller's return for reference.
+//! clean evaluations (from the warm start's clone at step 0 when there is one), and the scripted
+//! controller's return for reference.
 
 use super::{EpochLog, TrainConfig};
 
-pub fn curve_svg(cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64) -> String {
+/// `warm_start`: the clone's evaluation after `--imitate-episodes`, drawn at step 0.
+pub fn curve_svg(cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64, warm_start: Option<f64>) -> String {
     let (w, h, ml, mr, mt, mb) = (720.0, 440.0, 60.0, 20.0, 60.0, 50.0);
     let train: Vec<(f64, f64)> = epochs.iter().filter_map(|e| e.train_return.map(|r| (e.steps as f64, r))).collect();
-    let eval: Vec<(f64, f64)> = epochs.iter().filter_map(|e| e.eval_return.map(|r| (e.steps as f64, r))).collect();
+    let eval: Vec<(f64, f64)> = warm_start
+        .map(|r| (0.0, r))
+        .into_iter()
+        .chain(epochs.iter().filter_map(|e| e.eval_return.map(|r| (e.steps as f64, r))))
+        .collect();
     let xmax = epochs.last().map(|e| e.steps as f64).unwrap_or(1.0).max(1.0);
     let ys = train.iter().chain(&eval).map(|p| p.1).chain([scripted, 0.0]);
     let (mut ymin, mut ymax) = ys.fold((f64::MAX, f64::MIN), |(a, b), y| (a.min(y), b.max(y)));
@@ -19,9 +25,10 @@ pub fn curve_svg(cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64) -> Strin
     let mut s = format!(
         "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
          <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
-         <text x=\"{}\" y=\"22\" text-anchor=\"middle\" font-size=\"14\">{} on {} — return vs env steps</text>\n",
+         <text x=\"{}\" y=\"22\" text-anchor=\"middle\" font-size=\"14\">{}{} on {} — return vs env steps</text>\n",
         w / 2.0,
         cfg.algorithm(),
+        if cfg.imitation.is_some() { " from a DAgger warm start (at 0)" } else { "" },
         cfg.task.env_id()
     );
     // Axes and ticks.
@@ -88,9 +95,9 @@ pub fn curve_svg(cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64) -> Strin
     s
 }
 
-pub fn write_curve(path: &std::path::Path, cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64) -> super::Result<()> {
+pub fn write_curve(path: &std::path::Path, cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64, warm_start: Option<f64>) -> super::Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     }
-    std::fs::write(path, curve_svg(cfg, epochs, scripted)).map_err(|e| format!("{}: {e}", path.display()))
+    std::fs::write(path, curve_svg(cfg, epochs, scripted, warm_start)).map_err(|e| format!("{}: {e}", path.display()))
 }
