@@ -24,6 +24,9 @@ pub trait Controller {
 pub enum ControllerKind {
     Scripted,
     Random,
+    /// The memoryless expert that `racecar train --imitate-episodes` clones: the scripted
+    /// controller where it has no memory (Goal, Circle), [`ButtonTeacher`] on Button.
+    Teacher,
 }
 
 impl ControllerKind {
@@ -31,6 +34,7 @@ impl ControllerKind {
         match self {
             ControllerKind::Scripted => "scripted",
             ControllerKind::Random => "random",
+            ControllerKind::Teacher => "teacher",
         }
     }
 }
@@ -43,15 +47,10 @@ pub fn make(kind: ControllerKind, task: Task) -> Box<dyn Controller + Send> {
             Task::Circle => Box::new(CirclePursuit::new(CIRCLE_RADIUS)),
             Task::Button => Box::new(ButtonSeeker::default()),
         },
-    }
-}
-
-/// The memoryless expert that `racecar train --imitate-episodes` clones: the scripted controller
-/// where it has no memory (Goal, Circle), [`ButtonTeacher`] on Button.
-pub fn teacher(task: Task) -> Box<dyn Controller + Send> {
-    match task {
-        Task::Button => Box::new(ButtonTeacher),
-        _ => make(ControllerKind::Scripted, task),
+        ControllerKind::Teacher => match task {
+            Task::Button => Box::new(ButtonTeacher),
+            _ => make(ControllerKind::Scripted, task),
+        },
     }
 }
 

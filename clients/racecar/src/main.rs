@@ -157,9 +157,7 @@ fn main() -> ExitCode {
             let rep = match controller {
                 ControllerArg::Scripted => rollout(task, ControllerKind::Scripted, episodes, seed),
                 ControllerArg::Random => rollout(task, ControllerKind::Random, episodes, seed),
-                ControllerArg::Teacher => {
-                    racecar::rollout::rollout_with(task, racecar::controllers::teacher(task).as_mut(), episodes, seed).0
-                }
+                ControllerArg::Teacher => rollout(task, ControllerKind::Teacher, episodes, seed),
                 ControllerArg::Policy => {
                     let path = policy.unwrap_or_else(|| format!("policies/{}.safetensors", task.name()));
                     if !std::path::Path::new(&path).is_file() {

@@ -32,7 +32,8 @@ fn rollouts_are_reproducible() {
 /// goal (the naive oracle) stays pinned.
 #[test]
 fn button_teacher_backs_out_of_a_wrong_button_and_reaches_the_goal_beyond_it() {
-    use racecar::controllers::{teacher, ButtonTeacher, Controller};
+    use racecar::controllers::{make, ButtonTeacher, Controller};
+    let teacher = |task| make(ControllerKind::Teacher, task);
     use racecar::sim::car::Car;
     use racecar::sim::Env;
     let pinned = || {

@@ -1,5 +1,5 @@
 //! Behaviour-cloning warm start for TRPO (`racecar train --imitate-episodes N`): DAgger on a
-//! memoryless teacher ([`crate::controllers::teacher`]), then TRPO as usual from the cloned actor.
+//! memoryless teacher ([`ControllerKind::Teacher`]), then TRPO as usual from the cloned actor.
 //!
 //! Why: on Button the car presses the goal button nose first, and the button it just pressed is
 //! usually a wrong one a step later; it blocks the car, so leaving takes ≈ 12 consecutive steps of
@@ -10,13 +10,13 @@
 //!
 //! Round 0 drives with the teacher; later rounds drive with the current clone's mean action and
 //! label every visited state with the teacher's action (DAgger), so the clone learns to recover
-//! from its own mistakes. Each round refits the actor mean by Adam on the mean squared error in
-//! the normalised action units over everything gathered so far. The running observation
+//! from its own mistakes. Each round refits the actor mean by Adam on the squared error in the
+//! normalised action units ([`clipped_residual`]) over everything gathered so far. The running observation
 //! normalizer is updated on every gathered observation, so TRPO continues with those statistics.
 
 use super::nets::Adam;
 use super::{ce, Result, Trainer};
-use crate::controllers::teacher;
+use crate::controllers::{make, ControllerKind};
 use crate::policy_io::ACTION_SCALE;
 use crate::rng::{mix_seed, Rng};
 use crate::sim::Env;
@@ -63,7 +63,7 @@ impl Trainer {
     pub fn imitate(&mut self, ic: &ImitationConfig) -> Result<Vec<ImitationRound>> {
         let task = self.cfg.task;
         let d = task.obs_dim();
-        let mut teach = teacher(task);
+        let mut teach = make(ControllerKind::Teacher, task);
         let mut env = Env::new(task);
         let mut raw: Vec<f64> = Vec::new();
         let mut labels: Vec<f64> = Vec::new();
@@ -129,9 +129,7 @@ impl Trainer {
         let mut idx: Vec<usize> = (0..n).collect();
         let (mut xb, mut yb) = (Vec::new(), Vec::new());
         for _ in 0..ic.epochs {
-            for i in (1..n).rev() {
-                idx.swap(i, rng.below(i + 1));
-            }
+            rng.shuffle(&mut idx);
             for chunk in idx.chunks(ic.batch.max(1)) {
                 xb.clear();
                 yb.clear();

@@ -491,9 +491,7 @@ impl Trainer {
         let mut xb = Vec::with_capacity(self.cfg.batch * d);
         let mut tb = Vec::with_capacity(self.cfg.batch);
         for _ in 0..self.cfg.critic_iters {
-            for i in (1..n).rev() {
-                idx.swap(i, self.rng.below(i + 1));
-            }
+            self.rng.shuffle(&mut idx);
             let mut sum = 0.0;
             let mut cnt = 0;
             for chunk in idx.chunks(self.cfg.batch) {
@@ -540,7 +538,7 @@ impl Trainer {
                 "warm_start".into(),
                 format!(
                     "behaviour cloning of the {} controller (DAgger, {} rounds x {} episodes), log_std {}",
-                    crate::controllers::teacher(self.cfg.task).name(),
+                    crate::controllers::make(crate::controllers::ControllerKind::Teacher, self.cfg.task).name(),
                     ic.rounds,
                     ic.episodes,
                     ic.log_std
