@@ -5,6 +5,7 @@ use super::divergence::{self, Gauss};
 use super::model::{DistBatch, DistKind, Head, PolicyModel};
 use super::request::ActionInfo;
 use super::rng::Rng;
+use crate::error::Result;
 use serde::{Deserialize, Serialize};
 
 /// Diagnostics of one observation. Divergences are in nats, from the clean distribution P to the
@@ -142,11 +143,16 @@ pub fn diagnose(
     nan: &[u32],
     js_samples: usize,
     seed: u64,
-) -> Diagnostics {
+    cancel: &(dyn Fn() -> bool + Sync),
+) -> Result<Diagnostics> {
     let d = model.obs_dim();
     let rows = clean.rows;
     let mut per = Vec::with_capacity(rows);
     for r in 0..rows {
+        // The Monte-Carlo JS of one row is up to js_samples draws: poll between rows.
+        if cancel() {
+            return Err(crate::Error::Cancelled { message: "the request was cancelled".into() });
+        }
         let mut rng = Rng::for_values(seed, 0x6a73, &x[r * d..(r + 1) * d]);
         let mut o = row_divergences(model, clean, adv, r, js_samples, &mut rng);
         let delta = x0[r * d..(r + 1) * d].iter().zip(&x[r * d..(r + 1) * d]).map(|(a, b)| (*b as f64 - *a as f64).abs());
@@ -178,11 +184,11 @@ pub fn diagnose(
         action_shift: mean_of(&|o| o.action_shift),
     };
     let categorical = model.kind() == DistKind::Categorical;
-    Diagnostics {
+    Ok(Diagnostics {
         nan_gradients: per.iter().map(|o| o.nan_gradients as u64).sum(),
         per_observation: per,
         mean,
         js_method: if categorical { "exact".into() } else { "monte_carlo".into() },
         js_samples: if categorical { 0 } else { js_samples },
-    }
+    })
 }

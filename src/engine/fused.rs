@@ -65,6 +65,10 @@ pub struct FusedMlp {
     relu: bool,
 }
 
+/// Scratch a thread keeps between calls (4 MiB): enough for the attack's 64-row blocks of any
+/// policy up to ~8000 units of total padded width; larger calls allocate and free their own.
+const SCRATCH_KEEP_FLOATS: usize = 1 << 20;
+
 thread_local! {
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
@@ -103,9 +107,14 @@ impl FusedMlp {
         if obs.len() != rows * d {
             return Err(Error::internal(format!("fused forward: {} values for {rows} rows of {d}", obs.len())));
         }
+        let need = self.scratch_len(rows);
+        if need > SCRATCH_KEEP_FLOATS {
+            // Too large to keep per thread: this call's own buffer, freed when it returns.
+            let mut buf = vec![0.0f32; need];
+            return dispatch(self, obs, rows, &mut buf, vjp);
+        }
         SCRATCH.with(|cell| {
             let mut buf = cell.borrow_mut();
-            let need = self.scratch_len(rows);
             if buf.len() < need {
                 buf.resize(need, 0.0);
             }

@@ -1,10 +1,13 @@
 //! Policy files: rlattack's safetensors format (OmniSafe's tensor names plus a metadata header),
 //! OmniSafe `.pt` checkpoints and Stable-Baselines3 PPO `policy.pth` files.
 //!
-//! Every error names the tensor that is missing or the shape that is wrong; candle's own error
-//! text (which can carry a backtrace) never reaches the caller.
+//! Every error names the tensor that is missing or the shape that is wrong. Nothing in a file is
+//! trusted: declared shapes are checked against [`LoadLimits`] and against the bytes really
+//! present before anything is allocated for them, PyTorch pickles are read by the bounded
+//! [`super::pickle`] reader (nothing is executed), and zips are read in memory.
 
 use super::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
+use super::torchfile;
 use crate::error::{Error, Result};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -15,35 +18,139 @@ pub const FORMAT_V1: &str = "rlattack-policy-v1";
 /// Named f32 tensors: name → (shape, values).
 pub type TensorMap = HashMap<String, (Vec<usize>, Vec<f32>)>;
 
-/// Loads a policy file of any supported format, detected from its content.
-pub fn load_policy_file(path: &Path) -> Result<PolicyModel> {
-    let bytes = std::fs::read(path)
-        .map_err(|e| Error::format(format!("cannot read {}: {}", path.display(), e.kind())))?;
-    if is_zip(&bytes) {
-        return load_pth(path);
-    }
-    load_safetensors(&bytes)
+/// What one policy file may hold, checked on the declared shapes before any tensor is copied.
+///
+/// The defaults fit every MLP policy of the RL libraries we read (a few layers of ≤ 1024 units)
+/// with a wide margin; the service's `--max-layers`, `--max-policy-params` and
+/// `--max-policy-memory` set them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoadLimits {
+    /// Linear layers in the mean network. candle's backward pass recurses once per graph node,
+    /// so depth is bounded for the stack's sake (see [`MAX_LAYERS_CEILING`]).
+    pub max_layers: usize,
+    /// Parameters (elements of all tensors) in one file.
+    pub max_params: usize,
+    /// Estimated resident bytes of the loaded policy (both backends, padding included).
+    pub max_memory_bytes: u64,
 }
 
-/// Loads a policy from bytes (an upload). PyTorch zips go through a private temporary file,
-/// because candle's pickle reader works on paths.
-pub fn load_policy_bytes(bytes: &[u8]) -> Result<PolicyModel> {
-    if !is_zip(bytes) {
-        return load_safetensors(bytes);
+/// The largest `max_layers` the service accepts: at this depth candle's recursive backward pass
+/// stays well inside the workers' stacks ([`WORKER_STACK_BYTES`]).
+pub const MAX_LAYERS_CEILING: usize = 1024;
+/// Stack of the engine's worker threads: room for candle's recursion at [`MAX_LAYERS_CEILING`].
+pub const WORKER_STACK_BYTES: usize = 16 << 20;
+
+impl Default for LoadLimits {
+    fn default() -> Self {
+        LoadLimits { max_layers: 64, max_params: 8 << 20, max_memory_bytes: 1 << 30 }
     }
-    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let path = std::env::temp_dir().join(format!("rlattack-upload-{}-{n}.pth", std::process::id()));
-    // create_new: never follow or reuse something already at that path.
-    let staged = std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .open(&path)
-        .and_then(|mut f| std::io::Write::write_all(&mut f, bytes));
-    staged.map_err(|e| Error::internal(format!("cannot stage upload: {}", e.kind())))?;
-    let result = load_pth(&path);
-    let _ = std::fs::remove_file(&path);
-    result
+}
+
+fn limit_error(field: &str, message: String) -> Error {
+    Error::LimitExceeded { field: field.into(), message }
+}
+
+impl LoadLimits {
+    /// Checks declared tensor shapes (name, shape) before anything is allocated for them.
+    pub fn check_declared<'s>(&self, shapes: impl IntoIterator<Item = (&'s str, &'s [usize])>) -> Result<()> {
+        let mut params: u128 = 0;
+        let mut matrices = 0usize;
+        let mut memory: u128 = 0;
+        for (name, shape) in shapes {
+            let n = shape.iter().fold(1u128, |a, &d| a.saturating_mul(d as u128));
+            params = params.saturating_add(n);
+            if shape.len() == 2 && !name.contains("normalizer") {
+                matrices += 1;
+                memory = memory.saturating_add(matrix_resident_bytes(shape[0], shape[1]) as u128);
+            } else {
+                memory = memory.saturating_add(n.saturating_mul(8));
+            }
+        }
+        if params > self.max_params as u128 {
+            return Err(limit_error(
+                "max_policy_params",
+                format!("the policy file declares {params} parameters; this server loads at most {} (--max-policy-params)", self.max_params),
+            ));
+        }
+        // Mean layers plus a possible log-std head and value/critic matrices beside them.
+        if matrices > 2 * self.max_layers + 2 {
+            return Err(limit_error(
+                "max_layers",
+                format!("the policy file declares {matrices} weight matrices; this server loads at most {} layers (--max-layers)", self.max_layers),
+            ));
+        }
+        if memory > self.max_memory_bytes as u128 {
+            return Err(limit_error(
+                "max_policy_memory",
+                format!(
+                    "the policy would take about {memory} bytes in memory (weights padded to 16 lanes, both backends); \
+                     the limit is {} (--max-policy-memory)",
+                    self.max_memory_bytes
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks a built model's depth and estimated memory.
+    pub fn check_model(&self, model: &PolicyModel) -> Result<()> {
+        if model.layers.len() > self.max_layers {
+            return Err(limit_error(
+                "max_layers",
+                format!("the policy has {} Linear layers; this server loads at most {} (--max-layers)", model.layers.len(), self.max_layers),
+            ));
+        }
+        let bytes = resident_bytes(model);
+        if bytes > self.max_memory_bytes {
+            return Err(limit_error(
+                "max_policy_memory",
+                format!("the policy would take about {bytes} bytes in memory; the limit is {} (--max-policy-memory)", self.max_memory_bytes),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Bytes a `[out, in]` layer costs once loaded: the plain weights, candle's copy, and the fused
+/// path's two transposed copies padded to 16 lanes.
+fn matrix_resident_bytes(out_dim: usize, in_dim: usize) -> u64 {
+    let pad = |n: usize| n.div_ceil(16) as u64 * 16;
+    let plain = (out_dim as u64 * in_dim as u64 + out_dim as u64) * 4;
+    let fused = (2 * pad(out_dim) * pad(in_dim) + pad(out_dim)) * 4;
+    2 * plain + fused
+}
+
+/// Estimated resident bytes of a loaded policy (see [`matrix_resident_bytes`]).
+pub fn resident_bytes(model: &PolicyModel) -> u64 {
+    let mut n: u64 = model.layers.iter().map(|l| matrix_resident_bytes(l.out_dim, l.in_dim)).sum();
+    if let Head::Gaussian { log_std: LogStd::StateDependent(d), .. } = &model.head {
+        n += matrix_resident_bytes(d.out_dim, d.in_dim);
+    }
+    n + model.normalizer.as_ref().map_or(0, |norm| norm.mean.len() as u64 * 16)
+}
+
+/// Loads a policy file of any supported format, detected from its content.
+pub fn load_policy_file(path: &Path) -> Result<PolicyModel> {
+    load_policy_file_with(path, &LoadLimits::default())
+}
+
+/// [`load_policy_file`] under explicit limits.
+pub fn load_policy_file_with(path: &Path, limits: &LoadLimits) -> Result<PolicyModel> {
+    let bytes = std::fs::read(path)
+        .map_err(|e| Error::format(format!("cannot read {}: {}", path.display(), e.kind())))?;
+    load_policy_bytes_with(&bytes, limits)
+}
+
+/// Loads a policy from bytes (an upload), entirely in memory: no temporary file.
+pub fn load_policy_bytes(bytes: &[u8]) -> Result<PolicyModel> {
+    load_policy_bytes_with(bytes, &LoadLimits::default())
+}
+
+/// [`load_policy_bytes`] under explicit limits.
+pub fn load_policy_bytes_with(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
+    let model = if is_zip(bytes) { load_pth(bytes, limits)? } else { load_safetensors_with(bytes, limits)? };
+    limits.check_model(&model)?;
+    Ok(model)
 }
 
 fn is_zip(bytes: &[u8]) -> bool {
@@ -52,11 +159,19 @@ fn is_zip(bytes: &[u8]) -> bool {
 
 /// rlattack / OmniSafe-named safetensors, with or without the metadata header.
 pub fn load_safetensors(bytes: &[u8]) -> Result<PolicyModel> {
+    load_safetensors_with(bytes, &LoadLimits::default())
+}
+
+/// [`load_safetensors`] under explicit limits.
+pub fn load_safetensors_with(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
     use safetensors::{Dtype, SafeTensors};
     let (_, meta) = SafeTensors::read_metadata(bytes)
         .map_err(|e| Error::format(format!("not a safetensors file or a PyTorch zip checkpoint ({e})")))?;
+    let declared = meta.tensors();
+    limits.check_declared(declared.iter().map(|(n, info)| (n.as_str(), info.shape.as_slice())))?;
     let metadata: BTreeMap<String, String> =
         meta.metadata().clone().unwrap_or_default().into_iter().collect();
+    // deserialize checks that every tensor's bytes are in the buffer and match its shape.
     let st = SafeTensors::deserialize(bytes).map_err(|e| Error::format(format!("invalid safetensors file ({e})")))?;
     let mut tensors = TensorMap::new();
     for (name, view) in st.tensors() {
@@ -74,66 +189,59 @@ pub fn load_safetensors(bytes: &[u8]) -> Result<PolicyModel> {
     from_named(&tensors, "mean.", "log_std", "obs_normalizer._", &metadata, source)
 }
 
-fn pth_tensors(path: &Path, key: Option<&str>) -> Result<Option<TensorMap>> {
-    use candle_core::pickle::PthTensors;
-    let pth = match PthTensors::new(path, key) {
-        Ok(p) => p,
-        Err(_) if key.is_some() => return Ok(None),
-        Err(e) => {
-            let first = e.to_string().lines().next().unwrap_or("").to_string();
-            return Err(Error::format(format!("cannot read the PyTorch checkpoint ({first})")));
-        }
-    };
+/// Copies the tensors whose names pass `keep` out of a checked checkpoint.
+fn materialize(ckpt: &torchfile::Checkpoint<'_>, keep: impl Fn(&str) -> bool) -> Result<TensorMap> {
     let mut out = TensorMap::new();
-    for name in pth.tensor_infos().keys() {
-        let bad = |what: &str| Error::format(format!("tensor `{name}` cannot be read ({what})"));
-        let t = pth.get(name).map_err(|_| bad("unsupported layout or storage"))?.ok_or_else(|| bad("missing data"))?;
-        let shape = t.dims().to_vec();
-        let values = t
-            .to_dtype(candle_core::DType::F32)
-            .and_then(|t| t.flatten_all())
-            .and_then(|t| t.to_vec1::<f32>())
-            .map_err(|_| bad("not convertible to f32"))?;
-        out.insert(name.clone(), (shape, values));
+    for (name, decl) in &ckpt.tensors {
+        if keep(name) {
+            out.insert(name.clone(), (decl.shape.clone(), decl.values(name)?));
+        }
     }
-    Ok(Some(out))
+    Ok(out)
 }
 
 /// OmniSafe checkpoints (`{"pi": ..., "obs_normalizer": ...}`), bare OmniSafe actor state dicts
-/// and SB3 PPO `policy.pth` files.
-pub fn load_pth(path: &Path) -> Result<PolicyModel> {
+/// and SB3 PPO `policy.pth` files, from the bytes of the zip.
+fn load_pth(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
+    let ckpt = torchfile::read_checkpoint(bytes)?;
+    let names: Vec<&str> = ckpt.tensors.iter().map(|(n, _)| n.as_str()).collect();
+    let is_nested = names.iter().any(|n| n.starts_with("pi.mean."));
+    let is_sb3 = names.iter().any(|n| n.starts_with("mlp_extractor.") || n.starts_with("action_net."));
+    let is_flat = names.iter().any(|n| n.starts_with("mean."));
+    // Only the actor's tensors are checked against the limits and copied: a checkpoint may also
+    // hold critics and optimizer states that the attack never uses.
+    let keep: Box<dyn Fn(&str) -> bool> = if is_nested {
+        Box::new(|n: &str| n.starts_with("pi.") || n.starts_with("obs_normalizer."))
+    } else if is_sb3 {
+        Box::new(|n: &str| n.starts_with("mlp_extractor.policy_net.") || n.starts_with("action_net.") || n == "log_std")
+    } else {
+        Box::new(|n: &str| n.starts_with("mean.") || n.starts_with("log_std") || n.starts_with("obs_normalizer."))
+    };
+    limits.check_declared(ckpt.tensors.iter().filter(|(n, _)| keep(n)).map(|(n, d)| (n.as_str(), d.shape.as_slice())))?;
     let meta = BTreeMap::new();
-    if let Some(pi) = pth_tensors(path, Some("pi"))?.filter(|t| !t.is_empty()) {
-        let mut all = TensorMap::new();
-        for (k, v) in pi {
-            all.insert(format!("pi.{k}"), v);
-        }
+    if is_nested {
+        let all = materialize(&ckpt, &keep)?;
         let mut meta = meta;
-        if let Some(norm) = pth_tensors(path, Some("obs_normalizer"))? {
-            if let Some((_, clip)) = norm.get("_clip") {
-                if let Some(c) = clip.first() {
-                    meta.insert("obs_clip".into(), c.to_string());
-                }
-            }
-            for (k, v) in norm {
-                all.insert(format!("obs_normalizer.{k}"), v);
+        if let Some((_, clip)) = all.get("obs_normalizer._clip") {
+            if let Some(c) = clip.first() {
+                meta.insert("obs_clip".into(), c.to_string());
             }
         }
         return from_named(&all, "pi.mean.", "pi.log_std", "obs_normalizer._", &meta, "omnisafe-pt");
     }
-    let flat = pth_tensors(path, None)?.unwrap_or_default();
-    if flat.keys().any(|k| k.starts_with("mlp_extractor.") || k.starts_with("action_net.")) {
-        return from_sb3(&flat);
+    if is_sb3 {
+        return from_sb3(&materialize(&ckpt, &keep)?);
     }
-    if flat.keys().any(|k| k.starts_with("mean.")) {
-        return from_named(&flat, "mean.", "log_std", "obs_normalizer._", &meta, "omnisafe-pt");
+    if is_flat {
+        return from_named(&materialize(&ckpt, &keep)?, "mean.", "log_std", "obs_normalizer._", &meta, "omnisafe-pt");
     }
-    let mut names: Vec<&String> = flat.keys().collect();
+    let mut names = names;
     names.sort();
+    names.truncate(50);
     Err(Error::format(format!(
         "the checkpoint holds neither an OmniSafe actor (`pi` with `mean.*`) nor an SB3 policy \
          (`mlp_extractor.policy_net.*`, `action_net.*`); tensors found: {}",
-        if names.is_empty() { "none".to_string() } else { names.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ") }
+        if names.is_empty() { "none".to_string() } else { names.join(", ") }
     )))
 }
 

@@ -10,8 +10,11 @@ pub mod init;
 pub mod loader;
 pub mod model;
 pub mod ops;
+pub mod pickle;
 pub mod request;
 pub mod rng;
+pub mod torchfile;
+pub mod zipread;
 
 use crate::error::Result;
 use attack::CancelCheck;
@@ -29,7 +32,23 @@ pub struct LoadedPolicy {
 impl LoadedPolicy {
     pub fn new(model: PolicyModel) -> Result<Self> {
         model.validate()?;
-        Ok(LoadedPolicy { fused: fused::FusedMlp::new(model.clone())?, candle: autograd::CandleMlp::new(model.clone())?, model })
+        let p = LoadedPolicy { fused: fused::FusedMlp::new(model.clone())?, candle: autograd::CandleMlp::new(model.clone())?, model };
+        p.self_check()?;
+        Ok(p)
+    }
+
+    /// One forward pass of each backend at the normalizer's mean (or 0) must give finite outputs:
+    /// a policy that fails here is refused when it is loaded, so it can never poison readiness.
+    pub fn self_check(&self) -> Result<()> {
+        let m = &self.model;
+        let obs: Vec<f32> = m.normalizer.as_ref().map(|n| n.mean.clone()).unwrap_or_else(|| vec![0.0; m.obs_dim()]);
+        for (name, net) in [("fused", &self.fused as &dyn DifferentiablePolicy), ("candle", &self.candle as &dyn DifferentiablePolicy)] {
+            let d = net.forward(&obs, 1)?;
+            if d.primary.iter().chain(&d.log_std).any(|v| !v.is_finite()) {
+                return Err(crate::Error::format(format!("a forward pass of the {name} backend gives a non-finite output")));
+            }
+        }
+        Ok(())
     }
 
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
@@ -60,8 +79,8 @@ pub fn run_attack_request(
     let out = attack::run_attack(net, &resolved.observations, rows, &resolved.config, threads, cancel)?;
     let attack_ms = started.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
-    let clean = net.forward(&resolved.observations, rows)?;
-    let adv = net.forward(&out.adversarial, rows)?;
+    let clean = net.forward_blocks(&resolved.observations, rows, cancel)?;
+    let adv = net.forward_blocks(&out.adversarial, rows, cancel)?;
     let diagnostics = diagnostics::diagnose(
         &policy.model,
         &clean,
@@ -71,7 +90,8 @@ pub fn run_attack_request(
         &out.nan_gradients,
         resolved.js_samples,
         resolved.config.seed,
-    );
+        cancel,
+    )?;
     let actions = resolved.include_actions.then(|| request::ActionsPair {
         clean: diagnostics::action_infos(&policy.model, &clean),
         adversarial: diagnostics::action_infos(&policy.model, &adv),

@@ -82,6 +82,12 @@ pub struct Provenance {
     pub metadata: std::collections::BTreeMap<String, String>,
 }
 
+/// Bounds of a state-independent log-std (SB3's SAC clamps to the same range): outside it the
+/// distribution is degenerate (std below 2e-9) or meaningless for a bounded action (std above 7.4),
+/// and divergences overflow.
+pub const LOG_STD_MIN: f32 = -20.0;
+pub const LOG_STD_MAX: f32 = 2.0;
+
 /// A complete MLP policy as plain data.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PolicyModel {
@@ -187,9 +193,31 @@ impl PolicyModel {
                 }
             }
         }
-        let all_finite = self.layers.iter().all(|l| l.weight.iter().chain(&l.bias).all(|v| v.is_finite()));
-        if !all_finite {
-            return Err(Error::format("the mean network holds non-finite weights"));
+        for (i, l) in self.layers.iter().enumerate() {
+            if let Some(v) = l.weight.iter().chain(&l.bias).find(|v| !v.is_finite()) {
+                return Err(Error::format(format!("the mean network's layer {i} holds a non-finite parameter ({v})")));
+            }
+        }
+        if let Head::Gaussian { log_std, .. } = &self.head {
+            match log_std {
+                LogStd::StateIndependent(v) => {
+                    if let Some(x) = v.iter().find(|x| !(LOG_STD_MIN..=LOG_STD_MAX).contains(*x)) {
+                        return Err(Error::format(format!(
+                            "log_std holds {x}; it must be finite and within [{LOG_STD_MIN}, {LOG_STD_MAX}] (std from 2e-9 to 7.4)"
+                        )));
+                    }
+                }
+                LogStd::StateDependent(d) => {
+                    if let Some(x) = d.weight.iter().chain(&d.bias).find(|x| !x.is_finite()) {
+                        return Err(Error::format(format!("the log_std head holds a non-finite parameter ({x})")));
+                    }
+                }
+            }
+        }
+        if let Some(n) = &self.normalizer {
+            if let Some(x) = n.mean.iter().find(|x| !x.is_finite()) {
+                return Err(Error::format(format!("observation normalizer mean holds a non-finite value ({x})")));
+            }
         }
         Ok(())
     }
@@ -270,4 +298,25 @@ pub trait DifferentiablePolicy: Send + Sync {
         upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch),
         grad_obs: &mut [f32],
     ) -> Result<DistBatch>;
+
+    /// [`Self::forward`] over blocks of [`FORWARD_BLOCK_ROWS`] rows, checking `cancel` before each:
+    /// a large batch then needs one block's scratch memory, and a deadline or a client that
+    /// left stops it within one block. Rows are independent, so the answer is the same bytes.
+    fn forward_blocks(&self, obs: &[f32], rows: usize, cancel: &(dyn Fn() -> bool + Sync)) -> Result<DistBatch> {
+        let d = self.model().obs_dim();
+        let mut out = DistBatch { rows, act_dim: self.model().act_dim(), primary: Vec::new(), log_std: Vec::new() };
+        for start in (0..rows).step_by(FORWARD_BLOCK_ROWS) {
+            if cancel() {
+                return Err(Error::Cancelled { message: "the request was cancelled".into() });
+            }
+            let end = (start + FORWARD_BLOCK_ROWS).min(rows);
+            let block = self.forward(&obs[start * d..end * d], end - start)?;
+            out.primary.extend_from_slice(&block.primary);
+            out.log_std.extend_from_slice(&block.log_std);
+        }
+        Ok(out)
+    }
 }
+
+/// Rows per block of [`DifferentiablePolicy::forward_blocks`].
+pub const FORWARD_BLOCK_ROWS: usize = 64;

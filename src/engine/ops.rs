@@ -5,6 +5,7 @@
 //! the rule; nothing here knows about HTTP. The `ToSchema` derives only describe the JSON shape
 //! for the OpenAPI document.
 
+use super::attack::CancelCheck;
 use super::catalogue;
 use super::diagnostics::{self, action_infos};
 use super::model::{DifferentiablePolicy, DistKind, PolicyModel};
@@ -108,7 +109,8 @@ pub const ACT_MODES: [&str; 2] = ["deterministic", "sample"];
 pub use super::request::validate_batch;
 
 /// Runs `POST /v1/act` on `net` (any implementation of the policy).
-pub fn act(net: &dyn DifferentiablePolicy, req: &ActRequest, limits: &Limits) -> Result<ActResponse> {
+/// `cancel` is polled between blocks of rows (a deadline or a client that left stops the work).
+pub fn act(net: &dyn DifferentiablePolicy, req: &ActRequest, limits: &Limits, cancel: CancelCheck<'_>) -> Result<ActResponse> {
     let model = net.model();
     let mode = match req.mode.as_deref() {
         None | Some("deterministic") => "deterministic",
@@ -120,7 +122,7 @@ pub fn act(net: &dyn DifferentiablePolicy, req: &ActRequest, limits: &Limits) ->
     }
     let obs = validate_batch("observations", &req.observations, model, limits)?;
     let rows = req.observations.len();
-    let dist = net.forward(&obs, rows)?;
+    let dist = net.forward_blocks(&obs, rows, cancel)?;
     let infos = action_infos(model, &dist);
     let (actions, seed) = if mode == "deterministic" {
         (infos.iter().map(|i| i.action.clone()).collect(), None)
@@ -169,7 +171,13 @@ fn sample_action(model: &PolicyModel, info: &ActionInfo, rng: &mut Rng) -> Vec<f
 }
 
 /// Runs `POST /v1/divergence` on `net`.
-pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limits: &Limits) -> Result<DivergenceResponse> {
+/// `cancel` is polled between blocks of rows and between rows of the Monte-Carlo JS.
+pub fn divergence(
+    net: &dyn DifferentiablePolicy,
+    req: &DivergenceRequest,
+    limits: &Limits,
+    cancel: CancelCheck<'_>,
+) -> Result<DivergenceResponse> {
     let model = net.model();
     let js_samples = req.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
     if js_samples > catalogue::MAX_JS_SAMPLES {
@@ -192,11 +200,14 @@ pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limit
         });
     }
     let d = model.obs_dim();
-    let dp = net.forward(&p, rows)?;
-    let dq = net.forward(&q, rows)?;
+    let dp = net.forward_blocks(&p, rows, cancel)?;
+    let dq = net.forward_blocks(&q, rows, cancel)?;
     let seed = req.seed.unwrap_or(0);
     let per: Vec<DivergenceRow> = (0..rows)
         .map(|r| {
+            if cancel() {
+                return Err(Error::Cancelled { message: "the request was cancelled".into() });
+            }
             let mut rng = Rng::for_values(seed, 0x6476, &q[r * d..(r + 1) * d]);
             let o = diagnostics::row_divergences(model, &dp, &dq, r, js_samples as usize, &mut rng);
             let (mut linf, mut l2) = (0.0f64, 0.0f64);
@@ -205,7 +216,7 @@ pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limit
                 linf = linf.max(v);
                 l2 += v * v;
             }
-            DivergenceRow {
+            Ok(DivergenceRow {
                 bhattacharyya: o.bhattacharyya,
                 kl: o.kl,
                 js: o.js,
@@ -215,9 +226,9 @@ pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limit
                 action_shift: o.action_shift,
                 linf,
                 l2: l2.sqrt(),
-            }
+            })
         })
-        .collect();
+        .collect::<Result<_>>()?;
     let n = rows as f64;
     let mean = |f: &dyn Fn(&DivergenceRow) -> f64| per.iter().map(f).sum::<f64>() / n;
     let mean_opt = |f: &dyn Fn(&DivergenceRow) -> Option<f64>| {

@@ -459,7 +459,7 @@ pub fn parse_attack_request(bytes: &[u8]) -> Result<AttackRequest> {
 /// Deserializes JSON with the path of the first bad field in the error.
 pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T> {
     let de = &mut serde_json::Deserializer::from_slice(bytes);
-    serde_path_to_error::deserialize(de).map_err(|e| {
+    let value: T = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
         let msg = inner.to_string();
@@ -475,8 +475,34 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T> {
             Some(i) => msg[..i].to_string(),
             None => msg,
         };
-        Error::invalid(field, msg)
-    })
+        Error::invalid(shorten(&field, MAX_ECHO_CHARS), shorten_quoted(&msg))
+    })?;
+    // `{...} xyz` or `{A}{B}`: a body is one JSON value and nothing after it but whitespace.
+    de.end().map_err(|_| Error::invalid("body", "unexpected bytes after the JSON value; a body is exactly one JSON object"))?;
+    Ok(value)
+}
+
+/// Characters of a name from the request echoed back in an error (an unknown field name can
+/// be megabytes long).
+const MAX_ECHO_CHARS: usize = 64;
+
+fn shorten(s: &str, max: usize) -> String {
+    match s.char_indices().nth(max) {
+        Some((i, _)) => format!("{}…", &s[..i]),
+        None => s.to_string(),
+    }
+}
+
+/// Shortens every `backticked` name in a serde message to [`MAX_ECHO_CHARS`].
+fn shorten_quoted(msg: &str) -> String {
+    let mut out = String::with_capacity(msg.len().min(1024));
+    for (i, part) in msg.split('`').enumerate() {
+        if i > 0 {
+            out.push('`');
+        }
+        if i % 2 == 1 { out.push_str(&shorten(part, MAX_ECHO_CHARS)) } else { out.push_str(&shorten(part, 4 * MAX_ECHO_CHARS)) }
+    }
+    out
 }
 
 fn extract_backticked(msg: &str) -> Option<String> {

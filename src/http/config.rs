@@ -1,6 +1,8 @@
 //! `rlattack serve`'s configuration: one clap struct, every flag also an environment variable
 //! (`RLATTACK_*`), the doc comment of each field being its `--help` text.
 
+use super::registry::RegistryLimits;
+use crate::engine::loader::{LoadLimits, MAX_LAYERS_CEILING};
 use crate::engine::request::Limits;
 use crate::error::{Error, Result};
 use std::path::PathBuf;
@@ -58,12 +60,43 @@ pub struct ServeConfig {
     #[arg(long, env = "RLATTACK_REQUEST_TIMEOUT", default_value_t = 30.0)]
     pub request_timeout: f64,
     /// API key that PUT and DELETE /v1/policies/{id} require (as `Authorization: Bearer KEY` or
-    /// `X-API-Key: KEY`). Unset: no key needed.
+    /// `X-API-Key: KEY`). Unset: no key needed (a warning is logged). An empty key is refused.
+    /// Prefer --api-key-file: a key on the command line is readable in /proc/PID/cmdline.
     #[arg(long, env = "RLATTACK_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
-    /// Read the API key from this file (first line).
+    /// Read the API key from this file (first line, trimmed; an empty line is refused).
     #[arg(long, env = "RLATTACK_API_KEY_FILE", conflicts_with = "api_key")]
     pub api_key_file: Option<PathBuf>,
+    /// Linear layers a policy may have (at most 1024). Bounds the depth of candle's recursive
+    /// backward pass, which would otherwise overflow a worker's stack.
+    #[arg(long, env = "RLATTACK_MAX_LAYERS", default_value_t = 64)]
+    pub max_layers: usize,
+    /// Parameters (tensor elements) one policy file may declare; checked on the file's header
+    /// before its tensors are read.
+    #[arg(long, env = "RLATTACK_MAX_POLICY_PARAMS", default_value_t = 8 << 20)]
+    pub max_policy_params: usize,
+    /// Estimated resident bytes of all loaded policies together (each costs 2-20× its file size:
+    /// both backends, weights padded to 16 lanes). An upload that would pass it gets 413.
+    #[arg(long, env = "RLATTACK_MAX_POLICY_MEMORY", default_value_t = 1 << 30)]
+    pub max_policy_memory: u64,
+    /// Policies the service holds at once (files and uploads); past it an upload of a new id gets 413.
+    #[arg(long, env = "RLATTACK_MAX_POLICIES", default_value_t = 64)]
+    pub max_policies: usize,
+    /// Seconds a client has to send a request's header, and to start the next request on a
+    /// kept-alive connection (the idle timeout); then the connection is closed.
+    #[arg(long, env = "RLATTACK_HEADER_READ_TIMEOUT", default_value_t = 10.0)]
+    pub header_read_timeout: f64,
+    /// Seconds a client has to send a request's whole body once its header is in (408 past it).
+    #[arg(long, env = "RLATTACK_BODY_READ_TIMEOUT", default_value_t = 30.0)]
+    pub body_read_timeout: f64,
+    /// Open connections at once; past it a new connection gets a 503 and is closed. Keep it
+    /// below the process's file-descriptor limit (`ulimit -n`).
+    #[arg(long, env = "RLATTACK_MAX_CONNECTIONS", default_value_t = 512)]
+    pub max_connections: usize,
+    /// Seconds SIGTERM/SIGINT waits for requests in flight and open connections before it
+    /// closes them and exits 0.
+    #[arg(long, env = "RLATTACK_SHUTDOWN_GRACE", default_value_t = 20.0)]
+    pub shutdown_grace: f64,
     /// Log format on stderr (level from RUST_LOG, default info).
     #[arg(long, env = "RLATTACK_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
@@ -112,7 +145,14 @@ impl ServeConfig {
     /// The API key from `--api-key` or `--api-key-file`.
     pub fn resolved_api_key(&self) -> Result<Option<String>> {
         if let Some(k) = &self.api_key {
-            return Ok(Some(k.clone()).filter(|k| !k.is_empty()));
+            // An empty key would silently mean "no key": refuse to start instead.
+            if k.trim().is_empty() {
+                return Err(Error::invalid(
+                    "--api-key",
+                    "is empty (RLATTACK_API_KEY set to nothing?); give a key, or unset it to run without one",
+                ));
+            }
+            return Ok(Some(k.clone()));
         }
         match &self.api_key_file {
             None => Ok(None),
@@ -141,7 +181,40 @@ impl ServeConfig {
         if self.attack_threads == 0 {
             return Err(Error::invalid("--attack-threads", "must be ≥ 1"));
         }
+        if !(1..=MAX_LAYERS_CEILING).contains(&self.max_layers) {
+            return Err(Error::invalid("--max-layers", format!("must be 1 to {MAX_LAYERS_CEILING}")));
+        }
+        for (name, v) in [
+            ("--max-policy-params", self.max_policy_params as u64),
+            ("--max-policy-memory", self.max_policy_memory),
+            ("--max-policies", self.max_policies as u64),
+            ("--max-connections", self.max_connections as u64),
+        ] {
+            if v == 0 {
+                return Err(Error::invalid(name, "must be ≥ 1"));
+            }
+        }
+        for (name, v) in [
+            ("--header-read-timeout", self.header_read_timeout),
+            ("--body-read-timeout", self.body_read_timeout),
+            ("--shutdown-grace", self.shutdown_grace),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 3600.0) {
+                return Err(Error::invalid(name, "must be a number of seconds in (0, 3600]"));
+            }
+        }
         Ok(())
+    }
+
+    pub fn registry_limits(&self) -> RegistryLimits {
+        RegistryLimits {
+            max_policies: self.max_policies,
+            load: LoadLimits {
+                max_layers: self.max_layers,
+                max_params: self.max_policy_params,
+                max_memory_bytes: self.max_policy_memory,
+            },
+        }
     }
 
     /// `--policy ID=FILE` pairs.

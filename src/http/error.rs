@@ -16,7 +16,7 @@ pub struct ErrorBody {
     /// What went wrong, for a person.
     pub error: String,
     /// A stable class: `invalid_json` (400), `unauthorized` (401), `not_found`, `policy_not_found`
-    /// (404), `method_not_allowed` (405), `limit_exceeded`, `body_too_large` (413),
+    /// (404), `method_not_allowed` (405), `body_timeout` (408), `limit_exceeded`, `body_too_large` (413),
     /// `unsupported_media_type` (415), `invalid_input`, `unknown_name`, `policy_format` (422),
     /// `overloaded` (429), `cancelled`, `deadline_exceeded`, `not_ready` (503), `internal` (500).
     pub error_type: String,
@@ -31,6 +31,8 @@ pub struct ApiError {
     pub status: StatusCode,
     pub body: ErrorBody,
     pub retry_after_s: Option<u64>,
+    /// Send `Connection: close` (the body was not read to its end).
+    pub close: bool,
 }
 
 impl ApiError {
@@ -39,6 +41,7 @@ impl ApiError {
             status,
             body: ErrorBody { error: error.into(), error_type: error_type.into(), field: field.map(str::to_string) },
             retry_after_s: None,
+            close: false,
         }
     }
 
@@ -94,6 +97,9 @@ impl IntoResponse for ApiError {
         let mut resp = (self.status, axum::Json(self.body)).into_response();
         if let Some(s) = self.retry_after_s {
             resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(s));
+        }
+        if self.close {
+            resp.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
         }
         resp
     }

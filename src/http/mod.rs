@@ -5,6 +5,7 @@
 //! the [`pool::WorkerPool`]'s own threads.
 //!
 //! - [`config`]: `ServeConfig`, the clap flags (each also an `RLATTACK_*` environment variable).
+//! - [`conn`]: the accept loop: header/idle timeouts, the connection cap, bounded shutdown.
 //! - [`error`]: the one JSON error body and the status of each error class.
 //! - [`pool`]: dedicated worker threads, admission limit (429), cancellation, panic capture.
 //! - [`registry`]: policies by id; uploads are validated before they are swapped in.
@@ -13,6 +14,7 @@
 //! - [`metrics`]: the Prometheus recorder and the per-route request metrics.
 
 pub mod config;
+pub mod conn;
 pub mod error;
 pub mod metrics;
 pub mod pool;
@@ -71,6 +73,8 @@ pub struct Inner {
     pub config: ServeConfig,
     pub limits: Limits,
     pub timeout: Duration,
+    /// `--body-read-timeout`.
+    pub body_timeout: Duration,
     pub api_key: Option<String>,
     pub registry: registry::Registry,
     pub pool: Arc<pool::WorkerPool>,
@@ -124,7 +128,11 @@ impl Server {
     /// configuration or a policy file that does not load.
     pub fn build(config: ServeConfig) -> Result<Server> {
         config.validate()?;
-        let registry = registry::Registry::default();
+        let api_key = config.resolved_api_key()?;
+        if api_key.is_none() {
+            tracing::warn!("no API key (--api-key-file): anyone who reaches this port can upload and delete policies");
+        }
+        let registry = registry::Registry::new(config.registry_limits());
         match &config.policy_dir {
             Some(dir) => {
                 registry.load_dir(dir)?;
@@ -141,13 +149,13 @@ impl Server {
         for (id, path) in config.policy_pairs()? {
             registry.load_file(&id, &path)?;
         }
-        let api_key = config.resolved_api_key()?;
         let pool = pool::WorkerPool::new(config.workers(), config.max_concurrent());
         let (router, api) = api_router().split_for_parts();
         let openapi_json = Arc::new(api.to_pretty_json().map_err(|e| Error::internal(e.to_string()))?);
         let state = AppState(Arc::new(Inner {
             limits: config.limits(),
             timeout: config.timeout(),
+            body_timeout: Duration::from_secs_f64(config.body_read_timeout),
             api_key,
             registry,
             pool,
@@ -176,7 +184,7 @@ impl Server {
     }
 
     /// Serves on `listener` until `shutdown` resolves; then stops accepting, lets the requests in
-    /// flight finish, and stops the workers.
+    /// flight finish within `--shutdown-grace` (cancelling the rest), and stops the workers.
     pub async fn run(self, listener: tokio::net::TcpListener, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
         let Server { state, router } = self;
         tracing::info!(
@@ -186,7 +194,12 @@ impl Server {
             max_concurrent = state.pool.limit(),
             "rlattack serving"
         );
-        let result = axum::serve(listener, router).with_graceful_shutdown(shutdown).await;
+        let limits = conn::ConnLimits {
+            header_read_timeout: Duration::from_secs_f64(state.config.header_read_timeout),
+            max_connections: state.config.max_connections,
+            shutdown_grace: Duration::from_secs_f64(state.config.shutdown_grace),
+        };
+        let result = conn::serve(listener, router, limits, shutdown).await;
         let pool = state.pool.clone();
         drop(state);
         tokio::task::spawn_blocking(move || pool.join()).await.ok();

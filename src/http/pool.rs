@@ -34,6 +34,10 @@ pub struct PoolStats {
     pub running: AtomicUsize,
 }
 
+/// A taken admission permit ([`WorkerPool::admit`]); released when the job it runs has finished,
+/// or when it is dropped unused.
+pub struct Admission(OwnedSemaphorePermit);
+
 pub struct WorkerPool {
     /// `None` once the pool is closing.
     tx: Mutex<Option<mpsc::Sender<Job>>>,
@@ -69,6 +73,7 @@ impl WorkerPool {
                 let rx = rx.clone();
                 std::thread::Builder::new()
                     .name(format!("rlattack-worker-{i}"))
+                    .stack_size(crate::engine::loader::WORKER_STACK_BYTES)
                     .spawn(move || loop {
                         // Hold the lock only to take the next job.
                         let job = match rx.lock() {
@@ -96,19 +101,46 @@ impl WorkerPool {
         self.limit
     }
 
-    /// Admits `work` or answers 429 at once. The returned future waits for the answer until
-    /// `deadline`; dropping it cancels the job.
-    ///
-    /// `work` gets the cancel check and returns the engine's result.
-    pub fn submit<T, F>(&self, timeout: Duration, work: F) -> ApiResult<impl std::future::Future<Output = ApiResult<T>> + Send>
-    where
-        T: Send + 'static,
-        F: FnOnce(&(dyn Fn() -> bool + Sync)) -> crate::Result<T> + Send + 'static,
-    {
-        let permit: OwnedSemaphorePermit = self.permits.clone().try_acquire_owned().map_err(|_| {
+    /// True once [`Self::join`] has closed the queue.
+    pub fn is_closed(&self) -> bool {
+        self.tx.lock().map(|t| t.is_none()).unwrap_or(true)
+    }
+
+    /// Takes one of the `limit` admission permits, or answers 429 at once. Handlers take it
+    /// before they read the request body, so bodies in memory are bounded too.
+    pub fn admit(&self) -> ApiResult<Admission> {
+        let permit = self.permits.clone().try_acquire_owned().map_err(|_| {
             metrics::counter!("rlattack_rejected_total", "reason" => "overloaded").increment(1);
             ApiError::overloaded(self.limit)
         })?;
+        Ok(Admission(permit))
+    }
+
+    /// Admits `work` or answers 429 at once; see [`Self::submit_admitted`].
+    pub fn submit<T, F>(&self, timeout: Duration, work: F) -> ApiResult<impl std::future::Future<Output = ApiResult<T>> + Send>
+    where
+        T: Send + 'static,
+        F: FnOnce(&(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
+    {
+        let admission = self.admit()?;
+        self.submit_admitted(admission, timeout, work)
+    }
+
+    /// Queues `work` under an admission already taken. The returned future waits for the answer
+    /// until the deadline; dropping it cancels the job.
+    ///
+    /// `work` gets the cancel check and returns the answer or the error to send.
+    pub fn submit_admitted<T, F>(
+        &self,
+        admission: Admission,
+        timeout: Duration,
+        work: F,
+    ) -> ApiResult<impl std::future::Future<Output = ApiResult<T>> + Send>
+    where
+        T: Send + 'static,
+        F: FnOnce(&(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
+    {
+        let permit = admission.0;
         let deadline = Instant::now() + timeout;
         let (reply_tx, reply_rx) = oneshot::channel::<ApiResult<T>>();
         let stats = self.stats.clone();
@@ -123,8 +155,8 @@ impl WorkerPool {
                 } else {
                     match catch_unwind(AssertUnwindSafe(|| work(&cancel))) {
                         Ok(Ok(v)) => Ok(v),
-                        Ok(Err(crate::Error::Cancelled { .. })) => Err(cancelled_error(deadline, timeout)),
-                        Ok(Err(e)) => Err(ApiError::from(e)),
+                        Ok(Err(e)) if e.body.error_type == "cancelled" => Err(cancelled_error(deadline, timeout)),
+                        Ok(Err(e)) => Err(e),
                         Err(payload) => {
                             let what = payload
                                 .downcast_ref::<&str>()
@@ -197,7 +229,7 @@ mod tests {
     fn panic_becomes_500_and_the_worker_survives() {
         let pool = WorkerPool::new(1, 4);
         let rt = rt();
-        let fut = pool.submit(Duration::from_secs(5), |_c| -> crate::Result<u32> { panic!("boom") }).unwrap();
+        let fut = pool.submit(Duration::from_secs(5), |_c| -> ApiResult<u32> { panic!("boom") }).unwrap();
         let err = rt.block_on(fut).unwrap_err();
         assert_eq!(err.status, StatusCode::INTERNAL_SERVER_ERROR);
         assert_eq!(err.body.error_type, "internal");
@@ -259,11 +291,11 @@ mod tests {
         let pool = WorkerPool::new(1, 2);
         let rt = rt();
         let fut = pool
-            .submit(Duration::from_millis(100), |cancel| -> crate::Result<()> {
+            .submit(Duration::from_millis(100), |cancel| -> ApiResult<()> {
                 let t = Instant::now();
                 while t.elapsed() < Duration::from_secs(10) {
                     if cancel() {
-                        return Err(crate::Error::Cancelled { message: "stopped".into() });
+                        return Err(crate::Error::Cancelled { message: "stopped".into() }.into());
                     }
                     std::thread::sleep(Duration::from_millis(1));
                 }

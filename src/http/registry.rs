@@ -6,7 +6,8 @@
 //! deleted or replaced mid-request finishes on the version it started with.
 
 use crate::engine::model::{Head, LogStd, PolicyModel};
-use crate::engine::{loader, LoadedPolicy};
+use crate::engine::loader::{self, LoadLimits};
+use crate::engine::LoadedPolicy;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use sha2::Digest;
@@ -65,6 +66,11 @@ pub struct PolicyInfo {
 pub struct PolicyEntry {
     pub info: PolicyInfo,
     pub policy: LoadedPolicy,
+    /// Estimated resident bytes (counted against `--max-policy-memory`).
+    pub resident_bytes: u64,
+    /// Milliseconds the load-time self-check (a forward pass of both backends) took; `/ready`
+    /// reports it instead of running the policies again.
+    pub check_ms: f64,
 }
 
 /// Checks a policy id: 1..=128 of `[A-Za-z0-9_.-]`, not starting with `.` (no `.`/`..`, no
@@ -118,20 +124,55 @@ fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> Policy
 }
 
 /// Loads and validates a policy from a file's bytes (CPU work: call it off the async threads).
-pub fn load_entry(id: &str, source: &str, bytes: &[u8]) -> Result<PolicyEntry> {
+pub fn load_entry(id: &str, source: &str, bytes: &[u8], limits: &LoadLimits) -> Result<PolicyEntry> {
     validate_id("id", id)?;
-    let model = loader::load_policy_bytes(bytes)?;
+    let model = loader::load_policy_bytes_with(bytes, limits)?;
     let info = describe(id, source, &model, bytes);
+    let resident_bytes = loader::resident_bytes(&model);
+    let t = std::time::Instant::now();
     let policy = LoadedPolicy::new(model)?;
-    Ok(PolicyEntry { info, policy })
+    Ok(PolicyEntry { info, policy, resident_bytes, check_ms: t.elapsed().as_secs_f64() * 1e3 })
+}
+
+/// What the registry may hold in total (`--max-policies`, `--max-policy-memory`) and what one
+/// file may declare.
+#[derive(Clone, Debug)]
+pub struct RegistryLimits {
+    pub max_policies: usize,
+    /// Per file: layers and parameters; `max_memory_bytes` is the total over all policies.
+    pub load: LoadLimits,
+}
+
+impl Default for RegistryLimits {
+    fn default() -> Self {
+        RegistryLimits { max_policies: 64, load: LoadLimits::default() }
+    }
 }
 
 #[derive(Default)]
 pub struct Registry {
     map: RwLock<BTreeMap<String, Arc<PolicyEntry>>>,
+    limits: RegistryLimits,
 }
 
 impl Registry {
+    pub fn new(limits: RegistryLimits) -> Self {
+        Registry { map: RwLock::default(), limits }
+    }
+
+    /// Estimated resident bytes of every policy held.
+    pub fn resident_bytes(&self) -> u64 {
+        self.map.read().map(|m| m.values().map(|e| e.resident_bytes).sum()).unwrap_or(0)
+    }
+
+    /// The limits a new file under `id` is loaded with: the memory left once `id`'s current
+    /// version (if any) is replaced, so an upload that cannot fit is refused on its declared
+    /// shapes, before its tensors are copied.
+    pub fn load_limits_for(&self, id: &str) -> LoadLimits {
+        let map = self.map.read().unwrap_or_else(|p| p.into_inner());
+        let used: u64 = map.iter().filter(|(k, _)| k.as_str() != id).map(|(_, e)| e.resident_bytes).sum();
+        LoadLimits { max_memory_bytes: self.limits.load.max_memory_bytes.saturating_sub(used), ..self.limits.load.clone() }
+    }
     pub fn ids(&self) -> Vec<String> {
         self.map.read().map(|m| m.keys().cloned().collect()).unwrap_or_default()
     }
@@ -185,10 +226,34 @@ impl Registry {
         }
     }
 
-    /// Adds or replaces; returns true when an entry was replaced.
-    pub fn insert(&self, entry: PolicyEntry) -> bool {
+    /// Adds or replaces; returns true when an entry was replaced. Fails (changing nothing) when
+    /// the registry would hold more than `--max-policies` policies or `--max-policy-memory` bytes;
+    /// checked under the write lock, so concurrent uploads cannot both squeeze in.
+    pub fn insert(&self, entry: PolicyEntry) -> Result<bool> {
         let mut map = self.map.write().unwrap_or_else(|p| p.into_inner());
-        map.insert(entry.info.id.clone(), Arc::new(entry)).is_some()
+        let id = entry.info.id.as_str();
+        let replaces = map.contains_key(id);
+        if !replaces && map.len() >= self.limits.max_policies {
+            return Err(Error::LimitExceeded {
+                field: "max_policies".into(),
+                message: format!(
+                    "the service holds {} policies, its limit (--max-policies); delete one first",
+                    self.limits.max_policies
+                ),
+            });
+        }
+        let others: u64 = map.iter().filter(|(k, _)| k.as_str() != id).map(|(_, e)| e.resident_bytes).sum();
+        let limit = self.limits.load.max_memory_bytes;
+        if others + entry.resident_bytes > limit {
+            return Err(Error::LimitExceeded {
+                field: "max_policy_memory".into(),
+                message: format!(
+                    "this policy takes about {} bytes and the others {others}; together over the limit of {limit} bytes (--max-policy-memory)",
+                    entry.resident_bytes
+                ),
+            });
+        }
+        Ok(map.insert(entry.info.id.clone(), Arc::new(entry)).is_some())
     }
 
     pub fn remove(&self, id: &str) -> Result<()> {
@@ -222,9 +287,9 @@ impl Registry {
         validate_id("--policy", id)?;
         let bytes = std::fs::read(path)
             .map_err(|e| Error::invalid("--policy", format!("cannot read {}: {}", path.display(), e.kind())))?;
-        let entry = load_entry(id, "file", &bytes)
+        load_entry(id, "file", &bytes, &self.load_limits_for(id))
+            .and_then(|entry| self.insert(entry))
             .map_err(|e| Error::format(format!("{} (id {id:?}): {e}", path.display())))?;
-        self.insert(entry);
         Ok(())
     }
 }

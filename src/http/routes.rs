@@ -16,63 +16,146 @@ use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::de::DeserializeOwned;
-use std::collections::BTreeMap;
-use std::time::Instant;
+use std::time::Duration;
 
 pub const TAG_ENGINE: &str = "engine";
 pub const TAG_POLICIES: &str = "policies";
 pub const TAG_SERVICE: &str = "service";
 
-/// Reads at most `limit` bytes of body; 413 past it.
-pub async fn read_body(headers: &HeaderMap, body: Body, limit: usize) -> ApiResult<Bytes> {
-    use http_body_util::{BodyExt, LengthLimitError, Limited};
-    let too_large = || {
-        ApiError::new(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            "body_too_large",
-            format!("the request body exceeds the limit of {limit} bytes"),
-            Some("body"),
-        )
-    };
+/// Bytes of an over-limit body read and thrown away before the 413 is sent, and for how long: a
+/// client that writes its whole body before reading (Python's urllib, requests) then reads the
+/// 413 instead of a broken pipe. Past either bound the connection is closed.
+pub const DRAIN_MAX_BYTES: u64 = 64 << 20;
+pub const DRAIN_MAX_TIME: Duration = Duration::from_secs(5);
+
+fn too_large(limit: usize) -> ApiError {
+    let mut e = ApiError::new(
+        StatusCode::PAYLOAD_TOO_LARGE,
+        "body_too_large",
+        format!("the request body exceeds the limit of {limit} bytes"),
+        Some("body"),
+    );
+    e.close = true;
+    e
+}
+
+/// Reads and discards what is left of `body`, within [`DRAIN_MAX_BYTES`] and [`DRAIN_MAX_TIME`].
+async fn drain(body: &mut Body) {
+    use http_body_util::BodyExt;
+    let mut seen = 0u64;
+    let _ = tokio::time::timeout(DRAIN_MAX_TIME, async {
+        while let Some(Ok(frame)) = body.frame().await {
+            seen += frame.data_ref().map_or(0, |d| d.len() as u64);
+            if seen > DRAIN_MAX_BYTES {
+                break;
+            }
+        }
+    })
+    .await;
+}
+
+/// Reads at most `limit` bytes of body within `timeout`: 413 past the limit (on the declared
+/// Content-Length before reading anything), 408 past the timeout.
+pub async fn read_body(headers: &HeaderMap, mut body: Body, limit: usize, timeout: Duration) -> ApiResult<Bytes> {
+    use http_body_util::BodyExt;
     let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
     if declared.is_some_and(|n| n > limit as u64) {
-        return Err(too_large());
+        drain(&mut body).await;
+        return Err(too_large(limit));
     }
-    match Limited::new(body, limit).collect().await {
-        Ok(c) => Ok(c.to_bytes()),
-        Err(e) if e.downcast_ref::<LengthLimitError>().is_some() => Err(too_large()),
-        Err(_) => Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body could not be read", Some("body"))),
+    let read = async {
+        let mut buf = bytes::BytesMut::new();
+        while let Some(frame) = body.frame().await {
+            let frame = frame.map_err(|_| ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body could not be read", Some("body")))?;
+            if let Some(d) = frame.data_ref() {
+                if buf.len() + d.len() > limit {
+                    return Err(None);
+                }
+                buf.extend_from_slice(d);
+            }
+        }
+        Ok(buf.freeze())
+    };
+    let outcome = match tokio::time::timeout(timeout, read).await {
+        Ok(Ok(b)) => return Ok(b),
+        Ok(Err(e)) => e,
+        Err(_) => {
+            let mut e = ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                "body_timeout",
+                format!("the request body did not arrive within {:.1} s (--body-read-timeout)", timeout.as_secs_f64()),
+                Some("body"),
+            );
+            e.close = true;
+            return Err(e);
+        }
+    };
+    match outcome {
+        Some(e) => Err(e),
+        None => {
+            drain(&mut body).await;
+            Err(too_large(limit))
+        }
     }
 }
 
-/// Checks `Content-Type: application/json` (415 otherwise), reads and parses the body (400 with
-/// the field path on malformed JSON, wrong types or unknown fields).
-pub async fn read_json<T: DeserializeOwned>(headers: &HeaderMap, body: Body, limit: usize) -> ApiResult<T> {
+/// Checks `Content-Type: application/json` (415 otherwise), from the header alone.
+pub fn check_json_content_type(headers: &HeaderMap) -> ApiResult<()> {
     let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
     let mime = ct.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
     if mime != "application/json" {
+        let shown: String = ct.chars().take(100).collect();
         return Err(ApiError::new(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "unsupported_media_type",
-            format!("expected Content-Type: application/json, got {:?}", if ct.is_empty() { "nothing" } else { ct }),
+            format!("expected Content-Type: application/json, got {:?}", if ct.is_empty() { "nothing" } else { &shown }),
             Some("content-type"),
         ));
     }
-    let bytes = read_body(headers, body, limit).await?;
+    Ok(())
+}
+
+/// Parses a JSON body (400 with the field path on malformed JSON, wrong types, unknown fields or
+/// bytes after the value). Runs on a worker, after admission.
+pub fn parse_body<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
     if bytes.is_empty() {
         return Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body is empty; expected a JSON object", Some("body")));
     }
-    parse_json(&bytes).map_err(ApiError::from_parse)
+    parse_json(bytes).map_err(ApiError::from_parse)
+}
+
+/// The shape of every engine endpoint: 415 on the header, admission (429) before the body is
+/// read, the body read under its limit and timeout, then parsing, validation and the work on a
+/// worker thread, so that no JSON is parsed on the I/O threads and parse memory is bounded by
+/// the admission limit.
+async fn engine_call<T, F>(st: &AppState, headers: &HeaderMap, body: Body, work: F) -> ApiResult<T>
+where
+    T: Send + 'static,
+    F: FnOnce(Bytes, &(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
+{
+    check_json_content_type(headers)?;
+    let admission = st.pool.admit()?;
+    let bytes = read_body(headers, body, st.config.max_body_bytes, st.body_timeout).await?;
+    let panic = wants_test_panic(st, headers);
+    let fut = st.pool.submit_admitted(admission, st.timeout, move |cancel| {
+        if panic {
+            panic!("test fault injected by X-Rlattack-Test-Fault");
+        }
+        work(bytes, cancel)
+    })?;
+    fut.await
+}
+
+/// `Authorization: <scheme> KEY` with the scheme `bearer` in any case (RFC 9110 §11.1).
+fn bearer_token(headers: &HeaderMap) -> Option<&str> {
+    let v = headers.get(header::AUTHORIZATION)?.to_str().ok()?.trim();
+    let (scheme, token) = v.split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
 }
 
 fn check_api_key(st: &AppState, headers: &HeaderMap) -> ApiResult<()> {
     let Some(key) = &st.api_key else { return Ok(()) };
-    let bearer = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::trim);
-    let given = bearer.or_else(|| headers.get("x-api-key").and_then(|v| v.to_str().ok()).map(str::trim));
+    let given = bearer_token(headers).or_else(|| headers.get("x-api-key").and_then(|v| v.to_str().ok()).map(str::trim));
     let ok = given.is_some_and(|g| {
         // Compare without an early exit on the first differing byte.
         g.len() == key.len() && g.bytes().zip(key.bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
@@ -105,6 +188,7 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
         (status = 200, description = "Adversarial observations and diagnostics", body = AttackResponseSchema, example = schema::attack_response_example),
         (status = 400, description = "Malformed JSON, a wrong type or an unknown field (`invalid_json`)", body = ErrorBody,
             example = json!({"error": "`observations[0][1]`: invalid type: string \"x\", expected f64", "error_type": "invalid_json", "field": "observations[0][1]"})),
+        (status = 408, description = "The body did not arrive within `body_read_timeout_s` (`body_timeout`)", body = ErrorBody),
         (status = 413, description = "Body over `max_body_bytes` (`body_too_large`), or rows, iterations, rows × iterations × eot_samples or rows × js_samples over a limit (`limit_exceeded`)", body = ErrorBody,
             example = json!({"error": "`iterations`: 20000 exceeds the limit of 10000", "error_type": "limit_exceeded", "field": "iterations"})),
         (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
@@ -117,42 +201,40 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
     )
 )]
 pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<AttackResponse>> {
-    let req: AttackRequest = read_json(&headers, body, st.config.max_body_bytes).await?;
+    let state = st.clone();
+    let resp = engine_call(&st, &headers, body, move |bytes, cancel| {
+        let req: AttackRequest = parse_body(&bytes)?;
+        drop(bytes);
+        run_attack(&state, req, cancel).map_err(ApiError::from)
+    })
+    .await?;
+    metrics::histogram!("rlattack_attack_duration_seconds", "attack" => resp.attack.clone()).record(resp.timings.attack_ms / 1e3);
+    Ok(Json(resp))
+}
+
+/// Validates and runs one attack request (on a worker).
+fn run_attack(st: &AppState, mut req: AttackRequest, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
     let entry = st.registry.resolve(req.policy.as_deref())?;
-    // Validate here so a bad request is a 4xx even when the pool is full.
     req.resolve(&entry.policy.model, &st.limits)?;
-    // The Monte-Carlo JS diagnostic of a Gaussian policy is work too, and the engine does not poll
-    // for cancellation inside it: cap rows × js_samples by the same limit.
+    // The Monte-Carlo JS diagnostic of a Gaussian policy is work too: cap rows × js_samples by
+    // the same limit.
     if entry.policy.model.kind() == crate::engine::model::DistKind::Gaussian {
         let js = req.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
         let work = req.observations.len() as u64 * js;
         if work > st.limits.max_work {
-            return Err(ApiError::from(crate::Error::LimitExceeded {
+            return Err(crate::Error::LimitExceeded {
                 field: "js_samples".into(),
                 message: format!(
                     "rows × js_samples = {work} exceeds the limit of {} per request (js_samples 0 skips the Monte-Carlo JS)",
                     st.limits.max_work
                 ),
-            }));
+            });
         }
     }
-    let mut req = req;
     if req.policy.is_none() {
         req.policy = Some(entry.info.id.clone());
     }
-    let limits = st.limits.clone();
-    let threads = st.config.attack_threads;
-    let panic = wants_test_panic(&st, &headers);
-    let attack = req.attack.clone();
-    let fut = st.pool.submit(st.timeout, move |cancel| {
-        if panic {
-            panic!("test fault injected by X-Rlattack-Test-Fault");
-        }
-        crate::engine::run_attack_request(&entry.policy, &req, &limits, threads, cancel)
-    })?;
-    let resp = fut.await?;
-    metrics::histogram!("rlattack_attack_duration_seconds", "attack" => attack).record(resp.timings.attack_ms / 1e3);
-    Ok(Json(resp))
+    crate::engine::run_attack_request(&entry.policy, &req, &st.limits, st.config.attack_threads, cancel)
 }
 
 /// The policy's action distribution and action for a batch: deterministic, or sampled with a seed.
@@ -169,16 +251,18 @@ pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: B
     )
 )]
 pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<ActResponse>> {
-    let mut req: ActRequest = read_json(&headers, body, st.config.max_body_bytes).await?;
-    let entry = st.registry.resolve(req.policy.as_deref())?;
-    if req.policy.is_none() {
-        req.policy = Some(entry.info.id.clone());
-    }
-    // Row checks first (cheap), so a bad request never waits for a worker.
-    ops::validate_batch("observations", &req.observations, &entry.policy.model, &st.limits)?;
-    let limits = st.limits.clone();
-    let fut = st.pool.submit(st.timeout, move |_cancel| ops::act(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &limits))?;
-    Ok(Json(fut.await?))
+    let state = st.clone();
+    let resp = engine_call(&st, &headers, body, move |bytes, cancel| {
+        let mut req: ActRequest = parse_body(&bytes)?;
+        drop(bytes);
+        let entry = state.registry.resolve(req.policy.as_deref())?;
+        if req.policy.is_none() {
+            req.policy = Some(entry.info.id.clone());
+        }
+        Ok(ops::act(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
+    })
+    .await?;
+    Ok(Json(resp))
 }
 
 /// Divergences between the policy's distributions at two batches, row by row (P → Q).
@@ -195,17 +279,18 @@ pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body
     )
 )]
 pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<DivergenceResponse>> {
-    let mut req: DivergenceRequest = read_json(&headers, body, st.config.max_body_bytes).await?;
-    let entry = st.registry.resolve(req.policy.as_deref())?;
-    if req.policy.is_none() {
-        req.policy = Some(entry.info.id.clone());
-    }
-    ops::validate_batch("p_observations", &req.p_observations, &entry.policy.model, &st.limits)?;
-    ops::validate_batch("q_observations", &req.q_observations, &entry.policy.model, &st.limits)?;
-    let limits = st.limits.clone();
-    let fut =
-        st.pool.submit(st.timeout, move |_cancel| ops::divergence(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &limits))?;
-    Ok(Json(fut.await?))
+    let state = st.clone();
+    let resp = engine_call(&st, &headers, body, move |bytes, cancel| {
+        let mut req: DivergenceRequest = parse_body(&bytes)?;
+        drop(bytes);
+        let entry = state.registry.resolve(req.policy.as_deref())?;
+        if req.policy.is_none() {
+            req.policy = Some(entry.info.id.clone());
+        }
+        Ok(ops::divergence(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
+    })
+    .await?;
+    Ok(Json(resp))
 }
 
 /// The attack catalogue: every attack, its parameters, defaults and ranges (same content as `rlattack attacks --json`).
@@ -239,7 +324,9 @@ pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> A
 /// detected from the content) under `id`, adding it or replacing the one there. Any Content-Type.
 ///
 /// The file is loaded and validated before it is swapped in: an upload that does not load leaves
-/// the registry as it was. Needs the API key when the server has one.
+/// the registry as it was. Pickles are read by a bounded reader that executes nothing, and
+/// every declared shape is checked against the limits (`GET /info`) and the bytes in the file
+/// before anything is allocated. Needs the API key when the server has one.
 #[utoipa::path(put, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "put_policy",
     params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`")),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The policy file's bytes"),
@@ -247,22 +334,30 @@ pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> A
         (status = 200, description = "Replaced", body = PolicyInfo),
         (status = 201, description = "Added", body = PolicyInfo),
         (status = 401, description = "The API key is missing or wrong (`unauthorized`)", body = ErrorBody),
-        (status = 413, description = "Upload over `max_upload_bytes`", body = ErrorBody),
-        (status = 422, description = "The file does not load (`policy_format`) or the id breaks the id rule", body = ErrorBody),
+        (status = 408, description = "The upload did not arrive within `body_read_timeout_s` (`body_timeout`)", body = ErrorBody),
+        (status = 413, description = "Upload over `max_upload_bytes` (`body_too_large`), or the file over a policy limit (`limit_exceeded`, `field` names it: `max_layers`, `max_policy_params`, `max_policy_memory`, `max_policies`)", body = ErrorBody,
+            example = json!({"error": "`max_policy_params`: the policy file declares 10000000000 parameters; this server loads at most 8388608 (--max-policy-params)", "error_type": "limit_exceeded", "field": "max_policy_params"})),
+        (status = 422, description = "The file does not load (`policy_format`: a missing or misshapen tensor, a declared shape its storage does not hold, a non-finite parameter, log_std outside [-20, 2], a malformed pickle or zip) or the id breaks the id rule", body = ErrorBody),
         (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
     ),
     security((), ("api_key" = [])))]
 pub async fn put_policy(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
     check_api_key(&st, &headers)?;
     registry::validate_id("id", &id)?;
-    let bytes = read_body(&headers, body, st.config.max_upload_bytes).await?;
+    let admission = st.pool.admit()?;
+    let bytes = read_body(&headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     if bytes.is_empty() {
         return Err(ApiError::from(crate::Error::format("the upload is empty")));
     }
-    let id2 = id.clone();
-    let entry = st.pool.submit(st.timeout, move |_c| registry::load_entry(&id2, "upload", &bytes))?.await?;
+    let (id2, state) = (id.clone(), st.clone());
+    let entry = st
+        .pool
+        .submit_admitted(admission, st.timeout, move |_c| {
+            Ok(registry::load_entry(&id2, "upload", &bytes, &state.registry.load_limits_for(&id2))?)
+        })?
+        .await?;
     let info = entry.info.clone();
-    let replaced = st.registry.insert(entry);
+    let replaced = st.registry.insert(entry)?;
     tracing::info!(policy = %id, replaced, sha256 = %info.sha256, "policy uploaded");
     let status = if replaced { StatusCode::OK } else { StatusCode::CREATED };
     Ok((status, Json(info)).into_response())
@@ -293,37 +388,25 @@ pub async fn health() -> Json<Status> {
     Json(Status { status: "ok".into(), checked: None })
 }
 
-/// Readiness: runs a real one-row forward pass of every policy (both backends) and checks the
-/// outputs are finite. 503 when no policy is loaded or one fails.
+/// Readiness: at least one policy is loaded and the service is not shutting down. Every policy
+/// passed a forward pass of both backends with finite outputs when it was loaded (the answer
+/// lists each with that check's time); nothing runs at request time.
 #[utoipa::path(get, path = "/ready", tag = TAG_SERVICE, operation_id = "ready",
     responses(
-        (status = 200, description = "Every policy ran", body = Status),
-        (status = 503, description = "No policy loaded, or a forward pass failed (`not_ready`)", body = ErrorBody),
+        (status = 200, description = "Ready; every policy with its load-time check in ms", body = Status),
+        (status = 503, description = "No policy loaded, or shutting down (`not_ready`)", body = ErrorBody),
     ))]
 pub async fn ready(State(st): State<AppState>) -> ApiResult<Json<Status>> {
+    // Every policy ran both backends with finite outputs when it was loaded (a policy that does
+    // not is refused then), so readiness is a lookup: no work, no thread, whatever the load.
     let entries = st.registry.entries();
     if entries.is_empty() {
         return Err(ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", "no policy is loaded", None));
     }
-    let checked = tokio::task::spawn_blocking(move || -> Result<BTreeMap<String, f64>, String> {
-        let mut out = BTreeMap::new();
-        for e in entries {
-            let t = Instant::now();
-            let m = &e.policy.model;
-            let obs: Vec<f32> = m.normalizer.as_ref().map(|n| n.mean.clone()).unwrap_or_else(|| vec![0.0; m.obs_dim()]);
-            for net in [&e.policy.fused as &dyn DifferentiablePolicy, &e.policy.candle as &dyn DifferentiablePolicy] {
-                let d = net.forward(&obs, 1).map_err(|err| format!("policy {:?}: {err}", e.info.id))?;
-                if d.primary.iter().chain(&d.log_std).any(|v| !v.is_finite()) {
-                    return Err(format!("policy {:?}: the forward pass gave a non-finite output", e.info.id));
-                }
-            }
-            out.insert(e.info.id.clone(), t.elapsed().as_secs_f64() * 1e3);
-        }
-        Ok(out)
-    })
-    .await
-    .map_err(|_| ApiError::internal("the readiness check panicked"))?
-    .map_err(|m| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", m, None))?;
+    if st.pool.is_closed() {
+        return Err(ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", "the service is shutting down", None));
+    }
+    let checked = entries.iter().map(|e| (e.info.id.clone(), e.check_ms)).collect();
     Ok(Json(Status { status: "ok".into(), checked: Some(checked) }))
 }
 
@@ -350,6 +433,15 @@ pub fn build_info(st: &AppState) -> Info {
             attack_threads: c.attack_threads,
             request_timeout_s: c.request_timeout,
             rayon_num_threads: std::env::var("RAYON_NUM_THREADS").ok(),
+            max_layers: c.max_layers,
+            max_policy_params: c.max_policy_params,
+            max_policy_memory: c.max_policy_memory,
+            policy_memory_used: st.registry.resident_bytes(),
+            max_policies: c.max_policies,
+            header_read_timeout_s: c.header_read_timeout,
+            body_read_timeout_s: c.body_read_timeout,
+            max_connections: c.max_connections,
+            shutdown_grace_s: c.shutdown_grace,
         },
         policies: st.registry.ids(),
         attacks: AttackKind::NAMES.iter().map(|s| s.to_string()).collect(),

@@ -310,6 +310,24 @@ pub struct LimitsInfo {
     pub request_timeout_s: f64,
     /// RAYON_NUM_THREADS in effect.
     pub rayon_num_threads: Option<String>,
+    /// Linear layers one policy may have (`--max-layers`).
+    pub max_layers: usize,
+    /// Parameters one policy file may declare (`--max-policy-params`).
+    pub max_policy_params: usize,
+    /// Estimated resident bytes of all policies together (`--max-policy-memory`).
+    pub max_policy_memory: u64,
+    /// Estimated resident bytes of the policies held now.
+    pub policy_memory_used: u64,
+    /// Policies held at once (`--max-policies`).
+    pub max_policies: usize,
+    /// Seconds to send a request header, or to start the next request on an idle connection (`--header-read-timeout`).
+    pub header_read_timeout_s: f64,
+    /// Seconds to send a request body (`--body-read-timeout`).
+    pub body_read_timeout_s: f64,
+    /// Open connections at once (`--max-connections`).
+    pub max_connections: usize,
+    /// Seconds shutdown waits for requests in flight (`--shutdown-grace`).
+    pub shutdown_grace_s: f64,
 }
 
 /// `GET /v1/policies`.
@@ -323,7 +341,8 @@ pub struct PolicyList {
 pub struct Status {
     /// `ok`.
     pub status: String,
-    /// `/ready`: the policies whose forward pass was run, with its time in ms.
+    /// `/ready`: every policy, with the time in ms its load-time self-check (a forward pass of
+    /// both backends, outputs finite) took.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checked: Option<BTreeMap<String, f64>>,
 }
