@@ -15,11 +15,13 @@ What runs, until --duration seconds have passed:
   * --clients worker threads, each on one keep-alive connection, pick each request kind from a
     seeded random.Random: valid attack / act / divergence / candle-backend attack, /health,
     truncated JSON, an unknown field, bytes after the JSON, a wrong content type, a body over
-    limits.max_body_bytes (declared by Content-Length and streamed), policy uploads (a valid file
-    then its DELETE, garbage, a zip header with garbage, no or a wrong API key).
+    limits.max_body_bytes (declared by Content-Length, up to 2 MB streamed, then a half-close),
+    policy uploads (a valid file then its DELETE, garbage, a zip header with garbage, no or a
+    wrong API key).
   * --slow-clients threads holding raw sockets open: slowloris (a header byte every 0.5 s), silent
-    (nothing sent), slow body (full headers, Content-Length 1000, a body byte a second). Each
-    records how long the server kept the connection before closing it (capped at 60 s, and at the
+    (nothing sent), slow body (full headers, Content-Length 1000, a body byte a second), oversized
+    stall (an over-limit body declared, 2 MB sent, then silence). Each records how long the server
+    kept the connection before closing it and its first reply line (capped at 60 s, and at the
     time left in the run).
   * every 10 s a fixed reference attack whose adversarial_observations must be byte-identical.
   * every 5 s the server's VmRSS / VmHWM from /proc/PID/status.
@@ -416,28 +418,38 @@ class Worker:
             self.http.close()
 
 
-def send_oversized(host: str, port: int, limit: int) -> Tuple[int, bytes]:
-    """POSTs a body declared as limit+1 bytes and streams up to 2 MB of it before reading.
+def stream_oversized(sock: socket.socket, host: str, port: int, limit: int) -> None:
+    """Sends headers declaring a body of limit+1 bytes, then up to 2 MB of it; stops early once
+    the server has answered, stopped reading, or closed (its answer may still be waiting)."""
+    declared = limit + 1
+    sock.sendall((f"POST /v1/attack HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
+                  f"Content-Length: {declared}\r\nConnection: close\r\n\r\n").encode())
+    to_send, sent, chunk = min(declared, OVERSIZE_STREAM_CAP), 0, b" " * 65536
+    while sent < to_send:
+        readable, _, _ = select.select([sock], [], [], 0)
+        if readable:
+            return  # the answer is there already
+        n = min(len(chunk), to_send - sent)
+        try:
+            sock.sendall(chunk[:n])
+        except (BrokenPipeError, ConnectionResetError, socket.timeout, TimeoutError):
+            return
+        sent += n
 
-    The server may answer 413 early from Content-Length alone; streaming stops once it has.
+
+def send_oversized(host: str, port: int, limit: int) -> Tuple[int, bytes]:
+    """POSTs an over-limit body (declared by Content-Length, partly streamed), half-closes, reads.
+
+    The half-close says "no more bytes are coming", so the answer comes at once; a client that
+    stops sending and just waits is the `oversized_stall` slow client instead.
     """
     sock = socket.create_connection((host, port), timeout=REQUEST_TIMEOUT_S)
     try:
-        declared = limit + 1
-        head = (f"POST /v1/attack HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
-                f"Content-Length: {declared}\r\nConnection: close\r\n\r\n").encode()
-        sock.sendall(head)
-        to_send, sent, chunk = min(declared, OVERSIZE_STREAM_CAP), 0, b" " * 65536
-        while sent < to_send:
-            readable, _, _ = select.select([sock], [], [], 0)
-            if readable:
-                break  # the answer is there already
-            n = min(len(chunk), to_send - sent)
-            try:
-                sock.sendall(chunk[:n])
-            except (BrokenPipeError, ConnectionResetError, socket.timeout, TimeoutError):
-                break  # the server stopped reading; its answer may still be waiting
-            sent += n
+        stream_oversized(sock, host, port, limit)
+        try:
+            sock.shutdown(socket.SHUT_WR)
+        except OSError:
+            pass  # already reset by the server: the read below tells what it said
         resp = http.client.HTTPResponse(sock)
         resp.begin()
         return resp.status, resp.read()
@@ -449,7 +461,7 @@ def send_oversized(host: str, port: int, limit: int) -> Tuple[int, bytes]:
 # Slow clients
 # --------------------------------------------------------------------------------------------
 
-SLOW_MODES = ("slowloris", "silent", "slow_body")
+SLOW_MODES = ("slowloris", "silent", "slow_body", "oversized_stall")
 
 
 def slowloris_bytes() -> Iterator[int]:
@@ -465,8 +477,14 @@ def slow_body_bytes() -> Iterator[int]:
         yield from b" "
 
 
-def hold_connection(mode: str, host: str, port: int, cap: float, stop: threading.Event) -> Dict[str, Any]:
-    """Opens one slow connection; returns how long the server kept it and what it said."""
+def hold_connection(mode: str, t: Target, cap: float, stop: threading.Event) -> Dict[str, Any]:
+    """Opens one slow connection; returns how long the server kept it and what it said.
+
+    slowloris: a never-ending header, a byte every 0.5 s. silent: nothing. slow_body: full headers,
+    Content-Length 1000, a body byte a second. oversized_stall: an over-limit body declared, up to
+    2 MB of it sent, then nothing (neither the rest nor a half-close).
+    """
+    host, port = t.host, t.port
     start = time.monotonic()
     end = start + cap
     record: Dict[str, Any] = {"mode": mode, "closed_by_server": False, "reply": None}
@@ -484,6 +502,8 @@ def hold_connection(mode: str, host: str, port: int, cap: float, stop: threading
             sock.sendall(f"POST /v1/attack HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
                          f"Content-Length: 1000\r\n\r\n".encode())
             feed, interval = slow_body_bytes(), 1.0
+        elif mode == "oversized_stall":
+            stream_oversized(sock, host, port, t.max_body)
         next_send = start + interval
         while not stop.is_set():
             now = time.monotonic()
@@ -510,13 +530,15 @@ def hold_connection(mode: str, host: str, port: int, cap: float, stop: threading
                     record["closed_by_server"] = True
                     break
                 next_send += interval
+    except OSError:
+        record["closed_by_server"] = True  # reset while the opening bytes were being sent
     finally:
         sock.close()
     record["lifetime_s"] = round(time.monotonic() - start, 2)
     return record
 
 
-def slow_client(index: int, host: str, port: int, rec: Recorder, run_end: float, stop: threading.Event) -> None:
+def slow_client(index: int, t: Target, rec: Recorder, run_end: float, stop: threading.Event) -> None:
     """Holds slow connections one after another, cycling through the modes."""
     k = 0
     while not stop.is_set():
@@ -525,8 +547,10 @@ def slow_client(index: int, host: str, port: int, rec: Recorder, run_end: float,
             return
         mode = SLOW_MODES[(index + k) % len(SLOW_MODES)]
         k += 1
-        record = hold_connection(mode, host, port, min(SLOW_CAP_S, left), stop)
+        record = hold_connection(mode, t, min(SLOW_CAP_S, left), stop)
         rec.slow_conn(record)
+        if (record["reply"] or "").startswith("HTTP/1.1 5"):
+            rec.failure(f"slow_{mode}", record["reply"], "a 5xx answer to a slow client")
         if "connect_error" in record:
             stop.wait(0.5)  # a refused connect returns at once; do not spin on it
 
@@ -769,11 +793,11 @@ def print_report(r: Dict[str, Any]) -> None:
     for kind, k in r["kinds"].items():
         sts = " ".join(f"{s}:{n}" for s, n in k["statuses"].items())
         p(f"{kind:<20} {k['count']:>6} {k['p50_ms']:>8.2f} {k['p99_ms']:>8.2f} {k['max_ms']:>9.2f}  {sts}")
-    p(f"\n{'slow client':<12} {'conns':>6} {'closed':>7} {'median s':>9} {'max s':>7}  replies")
+    p(f"\n{'slow client':<16} {'conns':>6} {'closed':>7} {'median s':>9} {'max s':>7}  replies")
     for mode, s in r["slow_clients"].items():
         replies = ", ".join(f"{k} x{n}" for k, n in s["replies"].items()) or "-"
         extra = f" ({s['connect_errors']} connect errors)" if s["connect_errors"] else ""
-        p(f"{mode:<12} {s['connections']:>6} {s['closed_by_server']:>7} {s['median_s']:>9.2f} {s['max_s']:>7.2f}  "
+        p(f"{mode:<16} {s['connections']:>6} {s['closed_by_server']:>7} {s['median_s']:>9.2f} {s['max_s']:>7.2f}  "
           f"{replies}{extra}")
     p("  (closed = connections the server closed; the rest were still open at the cap and closed by the soak)")
     if r["rss"]:
@@ -867,8 +891,8 @@ def run_load(target: Target, rec: Recorder, args: argparse.Namespace, pid: Optio
     start = time.monotonic()
     threads = [threading.Thread(target=Worker(i, target, rec, args.seed).run, args=(run_end, stop), daemon=True)
                for i in range(args.clients)]
-    threads += [threading.Thread(target=slow_client, args=(i, target.host, target.port, rec, run_end, stop),
-                                 daemon=True) for i in range(args.slow_clients)]
+    threads += [threading.Thread(target=slow_client, args=(i, target, rec, run_end, stop), daemon=True)
+                for i in range(args.slow_clients)]
     threads.append(threading.Thread(target=reference_loop, args=(target, rec, run_end, stop), daemon=True))
     threads.append(threading.Thread(target=monitor_loop, args=(pid, alive, rec, run_end, stop), daemon=True))
     for t in threads:

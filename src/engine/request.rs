@@ -12,7 +12,7 @@ use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 
 /// A budget: one number, or one per observation dimension.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum NumberOrVec {
     Scalar(f64),
@@ -20,11 +20,57 @@ pub enum NumberOrVec {
 }
 
 /// An observation bound: one number for every dimension, or one per dimension (null = none).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum Bound {
     Scalar(f64),
     PerDim(Vec<Option<f64>>),
+}
+
+// "A number or an array" by hand: serde's derived untagged enums first buffer the whole value as
+// a generic tree (~40 bytes per array element) to try each variant, which made a 16 MB epsilon
+// array cost ~350 MB to parse. These visitors read the array straight into its Vec.
+struct NumberOrSeq<T>(std::marker::PhantomData<T>);
+
+impl<'de, T: Deserialize<'de>> serde::de::Visitor<'de> for NumberOrSeq<T> {
+    type Value = std::result::Result<f64, Vec<T>>;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("a number or an array")
+    }
+    fn visit_f64<E>(self, v: f64) -> std::result::Result<Self::Value, E> {
+        Ok(Ok(v))
+    }
+    fn visit_i64<E>(self, v: i64) -> std::result::Result<Self::Value, E> {
+        Ok(Ok(v as f64))
+    }
+    fn visit_u64<E>(self, v: u64) -> std::result::Result<Self::Value, E> {
+        Ok(Ok(v as f64))
+    }
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> std::result::Result<Self::Value, A::Error> {
+        let mut out = Vec::new();
+        while let Some(v) = seq.next_element()? {
+            out.push(v);
+        }
+        Ok(Err(out))
+    }
+}
+
+impl<'de> Deserialize<'de> for NumberOrVec {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        Ok(match d.deserialize_any(NumberOrSeq::<f64>(std::marker::PhantomData))? {
+            Ok(v) => NumberOrVec::Scalar(v),
+            Err(v) => NumberOrVec::PerDim(v),
+        })
+    }
+}
+
+impl<'de> Deserialize<'de> for Bound {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        Ok(match d.deserialize_any(NumberOrSeq::<Option<f64>>(std::marker::PhantomData))? {
+            Ok(v) => Bound::Scalar(v),
+            Err(v) => Bound::PerDim(v),
+        })
+    }
 }
 
 /// `POST /v1/attack` and `rlattack attack --input`. Every parameter is optional but `observations`

@@ -31,7 +31,14 @@ pub struct ConnLimits {
 }
 
 /// The answer a connection over the cap gets before it is closed.
-const OVER_CAPACITY: &[u8] = b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\nconnection: close\r\nretry-after: 1\r\ncontent-length: 114\r\n\r\n{\"error\":\"the service is at its limit of open connections (--max-connections); retry later\",\"error_type\":\"overloaded\"}";
+fn over_capacity() -> Vec<u8> {
+    let body = r#"{"error":"the service is at its limit of open connections (--max-connections); retry later","error_type":"overloaded"}"#;
+    format!(
+        "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\nconnection: close\r\nretry-after: 1\r\ncontent-length: {}\r\n\r\n{body}",
+        body.len()
+    )
+    .into_bytes()
+}
 
 /// Serves `router` on `listener` until `shutdown` resolves, then drains within the grace time.
 pub async fn serve(
@@ -64,7 +71,7 @@ pub async fn serve(
             metrics::counter!("rlattack_rejected_total", "reason" => "connections").increment(1);
             conns.spawn(async move {
                 let mut stream = stream;
-                let _ = tokio::time::timeout(Duration::from_secs(1), stream.write_all(OVER_CAPACITY)).await;
+                let _ = tokio::time::timeout(Duration::from_secs(1), stream.write_all(&over_capacity())).await;
                 let _ = stream.shutdown().await;
             });
             continue;

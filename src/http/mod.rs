@@ -170,6 +170,7 @@ impl Server {
             .merge(swagger)
             .fallback(routes::not_found)
             .method_not_allowed_fallback(routes::method_not_allowed)
+            .layer(axum::middleware::from_fn(routes::close_after_errors))
             .with_state(state.clone());
         Ok(Server { state, router })
     }

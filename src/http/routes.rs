@@ -133,8 +133,11 @@ where
     T: Send + 'static,
     F: FnOnce(Bytes, &(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
 {
-    check_json_content_type(headers)?;
-    let admission = st.pool.admit()?;
+    let mut body = body;
+    if let Err(e) = check_json_content_type(headers) {
+        return Err(drained(e, &mut body).await);
+    }
+    let (admission, body) = admit_or_drain(st, body).await?;
     let bytes = read_body(headers, body, st.config.max_body_bytes, st.body_timeout).await?;
     let panic = wants_test_panic(st, headers);
     let fut = st.pool.submit_admitted(admission, st.timeout, move |cancel| {
@@ -144,6 +147,23 @@ where
         work(bytes, cancel)
     })?;
     fut.await
+}
+
+/// Takes an admission permit; on 429 the body is drained first (bounded), so that a client that
+/// writes its whole body before reading gets the 429, not a broken pipe.
+async fn admit_or_drain(st: &AppState, mut body: Body) -> ApiResult<(super::pool::Admission, Body)> {
+    match st.pool.admit() {
+        Ok(a) => Ok((a, body)),
+        Err(e) => Err(drained(e, &mut body).await),
+    }
+}
+
+/// An error answered before the body was read: drain the body (bounded) so the client reads the
+/// answer, and close the connection after it.
+async fn drained(mut e: ApiError, body: &mut Body) -> ApiError {
+    drain(body).await;
+    e.close = true;
+    e
 }
 
 /// `Authorization: <scheme> KEY` with the scheme `bearer` in any case (RFC 9110 §11.1).
@@ -342,9 +362,11 @@ pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> A
     ),
     security((), ("api_key" = [])))]
 pub async fn put_policy(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
-    check_api_key(&st, &headers)?;
-    registry::validate_id("id", &id)?;
-    let admission = st.pool.admit()?;
+    let mut body = body;
+    if let Err(e) = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from)) {
+        return Err(drained(e, &mut body).await);
+    }
+    let (admission, body) = admit_or_drain(&st, body).await?;
     let bytes = read_body(&headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     if bytes.is_empty() {
         return Err(ApiError::from(crate::Error::format("the upload is empty")));
@@ -476,6 +498,20 @@ pub async fn get_metrics(State(st): State<AppState>) -> Response {
 pub async fn get_openapi(State(st): State<AppState>) -> Response {
     let mut resp = st.openapi_json.as_ref().clone().into_response();
     resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/json"));
+    resp
+}
+
+/// An error answer to a request that carried a body says `Connection: close`: the body may be
+/// partly unread, and hyper then closes the connection; saying so lets a keep-alive client open a
+/// new one instead of writing its next request into a closed socket.
+pub async fn close_after_errors(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let h = req.headers();
+    let has_body = h.contains_key(header::TRANSFER_ENCODING)
+        || h.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).is_some_and(|v| v.trim() != "0");
+    let mut resp = next.run(req).await;
+    if has_body && (resp.status().is_client_error() || resp.status().is_server_error()) {
+        resp.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
     resp
 }
 

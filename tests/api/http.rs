@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 static DIRS: AtomicU64 = AtomicU64::new(0);
 
 /// A fresh folder with `policies` written as rlattack safetensors.
-fn policy_dir(policies: &[(&str, &PolicyModel)]) -> PathBuf {
+pub(crate) fn policy_dir(policies: &[(&str, &PolicyModel)]) -> PathBuf {
     let n = DIRS.fetch_add(1, Ordering::SeqCst);
     let dir = std::env::temp_dir().join(format!("rlattack-http-{}-{n}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -31,11 +31,11 @@ fn policy_dir(policies: &[(&str, &PolicyModel)]) -> PathBuf {
     dir
 }
 
-fn policy_bytes(m: &PolicyModel) -> Vec<u8> {
+pub(crate) fn policy_bytes(m: &PolicyModel) -> Vec<u8> {
     to_safetensors(m, &BTreeMap::new()).unwrap()
 }
 
-fn small_policy(seed: u64) -> PolicyModel {
+pub(crate) fn small_policy(seed: u64) -> PolicyModel {
     init_policy(&InitSpec { seed, ..common::spec(7, &[16, 12], 3) })
 }
 
@@ -43,17 +43,17 @@ fn categorical_policy() -> PolicyModel {
     init_policy(&InitSpec { categorical: true, ..common::spec(5, &[8], 4) })
 }
 
-struct TestServer {
-    addr: SocketAddr,
+pub(crate) struct TestServer {
+    pub(crate) addr: SocketAddr,
     /// The policy folder it serves.
-    dir: PathBuf,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    thread: Option<std::thread::JoinHandle<std::io::Result<()>>>,
+    pub(crate) dir: PathBuf,
+    pub(crate) stop: Option<tokio::sync::oneshot::Sender<()>>,
+    pub(crate) thread: Option<std::thread::JoinHandle<std::io::Result<()>>>,
 }
 
 impl TestServer {
     /// Starts the real server (the library's `Server`, as `rlattack serve` runs it) on port 0.
-    fn start(policies: &[(&str, &PolicyModel)], args: &[&str]) -> TestServer {
+    pub(crate) fn start(policies: &[(&str, &PolicyModel)], args: &[&str]) -> TestServer {
         let dir = policy_dir(policies);
         let served = dir.clone();
         let mut all = vec!["--policy-dir".to_string(), dir.display().to_string(), "--port".into(), "0".into()];
@@ -79,7 +79,7 @@ impl TestServer {
         TestServer { addr, dir: served, stop: Some(stop_tx), thread: Some(thread) }
     }
 
-    fn url(&self, path: &str) -> String {
+    pub(crate) fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.addr)
     }
 
@@ -100,18 +100,18 @@ impl Drop for TestServer {
 }
 
 /// One answer: status, headers (lower-case names), body text.
-struct Answer {
-    status: u16,
-    headers: BTreeMap<String, String>,
-    text: String,
+pub(crate) struct Answer {
+    pub(crate) status: u16,
+    pub(crate) headers: BTreeMap<String, String>,
+    pub(crate) text: String,
 }
 
 impl Answer {
-    fn json(&self) -> Value {
+    pub(crate) fn json(&self) -> Value {
         serde_json::from_str(&self.text).unwrap_or_else(|e| panic!("not JSON ({e}): {}", self.text))
     }
     /// Asserts the one error body shape and returns it.
-    fn error(&self, status: u16, error_type: &str) -> Value {
+    pub(crate) fn error(&self, status: u16, error_type: &str) -> Value {
         assert_eq!(self.status, status, "status; body: {}", self.text);
         assert!(self.headers.get("content-type").is_some_and(|c| c.starts_with("application/json")), "error bodies are JSON");
         let v = self.json();
@@ -124,7 +124,7 @@ impl Answer {
     }
 }
 
-fn agent() -> ureq::Agent {
+pub(crate) fn agent() -> ureq::Agent {
     let config = ureq::Agent::config_builder()
         .http_status_as_error(false)
         .timeout_global(Some(Duration::from_secs(120)))
@@ -132,7 +132,7 @@ fn agent() -> ureq::Agent {
     ureq::Agent::new_with_config(config)
 }
 
-fn to_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Answer {
+pub(crate) fn to_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Answer {
     let mut r = r.expect("the server answers");
     let status = r.status().as_u16();
     let headers = r
@@ -144,15 +144,15 @@ fn to_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Answer
     Answer { status, headers, text }
 }
 
-fn get(s: &TestServer, path: &str) -> Answer {
+pub(crate) fn get(s: &TestServer, path: &str) -> Answer {
     to_answer(agent().get(&s.url(path)).call())
 }
 
-fn post_json(s: &TestServer, path: &str, body: &Value) -> Answer {
+pub(crate) fn post_json(s: &TestServer, path: &str, body: &Value) -> Answer {
     post_raw(s, path, Some("application/json"), body.to_string().as_bytes(), &[])
 }
 
-fn post_raw(s: &TestServer, path: &str, content_type: Option<&str>, body: &[u8], headers: &[(&str, &str)]) -> Answer {
+pub(crate) fn post_raw(s: &TestServer, path: &str, content_type: Option<&str>, body: &[u8], headers: &[(&str, &str)]) -> Answer {
     let mut req = agent().post(&s.url(path));
     if let Some(ct) = content_type {
         req = req.header("content-type", ct);
@@ -163,7 +163,7 @@ fn post_raw(s: &TestServer, path: &str, content_type: Option<&str>, body: &[u8],
     to_answer(req.send(body))
 }
 
-fn put(s: &TestServer, path: &str, body: &[u8], headers: &[(&str, &str)]) -> Answer {
+pub(crate) fn put(s: &TestServer, path: &str, body: &[u8], headers: &[(&str, &str)]) -> Answer {
     let mut req = agent().put(&s.url(path)).header("content-type", "application/octet-stream");
     for (k, v) in headers {
         req = req.header(*k, *v);
@@ -171,7 +171,7 @@ fn put(s: &TestServer, path: &str, body: &[u8], headers: &[(&str, &str)]) -> Ans
     to_answer(req.send(body))
 }
 
-fn delete(s: &TestServer, path: &str, headers: &[(&str, &str)]) -> Answer {
+pub(crate) fn delete(s: &TestServer, path: &str, headers: &[(&str, &str)]) -> Answer {
     let mut req = agent().delete(&s.url(path));
     for (k, v) in headers {
         req = req.header(*k, *v);
@@ -179,25 +179,25 @@ fn delete(s: &TestServer, path: &str, headers: &[(&str, &str)]) -> Answer {
     to_answer(req.call())
 }
 
-fn rows(n: usize, d: usize, seed: u64) -> Vec<Vec<f64>> {
+pub(crate) fn rows(n: usize, d: usize, seed: u64) -> Vec<Vec<f64>> {
     let flat = common::observations(n, d, seed);
     flat.chunks(d).map(|c| c.iter().map(|v| *v as f64).collect()).collect()
 }
 
 /// A request that keeps one worker busy for seconds on the paper-shape policy (1024 × 10 000
 /// obs-iterations), unless cancelled.
-fn heavy_attack(policy: &str) -> Value {
+pub(crate) fn heavy_attack(policy: &str) -> Value {
     json!({"policy": policy, "observations": rows(1024, 60, 5), "attack": "dapgd", "iterations": 10000})
 }
 
-fn metric(s: &TestServer, name_and_labels: &str) -> Option<f64> {
+pub(crate) fn metric(s: &TestServer, name_and_labels: &str) -> Option<f64> {
     let text = get(s, "/metrics").text;
     text.lines()
         .filter(|l| !l.starts_with('#'))
         .find_map(|l| l.strip_prefix(name_and_labels).and_then(|rest| rest.trim().parse::<f64>().ok()))
 }
 
-fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
+pub(crate) fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
     let t = Instant::now();
     while !f() {
         assert!(t.elapsed() < timeout, "timed out waiting for {what}");
@@ -206,7 +206,7 @@ fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
 }
 
 /// Sends a request on a raw socket and returns the socket without reading the answer.
-fn send_raw(addr: SocketAddr, method: &str, path: &str, body: &str) -> TcpStream {
+pub(crate) fn send_raw(addr: SocketAddr, method: &str, path: &str, body: &str) -> TcpStream {
     let mut s = TcpStream::connect(addr).unwrap();
     write!(
         s,
@@ -587,6 +587,19 @@ fn every_documented_status_is_produced() {
     let a = get(&s, "/ready");
     a.error(503, "not_ready");
     saw("GET", "/ready", &a);
+    // Bodies that never finish: 408.
+    let s = TestServer::start(&[("small", &small)], &["--body-read-timeout", "0.3"]);
+    for (method, path, template, ct) in [("POST", "/v1/attack", "/v1/attack", "application/json"), ("PUT", "/v1/policies/slow", "/v1/policies/{id}", "application/octet-stream")] {
+        let mut sock = TcpStream::connect(s.addr).unwrap();
+        write!(sock, "{method} {path} HTTP/1.1\r\nHost: x\r\nContent-Type: {ct}\r\nContent-Length: 100\r\n\r\n{{").unwrap();
+        let mut text = String::new();
+        sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let _ = sock.read_to_string(&mut text);
+        let status: u16 = text.split(' ').nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+        assert_eq!(status, 408, "{text}");
+        assert!(text.contains("\"error_type\":\"body_timeout\""), "{text}");
+        seen.insert((method.to_string(), template.to_string(), status));
+    }
 
     let missing: Vec<_> = documented.difference(&seen).collect();
     assert!(missing.is_empty(), "documented but never produced: {missing:?}");

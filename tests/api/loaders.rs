@@ -522,7 +522,7 @@ fn crc32(data: &[u8]) -> u32 {
 }
 
 /// A minimal stored (uncompressed) zip archive.
-fn zip_stored(entries: &[(&str, &[u8])]) -> Vec<u8> {
+pub(crate) fn zip_stored(entries: &[(&str, &[u8])]) -> Vec<u8> {
     let mut out = Vec::new();
     let mut central = Vec::new();
     for (name, data) in entries {
@@ -566,7 +566,7 @@ fn zip_stored(entries: &[(&str, &[u8])]) -> Vec<u8> {
     out
 }
 
-fn binunicode(out: &mut Vec<u8>, s: &str) {
+pub(crate) fn binunicode(out: &mut Vec<u8>, s: &str) {
     out.push(b'X');
     out.extend_from_slice(&(s.len() as u32).to_le_bytes());
     out.extend_from_slice(s.as_bytes());

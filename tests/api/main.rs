@@ -7,3 +7,4 @@ mod attacks;
 mod loaders;
 mod cli;
 mod http;
+mod hardening;
