@@ -91,7 +91,9 @@ MIX: Dict[str, int] = {
 
 # 429 is the documented back-pressure answer of the engine endpoints, not a fault.
 ENGINE_OK = {200, 429}
-BAD_JSON = {400}
+# JSON is parsed on the workers, behind the engine's admission limit: under load a malformed
+# body may be turned away with 429 before anyone reads it, which is also correct.
+BAD_JSON = {400, 429}
 BAD_UPLOAD = {400, 413, 415, 422, 429}  # any refusal; uploads are parsed on the workers, so 429 too
 
 

@@ -33,6 +33,10 @@ pub struct ServeConfig {
     /// Largest JSON request body in bytes (413 above it).
     #[arg(long, env = "RLATTACK_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,
+    /// Bytes of request bodies in memory at once, all requests together (each reserves its
+    /// Content-Length, or its endpoint's limit when undeclared, before it is read); past it: 429.
+    #[arg(long, env = "RLATTACK_MAX_BODY_MEMORY", default_value_t = 256 << 20)]
+    pub max_body_memory: u64,
     /// Largest policy upload (PUT /v1/policies/{id}) in bytes.
     #[arg(long, env = "RLATTACK_MAX_UPLOAD_BYTES", default_value_t = 64 * 1024 * 1024)]
     pub max_upload_bytes: usize,
@@ -189,6 +193,7 @@ impl ServeConfig {
             ("--max-policy-memory", self.max_policy_memory),
             ("--max-policies", self.max_policies as u64),
             ("--max-connections", self.max_connections as u64),
+            ("--max-body-memory", self.max_body_memory),
         ] {
             if v == 0 {
                 return Err(Error::invalid(name, "must be ≥ 1"));

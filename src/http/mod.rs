@@ -5,6 +5,7 @@
 //! the [`pool::WorkerPool`]'s own threads.
 //!
 //! - [`config`]: `ServeConfig`, the clap flags (each also an `RLATTACK_*` environment variable).
+//! - [`body`]: request bodies: byte limit, deadline, the shared body budget, bounded drains.
 //! - [`conn`]: the accept loop: header/idle timeouts, the connection cap, bounded shutdown.
 //! - [`error`]: the one JSON error body and the status of each error class.
 //! - [`pool`]: dedicated worker threads, admission limit (429), cancellation, panic capture.
@@ -13,6 +14,7 @@
 //! - [`schema`]: OpenAPI descriptions of the engine's attack types.
 //! - [`metrics`]: the Prometheus recorder and the per-route request metrics.
 
+pub mod body;
 pub mod config;
 pub mod conn;
 pub mod error;
@@ -75,6 +77,8 @@ pub struct Inner {
     pub timeout: Duration,
     /// `--body-read-timeout`.
     pub body_timeout: Duration,
+    /// `--max-body-memory`.
+    pub bodies: body::BodyBudget,
     pub api_key: Option<String>,
     pub registry: registry::Registry,
     pub pool: Arc<pool::WorkerPool>,
@@ -156,6 +160,7 @@ impl Server {
             limits: config.limits(),
             timeout: config.timeout(),
             body_timeout: Duration::from_secs_f64(config.body_read_timeout),
+            bodies: body::BodyBudget::new(config.max_body_memory),
             api_key,
             registry,
             pool,

@@ -3,6 +3,7 @@
 //! Handlers parse and validate on the async thread (cheap: JSON and range checks), then hand
 //! the engine work to the [`super::pool::WorkerPool`]; nothing numerical runs on a tokio worker.
 
+use super::body::{self, check_json_content_type};
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::registry::{self, PolicyInfo};
 use super::schema::{self, AttackRequestSchema, AttackResponseSchema, CatalogueSchema, Info, LimitsInfo, PolicyList, Status};
@@ -10,110 +11,16 @@ use super::AppState;
 use crate::engine::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
 use crate::engine::request::{parse_json, AttackRequest, AttackResponse};
 use crate::engine::{attack::AttackKind, catalogue, model::DifferentiablePolicy};
-use axum::body::{Body, Bytes};
+use axum::body::Body;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::de::DeserializeOwned;
-use std::time::Duration;
 
 pub const TAG_ENGINE: &str = "engine";
 pub const TAG_POLICIES: &str = "policies";
 pub const TAG_SERVICE: &str = "service";
-
-/// Bytes of an over-limit body read and thrown away before the 413 is sent, and for how long: a
-/// client that writes its whole body before reading (Python's urllib, requests) then reads the
-/// 413 instead of a broken pipe. Past either bound the connection is closed.
-pub const DRAIN_MAX_BYTES: u64 = 64 << 20;
-pub const DRAIN_MAX_TIME: Duration = Duration::from_secs(5);
-
-fn too_large(limit: usize) -> ApiError {
-    let mut e = ApiError::new(
-        StatusCode::PAYLOAD_TOO_LARGE,
-        "body_too_large",
-        format!("the request body exceeds the limit of {limit} bytes"),
-        Some("body"),
-    );
-    e.close = true;
-    e
-}
-
-/// Reads and discards what is left of `body`, within [`DRAIN_MAX_BYTES`] and [`DRAIN_MAX_TIME`].
-async fn drain(body: &mut Body) {
-    use http_body_util::BodyExt;
-    let mut seen = 0u64;
-    let _ = tokio::time::timeout(DRAIN_MAX_TIME, async {
-        while let Some(Ok(frame)) = body.frame().await {
-            seen += frame.data_ref().map_or(0, |d| d.len() as u64);
-            if seen > DRAIN_MAX_BYTES {
-                break;
-            }
-        }
-    })
-    .await;
-}
-
-/// Reads at most `limit` bytes of body within `timeout`: 413 past the limit (on the declared
-/// Content-Length before reading anything), 408 past the timeout.
-pub async fn read_body(headers: &HeaderMap, mut body: Body, limit: usize, timeout: Duration) -> ApiResult<Bytes> {
-    use http_body_util::BodyExt;
-    let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > limit as u64) {
-        drain(&mut body).await;
-        return Err(too_large(limit));
-    }
-    let read = async {
-        let mut buf = bytes::BytesMut::new();
-        while let Some(frame) = body.frame().await {
-            let frame = frame.map_err(|_| ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body could not be read", Some("body")))?;
-            if let Some(d) = frame.data_ref() {
-                if buf.len() + d.len() > limit {
-                    return Err(None);
-                }
-                buf.extend_from_slice(d);
-            }
-        }
-        Ok(buf.freeze())
-    };
-    let outcome = match tokio::time::timeout(timeout, read).await {
-        Ok(Ok(b)) => return Ok(b),
-        Ok(Err(e)) => e,
-        Err(_) => {
-            let mut e = ApiError::new(
-                StatusCode::REQUEST_TIMEOUT,
-                "body_timeout",
-                format!("the request body did not arrive within {:.1} s (--body-read-timeout)", timeout.as_secs_f64()),
-                Some("body"),
-            );
-            e.close = true;
-            return Err(e);
-        }
-    };
-    match outcome {
-        Some(e) => Err(e),
-        None => {
-            drain(&mut body).await;
-            Err(too_large(limit))
-        }
-    }
-}
-
-/// Checks `Content-Type: application/json` (415 otherwise), from the header alone.
-pub fn check_json_content_type(headers: &HeaderMap) -> ApiResult<()> {
-    let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
-    let mime = ct.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
-    if mime != "application/json" {
-        let shown: String = ct.chars().take(100).collect();
-        return Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported_media_type",
-            format!("expected Content-Type: application/json, got {:?}", if ct.is_empty() { "nothing" } else { &shown }),
-            Some("content-type"),
-        ));
-    }
-    Ok(())
-}
 
 /// Parses a JSON body (400 with the field path on malformed JSON, wrong types, unknown fields or
 /// bytes after the value). Runs on a worker, after admission.
@@ -124,46 +31,31 @@ pub fn parse_body<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
     parse_json(bytes).map_err(ApiError::from_parse)
 }
 
-/// The shape of every engine endpoint: 415 on the header, admission (429) before the body is
-/// read, the body read under its limit and timeout, then parsing, validation and the work on a
-/// worker thread, so that no JSON is parsed on the I/O threads and parse memory is bounded by
-/// the admission limit.
+/// The shape of every engine endpoint: 415 on the header; the body received under its byte
+/// limit, its deadline and the service's body budget ([`body::receive`]); then engine admission
+/// (429), and parsing, validation and the work on a worker thread, so no JSON is parsed on the
+/// I/O threads and parse memory is bounded by the admission limit. A client sending its body
+/// slowly holds body budget (bytes, bounded in time), never an engine slot.
 async fn engine_call<T, F>(st: &AppState, headers: &HeaderMap, body: Body, work: F) -> ApiResult<T>
 where
     T: Send + 'static,
-    F: FnOnce(Bytes, &(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
+    F: FnOnce(body::Received, &(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
 {
     let mut body = body;
     if let Err(e) = check_json_content_type(headers) {
-        return Err(drained(e, &mut body).await);
+        return Err(body::drained(e, &mut body).await);
     }
-    let (admission, body) = admit_or_drain(st, body).await?;
-    let bytes = read_body(headers, body, st.config.max_body_bytes, st.body_timeout).await?;
+    let received = body::receive(&st.bodies, headers, body, st.config.max_body_bytes, st.body_timeout).await?;
+    let admission = st.pool.admit()?;
     let panic = wants_test_panic(st, headers);
     let fut = st.pool.submit_admitted(admission, st.timeout, move |cancel| {
         if panic {
             panic!("test fault injected by X-Rlattack-Test-Fault");
         }
-        work(bytes, cancel)
+        // The reservation goes with the bytes: the work drops both once it has parsed them.
+        work(received, cancel)
     })?;
     fut.await
-}
-
-/// Takes an admission permit; on 429 the body is drained first (bounded), so that a client that
-/// writes its whole body before reading gets the 429, not a broken pipe.
-async fn admit_or_drain(st: &AppState, mut body: Body) -> ApiResult<(super::pool::Admission, Body)> {
-    match st.pool.admit() {
-        Ok(a) => Ok((a, body)),
-        Err(e) => Err(drained(e, &mut body).await),
-    }
-}
-
-/// An error answered before the body was read: drain the body (bounded) so the client reads the
-/// answer, and close the connection after it.
-async fn drained(mut e: ApiError, body: &mut Body) -> ApiError {
-    drain(body).await;
-    e.close = true;
-    e
 }
 
 /// `Authorization: <scheme> KEY` with the scheme `bearer` in any case (RFC 9110 §11.1).
@@ -222,9 +114,9 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
 )]
 pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<AttackResponse>> {
     let state = st.clone();
-    let resp = engine_call(&st, &headers, body, move |bytes, cancel| {
-        let req: AttackRequest = parse_body(&bytes)?;
-        drop(bytes);
+    let resp = engine_call(&st, &headers, body, move |received, cancel| {
+        let req: AttackRequest = parse_body(&received.bytes)?;
+        drop(received);
         run_attack(&state, req, cancel).map_err(ApiError::from)
     })
     .await?;
@@ -272,9 +164,9 @@ fn run_attack(st: &AppState, mut req: AttackRequest, cancel: &(dyn Fn() -> bool 
 )]
 pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<ActResponse>> {
     let state = st.clone();
-    let resp = engine_call(&st, &headers, body, move |bytes, cancel| {
-        let mut req: ActRequest = parse_body(&bytes)?;
-        drop(bytes);
+    let resp = engine_call(&st, &headers, body, move |received, cancel| {
+        let mut req: ActRequest = parse_body(&received.bytes)?;
+        drop(received);
         let entry = state.registry.resolve(req.policy.as_deref())?;
         if req.policy.is_none() {
             req.policy = Some(entry.info.id.clone());
@@ -300,9 +192,9 @@ pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body
 )]
 pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<DivergenceResponse>> {
     let state = st.clone();
-    let resp = engine_call(&st, &headers, body, move |bytes, cancel| {
-        let mut req: DivergenceRequest = parse_body(&bytes)?;
-        drop(bytes);
+    let resp = engine_call(&st, &headers, body, move |received, cancel| {
+        let mut req: DivergenceRequest = parse_body(&received.bytes)?;
+        drop(received);
         let entry = state.registry.resolve(req.policy.as_deref())?;
         if req.policy.is_none() {
             req.policy = Some(entry.info.id.clone());
@@ -364,10 +256,11 @@ pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> A
 pub async fn put_policy(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
     let mut body = body;
     if let Err(e) = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from)) {
-        return Err(drained(e, &mut body).await);
+        return Err(body::drained(e, &mut body).await);
     }
-    let (admission, body) = admit_or_drain(&st, body).await?;
-    let bytes = read_body(&headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
+    let body::Received { bytes, reservation } =
+        body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
+    let admission = st.pool.admit()?;
     if bytes.is_empty() {
         return Err(ApiError::from(crate::Error::format("the upload is empty")));
     }
@@ -375,7 +268,9 @@ pub async fn put_policy(State(st): State<AppState>, Path(id): Path<String>, head
     let entry = st
         .pool
         .submit_admitted(admission, st.timeout, move |_c| {
-            Ok(registry::load_entry(&id2, "upload", &bytes, &state.registry.load_limits_for(&id2))?)
+            let entry = registry::load_entry(&id2, "upload", &bytes, &state.registry.load_limits_for(&id2));
+            drop((bytes, reservation));
+            Ok(entry?)
         })?
         .await?;
     let info = entry.info.clone();
@@ -462,6 +357,7 @@ pub fn build_info(st: &AppState) -> Info {
             max_policies: c.max_policies,
             header_read_timeout_s: c.header_read_timeout,
             body_read_timeout_s: c.body_read_timeout,
+            max_body_memory: c.max_body_memory,
             max_connections: c.max_connections,
             shutdown_grace_s: c.shutdown_grace,
         },

@@ -324,6 +324,8 @@ pub struct LimitsInfo {
     pub header_read_timeout_s: f64,
     /// Seconds to send a request body (`--body-read-timeout`).
     pub body_read_timeout_s: f64,
+    /// Bytes of request bodies in memory at once (`--max-body-memory`).
+    pub max_body_memory: u64,
     /// Open connections at once (`--max-connections`).
     pub max_connections: usize,
     /// Seconds shutdown waits for requests in flight (`--shutdown-grace`).

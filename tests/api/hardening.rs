@@ -563,20 +563,46 @@ fn sigterm_drains_within_the_grace_time() {
     drop((header, body));
 }
 
-/// 11. Bodies wait for admission: with the only slot taken, a 16 MB body is answered 429 at once
-/// (read and discarded, not parsed), and `/health` stays fast while big bodies are parsed.
+/// 11. Bodies are received under a shared byte budget and parsed only behind the engine's
+/// admission limit, on a worker: with the only slot taken a 16 MB body is refused 429 unparsed;
+/// slow bodies hold budget, not engine slots (a normal request still runs); past
+/// `--max-body-memory` a new body is refused 429 before it is read; `/health` stays fast while
+/// big bodies are parsed, and peak memory stays bounded.
 #[test]
-fn bodies_are_admitted_before_they_are_read_or_parsed() {
+fn bodies_are_budgeted_and_parsed_behind_admission() {
     let paper = common::paper_policy();
-    let p = Proc::start(&[("paper", &paper)], &["--workers", "1", "--max-concurrent", "1"]);
+    let p = Proc::start(&[("paper", &paper)], &["--workers", "1", "--max-concurrent", "1", "--max-body-memory", "40000000"]);
     let s = &p.server;
+    // Slow bodies (more of them than engine slots) do not block the engine.
+    let slow: Vec<TcpStream> = (0..4)
+        .map(|_| {
+            let mut c = TcpStream::connect(s.addr).unwrap();
+            write!(c, "POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 5000000\r\n\r\n{{").unwrap();
+            c
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(200));
+    let a = post_json(s, "/v1/act", &json!({"policy": "paper", "observations": rows(1, 60, 1)}));
+    assert_eq!(a.status, 200, "slow bodies held the engine: {}", a.text);
+    // Reserved now: 4 × 5 MB of 40 MB. A slow 12 MB body takes 12 more; a 10 MB body then has no
+    // room and is refused before it is read (without the 12 MB one it would fit).
+    let ten = format!("{{\"policy\":\"paper\",\"observations\":[[0]],\"pad\":\"{}\"}}", "x".repeat(10_000_000));
+    let mut first = TcpStream::connect(s.addr).unwrap();
+    write!(first, "POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 12000000\r\n\r\n{{").unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let a = post_raw(s, "/v1/act", Some("application/json"), ten.as_bytes(), &[]);
+    let e = a.error(429, "overloaded");
+    assert!(e["error"].as_str().unwrap().contains("--max-body-memory"), "{e}");
+    drop((slow, first));
+
     let big = format!("{{\"policy\":\"paper\",\"observations\":[[0]],\"attack\":\"fgsm\",\"epsilon\":[{}0]}}", "0,".repeat(8_300_000));
     assert!(big.len() > 16_000_000 && big.len() < 16 << 20);
     let heavy = crate::http::send_raw(s.addr, "POST", "/v1/attack", &crate::http::heavy_attack("paper").to_string());
     wait_until("the heavy attack to hold the slot", Duration::from_secs(20), || crate::http::metric(s, "rlattack_in_flight") == Some(1.0));
     let t = Instant::now();
     let a = post_raw(s, "/v1/attack", Some("application/json"), big.as_bytes(), &[]);
-    a.error(429, "overloaded");
+    let e = a.error(429, "overloaded");
+    assert!(e["error"].as_str().unwrap().contains("concurrent engine requests"), "{e}");
     assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
     drop(heavy);
     wait_until("the slot to free", Duration::from_secs(10), || crate::http::metric(s, "rlattack_in_flight") == Some(0.0));

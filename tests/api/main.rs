@@ -8,3 +8,4 @@ mod loaders;
 mod cli;
 mod http;
 mod hardening;
+mod fuzz;

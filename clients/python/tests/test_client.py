@@ -116,6 +116,15 @@ class ClientTest(unittest.TestCase):
         self.c.delete_policy("py-upload")
         self.assertNotIn("py-upload", [p["id"] for p in self.c.policies()])
 
+    def test_over_limit_bodies_answer_413_not_a_broken_pipe(self):
+        # urllib writes the whole body before it reads: the server must drain it and answer.
+        limit = self.c.info()["limits"]["max_body_bytes"]
+        rows = limit // (60 * 5) + 100  # ~5 bytes per value: safely past the limit
+        with self.assertRaises(ApiError) as e:
+            self.c.act([[0.5] * 60] * rows, policy=POLICY)
+        self.assertEqual((e.exception.status, e.exception.error_type, e.exception.field), (413, "body_too_large", "body"))
+        self.assertEqual(self.c.health()["status"], "ok")
+
 
 if __name__ == "__main__":
     unittest.main()

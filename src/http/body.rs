@@ -1,0 +1,162 @@
+//! Request bodies: received under a byte limit, a deadline and the service's body budget, and
+//! drained (bounded) when the answer comes before the body has been read.
+//!
+//! The budget ([`BodyBudget`], `--max-body-memory`) bounds the bytes of all bodies being received
+//! or waiting to be parsed, together. A request reserves its declared `Content-Length` (or its
+//! endpoint's whole limit when the length is not declared) *before* reading, so a thousand slow
+//! uploads cannot hold a thousand buffers; past the budget the answer is 429 at once. Reservations
+//! travel with the bytes ([`Received`]) and are released when the worker has parsed them.
+
+use super::error::{ApiError, ApiResult};
+use axum::body::{Body, Bytes};
+use axum::http::{header, HeaderMap, StatusCode};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+
+/// Bytes of an over-limit body read and thrown away before the 413 is sent, and for how long: a
+/// client that writes its whole body before reading (Python's urllib, requests) then reads the
+/// 413 instead of a broken pipe. Past either bound the connection is closed.
+pub const DRAIN_MAX_BYTES: u64 = 64 << 20;
+pub const DRAIN_MAX_TIME: Duration = Duration::from_secs(5);
+
+/// The budget's unit: reservations are rounded up to whole KiB (a semaphore counts in u32).
+const UNIT: u64 = 1024;
+
+/// Bytes of request bodies in memory at once, all requests together.
+pub struct BodyBudget {
+    permits: Arc<Semaphore>,
+    bytes: u64,
+}
+
+impl BodyBudget {
+    pub fn new(bytes: u64) -> Self {
+        let units = (bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS as u64);
+        BodyBudget { permits: Arc::new(Semaphore::new(units as usize)), bytes }
+    }
+
+    /// Bytes reserved now.
+    pub fn in_use(&self) -> u64 {
+        let total = (self.bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS as u64);
+        (total - self.permits.available_permits() as u64) * UNIT
+    }
+
+    fn reserve(&self, bytes: u64) -> ApiResult<OwnedSemaphorePermit> {
+        let units = bytes.div_ceil(UNIT).max(1).min(u32::MAX as u64) as u32;
+        self.permits.clone().try_acquire_many_owned(units).map_err(|_| {
+            metrics::counter!("rlattack_rejected_total", "reason" => "body_memory").increment(1);
+            let mut e = ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "overloaded",
+                format!(
+                    "the service is receiving {} bytes of request bodies, its limit (--max-body-memory) leaves no room for {bytes} more; retry after the Retry-After seconds",
+                    self.in_use()
+                ),
+                None,
+            );
+            e.retry_after_s = Some(1);
+            e
+        })
+    }
+}
+
+/// A body in memory with its share of the budget.
+pub struct Received {
+    pub bytes: Bytes,
+    pub reservation: OwnedSemaphorePermit,
+}
+
+fn too_large(limit: usize) -> ApiError {
+    let mut e = ApiError::new(
+        StatusCode::PAYLOAD_TOO_LARGE,
+        "body_too_large",
+        format!("the request body exceeds the limit of {limit} bytes"),
+        Some("body"),
+    );
+    e.close = true;
+    e
+}
+
+/// Reads and discards what is left of `body`, within [`DRAIN_MAX_BYTES`] and [`DRAIN_MAX_TIME`].
+pub async fn drain(body: &mut Body) {
+    use http_body_util::BodyExt;
+    let mut seen = 0u64;
+    let _ = tokio::time::timeout(DRAIN_MAX_TIME, async {
+        while let Some(Ok(frame)) = body.frame().await {
+            seen += frame.data_ref().map_or(0, |d| d.len() as u64);
+            if seen > DRAIN_MAX_BYTES {
+                break;
+            }
+        }
+    })
+    .await;
+}
+
+/// An error answered before the body was read: drain the body (bounded) so the client reads the
+/// answer, and close the connection after it.
+pub async fn drained(mut e: ApiError, body: &mut Body) -> ApiError {
+    drain(body).await;
+    e.close = true;
+    e
+}
+
+/// Receives at most `limit` bytes within `timeout`: 413 past the limit (on the declared
+/// Content-Length before anything is read), 429 when the budget has no room for it, 408 past
+/// the timeout.
+pub async fn receive(budget: &BodyBudget, headers: &HeaderMap, mut body: Body, limit: usize, timeout: Duration) -> ApiResult<Received> {
+    let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(drained(too_large(limit), &mut body).await);
+    }
+    let reservation = match budget.reserve(declared.unwrap_or(limit as u64)) {
+        Ok(r) => r,
+        Err(e) => return Err(drained(e, &mut body).await),
+    };
+    match tokio::time::timeout(timeout, collect(&mut body, limit)).await {
+        Ok(Ok(bytes)) => Ok(Received { bytes, reservation }),
+        Ok(Err(Some(e))) => Err(e),
+        Ok(Err(None)) => Err(drained(too_large(limit), &mut body).await),
+        Err(_) => {
+            let mut e = ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                "body_timeout",
+                format!("the request body did not arrive within {:.1} s (--body-read-timeout)", timeout.as_secs_f64()),
+                Some("body"),
+            );
+            e.close = true;
+            Err(e)
+        }
+    }
+}
+
+/// The body's bytes; `Err(None)` past `limit`.
+async fn collect(body: &mut Body, limit: usize) -> Result<Bytes, Option<ApiError>> {
+    use http_body_util::BodyExt;
+    let mut buf = bytes::BytesMut::new();
+    while let Some(frame) = body.frame().await {
+        let frame = frame.map_err(|_| Some(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body could not be read", Some("body"))))?;
+        if let Some(d) = frame.data_ref() {
+            if buf.len() + d.len() > limit {
+                return Err(None);
+            }
+            buf.extend_from_slice(d);
+        }
+    }
+    Ok(buf.freeze())
+}
+
+/// Checks `Content-Type: application/json` (415 otherwise), from the header alone.
+pub fn check_json_content_type(headers: &HeaderMap) -> ApiResult<()> {
+    let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
+    let mime = ct.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+    if mime != "application/json" {
+        let shown: String = ct.chars().take(100).collect();
+        return Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            format!("expected Content-Type: application/json, got {:?}", if ct.is_empty() { "nothing" } else { &shown }),
+            Some("content-type"),
+        ));
+    }
+    Ok(())
+}
