@@ -22,6 +22,30 @@ enum BackendArg {
     Candle,
 }
 
+/// How a policy file is read: the activation and VecNormalize statistics given with it.
+#[derive(clap::Args, Clone)]
+struct PolicyArgs {
+    /// Activation for formats that do not record it (a bare SB3 policy.pth, an OmniSafe .pt
+    /// without its run's config.json): tanh or relu.
+    #[arg(long)]
+    activation: Option<String>,
+    /// SB3 VecNormalize.save() statistics to use as the observation normalizer [default:
+    /// <stem>.vecnormalize.pkl beside the policy file, when present].
+    #[arg(long)]
+    normalizer: Option<PathBuf>,
+}
+
+impl PolicyArgs {
+    fn file(&self, path: &std::path::Path) -> Result<loader::PolicyFile, Error> {
+        let activation = self.activation.as_deref().map(|a| loader::parse_activation("--activation", a)).transpose()?;
+        Ok(loader::PolicyFile { path: path.to_path_buf(), activation, normalizer: self.normalizer.clone() })
+    }
+
+    fn load(&self, path: &std::path::Path) -> Result<(engine::model::PolicyModel, Vec<u8>), Error> {
+        self.file(path)?.load(&loader::LoadLimits::default())
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Attack a batch of observations: the input is the HTTP request body, the output its answer.
@@ -37,6 +61,8 @@ enum Command {
         /// Worker threads for large batches (default: the number of cores).
         #[arg(long)]
         threads: Option<usize>,
+        #[command(flatten)]
+        read: PolicyArgs,
     },
     /// The attack catalogue: parameters, defaults, ranges.
     Attacks {
@@ -48,6 +74,8 @@ enum Command {
         file: PathBuf,
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        read: PolicyArgs,
     },
     /// Attack throughput in observation-iterations per second.
     Bench {
@@ -69,6 +97,8 @@ enum Command {
         min_seconds: f64,
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        read: PolicyArgs,
     },
     /// Serve the HTTP/JSON API (every flag is also an RLATTACK_* environment variable).
     Serve(Box<rlattack::http::ServeConfig>),
@@ -126,10 +156,9 @@ fn write_output(path: &str, text: &str) -> Result<(), Error> {
     }
 }
 
-fn inspect_json(path: &std::path::Path) -> Result<serde_json::Value, Error> {
+fn inspect_json(path: &std::path::Path, read: &PolicyArgs) -> Result<serde_json::Value, Error> {
     use sha2::Digest;
-    let bytes = std::fs::read(path).map_err(|e| Error::format(format!("cannot read {}: {}", path.display(), e.kind())))?;
-    let model = loader::load_policy_bytes(&bytes)?;
+    let (model, bytes) = read.load(path)?;
     let mut v = describe(&model);
     v["file_size"] = json!(bytes.len());
     v["sha256"] = json!(format!("{:x}", sha2::Sha256::digest(&bytes)));
@@ -156,6 +185,7 @@ fn describe(m: &engine::model::PolicyModel) -> serde_json::Value {
         "act_dim": m.act_dim(),
         "hidden": m.hidden_sizes(),
         "activation": m.activation.name(),
+        "activation_source": m.provenance.activation_source,
         "distribution": m.kind(),
         "log_std": log_std,
         "squash": squash,
@@ -239,8 +269,8 @@ fn run(cli: Cli) -> Result<(), Error> {
             print!("{}", rlattack::http::openapi_json());
             Ok(())
         }
-        Command::Attack { policy, input, output, threads } => {
-            let policy = LoadedPolicy::from_file(&policy)?;
+        Command::Attack { policy, input, output, threads, read } => {
+            let policy = LoadedPolicy::new(read.load(&policy)?.0)?;
             let req = request::parse_attack_request(&read_input(&input)?)?;
             let never = || false;
             let resp = engine::run_attack_request(&policy, &req, &request::Limits::default(), threads.unwrap_or_else(threads_default), &never)?;
@@ -265,14 +295,16 @@ fn run(cli: Cli) -> Result<(), Error> {
             }
             Ok(())
         }
-        Command::Inspect { file, json } => {
-            let v = inspect_json(&file)?;
+        Command::Inspect { file, json, read } => {
+            let v = inspect_json(&file, &read)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&v).unwrap());
             } else {
                 for key in ["source_format", "distribution", "obs_dim", "hidden", "act_dim", "activation", "log_std", "squash", "action_low", "action_high", "file_size", "sha256"] {
                     println!("{key:<14} {}", v[key]);
                 }
+                // An assumed activation is the one thing here that may be wrong: say so plainly.
+                println!("{:<14} {}", "  (source)", v["activation_source"].as_str().unwrap_or(""));
                 match &v["normalizer"] {
                     serde_json::Value::Null => println!("{:<14} none", "normalizer"),
                     n => println!("{:<14} clip {}", "normalizer", n["clip"]),
@@ -281,8 +313,8 @@ fn run(cli: Cli) -> Result<(), Error> {
             }
             Ok(())
         }
-        Command::Bench { policy, attack, iterations, batch, backend, threads, min_seconds, json } => {
-            let policy = LoadedPolicy::from_file(&policy)?;
+        Command::Bench { policy, attack, iterations, batch, backend, threads, min_seconds, json, read } => {
+            let policy = LoadedPolicy::new(read.load(&policy)?.0)?;
             let backend = match backend {
                 BackendArg::Fused => request::Backend::Fused,
                 BackendArg::Candle => request::Backend::Candle,

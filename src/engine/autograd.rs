@@ -4,7 +4,7 @@
 //! no hand-derived backward pass, so it is the reference the fused path is checked against, and
 //! the path any architecture without a fused kernel would take.
 
-use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, PolicyModel};
+use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, PolicyModel, LOG_STD_MAX, LOG_STD_MIN};
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor, Var};
 
@@ -72,7 +72,7 @@ impl CandleMlp {
             }
         }
         let ls = match &self.std_head {
-            Some((w, b)) => Some(hidden_last.matmul(&w.t()?)?.broadcast_add(b)?),
+            Some((w, b)) => Some(hidden_last.matmul(&w.t()?)?.broadcast_add(b)?.clamp(LOG_STD_MIN, LOG_STD_MAX)?),
             None => None,
         };
         Ok((h, ls))

@@ -9,7 +9,7 @@
 //! bytes as that row attacked alone. Tests compare this path with candle autograd and with
 //! finite differences.
 
-use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, PolicyModel};
+use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, PolicyModel, LOG_STD_MAX, LOG_STD_MIN};
 use crate::error::{Error, Result};
 use std::cell::RefCell;
 
@@ -490,7 +490,11 @@ fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [
         if gaussian {
             let dst = &mut dist.log_std[r * act..(r + 1) * act];
             match &p.std_head {
-                Some(h) => dst.copy_from_slice(&ls_buf[r * h.out_pad..r * h.out_pad + act]),
+                Some(h) => {
+                    for (d, v) in dst.iter_mut().zip(&ls_buf[r * h.out_pad..r * h.out_pad + act]) {
+                        *d = v.clamp(LOG_STD_MIN, LOG_STD_MAX);
+                    }
+                }
                 None => dst.copy_from_slice(&p.fixed_log_std),
             }
         }
@@ -509,8 +513,12 @@ fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [
     if let Some(h) = &p.std_head {
         for r in 0..rows {
             let gl = &mut ls_buf[r * h.out_pad..(r + 1) * h.out_pad];
-            gl.fill(0.0);
-            gl[..act].copy_from_slice(&g.log_std[r * act..(r + 1) * act]);
+            // The clamp passes the gradient only where the head's output lies inside it.
+            for (k, x) in gl[..act].iter_mut().enumerate() {
+                let inside = (LOG_STD_MIN..=LOG_STD_MAX).contains(x);
+                *x = if inside { g.log_std[r * act + k] } else { 0.0 };
+            }
+            gl[act..].fill(0.0);
         }
     }
     backward::<FMA>(p, rows, z0, dz0, &mut acts, &mut grads, ls_buf, grad_obs);

@@ -57,6 +57,10 @@ pub fn init_policy(spec: &InitSpec) -> PolicyModel {
         activation: spec.activation,
         head,
         normalizer,
-        provenance: Provenance { source_format: "rlattack-safetensors".into(), metadata: Default::default() },
+        provenance: Provenance {
+            source_format: "rlattack-safetensors".into(),
+            activation_source: "recorded: chosen at initialisation".into(),
+            metadata: Default::default(),
+        },
     }
 }

@@ -7,7 +7,9 @@
 //! [`super::pickle`] reader (nothing is executed), and zips are read in memory.
 
 use super::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
+use super::sb3;
 use super::torchfile;
+use super::zipread::Archive;
 use crate::error::{Error, Result};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -203,17 +205,31 @@ fn materialize(ckpt: &torchfile::Checkpoint<'_>, keep: impl Fn(&str) -> bool) ->
 /// OmniSafe checkpoints (`{"pi": ..., "obs_normalizer": ...}`), bare OmniSafe actor state dicts
 /// and SB3 PPO `policy.pth` files, from the bytes of the zip.
 fn load_pth(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
+    let archive = Archive::parse(bytes)?;
+    if sb3::is_sb3_zip(&archive) {
+        return sb3::load_zip(&archive, limits);
+    }
+    if !archive.names().iter().any(|n| *n == "data.pkl" || n.ends_with("/data.pkl")) {
+        let mut names = archive.names();
+        names.truncate(30);
+        return Err(Error::format(format!(
+            "the zip is neither a torch.save checkpoint (`<name>/data.pkl` + storages) nor a Stable-Baselines3 \
+             model.save() archive (`data` + `policy.pth`); members: {}",
+            if names.is_empty() { "none".to_string() } else { names.join(", ") }
+        )));
+    }
     let ckpt = torchfile::read_checkpoint(bytes)?;
     let names: Vec<&str> = ckpt.tensors.iter().map(|(n, _)| n.as_str()).collect();
     let is_nested = names.iter().any(|n| n.starts_with("pi.mean."));
-    let is_sb3 = names.iter().any(|n| n.starts_with("mlp_extractor.") || n.starts_with("action_net."));
+    let is_sb3 = sb3::looks_like_sb3(&names);
     let is_flat = names.iter().any(|n| n.starts_with("mean."));
+    if is_sb3 && !is_nested {
+        return sb3::load_bare(&ckpt, limits);
+    }
     // Only the actor's tensors are checked against the limits and copied: a checkpoint may also
     // hold critics and optimizer states that the attack never uses.
     let keep: Box<dyn Fn(&str) -> bool> = if is_nested {
         Box::new(|n: &str| n.starts_with("pi.") || n.starts_with("obs_normalizer."))
-    } else if is_sb3 {
-        Box::new(|n: &str| n.starts_with("mlp_extractor.policy_net.") || n.starts_with("action_net.") || n == "log_std")
     } else {
         Box::new(|n: &str| n.starts_with("mean.") || n.starts_with("log_std") || n.starts_with("obs_normalizer."))
     };
@@ -229,9 +245,6 @@ fn load_pth(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
         }
         return from_named(&all, "pi.mean.", "pi.log_std", "obs_normalizer._", &meta, "omnisafe-pt");
     }
-    if is_sb3 {
-        return from_sb3(&materialize(&ckpt, &keep)?);
-    }
     if is_flat {
         return from_named(&materialize(&ckpt, &keep)?, "mean.", "log_std", "obs_normalizer._", &meta, "omnisafe-pt");
     }
@@ -240,7 +253,7 @@ fn load_pth(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
     names.truncate(50);
     Err(Error::format(format!(
         "the checkpoint holds neither an OmniSafe actor (`pi` with `mean.*`) nor an SB3 policy \
-         (`mlp_extractor.policy_net.*`, `action_net.*`); tensors found: {}",
+         (`mlp_extractor.policy_net.*`, `action_net.*`, or SAC's `actor.latent_pi.*`); tensors found: {}",
         if names.is_empty() { "none".to_string() } else { names.join(", ") }
     )))
 }
@@ -249,7 +262,7 @@ fn get<'a>(t: &'a TensorMap, name: &str) -> Result<&'a (Vec<usize>, Vec<f32>)> {
     t.get(name).ok_or_else(|| Error::format(format!("missing tensor `{name}`")))
 }
 
-fn expect_shape(name: &str, got: &[usize], want: &[usize]) -> Result<()> {
+pub(crate) fn expect_shape(name: &str, got: &[usize], want: &[usize]) -> Result<()> {
     if got != want {
         return Err(Error::format(format!("tensor `{name}` has shape {got:?}, expected {want:?}")));
     }
@@ -257,7 +270,7 @@ fn expect_shape(name: &str, got: &[usize], want: &[usize]) -> Result<()> {
 }
 
 /// A Linear layer `prefix{weight,bias}`; `in_dim` is what the previous layer produces.
-fn linear(t: &TensorMap, prefix: &str, in_dim: Option<usize>) -> Result<Dense> {
+pub(crate) fn linear(t: &TensorMap, prefix: &str, in_dim: Option<usize>) -> Result<Dense> {
     let wn = format!("{prefix}weight");
     let bn = format!("{prefix}bias");
     let (ws, wv) = get(t, &wn)?;
@@ -275,6 +288,20 @@ fn linear(t: &TensorMap, prefix: &str, in_dim: Option<usize>) -> Result<Dense> {
     let (bs, bv) = get(t, &bn)?;
     expect_shape(&bn, bs, &[ws[0]])?;
     Dense::new(ws[1], ws[0], wv.clone(), bv.clone())
+}
+
+/// The Linear layers `prefix<i>.{weight,bias}` in index order, each fed by the one before
+/// (`allow_empty`: none is fine, as for an SB3 policy with `net_arch=[]`).
+pub(crate) fn linear_chain(t: &TensorMap, prefix: &str, allow_empty: bool) -> Result<Vec<Dense>> {
+    if allow_empty && !t.keys().any(|k| k.starts_with(prefix)) {
+        return Ok(Vec::new());
+    }
+    let mut layers: Vec<Dense> = Vec::new();
+    for i in layer_indices(t, prefix)? {
+        let l = linear(t, &format!("{prefix}{i}."), layers.last().map(|l| l.out_dim))?;
+        layers.push(l);
+    }
+    Ok(layers)
 }
 
 fn layer_indices(t: &TensorMap, prefix: &str) -> Result<Vec<usize>> {
@@ -332,13 +359,12 @@ fn from_named(
         Some("relu") => Activation::Relu,
         Some(other) => return Err(Error::format(format!("metadata `activation` must be tanh or relu, got {other:?}"))),
     };
-    let mut layers = Vec::new();
-    let mut prev: Option<usize> = None;
-    for i in layer_indices(t, mean_prefix)? {
-        let l = linear(t, &format!("{mean_prefix}{i}."), prev)?;
-        prev = Some(l.out_dim);
-        layers.push(l);
-    }
+    let activation_source = match (meta.contains_key("activation"), source) {
+        (true, _) => "recorded: file metadata `activation`".to_string(),
+        (false, "omnisafe-pt") => ASSUMED_OMNISAFE.to_string(),
+        (false, _) => "assumed: tanh, as the file records no `activation` metadata".to_string(),
+    };
+    let layers = linear_chain(t, mean_prefix, false)?;
     let act = layers.last().unwrap().out_dim;
     let last_hidden = layers.last().unwrap().in_dim;
     let has_vec = t.contains_key(log_std_name);
@@ -406,41 +432,130 @@ fn from_named(
         activation,
         head,
         normalizer,
-        provenance: Provenance { source_format: source.to_string(), metadata },
+        provenance: Provenance { source_format: source.to_string(), activation_source, metadata },
     };
     model.validate()?;
     Ok(model)
 }
 
-fn from_sb3(t: &TensorMap) -> Result<PolicyModel> {
-    let mut layers = Vec::new();
-    let mut prev = None;
-    if t.keys().any(|k| k.starts_with("mlp_extractor.policy_net.")) {
-        for i in layer_indices(t, "mlp_extractor.policy_net.")? {
-            let l = linear(t, &format!("mlp_extractor.policy_net.{i}."), prev)?;
-            prev = Some(l.out_dim);
-            layers.push(l);
-        }
+/// What `activation_source` says of an OmniSafe `.pt` whose run's `config.json` was not found.
+pub const ASSUMED_OMNISAFE: &str =
+    "assumed: tanh, OmniSafe's default; a .pt checkpoint does not record it (its run's config.json does: put it beside the file, or override it)";
+
+/// `tanh` or `relu`.
+pub fn parse_activation(field: &str, s: &str) -> Result<Activation> {
+    match s.trim().to_ascii_lowercase().as_str() {
+        "tanh" => Ok(Activation::Tanh),
+        "relu" => Ok(Activation::Relu),
+        other => Err(Error::unknown(field, other, &["tanh", "relu"])),
     }
-    layers.push(linear(t, "action_net.", prev)?);
-    let head = match t.get("log_std") {
-        Some((s, v)) => {
-            expect_shape("log_std", s, &[layers.last().unwrap().out_dim])?;
-            Head::Gaussian { log_std: LogStd::StateIndependent(v.clone()), squash: false, action_bounds: None }
+}
+
+/// Sets the activation by the user's word (`how` says where it was given); the source says what
+/// the file recorded if that differs.
+pub fn override_activation(model: &mut PolicyModel, activation: Activation, how: &str) {
+    let was = model.activation;
+    let recorded = model.provenance.activation_source.starts_with("recorded");
+    model.activation = activation;
+    model.provenance.activation_source = if recorded && was != activation {
+        format!("override: {} by {how} (the file records {})", activation.name(), was.name())
+    } else {
+        format!("override: {} by {how}", activation.name())
+    };
+}
+
+/// The actor activation an OmniSafe run's `config.json` records (`model_cfgs.actor.activation`,
+/// or `model_cfgs.activation`).
+pub fn omnisafe_config_activation(json: &[u8]) -> Result<Activation> {
+    let v: serde_json::Value = serde_json::from_slice(json).map_err(|e| Error::format(format!("config.json is not JSON ({e})")))?;
+    let a = v["model_cfgs"]["actor"]["activation"].as_str().or_else(|| v["model_cfgs"]["activation"].as_str());
+    let a = a.ok_or_else(|| Error::format("config.json has no model_cfgs.actor.activation"))?;
+    parse_activation("config.json model_cfgs.actor.activation", a)
+        .map_err(|_| Error::format(format!("config.json names activation {a:?}; only tanh and relu are implemented")))
+}
+
+/// Puts observation statistics into a policy that has none (`how` names their file).
+pub fn attach_normalizer(model: &mut PolicyModel, normalizer: Normalizer, how: &str) -> Result<()> {
+    if model.normalizer.is_some() {
+        return Err(Error::format(format!("the policy already holds an observation normalizer; not adding the one from {how}")));
+    }
+    if normalizer.mean.len() != model.obs_dim() {
+        return Err(Error::format(format!(
+            "the statistics from {how} have {} dimensions but the policy takes {} inputs",
+            normalizer.mean.len(),
+            model.obs_dim()
+        )));
+    }
+    model.normalizer = Some(normalizer);
+    model.provenance.metadata.insert("normalizer_source".into(), how.to_string());
+    model.validate()
+}
+
+/// A policy file and what the user said about it.
+#[derive(Clone, Debug, Default)]
+pub struct PolicyFile {
+    pub path: std::path::PathBuf,
+    /// `--policy ID=FILE:relu`, `--activation relu`.
+    pub activation: Option<Activation>,
+    /// `--normalizer FILE`; without it `<stem>.vecnormalize.pkl` beside the file is used if present.
+    pub normalizer: Option<std::path::PathBuf>,
+}
+
+impl PolicyFile {
+    pub fn new(path: impl Into<std::path::PathBuf>) -> Self {
+        PolicyFile { path: path.into(), ..Default::default() }
+    }
+
+    /// `FILE` or `FILE:tanh` / `FILE:relu`.
+    pub fn parse(spec: &str) -> Result<Self> {
+        if let Some((file, act)) = spec.rsplit_once(':') {
+            if matches!(act.to_ascii_lowercase().as_str(), "tanh" | "relu") {
+                return Ok(PolicyFile { path: file.into(), activation: Some(parse_activation("--policy", act)?), normalizer: None });
+            }
         }
-        None => Head::Categorical,
-    };
-    let mut metadata = BTreeMap::new();
-    metadata.insert("activation_assumed".into(), "tanh (SB3 PPO default)".into());
-    let model = PolicyModel {
-        layers,
-        activation: Activation::Tanh,
-        head,
-        normalizer: None,
-        provenance: Provenance { source_format: "sb3-pth".into(), metadata },
-    };
-    model.validate()?;
-    Ok(model)
+        Ok(PolicyFile::new(spec))
+    }
+
+    /// `<stem>.vecnormalize.pkl` beside the file.
+    pub fn sidecar_normalizer(&self) -> std::path::PathBuf {
+        let stem = self.path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+        self.path.with_file_name(format!("{stem}.vecnormalize.pkl"))
+    }
+
+    /// Loads the file, then applies, in order: the activation the user gave, or an OmniSafe run's
+    /// `config.json` (beside the file, or one folder up as in OmniSafe's `torch_save/` layout);
+    /// the VecNormalize statistics given or found beside the file.
+    pub fn load(&self, limits: &LoadLimits) -> Result<(PolicyModel, Vec<u8>)> {
+        let bytes = std::fs::read(&self.path)
+            .map_err(|e| Error::format(format!("cannot read {}: {}", self.path.display(), e.kind())))?;
+        let mut model = load_policy_bytes_with(&bytes, limits)?;
+        match self.activation {
+            Some(a) => override_activation(&mut model, a, "the user (file spec)"),
+            None if model.provenance.activation_source.starts_with("assumed") && model.provenance.source_format == "omnisafe-pt" => {
+                let dir = self.path.parent().unwrap_or(std::path::Path::new("."));
+                for cfg in [dir.join("config.json"), dir.join("..").join("config.json")] {
+                    if let Ok(json) = std::fs::read(&cfg) {
+                        model.activation = omnisafe_config_activation(&json)?;
+                        model.provenance.activation_source =
+                            format!("recorded: OmniSafe run config {} model_cfgs.actor.activation", cfg.display());
+                        break;
+                    }
+                }
+            }
+            None => {}
+        }
+        let sidecar = self.sidecar_normalizer();
+        let stats = match &self.normalizer {
+            Some(p) => Some(p.clone()),
+            None => sidecar.is_file().then_some(sidecar),
+        };
+        if let Some(p) = stats {
+            let raw = std::fs::read(&p).map_err(|e| Error::format(format!("cannot read {}: {}", p.display(), e.kind())))?;
+            let n = sb3::read_vecnormalize(&raw)?;
+            attach_normalizer(&mut model, n, &format!("{}", p.display()))?;
+        }
+        Ok((model, bytes))
+    }
 }
 
 /// Writes a model in rlattack's safetensors format. `extra` metadata (task, algorithm, steps, ...)

@@ -13,6 +13,7 @@ pub mod ops;
 pub mod pickle;
 pub mod request;
 pub mod rng;
+pub mod sb3;
 pub mod torchfile;
 pub mod zipread;
 

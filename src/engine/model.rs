@@ -47,7 +47,8 @@ impl Activation {
 pub enum LogStd {
     /// One learned vector for every state (OmniSafe's TRPO actor, SB3 PPO).
     StateIndependent(Vec<f32>),
-    /// A Linear head on the last hidden layer (SAC-style).
+    /// A Linear head on the last hidden layer (SAC-style), its output clamped to
+    /// [[`LOG_STD_MIN`], [`LOG_STD_MAX`]] as SB3's SAC does (the gradient is 0 outside).
     StateDependent(Dense),
 }
 
@@ -76,8 +77,11 @@ pub struct Normalizer {
 /// Where a policy came from and what its file said about it.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct Provenance {
-    /// `rlattack-safetensors`, `safetensors` (no metadata), `omnisafe-pt` or `sb3-pth`.
+    /// `rlattack-safetensors`, `safetensors` (no metadata), `omnisafe-pt`, `sb3-pth` or `sb3-zip`.
     pub source_format: String,
+    /// Where the activation came from: `recorded: ...` (the file says it), `assumed: ...` (the
+    /// format does not record it and the library's default was taken), or `override: ...`.
+    pub activation_source: String,
     /// Free-form metadata from the file (task, algorithm, steps, seed, ...).
     pub metadata: std::collections::BTreeMap<String, String>,
 }

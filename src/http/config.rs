@@ -2,7 +2,7 @@
 //! (`RLATTACK_*`), the doc comment of each field being its `--help` text.
 
 use super::registry::RegistryLimits;
-use crate::engine::loader::{LoadLimits, MAX_LAYERS_CEILING};
+use crate::engine::loader::{LoadLimits, PolicyFile, MAX_LAYERS_CEILING};
 use crate::engine::request::Limits;
 use crate::error::{Error, Result};
 use std::path::PathBuf;
@@ -23,12 +23,15 @@ pub struct ServeConfig {
     /// Port to bind (0 picks a free one; the chosen address is printed on stdout).
     #[arg(long, env = "RLATTACK_PORT", default_value_t = 8080)]
     pub port: u16,
-    /// Serve every *.safetensors, *.pt and *.pth file in this folder under its file stem
-    /// [default: policies, skipped with a warning when absent].
+    /// Serve every *.safetensors, *.pt, *.pth and *.zip (SB3 model.save) file in this folder under
+    /// its file stem, with `<stem>.vecnormalize.pkl` attached when present [default: policies,
+    /// skipped with a warning when absent].
     #[arg(long, env = "RLATTACK_POLICY_DIR")]
     pub policy_dir: Option<PathBuf>,
-    /// Also serve FILE under ID (repeatable; in the environment, comma-separated).
-    #[arg(long = "policy", env = "RLATTACK_POLICIES", value_name = "ID=FILE", value_delimiter = ',')]
+    /// Also serve FILE under ID (repeatable; in the environment, comma-separated). `ID=FILE:relu`
+    /// (or `:tanh`) sets the activation for formats that do not record it; a
+    /// `<stem>.vecnormalize.pkl` beside FILE is attached as its observation normalizer.
+    #[arg(long = "policy", env = "RLATTACK_POLICIES", value_name = "ID=FILE[:ACT]", value_delimiter = ',')]
     pub policies: Vec<String>,
     /// Largest JSON request body in bytes (413 above it).
     #[arg(long, env = "RLATTACK_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
@@ -222,13 +225,13 @@ impl ServeConfig {
         }
     }
 
-    /// `--policy ID=FILE` pairs.
-    pub fn policy_pairs(&self) -> Result<Vec<(String, PathBuf)>> {
+    /// `--policy ID=FILE[:tanh|relu]` pairs.
+    pub fn policy_pairs(&self) -> Result<Vec<(String, PolicyFile)>> {
         self.policies
             .iter()
             .map(|s| match s.split_once('=') {
-                Some((id, file)) if !id.is_empty() && !file.is_empty() => Ok((id.to_string(), PathBuf::from(file))),
-                _ => Err(Error::invalid("--policy", format!("expected ID=FILE, got {s:?}"))),
+                Some((id, file)) if !id.is_empty() && !file.is_empty() => Ok((id.to_string(), PolicyFile::parse(file)?)),
+                _ => Err(Error::invalid("--policy", format!("expected ID=FILE or ID=FILE:relu, got {s:?}"))),
             })
             .collect()
     }

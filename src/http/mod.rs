@@ -103,6 +103,7 @@ fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(routes::get_attacks))
         .routes(routes!(routes::list_policies))
         .routes(routes!(routes::get_policy, routes::put_policy, routes::delete_policy))
+        .routes(routes!(routes::put_normalizer))
         .routes(routes!(routes::health))
         .routes(routes!(routes::ready))
         .routes(routes!(routes::info))
@@ -150,8 +151,8 @@ impl Server {
                 }
             }
         }
-        for (id, path) in config.policy_pairs()? {
-            registry.load_file(&id, &path)?;
+        for (id, file) in config.policy_pairs()? {
+            registry.load_file(&id, &file)?;
         }
         let pool = pool::WorkerPool::new(config.workers(), config.max_concurrent());
         let (router, api) = api_router().split_for_parts();

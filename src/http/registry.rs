@@ -5,7 +5,7 @@
 //! registry exactly as it was. Requests hold an `Arc` to the entry they resolved, so a policy
 //! deleted or replaced mid-request finishes on the version it started with.
 
-use crate::engine::model::{Head, LogStd, PolicyModel};
+use crate::engine::model::{Activation, Head, LogStd, PolicyModel};
 use crate::engine::loader::{self, LoadLimits};
 use crate::engine::LoadedPolicy;
 use crate::error::{Error, Result};
@@ -20,7 +20,7 @@ use utoipa::ToSchema;
 pub const MAX_ID_LEN: usize = 128;
 
 /// File extensions `--policy-dir` serves.
-pub const POLICY_EXTENSIONS: [&str; 3] = ["safetensors", "pt", "pth"];
+pub const POLICY_EXTENSIONS: [&str; 4] = ["safetensors", "pt", "pth", "zip"];
 
 /// The normalizer inside a policy.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -42,13 +42,17 @@ pub struct PolicyInfo {
     pub id: String,
     /// `file` (loaded at start) or `upload`.
     pub source: String,
-    /// `rlattack-safetensors`, `safetensors`, `omnisafe-pt` or `sb3-pth`.
+    /// `rlattack-safetensors`, `safetensors`, `omnisafe-pt`, `sb3-pth` or `sb3-zip`.
     pub source_format: String,
     pub obs_dim: usize,
     pub act_dim: usize,
     pub hidden: Vec<usize>,
     /// `tanh` or `relu`.
     pub activation: String,
+    /// Where the activation came from: `recorded: ...` (the file or its run config says it),
+    /// `assumed: ...` (the format does not record it; the library's default was taken: check it),
+    /// or `override: ...` (given with the file: `--policy ID=FILE:relu`, `?activation=relu`).
+    pub activation_source: String,
     /// `gaussian` or `categorical`.
     pub distribution: String,
     /// `state_independent`, `state_dependent`, or null (categorical).
@@ -108,6 +112,7 @@ fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> Policy
         act_dim: model.act_dim(),
         hidden: model.hidden_sizes(),
         activation: model.activation.name().to_string(),
+        activation_source: model.provenance.activation_source.clone(),
         distribution: match model.kind() {
             crate::engine::model::DistKind::Gaussian => "gaussian".into(),
             crate::engine::model::DistKind::Categorical => "categorical".into(),
@@ -123,11 +128,35 @@ fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> Policy
     }
 }
 
-/// Loads and validates a policy from a file's bytes (CPU work: call it off the async threads).
-pub fn load_entry(id: &str, source: &str, bytes: &[u8], limits: &LoadLimits) -> Result<PolicyEntry> {
+/// Loads and validates a policy from a file's bytes (CPU work: call it off the async threads);
+/// `activation` overrides what the file says or assumes.
+pub fn load_entry(id: &str, source: &str, bytes: &[u8], activation: Option<Activation>, limits: &LoadLimits) -> Result<PolicyEntry> {
     validate_id("id", id)?;
-    let model = loader::load_policy_bytes_with(bytes, limits)?;
+    let mut model = loader::load_policy_bytes_with(bytes, limits)?;
+    if let Some(a) = activation {
+        loader::override_activation(&mut model, a, "the upload's ?activation= parameter");
+    }
+    entry_from_model(id, source, model, bytes)
+}
+
+/// Builds both backends (the load-time self-check included) and the policy's description.
+pub fn entry_from_model(id: &str, source: &str, model: PolicyModel, bytes: &[u8]) -> Result<PolicyEntry> {
     let info = describe(id, source, &model, bytes);
+    let resident_bytes = loader::resident_bytes(&model);
+    let t = std::time::Instant::now();
+    let policy = LoadedPolicy::new(model)?;
+    Ok(PolicyEntry { info, policy, resident_bytes, check_ms: t.elapsed().as_secs_f64() * 1e3 })
+}
+
+/// The entry with VecNormalize statistics attached (`PUT /v1/policies/{id}/normalizer`).
+pub fn with_normalizer(entry: &PolicyEntry, stats: &[u8]) -> Result<PolicyEntry> {
+    let normalizer = crate::engine::sb3::read_vecnormalize(stats)?;
+    let mut model = entry.policy.model.clone();
+    let digest = format!("{:x}", sha2::Sha256::digest(stats));
+    loader::attach_normalizer(&mut model, normalizer, &format!("upload (VecNormalize, sha256 {})", &digest[..16]))?;
+    let mut info = describe(&entry.info.id, &entry.info.source, &model, &[]);
+    info.sha256 = entry.info.sha256.clone();
+    info.file_size = entry.info.file_size;
     let resident_bytes = loader::resident_bytes(&model);
     let t = std::time::Instant::now();
     let policy = LoadedPolicy::new(model)?;
@@ -261,8 +290,9 @@ impl Registry {
         map.remove(id).map(|_| ()).ok_or_else(|| Error::PolicyNotFound { id: id.to_string() })
     }
 
-    /// Loads every `*.safetensors|*.pt|*.pth` file in `dir` under its file stem. Any file that
-    /// does not load stops the start, naming the file.
+    /// Loads every `*.safetensors|*.pt|*.pth|*.zip` file in `dir` under its file stem (with a
+    /// `<stem>.vecnormalize.pkl` beside it attached). Any file that does not load stops the start,
+    /// naming the file.
     pub fn load_dir(&self, dir: &Path) -> Result<usize> {
         let rd = std::fs::read_dir(dir)
             .map_err(|e| Error::invalid("--policy-dir", format!("cannot read {}: {}", dir.display(), e.kind())))?;
@@ -278,16 +308,18 @@ impl Registry {
             if !seen.insert(stem.clone()) {
                 return Err(Error::invalid("--policy-dir", format!("two files have the stem {stem:?}; ids must be unique")));
             }
-            self.load_file(&stem, p)?;
+            self.load_file(&stem, &loader::PolicyFile::new(p))?;
         }
         Ok(paths.len())
     }
 
-    pub fn load_file(&self, id: &str, path: &Path) -> Result<()> {
+    /// Loads a policy file (with its activation override, and the VecNormalize statistics and
+    /// OmniSafe `config.json` found beside it; see [`loader::PolicyFile::load`]).
+    pub fn load_file(&self, id: &str, file: &loader::PolicyFile) -> Result<()> {
         validate_id("--policy", id)?;
-        let bytes = std::fs::read(path)
-            .map_err(|e| Error::invalid("--policy", format!("cannot read {}: {}", path.display(), e.kind())))?;
-        load_entry(id, "file", &bytes, &self.load_limits_for(id))
+        let path = &file.path;
+        file.load(&self.load_limits_for(id))
+            .and_then(|(model, bytes)| entry_from_model(id, "file", model, &bytes))
             .and_then(|entry| self.insert(entry))
             .map_err(|e| Error::format(format!("{} (id {id:?}): {e}", path.display())))?;
         Ok(())

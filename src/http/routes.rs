@@ -12,7 +12,7 @@ use crate::engine::ops::{self, ActRequest, ActResponse, DivergenceRequest, Diver
 use crate::engine::request::{parse_json, AttackRequest, AttackResponse};
 use crate::engine::{attack::AttackKind, catalogue, model::DifferentiablePolicy};
 use axum::body::Body;
-use axum::extract::{Path, State};
+use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -232,15 +232,18 @@ pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> A
     Ok(Json(st.registry.get(&id)?.info.clone()))
 }
 
-/// Upload a policy file (rlattack safetensors, OmniSafe `.pt` or SB3 `policy.pth`; the format is
-/// detected from the content) under `id`, adding it or replacing the one there. Any Content-Type.
+/// Upload a policy file (rlattack safetensors, OmniSafe `.pt`, an SB3 `model.save()` zip or a bare
+/// SB3 `policy.pth`; the format is detected from the content) under `id`, adding it or replacing
+/// the one there. Any Content-Type. `?activation=relu` (or `tanh`) sets the activation of a
+/// format that does not record it (the answer's `activation_source` says what was used).
 ///
 /// The file is loaded and validated before it is swapped in: an upload that does not load leaves
 /// the registry as it was. Pickles are read by a bounded reader that executes nothing, and
 /// every declared shape is checked against the limits (`GET /info`) and the bytes in the file
 /// before anything is allocated. Needs the API key when the server has one.
 #[utoipa::path(put, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "put_policy",
-    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`")),
+    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`"),
+           ("activation" = Option<String>, Query, description = "`tanh` or `relu`: overrides the activation the file records or the format's default")),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The policy file's bytes"),
     responses(
         (status = 200, description = "Replaced", body = PolicyInfo),
@@ -253,11 +256,21 @@ pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> A
         (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
     ),
     security((), ("api_key" = [])))]
-pub async fn put_policy(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
+pub async fn put_policy(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    RawQuery(query): RawQuery,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
     let mut body = body;
-    if let Err(e) = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from)) {
-        return Err(body::drained(e, &mut body).await);
-    }
+    let checked = check_api_key(&st, &headers)
+        .and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from))
+        .and_then(|_| upload_activation(query.as_deref()));
+    let activation = match checked {
+        Ok(a) => a,
+        Err(e) => return Err(body::drained(e, &mut body).await),
+    };
     let body::Received { bytes, reservation } =
         body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
@@ -268,7 +281,7 @@ pub async fn put_policy(State(st): State<AppState>, Path(id): Path<String>, head
     let entry = st
         .pool
         .submit_admitted(admission, st.timeout, move |_c| {
-            let entry = registry::load_entry(&id2, "upload", &bytes, &state.registry.load_limits_for(&id2));
+            let entry = registry::load_entry(&id2, "upload", &bytes, activation, &state.registry.load_limits_for(&id2));
             drop((bytes, reservation));
             Ok(entry?)
         })?
@@ -278,6 +291,66 @@ pub async fn put_policy(State(st): State<AppState>, Path(id): Path<String>, head
     tracing::info!(policy = %id, replaced, sha256 = %info.sha256, "policy uploaded");
     let status = if replaced { StatusCode::OK } else { StatusCode::CREATED };
     Ok((status, Json(info)).into_response())
+}
+
+/// The `?activation=` of an upload; any other query parameter is refused.
+fn upload_activation(query: Option<&str>) -> ApiResult<Option<crate::engine::model::Activation>> {
+    let mut activation = None;
+    for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
+        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
+        match k {
+            "activation" => activation = Some(crate::engine::loader::parse_activation("activation", v)?),
+            other => {
+                let shown: String = other.chars().take(64).collect();
+                return Err(crate::Error::unknown("query", shown, &["activation"]).into());
+            }
+        }
+    }
+    Ok(activation)
+}
+
+/// Attach SB3 `VecNormalize.save()` statistics to a policy as its observation normalizer.
+///
+/// The pickle is read by the bounded reader (nothing executed; only `obs_rms.mean/var`,
+/// `clip_obs`, `epsilon`, `norm_obs` are read). Budgets in `normalized` space then use these
+/// statistics. Refused when the policy already has a normalizer or the dimensions differ.
+#[utoipa::path(put, path = "/v1/policies/{id}/normalizer", tag = TAG_POLICIES, operation_id = "put_normalizer",
+    params(("id" = String, Path, description = "Policy id")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The vecnormalize.pkl file's bytes"),
+    responses(
+        (status = 200, description = "The policy with its normalizer", body = PolicyInfo),
+        (status = 401, description = "The API key is missing or wrong (`unauthorized`)", body = ErrorBody),
+        (status = 404, description = "No policy with that id", body = ErrorBody),
+        (status = 413, description = "Upload over `max_upload_bytes`", body = ErrorBody),
+        (status = 422, description = "Not VecNormalize statistics, dimensions that differ, or a policy that already has a normalizer (`policy_format`)", body = ErrorBody),
+        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+    ),
+    security((), ("api_key" = [])))]
+pub async fn put_normalizer(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<Json<PolicyInfo>> {
+    let mut body = body;
+    let checked = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from));
+    if let Err(e) = checked {
+        return Err(body::drained(e, &mut body).await);
+    }
+    let existing = match st.registry.get(&id) {
+        Ok(e) => e,
+        Err(e) => return Err(body::drained(e.into(), &mut body).await),
+    };
+    let body::Received { bytes, reservation } =
+        body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
+    let admission = st.pool.admit()?;
+    let entry = st
+        .pool
+        .submit_admitted(admission, st.timeout, move |_c| {
+            let entry = registry::with_normalizer(&existing, &bytes);
+            drop((bytes, reservation));
+            Ok(entry?)
+        })?
+        .await?;
+    let info = entry.info.clone();
+    st.registry.insert(entry)?;
+    tracing::info!(policy = %id, "normalizer attached");
+    Ok(Json(info))
 }
 
 /// Remove a policy. Requests already running on it finish. Needs the API key when the server has one.

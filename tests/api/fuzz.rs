@@ -112,7 +112,7 @@ fn fuzz(target: &str, seeds: Vec<Vec<u8>>, mutant: &dyn Fn(&mut Rng, &[Vec<u8>])
     let mut rng = Rng::new(seed() ^ target.bytes().fold(0u64, |h, c| h.wrapping_mul(31).wrapping_add(c as u64)));
     let started = Instant::now();
     let (mut runs, mut accepted) = (0u64, 0u64);
-    let mut run_one = |input: &[u8], runs: &mut u64, accepted: &mut u64| {
+    let run_one = |input: &[u8], runs: &mut u64, accepted: &mut u64| {
         *runs += 1;
         let t = Instant::now();
         let outcome = catch_unwind(AssertUnwindSafe(|| check(input)));

@@ -54,7 +54,11 @@ pub(crate) struct TestServer {
 impl TestServer {
     /// Starts the real server (the library's `Server`, as `rlattack serve` runs it) on port 0.
     pub(crate) fn start(policies: &[(&str, &PolicyModel)], args: &[&str]) -> TestServer {
-        let dir = policy_dir(policies);
+        Self::start_in(policy_dir(policies), args)
+    }
+
+    /// Serves `dir` (which the server owns from now on: it is removed on drop).
+    pub(crate) fn start_in(dir: PathBuf, args: &[&str]) -> TestServer {
         let served = dir.clone();
         let mut all = vec!["--policy-dir".to_string(), dir.display().to_string(), "--port".into(), "0".into()];
         all.extend(args.iter().map(|s| s.to_string()));
@@ -540,6 +544,9 @@ fn every_documented_status_is_produced() {
         ("PUT", "/v1/policies/{id}", put(&s, "/v1/policies/new", &policy_bytes(&small), &[])),
         ("PUT", "/v1/policies/{id}", put(&s, "/v1/policies/new", &vec![0u8; 5000], &[])),
         ("PUT", "/v1/policies/{id}", put(&s, "/v1/policies/new", b"not a policy", &[])),
+        ("PUT", "/v1/policies/{id}/normalizer", put(&s, "/v1/policies/nope/normalizer", b"x", &[])),
+        ("PUT", "/v1/policies/{id}/normalizer", put(&s, "/v1/policies/new/normalizer", &vec![0u8; 5000], &[])),
+        ("PUT", "/v1/policies/{id}/normalizer", put(&s, "/v1/policies/new/normalizer", b"not a pickle", &[])),
         ("DELETE", "/v1/policies/{id}", delete(&s, "/v1/policies/new", &[])),
         ("DELETE", "/v1/policies/{id}", delete(&s, "/v1/policies/new", &[])),
         ("DELETE", "/v1/policies/{id}", delete(&s, "/v1/policies/.x", &[])),
@@ -560,6 +567,7 @@ fn every_documented_status_is_produced() {
         ("POST", "/v1/act", post_json(&s, "/v1/act", &json!({"policy": "small", "observations": ok}))),
         ("POST", "/v1/divergence", post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok, "q_observations": ok}))),
         ("PUT", "/v1/policies/{id}", put(&s, "/v1/policies/other", &policy_bytes(&small), &[])),
+        ("PUT", "/v1/policies/{id}/normalizer", put(&s, "/v1/policies/small/normalizer", b"x", &[])),
     ] {
         assert_eq!(a.status, 429, "{p}: {}", a.text);
         assert_eq!(a.headers.get("retry-after").map(String::as_str), Some("1"));
@@ -582,6 +590,16 @@ fn every_documented_status_is_produced() {
     let a = delete(&s, "/v1/policies/paper", &[("authorization", "Bearer wrong")]);
     a.error(401, "unauthorized");
     saw("DELETE", "/v1/policies/{id}", &a);
+    let a = put(&s, "/v1/policies/paper/normalizer", b"x", &[]);
+    a.error(401, "unauthorized");
+    saw("PUT", "/v1/policies/{id}/normalizer", &a);
+    // 200: VecNormalize statistics of the right dimension (the SB3 fixture's, on its policy).
+    let sb3 = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sb3");
+    let auth = [("authorization", "Bearer k3y")];
+    assert_eq!(put(&s, "/v1/policies/ppo", &std::fs::read(sb3.join("ppo_tanh.zip")).unwrap(), &auth).status, 201);
+    let a = put(&s, "/v1/policies/ppo/normalizer", &std::fs::read(sb3.join("vecnormalize.pkl")).unwrap(), &auth);
+    assert_eq!(a.status, 200, "{}", a.text);
+    saw("PUT", "/v1/policies/{id}/normalizer", &a);
     drop(s);
     let s = TestServer::start(&[], &[]);
     let a = get(&s, "/ready");

@@ -9,3 +9,4 @@ mod cli;
 mod http;
 mod hardening;
 mod fuzz;
+mod sb3;
