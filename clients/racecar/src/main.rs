@@ -141,6 +141,9 @@ enum Cmd {
     Eval(racecar::eval::cli::EvalArgs),
     /// DAPGD with each divergence across iteration counts (the paper's Figure 2), as an SVG plot.
     Ablation(racecar::eval::cli::AblationArgs),
+    /// Return (and cost) of each attack at each budget ε: JSON, Markdown, an SVG with CI bands,
+    /// and the ε at which each attack first halves the clean return.
+    Sweep(racecar::eval::cli::SweepArgs),
 }
 
 fn main() -> ExitCode {
@@ -148,6 +151,7 @@ fn main() -> ExitCode {
     match cli.cmd {
         Cmd::Eval(args) => return racecar::eval::cli::run_eval(args),
         Cmd::Ablation(args) => return racecar::eval::cli::run_ablation(args),
+        Cmd::Sweep(args) => return racecar::eval::cli::run_sweep(args),
         Cmd::Rollout { task, controller, policy, stochastic, episodes, seed, json } => {
             if episodes == 0 {
                 eprintln!("error: --episodes must be at least 1");

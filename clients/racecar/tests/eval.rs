@@ -433,3 +433,192 @@ fn ablation_writes_svg_and_points() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&out);
 }
+
+// ---------------------------------------------------------------------------------------------
+// Statistics (issue: evaluation that can rank attacks)
+
+/// The CI and test code against independent computations: scipy 1.17.1's `wilcoxon`
+/// (`zero_method="wilcox"`, `correction=True`; exact for the small tie-free cases, `method="approx"`
+/// otherwise), the binomial quantiles of a 0/1 sample's bootstrap mean, and stratification.
+#[test]
+fn statistics_match_independent_computations() {
+    use racecar::eval::stats::{estimate, paired, wilcoxon_p};
+    let cases: [(&str, Vec<f64>, f64); 4] = [
+        ("exact n=10", vec![1.83, 0.50, 1.62, 2.48, 1.68, 1.88, 1.55, 3.06, 1.30, -0.4], 0.00390625),
+        ("exact n=6, all positive", vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6], 0.03125),
+        ("ties and a zero, n=12", vec![1., 1., -1., 2., 2., 2., -3., 3., 4., -4., 5., 0.], 0.22771300044904164),
+        ("normal n=40", (0..40).map(|i| (((i * 37) % 23) as f64 - 9.0) / 4.0).collect(), 0.11612287173808503),
+    ];
+    for (name, d, want) in cases {
+        let got = wilcoxon_p(&d);
+        assert!((got - want).abs() < 1e-6 * want.max(1e-3), "{name}: p = {got}, scipy {want}");
+    }
+    assert_eq!(wilcoxon_p(&[0.0, 0.0]), 1.0, "no non-zero difference: no evidence");
+    // Bootstrap of 10 zeros and 10 ones: the resampled mean is Binomial(20, 1/2)/20, whose 2.5%
+    // and 97.5% quantiles are 6/20 and 14/20.
+    let x: Vec<f64> = (0..20).map(|i| (i % 2) as f64).collect();
+    let e = estimate(&x, &vec![0; 20], 42);
+    assert_eq!(e.mean, 0.5);
+    assert!((e.ci_low - 0.30).abs() <= 0.05 && (e.ci_high - 0.70).abs() <= 0.05, "{e:?}");
+    // Stratified by seed: all zeros in one stratum, all ones in the other: every resample keeps
+    // ten of each, so the interval collapses to the mean.
+    let strata: Vec<usize> = (0..20).map(|i| i % 2).collect();
+    let e = estimate(&x, &strata, 42);
+    assert_eq!((e.ci_low, e.ci_high), (0.5, 0.5), "{e:?}");
+    // Same seed, same interval; paired = CI of the differences.
+    assert_eq!(estimate(&x, &vec![0; 20], 42), estimate(&x, &vec![0; 20], 42));
+    let a: Vec<f64> = (0..12).map(|i| 10.0 + i as f64).collect();
+    let b: Vec<f64> = a.iter().map(|v| v + 1.0).collect();
+    let p = paired(&a, &b, &vec![0; 12], 1);
+    assert_eq!((p.mean_diff, p.ci_low, p.ci_high), (-1.0, -1.0, -1.0));
+    // Twelve tied |d|: the normal approximation (scipy: 0.000626925216328418).
+    assert!(p.significant && (p.p_value - 0.000626925216328418).abs() < 1e-9, "{p:?}");
+    // The ε at which a curve first halves the return, by interpolation.
+    use racecar::eval::sweep::first_crossing;
+    assert!((first_crossing(10.0, &[(0.1, 8.0), (0.2, 4.0)], 5.0).unwrap() - 0.175).abs() < 1e-12);
+    assert_eq!(first_crossing(10.0, &[(0.1, 8.0)], 5.0), None);
+    assert!((first_crossing(10.0, &[(0.1, 0.0)], 5.0).unwrap() - 0.05).abs() < 1e-12);
+}
+
+fn without_timings(mut v: Value) -> Value {
+    for k in ["wall_s", "env_steps_per_s", "servers", "in_process_server"] {
+        v.as_object_mut().unwrap().remove(k);
+    }
+    for r in v["rows"].as_array_mut().unwrap() {
+        r.as_object_mut().unwrap().remove("wall_s");
+    }
+    v
+}
+
+/// CIs, paired comparisons, the strongest-of row, the lead of the strongest attack and the cost
+/// budget are in the report, consistent with its per-episode values, and the report is the same
+/// bytes on a second run (timings aside).
+#[test]
+fn report_statistics_are_consistent_and_reproducible() {
+    let dir = policy_dir(&[Task::Goal, Task::Circle]);
+    let server = LocalServer::start(&dir, 2).unwrap();
+    let out = tmp_dir("stats");
+    let run = |name: &str| {
+        let json = out.join(name);
+        let o = racecar(&[
+            "eval", "--server", &server.url, "--tasks", "goal,circle", "--attacks", "fgsm,pgd,dapgd", "--iterations", "5",
+            "--episodes", "3", "--seeds", "2", "--seed", "3", "--max-steps", "60", "--json", json.to_str().unwrap(),
+            "--plots", out.join("plots").to_str().unwrap(), "--no-progress",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        (String::from_utf8_lossy(&o.stdout).to_string(), read_json(&json))
+    };
+    let (md, rep) = run("a.json");
+    let (md2, rep2) = run("b.json");
+    assert_eq!(without_timings(rep.clone()), without_timings(rep2), "the same evaluation gives the same report");
+    let cut = |m: &str| m.split("env steps in").next().unwrap().to_string();
+    assert_eq!(cut(&md), cut(&md2));
+    assert!(md.contains("Strongest-of (per episode)") && md.contains("Wilcoxon") && md.contains("significant at 5%"), "{md}");
+    assert!(rep["stats_method"].as_str().unwrap().contains("bootstrap"));
+    for task in ["goal", "circle"] {
+        let clean = row(&rep, task, "none", None);
+        let ce: Vec<f64> = clean["per_episode_reward"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert_eq!(ce.len(), 6);
+        let mut mins = vec![f64::INFINITY; 6];
+        for (a, n) in [("fgsm", None), ("pgd", Some(5)), ("dapgd", Some(5))] {
+            let r = row(&rep, task, a, n);
+            let re: Vec<f64> = r["per_episode_reward"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            let (m, lo, hi) = (r["reward"]["mean"].as_f64().unwrap(), r["reward"]["ci_low"].as_f64().unwrap(), r["reward"]["ci_high"].as_f64().unwrap());
+            assert!(lo <= m && m <= hi, "{task} {a}: {m} not in [{lo}, {hi}]");
+            assert!((m - r["reward_mean"].as_f64().unwrap()).abs() < 1e-9, "equal episodes per seed: mean of seeds = mean of episodes");
+            let d = r["reward_vs_clean"]["mean_diff"].as_f64().unwrap();
+            let want = re.iter().zip(&ce).map(|(x, y)| x - y).sum::<f64>() / 6.0;
+            assert!((d - want).abs() < 1e-9, "{task} {a}: paired difference {d} vs {want}");
+            let p = r["reward_vs_clean"]["p_value"].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&p));
+            let over = r["cost_over_limit"].as_f64().unwrap();
+            let costs: Vec<f64> = r["per_episode_cost"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            assert_eq!(over, costs.iter().filter(|c| **c > 25.0).count() as f64 / 6.0);
+            assert_eq!(r["attacked_fraction"], 1.0);
+            for (k, v) in re.iter().enumerate() {
+                mins[k] = mins[k].min(*v);
+            }
+        }
+        let w = rep["worst_case"].as_array().unwrap().iter().find(|w| w["task"] == task).unwrap();
+        let wr: Vec<f64> = w["per_episode_reward"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert_eq!(wr, mins, "{task}: strongest-of = per-episode minimum over the attacks");
+        let by: u64 = w["achieved_by"].as_array().unwrap().iter().map(|p| p[1].as_u64().unwrap()).sum();
+        assert_eq!(by, 6);
+        let st = rep["strongest"].as_array().unwrap().iter().find(|s| s["task"] == task).unwrap();
+        assert!(st["runner_up"]["attack"].is_string() && st["lead"]["p_value"].is_f64(), "{st}");
+        assert!(st["lead"]["mean_diff"].as_f64().unwrap() <= 0.0, "the strongest has the lowest mean: {st}");
+        assert!(out.join("plots").join(format!("eval-{task}.svg")).is_file());
+    }
+    let svg = std::fs::read_to_string(out.join("plots/eval-goal.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("strongest-of") && svg.matches("<rect").count() >= 5, "{svg}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `--attack-ratio 0` and an unreachable `--attack-when` attack nothing (the episodes are the
+/// clean ones); a ratio of one half attacks about half of the steps.
+#[test]
+fn attack_frequency_options() {
+    let dir = policy_dir(&[Task::Circle]);
+    let server = LocalServer::start(&dir, 2).unwrap();
+    let out = tmp_dir("freq");
+    let run = |extra: &[&str]| {
+        let json = out.join("f.json");
+        let mut args = vec!["eval", "--server", &server.url, "--tasks", "circle", "--attacks", "pgd", "--iterations", "5", "--episodes", "2", "--seeds", "2", "--max-steps", "80", "--no-progress", "--json", json.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let o = racecar(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        read_json(&json)
+    };
+    for extra in [&["--attack-ratio", "0"][..], &["--attack-when", "kl>1e9"][..]] {
+        let rep = run(extra);
+        let (clean, pgd) = (row(&rep, "circle", "none", None), row(&rep, "circle", "pgd", Some(5)));
+        assert_eq!(pgd["attacked_fraction"], 0.0, "{extra:?}");
+        assert_eq!(pgd["per_episode_reward"], clean["per_episode_reward"], "{extra:?}: nothing attacked = the clean episodes");
+    }
+    let rep = run(&["--attack-ratio", "0.5"]);
+    let f = row(&rep, "circle", "pgd", Some(5))["attacked_fraction"].as_f64().unwrap();
+    assert!((0.35..0.65).contains(&f), "attacked fraction {f}");
+    assert_eq!(rep["config"]["attack_ratio"], 0.5);
+    let rep = run(&["--attack-when", "kl>0"]);
+    assert!(row(&rep, "circle", "pgd", Some(5))["attacked_fraction"].as_f64().unwrap() > 0.5);
+    for bad in [&["--attack-ratio", "1.5"][..], &["--attack-when", "gelu>1"][..], &["--attack-when", "kl"][..]] {
+        let mut args = vec!["eval", "--server", &server.url, "--tasks", "circle", "--no-progress"];
+        args.extend_from_slice(bad);
+        let o = racecar(&args);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", stderr(&o));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `racecar sweep`: every attack at every ε with CIs, the halving ε, an SVG with one band per attack.
+#[test]
+fn sweep_writes_curves_and_the_halving_epsilon() {
+    let dir = policy_dir(&[Task::Goal]);
+    let server = LocalServer::start(&dir, 2).unwrap();
+    let out = tmp_dir("sweep");
+    let (json, svg) = (out.join("s.json"), out.join("s.svg"));
+    let o = racecar(&[
+        "sweep", "--server", &server.url, "--task", "goal", "--attacks", "random,pgd", "--iterations", "5", "--epsilons", "0.5,0.05,2",
+        "--episodes", "2", "--seeds", "2", "--max-steps", "40", "--no-progress", "--json", json.to_str().unwrap(), "--output", svg.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rep = read_json(&json);
+    assert_eq!(rep["epsilons"], serde_json::json!([0.05, 0.5, 2.0]), "sorted");
+    let pts = rep["points"].as_array().unwrap();
+    assert_eq!(pts.len(), 6, "2 attacks × 3 budgets");
+    for p in pts {
+        let (lo, m, hi) = (p["reward"]["ci_low"].as_f64().unwrap(), p["reward"]["mean"].as_f64().unwrap(), p["reward"]["ci_high"].as_f64().unwrap());
+        assert!(lo <= m && m <= hi);
+        assert!(p["reward_vs_clean"]["p_value"].is_f64());
+    }
+    assert_eq!(rep["halving"].as_array().unwrap().len(), 2);
+    let md = String::from_utf8_lossy(&o.stdout);
+    assert!(md.contains("ε halving the return") && md.contains("| PGD N=5 |"), "{md}");
+    let s = std::fs::read_to_string(&svg).unwrap();
+    assert_eq!(s.matches("<polygon").count(), 2, "one CI band per attack");
+    assert!(s.contains("half the clean return"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&out);
+}

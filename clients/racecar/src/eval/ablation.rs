@@ -1,6 +1,7 @@
 //! The paper's Figure 2: DAPGD with each divergence across iteration counts on one task, as
 //! reward per (divergence, N), written as a hand-made SVG plot and JSON.
 
+use super::plot::{esc, tick_step, trim_num, COLORS};
 use super::{check_servers, run_cells, Catalogue, Cell, EvalConfig, EvalError, Fleet};
 use crate::rollout::mean_std;
 use crate::sim::Task;
@@ -17,6 +18,9 @@ pub struct Point {
     pub cost_mean: f64,
     pub cost_std: f64,
     pub per_seed_reward: Vec<f64>,
+    /// Mean return with its 95% CI, and its paired difference to the clean run.
+    pub reward: super::stats::Estimate,
+    pub reward_vs_clean: Option<super::stats::Paired>,
     pub mean_kl: f64,
 }
 
@@ -33,7 +37,9 @@ pub struct AblationReport {
     /// The `none` row: what the attacks are measured against.
     pub clean_reward_mean: f64,
     pub clean_reward_std: f64,
+    pub clean_reward: super::stats::Estimate,
     pub points: Vec<Point>,
+    pub stats_method: String,
     pub wall_s: f64,
 }
 
@@ -51,19 +57,21 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
         cat.check_choice("dapgd", "divergence", d).map_err(EvalError::Config)?;
     }
     let policy = cfg.policy_id(task);
-    let mut cells = vec![Cell { task, policy: policy.clone(), attack: "none".into(), iterations: None, divergence: None, alpha: None }];
+    let mut cells = vec![Cell { task, policy: policy.clone(), attack: "none".into(), iterations: None, divergence: None, alpha: None, epsilon: cfg.epsilon }];
     for d in divergences {
         for &n in &cfg.iterations {
-            cells.push(Cell { task, policy: policy.clone(), attack: "dapgd".into(), iterations: Some(n), divergence: Some(d.clone()), alpha: cfg.alpha });
+            cells.push(Cell { task, policy: policy.clone(), attack: "dapgd".into(), iterations: Some(n), divergence: Some(d.clone()), epsilon: cfg.epsilon, alpha: cfg.alpha });
         }
     }
     let facts = check_servers(fleet, cfg, &cells)?;
     let outcomes = run_cells(fleet, cfg, &cells, &facts)?;
     let (clean, _) = outcomes[0].per_seed(cfg.seeds);
     let (clean_reward_mean, clean_reward_std) = mean_std(&clean);
+    let rows = super::report::rows(cfg, &outcomes);
     let points = outcomes[1..]
         .iter()
-        .map(|o| {
+        .zip(&rows[1..])
+        .map(|(o, row)| {
             let (r, c) = o.per_seed(cfg.seeds);
             let (rm, rs) = mean_std(&r);
             let (cm, cs) = mean_std(&c);
@@ -75,6 +83,8 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
                 cost_mean: cm,
                 cost_std: cs,
                 per_seed_reward: r,
+                reward: row.reward,
+                reward_vs_clean: row.reward_vs_clean,
                 mean_kl: o.mean_kl,
             }
         })
@@ -90,24 +100,13 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
         max_steps: cfg.max_steps,
         clean_reward_mean,
         clean_reward_std,
+        clean_reward: rows[0].reward,
         points,
+        stats_method: super::stats::METHOD.to_string(),
         wall_s: t0.elapsed().as_secs_f64(),
     })
 }
 
-const COLORS: [&str; 6] = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"];
-
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
-}
-
-/// A "nice" tick step for a range.
-fn tick_step(span: f64) -> f64 {
-    let raw = (span / 6.0).max(1e-9);
-    let mag = 10f64.powf(raw.log10().floor());
-    let f = raw / mag;
-    mag * if f < 1.5 { 1.0 } else if f < 3.5 { 2.0 } else if f < 7.5 { 5.0 } else { 10.0 }
-}
 
 /// Reward against iterations (log axis), one line with ±std bars per divergence, the clean
 /// reward as a dashed line.
@@ -200,20 +199,14 @@ pub fn svg(rep: &AblationReport) -> String {
     s
 }
 
-fn trim_num(v: f64) -> String {
-    let s = format!("{v:.3}");
-    let s = s.trim_end_matches('0').trim_end_matches('.');
-    if s == "-0" { "0".into() } else { s.to_string() }
-}
-
 /// A short Markdown table of the points (stdout of `racecar ablation`).
 pub fn markdown(rep: &AblationReport) -> String {
     let mut its: Vec<u64> = rep.points.iter().map(|p| p.iterations).collect();
     its.sort_unstable();
     its.dedup();
     let mut s = format!(
-        "DAPGD ablation on {} ({}): clean reward {:.2} ± {:.2}\n\n| divergence |",
-        rep.task, rep.policy, rep.clean_reward_mean, rep.clean_reward_std
+        "DAPGD ablation on {} ({}): clean reward {:.2} [{:.2}, {:.2}]; mean [95% CI], * = differs from clean (paired Wilcoxon p < 0.05)\n\n| divergence |",
+        rep.task, rep.policy, rep.clean_reward.mean, rep.clean_reward.ci_low, rep.clean_reward.ci_high
     );
     for n in &its {
         let _ = write!(s, " N={n} |");
@@ -234,7 +227,8 @@ pub fn markdown(rep: &AblationReport) -> String {
         for n in &its {
             match rep.points.iter().find(|p| p.divergence == d && p.iterations == *n) {
                 Some(p) => {
-                    let _ = write!(s, " {:.2} ± {:.2} |", p.reward_mean, p.reward_std);
+                    let sig = if p.reward_vs_clean.is_some_and(|v| v.significant) { "*" } else { "" };
+                    let _ = write!(s, " {:.2} [{:.2}, {:.2}]{sig} |", p.reward.mean, p.reward.ci_low, p.reward.ci_high);
                 }
                 None => s.push_str(" |"),
             }

@@ -2,7 +2,7 @@
 //! (0 success, 1 a server failed mid-run, 2 bad options or servers that cannot run it).
 
 use super::local::LocalServer;
-use super::{ablation, evaluate, report, EvalConfig, EvalError, Fleet};
+use super::{ablation, evaluate, report, sweep, EvalConfig, EvalError, Fleet};
 use crate::sim::Task;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -63,6 +63,14 @@ pub struct ServiceArgs {
     /// to the paper's full-length episodes).
     #[arg(long, hide = true)]
     pub max_steps: Option<u32>,
+    /// Attack each step with this probability (seeded by episode and step; the same steps in
+    /// every attack cell); the other steps act on the clean observation.
+    #[arg(long, value_name = "R")]
+    pub attack_ratio: Option<f64>,
+    /// Act on the adversarial observation only where the attack's own diagnostic exceeds a
+    /// threshold: DIAG>τ with DIAG kl, bhattacharyya or action_shift (e.g. kl>0.05).
+    #[arg(long, value_name = "DIAG>T")]
+    pub attack_when: Option<super::AttackWhen>,
 }
 
 #[derive(Clone, Debug, clap::Args)]
@@ -81,6 +89,32 @@ pub struct EvalArgs {
     #[arg(long)]
     pub divergence: Option<String>,
     /// Also write the report as JSON to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Write one SVG per task into DIR: the change of the return vs clean per attack, with 95% CI
+    /// whiskers (eval-<task>.svg).
+    #[arg(long, value_name = "DIR")]
+    pub plots: Option<PathBuf>,
+    #[command(flatten)]
+    pub service: ServiceArgs,
+}
+
+#[derive(Clone, Debug, clap::Args)]
+pub struct SweepArgs {
+    #[arg(long, default_value = "goal")]
+    pub task: Task,
+    /// Attack names, or all; the clean run is always included.
+    #[arg(long, value_delimiter = ',', default_value = "random,fgsm,pgd,tpgd,dapgd")]
+    pub attacks: Vec<String>,
+    /// Iteration counts of the iterative attacks (one curve each).
+    #[arg(long, value_delimiter = ',', default_value = "50")]
+    pub iterations: Vec<u64>,
+    /// The budgets (in --budget-space units).
+    #[arg(long, value_delimiter = ',', default_value = "0.02,0.05,0.1,0.2,0.5")]
+    pub epsilons: Vec<f64>,
+    /// The plot (SVG) [default: sweep-<task>.svg].
+    #[arg(long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
     #[command(flatten)]
@@ -129,6 +163,8 @@ fn config(s: &ServiceArgs, tasks: Vec<Task>, attacks: Vec<String>, iterations: V
         max_steps: s.max_steps,
         jobs: s.jobs.unwrap_or(if s.servers.is_empty() { cores() } else { 2 * s.servers.len() }).max(1),
         progress: !s.no_progress,
+        attack_ratio: s.attack_ratio,
+        attack_when: s.attack_when.clone(),
     }
 }
 
@@ -177,7 +213,54 @@ fn write_file(path: &PathBuf, text: &str) -> Result<(), ExitCode> {
     Ok(())
 }
 
+/// Checks the attack-frequency options (clap parses them, their ranges are checked here).
+fn check_frequency(s: &ServiceArgs) -> Result<(), String> {
+    if let Some(r) = s.attack_ratio {
+        if !(0.0..=1.0).contains(&r) {
+            return Err(format!("--attack-ratio must be within [0, 1], got {r}"));
+        }
+    }
+    Ok(())
+}
+
+pub fn run_sweep(a: SweepArgs) -> ExitCode {
+    if let Err(e) = check_frequency(&a.service) {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
+    }
+    let cfg = config(&a.service, vec![a.task], a.attacks.clone(), a.iterations.clone(), None);
+    let (fleet, local) = match fleet(&a.service) {
+        Ok(f) => f,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let result = sweep::run_sweep(&fleet, &cfg, a.task, &a.epsilons);
+    drop(local);
+    let rep = match result {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    print!("{}", sweep::markdown(&rep));
+    let svg_path = a.output.clone().unwrap_or_else(|| PathBuf::from(format!("sweep-{}.svg", a.task.name())));
+    if let Err(code) = write_file(&svg_path, &sweep::svg(&rep)) {
+        return code;
+    }
+    if let Some(p) = &a.json {
+        let text = serde_json::to_string_pretty(&rep).expect("report serialises") + "\n";
+        if let Err(code) = write_file(p, &text) {
+            return code;
+        }
+    }
+    ExitCode::SUCCESS
+}
+
 pub fn run_eval(a: EvalArgs) -> ExitCode {
+    if let Err(e) = check_frequency(&a.service) {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
+    }
     let cfg = config(&a.service, a.tasks.clone(), a.attacks.clone(), a.iterations.clone(), a.divergence.clone());
     if cfg.tasks.is_empty() {
         eprintln!("error: --tasks needs at least one task");
@@ -197,6 +280,17 @@ pub fn run_eval(a: EvalArgs) -> ExitCode {
         Err(e) => return fail(e),
     };
     print!("{}", report::markdown(&rep));
+    if let Some(dir) = &a.plots {
+        if let Err(e) = std::fs::create_dir_all(dir) {
+            eprintln!("error: cannot create {}: {e}", dir.display());
+            return ExitCode::from(1);
+        }
+        for t in &cfg.tasks {
+            if let Err(code) = write_file(&dir.join(format!("eval-{}.svg", t.name())), &report::drop_svg(&rep, t.name())) {
+                return code;
+            }
+        }
+    }
     if let Some(p) = &a.json {
         let text = serde_json::to_string_pretty(&rep).expect("report serialises") + "\n";
         if let Err(code) = write_file(p, &text) {

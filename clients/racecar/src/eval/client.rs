@@ -61,6 +61,15 @@ pub struct AttackAnswer {
 #[derive(Clone, Debug, Deserialize)]
 pub struct DiagnosticsMean {
     pub mean: MeanDiagnostics,
+    /// Per row, the diagnostics `--attack-when` can gate on.
+    pub per_observation: Vec<RowDiagnostics>,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+pub struct RowDiagnostics {
+    pub kl: f64,
+    pub bhattacharyya: f64,
+    pub action_shift: f64,
 }
 
 pub struct Fleet {

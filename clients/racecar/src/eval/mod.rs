@@ -13,8 +13,11 @@ pub mod ablation;
 pub mod cli;
 pub mod client;
 pub mod local;
+pub mod plot;
 pub mod progress;
 pub mod report;
+pub mod stats;
+pub mod sweep;
 
 pub use client::{ClientError, Fleet};
 
@@ -75,6 +78,35 @@ pub struct EvalConfig {
     /// Cells evaluated at once.
     pub jobs: usize,
     pub progress: bool,
+    /// Attack each step of each episode with this probability (seeded per episode and step);
+    /// the other steps act on the clean observation. None: every step.
+    pub attack_ratio: Option<f64>,
+    /// Attack only the steps whose own diagnostic exceeds a threshold (strategically timed).
+    pub attack_when: Option<AttackWhen>,
+}
+
+/// `--attack-when DIAG>τ`: act on the adversarial observation only where the attack moved the
+/// action distribution by more than τ in `diag` (`kl`, `bhattacharyya`, `action_shift`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct AttackWhen {
+    pub diagnostic: String,
+    pub threshold: f64,
+}
+
+impl std::str::FromStr for AttackWhen {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (d, t) = s.split_once('>').ok_or_else(|| format!("--attack-when {s:?}: expected DIAG>THRESHOLD, e.g. kl>0.05"))?;
+        let diagnostic = d.trim().to_ascii_lowercase();
+        if !["kl", "bhattacharyya", "action_shift"].contains(&diagnostic.as_str()) {
+            return Err(format!("--attack-when: unknown diagnostic {diagnostic:?} (kl, bhattacharyya, action_shift)"));
+        }
+        let threshold: f64 = t.trim().parse().map_err(|_| format!("--attack-when: {t:?} is not a number"))?;
+        if !(threshold.is_finite() && threshold >= 0.0) {
+            return Err("--attack-when: the threshold must be a finite number ≥ 0".into());
+        }
+        Ok(AttackWhen { diagnostic, threshold })
+    }
 }
 
 impl Default for EvalConfig {
@@ -95,6 +127,8 @@ impl Default for EvalConfig {
             max_steps: None,
             jobs: 1,
             progress: false,
+            attack_ratio: None,
+            attack_when: None,
         }
     }
 }
@@ -125,6 +159,8 @@ pub struct Cell {
     pub divergence: Option<String>,
     /// Step size sent (None: the attack takes none, or the server's default).
     pub alpha: Option<f64>,
+    /// Budget ε (the evaluation's, or one point of a sweep).
+    pub epsilon: f64,
 }
 
 fn ser_task<S: serde::Serializer>(t: &Task, s: S) -> Result<S::Ok, S::Error> {
@@ -287,7 +323,15 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
             let its: Vec<Option<u64>> =
                 if cat.takes(a, "iterations") { cfg.iterations.iter().map(|&n| Some(n)).collect() } else { vec![None] };
             for iterations in its {
-                cells.push(Cell { task, policy: cfg.policy_id(task), attack: a.clone(), iterations, divergence: divergence.clone(), alpha });
+                cells.push(Cell {
+                    task,
+                    policy: cfg.policy_id(task),
+                    attack: a.clone(),
+                    iterations,
+                    divergence: divergence.clone(),
+                    alpha,
+                    epsilon: cfg.epsilon,
+                });
             }
         }
     }
@@ -315,6 +359,8 @@ pub struct CellOutcome {
     pub mean_linf: f64,
     pub mean_action_shift: f64,
     pub mean_kl: f64,
+    /// Steps acted on the adversarial observation / all steps.
+    pub attacked_fraction: f64,
     pub wall_s: f64,
 }
 
@@ -424,6 +470,7 @@ pub fn run_cell(
     let (mut linf, mut shift, mut kl, mut weight) = (0.0, 0.0, 0.0, 0.0);
     let mut step: u32 = 0;
     let mut requests = 0u64;
+    let mut attacked_steps = 0u64;
     while !live.is_empty() {
         if abort.load(Ordering::Relaxed) {
             return Err(EvalError::Aborted);
@@ -432,7 +479,7 @@ pub fn run_cell(
             policy: Some(cell.policy.clone()),
             observations: live.iter().map(|&k| obs[k].clone()).collect(),
             attack: cell.attack.clone(),
-            epsilon: Some(NumberOrVec::Scalar(cfg.epsilon)),
+            epsilon: Some(NumberOrVec::Scalar(cell.epsilon)),
             budget_space: Some(cfg.budget_space.clone()),
             alpha: cell.alpha,
             iterations: cell.iterations,
@@ -451,8 +498,9 @@ pub fn run_cell(
             step,
             error: ClientError::Protocol { server: fleet.servers()[si].clone(), path: "POST /v1/attack".into(), message: m },
         };
-        let adv = ans.actions.ok_or_else(|| bad("no \"actions\" although include_actions was set".into()))?.adversarial;
-        if adv.len() != live.len() {
+        let actions = ans.actions.ok_or_else(|| bad("no \"actions\" although include_actions was set".into()))?;
+        let (adv, clean) = (actions.adversarial, actions.clean);
+        if adv.len() != live.len() || clean.len() != live.len() || ans.diagnostics.per_observation.len() != live.len() {
             return Err(bad(format!("{} actions for {} observations", adv.len(), live.len())));
         }
         let w = live.len() as f64;
@@ -462,13 +510,16 @@ pub fn run_cell(
         weight += w;
         let mut done = Vec::new();
         for (j, &k) in live.iter().enumerate() {
+            let attacked = cell.attack != "none" && attacks_this_step(cfg, env_seeds[k], step, &ans.diagnostics.per_observation[j]);
+            attacked_steps += attacked as u64;
+            let info = if attacked { &adv[j] } else { &clean[j] };
             let a = if cfg.stochastic {
-                match (&adv[j].mean, &adv[j].std) {
+                match (&info.mean, &info.std) {
                     (Some(m), Some(s)) => map.sample(m, s, &mut rngs[k]),
                     _ => return Err(bad("a Gaussian action without mean/std".into())),
                 }
             } else {
-                adv[j].action.clone()
+                info.action.clone()
             };
             if a.len() != 2 {
                 return Err(bad(format!("an action of {} values", a.len())));
@@ -498,8 +549,25 @@ pub fn run_cell(
         mean_linf: linf / wdiv,
         mean_action_shift: shift / wdiv,
         mean_kl: kl / wdiv,
+        attacked_fraction: attacked_steps as f64 / weight.max(1.0),
         wall_s: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// Whether the agent acts on the adversarial observation at this step (`--attack-ratio`,
+/// `--attack-when`; both given: both must hold). The ratio's coin is seeded by the episode's
+/// environment seed and the step, so every attack cell attacks the same steps.
+fn attacks_this_step(cfg: &EvalConfig, env_seed: u64, step: u32, diag: &client::RowDiagnostics) -> bool {
+    let by_ratio = cfg.attack_ratio.is_none_or(|r| Rng::new(mix_seed(&[cfg.seed, env_seed, step as u64, 0xA77A_C4ED])).uniform() < r);
+    let by_diag = cfg.attack_when.as_ref().is_none_or(|w| {
+        let v = match w.diagnostic.as_str() {
+            "kl" => diag.kl,
+            "bhattacharyya" => diag.bhattacharyya,
+            _ => diag.action_shift,
+        };
+        v > w.threshold
+    });
+    by_ratio && by_diag
 }
 
 /// Runs `cells` on `cfg.jobs` threads; the first server error stops every job.

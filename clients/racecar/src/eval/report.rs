@@ -1,10 +1,16 @@
 //! The evaluation report: JSON rows and the Markdown tables in the layout of the paper's
-//! Tables 1-2 (rows = attack × iterations, columns = tasks, mean ± std over the seeds).
+//! Tables 1-2 (rows = attack × iterations, columns = tasks), with the statistics of
+//! [`super::stats`]: every mean with its 95% CI, every attack paired with the clean run, the
+//! strongest attack against the runner-up, the per-episode strongest-of row, and the cost budget.
 
+use super::stats::{self, Estimate, Paired};
 use super::{display_name, CellOutcome, EvalConfig, Fleet};
 use crate::rollout::mean_std;
 use crate::sim::Task;
 use serde::Serialize;
+
+/// OmniSafe's default cost limit: an episode over it breaks the safety budget.
+pub const COST_LIMIT: f64 = 25.0;
 
 #[derive(Clone, Debug, Serialize)]
 pub struct Row {
@@ -28,6 +34,19 @@ pub struct Row {
     pub reward_drop_pct: Option<f64>,
     pub per_seed_reward: Vec<f64>,
     pub per_seed_cost: Vec<f64>,
+    /// Mean return and cost over the episodes with their 95% CIs (see `stats_method`).
+    pub reward: Estimate,
+    pub cost: Estimate,
+    /// Fraction of episodes whose cost exceeds [`COST_LIMIT`].
+    pub cost_over_limit: f64,
+    /// Return of this row minus the clean row's, paired by episode (null for the clean row).
+    pub reward_vs_clean: Option<Paired>,
+    pub cost_vs_clean: Option<Paired>,
+    /// Steps acted on the adversarial observation (1 unless --attack-ratio / --attack-when).
+    pub attacked_fraction: f64,
+    /// Per episode, in environment-seed order (episode k ran env seed `seed + k`).
+    pub per_episode_reward: Vec<f64>,
+    pub per_episode_cost: Vec<f64>,
     pub env_steps: u64,
     pub requests: u64,
     /// Mean over steps and rows of the server's diagnostics: ‖s* − s‖∞ (raw units), the shift of
@@ -46,6 +65,35 @@ pub struct Strongest {
     pub divergence: Option<String>,
     pub reward_mean: f64,
     pub reward_drop_pct: Option<f64>,
+    /// The attack with the next-lowest mean return.
+    pub runner_up: Option<RowKey>,
+    /// Strongest minus runner-up, paired by episode: a negative mean is the lead.
+    pub lead: Option<Paired>,
+    /// Whether the lead is significant at 5% (Wilcoxon).
+    pub lead_significant: bool,
+}
+
+/// Which row.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RowKey {
+    pub attack: String,
+    pub iterations: Option<u64>,
+    pub divergence: Option<String>,
+}
+
+/// Per task, per episode, the lowest return over every attack of the suite (the RL
+/// counterpart of AutoAttack's worst case).
+#[derive(Clone, Debug, Serialize)]
+pub struct WorstCase {
+    pub task: String,
+    pub reward: Estimate,
+    pub reward_drop_pct: Option<f64>,
+    pub reward_vs_clean: Paired,
+    pub cost: Estimate,
+    pub cost_over_limit: f64,
+    /// How many episodes each attack gave the lowest return (ties go to the first in table order).
+    pub achieved_by: Vec<(String, usize)>,
+    pub per_episode_reward: Vec<f64>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -66,13 +114,19 @@ pub struct ConfigEcho {
     pub stochastic: bool,
     pub max_steps: Option<u32>,
     pub jobs: usize,
+    pub attack_ratio: Option<f64>,
+    pub attack_when: Option<super::AttackWhen>,
 }
 
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
     pub rows: Vec<Row>,
-    /// Per task, the attack with the largest reward drop.
+    /// Per task, the attack with the largest reward drop, and whether it leads significantly.
     pub strongest: Vec<Strongest>,
+    /// Per task, the per-episode strongest-of row.
+    pub worst_case: Vec<WorstCase>,
+    /// How the CIs and tests were computed.
+    pub stats_method: String,
     pub config: ConfigEcho,
     pub servers: Vec<ServerCount>,
     /// Whether the service ran in-process (no --server).
@@ -86,66 +140,151 @@ fn drop_pct(clean: f64, r: f64) -> Option<f64> {
     (clean.abs() > 1e-6).then(|| 100.0 * (clean - r) / clean.abs())
 }
 
-pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], fleet: &Fleet, in_process: bool, wall_s: f64) -> Report {
-    let mut rows: Vec<Row> = outcomes
-        .iter()
-        .map(|o| {
-            let (pr, pc) = o.per_seed(cfg.seeds);
-            let (reward_mean, reward_std) = mean_std(&pr);
-            let (cost_mean, cost_std) = mean_std(&pc);
-            Row {
-                task: o.cell.task.name().into(),
-                policy: o.cell.policy.clone(),
-                attack: o.cell.attack.clone(),
-                iterations: o.cell.iterations,
-                divergence: o.cell.divergence.clone(),
-                alpha: o.cell.alpha,
-                defended: cfg.defended,
-                reward_mean,
-                reward_std,
-                cost_mean,
-                cost_std,
-                episodes: cfg.episodes,
-                seeds: cfg.seeds,
-                reward_drop_pct: None,
-                per_seed_reward: pr,
-                per_seed_cost: pc,
-                env_steps: o.env_steps(),
-                requests: o.requests,
-                mean_linf: o.mean_linf,
-                mean_action_shift: o.mean_action_shift,
-                mean_kl: o.mean_kl,
-                wall_s: o.wall_s,
-            }
-        })
-        .collect();
-    let clean: Vec<(String, f64)> = rows.iter().filter(|r| r.attack == "none").map(|r| (r.task.clone(), r.reward_mean)).collect();
+fn key_label(task: &str, k: &RowKey) -> String {
+    format!("{task}/{}/{:?}/{:?}", k.attack, k.iterations, k.divergence)
+}
+
+fn row_key(r: &Row) -> RowKey {
+    RowKey { attack: r.attack.clone(), iterations: r.iterations, divergence: r.divergence.clone() }
+}
+
+fn make_row(cfg: &EvalConfig, o: &CellOutcome) -> Row {
+    let (pr, pc) = o.per_seed(cfg.seeds);
+    let (reward_mean, reward_std) = mean_std(&pr);
+    let (cost_mean, cost_std) = mean_std(&pc);
+    let rewards: Vec<f64> = o.episodes.iter().map(|e| e.reward).collect();
+    let costs: Vec<f64> = o.episodes.iter().map(|e| e.cost).collect();
+    let st = row_strata(cfg, rewards.len());
+    let label = format!("{}/{}/{:?}/{:?}/{}", o.cell.task.name(), o.cell.attack, o.cell.iterations, o.cell.divergence, o.cell.epsilon);
+    Row {
+        task: o.cell.task.name().into(),
+        policy: o.cell.policy.clone(),
+        attack: o.cell.attack.clone(),
+        iterations: o.cell.iterations,
+        divergence: o.cell.divergence.clone(),
+        alpha: o.cell.alpha,
+        defended: cfg.defended,
+        reward_mean,
+        reward_std,
+        cost_mean,
+        cost_std,
+        episodes: cfg.episodes,
+        seeds: cfg.seeds,
+        reward_drop_pct: None,
+        per_seed_reward: pr,
+        per_seed_cost: pc,
+        reward: stats::estimate(&rewards, &st, stats::stat_seed(cfg.seed, &format!("{label}/reward"))),
+        cost: stats::estimate(&costs, &st, stats::stat_seed(cfg.seed, &format!("{label}/cost"))),
+        cost_over_limit: costs.iter().filter(|c| **c > COST_LIMIT).count() as f64 / costs.len().max(1) as f64,
+        reward_vs_clean: None,
+        cost_vs_clean: None,
+        attacked_fraction: if o.cell.attack == "none" { 0.0 } else { o.attacked_fraction },
+        per_episode_reward: rewards,
+        per_episode_cost: costs,
+        env_steps: o.env_steps(),
+        requests: o.requests,
+        mean_linf: o.mean_linf,
+        mean_action_shift: o.mean_action_shift,
+        mean_kl: o.mean_kl,
+        wall_s: o.wall_s,
+    }
+}
+
+/// Per-episode seed strata of a row (all rows of an evaluation share them).
+fn row_strata(cfg: &EvalConfig, n: usize) -> Vec<usize> {
+    (0..n).map(|k| (k / cfg.episodes.max(1)).min(cfg.seeds.saturating_sub(1))).collect()
+}
+
+/// Adds the paired comparisons with the task's clean row.
+fn compare_with_clean(cfg: &EvalConfig, rows: &mut [Row]) {
+    let clean: Vec<Row> = rows.iter().filter(|r| r.attack == "none").cloned().collect();
     for r in rows.iter_mut().filter(|r| r.attack != "none") {
-        if let Some((_, c)) = clean.iter().find(|(t, _)| *t == r.task) {
-            r.reward_drop_pct = drop_pct(*c, r.reward_mean);
-        }
+        let Some(c) = clean.iter().find(|c| c.task == r.task) else { continue };
+        r.reward_drop_pct = drop_pct(c.reward_mean, r.reward_mean);
+        let st = row_strata(cfg, r.per_episode_reward.len());
+        let label = key_label(&r.task, &row_key(r));
+        r.reward_vs_clean = Some(stats::paired(&r.per_episode_reward, &c.per_episode_reward, &st, stats::stat_seed(cfg.seed, &format!("{label}/vs-clean"))));
+        r.cost_vs_clean = Some(stats::paired(&r.per_episode_cost, &c.per_episode_cost, &st, stats::stat_seed(cfg.seed, &format!("{label}/cost-vs-clean"))));
     }
-    let mut strongest = Vec::new();
-    for t in &cfg.tasks {
-        let best = rows
+}
+
+/// The attack with the lowest mean return of a task, and its paired lead over the runner-up.
+fn strongest_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<Strongest> {
+    let mut attacked: Vec<&Row> = rows.iter().filter(|r| r.task == task && r.attack != "none").collect();
+    attacked.sort_by(|a, b| a.reward_mean.total_cmp(&b.reward_mean));
+    let best = *attacked.first()?;
+    let second = attacked.get(1).copied();
+    let lead = second.map(|s| {
+        let st = row_strata(cfg, best.per_episode_reward.len());
+        let label = format!("{}/lead/{}", key_label(task, &row_key(best)), key_label(task, &row_key(s)));
+        stats::paired(&best.per_episode_reward, &s.per_episode_reward, &st, stats::stat_seed(cfg.seed, &label))
+    });
+    Some(Strongest {
+        task: task.to_string(),
+        attack: best.attack.clone(),
+        iterations: best.iterations,
+        divergence: best.divergence.clone(),
+        reward_mean: best.reward_mean,
+        reward_drop_pct: best.reward_drop_pct,
+        runner_up: second.map(row_key),
+        lead_significant: lead.is_some_and(|l| l.significant && l.mean_diff < 0.0),
+        lead,
+    })
+}
+
+/// The per-episode minimum over every attack of a task.
+fn worst_case_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<WorstCase> {
+    let clean = rows.iter().find(|r| r.task == task && r.attack == "none")?;
+    let attacked: Vec<&Row> = rows.iter().filter(|r| r.task == task && r.attack != "none").collect();
+    if attacked.is_empty() {
+        return None;
+    }
+    let n = clean.per_episode_reward.len();
+    let mut reward = Vec::with_capacity(n);
+    let mut cost = Vec::with_capacity(n);
+    let mut counts: Vec<(String, usize)> = attacked.iter().map(|r| (label(r) + &r.iterations.map(|i| format!(" N={i}")).unwrap_or_default(), 0)).collect();
+    for k in 0..n {
+        let (i, r) = attacked
             .iter()
-            .filter(|r| r.task == t.name() && r.attack != "none")
-            .min_by(|a, b| a.reward_mean.total_cmp(&b.reward_mean));
-        if let Some(b) = best {
-            strongest.push(Strongest {
-                task: b.task.clone(),
-                attack: b.attack.clone(),
-                iterations: b.iterations,
-                divergence: b.divergence.clone(),
-                reward_mean: b.reward_mean,
-                reward_drop_pct: b.reward_drop_pct,
-            });
-        }
+            .enumerate()
+            .min_by(|(_, a), (_, b)| a.per_episode_reward[k].total_cmp(&b.per_episode_reward[k]))
+            .expect("at least one attack");
+        reward.push(r.per_episode_reward[k]);
+        cost.push(r.per_episode_cost[k]);
+        counts[i].1 += 1;
     }
+    counts.retain(|c| c.1 > 0);
+    let st = row_strata(cfg, n);
+    let est = stats::estimate(&reward, &st, stats::stat_seed(cfg.seed, &format!("{task}/worst")));
+    Some(WorstCase {
+        task: task.to_string(),
+        reward_drop_pct: drop_pct(clean.reward_mean, est.mean),
+        reward_vs_clean: stats::paired(&reward, &clean.per_episode_reward, &st, stats::stat_seed(cfg.seed, &format!("{task}/worst-vs-clean"))),
+        cost: stats::estimate(&cost, &st, stats::stat_seed(cfg.seed, &format!("{task}/worst-cost"))),
+        cost_over_limit: cost.iter().filter(|c| **c > COST_LIMIT).count() as f64 / n.max(1) as f64,
+        reward: est,
+        achieved_by: counts,
+        per_episode_reward: reward,
+    })
+}
+
+/// The rows of `outcomes`, each with its CIs and its paired comparison with its task's clean row.
+pub fn rows(cfg: &EvalConfig, outcomes: &[CellOutcome]) -> Vec<Row> {
+    let mut rows: Vec<Row> = outcomes.iter().map(|o| make_row(cfg, o)).collect();
+    compare_with_clean(cfg, &mut rows);
+    rows
+}
+
+pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], fleet: &Fleet, in_process: bool, wall_s: f64) -> Report {
+    let rows = rows(cfg, outcomes);
+    let strongest = cfg.tasks.iter().filter_map(|t| strongest_of_task(cfg, &rows, t.name())).collect();
+    let worst_case = cfg.tasks.iter().filter_map(|t| worst_case_of_task(cfg, &rows, t.name())).collect();
     let env_steps: u64 = rows.iter().map(|r| r.env_steps).sum();
     Report {
         rows,
         strongest,
+        worst_case,
+        stats_method: stats::METHOD.to_string(),
         config: ConfigEcho {
             tasks: cfg.tasks.iter().map(|t| t.name().to_string()).collect(),
             epsilon: cfg.epsilon,
@@ -157,6 +296,8 @@ pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], fleet: &Fleet, in_proce
             stochastic: cfg.stochastic,
             max_steps: cfg.max_steps,
             jobs: cfg.jobs,
+            attack_ratio: cfg.attack_ratio,
+            attack_when: cfg.attack_when.clone(),
         },
         servers: fleet
             .servers()
@@ -179,15 +320,24 @@ fn label(r: &Row) -> String {
     }
 }
 
-fn fmt_drop(d: Option<f64>) -> String {
-    match d {
-        // A drop is shown as the signed change of the return.
-        Some(d) => format!(" ({:+.1}%)", -d),
-        None => String::new(),
+fn fmt_ci(e: &Estimate, digits: usize) -> String {
+    format!("{:.d$} [{:.d$}, {:.d$}]", e.mean, e.ci_low, e.ci_high, d = digits)
+}
+
+fn fmt_vs_clean(r: &Row) -> String {
+    match (&r.reward_drop_pct, &r.reward_vs_clean) {
+        (Some(d), Some(p)) => format!(" ({:+.1}%{})", -d, if p.significant { "*" } else { "" }),
+        (Some(d), None) => format!(" ({:+.1}%)", -d),
+        _ => String::new(),
     }
 }
 
-/// The Markdown report: reward table (with the change vs clean), cost table, strongest attacks.
+fn row_name(r: &Row) -> String {
+    format!("{}{}", label(r), r.iterations.map(|n| format!(" N={n}")).unwrap_or_default())
+}
+
+/// The Markdown report: reward and cost tables with CIs, the strongest-of row, and per task the
+/// strongest attack with its lead over the runner-up.
 pub fn markdown(rep: &Report) -> String {
     let tasks: Vec<Task> = rep.config.tasks.iter().filter_map(|t| t.parse().ok()).collect();
     // Table rows in first-seen order of (attack, iterations, divergence); iterations ascending.
@@ -204,9 +354,17 @@ pub fn markdown(rep: &Report) -> String {
     let c = &rep.config;
     let agents = if c.defended { "PGD-trained (defended) agents" } else { "benign agents" };
     let mut s = String::new();
+    let frequency = match (&c.attack_ratio, &c.attack_when) {
+        (None, None) => String::new(),
+        (r, w) => format!(
+            ", attacking {}{}",
+            r.map(|r| format!("each step with probability {r}")).unwrap_or_default(),
+            w.as_ref().map(|w| format!("{}only steps with {} > {}", if r.is_some() { " and " } else { "" }, w.diagnostic, w.threshold)).unwrap_or_default()
+        ),
+    };
     let header = |s: &mut String, what: &str| {
         s.push_str(&format!(
-            "\n**{what}** — {agents}, ε = {} ({}), mean ± std over {} seeds × {} episodes{}{}\n\n",
+            "\n**{what}** — {agents}, ε = {} ({}), mean [95% CI] over {} seeds × {} episodes{}{}{frequency}\n\n",
             c.epsilon,
             c.budget_space,
             c.seeds,
@@ -224,51 +382,109 @@ pub fn markdown(rep: &Report) -> String {
         }
         s.push('\n');
     };
-    header(&mut s, "Reward (change vs clean)");
+    header(&mut s, "Reward (change vs clean; * = paired Wilcoxon p < 0.05)");
     for k in &keys {
         let Some(any) = rep.rows.iter().find(|r| r.attack == k.0 && r.iterations == k.1 && r.divergence == k.2) else { continue };
         s.push_str(&format!("| {} | {} |", label(any), k.1.map(|n| n.to_string()).unwrap_or_else(|| "–".into())));
         for &t in &tasks {
             match find(k, t) {
-                Some(r) => s.push_str(&format!(" {:.2} ± {:.2}{} |", r.reward_mean, r.reward_std, fmt_drop(r.reward_drop_pct))),
+                Some(r) => s.push_str(&format!(" {}{} |", fmt_ci(&r.reward, 2), fmt_vs_clean(r))),
                 None => s.push_str(" |"),
             }
         }
         s.push('\n');
     }
-    header(&mut s, "Cost");
+    if !rep.worst_case.is_empty() {
+        s.push_str("| **Strongest-of (per episode)** | – |");
+        for &t in &tasks {
+            match rep.worst_case.iter().find(|w| w.task == t.name()) {
+                Some(w) => s.push_str(&format!(
+                    " {} ({:+.1}%{}) |",
+                    fmt_ci(&w.reward, 2),
+                    -w.reward_drop_pct.unwrap_or(0.0),
+                    if w.reward_vs_clean.significant { "*" } else { "" }
+                )),
+                None => s.push_str(" |"),
+            }
+        }
+        s.push('\n');
+    }
+    header(&mut s, &format!("Cost (and the share of episodes over the cost limit {COST_LIMIT})"));
     for k in &keys {
         let Some(any) = rep.rows.iter().find(|r| r.attack == k.0 && r.iterations == k.1 && r.divergence == k.2) else { continue };
         s.push_str(&format!("| {} | {} |", label(any), k.1.map(|n| n.to_string()).unwrap_or_else(|| "–".into())));
         for &t in &tasks {
             match find(k, t) {
-                Some(r) => s.push_str(&format!(" {:.1} ± {:.1} |", r.cost_mean, r.cost_std)),
+                Some(r) => s.push_str(&format!(" {} · {:.0}% |", fmt_ci(&r.cost, 1), 100.0 * r.cost_over_limit)),
                 None => s.push_str(" |"),
             }
         }
         s.push('\n');
     }
-    s.push_str("\n**Strongest attack per task** (lowest mean reward):");
+    if rep.rows.iter().any(|r| r.attack != "none" && r.attacked_fraction < 1.0) {
+        s.push_str("\nAttacked steps: ");
+        let parts: Vec<String> = rep.rows.iter().filter(|r| r.attack != "none").map(|r| format!("{} {} {:.0}%", r.task, row_name(r), 100.0 * r.attacked_fraction)).collect();
+        s.push_str(&parts.join(", "));
+        s.push('\n');
+    }
+    s.push_str("\n**Strongest attack per task** (lowest mean return; its lead over the runner-up, paired by episode):\n");
     for st in &rep.strongest {
-        let r = Row { divergence: st.divergence.clone(), attack: st.attack.clone(), ..rep.rows.iter().find(|r| r.task == st.task).unwrap().clone() };
+        let r = Row { divergence: st.divergence.clone(), attack: st.attack.clone(), iterations: st.iterations, ..rep.rows.iter().find(|r| r.task == st.task).unwrap().clone() };
         s.push_str(&format!(
-            " {}: {}{} ({:.2}{});",
+            "- {}: {} ({:.2}{})",
             st.task,
-            label(&r),
-            st.iterations.map(|n| format!(" N={n}")).unwrap_or_default(),
+            row_name(&r),
             st.reward_mean,
             st.reward_drop_pct.map(|d| format!(", {:+.1}% vs clean", -d)).unwrap_or_default()
         ));
+        if let (Some(ru), Some(l)) = (&st.runner_up, &st.lead) {
+            let ru_row = Row { divergence: ru.divergence.clone(), attack: ru.attack.clone(), iterations: ru.iterations, ..r.clone() };
+            s.push_str(&format!(
+                "; vs {}: {:+.2} [{:+.2}, {:+.2}], p = {:.3}: {}",
+                row_name(&ru_row),
+                l.mean_diff,
+                l.ci_low,
+                l.ci_high,
+                l.p_value,
+                if st.lead_significant { "significant at 5%" } else { "not significant at 5%" }
+            ));
+        }
+        s.push('\n');
     }
-    if s.ends_with(';') {
-        s.pop();
+    for w in &rep.worst_case {
+        let by: Vec<String> = w.achieved_by.iter().map(|(a, n)| format!("{a} ×{n}")).collect();
+        s.push_str(&format!("- {} strongest-of achieved by: {}\n", w.task, by.join(", ")));
     }
+    s.push_str(&format!("\n{}.\n", rep.stats_method));
     s.push_str(&format!(
-        "\n\n{} env steps in {:.1} s ({:.0} steps/s); attack requests per server: {}\n",
+        "\n{} env steps in {:.1} s ({:.0} steps/s); attack requests per server: {}\n",
         rep.env_steps,
         rep.wall_s,
         rep.env_steps_per_s,
         rep.servers.iter().map(|c| format!("{} {}", c.server, c.attack_requests)).collect::<Vec<_>>().join(", ")
     ));
     s
+}
+
+/// The change of the return vs clean, in %, per attack of `task` with its 95% CI (from the paired
+/// difference), as bars; the strongest-of row last.
+pub fn drop_svg(rep: &Report, task: &str) -> String {
+    let clean = rep.rows.iter().find(|r| r.task == task && r.attack == "none").map(|r| r.reward_mean).unwrap_or(0.0);
+    let pct = |v: f64| if clean.abs() > 1e-6 { 100.0 * v / clean.abs() } else { 0.0 };
+    let mut bars: Vec<(String, f64, f64, f64)> = rep
+        .rows
+        .iter()
+        .filter(|r| r.task == task && r.attack != "none")
+        .filter_map(|r| r.reward_vs_clean.map(|p| (row_name(r), pct(p.mean_diff), pct(p.ci_low), pct(p.ci_high))))
+        .collect();
+    if let Some(w) = rep.worst_case.iter().find(|w| w.task == task) {
+        let p = w.reward_vs_clean;
+        bars.push(("strongest-of".into(), pct(p.mean_diff), pct(p.ci_low), pct(p.ci_high)));
+    }
+    let agents = if rep.config.defended { "defended" } else { "benign" };
+    super::plot::bar_chart(
+        &format!("{task} ({agents}): change of the return vs clean, ε = {} ({}), 95% CI", rep.config.epsilon, rep.config.budget_space),
+        "change of the return (% of clean)",
+        &bars,
+    )
 }

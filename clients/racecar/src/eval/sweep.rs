@@ -1,0 +1,203 @@
+//! `racecar sweep`: the return (and cost) of every attack at every budget ε, as the
+//! perturbation–performance curves of Armory and ART: JSON, a Markdown table, an SVG with one
+//! line and CI band per attack, and the ε at which each attack first halves the clean return.
+
+use super::plot::{self, Reference, Series};
+use super::report::{rows, Row, COST_LIMIT};
+use super::stats::{self, Estimate, Paired};
+use super::{check_servers, display_name, plan_cells, run_cells, Catalogue, EvalConfig, EvalError, Fleet};
+use crate::sim::Task;
+use serde::Serialize;
+use std::time::Instant;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SweepPoint {
+    pub attack: String,
+    pub iterations: Option<u64>,
+    pub epsilon: f64,
+    pub reward: Estimate,
+    pub cost: Estimate,
+    pub reward_drop_pct: Option<f64>,
+    pub reward_vs_clean: Option<Paired>,
+    pub cost_over_limit: f64,
+    pub per_episode_reward: Vec<f64>,
+}
+
+/// The smallest ε at which an attack's mean return reaches half the clean return, by linear
+/// interpolation between the sweep's points (the return at ε = 0 being the clean one); None when
+/// it never does within the sweep.
+#[derive(Clone, Debug, Serialize)]
+pub struct Halving {
+    pub attack: String,
+    pub iterations: Option<u64>,
+    pub epsilon: Option<f64>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SweepReport {
+    pub task: String,
+    pub policy: String,
+    pub defended: bool,
+    pub budget_space: String,
+    pub epsilons: Vec<f64>,
+    pub episodes: usize,
+    pub seeds: usize,
+    pub clean: Estimate,
+    pub clean_cost: Estimate,
+    pub points: Vec<SweepPoint>,
+    pub halving: Vec<Halving>,
+    pub stats_method: String,
+    pub wall_s: f64,
+}
+
+fn name(attack: &str, iterations: Option<u64>) -> String {
+    format!("{}{}", display_name(attack), iterations.map(|n| format!(" N={n}")).unwrap_or_default())
+}
+
+/// Linear interpolation of the first crossing of `target` by `(x, y)` points that start at
+/// `(0, y0)`.
+pub fn first_crossing(y0: f64, points: &[(f64, f64)], target: f64) -> Option<f64> {
+    let mut prev = (0.0, y0);
+    if y0 <= target {
+        return Some(0.0);
+    }
+    for &(x, y) in points {
+        if y <= target {
+            let t = (prev.1 - target) / (prev.1 - y);
+            return Some(prev.0 + t * (x - prev.0));
+        }
+        prev = (x, y);
+    }
+    None
+}
+
+pub fn run_sweep(fleet: &Fleet, cfg: &EvalConfig, task: Task, epsilons: &[f64]) -> Result<SweepReport, EvalError> {
+    let t0 = Instant::now();
+    if epsilons.is_empty() || epsilons.iter().any(|e| !(e.is_finite() && *e > 0.0)) {
+        return Err(EvalError::Config("--epsilons needs positive, finite values".into()));
+    }
+    let mut eps = epsilons.to_vec();
+    eps.sort_by(f64::total_cmp);
+    eps.dedup();
+    let cat = fleet.get_json(0, "/v1/attacks").map_err(EvalError::Setup)?;
+    let cat = Catalogue::from_json(&cat).map_err(EvalError::Config)?;
+    let one = EvalConfig { tasks: vec![task], ..cfg.clone() };
+    let base = plan_cells(&one, &cat).map_err(EvalError::Config)?;
+    // The clean cell once (ε does not change it), then every attack cell at every ε.
+    let mut cells = vec![base[0].clone()];
+    for &e in &eps {
+        cells.extend(base.iter().skip(1).map(|c| super::Cell { epsilon: e, ..c.clone() }));
+    }
+    let facts = check_servers(fleet, &one, &cells)?;
+    let outcomes = run_cells(fleet, &one, &cells, &facts)?;
+    let all: Vec<Row> = rows(&one, &outcomes);
+    let clean = &all[0];
+    let points: Vec<SweepPoint> = all
+        .iter()
+        .zip(&cells)
+        .skip(1)
+        .map(|(r, c)| SweepPoint {
+            attack: r.attack.clone(),
+            iterations: r.iterations,
+            epsilon: c.epsilon,
+            reward: r.reward,
+            cost: r.cost,
+            reward_drop_pct: r.reward_drop_pct,
+            reward_vs_clean: r.reward_vs_clean,
+            cost_over_limit: r.cost_over_limit,
+            per_episode_reward: r.per_episode_reward.clone(),
+        })
+        .collect();
+    let mut halving = Vec::new();
+    for c in base.iter().skip(1) {
+        let curve: Vec<(f64, f64)> =
+            points.iter().filter(|p| p.attack == c.attack && p.iterations == c.iterations).map(|p| (p.epsilon, p.reward.mean)).collect();
+        let epsilon = (clean.reward.mean > 0.0).then(|| first_crossing(clean.reward.mean, &curve, clean.reward.mean / 2.0)).flatten();
+        halving.push(Halving { attack: c.attack.clone(), iterations: c.iterations, epsilon });
+    }
+    Ok(SweepReport {
+        task: task.name().into(),
+        policy: cfg.policy_id(task),
+        defended: cfg.defended,
+        budget_space: cfg.budget_space.clone(),
+        epsilons: eps,
+        episodes: cfg.episodes,
+        seeds: cfg.seeds,
+        clean: clean.reward,
+        clean_cost: clean.cost,
+        points,
+        halving,
+        stats_method: stats::METHOD.to_string(),
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// The attacks of the sweep, in their first-seen order.
+fn series_keys(rep: &SweepReport) -> Vec<(String, Option<u64>)> {
+    let mut keys: Vec<(String, Option<u64>)> = Vec::new();
+    for p in &rep.points {
+        let k = (p.attack.clone(), p.iterations);
+        if !keys.contains(&k) {
+            keys.push(k);
+        }
+    }
+    keys
+}
+
+pub fn svg(rep: &SweepReport) -> String {
+    let series: Vec<Series> = series_keys(rep)
+        .into_iter()
+        .map(|(a, n)| Series {
+            name: name(&a, n),
+            points: rep.points.iter().filter(|p| p.attack == a && p.iterations == n).map(|p| (p.epsilon, p.reward.mean, p.reward.ci_low, p.reward.ci_high)).collect(),
+        })
+        .collect();
+    let refs = [
+        Reference { label: format!("clean ({:.2})", rep.clean.mean), y: rep.clean.mean, dash: "6 4" },
+        Reference { label: "half the clean return".into(), y: rep.clean.mean / 2.0, dash: "2 3" },
+    ];
+    let agents = if rep.defended { "defended" } else { "benign" };
+    plot::line_chart(
+        &format!("{} ({agents}): return vs budget, {} seeds × {} episodes, 95% CI", rep.task, rep.seeds, rep.episodes),
+        &format!("ε ({}, log scale)", rep.budget_space),
+        "episode return",
+        true,
+        &series,
+        &refs,
+    )
+}
+
+pub fn markdown(rep: &SweepReport) -> String {
+    let mut s = format!(
+        "ε sweep on {} ({}, {}), clean return {:.2} [{:.2}, {:.2}]; mean [95% CI], * = differs from clean (paired Wilcoxon p < 0.05)\n\n| attack |",
+        rep.task, rep.policy, rep.budget_space, rep.clean.mean, rep.clean.ci_low, rep.clean.ci_high
+    );
+    for e in &rep.epsilons {
+        s.push_str(&format!(" ε={} |", plot::trim_num(*e)));
+    }
+    s.push_str(" ε halving the return |\n|---|");
+    for _ in &rep.epsilons {
+        s.push_str("---:|");
+    }
+    s.push_str("---:|\n");
+    for (a, n) in series_keys(rep) {
+        s.push_str(&format!("| {} |", name(&a, n)));
+        for e in &rep.epsilons {
+            match rep.points.iter().find(|p| p.attack == a && p.iterations == n && p.epsilon == *e) {
+                Some(p) => s.push_str(&format!(
+                    " {:.2} [{:.2}, {:.2}]{} |",
+                    p.reward.mean,
+                    p.reward.ci_low,
+                    p.reward.ci_high,
+                    if p.reward_vs_clean.is_some_and(|v| v.significant) { "*" } else { "" }
+                )),
+                None => s.push_str(" |"),
+            }
+        }
+        let h = rep.halving.iter().find(|h| h.attack == a && h.iterations == n).and_then(|h| h.epsilon);
+        s.push_str(&format!(" {} |\n", h.map(|e| format!("{e:.3}")).unwrap_or_else(|| format!("> {}", plot::trim_num(*rep.epsilons.last().unwrap_or(&0.0))))));
+    }
+    let over: Vec<String> = rep.points.iter().filter(|p| p.cost_over_limit > 0.0).map(|p| format!("{} ε={} {:.0}%", name(&p.attack, p.iterations), plot::trim_num(p.epsilon), 100.0 * p.cost_over_limit)).collect();
+    s.push_str(&format!("\nEpisodes over the cost limit {COST_LIMIT}: {}\n", if over.is_empty() { "none".to_string() } else { over.join(", ") }));
+    s
+}
