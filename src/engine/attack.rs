@@ -115,7 +115,11 @@ pub fn run_attack(
                 let start = (t * per).min(rows);
                 let end = ((t + 1) * per).min(rows);
                 let chunk = &obs[start * d..end * d];
-                s.spawn(move || run_blocks(policy, chunk, end - start, cfg, cancel))
+                // The same stack as the engine's workers: candle's backward pass recurses per layer.
+                std::thread::Builder::new()
+                    .stack_size(super::loader::WORKER_STACK_BYTES)
+                    .spawn_scoped(s, move || run_blocks(policy, chunk, end - start, cfg, cancel))
+                    .expect("spawning an attack thread")
             })
             .collect();
         handles

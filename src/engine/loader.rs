@@ -59,6 +59,11 @@ impl LoadLimits {
         let mut matrices = 0usize;
         let mut memory: u128 = 0;
         for (name, shape) in shapes {
+            // An empty dimension would make every product below 0 and pass the limits, while the
+            // other dimension could still be huge.
+            if shape.contains(&0) {
+                return Err(Error::format(format!("tensor `{name}` has shape {shape:?}: a dimension of 0")));
+            }
             let n = shape.iter().fold(1u128, |a, &d| a.saturating_mul(d as u128));
             params = params.saturating_add(n);
             if shape.len() == 2 && !name.contains("normalizer") {
@@ -113,13 +118,15 @@ impl LoadLimits {
     }
 }
 
-/// Bytes a `[out, in]` layer costs once loaded: the plain weights, candle's copy, and the fused
-/// path's two transposed copies padded to 16 lanes.
+/// Bytes a `[out, in]` layer costs once loaded: four plain copies and the fused path's two
+/// transposed copies padded to 16 lanes.
 fn matrix_resident_bytes(out_dim: usize, in_dim: usize) -> u64 {
     let pad = |n: usize| n.div_ceil(16) as u64 * 16;
     let plain = (out_dim as u64 * in_dim as u64 + out_dim as u64) * 4;
     let fused = (2 * pad(out_dim) * pad(in_dim) + pad(out_dim)) * 4;
-    2 * plain + fused
+    // The loaded policy's model, the fused and the candle backends' own copies of it, and
+    // candle's tensors: four plain copies, plus the fused path's padded pair.
+    4 * plain + fused
 }
 
 /// Estimated resident bytes of a loaded policy (see [`matrix_resident_bytes`]).
@@ -465,12 +472,13 @@ pub fn override_activation(model: &mut PolicyModel, activation: Activation, how:
 }
 
 /// The actor activation an OmniSafe run's `config.json` records (`model_cfgs.actor.activation`,
-/// or `model_cfgs.activation`).
-pub fn omnisafe_config_activation(json: &[u8]) -> Result<Activation> {
-    let v: serde_json::Value = serde_json::from_slice(json).map_err(|e| Error::format(format!("config.json is not JSON ({e})")))?;
+/// or `model_cfgs.activation`). None when the file is not an OmniSafe run config.
+pub fn omnisafe_config_activation(json: &[u8]) -> Result<Option<Activation>> {
+    let Ok(v) = serde_json::from_slice::<serde_json::Value>(json) else { return Ok(None) };
     let a = v["model_cfgs"]["actor"]["activation"].as_str().or_else(|| v["model_cfgs"]["activation"].as_str());
-    let a = a.ok_or_else(|| Error::format("config.json has no model_cfgs.actor.activation"))?;
+    let Some(a) = a else { return Ok(None) };
     parse_activation("config.json model_cfgs.actor.activation", a)
+        .map(Some)
         .map_err(|_| Error::format(format!("config.json names activation {a:?}; only tanh and relu are implemented")))
 }
 
@@ -516,6 +524,17 @@ impl PolicyFile {
         Ok(PolicyFile::new(spec))
     }
 
+    /// The run's `config.json` of an OmniSafe checkpoint: beside the file, or one folder up when
+    /// the file sits in OmniSafe's `torch_save/`.
+    fn omnisafe_config(&self) -> Option<std::path::PathBuf> {
+        let dir = self.path.parent()?;
+        let beside = dir.join("config.json");
+        if beside.is_file() {
+            return Some(beside);
+        }
+        (dir.file_name()? == "torch_save").then(|| dir.parent().map(|p| p.join("config.json"))).flatten()
+    }
+
     /// `<stem>.vecnormalize.pkl` beside the file.
     pub fn sidecar_normalizer(&self) -> std::path::PathBuf {
         let stem = self.path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
@@ -532,13 +551,14 @@ impl PolicyFile {
         match self.activation {
             Some(a) => override_activation(&mut model, a, "the user (file spec)"),
             None if model.provenance.activation_source.starts_with("assumed") && model.provenance.source_format == "omnisafe-pt" => {
-                let dir = self.path.parent().unwrap_or(std::path::Path::new("."));
-                for cfg in [dir.join("config.json"), dir.join("..").join("config.json")] {
+                if let Some(cfg) = self.omnisafe_config() {
                     if let Ok(json) = std::fs::read(&cfg) {
-                        model.activation = omnisafe_config_activation(&json)?;
-                        model.provenance.activation_source =
-                            format!("recorded: OmniSafe run config {} model_cfgs.actor.activation", cfg.display());
-                        break;
+                        // A config.json that is not an OmniSafe run's (no model_cfgs) says nothing.
+                        if let Some(a) = omnisafe_config_activation(&json)? {
+                            model.activation = a;
+                            model.provenance.activation_source =
+                                format!("recorded: OmniSafe run config {} model_cfgs.actor.activation", cfg.display());
+                        }
                     }
                 }
             }

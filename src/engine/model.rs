@@ -144,6 +144,9 @@ impl PolicyModel {
         if self.layers.is_empty() {
             return Err(Error::format("the mean network has no Linear layers"));
         }
+        if let Some(i) = self.layers.iter().position(|l| l.in_dim == 0 || l.out_dim == 0) {
+            return Err(Error::format(format!("layer {i} has an empty dimension")));
+        }
         for (i, pair) in self.layers.windows(2).enumerate() {
             if pair[0].out_dim != pair[1].in_dim {
                 return Err(Error::format(format!(

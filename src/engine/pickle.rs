@@ -65,10 +65,15 @@ fn bad(what: impl std::fmt::Display) -> Error {
 
 fn over(what: &str, limit: usize) -> Error {
     Error::LimitExceeded {
-        field: "body".into(),
+        field: format!("pickle_{}", what.split_whitespace().next().unwrap_or("values")),
         message: format!("the pickle needs more than {limit} {what}; refused before allocating it"),
     }
 }
+
+/// Longest module or name a global may have (Python identifiers and dotted module paths are far
+/// shorter): STACK_GLOBAL copies them, and a memoised long string could otherwise be copied on
+/// every opcode.
+pub const MAX_GLOBAL_NAME: usize = 256;
 
 struct Reader<'a> {
     b: &'a [u8],
@@ -470,7 +475,8 @@ pub fn read(bytes: &[u8]) -> Result<Pickle> {
 fn str_of(nodes: &[Node], v: V) -> Result<String> {
     match v {
         V::Node(i) => match nodes.get(i as usize) {
-            Some(Node::Str(s)) => Ok(s.clone()),
+            Some(Node::Str(s)) if s.len() <= MAX_GLOBAL_NAME => Ok(s.clone()),
+            Some(Node::Str(_)) => Err(bad(format!("a global's name is longer than {MAX_GLOBAL_NAME} bytes"))),
             _ => Err(bad("expected a string")),
         },
         _ => Err(bad("expected a string")),

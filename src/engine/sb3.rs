@@ -11,6 +11,8 @@
 //! and a state-independent `log_std`, Box actions clipped to the space; SAC's actor is
 //! `mu(latent_pi(obs))` with a state-dependent `log_std` head clamped to [-20, 2], tanh-squashed and
 //! scaled to the space; `VecNormalize` maps `obs` to `clip((obs - mean) / sqrt(var + epsilon), ±clip_obs)`.
+//! Its pickles are read at protocols 2 to 5 (numpy arrays as `_reconstruct` + state, `_frombuffer`,
+//! protocol 2's `_codecs.encode` bytes).
 
 use super::loader::{self, LoadLimits, TensorMap};
 use super::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
@@ -23,6 +25,8 @@ use std::collections::BTreeMap;
 
 /// Largest `data` member read (it is JSON with a few base64 blobs; SB3 writes tens of KB).
 const MAX_DATA_BYTES: usize = 16 << 20;
+/// Largest action-space dimension read from `data` (checked before its bounds are expanded).
+const MAX_SPACE_DIM: usize = 65_536;
 
 /// An SB3 zip: a `data` member and a `policy.pth` member.
 pub fn is_sb3_zip(archive: &Archive<'_>) -> bool {
@@ -148,6 +152,9 @@ fn actions_of(data: &Value) -> Result<Option<Actions>> {
             return Err(unsupported(format!("a Box action space of shape {shape:?} (only 1-D)")));
         }
         let dim = shape[0];
+        if dim == 0 || dim > MAX_SPACE_DIM {
+            return Err(unsupported(format!("a Box action space of {dim} dimensions (at most {MAX_SPACE_DIM})")));
+        }
         let read = |key: &str, repr: &str| {
             space[repr].as_str().and_then(|s| parse_numpy_str(s, dim)).or_else(|| space[key].as_str().and_then(|s| parse_numpy_str(s, dim)))
         };
@@ -284,9 +291,12 @@ fn build(
                         if *dim != act {
                             return Err(Error::format(format!("action_net has {act} outputs but the action space has shape [{dim}]")));
                         }
-                        // SB3 clips a Box action into the space; unbounded spaces are not clipped.
-                        let finite = low.iter().chain(high).all(|v| v.is_finite());
-                        finite.then(|| (low.clone(), high.clone()))
+                        // SB3 clips a Box action into the space, dimension by dimension; an
+                        // infinite bound clips nothing, which ±f32::MAX does too while keeping the
+                        // bounds finite (and JSON numbers).
+                        let finite = |v: &[f32]| v.iter().map(|x| x.clamp(-f32::MAX, f32::MAX)).collect::<Vec<f32>>();
+                        let unbounded = low.iter().chain(high).all(|v| !v.is_finite());
+                        (!unbounded).then(|| (finite(low), finite(high)))
                     }
                     _ => None,
                 };
@@ -364,6 +374,9 @@ fn dtype_of(pk: &Pickle, v: V) -> Result<(char, usize, bool)> {
     let mut chars = code.chars();
     let kind = chars.next().ok_or_else(|| vn_err("an empty dtype code"))?;
     let size: usize = chars.as_str().parse().map_err(|_| vn_err(format!("dtype {code:?}")))?;
+    if !matches!((kind, size), ('f', 4 | 8) | ('i', 8)) {
+        return Err(vn_err(format!("arrays of dtype {code:?} are not read (float32/float64 only)")));
+    }
     let order = state.and_then(|s| pk.seq(s)).and_then(|s| s.get(1)).and_then(|o| pk.str(*o)).unwrap_or("<");
     Ok((kind, size, order != ">"))
 }
@@ -390,17 +403,25 @@ fn decode(kind: char, size: usize, little: bool, raw: &[u8]) -> Result<Vec<f64>>
 }
 
 /// A numpy array: `_reconstruct` + BUILD `(version, shape, dtype, fortran, bytes)` (protocols 2-4)
-/// or `_frombuffer(bytes, dtype, shape, order)` (protocol 5).
+/// or `_frombuffer(bytes, dtype, shape, order)` (protocol 5); protocol 2's `_codecs.encode` bytes too.
 fn numpy_array(pk: &Pickle, v: V) -> Result<Vec<f64>> {
     let Some(Node::Call { func, args, state }) = pk.node(v) else { return Err(vn_err("expected a numpy array")) };
     let (module, name) = pk.global(*func).ok_or_else(|| vn_err("expected a numpy array"))?;
     if !module.starts_with("numpy") {
         return Err(vn_err(format!("expected a numpy array, found {module}.{name}")));
     }
-    let bytes_of = |x: V| match pk.node(x) {
-        Some(Node::Bytes(b)) => Some(b.as_slice()),
-        Some(Node::Str(s)) => Some(s.as_bytes()),
-        _ => None,
+    let bytes_of = |x: V| -> Option<std::borrow::Cow<'_, [u8]>> {
+        match pk.node(x) {
+            Some(Node::Bytes(b)) => Some(std::borrow::Cow::Borrowed(b.as_slice())),
+            Some(Node::Str(s)) => Some(std::borrow::Cow::Borrowed(s.as_bytes())),
+            // Protocol 2 under Python 3 writes bytes as `_codecs.encode(text, "latin1")`.
+            Some(Node::Call { func, args, .. }) if pk.global(*func) == Some(("_codecs", "encode")) => {
+                let a = pk.seq(*args)?;
+                let text = pk.str(*a.first()?)?;
+                text.chars().map(|c| u8::try_from(c as u32).ok()).collect::<Option<Vec<u8>>>().map(std::borrow::Cow::Owned)
+            }
+            _ => None,
+        }
     };
     let (raw, dtype, shape) = match name {
         "_reconstruct" => {
@@ -417,11 +438,15 @@ fn numpy_array(pk: &Pickle, v: V) -> Result<Vec<f64>> {
         other => return Err(vn_err(format!("expected a numpy array, found {module}.{other}"))),
     };
     let (kind, size, little) = dtype_of(pk, dtype)?;
-    let numel = pk.seq(shape).map(|s| s.iter().filter_map(|d| pk.int(*d)).product::<i64>()).unwrap_or(1);
-    if numel < 0 || raw.len() != numel as usize * size {
+    let numel = match pk.seq(shape) {
+        Some(dims) => dims.iter().try_fold(1i64, |acc, d| pk.int(*d).filter(|d| *d >= 0).and_then(|d| acc.checked_mul(d))),
+        None => Some(1),
+    };
+    let numel = numel.ok_or_else(|| vn_err("an array with a negative or overflowing shape"))?;
+    if (raw.len() as u128) != numel as u128 * size as u128 {
         return Err(vn_err(format!("an array declares {numel} elements of {size} bytes but holds {} bytes", raw.len())));
     }
-    decode(kind, size, little, raw)
+    decode(kind, size, little, &raw)
 }
 
 /// Reads `VecNormalize.save()` statistics into the normalizer they define. Nothing in the pickle
@@ -462,9 +487,10 @@ pub fn read_vecnormalize(bytes: &[u8]) -> Result<Normalizer> {
     if std.iter().any(|s| !(*s > 0.0 && s.is_finite())) {
         return Err(vn_err("sqrt(var + epsilon) is 0 for some dimension"));
     }
-    Ok(Normalizer {
-        mean: mean.iter().map(|m| *m as f32).collect(),
-        std,
-        clip: clip.filter(|c| c.is_finite() && *c > 0.0).map(|c| c as f32),
-    })
+    let mean: Vec<f32> = mean.iter().map(|m| *m as f32).collect();
+    // float64 statistics past f32's range become infinite in the policy's arithmetic.
+    if mean.iter().chain(&std).any(|v| !v.is_finite()) {
+        return Err(vn_err("obs_rms holds a mean or variance beyond float32's range"));
+    }
+    Ok(Normalizer { mean, std, clip: clip.filter(|c| c.is_finite() && *c > 0.0).map(|c| c as f32) })
 }

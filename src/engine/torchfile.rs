@@ -142,6 +142,13 @@ impl TensorDecl<'_> {
     }
 }
 
+/// Tensors a checkpoint may hold (a policy has a few dozen; optimizer states and critics a few
+/// hundred more), dimensions per tensor, and characters per dotted path: each tensor found costs
+/// its path and shape, so these bound what a walk over shared nodes can build.
+pub const MAX_TENSORS: usize = 16_384;
+pub const MAX_DIMS: usize = 16;
+pub const MAX_PATH: usize = 1024;
+
 /// A read checkpoint: every tensor by its dotted path (`pi.mean.0.weight`), in pickle order.
 pub struct Checkpoint<'a> {
     pub tensors: Vec<(String, TensorDecl<'a>)>,
@@ -203,12 +210,21 @@ fn collect<'a>(
         for (k, child) in items {
             // Non-string keys (integers in optimizer states) are not module parameters.
             let Some(key) = pk.str(*k) else { continue };
+            if path.len() + key.len() + 1 > MAX_PATH {
+                return Err(fmt_err(format!("a tensor path longer than {MAX_PATH} characters")));
+            }
             let child_path = if path.is_empty() { key.to_string() } else { format!("{path}.{key}") };
             collect(pk, archive, prefix, *child, child_path, depth + 1, walk, out)?;
         }
         return Ok(());
     }
-    if let Some(decl) = tensor_of(pk, archive, prefix, v, &path)? {
+    if let Some(decl) = tensor_of(pk, archive, prefix, v, &path, depth, walk)? {
+        if out.len() >= MAX_TENSORS {
+            return Err(Error::LimitExceeded {
+                field: "checkpoint_tensors".into(),
+                message: format!("the checkpoint holds more than {MAX_TENSORS} tensors"),
+            });
+        }
         out.push((path, decl));
     }
     Ok(())
@@ -216,13 +232,25 @@ fn collect<'a>(
 
 /// A `_rebuild_tensor_v2` / `_rebuild_parameter` call record as a declaration; None for any
 /// other value.
-fn tensor_of<'a>(pk: &Pickle, archive: &Archive<'a>, prefix: &str, v: V, path: &str) -> Result<Option<TensorDecl<'a>>> {
+fn tensor_of<'a>(
+    pk: &Pickle,
+    archive: &Archive<'a>,
+    prefix: &str,
+    v: V,
+    path: &str,
+    depth: usize,
+    walk: &mut Walk,
+) -> Result<Option<TensorDecl<'a>>> {
     let Some(Node::Call { func, args, .. }) = pk.node(v) else { return Ok(None) };
     let args = pk.seq(*args).unwrap_or(&[]);
     let bad = |why: &str| fmt_err(format!("tensor `{path}`: {why}"));
     match pk.global(*func) {
         Some(("torch._utils", "_rebuild_parameter" | "_rebuild_parameter_with_state")) => match args.first() {
-            Some(inner) => tensor_of(pk, archive, prefix, *inner, path),
+            // A parameter wraps a tensor; a cycle or a deep chain of wrappers hits the walk's bounds.
+            Some(inner) => {
+                walk.visit(depth + 1)?;
+                tensor_of(pk, archive, prefix, *inner, path, depth + 1, walk)
+            }
             None => Err(bad("a parameter without its tensor")),
         },
         Some(("torch._utils", "_rebuild_tensor_v2" | "_rebuild_tensor")) => {
@@ -232,8 +260,11 @@ fn tensor_of<'a>(pk: &Pickle, archive: &Archive<'a>, prefix: &str, v: V, path: &
             let (key, dtype) = storage_of(pk, args[0]).ok_or_else(|| bad("its storage is not a torch storage record"))?;
             let offset = pk.int(args[1]).and_then(|o| usize::try_from(o).ok()).ok_or_else(|| bad("a bad storage offset"))?;
             let dims = |v: V, what: &str| -> Result<Vec<usize>> {
-                pk.seq(v)
-                    .ok_or_else(|| bad(&format!("its {what} is not a tuple")))?
+                let items = pk.seq(v).ok_or_else(|| bad(&format!("its {what} is not a tuple")))?;
+                if items.len() > MAX_DIMS {
+                    return Err(bad(&format!("its {what} has {} dimensions; at most {MAX_DIMS} are read", items.len())));
+                }
+                items
                     .iter()
                     .map(|d| pk.int(*d).and_then(|d| usize::try_from(d).ok()).ok_or_else(|| bad(&format!("a negative or non-integer {what}"))))
                     .collect()
@@ -242,6 +273,10 @@ fn tensor_of<'a>(pk: &Pickle, archive: &Archive<'a>, prefix: &str, v: V, path: &
             let stride = dims(args[3], "stride")?;
             if shape.len() != stride.len() {
                 return Err(bad("size and stride have different lengths"));
+            }
+            // A stride of 0 is a broadcast view: one stored element standing for many.
+            if shape.iter().zip(&stride).any(|(&n, &s)| n > 1 && s == 0) {
+                return Err(bad("a stride of 0 (a broadcast view); save a contiguous tensor"));
             }
             let entry = format!("{prefix}data/{key}");
             let storage = archive.get(&entry).ok_or_else(|| bad(&format!("its storage `{entry}` is not in the archive")))?;

@@ -22,6 +22,8 @@ pub struct Entry<'a> {
 /// The entries of an archive, in central-directory order.
 pub struct Archive<'a> {
     pub entries: Vec<Entry<'a>>,
+    /// Name → index of its first entry (lookups are per tensor: keep them O(1)).
+    index: std::collections::HashMap<String, usize>,
 }
 
 fn bad(what: impl std::fmt::Display) -> Error {
@@ -81,7 +83,7 @@ fn find_directory(b: &[u8]) -> Result<Directory> {
     }
     if dir.entries > MAX_ENTRIES {
         return Err(Error::LimitExceeded {
-            field: "body".into(),
+            field: "zip_entries".into(),
             message: format!("the archive declares {} entries; at most {MAX_ENTRIES} are read", dir.entries),
         });
     }
@@ -158,11 +160,15 @@ impl<'a> Archive<'a> {
                 .ok_or_else(|| bad(format!("entry `{name}` runs past the end of the file")))?;
             entries.push(Entry { name, data });
         }
-        Ok(Archive { entries })
+        let mut index = std::collections::HashMap::with_capacity(entries.len());
+        for (i, e) in entries.iter().enumerate() {
+            index.entry(e.name.clone()).or_insert(i);
+        }
+        Ok(Archive { entries, index })
     }
 
     pub fn get(&self, name: &str) -> Option<&'a [u8]> {
-        self.entries.iter().find(|e| e.name == name).map(|e| e.data)
+        self.index.get(name).map(|&i| self.entries[i].data)
     }
 
     /// The names, for error messages.

@@ -2,10 +2,10 @@
 //! drained (bounded) when the answer comes before the body has been read.
 //!
 //! The budget ([`BodyBudget`], `--max-body-memory`) bounds the bytes of all bodies being received
-//! or waiting to be parsed, together. A request reserves its declared `Content-Length` (or its
-//! endpoint's whole limit when the length is not declared) *before* reading, so a thousand slow
-//! uploads cannot hold a thousand buffers; past the budget the answer is 429 at once. Reservations
-//! travel with the bytes ([`Received`]) and are released when the worker has parsed them.
+//! or waiting to be parsed, together. A body reserves budget as its bytes arrive (a client that
+//! declares 16 MB and sends nothing holds nothing), so a thousand slow uploads hold only what they
+//! sent, for at most `--body-read-timeout`; past the budget the answer is 429. Reservations travel
+//! with the bytes ([`Received`]) and are released when the worker has parsed them.
 
 use super::error::{ApiError, ApiResult};
 use axum::body::{Body, Bytes};
@@ -42,7 +42,7 @@ impl BodyBudget {
     }
 
     fn reserve(&self, bytes: u64) -> ApiResult<OwnedSemaphorePermit> {
-        let units = bytes.div_ceil(UNIT).max(1).min(u32::MAX as u64) as u32;
+        let units = bytes.div_ceil(UNIT).min(u32::MAX as u64) as u32;
         self.permits.clone().try_acquire_many_owned(units).map_err(|_| {
             metrics::counter!("rlattack_rejected_total", "reason" => "body_memory").increment(1);
             let mut e = ApiError::new(
@@ -101,20 +101,20 @@ pub async fn drained(mut e: ApiError, body: &mut Body) -> ApiError {
 }
 
 /// Receives at most `limit` bytes within `timeout`: 413 past the limit (on the declared
-/// Content-Length before anything is read), 429 when the budget has no room for it, 408 past
-/// the timeout.
+/// Content-Length before anything is read), 429 when the budget has no room for the bytes that
+/// arrive, 408 past the timeout.
 pub async fn receive(budget: &BodyBudget, headers: &HeaderMap, mut body: Body, limit: usize, timeout: Duration) -> ApiResult<Received> {
     let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<u64>().ok());
     if declared.is_some_and(|n| n > limit as u64) {
         return Err(drained(too_large(limit), &mut body).await);
     }
-    let reservation = match budget.reserve(declared.unwrap_or(limit as u64)) {
-        Ok(r) => r,
-        Err(e) => return Err(drained(e, &mut body).await),
-    };
-    match tokio::time::timeout(timeout, collect(&mut body, limit)).await {
+    let mut reservation = budget.reserve(0)?;
+    match tokio::time::timeout(timeout, collect(budget, &mut reservation, &mut body, limit)).await {
         Ok(Ok(bytes)) => Ok(Received { bytes, reservation }),
-        Ok(Err(Some(e))) => Err(e),
+        Ok(Err(Some(e))) => {
+            drop(reservation);
+            Err(drained(e, &mut body).await)
+        }
         Ok(Err(None)) => Err(drained(too_large(limit), &mut body).await),
         Err(_) => {
             let mut e = ApiError::new(
@@ -129,21 +129,34 @@ pub async fn receive(budget: &BodyBudget, headers: &HeaderMap, mut body: Body, l
     }
 }
 
-/// The body's bytes; `Err(None)` past `limit`.
-async fn collect(body: &mut Body, limit: usize) -> Result<Bytes, Option<ApiError>> {
+/// The body's bytes, reserving budget for them as they arrive (in steps of [`RESERVE_STEP`], so
+/// the semaphore is not touched per frame); `Err(None)` past `limit`, `Err(Some(429))` past the
+/// budget.
+async fn collect(budget: &BodyBudget, reservation: &mut OwnedSemaphorePermit, body: &mut Body, limit: usize) -> Result<Bytes, Option<ApiError>> {
     use http_body_util::BodyExt;
     let mut buf = bytes::BytesMut::new();
+    let mut reserved = 0u64;
     while let Some(frame) = body.frame().await {
         let frame = frame.map_err(|_| Some(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body could not be read", Some("body"))))?;
         if let Some(d) = frame.data_ref() {
             if buf.len() + d.len() > limit {
                 return Err(None);
             }
+            let need = (buf.len() + d.len()) as u64;
+            if need > reserved {
+                let room = (limit as u64).saturating_sub(reserved);
+                let more = (need - reserved).max(RESERVE_STEP.min(room));
+                reservation.merge(budget.reserve(more).map_err(Some)?);
+                reserved += more.div_ceil(UNIT) * UNIT;
+            }
             buf.extend_from_slice(d);
         }
     }
     Ok(buf.freeze())
 }
+
+/// Budget reserved at a time while a body arrives.
+const RESERVE_STEP: u64 = 256 << 10;
 
 /// Checks `Content-Type: application/json` (415 otherwise), from the header alone.
 pub fn check_json_content_type(headers: &HeaderMap) -> ApiResult<()> {

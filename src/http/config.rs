@@ -159,7 +159,8 @@ impl ServeConfig {
                     "is empty (RLATTACK_API_KEY set to nothing?); give a key, or unset it to run without one",
                 ));
             }
-            return Ok(Some(k.clone()));
+            // Compared with the trimmed token of the request: trim it here the same way.
+            return Ok(Some(k.trim().to_string()));
         }
         match &self.api_key_file {
             None => Ok(None),
@@ -201,6 +202,15 @@ impl ServeConfig {
             if v == 0 {
                 return Err(Error::invalid(name, "must be ≥ 1"));
             }
+        }
+        if self.max_body_memory < self.max_body_bytes.max(self.max_upload_bytes) as u64 {
+            return Err(Error::invalid(
+                "--max-body-memory",
+                format!(
+                    "must be at least the largest single body (--max-body-bytes {}, --max-upload-bytes {}), or such a body could never be received",
+                    self.max_body_bytes, self.max_upload_bytes
+                ),
+            ));
         }
         for (name, v) in [
             ("--header-read-timeout", self.header_read_timeout),

@@ -285,6 +285,27 @@ impl Registry {
         Ok(map.insert(entry.info.id.clone(), Arc::new(entry)).is_some())
     }
 
+    /// Swaps `entry` in for `current` only if `current` is still what the registry holds under
+    /// its id; false when it was deleted or replaced meanwhile. Memory is checked as in
+    /// [`Self::insert`].
+    pub fn replace_if_current(&self, current: &Arc<PolicyEntry>, entry: PolicyEntry) -> Result<bool> {
+        let mut map = self.map.write().unwrap_or_else(|p| p.into_inner());
+        let id = current.info.id.as_str();
+        if !map.get(id).is_some_and(|e| Arc::ptr_eq(e, current)) {
+            return Ok(false);
+        }
+        let others: u64 = map.iter().filter(|(k, _)| k.as_str() != id).map(|(_, e)| e.resident_bytes).sum();
+        let limit = self.limits.load.max_memory_bytes;
+        if others + entry.resident_bytes > limit {
+            return Err(Error::LimitExceeded {
+                field: "max_policy_memory".into(),
+                message: format!("the policy would take about {} bytes and the others {others}; over {limit} (--max-policy-memory)", entry.resident_bytes),
+            });
+        }
+        map.insert(id.to_string(), Arc::new(entry));
+        Ok(true)
+    }
+
     pub fn remove(&self, id: &str) -> Result<()> {
         let mut map = self.map.write().unwrap_or_else(|p| p.into_inner());
         map.remove(id).map(|_| ()).ok_or_else(|| Error::PolicyNotFound { id: id.to_string() })

@@ -332,25 +332,40 @@ pub async fn put_normalizer(State(st): State<AppState>, Path(id): Path<String>, 
     if let Err(e) = checked {
         return Err(body::drained(e, &mut body).await);
     }
-    let existing = match st.registry.get(&id) {
-        Ok(e) => e,
-        Err(e) => return Err(body::drained(e.into(), &mut body).await),
-    };
+    if let Err(e) = st.registry.get(&id) {
+        return Err(body::drained(e.into(), &mut body).await);
+    }
     let body::Received { bytes, reservation } =
         body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
-    let entry = st
+    let (id2, state) = (id.clone(), st.clone());
+    let info = st
         .pool
         .submit_admitted(admission, st.timeout, move |_c| {
-            let entry = registry::with_normalizer(&existing, &bytes);
+            let result = attach_normalizer(&state, &id2, &bytes);
             drop((bytes, reservation));
-            Ok(entry?)
+            result
         })?
         .await?;
-    let info = entry.info.clone();
-    st.registry.insert(entry)?;
     tracing::info!(policy = %id, "normalizer attached");
     Ok(Json(info))
+}
+
+/// Attaches statistics to the policy held under `id` *now*: built from the current entry and
+/// swapped in only if that entry is still the one there (a DELETE or a new upload meanwhile is
+/// not undone); a policy that keeps changing is answered 429.
+fn attach_normalizer(st: &AppState, id: &str, stats: &[u8]) -> ApiResult<PolicyInfo> {
+    for _ in 0..3 {
+        let current = st.registry.get(id)?;
+        let entry = registry::with_normalizer(&current, stats)?;
+        let info = entry.info.clone();
+        if st.registry.replace_if_current(&current, entry)? {
+            return Ok(info);
+        }
+    }
+    let mut e = ApiError::new(StatusCode::TOO_MANY_REQUESTS, "overloaded", "the policy was replaced while the statistics were attached; retry", None);
+    e.retry_after_s = Some(1);
+    Err(e)
 }
 
 /// Remove a policy. Requests already running on it finish. Needs the API key when the server has one.

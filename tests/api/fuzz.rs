@@ -1,6 +1,6 @@
-//! Time-bounded mutation fuzzing of the three parsers that read bytes from outside: policy
-//! safetensors, PyTorch zips (zip + pickle), and request JSON (parsed, validated and, when
-//! valid and small, run).
+//! Time-bounded mutation fuzzing of the parsers that read bytes from outside: policy
+//! safetensors, PyTorch and SB3 zips (zip + pickle + SB3's `data` JSON), VecNormalize pickles,
+//! and request JSON (parsed, validated and, when valid and small, run).
 //!
 //! Each target starts from real seeds (the fixtures, files written by `to_safetensors`, the
 //! malicious files of the hardening tests, example requests) and mutates them with a seeded
@@ -172,10 +172,33 @@ fn fuzz_safetensors_loader() {
 
 /// The PyTorch fixtures: real torch.save layouts (OmniSafe nested and flat, SB3, a broken shape).
 fn pickle_seeds() -> Vec<Vec<u8>> {
-    ["omnisafe_actor.pt", "omnisafe_state_dict.pt", "sb3_ppo_policy.pth", "sb3_ppo_discrete.pth", "broken_shape.pt"]
+    let fixtures = root().join("tests/fixtures");
+    let mut out: Vec<Vec<u8>> = ["omnisafe_actor.pt", "omnisafe_state_dict.pt", "sb3_ppo_policy.pth", "sb3_ppo_discrete.pth", "broken_shape.pt"]
         .iter()
-        .map(|name| std::fs::read(root().join("tests/fixtures").join(name)).unwrap())
-        .collect()
+        .map(|name| std::fs::read(fixtures.join(name)).unwrap())
+        .collect();
+    // SB3 model.save() zips: their `data` JSON and nested policy.pth are mutated too.
+    for name in ["ppo_tanh.zip", "ppo_discrete.zip", "sac.zip", "ppo_relu_policy.pth"] {
+        out.push(std::fs::read(fixtures.join("sb3").join(name)).unwrap());
+    }
+    out
+}
+
+#[test]
+fn fuzz_vecnormalize_reader() {
+    let dir = root().join("tests/fixtures/sb3");
+    let seeds: Vec<Vec<u8>> = ["vecnormalize.pkl", "vecnormalize_p5.pkl", "vecnormalize_p2.pkl"].iter().map(|n| std::fs::read(dir.join(n)).unwrap()).collect();
+    let check = |input: &[u8]| match rlattack::engine::sb3::read_vecnormalize(input) {
+        Ok(n) => {
+            assert!(n.mean.iter().all(|m| m.is_finite()) && n.std.iter().all(|s| s.is_finite() && *s > 0.0), "{n:?}");
+            true
+        }
+        Err(e) => {
+            assert_not_a_bug(&e);
+            false
+        }
+    };
+    fuzz("vecnormalize", seeds, &plain_mutant, &check);
 }
 
 #[test]

@@ -374,6 +374,9 @@ fn scratch_memory_is_bounded_and_returned() {
     assert!(after_requests < loaded + 150.0, "scratch kept: {after_requests} MB vs {loaded} MB loaded");
     assert_eq!(crate::http::delete(&p.server, "/v1/policies/wide", &auth()).status, 204);
     assert_alive_and_same(&mut p, &before);
+    let after_delete = p.rss_mb();
+    eprintln!("scratch: after DELETE {after_delete:.0} MB");
+    assert!(after_delete < base + 0.5 * (loaded - base) + 30.0, "DELETE gave back too little: {after_delete} MB (base {base}, loaded {loaded})");
 }
 
 /// 6. Non-finite parameters and an absurd log_std are refused (422 naming the part), in `.pt`
@@ -571,9 +574,13 @@ fn sigterm_drains_within_the_grace_time() {
 #[test]
 fn bodies_are_budgeted_and_parsed_behind_admission() {
     let paper = common::paper_policy();
-    let p = Proc::start(&[("paper", &paper)], &["--workers", "1", "--max-concurrent", "1", "--max-body-memory", "40000000"]);
+    let p = Proc::start(
+        &[("paper", &paper)],
+        &["--workers", "1", "--max-concurrent", "1", "--max-body-memory", "20000000", "--max-body-bytes", "16777216", "--max-upload-bytes", "16777216"],
+    );
     let s = &p.server;
-    // Slow bodies (more of them than engine slots) do not block the engine.
+    // Slow bodies (more of them than engine slots) do not block the engine, and declaring a size
+    // reserves nothing: budget is taken as bytes arrive.
     let slow: Vec<TcpStream> = (0..4)
         .map(|_| {
             let mut c = TcpStream::connect(s.addr).unwrap();
@@ -584,12 +591,13 @@ fn bodies_are_budgeted_and_parsed_behind_admission() {
     std::thread::sleep(Duration::from_millis(200));
     let a = post_json(s, "/v1/act", &json!({"policy": "paper", "observations": rows(1, 60, 1)}));
     assert_eq!(a.status, 200, "slow bodies held the engine: {}", a.text);
-    // Reserved now: 4 × 5 MB of 40 MB. A slow 12 MB body takes 12 more; a 10 MB body then has no
-    // room and is refused before it is read (without the 12 MB one it would fit).
+    // A client that has sent 12 MB of its body holds 12 MB of the 20 MB budget: a 10 MB body then
+    // runs out of room and is refused (without the 12 MB one it would fit).
     let ten = format!("{{\"policy\":\"paper\",\"observations\":[[0]],\"pad\":\"{}\"}}", "x".repeat(10_000_000));
     let mut first = TcpStream::connect(s.addr).unwrap();
-    write!(first, "POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 12000000\r\n\r\n{{").unwrap();
-    std::thread::sleep(Duration::from_millis(200));
+    write!(first, "POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 15000000\r\n\r\n").unwrap();
+    first.write_all(&vec![b' '; 12_000_000]).unwrap();
+    std::thread::sleep(Duration::from_millis(500));
     let a = post_raw(s, "/v1/act", Some("application/json"), ten.as_bytes(), &[]);
     let e = a.error(429, "overloaded");
     assert!(e["error"].as_str().unwrap().contains("--max-body-memory"), "{e}");
@@ -738,4 +746,122 @@ fn over_limit_bodies_reach_writing_clients_as_413() {
     let out = std::process::Command::new("python3").arg("-c").arg(&script).env("PYTHONPATH", &client_dir).output().expect("python3 runs");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_eq!(stdout.trim(), "413 body_too_large body", "stderr: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+// ---------------------------------------------------------------------------------------------
+// Found in review: more malicious files and requests
+
+/// A pickle whose `_rebuild_parameter` wraps itself (a cycle through a list), a tensor with a
+/// dimension of 0 beside a huge one, a stride of 0, a STACK_GLOBAL that would copy a memoised
+/// long string on every opcode, and a dict of many entries sharing one key and one tensor: each
+/// is refused with a 4xx, quickly, the server alive and its memory flat.
+#[test]
+fn review_findings_in_pickles_are_refused() {
+    let (mut p, before) = paper_server(&[]);
+    let base = p.rss_mb();
+    let mut cases: Vec<(&str, Vec<u8>)> = Vec::new();
+    // C = _rebuild_parameter(L); L.append(C); {"mean.0.weight": C}
+    let mut cyc = vec![0x80, 0x02, b'}', b'('];
+    binunicode(&mut cyc, "mean.0.weight");
+    cyc.extend_from_slice(b"ctorch._utils\n_rebuild_parameter\n]q\x00(h\x00tRq\x010h\x00h\x01a0h\x01u.");
+    cases.push(("parameter cycle", zip_stored(&[("archive/data.pkl", &cyc), ("archive/version", b"3\n")])));
+    cases.push(("zero dimension", torch_zip(&[("", vec![("mean.0.weight", vec![0, 1_000_000_000], vec![]), ("mean.0.bias", vec![0], vec![]), ("mean.1.weight", vec![2, 0], vec![]), ("mean.1.bias", vec![2], vec![0.0, 0.0]), ("log_std", vec![2], vec![0.0, 0.0])])])));
+    // A long memoised string, then STACK_GLOBAL of it again and again.
+    let mut sg = vec![0x80, 0x04, b'X'];
+    sg.extend_from_slice(&(4u32 << 20).to_le_bytes());
+    sg.resize(sg.len() + (4 << 20), b'a');
+    sg.extend_from_slice(b"q\x00");
+    for _ in 0..200 {
+        sg.extend_from_slice(b"h\x00h\x00\x930");
+    }
+    sg.push(b'.');
+    cases.push(("STACK_GLOBAL of a long string", zip_stored(&[("archive/data.pkl", &sg), ("archive/version", b"3\n")])));
+    // 200 000 dict entries with one shared key and one shared tensor.
+    let mut shared = vec![0x80, 0x02];
+    binunicode(&mut shared, &"k".repeat(1000));
+    shared.extend_from_slice(b"q\x00");
+    pickle_tensor(&mut shared, "", "0", &[2]);
+    // pickle_tensor pushed (name, tensor): drop the empty name, keep the tensor memoised.
+    shared.extend_from_slice(b"q\x01");
+    shared.extend_from_slice(b"0"); // the tensor
+    shared.extend_from_slice(b"0"); // the empty name
+    shared.extend_from_slice(b"}(");
+    for _ in 0..200_000 {
+        shared.extend_from_slice(b"h\x00h\x01");
+    }
+    shared.extend_from_slice(b"u.");
+    let data: Vec<u8> = [1.0f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+    cases.push(("shared key and tensor", zip_stored(&[("archive/data.pkl", &shared), ("archive/data/0", &data), ("archive/version", b"3\n")])));
+    // Stride 0: one stored float standing for a million.
+    let mut st0 = vec![0x80, 0x02, b'}', b'('];
+    binunicode(&mut st0, "mean.0.weight");
+    st0.extend_from_slice(b"ctorch._utils\n_rebuild_tensor_v2\n((");
+    binunicode(&mut st0, "storage");
+    st0.extend_from_slice(b"ctorch\nFloatStorage\n");
+    binunicode(&mut st0, "0");
+    binunicode(&mut st0, "cpu");
+    st0.extend_from_slice(b"K\x01tQK\x00(J\x40\x42\x0f\x00t(K\x00t\x89ccollections\nOrderedDict\n)RtRu.");
+    cases.push(("stride 0", zip_stored(&[("archive/data.pkl", &st0), ("archive/data/0", &data[..4]), ("archive/version", b"3\n")])));
+    for (what, file) in cases {
+        let t = Instant::now();
+        let a = upload(&p.server, "evil", &file);
+        assert!(a.status == 413 || a.status == 422, "{what}: {} {}", a.status, a.text);
+        assert!(t.elapsed() < Duration::from_secs(10), "{what}: took {:?}", t.elapsed());
+        assert!(p.alive(), "{what} killed the server");
+    }
+    assert!(p.peak_mb() < base + 250.0, "peak {} MB from {base} MB", p.peak_mb());
+    assert_alive_and_same(&mut p, &before);
+}
+
+/// Sixteen connections that declare 16 MiB bodies and send nothing hold no body budget: a normal
+/// request still answers 200 (budget is reserved as bytes arrive).
+#[test]
+fn declared_but_unsent_bodies_hold_no_budget() {
+    let paper = common::paper_policy();
+    let p = Proc::start(&[("paper", &paper)], &["--max-body-memory", "20000000", "--max-body-bytes", "16000000", "--max-upload-bytes", "16000000"]);
+    let idle: Vec<TcpStream> = (0..16)
+        .map(|_| {
+            let mut c = TcpStream::connect(p.server.addr).unwrap();
+            write!(c, "POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 15000000\r\n\r\n").unwrap();
+            c
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(300));
+    let a = post_json(&p.server, "/v1/act", &json!({"policy": "paper", "observations": rows(2, 60, 1)}));
+    assert_eq!(a.status, 200, "{}", a.text);
+    drop(idle);
+    // The budget must hold the largest single body.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_rlattack")).args(["serve", "--port", "0", "--max-body-memory", "1000000"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--max-body-memory"));
+}
+
+/// An API key with spaces around it (a key file's line, an env var) matches the same key sent
+/// back.
+#[test]
+fn api_keys_are_trimmed_on_both_sides() {
+    let paper = common::paper_policy();
+    let s = TestServer::start(&[("paper", &paper)], &["--api-key", "  spaced-key "]);
+    let a = put(&s, "/v1/policies/x", &policy_bytes(&paper), &[("authorization", "Bearer spaced-key")]);
+    assert_eq!(a.status, 201, "{}", a.text);
+}
+
+/// Statistics attached by PUT are attached to the policy held *then*: a policy replaced between
+/// the read and the swap is not overwritten (the registry's compare-and-swap).
+#[test]
+fn replace_if_current_does_not_undo_a_concurrent_change() {
+    use rlattack::http::registry::{entry_from_model, Registry};
+    let reg = Registry::default();
+    let a = common::paper_policy();
+    let b = init_policy(&InitSpec { seed: 99, ..common::spec(60, &[64, 64], 2) });
+    reg.insert(entry_from_model("p", "upload", a.clone(), b"a").unwrap()).unwrap();
+    let seen = reg.get("p").unwrap();
+    reg.insert(entry_from_model("p", "upload", b.clone(), b"b").unwrap()).unwrap();
+    let stale = entry_from_model("p", "upload", a, b"a").unwrap();
+    assert!(!reg.replace_if_current(&seen, stale).unwrap(), "the entry changed: no swap");
+    assert_eq!(reg.get("p").unwrap().policy.model, b, "the newer upload stays");
+    let now = reg.get("p").unwrap();
+    assert!(reg.replace_if_current(&now, entry_from_model("p", "upload", b, b"b").unwrap()).unwrap());
+    reg.remove("p").unwrap();
+    assert!(!reg.replace_if_current(&now, entry_from_model("p", "upload", common::paper_policy(), b"a").unwrap()).unwrap(), "a deleted policy is not brought back");
+    assert!(reg.get("p").is_err());
 }

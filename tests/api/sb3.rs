@@ -133,7 +133,7 @@ fn a_bare_relu_policy_pth_is_marked_assumed_and_can_be_overridden() {
 #[test]
 fn vecnormalize_statistics_are_read_and_attached() {
     let e = expected();
-    for file in ["vecnormalize.pkl", "vecnormalize_p5.pkl"] {
+    for file in ["vecnormalize.pkl", "vecnormalize_p5.pkl", "vecnormalize_p2.pkl"] {
         let n = read_vecnormalize(&fixture(file)).unwrap_or_else(|err| panic!("{file}: {err}"));
         let want = &e["vecnormalize"];
         let m: Vec<f64> = want["mean"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
@@ -222,4 +222,61 @@ fn the_service_reads_sb3_files() {
     put(&s, "/v1/policies/plain/normalizer", &fixture("vecnormalize.pkl"), &[]).error(422, "policy_format");
     put(&s, "/v1/policies/nope/normalizer", &fixture("vecnormalize.pkl"), &[]).error(404, "policy_not_found");
     put(&s, "/v1/policies/bare/normalizer", b"not a pickle", &[]).error(422, "policy_format");
+}
+
+/// An SB3 zip with its `data` edited (the rest as `model.save()` wrote it).
+fn with_data(zip: &[u8], edit: impl Fn(&mut Value)) -> Vec<u8> {
+    let archive = rlattack::engine::zipread::Archive::parse(zip).unwrap();
+    let mut entries: Vec<(String, Vec<u8>)> = archive.entries.iter().map(|e| (e.name.clone(), e.data.to_vec())).collect();
+    for (name, data) in entries.iter_mut() {
+        if name == "data" {
+            let mut v: Value = serde_json::from_slice(data).unwrap();
+            edit(&mut v);
+            *data = serde_json::to_vec(&v).unwrap();
+        }
+    }
+    let refs: Vec<(&str, &[u8])> = entries.iter().map(|(n, d)| (n.as_str(), d.as_slice())).collect();
+    crate::loaders::zip_stored(&refs)
+}
+
+/// Review findings: a huge action `_shape` is refused before anything is expanded, a Box with one
+/// infinite bound still clips the other dimension (as SB3 does), statistics of the wrong dimension
+/// and a dtype of size 0 are 422s, and protocol 2 pickles (bytes as `_codecs.encode`) are read.
+#[test]
+fn sb3_edge_cases_from_review() {
+    let zip = fixture("ppo_tanh.zip");
+    let huge = with_data(&zip, |v| v["action_space"]["_shape"] = json!([100_000_000_000u64]));
+    let err = load_policy_bytes(&huge).unwrap_err().to_string();
+    assert!(err.contains("dimensions"), "{err}");
+    let half = with_data(&zip, |v| {
+        v["action_space"]["low_repr"] = json!("[-1. -inf]");
+        v["action_space"]["high_repr"] = json!("[ 1.  inf]");
+    });
+    let m = load_policy_bytes(&half).unwrap();
+    let (lo, hi) = m.action_bounds().expect("dimension 0 is still clipped");
+    assert_eq!((lo[0], hi[0]), (-1.0, 1.0));
+    assert!(lo[1] <= -3.0e38 && hi[1] >= 3.0e38, "dimension 1 unbounded: {lo:?} {hi:?}");
+    // Protocol 2.
+    let n2 = read_vecnormalize(&fixture("vecnormalize_p2.pkl")).unwrap();
+    assert_eq!(n2, read_vecnormalize(&fixture("vecnormalize.pkl")).unwrap());
+    // A dtype of item size 0 over empty data.
+    use crate::loaders::binunicode;
+    let mut p = b"\x80\x02cstable_baselines3.common.vec_env.vec_normalize\nVecNormalize\n)\x81}(".to_vec();
+    binunicode(&mut p, "obs_rms");
+    p.extend_from_slice(b"cstable_baselines3.common.running_mean_std\nRunningMeanStd\n)\x81}(");
+    binunicode(&mut p, "mean");
+    p.extend_from_slice(b"cnumpy.core.multiarray\n_reconstruct\n(cnumpy\nndarray\n(K\x00tC\x01btR(K\x01(K\x00tcnumpy\ndtype\n(");
+    binunicode(&mut p, "f0");
+    p.extend_from_slice(b"\x89\x88tR(K\x03");
+    binunicode(&mut p, "<");
+    p.extend_from_slice(b"NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tb\x89C\x00tbub");
+    binunicode(&mut p, "norm_obs");
+    p.extend_from_slice(b"\x88ub.");
+    let err = read_vecnormalize(&p).unwrap_err();
+    assert!(matches!(err, rlattack::Error::PolicyFormat { .. }) && err.to_string().contains("f0"), "{err}");
+    // Wrong dimension, by PUT: 5-dimensional statistics on a 60-input policy.
+    let paper = crate::common::paper_policy();
+    let s = TestServer::start(&[("paper", &paper)], &[]);
+    let e = put(&s, "/v1/policies/paper/normalizer", &fixture("vecnormalize.pkl"), &[]).error(422, "policy_format");
+    assert!(e["error"].as_str().unwrap().contains("5 dimensions"), "{e}");
 }
