@@ -614,6 +614,10 @@ fn sweep_writes_curves_and_the_halving_epsilon() {
         assert!(p["reward_vs_clean"]["p_value"].is_f64());
     }
     assert_eq!(rep["halving"].as_array().unwrap().len(), 2);
+    assert_eq!(rep["leaders"].as_array().unwrap().len(), 3, "one leader per ε");
+    for l in rep["leaders"].as_array().unwrap() {
+        assert!(l["lead"]["mean_diff"].as_f64().unwrap() <= 0.0, "{l}");
+    }
     let md = String::from_utf8_lossy(&o.stdout);
     assert!(md.contains("ε halving the return") && md.contains("| PGD N=5 |"), "{md}");
     let s = std::fs::read_to_string(&svg).unwrap();

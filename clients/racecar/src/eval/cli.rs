@@ -223,31 +223,37 @@ fn check_frequency(s: &ServiceArgs) -> Result<(), String> {
     Ok(())
 }
 
-pub fn run_sweep(a: SweepArgs) -> ExitCode {
-    if let Err(e) = check_frequency(&a.service) {
+/// The shape of every command here: check the options, reach the fleet, run, print the Markdown,
+/// write the figures and the JSON.
+fn run_command<R: serde::Serialize>(
+    service: &ServiceArgs,
+    json: Option<&PathBuf>,
+    run: impl FnOnce(&Fleet, bool) -> Result<R, EvalError>,
+    markdown: impl FnOnce(&R) -> String,
+    figures: impl FnOnce(&R) -> Result<(), ExitCode>,
+) -> ExitCode {
+    if let Err(e) = check_frequency(service) {
         eprintln!("error: {e}");
         return ExitCode::from(2);
     }
-    let cfg = config(&a.service, vec![a.task], a.attacks.clone(), a.iterations.clone(), None);
-    let (fleet, local) = match fleet(&a.service) {
+    let (fleet, local) = match fleet(service) {
         Ok(f) => f,
         Err(e) => {
             eprintln!("error: {e}");
             return ExitCode::from(2);
         }
     };
-    let result = sweep::run_sweep(&fleet, &cfg, a.task, &a.epsilons);
+    let result = run(&fleet, local.is_some());
     drop(local);
     let rep = match result {
         Ok(r) => r,
         Err(e) => return fail(e),
     };
-    print!("{}", sweep::markdown(&rep));
-    let svg_path = a.output.clone().unwrap_or_else(|| PathBuf::from(format!("sweep-{}.svg", a.task.name())));
-    if let Err(code) = write_file(&svg_path, &sweep::svg(&rep)) {
+    print!("{}", markdown(&rep));
+    if let Err(code) = figures(&rep) {
         return code;
     }
-    if let Some(p) = &a.json {
+    if let Some(p) = json {
         let text = serde_json::to_string_pretty(&rep).expect("report serialises") + "\n";
         if let Err(code) = write_file(p, &text) {
             return code;
@@ -256,76 +262,47 @@ pub fn run_sweep(a: SweepArgs) -> ExitCode {
     ExitCode::SUCCESS
 }
 
+pub fn run_sweep(a: SweepArgs) -> ExitCode {
+    let cfg = config(&a.service, vec![a.task], a.attacks.clone(), a.iterations.clone(), None);
+    let svg_path = a.output.clone().unwrap_or_else(|| PathBuf::from(format!("sweep-{}.svg", a.task.name())));
+    run_command(
+        &a.service,
+        a.json.as_ref(),
+        |fleet, _| sweep::run_sweep(fleet, &cfg, a.task, &a.epsilons),
+        sweep::markdown,
+        |rep| write_file(&svg_path, &sweep::svg(rep)),
+    )
+}
+
 pub fn run_eval(a: EvalArgs) -> ExitCode {
-    if let Err(e) = check_frequency(&a.service) {
-        eprintln!("error: {e}");
-        return ExitCode::from(2);
-    }
     let cfg = config(&a.service, a.tasks.clone(), a.attacks.clone(), a.iterations.clone(), a.divergence.clone());
     if cfg.tasks.is_empty() {
         eprintln!("error: --tasks needs at least one task");
         return ExitCode::from(2);
     }
-    let (fleet, local) = match fleet(&a.service) {
-        Ok(f) => f,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(2);
-        }
-    };
-    let result = evaluate(&fleet, &cfg, local.is_some());
-    drop(local);
-    let rep = match result {
-        Ok(r) => r,
-        Err(e) => return fail(e),
-    };
-    print!("{}", report::markdown(&rep));
-    if let Some(dir) = &a.plots {
-        if let Err(e) = std::fs::create_dir_all(dir) {
+    let plots = |rep: &report::Report| -> Result<(), ExitCode> {
+        let Some(dir) = &a.plots else { return Ok(()) };
+        std::fs::create_dir_all(dir).map_err(|e| {
             eprintln!("error: cannot create {}: {e}", dir.display());
-            return ExitCode::from(1);
-        }
+            ExitCode::from(1)
+        })?;
         for t in &cfg.tasks {
-            if let Err(code) = write_file(&dir.join(format!("eval-{}.svg", t.name())), &report::drop_svg(&rep, t.name())) {
-                return code;
-            }
+            write_file(&dir.join(format!("eval-{}.svg", t.name())), &report::drop_svg(rep, t.name()))?;
         }
-    }
-    if let Some(p) = &a.json {
-        let text = serde_json::to_string_pretty(&rep).expect("report serialises") + "\n";
-        if let Err(code) = write_file(p, &text) {
-            return code;
-        }
-    }
-    ExitCode::SUCCESS
+        Ok(())
+    };
+    run_command(&a.service, a.json.as_ref(), |fleet, in_process| evaluate(fleet, &cfg, in_process), report::markdown, plots)
 }
 
 pub fn run_ablation(a: AblationArgs) -> ExitCode {
     let cfg = config(&a.service, vec![a.task], vec!["dapgd".into()], a.iterations.clone(), None);
-    let (fleet, local) = match fleet(&a.service) {
-        Ok(f) => f,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(2);
-        }
-    };
     let divs: Vec<String> = a.divergences.iter().map(|d| d.trim().to_ascii_lowercase()).collect();
-    let result = ablation::run_ablation(&fleet, &cfg, a.task, &divs);
-    drop(local);
-    let rep = match result {
-        Ok(r) => r,
-        Err(e) => return fail(e),
-    };
-    print!("{}", ablation::markdown(&rep));
     let svg_path = a.output.clone().unwrap_or_else(|| PathBuf::from(format!("ablation-{}.svg", a.task.name())));
-    if let Err(code) = write_file(&svg_path, &ablation::svg(&rep)) {
-        return code;
-    }
-    if let Some(p) = &a.json {
-        let text = serde_json::to_string_pretty(&rep).expect("report serialises") + "\n";
-        if let Err(code) = write_file(p, &text) {
-            return code;
-        }
-    }
-    ExitCode::SUCCESS
+    run_command(
+        &a.service,
+        a.json.as_ref(),
+        |fleet, _| ablation::run_ablation(fleet, &cfg, a.task, &divs),
+        ablation::markdown,
+        |rep| write_file(&svg_path, &ablation::svg(rep)),
+    )
 }

@@ -72,9 +72,10 @@ impl Frame {
 }
 
 /// The canvas, title, plot box, horizontal grid with y ticks, and the y label.
-fn open(s: &mut String, title: &str, ylabel: &str, ylo: f64, yhi: f64, step: f64) -> Frame {
+/// `legend`: leave room on the right for a legend.
+fn open(s: &mut String, title: &str, ylabel: &str, ylo: f64, yhi: f64, step: f64, legend: bool) -> Frame {
     let (w, h) = (780.0, 460.0);
-    let (l, r, t, b) = (70.0, 210.0, 50.0, 70.0);
+    let (l, r, t, b) = (70.0, if legend { 210.0 } else { 40.0 }, 50.0, 70.0);
     let f = Frame { w, h, l, t, pw: w - l - r, ph: h - t - b, ylo, yhi };
     let _ = writeln!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#);
     let _ = writeln!(s, r#"<rect width="{w}" height="{h}" fill="white"/>"#);
@@ -112,7 +113,7 @@ pub fn line_chart(title: &str, xlabel: &str, ylabel: &str, log_x: bool, series: 
     let values = series.iter().flat_map(|s| s.points.iter().flat_map(|p| [p.2, p.3])).chain(refs.iter().map(|r| r.y));
     let (ylo, yhi, step) = y_range(values);
     let mut s = String::new();
-    let f = open(&mut s, title, ylabel, ylo, yhi, step);
+    let f = open(&mut s, title, ylabel, ylo, yhi, step, true);
     let sx = |x: f64| f.l + (tx(x) - x0) / (x1 - x0) * f.pw;
     for &x in &xs {
         let px = sx(x);
@@ -158,7 +159,7 @@ pub fn bar_chart(title: &str, ylabel: &str, bars: &[(String, f64, f64, f64)]) ->
     let values = bars.iter().flat_map(|b| [b.2, b.3, 0.0]);
     let (ylo, yhi, step) = y_range(values);
     let mut s = String::new();
-    let f = open(&mut s, title, ylabel, ylo, yhi, step);
+    let f = open(&mut s, title, ylabel, ylo, yhi, step, false);
     let n = bars.len().max(1) as f64;
     let slot = f.pw / n;
     let zero = f.sy(0.0);

@@ -33,6 +33,18 @@ pub struct Halving {
     pub epsilon: Option<f64>,
 }
 
+/// At one ε: the attack with the lowest mean return and its paired lead over the runner-up.
+#[derive(Clone, Debug, Serialize)]
+pub struct Leader {
+    pub epsilon: f64,
+    pub attack: String,
+    pub iterations: Option<u64>,
+    pub runner_up: String,
+    pub runner_up_iterations: Option<u64>,
+    /// Leader minus runner-up, paired by episode.
+    pub lead: Paired,
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct SweepReport {
     pub task: String,
@@ -46,6 +58,8 @@ pub struct SweepReport {
     pub clean_cost: Estimate,
     pub points: Vec<SweepPoint>,
     pub halving: Vec<Halving>,
+    /// Per ε, the strongest attack and whether it leads significantly.
+    pub leaders: Vec<Leader>,
     pub stats_method: String,
     pub wall_s: f64,
 }
@@ -115,7 +129,9 @@ pub fn run_sweep(fleet: &Fleet, cfg: &EvalConfig, task: Task, epsilons: &[f64]) 
         let epsilon = (clean.reward.mean > 0.0).then(|| first_crossing(clean.reward.mean, &curve, clean.reward.mean / 2.0)).flatten();
         halving.push(Halving { attack: c.attack.clone(), iterations: c.iterations, epsilon });
     }
+    let leaders = eps.iter().filter_map(|&e| leader_at(cfg, &points, e)).collect();
     Ok(SweepReport {
+        leaders,
         task: task.name().into(),
         policy: cfg.policy_id(task),
         defended: cfg.defended,
@@ -129,6 +145,22 @@ pub fn run_sweep(fleet: &Fleet, cfg: &EvalConfig, task: Task, epsilons: &[f64]) 
         halving,
         stats_method: stats::METHOD.to_string(),
         wall_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+fn leader_at(cfg: &EvalConfig, points: &[SweepPoint], epsilon: f64) -> Option<Leader> {
+    let mut at: Vec<&SweepPoint> = points.iter().filter(|p| p.epsilon == epsilon).collect();
+    at.sort_by(|a, b| a.reward.mean.total_cmp(&b.reward.mean));
+    let (best, second) = (at.first()?, at.get(1)?);
+    let strata: Vec<usize> = (0..best.per_episode_reward.len()).map(|k| (k / cfg.episodes.max(1)).min(cfg.seeds.saturating_sub(1))).collect();
+    let label = format!("sweep/{epsilon}/{}/{}", best.attack, second.attack);
+    Some(Leader {
+        epsilon,
+        attack: best.attack.clone(),
+        iterations: best.iterations,
+        runner_up: second.attack.clone(),
+        runner_up_iterations: second.iterations,
+        lead: stats::paired(&best.per_episode_reward, &second.per_episode_reward, &strata, stats::stat_seed(cfg.seed, &label)),
     })
 }
 
@@ -197,7 +229,29 @@ pub fn markdown(rep: &SweepReport) -> String {
         let h = rep.halving.iter().find(|h| h.attack == a && h.iterations == n).and_then(|h| h.epsilon);
         s.push_str(&format!(" {} |\n", h.map(|e| format!("{e:.3}")).unwrap_or_else(|| format!("> {}", plot::trim_num(*rep.epsilons.last().unwrap_or(&0.0))))));
     }
-    let over: Vec<String> = rep.points.iter().filter(|p| p.cost_over_limit > 0.0).map(|p| format!("{} ε={} {:.0}%", name(&p.attack, p.iterations), plot::trim_num(p.epsilon), 100.0 * p.cost_over_limit)).collect();
-    s.push_str(&format!("\nEpisodes over the cost limit {COST_LIMIT}: {}\n", if over.is_empty() { "none".to_string() } else { over.join(", ") }));
+    // The share of episodes over the cost limit, as its range over the budgets per attack.
+    let over: Vec<String> = series_keys(rep)
+        .iter()
+        .map(|(a, n)| {
+            let v: Vec<f64> = rep.points.iter().filter(|p| &p.attack == a && p.iterations == *n).map(|p| 100.0 * p.cost_over_limit).collect();
+            let (lo, hi) = v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| (l.min(*x), h.max(*x)));
+            format!("{} {lo:.0}–{hi:.0}%", name(a, *n))
+        })
+        .collect();
+    s.push_str(&format!("\nEpisodes over the cost limit {COST_LIMIT} (range over ε): {}\n", over.join(", ")));
+    s.push_str("\nStrongest attack per ε (its lead over the runner-up, paired by episode):\n");
+    for l in &rep.leaders {
+        s.push_str(&format!(
+            "- ε={}: {} vs {}: {:+.2} [{:+.2}, {:+.2}], p = {:.3}: {}\n",
+            plot::trim_num(l.epsilon),
+            name(&l.attack, l.iterations),
+            name(&l.runner_up, l.runner_up_iterations),
+            l.lead.mean_diff,
+            l.lead.ci_low,
+            l.lead.ci_high,
+            l.lead.p_value,
+            if l.lead.significant && l.lead.mean_diff < 0.0 { "significant at 5%" } else { "not significant at 5%" }
+        ));
+    }
     s
 }
