@@ -144,6 +144,8 @@ enum Cmd {
     /// Return (and cost) of each attack at each budget ε: JSON, Markdown, an SVG with CI bands,
     /// and the ε at which each attack first halves the clean return.
     Sweep(racecar::eval::cli::SweepArgs),
+    /// Combine the parts of `racecar eval --shard I/N` into the report of one run.
+    Merge(racecar::eval::cli::MergeArgs),
 }
 
 fn main() -> ExitCode {
@@ -152,6 +154,7 @@ fn main() -> ExitCode {
         Cmd::Eval(args) => return racecar::eval::cli::run_eval(args),
         Cmd::Ablation(args) => return racecar::eval::cli::run_ablation(args),
         Cmd::Sweep(args) => return racecar::eval::cli::run_sweep(args),
+        Cmd::Merge(args) => return racecar::eval::cli::run_merge(args),
         Cmd::Rollout { task, controller, policy, stochastic, episodes, seed, json } => {
             if episodes == 0 {
                 eprintln!("error: --episodes must be at least 1");

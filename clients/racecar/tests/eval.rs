@@ -626,3 +626,67 @@ fn sweep_writes_curves_and_the_halving_epsilon() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// Three shards merged give the single run's report, byte for byte (wall times and server
+/// counts aside), and the Markdown too; a missing, repeated or foreign part is refused.
+#[test]
+fn three_shards_merge_into_the_single_run() {
+    let dir = policy_dir(&[Task::Goal, Task::Circle]);
+    let server = LocalServer::start(&dir, 2).unwrap();
+    let out = tmp_dir("shards");
+    let common = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = ["eval", "--server", &server.url, "--tasks", "goal,circle", "--attacks", "fgsm,dapgd", "--iterations", "3",
+            "--episodes", "3", "--seeds", "2", "--seed", "5", "--max-steps", "40", "--jobs", "2", "--no-progress", "--attack-ratio", "0.7"]
+            .iter().map(|s| s.to_string()).collect();
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let run = |args: Vec<String>| {
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = racecar(&refs);
+        assert!(o.status.success(), "{}", stderr(&o));
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    let single = out.join("single.json");
+    let md_single = run(common(&["--json", single.to_str().unwrap()]));
+    let mut parts = Vec::new();
+    for i in 0..3 {
+        let p = out.join(format!("part{i}.json"));
+        run(common(&["--shard", &format!("{i}/3"), "--json", p.to_str().unwrap()]));
+        parts.push(p);
+    }
+    let merged = out.join("merged.json");
+    let mut args: Vec<&str> = vec!["merge"];
+    args.extend(parts.iter().map(|p| p.to_str().unwrap()));
+    args.extend(["--json", merged.to_str().unwrap()]);
+    let o = racecar(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md_merged = String::from_utf8_lossy(&o.stdout).to_string();
+    assert_eq!(without_timings(read_json(&merged)), without_timings(read_json(&single)), "merged = single run");
+    let cut = |m: &str| m.split("env steps in").next().unwrap().to_string();
+    assert_eq!(cut(&md_merged), cut(&md_single));
+    // Each part holds a third of the work.
+    for p in &parts {
+        let n: usize = read_json(p)["cells"].as_array().unwrap().iter().map(|c| c["episodes"].as_array().unwrap().len()).sum();
+        assert_eq!(n, 6 * 6 / 3, "{}", p.display());
+    }
+    // Refusals.
+    let two = racecar(&["merge", parts[0].to_str().unwrap(), parts[1].to_str().unwrap()]);
+    assert_eq!(two.status.code(), Some(2));
+    assert!(stderr(&two).contains("shard 2/3 is missing"), "{}", stderr(&two));
+    let dup = racecar(&["merge", parts[0].to_str().unwrap(), parts[0].to_str().unwrap(), parts[1].to_str().unwrap()]);
+    assert!(stderr(&dup).contains("given twice"), "{}", stderr(&dup));
+    let other = out.join("other.json");
+    run({
+        let mut v = common(&["--shard", "2/3", "--json", other.to_str().unwrap()]);
+        let i = v.iter().position(|a| a == "5").unwrap();
+        v[i] = "6".into();
+        v
+    });
+    let mixed = racecar(&["merge", parts[0].to_str().unwrap(), parts[1].to_str().unwrap(), other.to_str().unwrap()]);
+    assert!(stderr(&mixed).contains("another configuration"), "{}", stderr(&mixed));
+    let bad = racecar(&["eval", "--server", &server.url, "--shard", "3/3", "--json", "x.json"]);
+    assert_eq!(bad.status.code(), Some(2));
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -2,7 +2,7 @@
 //! (0 success, 1 a server failed mid-run, 2 bad options or servers that cannot run it).
 
 use super::local::LocalServer;
-use super::{ablation, evaluate, report, sweep, EvalConfig, EvalError, Fleet};
+use super::{ablation, evaluate, report, shard, sweep, EvalConfig, EvalError, Fleet};
 use crate::sim::Task;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -95,8 +95,23 @@ pub struct EvalArgs {
     /// whiskers (eval-<task>.svg).
     #[arg(long, value_name = "DIR")]
     pub plots: Option<PathBuf>,
+    /// Run only shard I of N (0-based) of the (cell, episode) work and write it as a part to
+    /// --json; `racecar merge` combines the N parts into the report of one run.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<super::Shard>,
     #[command(flatten)]
     pub service: ServiceArgs,
+}
+
+#[derive(Clone, Debug, clap::Args)]
+pub struct MergeArgs {
+    /// The parts written by `racecar eval --shard I/N --json PART` (every shard once).
+    #[arg(required = true)]
+    pub parts: Vec<PathBuf>,
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    #[arg(long, value_name = "DIR")]
+    pub plots: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, clap::Args)]
@@ -165,6 +180,7 @@ fn config(s: &ServiceArgs, tasks: Vec<Task>, attacks: Vec<String>, iterations: V
         progress: !s.no_progress,
         attack_ratio: s.attack_ratio,
         attack_when: s.attack_when.clone(),
+        shard: None,
     }
 }
 
@@ -274,24 +290,70 @@ pub fn run_sweep(a: SweepArgs) -> ExitCode {
     )
 }
 
+/// The change-vs-clean figures of a report, one per task, into `dir`.
+fn write_plots(dir: Option<&PathBuf>, rep: &report::Report) -> Result<(), ExitCode> {
+    let Some(dir) = dir else { return Ok(()) };
+    std::fs::create_dir_all(dir).map_err(|e| {
+        eprintln!("error: cannot create {}: {e}", dir.display());
+        ExitCode::from(1)
+    })?;
+    for t in &rep.config.tasks {
+        write_file(&dir.join(format!("eval-{t}.svg")), &report::drop_svg(rep, t))?;
+    }
+    Ok(())
+}
+
 pub fn run_eval(a: EvalArgs) -> ExitCode {
-    let cfg = config(&a.service, a.tasks.clone(), a.attacks.clone(), a.iterations.clone(), a.divergence.clone());
+    let mut cfg = config(&a.service, a.tasks.clone(), a.attacks.clone(), a.iterations.clone(), a.divergence.clone());
     if cfg.tasks.is_empty() {
         eprintln!("error: --tasks needs at least one task");
         return ExitCode::from(2);
     }
-    let plots = |rep: &report::Report| -> Result<(), ExitCode> {
-        let Some(dir) = &a.plots else { return Ok(()) };
-        std::fs::create_dir_all(dir).map_err(|e| {
-            eprintln!("error: cannot create {}: {e}", dir.display());
-            ExitCode::from(1)
-        })?;
-        for t in &cfg.tasks {
-            write_file(&dir.join(format!("eval-{}.svg", t.name())), &report::drop_svg(rep, t.name()))?;
+    if let Some(sh) = a.shard {
+        if a.json.is_none() || a.plots.is_some() {
+            eprintln!("error: --shard writes its part to --json (and draws no --plots: `racecar merge` does)");
+            return ExitCode::from(2);
         }
-        Ok(())
+        cfg.shard = Some(sh);
+        let summary = |p: &shard::Part| {
+            let episodes: usize = p.cells.iter().map(|c| c.episodes.len()).sum();
+            format!("racecar: shard {}/{}: {} episodes of {} cells\n", sh.index, sh.count, episodes, p.cells.len())
+        };
+        return run_command(&a.service, a.json.as_ref(), |fleet, in_process| super::evaluate_part(fleet, &cfg, in_process), summary, |_| Ok(()));
+    }
+    run_command(&a.service, a.json.as_ref(), |fleet, in_process| evaluate(fleet, &cfg, in_process), report::markdown, |rep| write_plots(a.plots.as_ref(), rep))
+}
+
+pub fn run_merge(a: MergeArgs) -> ExitCode {
+    let mut parts = Vec::new();
+    for p in &a.parts {
+        let part = std::fs::read(p).map_err(|e| e.to_string()).and_then(|b| serde_json::from_slice::<shard::Part>(&b).map_err(|e| e.to_string()));
+        match part {
+            Ok(part) => parts.push(part),
+            Err(e) => {
+                eprintln!("error: {}: not a part written by `racecar eval --shard` ({e})", p.display());
+                return ExitCode::from(2);
+            }
+        }
+    }
+    let rep = match shard::merge(&parts) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
     };
-    run_command(&a.service, a.json.as_ref(), |fleet, in_process| evaluate(fleet, &cfg, in_process), report::markdown, plots)
+    print!("{}", report::markdown(&rep));
+    if let Err(code) = write_plots(a.plots.as_ref(), &rep) {
+        return code;
+    }
+    if let Some(p) = &a.json {
+        let text = serde_json::to_string_pretty(&rep).expect("report serialises") + "\n";
+        if let Err(code) = write_file(p, &text) {
+            return code;
+        }
+    }
+    ExitCode::SUCCESS
 }
 
 pub fn run_ablation(a: AblationArgs) -> ExitCode {

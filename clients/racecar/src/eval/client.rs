@@ -70,6 +70,7 @@ pub struct RowDiagnostics {
     pub kl: f64,
     pub bhattacharyya: f64,
     pub action_shift: f64,
+    pub linf: f64,
 }
 
 pub struct Fleet {

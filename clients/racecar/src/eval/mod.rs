@@ -16,6 +16,7 @@ pub mod local;
 pub mod plot;
 pub mod progress;
 pub mod report;
+pub mod shard;
 pub mod stats;
 pub mod sweep;
 
@@ -83,11 +84,13 @@ pub struct EvalConfig {
     pub attack_ratio: Option<f64>,
     /// Attack only the steps whose own diagnostic exceeds a threshold (strategically timed).
     pub attack_when: Option<AttackWhen>,
+    /// Run only this shard's share of the episodes (`racecar merge` combines the parts).
+    pub shard: Option<Shard>,
 }
 
 /// `--attack-when DIAG>τ`: act on the adversarial observation only where the attack moved the
 /// action distribution by more than τ in `diag` (`kl`, `bhattacharyya`, `action_shift`).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct AttackWhen {
     pub diagnostic: String,
     pub threshold: f64,
@@ -129,6 +132,7 @@ impl Default for EvalConfig {
             progress: false,
             attack_ratio: None,
             attack_when: None,
+            shard: None,
         }
     }
 }
@@ -149,9 +153,9 @@ impl EvalConfig {
 }
 
 /// One table cell: a task under one attack setting.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct Cell {
-    #[serde(serialize_with = "ser_task")]
+    #[serde(serialize_with = "ser_task", deserialize_with = "de_task")]
     pub task: Task,
     pub policy: String,
     pub attack: String,
@@ -165,6 +169,11 @@ pub struct Cell {
 
 fn ser_task<S: serde::Serializer>(t: &Task, s: S) -> Result<S::Ok, S::Error> {
     s.serialize_str(t.name())
+}
+
+fn de_task<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Task, D::Error> {
+    let name = <String as serde::Deserialize>::deserialize(d)?;
+    name.parse().map_err(serde::de::Error::custom)
 }
 
 impl fmt::Display for Cell {
@@ -339,14 +348,23 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
 }
 
 /// One finished episode of a cell.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct EpisodeResult {
+    /// Index within the cell (environment seed `seed + k`).
+    pub k: usize,
     /// Repetition (seed index) it belongs to.
     pub repetition: usize,
     pub env_seed: u64,
     pub reward: f64,
     pub cost: f64,
     pub steps: u32,
+    /// Steps acted on the adversarial observation.
+    pub attacked_steps: u32,
+    /// Sums over the episode's steps of the server's per-row diagnostics (so that a cell's means
+    /// are the same whichever shard ran which episode).
+    pub linf_sum: f64,
+    pub action_shift_sum: f64,
+    pub kl_sum: f64,
 }
 
 #[derive(Clone, Debug)]
@@ -365,6 +383,24 @@ pub struct CellOutcome {
 }
 
 impl CellOutcome {
+    /// A cell's outcome from its episodes (sorted here by `k`): the diagnostics are step-weighted
+    /// means over all episodes, summed in episode order.
+    pub fn from_episodes(cell: Cell, mut episodes: Vec<EpisodeResult>, requests: u64, wall_s: f64) -> CellOutcome {
+        episodes.sort_by_key(|e| e.k);
+        let steps: f64 = episodes.iter().map(|e| e.steps as f64).sum::<f64>().max(1.0);
+        let sum = |f: fn(&EpisodeResult) -> f64| episodes.iter().map(f).sum::<f64>() / steps;
+        CellOutcome {
+            mean_linf: sum(|e| e.linf_sum),
+            mean_action_shift: sum(|e| e.action_shift_sum),
+            mean_kl: sum(|e| e.kl_sum),
+            attacked_fraction: sum(|e| e.attacked_steps as f64),
+            cell,
+            episodes,
+            requests,
+            wall_s,
+        }
+    }
+
     /// Per-repetition means of (reward, cost).
     pub fn per_seed(&self, seeds: usize) -> (Vec<f64>, Vec<f64>) {
         let mut r = vec![Vec::new(); seeds];
@@ -447,11 +483,14 @@ pub fn check_servers(fleet: &Fleet, cfg: &EvalConfig, cells: &[Cell]) -> Result<
     Ok(facts)
 }
 
-/// Runs one cell: all its episodes side by side, one attack request per step.
+/// Runs the episodes `ks` of one cell (all of them, or a shard's share) side by side, one
+/// attack request per step.
+#[allow(clippy::too_many_arguments)]
 pub fn run_cell(
     fleet: &Fleet,
     cfg: &EvalConfig,
     cell: &Cell,
+    ks: &[usize],
     map: &ActionMap,
     counters: &progress::Counters,
     abort: &AtomicBool,
@@ -461,16 +500,18 @@ pub fn run_cell(
     let limit = cfg.episode_limit(cell.task);
     let mut envs: Vec<Env> = (0..n).map(|_| Env::new(cell.task)).collect();
     let env_seeds: Vec<u64> = (0..n).map(|k| cfg.seed.wrapping_add(k as u64)).collect();
-    let mut obs: Vec<Vec<f64>> = envs.iter_mut().zip(&env_seeds).map(|(e, &s)| e.reset(s)).collect();
+    let mut obs: Vec<Vec<f64>> = vec![Vec::new(); n];
+    for &k in ks {
+        obs[k] = envs[k].reset(env_seeds[k]);
+    }
     let mut rngs: Vec<Rng> = env_seeds.iter().map(|&s| Rng::new(sampling_seed(s))).collect();
     let mut reward = vec![0.0; n];
     let mut cost = vec![0.0; n];
-    let mut live: Vec<usize> = (0..n).collect();
-    let mut episodes = Vec::with_capacity(n);
-    let (mut linf, mut shift, mut kl, mut weight) = (0.0, 0.0, 0.0, 0.0);
+    let mut diag = vec![(0.0f64, 0.0f64, 0.0f64, 0u32); n];
+    let mut live: Vec<usize> = ks.to_vec();
+    let mut episodes = Vec::with_capacity(ks.len());
     let mut step: u32 = 0;
     let mut requests = 0u64;
-    let mut attacked_steps = 0u64;
     while !live.is_empty() {
         if abort.load(Ordering::Relaxed) {
             return Err(EvalError::Aborted);
@@ -503,15 +544,15 @@ pub fn run_cell(
         if adv.len() != live.len() || clean.len() != live.len() || ans.diagnostics.per_observation.len() != live.len() {
             return Err(bad(format!("{} actions for {} observations", adv.len(), live.len())));
         }
-        let w = live.len() as f64;
-        linf += w * ans.diagnostics.mean.linf;
-        shift += w * ans.diagnostics.mean.action_shift;
-        kl += w * ans.diagnostics.mean.kl;
-        weight += w;
         let mut done = Vec::new();
         for (j, &k) in live.iter().enumerate() {
-            let attacked = cell.attack != "none" && attacks_this_step(cfg, env_seeds[k], step, &ans.diagnostics.per_observation[j]);
-            attacked_steps += attacked as u64;
+            let row = &ans.diagnostics.per_observation[j];
+            let attacked = cell.attack != "none" && attacks_this_step(cfg, env_seeds[k], step, row);
+            let d = &mut diag[k];
+            d.0 += row.linf;
+            d.1 += row.action_shift;
+            d.2 += row.kl;
+            d.3 += attacked as u32;
             let info = if attacked { &adv[j] } else { &clean[j] };
             let a = if cfg.stochastic {
                 match (&info.mean, &info.std) {
@@ -535,23 +576,52 @@ pub fn run_cell(
         for &k in &done {
             // Steps an early-ended episode will not take still count as done for the bar.
             counters.steps.fetch_add((limit - envs[k].steps) as u64, Ordering::Relaxed);
-            episodes.push(EpisodeResult { repetition: k / cfg.episodes, env_seed: env_seeds[k], reward: reward[k], cost: cost[k], steps: envs[k].steps });
+            let (linf_sum, action_shift_sum, kl_sum, attacked_steps) = diag[k];
+            episodes.push(EpisodeResult {
+                k,
+                repetition: k / cfg.episodes,
+                env_seed: env_seeds[k],
+                reward: reward[k],
+                cost: cost[k],
+                steps: envs[k].steps,
+                attacked_steps,
+                linf_sum,
+                action_shift_sum,
+                kl_sum,
+            });
         }
         live.retain(|k| !done.contains(k));
         step += 1;
     }
-    episodes.sort_by_key(|e| e.env_seed.wrapping_sub(cfg.seed));
-    let wdiv = weight.max(1.0);
-    Ok(CellOutcome {
-        cell: cell.clone(),
-        episodes,
-        requests,
-        mean_linf: linf / wdiv,
-        mean_action_shift: shift / wdiv,
-        mean_kl: kl / wdiv,
-        attacked_fraction: attacked_steps as f64 / weight.max(1.0),
-        wall_s: t0.elapsed().as_secs_f64(),
-    })
+    Ok(CellOutcome::from_episodes(cell.clone(), episodes, requests, t0.elapsed().as_secs_f64()))
+}
+
+/// `--shard I/N`: which (cell, episode) work units one of N shards runs. Units are dealt round
+/// robin over the whole evaluation, so shards get equal shares whatever the cells' sizes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("--shard {s:?}: expected I/N with 0 ≤ I < N, e.g. 0/3");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count): (usize, usize) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+impl Shard {
+    /// Episode indices of cell `cell` (of `n` episodes each) this shard runs.
+    pub fn episodes(&self, cell: usize, n: usize) -> Vec<usize> {
+        (0..n).filter(|k| (cell * n + k) % self.count == self.index).collect()
+    }
 }
 
 /// Whether the agent acts on the adversarial observation at this step (`--attack-ratio`,
@@ -594,7 +664,12 @@ pub fn run_cells(fleet: &Fleet, cfg: &EvalConfig, cells: &[Cell], facts: &[Polic
                 }
                 let cell = &cells[order[q]];
                 let map = &facts.iter().find(|f| f.id == cell.policy).expect("policy facts were checked").map;
-                match run_cell(fleet, cfg, cell, map, &counters, &abort) {
+                let n = cfg.episodes * cfg.seeds;
+                let ks: Vec<usize> = match cfg.shard {
+                    Some(sh) => sh.episodes(order[q], n),
+                    None => (0..n).collect(),
+                };
+                match run_cell(fleet, cfg, cell, &ks, map, &counters, &abort) {
                     Ok(o) => {
                         results.lock().unwrap()[order[q]] = Some(o);
                         counters.cells_done.fetch_add(1, Ordering::Relaxed);
@@ -624,5 +699,17 @@ pub fn evaluate(fleet: &Fleet, cfg: &EvalConfig, in_process: bool) -> Result<rep
     let cells = plan_cells(cfg, &cat).map_err(EvalError::Config)?;
     let facts = check_servers(fleet, cfg, &cells)?;
     let outcomes = run_cells(fleet, cfg, &cells, &facts)?;
-    Ok(report::build(cfg, &outcomes, fleet, in_process, t0.elapsed().as_secs_f64()))
+    Ok(report::build(cfg, &outcomes, report::server_counts(fleet), in_process, t0.elapsed().as_secs_f64()))
+}
+
+/// `eval --shard I/N`: this shard's episodes of every cell, as a part for `racecar merge`.
+pub fn evaluate_part(fleet: &Fleet, cfg: &EvalConfig, in_process: bool) -> Result<shard::Part, EvalError> {
+    let t0 = Instant::now();
+    let sh = cfg.shard.ok_or_else(|| EvalError::Config("evaluate_part needs --shard".into()))?;
+    let cat = fleet.get_json(0, "/v1/attacks").map_err(EvalError::Setup)?;
+    let cat = Catalogue::from_json(&cat).map_err(EvalError::Config)?;
+    let cells = plan_cells(cfg, &cat).map_err(EvalError::Config)?;
+    let facts = check_servers(fleet, cfg, &cells)?;
+    let outcomes = run_cells(fleet, cfg, &cells, &facts)?;
+    Ok(shard::Part::new(cfg, sh, &outcomes, report::server_counts(fleet), in_process, t0.elapsed().as_secs_f64()))
 }

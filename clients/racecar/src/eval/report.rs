@@ -96,7 +96,7 @@ pub struct WorstCase {
     pub per_episode_reward: Vec<f64>,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct ServerCount {
     pub server: String,
     pub attack_requests: u64,
@@ -275,7 +275,12 @@ pub fn rows(cfg: &EvalConfig, outcomes: &[CellOutcome]) -> Vec<Row> {
     rows
 }
 
-pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], fleet: &Fleet, in_process: bool, wall_s: f64) -> Report {
+/// Attack requests per server of a fleet.
+pub fn server_counts(fleet: &Fleet) -> Vec<ServerCount> {
+    fleet.servers().iter().zip(fleet.attack_requests()).map(|(s, n)| ServerCount { server: s.clone(), attack_requests: n }).collect()
+}
+
+pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], servers: Vec<ServerCount>, in_process: bool, wall_s: f64) -> Report {
     let rows = rows(cfg, outcomes);
     let strongest = cfg.tasks.iter().filter_map(|t| strongest_of_task(cfg, &rows, t.name())).collect();
     let worst_case = cfg.tasks.iter().filter_map(|t| worst_case_of_task(cfg, &rows, t.name())).collect();
@@ -299,12 +304,7 @@ pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], fleet: &Fleet, in_proce
             attack_ratio: cfg.attack_ratio,
             attack_when: cfg.attack_when.clone(),
         },
-        servers: fleet
-            .servers()
-            .iter()
-            .zip(fleet.attack_requests())
-            .map(|(s, n)| ServerCount { server: s.clone(), attack_requests: n })
-            .collect(),
+        servers,
         in_process_server: in_process,
         env_steps,
         wall_s,
