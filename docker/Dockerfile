@@ -23,7 +23,9 @@ COPY --from=planner /src/recipe.json recipe.json
 # Dependencies only: this layer is reused until Cargo.toml/Cargo.lock change.
 RUN cargo chef cook --release --locked --recipe-path recipe.json
 COPY . .
-RUN cargo build --release --locked --bin rlattack
+# The service, and the evaluator the Kubernetes Jobs run (deploy/k8s/eval).
+RUN cargo build --release --locked --bin rlattack \
+    && cargo build --release --locked -p racecar --bin racecar
 
 FROM debian:bookworm-slim AS runtime
 # curl is for the HEALTHCHECK only.
@@ -34,6 +36,7 @@ RUN apt-get update \
     && useradd --system --uid 10001 --gid 10001 --home-dir /app --shell /usr/sbin/nologin rlattack
 WORKDIR /app
 COPY --from=builder /src/target/release/rlattack /usr/local/bin/rlattack
+COPY --from=builder /src/target/release/racecar /usr/local/bin/racecar
 COPY policies/ /app/policies/
 ENV RAYON_NUM_THREADS=1 \
     RLATTACK_HOST=0.0.0.0 \

@@ -950,3 +950,28 @@ fn schemas_match_real_requests_and_answers() {
     check_against(&spec, "ParamSpec", &cat["attacks"][9]["parameters"][0], false);
     check_against(&spec, "ErrorBody", &get(&s, "/v1/policies/zz").json(), true);
 }
+
+/// The Kubernetes Deployment's flags are flags the server takes, with values it accepts, and
+/// the pod's grace period outlasts the server's bounded drain plus the preStop pause.
+#[test]
+fn the_kubernetes_deployment_runs_flags_the_server_accepts() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(root.join("deploy/k8s/deployment.yaml")).unwrap();
+    let flags: Vec<String> = text
+        .lines()
+        .map(str::trim)
+        .filter_map(|l| l.strip_prefix("- --"))
+        .map(|f| format!("--{f}"))
+        .filter(|f| !f.starts_with("--api-key-file"))
+        .collect();
+    assert!(flags.len() >= 8, "{flags:?}");
+    let config = ServeConfig::from_args(flags.clone()).unwrap_or_else(|e| panic!("{flags:?}: {e}"));
+    config.validate().expect("the deployment's flag values are valid");
+    let grace: f64 = text.lines().find_map(|l| l.trim().strip_prefix("terminationGracePeriodSeconds:")).unwrap().trim().parse().unwrap();
+    let pre_stop: f64 = text.lines().skip_while(|l| !l.contains("preStop:")).find_map(|l| l.trim().strip_prefix("seconds:")).unwrap().trim().parse().unwrap();
+    assert!(grace > config.shutdown_grace + pre_stop, "grace {grace} s ≤ drain {} s + preStop {pre_stop} s", config.shutdown_grace);
+    // The eval Job's shards and completions agree.
+    let job = std::fs::read_to_string(root.join("deploy/k8s/eval/eval-job.yaml")).unwrap();
+    let n: usize = job.lines().find_map(|l| l.trim().strip_prefix("completions:")).unwrap().trim().parse().unwrap();
+    assert!(job.contains(&format!("--shard \"$SHARD/{n}\"")), "the command's N must equal completions ({n})");
+}

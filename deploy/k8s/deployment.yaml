@@ -1,0 +1,141 @@
+# Sizing (measured, README "Scaling out"): the six bundled policies take ~12 MB resident and a
+# server under the 2-minute soak peaked at 22 MB; the worst case is bounded by the flags below
+# (policies ≤ --max-policy-memory, bodies in flight ≤ --max-body-memory, parse memory ≤
+# --max-concurrent × ~8 × --max-body-bytes), which the memory limit covers.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: rlattack
+  labels:
+    app.kubernetes.io/name: rlattack
+    app.kubernetes.io/component: server
+spec:
+  replicas: 2
+  revisionHistoryLimit: 3
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: rlattack
+      app.kubernetes.io/component: server
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      maxUnavailable: 0
+      maxSurge: 1
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: rlattack
+        app.kubernetes.io/component: server
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8080"
+        prometheus.io/path: /metrics
+    spec:
+      # Longer than --shutdown-grace (20 s) plus the preStop pause, so SIGTERM's bounded drain
+      # always finishes before the kubelet's SIGKILL.
+      terminationGracePeriodSeconds: 40
+      automountServiceAccountToken: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      initContainers:
+        # Policies come from a volume: this copies the image's bundled ones; replace it with
+        # whatever fetches yours (object storage, a registry) into /policies.
+        - name: policies
+          image: rlattack
+          imagePullPolicy: IfNotPresent
+          command: ["sh", "-c", "cp /app/policies/*.safetensors /policies/"]
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          resources:
+            requests:
+              cpu: 50m
+              memory: 32Mi
+            limits:
+              cpu: 200m
+              memory: 64Mi
+          volumeMounts:
+            - name: policies
+              mountPath: /policies
+      containers:
+        - name: rlattack
+          image: rlattack
+          imagePullPolicy: IfNotPresent
+          args:
+            - --host=0.0.0.0
+            - --port=8080
+            - --policy-dir=/policies
+            - --api-key-file=/etc/rlattack/api-key
+            # As many engine workers as CPUs of the limit; one thread per request.
+            - --workers=2
+            - --attack-threads=1
+            - --max-concurrent=8
+            - --max-policy-memory=268435456
+            - --max-body-memory=134217728
+            - --shutdown-grace=20
+            - --log-format=json
+          env:
+            - name: RAYON_NUM_THREADS
+              value: "1"
+          ports:
+            - name: http
+              containerPort: 8080
+              protocol: TCP
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          resources:
+            requests:
+              cpu: "1"
+              memory: 256Mi
+            limits:
+              cpu: "2"
+              memory: 768Mi
+          startupProbe:
+            httpGet:
+              path: /ready
+              port: http
+            periodSeconds: 2
+            failureThreshold: 30
+          readinessProbe:
+            httpGet:
+              path: /ready
+              port: http
+            periodSeconds: 5
+            timeoutSeconds: 2
+          livenessProbe:
+            httpGet:
+              path: /health
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          lifecycle:
+            # Let the endpoints controller take the pod out of the Service before SIGTERM.
+            preStop:
+              sleep:
+                seconds: 5
+          volumeMounts:
+            - name: policies
+              mountPath: /policies
+              readOnly: true
+            - name: api-key
+              mountPath: /etc/rlattack
+              readOnly: true
+      volumes:
+        - name: policies
+          emptyDir:
+            sizeLimit: 256Mi
+        - name: api-key
+          secret:
+            secretName: rlattack-api-key
+            defaultMode: 0400
