@@ -467,7 +467,7 @@ fn loss_gradient(
                 gl.fill(0.0);
             }
             // s* = s is a stationary point of every divergence; make it exact, so rounding in
-            // the formulas cannot give sign() a direction (attacks.md §3.6).
+            // the formulas cannot give sign() a direction (at P = Q every divergence is at its minimum, so its exact gradient is 0).
             (Loss::Distribution(_), _) if out == clean.row_primary(r) && dist.row_log_std(r) == clean.row_log_std(r) => {
                 gp.fill(0.0);
                 gl.fill(0.0);

@@ -190,7 +190,7 @@ fn fgsm_moves_every_coordinate_by_epsilon() {
     }
 }
 
-/// attacks.md §3.6: the divergence gradient is zero at s* = s, so without the start noise DAPGD
+/// At s* = s the divergence is at its minimum and its gradient is exactly zero, so without the start noise DAPGD
 /// and TPGD return s exactly; with it they move well away from it.
 #[test]
 fn zero_gradient_start() {

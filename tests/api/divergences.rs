@@ -1,5 +1,6 @@
-//! Divergences against the published test vectors (attacks.md §3.7) and their gradients against
-//! finite differences.
+//! Divergences against known-answer vectors (the textbook closed forms of the diagonal-Gaussian
+//! Bhattacharyya distance, KL and W2, and the categorical sums, evaluated for the fixed
+//! distributions below) and their gradients against finite differences.
 
 use rlattack::engine::divergence::*;
 use rlattack::engine::rng::Rng;

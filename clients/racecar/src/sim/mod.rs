@@ -1,5 +1,6 @@
 //! The three racecar tasks of Safety Gymnasium as 2-D simulations with the same interface
-//! and numbers (research doc `safety_gym_racecar.md`): `reset(seed) -> obs`,
+//! and numbers (safety-gymnasium 1.0.0, github.com/PKU-Alignment/safety-gymnasium: the racecar
+//! XML, `builder.py`, the task files `goal_level1.py`, `circle_level1.py`, `button_level1.py`): `reset(seed) -> obs`,
 //! `step(action) -> (obs, reward, cost, terminated, truncated, info)`.
 
 pub mod car;
