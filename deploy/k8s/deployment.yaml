@@ -138,4 +138,6 @@ spec:
         - name: api-key
           secret:
             secretName: rlattack-api-key
-            defaultMode: 0400
+            # Group-readable: the kubelet gives the files the pod's fsGroup (10001), the user the
+            # server runs as; nobody else can read the key.
+            defaultMode: 0440
