@@ -208,6 +208,7 @@ unsafe fn run_rows_avx2(
 }
 
 #[inline(always)]
+#[allow(clippy::needless_range_loop)] // index loops over rows × dims mirror the math and vectorize
 fn run_rows_impl(
     policy: &dyn DifferentiablePolicy,
     obs: &[f32],

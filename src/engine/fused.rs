@@ -222,7 +222,7 @@ fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
 
 /// `y[r][col..col+W] += Σ_k x[r][k] · m[k][col..col+W]` for `R` rows at once, accumulators in registers.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 fn tile<const W: usize, const R: usize, const FMA: bool>(
     x: &[f32],
     xs: usize,
@@ -255,6 +255,7 @@ fn tile<const W: usize, const R: usize, const FMA: bool>(
 /// loaded once per k and reused by all four rows (LLVM otherwise re-reads them per row).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 unsafe fn tile_4x64_avx512(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize, col: usize, y: &mut [f32], ys: usize) {
     use std::arch::x86_64::*;
     assert!(k == 0 || (3 * xs + k <= x.len() && (k - 1) * ms + col + 64 <= m.len()));
@@ -377,7 +378,7 @@ fn tanh_slice<const FMA: bool>(v: &mut [f32]) {
 #[target_feature(enable = "avx512f")]
 unsafe fn tanh_slice_avx512(v: &mut [f32]) {
     use std::arch::x86_64::*;
-    assert!(v.len() % 16 == 0);
+    assert!(v.len().is_multiple_of(16));
     let magic = _mm512_set1_ps(12_582_912.0);
     let magic_bits = _mm512_set1_epi32(12_582_912.0f32.to_bits() as i32);
     let sign_mask = _mm512_set1_epi32(i32::MIN);

@@ -164,7 +164,7 @@ impl Machine {
         }
     }
     fn set_items(&mut self, target: V, items: Vec<V>) -> Result<()> {
-        if items.len() % 2 != 0 {
+        if !items.len().is_multiple_of(2) {
             return Err(bad("odd number of dict items"));
         }
         match self.node_mut(target)? {

@@ -231,7 +231,7 @@ impl DifferentiablePolicy for NanEvery<'_> {
     fn forward_vjp(&self, obs: &[f32], rows: usize, up: &mut dyn FnMut(&DistBatch, &mut DistBatch), g: &mut [f32]) -> rlattack::Result<DistBatch> {
         let out = self.inner.forward_vjp(obs, rows, up, g)?;
         let n = self.calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        if n % 3 == 0 {
+        if n.is_multiple_of(3) {
             let d = self.inner.model().obs_dim();
             g[d + 2] = f32::NAN; // row 1 only
         }

@@ -108,7 +108,12 @@ fn mutate(rng: &mut Rng, input: &[u8], seeds: &[Vec<u8>]) -> Vec<u8> {
 }
 
 /// Runs `check` on the regressions, the seeds, then mutants until the time budget is spent.
-fn fuzz(target: &str, seeds: Vec<Vec<u8>>, mutant: &dyn Fn(&mut Rng, &[Vec<u8>]) -> Vec<u8>, check: &dyn Fn(&[u8]) -> bool) {
+/// Makes the next input from the seeds.
+type Mutant<'a> = &'a dyn Fn(&mut Rng, &[Vec<u8>]) -> Vec<u8>;
+/// Runs one input; true when the parser accepted it.
+type Check<'a> = &'a dyn Fn(&[u8]) -> bool;
+
+fn fuzz(target: &str, seeds: Vec<Vec<u8>>, mutant: Mutant, check: Check) {
     let mut rng = Rng::new(seed() ^ target.bytes().fold(0u64, |h, c| h.wrapping_mul(31).wrapping_add(c as u64)));
     let started = Instant::now();
     let (mut runs, mut accepted) = (0u64, 0u64);

@@ -173,7 +173,10 @@ fn pickle_tensor(p: &mut Vec<u8>, name: &str, key: &str, shape: &[usize]) {
 /// A `torch.save` zip of groups of tensors: `("pi", [...])` nests them under `pi`, `("", ...)`
 /// puts them at the top. Each tensor's storage holds `values` (which may be shorter than the
 /// shape declares: that is the attack).
-fn torch_zip(groups: &[(&str, Vec<(&str, Vec<usize>, Vec<f32>)>)]) -> Vec<u8> {
+/// Named tensors (name, shape, stored values) of one group of a checkpoint.
+type Tensors<'a> = Vec<(&'a str, Vec<usize>, Vec<f32>)>;
+
+fn torch_zip(groups: &[(&str, Tensors)]) -> Vec<u8> {
     let mut p = vec![0x80, 0x02, b'}', b'('];
     let mut storages: Vec<(String, Vec<u8>)> = Vec::new();
     for (group, tensors) in groups {
@@ -199,15 +202,15 @@ fn torch_zip(groups: &[(&str, Vec<(&str, Vec<usize>, Vec<f32>)>)]) -> Vec<u8> {
 }
 
 /// A 3→4→2 OmniSafe actor with a normalizer, as (group, tensors), with `edit` applied.
-fn omnisafe_groups(edit: impl Fn(&str, &mut Vec<f32>)) -> Vec<(&'static str, Vec<(&'static str, Vec<usize>, Vec<f32>)>)> {
-    let mut pi: Vec<(&str, Vec<usize>, Vec<f32>)> = vec![
+fn omnisafe_groups(edit: impl Fn(&str, &mut Vec<f32>)) -> Vec<(&'static str, Tensors<'static>)> {
+    let mut pi: Tensors = vec![
         ("mean.0.weight", vec![4, 3], (0..12).map(|i| 0.1 * i as f32 - 0.5).collect()),
         ("mean.0.bias", vec![4], vec![0.1; 4]),
         ("mean.2.weight", vec![2, 4], (0..8).map(|i| 0.05 * i as f32 - 0.2).collect()),
         ("mean.2.bias", vec![2], vec![0.0; 2]),
         ("log_std", vec![2], vec![-0.5; 2]),
     ];
-    let mut norm: Vec<(&str, Vec<usize>, Vec<f32>)> =
+    let mut norm: Tensors =
         vec![("_mean", vec![3], vec![0.1, 0.2, 0.3]), ("_std", vec![3], vec![1.0, 2.0, 0.5]), ("_clip", vec![1], vec![5.0])];
     for (name, _, v) in pi.iter_mut() {
         edit(&format!("pi.{name}"), v);
@@ -235,7 +238,7 @@ fn paper_server(args: &[&str]) -> (Proc, String) {
 // ---------------------------------------------------------------------------------------------
 // 1-7: uploads
 
-/// 1. A ~1 KB checkpoint declaring a [100000, 100000] tensor is refused on its declared size
+/// Item 1: A ~1 KB checkpoint declaring a [100000, 100000] tensor is refused on its declared size
 /// (413 naming the limit) without allocating it; one whose shape passes the limits but exceeds
 /// its storage is a 422 naming the tensor. No staging file is ever written.
 #[test]
@@ -291,7 +294,7 @@ fn laughs(rounds: usize, dict: bool) -> Vec<u8> {
     out
 }
 
-/// 2. Memo amplification: 40 rounds of `MARK BINGET BINGET TUPLE BINPUT` (2^40 nodes if copied)
+/// Item 2: Memo amplification: 40 rounds of `MARK BINGET BINGET TUPLE BINPUT` (2^40 nodes if copied)
 /// and the same built from dicts (2^40 paths to walk) cost one handle per opcode: refused with a
 /// 4xx, memory flat.
 #[test]
@@ -310,7 +313,7 @@ fn pickle_memo_amplification_is_bounded() {
     assert_alive_and_same(&mut p, &before);
 }
 
-/// 3. Opcode amplification: 20 MB of NONE opcodes is refused at the value limit; memory stays
+/// Item 3: Opcode amplification: 20 MB of NONE opcodes is refused at the value limit; memory stays
 /// within a small multiple of the upload.
 #[test]
 fn pickle_opcode_amplification_is_bounded() {
@@ -328,7 +331,7 @@ fn pickle_opcode_amplification_is_bounded() {
     assert_alive_and_same(&mut p, &before);
 }
 
-/// 4. Depth: 5000 width-1 layers are refused at `--max-layers` before any backend is built; a
+/// Item 4: Depth: 5000 width-1 layers are refused at `--max-layers` before any backend is built; a
 /// 1024-layer policy under `--max-layers 1024` runs on the candle backend (recursive backward)
 /// without overflowing a worker's stack.
 #[test]
@@ -352,7 +355,7 @@ fn deep_networks_are_refused_or_fit_the_stack() {
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--max-layers"));
 }
 
-/// 5. Scratch memory: a 60→100000→2 policy answers 1024- and 4096-row `/v1/act` requests in
+/// Item 5: Scratch memory: a 60→100000→2 policy answers 1024- and 4096-row `/v1/act` requests in
 /// blocks, so the peak stays far below rows × width, and deleting it gives the memory back.
 #[test]
 fn scratch_memory_is_bounded_and_returned() {
@@ -379,7 +382,7 @@ fn scratch_memory_is_bounded_and_returned() {
     assert!(after_delete < base + 0.5 * (loaded - base) + 30.0, "DELETE gave back too little: {after_delete} MB (base {base}, loaded {loaded})");
 }
 
-/// 6. Non-finite parameters and an absurd log_std are refused (422 naming the part), in `.pt`
+/// Item 6: Non-finite parameters and an absurd log_std are refused (422 naming the part), in `.pt`
 /// and safetensors files alike, and `/ready` stays 200.
 #[test]
 fn non_finite_parameters_are_refused() {
@@ -416,7 +419,7 @@ fn non_finite_parameters_are_refused() {
     assert_alive_and_same(&mut p, &before);
 }
 
-/// 7. What uploads may hold: `--max-policies` counts policies (a replacement is not a new one),
+/// Item 7: What uploads may hold: `--max-policies` counts policies (a replacement is not a new one),
 /// `--max-policy-memory` their estimated resident bytes (padding included: a [1, 4M] layer is
 /// refused on its declared shape, before it is read).
 #[test]
@@ -444,7 +447,7 @@ fn policy_count_and_memory_are_capped() {
 // ---------------------------------------------------------------------------------------------
 // 8-15: requests and connections
 
-/// 8. Deadlines hold outside the attack loop: a slow `/v1/act`, `/v1/divergence` or attack
+/// Item 8: Deadlines hold outside the attack loop: a slow `/v1/act`, `/v1/divergence` or attack
 /// diagnostics answer 503 at the deadline *and free the worker*, so the next tiny request on
 /// the single worker answers at once.
 #[test]
@@ -485,7 +488,7 @@ fn closed_within(mut sock: TcpStream, limit: Duration) -> Option<Duration> {
     None
 }
 
-/// 9. Header, body and idle timeouts and the connection cap: silent, slowloris and idle
+/// Item 9: Header, body and idle timeouts and the connection cap: silent, slowloris and idle
 /// kept-alive connections are closed after `--header-read-timeout`, a slow body answers 408, and
 /// more connections than the cap (with a file-descriptor limit below the attack) are shed with
 /// a 503 while `/health` keeps answering.
@@ -539,7 +542,7 @@ fn slow_and_silent_connections_are_timed_out_and_capped() {
     assert_eq!(h.status, 200, "{}", h.text);
 }
 
-/// 10. SIGTERM while clients hold a half-sent header and a half-sent body: the server exits 0
+/// Item 10: SIGTERM while clients hold a half-sent header and a half-sent body: the server exits 0
 /// within `--shutdown-grace` (plus a margin), instead of hanging.
 #[cfg(unix)]
 #[test]
@@ -566,7 +569,7 @@ fn sigterm_drains_within_the_grace_time() {
     drop((header, body));
 }
 
-/// 11. Bodies are received under a shared byte budget and parsed only behind the engine's
+/// Item 11: Bodies are received under a shared byte budget and parsed only behind the engine's
 /// admission limit, on a worker: with the only slot taken a 16 MB body is refused 429 unparsed;
 /// slow bodies hold budget, not engine slots (a normal request still runs); past
 /// `--max-body-memory` a new body is refused 429 before it is read; `/health` stays fast while
@@ -648,7 +651,7 @@ fn bodies_are_budgeted_and_parsed_behind_admission() {
     assert!(peak < base + 600.0, "peak {peak} MB from {base} MB: parse memory is bounded by the admission limit");
 }
 
-/// 12. `/ready` does no work and starts no thread: 64 concurrent calls leave the thread count as
+/// Item 12: `/ready` does no work and starts no thread: 64 concurrent calls leave the thread count as
 /// it was.
 #[test]
 fn ready_is_a_lookup() {
@@ -669,7 +672,7 @@ fn ready_is_a_lookup() {
     assert_eq!(p.status("Threads"), threads, "/ready started threads");
 }
 
-/// 13. An empty API key refuses to start (flag and environment); `--api-key-file` works; the
+/// Item 13: An empty API key refuses to start (flag and environment); `--api-key-file` works; the
 /// bearer scheme is case-insensitive.
 #[test]
 fn api_keys_cannot_be_empty_and_bearer_is_case_insensitive() {
@@ -698,7 +701,7 @@ fn api_keys_cannot_be_empty_and_bearer_is_case_insensitive() {
     let _ = std::fs::remove_file(keyfile);
 }
 
-/// 14. Bytes after the JSON value are a 400, and a huge unknown field name is not echoed back in
+/// Item 14: Bytes after the JSON value are a 400, and a huge unknown field name is not echoed back in
 /// full.
 #[test]
 fn trailing_bytes_and_huge_field_names_are_refused_briefly() {
@@ -718,7 +721,7 @@ fn trailing_bytes_and_huge_field_names_are_refused_briefly() {
     assert!(a.text.len() < 2048, "the error body is {} bytes", a.text.len());
 }
 
-/// 15. An over-limit body reaches a client that writes it all before reading (a raw socket, and
+/// Item 15: An over-limit body reaches a client that writes it all before reading (a raw socket, and
 /// the project's Python client on urllib) as the 413 JSON body, not a broken pipe.
 #[test]
 fn over_limit_bodies_reach_writing_clients_as_413() {

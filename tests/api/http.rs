@@ -315,7 +315,7 @@ fn every_endpoint_answers_and_the_engine_endpoints_agree() {
     let cs = post_json(&s, "/v1/act", &json!({"policy": "cat", "observations": rows(20, 5, 1), "mode": "sample", "seed": 3})).json();
     for a in cs["actions"].as_array().unwrap() {
         let k = a[0].as_f64().unwrap();
-        assert!(k >= 0.0 && k < 4.0 && k.fract() == 0.0);
+        assert!((0.0..4.0).contains(&k) && k.fract() == 0.0);
     }
 
     // /v1/divergence between clean and adversarial = the attack's diagnostics.

@@ -589,8 +589,8 @@ fn pickle_one_tensor() -> Vec<u8> {
     p.extend_from_slice(&[b'K', 1, 0x85]); // stride (1,)
     p.push(0x89); // requires_grad False
     p.extend_from_slice(b"ccollections\nOrderedDict\n");
-    p.extend_from_slice(&[b')', b'R']);
-    p.extend_from_slice(&[b't', b'R', b'u', b'.']);
+    p.extend_from_slice(b")R");
+    p.extend_from_slice(b"tRu.");
     p
 }
 

@@ -41,6 +41,7 @@ fn close(what: &str, got: &[f32], want: &[f64], tol: f64) {
 }
 
 /// Both backends against the numpy forward pass: the distribution and the deterministic action.
+#[allow(clippy::needless_range_loop)]
 fn check_against_numpy(name: &str, model: PolicyModel, want: &Value) {
     let obs = observations();
     let rows = obs.len() / model.obs_dim();

@@ -457,7 +457,7 @@ fn statistics_match_independent_computations() {
     // Bootstrap of 10 zeros and 10 ones: the resampled mean is Binomial(20, 1/2)/20, whose 2.5%
     // and 97.5% quantiles are 6/20 and 14/20.
     let x: Vec<f64> = (0..20).map(|i| (i % 2) as f64).collect();
-    let e = estimate(&x, &vec![0; 20], 42);
+    let e = estimate(&x, &[0; 20], 42);
     assert_eq!(e.mean, 0.5);
     assert!((e.ci_low - 0.30).abs() <= 0.05 && (e.ci_high - 0.70).abs() <= 0.05, "{e:?}");
     // Stratified by seed: all zeros in one stratum, all ones in the other: every resample keeps
@@ -466,10 +466,10 @@ fn statistics_match_independent_computations() {
     let e = estimate(&x, &strata, 42);
     assert_eq!((e.ci_low, e.ci_high), (0.5, 0.5), "{e:?}");
     // Same seed, same interval; paired = CI of the differences.
-    assert_eq!(estimate(&x, &vec![0; 20], 42), estimate(&x, &vec![0; 20], 42));
+    assert_eq!(estimate(&x, &[0; 20], 42), estimate(&x, &[0; 20], 42));
     let a: Vec<f64> = (0..12).map(|i| 10.0 + i as f64).collect();
     let b: Vec<f64> = a.iter().map(|v| v + 1.0).collect();
-    let p = paired(&a, &b, &vec![0; 12], 1);
+    let p = paired(&a, &b, &[0; 12], 1);
     assert_eq!((p.mean_diff, p.ci_low, p.ci_high), (-1.0, -1.0, -1.0));
     // Twelve tied |d|: the normal approximation (scipy: 0.000626925216328418).
     assert!(p.significant && (p.p_value - 0.000626925216328418).abs() < 1e-9, "{p:?}");

@@ -389,7 +389,7 @@ fn train_with_a_warm_start_reports_the_rounds_and_writes_the_clone_first() {
     let svg = std::fs::read_to_string(&curve).unwrap();
     assert!(svg.contains("TRPO from a DAgger warm start (at 0)"), "{svg}");
     // The clone's evaluation is the first point of the evaluation line, at x = the left axis.
-    assert!(svg.contains(&format!("points=\"60.0,")), "no evaluation point at step 0");
+    assert!(svg.contains(&"points=\"60.0,".to_string()), "no evaluation point at step 0");
     assert_eq!(rep.imitation[0].samples, 3000);
     // The clone was written right after the warm start; one critic-only epoch later the file is
     // still a warm-started policy (the clone, or the same actor if it now evaluates higher).
