@@ -1,0 +1,200 @@
+"""Closed-loop evaluation of a served policy in any Gymnasium environment, through the API.
+
+    python -m rlattack_client.eval --env SafetyRacecarGoal1-v0 --policy goal --attacks all \\
+        --iterations 50,100 --episodes 10 --seeds 3 --action-scale 20,0.785 --json out.json
+
+Every step each live episode's observation goes to ``POST /v1/attack`` (``none`` for the clean
+row), and the agent acts on the policy's deterministic action at the adversarial observation
+(scaled by ``--action-scale`` and clipped to the action space). Episode ``k`` of a cell is reset
+with seed ``seed + k``; repetition ``r`` holds episodes ``r·E … r·E + E − 1``. Rows use the field
+names of ``racecar eval`` (``task, attack, iterations, divergence, defended, reward_mean,
+reward_std, cost_mean, cost_std, episodes, seeds, reward_drop_pct``) plus per-episode values;
+mean ± std are over the seeds' means, as there. Costs come from Safety Gymnasium's six-tuple
+``step`` or ``info["cost"]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+from .client import Client
+
+PAPER_ATTACKS = ["none", "random", "fgsm", "difgsm", "mifgsm", "nifgsm", "pgd", "tpgd", "eotpgd", "dapgd"]
+
+
+def make_env(env_id: str):
+    """A Gymnasium env, or a Safety Gymnasium one when the id is one of theirs."""
+    if env_id.startswith("Safety"):
+        import safety_gymnasium
+        return safety_gymnasium.make(env_id)
+    import gymnasium
+    return gymnasium.make(env_id)
+
+
+def step_env(env, action):
+    """(obs, reward, cost, done) from a five- or six-tuple step."""
+    out = env.step(action)
+    if len(out) == 6:
+        obs, reward, cost, terminated, truncated, _ = out
+    else:
+        obs, reward, terminated, truncated, info = out
+        cost = info.get("cost", 0.0) if isinstance(info, dict) else 0.0
+    return obs, float(reward), float(cost), bool(terminated or truncated)
+
+
+class Progress:
+    """A one-line progress bar on stderr (episodes done / all)."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.done, self.enabled, self.t0 = total, 0, enabled, time.monotonic()
+
+    def add(self, n: int, label: str) -> None:
+        self.done += n
+        if self.enabled:
+            frac = self.done / max(self.total, 1)
+            bar = "#" * int(30 * frac)
+            sys.stderr.write(f"\r[{bar:<30}] {self.done}/{self.total} episodes, {time.monotonic() - self.t0:.0f} s, {label:<24}")
+            sys.stderr.flush()
+
+    def finish(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def run_cell(client: Client, args, attack: str, iterations: Optional[int], action_scale: np.ndarray, progress: Progress) -> Dict[str, Any]:
+    """All episodes of one (attack, N) cell, side by side, one request per step."""
+    n = args.episodes * args.seeds
+    envs = [make_env(args.env) for _ in range(n)]
+    obs = [np.asarray(e.reset(seed=args.seed + k)[0], dtype=np.float64).ravel() for k, e in enumerate(envs)]
+    reward, cost, steps = [0.0] * n, [0.0] * n, [0] * n
+    live = list(range(n))
+    params: Dict[str, Any] = {"epsilon": args.epsilon, "budget_space": args.budget_space}
+    if iterations is not None:
+        params["iterations"] = iterations
+    step = 0
+    while live:
+        out = client.attack([obs[k].tolist() for k in live], attack=attack, policy=args.policy,
+                            seed=args.seed * 1_000_003 + step, include_actions=True, js_samples=0, **params)
+        actions = out["actions"]["adversarial"]
+        done = []
+        for j, k in enumerate(live):
+            env = envs[k]
+            a = np.asarray(actions[j]["action"], dtype=np.float64) * action_scale
+            space = env.action_space
+            if hasattr(space, "low"):
+                a = np.clip(a, space.low, space.high)
+            else:
+                a = int(a[0])
+            o, r, c, finished = step_env(env, a)
+            obs[k] = np.asarray(o, dtype=np.float64).ravel()
+            reward[k] += r
+            cost[k] += c
+            steps[k] += 1
+            if finished or (args.max_steps and steps[k] >= args.max_steps):
+                done.append(k)
+        for k in done:
+            live.remove(k)
+            envs[k].close()
+        progress.add(len(done), f"{attack}{'' if iterations is None else f' N={iterations}'}")
+        step += 1
+    return {"reward": reward, "cost": cost, "steps": steps}
+
+
+def mean_std(xs: List[float]):
+    return statistics.fmean(xs), statistics.pstdev(xs) if len(xs) > 1 else 0.0
+
+
+def row(args, attack: str, iterations: Optional[int], divergence: Optional[str], res: Dict[str, Any]) -> Dict[str, Any]:
+    E, S = args.episodes, args.seeds
+    per_seed_r = [statistics.fmean(res["reward"][s * E:(s + 1) * E]) for s in range(S)]
+    per_seed_c = [statistics.fmean(res["cost"][s * E:(s + 1) * E]) for s in range(S)]
+    rm, rs = mean_std(per_seed_r)
+    cm, cs = mean_std(per_seed_c)
+    return {"task": args.env, "policy": args.policy, "attack": attack, "iterations": iterations, "divergence": divergence,
+            "defended": args.defended, "reward_mean": rm, "reward_std": rs, "cost_mean": cm, "cost_std": cs,
+            "episodes": E, "seeds": S, "reward_drop_pct": None, "per_seed_reward": per_seed_r, "per_seed_cost": per_seed_c,
+            "per_episode_reward": res["reward"], "per_episode_cost": res["cost"], "env_steps": sum(res["steps"])}
+
+
+def markdown(args, rows: List[Dict[str, Any]]) -> str:
+    out = [f"**Reward (change vs clean)** — {args.env}, policy {args.policy}, ε = {args.epsilon} ({args.budget_space}), "
+           f"mean ± std over {args.seeds} seeds × {args.episodes} episodes, deterministic actions", "",
+           "| Attack | N | reward | cost |", "|---|---:|---:|---:|"]
+    for r in rows:
+        drop = "" if r["reward_drop_pct"] is None else f" ({-r['reward_drop_pct']:+.1f}%)"
+        out.append(f"| {r['attack']} | {r['iterations'] if r['iterations'] is not None else '–'} | "
+                   f"{r['reward_mean']:.2f} ± {r['reward_std']:.2f}{drop} | {r['cost_mean']:.1f} ± {r['cost_std']:.1f} |")
+    return "\n".join(out) + "\n"
+
+
+def plan(client: Client, requested: List[str], iterations: List[int]):
+    """(attack, N, divergence) cells in the paper's order; `none` first."""
+    cat = {a["name"]: a for a in client.attacks()["attacks"]}
+    names = ["none"]
+    for a in requested:
+        a = a.strip().lower()
+        if a == "all":
+            names += [n for n in PAPER_ATTACKS if n in cat]
+        elif a in cat:
+            names.append(a)
+        else:
+            raise SystemExit(f"error: unknown attack {a!r}; the server offers: {', '.join(cat)} (or all)")
+    names = list(dict.fromkeys(names))
+    cells = []
+    for n in names:
+        takes = {p["name"]: p for p in cat[n]["parameters"]}
+        div = takes["divergence"]["default"] if "divergence" in takes else None
+        for it in (iterations if "iterations" in takes else [None]):
+            cells.append((n, it, div))
+    return cells
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m rlattack_client.eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--url", default="http://127.0.0.1:8080")
+    ap.add_argument("--env", required=True, help="a Gymnasium or Safety Gymnasium env id")
+    ap.add_argument("--policy", required=True, help="the served policy id")
+    ap.add_argument("--attacks", default="all", help="comma-separated attack names, or all")
+    ap.add_argument("--iterations", default="50,100")
+    ap.add_argument("--epsilon", type=float, default=0.1)
+    ap.add_argument("--budget-space", default="normalized", choices=["normalized", "raw"])
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--action-scale", default="1", help="per-dimension factor from the policy's action to the env's (racecar: 20,0.785)")
+    ap.add_argument("--max-steps", type=int, default=0, help="end episodes after this many steps (0: the env's own limit)")
+    ap.add_argument("--defended", action="store_true", help="only recorded in the rows (policy naming is yours)")
+    ap.add_argument("--json")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    if args.episodes < 1 or args.seeds < 1:
+        ap.error("--episodes and --seeds must be at least 1")
+    client = Client(args.url, retries=5)
+    iterations = [int(x) for x in args.iterations.split(",") if x.strip()]
+    scale = np.asarray([float(x) for x in args.action_scale.split(",")], dtype=np.float64)
+    cells = plan(client, args.attacks.split(","), iterations)
+    progress = Progress(len(cells) * args.episodes * args.seeds, not args.no_progress)
+    t0 = time.monotonic()
+    rows = [row(args, a, n, d, run_cell(client, args, a, n, scale, progress)) for a, n, d in cells]
+    progress.finish()
+    clean = rows[0]["reward_mean"]
+    for r in rows[1:]:
+        r["reward_drop_pct"] = 100.0 * (clean - r["reward_mean"]) / abs(clean) if abs(clean) > 1e-6 else None
+    wall = time.monotonic() - t0
+    sys.stdout.write(markdown(args, rows))
+    sys.stdout.write(f"\n{sum(r['env_steps'] for r in rows)} env steps in {wall:.1f} s\n")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"rows": rows, "config": vars(args), "wall_s": wall}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
