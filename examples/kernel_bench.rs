@@ -1,9 +1,25 @@
 //! Micro-benchmark of the fused forward and forward+VJP passes alone (no attack loop):
 //! `cargo run --release --example kernel_bench`.
-use rlattack::engine::{fused::FusedMlp, init, model::{Activation, DifferentiablePolicy, DistBatch}};
+use rlattack::engine::{
+    fused::FusedMlp,
+    init,
+    model::{Activation, DifferentiablePolicy, DistBatch},
+};
 use std::time::Instant;
 fn main() {
-    let spec = init::InitSpec { obs_dim: 60, hidden: vec![64, 64], act_dim: 2, activation: Activation::Tanh, categorical: false, log_std: -0.5, state_dependent_std: false, squash: false, action_bounds: None, normalizer: None, seed: 0 };
+    let spec = init::InitSpec {
+        obs_dim: 60,
+        hidden: vec![64, 64],
+        act_dim: 2,
+        activation: Activation::Tanh,
+        categorical: false,
+        log_std: -0.5,
+        state_dependent_std: false,
+        squash: false,
+        action_bounds: None,
+        normalizer: None,
+        seed: 0,
+    };
     let m = init::init_policy(&spec);
     let f = FusedMlp::new(m).unwrap();
     for rows in [1usize, 64, 1024] {
@@ -11,11 +27,15 @@ fn main() {
         let mut g = vec![0.0f32; rows * 60];
         let reps = 200_000 / rows;
         let t = Instant::now();
-        for _ in 0..reps { f.forward(&obs, rows).unwrap(); }
+        for _ in 0..reps {
+            f.forward(&obs, rows).unwrap();
+        }
         let fwd = t.elapsed().as_secs_f64() / (reps * rows) as f64;
         let t = Instant::now();
         for _ in 0..reps {
-            let mut up = |d: &DistBatch, g: &mut DistBatch| { g.primary.copy_from_slice(&d.primary); };
+            let mut up = |d: &DistBatch, g: &mut DistBatch| {
+                g.primary.copy_from_slice(&d.primary);
+            };
             f.forward_vjp(&obs, rows, &mut up, &mut g).unwrap();
         }
         let both = t.elapsed().as_secs_f64() / (reps * rows) as f64;

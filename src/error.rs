@@ -31,11 +31,7 @@ impl Error {
         Error::InvalidInput { field: field.into(), message: message.into() }
     }
     pub fn unknown(field: impl Into<String>, given: impl Into<String>, valid: &[&str]) -> Self {
-        Error::UnknownName {
-            field: field.into(),
-            given: given.into(),
-            valid: valid.iter().map(|s| s.to_string()).collect(),
-        }
+        Error::UnknownName { field: field.into(), given: given.into(), valid: valid.iter().map(|s| s.to_string()).collect() }
     }
     pub fn format(message: impl Into<String>) -> Self {
         Error::PolicyFormat { message: message.into() }
@@ -61,9 +57,7 @@ impl Error {
     /// The request field the error is about, when there is one.
     pub fn field(&self) -> Option<&str> {
         match self {
-            Error::InvalidInput { field, .. }
-            | Error::UnknownName { field, .. }
-            | Error::LimitExceeded { field, .. } => Some(field),
+            Error::InvalidInput { field, .. } | Error::UnknownName { field, .. } | Error::LimitExceeded { field, .. } => Some(field),
             Error::PolicyNotFound { .. } => Some("policy"),
             _ => None,
         }

@@ -211,8 +211,7 @@ fn bench(
         let mut rng = engine::rng::Rng::new(b as u64);
         let scale = policy.model.obs_scale();
         let mean = policy.model.normalizer.as_ref().map(|n| n.mean.clone()).unwrap_or(vec![0.0; d]);
-        let obs: Vec<Vec<f64>> =
-            (0..b).map(|_| (0..d).map(|i| mean[i] as f64 + scale[i] as f64 * rng.normal()).collect()).collect();
+        let obs: Vec<Vec<f64>> = (0..b).map(|_| (0..d).map(|i| mean[i] as f64 + scale[i] as f64 * rng.normal()).collect()).collect();
         let kind = attack::AttackKind::parse(attack_name).ok_or_else(|| Error::unknown("attack", attack_name, &attack::AttackKind::NAMES))?;
         let req = request::AttackRequest {
             observations: obs,
@@ -300,7 +299,20 @@ fn run(cli: Cli) -> Result<(), Error> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&v).unwrap());
             } else {
-                for key in ["source_format", "distribution", "obs_dim", "hidden", "act_dim", "activation", "log_std", "squash", "action_low", "action_high", "file_size", "sha256"] {
+                for key in [
+                    "source_format",
+                    "distribution",
+                    "obs_dim",
+                    "hidden",
+                    "act_dim",
+                    "activation",
+                    "log_std",
+                    "squash",
+                    "action_low",
+                    "action_high",
+                    "file_size",
+                    "sha256",
+                ] {
                     println!("{key:<14} {}", v[key]);
                 }
                 // An assumed activation is the one thing here that may be wrong: say so plainly.
@@ -349,8 +361,17 @@ fn run(cli: Cli) -> Result<(), Error> {
                 return Err(Error::invalid("--obs/--hidden/--act", "dimensions must be ≥ 1"));
             }
             let spec = init::InitSpec {
-                obs_dim: obs, hidden, act_dim: act, activation, categorical, log_std, state_dependent_std, squash,
-                action_bounds: None, normalizer: None, seed,
+                obs_dim: obs,
+                hidden,
+                act_dim: act,
+                activation,
+                categorical,
+                log_std,
+                state_dependent_std,
+                squash,
+                action_bounds: None,
+                normalizer: None,
+                seed,
             };
             let model = init::init_policy(&spec);
             let mut meta = std::collections::BTreeMap::new();

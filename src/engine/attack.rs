@@ -39,8 +39,7 @@ impl AttackKind {
         AttackKind::Difgsm,
         AttackKind::Dapgd,
     ];
-    pub const NAMES: [&'static str; 10] =
-        ["none", "random", "fgsm", "pgd", "tpgd", "eotpgd", "mifgsm", "nifgsm", "difgsm", "dapgd"];
+    pub const NAMES: [&'static str; 10] = ["none", "random", "fgsm", "pgd", "tpgd", "eotpgd", "mifgsm", "nifgsm", "difgsm", "dapgd"];
 
     pub fn name(self) -> &'static str {
         Self::NAMES[self as usize]
@@ -122,10 +121,7 @@ pub fn run_attack(
                     .expect("spawning an attack thread")
             })
             .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(Error::internal("an attack worker thread panicked"))))
-            .collect()
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(Error::internal("an attack worker thread panicked")))).collect()
     });
     let mut out = AttackOutput { adversarial: Vec::with_capacity(obs.len()), nan_gradients: Vec::with_capacity(rows) };
     for r in results {
@@ -180,13 +176,7 @@ enum Loss {
 
 /// The attack loop, compiled with AVX2 where the CPU has it (the per-row loops are plain +, ×,
 /// comparisons: the same results either way, only wider).
-fn run_rows(
-    policy: &dyn DifferentiablePolicy,
-    obs: &[f32],
-    rows: usize,
-    cfg: &AttackConfig,
-    cancel: CancelCheck<'_>,
-) -> Result<AttackOutput> {
+fn run_rows(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cfg: &AttackConfig, cancel: CancelCheck<'_>) -> Result<AttackOutput> {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: AVX2 was detected on this CPU.
@@ -209,13 +199,7 @@ unsafe fn run_rows_avx2(
 
 #[inline(always)]
 #[allow(clippy::needless_range_loop)] // index loops over rows × dims mirror the math and vectorize
-fn run_rows_impl(
-    policy: &dyn DifferentiablePolicy,
-    obs: &[f32],
-    rows: usize,
-    cfg: &AttackConfig,
-    cancel: CancelCheck<'_>,
-) -> Result<AttackOutput> {
+fn run_rows_impl(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cfg: &AttackConfig, cancel: CancelCheck<'_>) -> Result<AttackOutput> {
     let model = policy.model();
     let d = model.obs_dim();
     let act = model.act_dim();
@@ -227,12 +211,7 @@ fn run_rows_impl(
 
     let clean = policy.forward(obs, rows)?;
     let mut state: Vec<RowState> = (0..rows)
-        .map(|r| RowState {
-            rng: Rng::for_values(cfg.seed, 0, &obs[r * d..(r + 1) * d]),
-            a_ref: vec![],
-            label: 0,
-            js_noise: vec![],
-        })
+        .map(|r| RowState { rng: Rng::for_values(cfg.seed, 0, &obs[r * d..(r + 1) * d]), a_ref: vec![], label: 0, js_noise: vec![] })
         .collect();
     for (r, st) in state.iter_mut().enumerate() {
         match kind {
@@ -379,7 +358,13 @@ fn run_rows_impl(
                     let (lr, hr) = (&lo[r * d..(r + 1) * d], &hi[r * d..(r + 1) * d]);
                     for i in 0..d {
                         let v = xr[i] + step_raw[i] * sign(dr[i]);
-                        xr[i] = if v < lr[i] { lr[i] } else if v > hr[i] { hr[i] } else { v };
+                        xr[i] = if v < lr[i] {
+                            lr[i]
+                        } else if v > hr[i] {
+                            hr[i]
+                        } else {
+                            v
+                        };
                     }
                 }
                 Norm::L2 => {
@@ -633,9 +618,7 @@ pub fn check_budget(x: &[f32], x0: &[f32], rows: usize, d: usize, cfg: &AttackCo
             if cfg.norm == Norm::Linf {
                 let limit = cfg.epsilon[i] as f64 * scale;
                 if delta > limit * (1.0 + 1e-6) + slack(x[k], x0[k]) {
-                    return Err(Error::BudgetViolation {
-                        message: format!("row {r}, dimension {i}: |δ| = {delta} > ε = {limit}"),
-                    });
+                    return Err(Error::BudgetViolation { message: format!("row {r}, dimension {i}: |δ| = {delta} > ε = {limit}") });
                 }
             } else {
                 l2 += (delta / scale).powi(2);

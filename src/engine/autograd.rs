@@ -102,18 +102,9 @@ impl DifferentiablePolicy for CandleMlp {
         self.to_dist(rows, &out, &ls)
     }
 
-    fn forward_vjp(
-        &self,
-        obs: &[f32],
-        rows: usize,
-        upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch),
-        grad_obs: &mut [f32],
-    ) -> Result<DistBatch> {
+    fn forward_vjp(&self, obs: &[f32], rows: usize, upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch), grad_obs: &mut [f32]) -> Result<DistBatch> {
         let act = self.model.act_dim();
-        let x = Var::from_tensor(
-            &Tensor::from_slice(obs, (rows, self.model.obs_dim()), &self.device).map_err(cerr)?,
-        )
-        .map_err(cerr)?;
+        let x = Var::from_tensor(&Tensor::from_slice(obs, (rows, self.model.obs_dim()), &self.device).map_err(cerr)?).map_err(cerr)?;
         let (out, ls) = self.graph(x.as_tensor()).map_err(cerr)?;
         let dist = self.to_dist(rows, &out, &ls)?;
         let mut g = DistBatch::zeros_like(&dist);

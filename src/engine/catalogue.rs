@@ -60,12 +60,34 @@ fn p(name: &'static str, kind: &'static str, default: Value, min: Option<f64>, m
 /// Parameters every attack takes.
 pub fn common_parameters() -> Vec<ParamSpec> {
     vec![
-        p("epsilon", "number_or_array", json!(DEFAULT_EPSILON), Some(0.0), Some(MAX_MAGNITUDE),
-          "perturbation budget: one number, or one per observation dimension (linf only), in budget_space units"),
+        p(
+            "epsilon",
+            "number_or_array",
+            json!(DEFAULT_EPSILON),
+            Some(0.0),
+            Some(MAX_MAGNITUDE),
+            "perturbation budget: one number, or one per observation dimension (linf only), in budget_space units",
+        ),
         ParamSpec { choices: Some(vec!["linf", "l2"]), ..p("norm", "string", json!("linf"), None, None, "the norm of the budget ball") },
-        ParamSpec { choices: Some(vec!["raw", "normalized"]), ..p("budget_space", "string", json!("raw"), None, None,
-          "raw observation units, or the policy's normalized units (per-dimension epsilon·std of its normalizer)") },
-        p("obs_low", "bound", Value::Null, None, None, "optional lower observation bounds (number, or per dimension with null for none); results are clamped into them"),
+        ParamSpec {
+            choices: Some(vec!["raw", "normalized"]),
+            ..p(
+                "budget_space",
+                "string",
+                json!("raw"),
+                None,
+                None,
+                "raw observation units, or the policy's normalized units (per-dimension epsilon·std of its normalizer)",
+            )
+        },
+        p(
+            "obs_low",
+            "bound",
+            Value::Null,
+            None,
+            None,
+            "optional lower observation bounds (number, or per dimension with null for none); results are clamped into them",
+        ),
         p("obs_high", "bound", Value::Null, None, None, "optional upper observation bounds, as obs_low"),
         p("seed", "integer", json!(0), Some(0.0), Some(u64::MAX as f64), "random seed; the same request and seed give the same bytes"),
     ]
@@ -73,14 +95,23 @@ pub fn common_parameters() -> Vec<ParamSpec> {
 
 fn iterative() -> Vec<ParamSpec> {
     vec![
-        ParamSpec { exclusive_minimum: true, ..p("alpha", "number", json!(DEFAULT_ALPHA), Some(0.0), Some(MAX_MAGNITUDE), "step size per iteration, in budget units") },
+        ParamSpec {
+            exclusive_minimum: true,
+            ..p("alpha", "number", json!(DEFAULT_ALPHA), Some(0.0), Some(MAX_MAGNITUDE), "step size per iteration, in budget units")
+        },
         p("iterations", "integer", json!(DEFAULT_ITERATIONS), Some(1.0), Some(MAX_ITERATIONS as f64), "number of gradient steps N"),
     ]
 }
 
 fn init_scale() -> ParamSpec {
-    p("init_scale", "number", json!(DEFAULT_INIT_SCALE), Some(0.0), Some(MAX_MAGNITUDE),
-      "scale of the Gaussian random start s + init_scale·N(0, I) (budget units); 0 disables it")
+    p(
+        "init_scale",
+        "number",
+        json!(DEFAULT_INIT_SCALE),
+        Some(0.0),
+        Some(MAX_MAGNITUDE),
+        "scale of the Gaussian random start s + init_scale·N(0, I) (budget units); 0 disables it",
+    )
 }
 
 fn decay(default: f64) -> ParamSpec {
@@ -94,7 +125,8 @@ pub fn catalogue() -> Vec<AttackSpec> {
 
 pub fn spec(kind: AttackKind) -> AttackSpec {
     let both = vec!["continuous", "discrete"];
-    let sampled = "MSE between an action sampled at s* and one sampled once at s (continuous); cross-entropy against the clean greedy action (discrete)";
+    let sampled =
+        "MSE between an action sampled at s* and one sampled once at s (continuous); cross-entropy against the clean greedy action (discrete)";
     let mut params = common_parameters();
     let (description, loss, start) = match kind {
         AttackKind::None => ("no perturbation: the clean observations, with diagnostics (a baseline row)", "none", "s"),
@@ -107,12 +139,22 @@ pub fn spec(kind: AttackKind) -> AttackSpec {
         AttackKind::Tpgd => {
             params.extend(iterative());
             params.push(init_scale());
-            ("TPGD: PGD on KL(softmax(f(s)) ‖ softmax(f(s*))) over the policy network's outputs (means or logits), as torchattacks", "KL between softmaxed network outputs", "s + init_scale·N(0, I)")
+            (
+                "TPGD: PGD on KL(softmax(f(s)) ‖ softmax(f(s*))) over the policy network's outputs (means or logits), as torchattacks",
+                "KL between softmaxed network outputs",
+                "s + init_scale·N(0, I)",
+            )
         }
         AttackKind::Eotpgd => {
             params.extend(iterative());
-            params.push(p("eot_samples", "integer", json!(DEFAULT_EOT_SAMPLES), Some(1.0), Some(MAX_EOT_SAMPLES as f64),
-              "action samples whose gradients are summed per step (expectation over transformation)"));
+            params.push(p(
+                "eot_samples",
+                "integer",
+                json!(DEFAULT_EOT_SAMPLES),
+                Some(1.0),
+                Some(MAX_EOT_SAMPLES as f64),
+                "action samples whose gradients are summed per step (expectation over transformation)",
+            ));
             ("EOT-PGD: PGD whose gradient is summed over eot_samples fresh action samples per step", sampled, "s + U(−ε, ε)")
         }
         AttackKind::Mifgsm => {
@@ -128,10 +170,21 @@ pub fn spec(kind: AttackKind) -> AttackSpec {
         AttackKind::Difgsm => {
             params.extend(iterative());
             params.push(decay(0.0));
-            params.push(p("diversity_prob", "number", json!(DEFAULT_DIVERSITY_PROB), Some(0.0), Some(1.0), "probability of applying the input-diversity transform"));
+            params.push(p(
+                "diversity_prob",
+                "number",
+                json!(DEFAULT_DIVERSITY_PROB),
+                Some(0.0),
+                Some(1.0),
+                "probability of applying the input-diversity transform",
+            ));
             params.push(p("resize_rate", "number", json!(DEFAULT_RESIZE_RATE), Some(0.5), Some(1.0),
               "the transform shrinks the observation vector to a length in [⌊rate·D⌋, D) by linear interpolation and zero-pads it back at a random offset"));
-            ("DI²-FGSM: MI-FGSM through a random shrink-and-pad of the observation vector, drawn per observation and step (decay 0 by default)", sampled, "s")
+            (
+                "DI²-FGSM: MI-FGSM through a random shrink-and-pad of the observation vector, drawn per observation and step (decay 0 by default)",
+                sampled,
+                "s",
+            )
         }
         AttackKind::Dapgd => {
             params.extend(iterative());
@@ -141,7 +194,11 @@ pub fn spec(kind: AttackKind) -> AttackSpec {
                 ..p("divergence", "string", json!("bhattacharyya"), None, None,
                   "divergence maximised between π(·|s) and π(·|s*); js uses a Monte-Carlo estimate with 64 fixed draws per distribution; wasserstein is continuous only")
             });
-            ("DAPGD (the paper's Algorithm 1): PGD on the divergence between the action distributions at s and s*", "divergence between action distributions (default Bhattacharyya)", "s + init_scale·N(0, I)")
+            (
+                "DAPGD (the paper's Algorithm 1): PGD on the divergence between the action distributions at s and s*",
+                "divergence between action distributions (default Bhattacharyya)",
+                "s + init_scale·N(0, I)",
+            )
         }
     };
     AttackSpec { name: kind.name(), description, loss, start, action_spaces: both, parameters: params }
@@ -150,10 +207,32 @@ pub fn spec(kind: AttackKind) -> AttackSpec {
 /// Request-level options that are not attack parameters.
 pub fn request_options() -> Vec<ParamSpec> {
     vec![
-        p("js_samples", "integer", json!(DEFAULT_JS_SAMPLES), Some(0.0), Some(MAX_JS_SAMPLES as f64),
-          "Monte-Carlo draws per distribution for the js diagnostic of Gaussian policies (0 reports only the closed-form bounds)"),
-        ParamSpec { choices: Some(vec!["fused", "candle"]), ..p("backend", "string", json!("fused"), None, None,
-          "fused: hand-written forward and input gradient (fast); candle: candle autograd (reference)") },
-        p("include_actions", "boolean", json!(false), None, None, "also return the action distributions and deterministic actions at the clean and adversarial observations"),
+        p(
+            "js_samples",
+            "integer",
+            json!(DEFAULT_JS_SAMPLES),
+            Some(0.0),
+            Some(MAX_JS_SAMPLES as f64),
+            "Monte-Carlo draws per distribution for the js diagnostic of Gaussian policies (0 reports only the closed-form bounds)",
+        ),
+        ParamSpec {
+            choices: Some(vec!["fused", "candle"]),
+            ..p(
+                "backend",
+                "string",
+                json!("fused"),
+                None,
+                None,
+                "fused: hand-written forward and input gradient (fast); candle: candle autograd (reference)",
+            )
+        },
+        p(
+            "include_actions",
+            "boolean",
+            json!(false),
+            None,
+            None,
+            "also return the action distributions and deterministic actions at the clean and adversarial observations",
+        ),
     ]
 }

@@ -170,7 +170,11 @@ pub fn diagnose(
     let mean_of = |f: &dyn Fn(&ObservationDiagnostics) -> f64| per.iter().map(f).sum::<f64>() / n;
     let mean_opt = |f: &dyn Fn(&ObservationDiagnostics) -> Option<f64>| {
         let v: Vec<f64> = per.iter().filter_map(f).collect();
-        if v.is_empty() { None } else { Some(v.iter().sum::<f64>() / v.len() as f64) }
+        if v.is_empty() {
+            None
+        } else {
+            Some(v.iter().sum::<f64>() / v.len() as f64)
+        }
     };
     let mean = MeanDiagnostics {
         bhattacharyya: mean_of(&|o| o.bhattacharyya),

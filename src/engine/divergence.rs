@@ -221,15 +221,7 @@ pub const JS_LOSS_SAMPLES: usize = 64;
 /// mean and log-std, written into `g_mean`, `g_log_std` (f32, one row). `noise` holds the JS
 /// Monte-Carlo draws: `2 × JS_LOSS_SAMPLES × act` standard normals.
 #[allow(clippy::too_many_arguments)]
-pub fn gauss_grad_wrt_q(
-    div: Divergence,
-    p: Gauss,
-    q: Gauss,
-    squash: Option<&[f32]>,
-    noise: &[f32],
-    g_mean: &mut [f32],
-    g_log_std: &mut [f32],
-) {
+pub fn gauss_grad_wrt_q(div: Divergence, p: Gauss, q: Gauss, squash: Option<&[f32]>, noise: &[f32], g_mean: &mut [f32], g_log_std: &mut [f32]) {
     let a = p.mean.len();
     match div {
         Divergence::Bhattacharyya => {

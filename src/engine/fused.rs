@@ -132,13 +132,7 @@ impl DifferentiablePolicy for FusedMlp {
         self.run(obs, rows, None)
     }
 
-    fn forward_vjp(
-        &self,
-        obs: &[f32],
-        rows: usize,
-        upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch),
-        grad_obs: &mut [f32],
-    ) -> Result<DistBatch> {
+    fn forward_vjp(&self, obs: &[f32], rows: usize, upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch), grad_obs: &mut [f32]) -> Result<DistBatch> {
         if grad_obs.len() != obs.len() {
             return Err(Error::internal("fused vjp: gradient buffer has the wrong size"));
         }
@@ -223,16 +217,7 @@ fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
 /// `y[r][col..col+W] += Σ_k x[r][k] · m[k][col..col+W]` for `R` rows at once, accumulators in registers.
 #[inline(always)]
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-fn tile<const W: usize, const R: usize, const FMA: bool>(
-    x: &[f32],
-    xs: usize,
-    k: usize,
-    m: &[f32],
-    ms: usize,
-    col: usize,
-    y: &mut [f32],
-    ys: usize,
-) {
+fn tile<const W: usize, const R: usize, const FMA: bool>(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize, col: usize, y: &mut [f32], ys: usize) {
     let mut acc = [[0f32; W]; R];
     for r in 0..R {
         acc[r].copy_from_slice(&y[r * ys + col..r * ys + col + W]);
@@ -432,7 +417,13 @@ fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [
                 let v = (x[i] - p.norm_mean[i]) * p.norm_inv_std[i];
                 // Comparisons and selects (not f32::max/min, whose NaN rules keep this scalar).
                 let inside = v >= -clip && v <= clip;
-                z[i] = if v < -clip { -clip } else if v > clip { clip } else { v };
+                z[i] = if v < -clip {
+                    -clip
+                } else if v > clip {
+                    clip
+                } else {
+                    v
+                };
                 dz[i] = if inside { p.norm_inv_std[i] } else { 0.0 };
             }
         }
@@ -479,12 +470,7 @@ fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [
     }
 
     let gaussian = matches!(p.model.head, Head::Gaussian { .. });
-    let mut dist = DistBatch {
-        rows,
-        act_dim: act,
-        primary: vec![0.0; rows * act],
-        log_std: if gaussian { vec![0.0; rows * act] } else { vec![] },
-    };
+    let mut dist = DistBatch { rows, act_dim: act, primary: vec![0.0; rows * act], log_std: if gaussian { vec![0.0; rows * act] } else { vec![] } };
     let out = &*acts[n_layers - 1];
     for r in 0..rows {
         dist.primary[r * act..(r + 1) * act].copy_from_slice(&out[r * last.out_pad..r * last.out_pad + act]);

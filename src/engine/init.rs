@@ -47,11 +47,7 @@ pub fn init_policy(spec: &InitSpec) -> PolicyModel {
         };
         Head::Gaussian { log_std, squash: spec.squash, action_bounds: spec.action_bounds.clone() }
     };
-    let normalizer = spec.normalizer.as_ref().map(|(std, clip)| Normalizer {
-        mean: vec![0.0; spec.obs_dim],
-        std: std.clone(),
-        clip: *clip,
-    });
+    let normalizer = spec.normalizer.as_ref().map(|(std, clip)| Normalizer { mean: vec![0.0; spec.obs_dim], std: std.clone(), clip: *clip });
     PolicyModel {
         layers,
         activation: spec.activation,

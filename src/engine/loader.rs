@@ -145,8 +145,7 @@ pub fn load_policy_file(path: &Path) -> Result<PolicyModel> {
 
 /// [`load_policy_file`] under explicit limits.
 pub fn load_policy_file_with(path: &Path, limits: &LoadLimits) -> Result<PolicyModel> {
-    let bytes = std::fs::read(path)
-        .map_err(|e| Error::format(format!("cannot read {}: {}", path.display(), e.kind())))?;
+    let bytes = std::fs::read(path).map_err(|e| Error::format(format!("cannot read {}: {}", path.display(), e.kind())))?;
     load_policy_bytes_with(&bytes, limits)
 }
 
@@ -174,12 +173,11 @@ pub fn load_safetensors(bytes: &[u8]) -> Result<PolicyModel> {
 /// [`load_safetensors`] under explicit limits.
 pub fn load_safetensors_with(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
     use safetensors::{Dtype, SafeTensors};
-    let (_, meta) = SafeTensors::read_metadata(bytes)
-        .map_err(|e| Error::format(format!("not a safetensors file or a PyTorch zip checkpoint ({e})")))?;
+    let (_, meta) =
+        SafeTensors::read_metadata(bytes).map_err(|e| Error::format(format!("not a safetensors file or a PyTorch zip checkpoint ({e})")))?;
     let declared = meta.tensors();
     limits.check_declared(declared.iter().map(|(n, info)| (n.as_str(), info.shape.as_slice())))?;
-    let metadata: BTreeMap<String, String> =
-        meta.metadata().clone().unwrap_or_default().into_iter().collect();
+    let metadata: BTreeMap<String, String> = meta.metadata().clone().unwrap_or_default().into_iter().collect();
     // deserialize checks that every tensor's bytes are in the buffer and match its shape.
     let st = SafeTensors::deserialize(bytes).map_err(|e| Error::format(format!("invalid safetensors file ({e})")))?;
     let mut tensors = TensorMap::new();
@@ -188,9 +186,7 @@ pub fn load_safetensors_with(bytes: &[u8], limits: &LoadLimits) -> Result<Policy
         let values: Vec<f32> = match view.dtype() {
             Dtype::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
             Dtype::F64 => data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
-            other => {
-                return Err(Error::format(format!("tensor `{name}` has dtype {other:?}; only F32 and F64 are supported")))
-            }
+            other => return Err(Error::format(format!("tensor `{name}` has dtype {other:?}; only F32 and F64 are supported"))),
         };
         tensors.insert(name, (view.shape().to_vec(), values));
     }
@@ -381,9 +377,7 @@ fn from_named(
         Some("categorical") => "categorical",
         None if has_vec || has_head => "gaussian",
         None => "categorical",
-        Some(other) => {
-            return Err(Error::format(format!("metadata `distribution` must be gaussian or categorical, got {other:?}")))
-        }
+        Some(other) => return Err(Error::format(format!("metadata `distribution` must be gaussian or categorical, got {other:?}"))),
     };
     let head = if distribution == "gaussian" {
         let log_std = if has_head {
@@ -545,8 +539,7 @@ impl PolicyFile {
     /// `config.json` (beside the file, or one folder up as in OmniSafe's `torch_save/` layout);
     /// the VecNormalize statistics given or found beside the file.
     pub fn load(&self, limits: &LoadLimits) -> Result<(PolicyModel, Vec<u8>)> {
-        let bytes = std::fs::read(&self.path)
-            .map_err(|e| Error::format(format!("cannot read {}: {}", self.path.display(), e.kind())))?;
+        let bytes = std::fs::read(&self.path).map_err(|e| Error::format(format!("cannot read {}: {}", self.path.display(), e.kind())))?;
         let mut model = load_policy_bytes_with(&bytes, limits)?;
         match self.activation {
             Some(a) => override_activation(&mut model, a, "the user (file spec)"),
@@ -619,9 +612,7 @@ pub fn to_safetensors(model: &PolicyModel, extra: &BTreeMap<String, String>) -> 
             meta.insert("obs_clip".into(), c.to_string());
         }
     }
-    let views: Vec<(String, TensorView)> = named
-        .iter()
-        .map(|(n, s, b)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("consistent tensor")))
-        .collect();
+    let views: Vec<(String, TensorView)> =
+        named.iter().map(|(n, s, b)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("consistent tensor"))).collect();
     safetensors::serialize(views, Some(meta)).map_err(|e| Error::internal(format!("safetensors: {e}")))
 }

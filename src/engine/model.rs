@@ -166,10 +166,7 @@ impl PolicyModel {
                     return Err(Error::format(format!("log_std has {} entries, expected {act}", v.len())))
                 }
                 LogStd::StateDependent(d) if d.in_dim != last_hidden || d.out_dim != act => {
-                    return Err(Error::format(format!(
-                        "log_std head is {}→{}, expected {last_hidden}→{act}",
-                        d.in_dim, d.out_dim
-                    )))
+                    return Err(Error::format(format!("log_std head is {}→{}, expected {last_hidden}→{act}", d.in_dim, d.out_dim)))
                 }
                 _ => {}
             }
@@ -185,11 +182,7 @@ impl PolicyModel {
         if let Some(n) = &self.normalizer {
             let d = self.obs_dim();
             if n.mean.len() != d || n.std.len() != d {
-                return Err(Error::format(format!(
-                    "observation normalizer has {} means and {} stds, expected {d}",
-                    n.mean.len(),
-                    n.std.len()
-                )));
+                return Err(Error::format(format!("observation normalizer has {} means and {} stds, expected {d}", n.mean.len(), n.std.len())));
             }
             if n.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
                 return Err(Error::format("observation normalizer std must be finite and > 0"));
@@ -270,12 +263,7 @@ pub struct DistBatch {
 
 impl DistBatch {
     pub fn zeros_like(other: &DistBatch) -> DistBatch {
-        DistBatch {
-            rows: other.rows,
-            act_dim: other.act_dim,
-            primary: vec![0.0; other.primary.len()],
-            log_std: vec![0.0; other.log_std.len()],
-        }
+        DistBatch { rows: other.rows, act_dim: other.act_dim, primary: vec![0.0; other.primary.len()], log_std: vec![0.0; other.log_std.len()] }
     }
     pub fn row_primary(&self, r: usize) -> &[f32] {
         &self.primary[r * self.act_dim..(r + 1) * self.act_dim]
@@ -298,13 +286,7 @@ pub trait DifferentiablePolicy: Send + Sync {
 
     /// Runs the forward pass at `obs`, asks `upstream` for dLoss/d(parameters) given the outputs, and
     /// writes dLoss/d(obs) into `grad_obs`. Returns the forward outputs.
-    fn forward_vjp(
-        &self,
-        obs: &[f32],
-        rows: usize,
-        upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch),
-        grad_obs: &mut [f32],
-    ) -> Result<DistBatch>;
+    fn forward_vjp(&self, obs: &[f32], rows: usize, upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch), grad_obs: &mut [f32]) -> Result<DistBatch>;
 
     /// [`Self::forward`] over blocks of [`FORWARD_BLOCK_ROWS`] rows, checking `cancel` before each:
     /// a large batch then needs one block's scratch memory, and a deadline or a client that

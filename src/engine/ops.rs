@@ -172,12 +172,7 @@ fn sample_action(model: &PolicyModel, info: &ActionInfo, rng: &mut Rng) -> Vec<f
 
 /// Runs `POST /v1/divergence` on `net`.
 /// `cancel` is polled between blocks of rows and between rows of the Monte-Carlo JS.
-pub fn divergence(
-    net: &dyn DifferentiablePolicy,
-    req: &DivergenceRequest,
-    limits: &Limits,
-    cancel: CancelCheck<'_>,
-) -> Result<DivergenceResponse> {
+pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limits: &Limits, cancel: CancelCheck<'_>) -> Result<DivergenceResponse> {
     let model = net.model();
     let js_samples = req.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
     if js_samples > catalogue::MAX_JS_SAMPLES {

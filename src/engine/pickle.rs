@@ -46,7 +46,11 @@ pub enum Node {
     /// `module.name`, never imported.
     Global(String, String),
     /// `func(*args)` (REDUCE / NEWOBJ), never called; `state` from a later BUILD.
-    Call { func: V, args: V, state: Option<V> },
+    Call {
+        func: V,
+        args: V,
+        state: Option<V>,
+    },
     /// A persistent id (torch: the storage record).
     PersistentId(V),
     /// An integer too large for i64 (kept only as a marker).

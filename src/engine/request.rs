@@ -336,7 +336,9 @@ impl AttackRequest {
                     return Err(Error::invalid("epsilon", format!("has {} entries, the policy's observations have {d}", v.len())));
                 }
                 for (i, e) in v.iter().enumerate() {
-                    check_range(&eps_spec, *e).map_err(|_| Error::invalid(format!("epsilon[{i}]"), format!("must be finite, ≥ 0 and ≤ {}, got {e}", catalogue::MAX_MAGNITUDE)))?;
+                    check_range(&eps_spec, *e).map_err(|_| {
+                        Error::invalid(format!("epsilon[{i}]"), format!("must be finite, ≥ 0 and ≤ {}, got {e}", catalogue::MAX_MAGNITUDE))
+                    })?;
                 }
                 v.iter().map(|e| *e as f32).collect()
             }
@@ -344,9 +346,8 @@ impl AttackRequest {
         let scale = if budget_space == "normalized" { model.obs_scale() } else { vec![1.0; d] };
         let obs_low = resolve_bound("obs_low", &self.obs_low, d)?;
         let obs_high = resolve_bound("obs_high", &self.obs_high, d)?;
-        let to_vec = |b: &Option<Vec<Option<f64>>>, fill: f32| {
-            b.as_ref().map(|v| v.iter().map(|x| x.map(|x| x as f32).unwrap_or(fill)).collect::<Vec<f32>>())
-        };
+        let to_vec =
+            |b: &Option<Vec<Option<f64>>>, fill: f32| b.as_ref().map(|v| v.iter().map(|x| x.map(|x| x as f32).unwrap_or(fill)).collect::<Vec<f32>>());
         let low = to_vec(&obs_low, f32::NEG_INFINITY);
         let high = to_vec(&obs_high, f32::INFINITY);
         if let (Some(l), Some(h)) = (&low, &high) {
@@ -413,10 +414,7 @@ impl AttackRequest {
         if work > limits.max_work {
             return Err(Error::LimitExceeded {
                 field: "observations".into(),
-                message: format!(
-                    "rows × iterations × eot_samples = {work} exceeds the limit of {} per request",
-                    limits.max_work
-                ),
+                message: format!("rows × iterations × eot_samples = {work} exceeds the limit of {} per request", limits.max_work),
             });
         }
         let seed = self.seed.unwrap_or(0);
@@ -546,7 +544,11 @@ fn shorten_quoted(msg: &str) -> String {
         if i > 0 {
             out.push('`');
         }
-        if i % 2 == 1 { out.push_str(&shorten(part, MAX_ECHO_CHARS)) } else { out.push_str(&shorten(part, 4 * MAX_ECHO_CHARS)) }
+        if i % 2 == 1 {
+            out.push_str(&shorten(part, MAX_ECHO_CHARS))
+        } else {
+            out.push_str(&shorten(part, 4 * MAX_ECHO_CHARS))
+        }
     }
     out
 }

@@ -228,16 +228,16 @@ pub fn load_bare(ckpt: &torchfile::Checkpoint<'_>, limits: &LoadLimits) -> Resul
     let names: Vec<&str> = ckpt.tensors.iter().map(|(n, _)| n.as_str()).collect();
     let family = family_of(&names, None)?;
     let (activation, what) = default_activation(family);
-    let source = format!(
-        "assumed: a bare policy.pth does not record it; {what} (override it, or load the model.save() zip, which records it)"
-    );
+    let source = format!("assumed: a bare policy.pth does not record it; {what} (override it, or load the model.save() zip, which records it)");
     let tensors = actor_tensors(ckpt, family, limits)?;
     build(&tensors, family, activation, &source, None, "sb3-pth")
 }
 
 /// Whether a checkpoint's tensor names are an SB3 policy's.
 pub fn looks_like_sb3(names: &[&str]) -> bool {
-    names.iter().any(|n| n.starts_with("mlp_extractor.") || n.starts_with("action_net.") || n.starts_with("actor.latent_pi.") || n.starts_with("actor.mu."))
+    names
+        .iter()
+        .any(|n| n.starts_with("mlp_extractor.") || n.starts_with("action_net.") || n.starts_with("actor.latent_pi.") || n.starts_with("actor.mu."))
 }
 
 /// Checks the actor's declared shapes against the limits, then copies them out.
@@ -327,7 +327,14 @@ fn build(
         }
     };
     let mut metadata = BTreeMap::new();
-    metadata.insert("algorithm_family".into(), match family { Family::ActorCritic => "ppo/a2c", Family::Sac => "sac" }.into());
+    metadata.insert(
+        "algorithm_family".into(),
+        match family {
+            Family::ActorCritic => "ppo/a2c",
+            Family::Sac => "sac",
+        }
+        .into(),
+    );
     let model = PolicyModel {
         layers,
         activation,

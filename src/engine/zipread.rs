@@ -66,11 +66,7 @@ fn find_directory(b: &[u8]) -> Result<Directory> {
         .rev()
         .find(|&i| b.len() >= 22 && u32_at(b, i).ok() == Some(EOCD_SIG))
         .ok_or_else(|| bad("no end-of-central-directory record"))?;
-    let mut dir = Directory {
-        entries: u16_at(b, eocd + 10)? as usize,
-        size: u32_at(b, eocd + 12)? as usize,
-        offset: u32_at(b, eocd + 16)? as usize,
-    };
+    let mut dir = Directory { entries: u16_at(b, eocd + 10)? as usize, size: u32_at(b, eocd + 12)? as usize, offset: u32_at(b, eocd + 16)? as usize };
     let zip64 = dir.entries == 0xFFFF || dir.size == 0xFFFF_FFFF || dir.offset == 0xFFFF_FFFF;
     if zip64 && eocd >= 20 && u32_at(b, eocd - 20)? == EOCD64_LOCATOR_SIG {
         let at = to_usize(u64_at(b, eocd - 20 + 8)?)?;

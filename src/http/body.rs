@@ -67,12 +67,8 @@ pub struct Received {
 }
 
 fn too_large(limit: usize) -> ApiError {
-    let mut e = ApiError::new(
-        StatusCode::PAYLOAD_TOO_LARGE,
-        "body_too_large",
-        format!("the request body exceeds the limit of {limit} bytes"),
-        Some("body"),
-    );
+    let mut e =
+        ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", format!("the request body exceeds the limit of {limit} bytes"), Some("body"));
     e.close = true;
     e
 }
@@ -137,7 +133,8 @@ async fn collect(budget: &BodyBudget, reservation: &mut OwnedSemaphorePermit, bo
     let mut buf = bytes::BytesMut::new();
     let mut reserved = 0u64;
     while let Some(frame) = body.frame().await {
-        let frame = frame.map_err(|_| Some(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body could not be read", Some("body"))))?;
+        let frame =
+            frame.map_err(|_| Some(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body could not be read", Some("body"))))?;
         if let Some(d) = frame.data_ref() {
             if buf.len() + d.len() > limit {
                 return Err(None);

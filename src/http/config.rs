@@ -154,10 +154,7 @@ impl ServeConfig {
         if let Some(k) = &self.api_key {
             // An empty key would silently mean "no key": refuse to start instead.
             if k.trim().is_empty() {
-                return Err(Error::invalid(
-                    "--api-key",
-                    "is empty (RLATTACK_API_KEY set to nothing?); give a key, or unset it to run without one",
-                ));
+                return Err(Error::invalid("--api-key", "is empty (RLATTACK_API_KEY set to nothing?); give a key, or unset it to run without one"));
             }
             // Compared with the trimmed token of the request: trim it here the same way.
             return Ok(Some(k.trim().to_string()));
@@ -165,8 +162,8 @@ impl ServeConfig {
         match &self.api_key_file {
             None => Ok(None),
             Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .map_err(|e| Error::invalid("--api-key-file", format!("cannot read {}: {}", p.display(), e.kind())))?;
+                let text =
+                    std::fs::read_to_string(p).map_err(|e| Error::invalid("--api-key-file", format!("cannot read {}: {}", p.display(), e.kind())))?;
                 let key = text.lines().next().unwrap_or("").trim().to_string();
                 if key.is_empty() {
                     return Err(Error::invalid("--api-key-file", "the file's first line is empty"));
@@ -227,11 +224,7 @@ impl ServeConfig {
     pub fn registry_limits(&self) -> RegistryLimits {
         RegistryLimits {
             max_policies: self.max_policies,
-            load: LoadLimits {
-                max_layers: self.max_layers,
-                max_params: self.max_policy_params,
-                max_memory_bytes: self.max_policy_memory,
-            },
+            load: LoadLimits { max_layers: self.max_layers, max_params: self.max_policy_params, max_memory_bytes: self.max_policy_memory },
         }
     }
 

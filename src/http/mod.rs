@@ -261,9 +261,8 @@ pub fn serve_blocking(config: ServeConfig) -> Result<()> {
         .build()
         .map_err(|e| Error::internal(format!("tokio runtime: {e}")))?;
     rt.block_on(async move {
-        let listener = tokio::net::TcpListener::bind(&addr)
-            .await
-            .map_err(|e| Error::invalid("--host/--port", format!("cannot bind {addr}: {}", e.kind())))?;
+        let listener =
+            tokio::net::TcpListener::bind(&addr).await.map_err(|e| Error::invalid("--host/--port", format!("cannot bind {addr}: {}", e.kind())))?;
         let local = listener.local_addr().map_err(|e| Error::internal(e.to_string()))?;
         {
             use std::io::Write;

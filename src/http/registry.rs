@@ -5,8 +5,8 @@
 //! registry exactly as it was. Requests hold an `Arc` to the entry they resolved, so a policy
 //! deleted or replaced mid-request finishes on the version it started with.
 
-use crate::engine::model::{Activation, Head, LogStd, PolicyModel};
 use crate::engine::loader::{self, LoadLimits};
+use crate::engine::model::{Activation, Head, LogStd, PolicyModel};
 use crate::engine::LoadedPolicy;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -224,11 +224,7 @@ impl Registry {
 
     /// The entry a path names (`GET/DELETE /v1/policies/{id}`): 404 when absent.
     pub fn get(&self, id: &str) -> Result<Arc<PolicyEntry>> {
-        self.map
-            .read()
-            .ok()
-            .and_then(|m| m.get(id).cloned())
-            .ok_or_else(|| Error::PolicyNotFound { id: id.to_string() })
+        self.map.read().ok().and_then(|m| m.get(id).cloned()).ok_or_else(|| Error::PolicyNotFound { id: id.to_string() })
     }
 
     /// The policy a request body names: the `policy` field, or the only policy when exactly one is
@@ -246,11 +242,7 @@ impl Registry {
             None if map.len() == 1 => Ok(map.values().next().cloned().expect("one entry")),
             None => Err(Error::invalid(
                 "policy",
-                format!(
-                    "is required when the service holds {} policies (loaded: {})",
-                    map.len(),
-                    map.keys().cloned().collect::<Vec<_>>().join(", ")
-                ),
+                format!("is required when the service holds {} policies (loaded: {})", map.len(), map.keys().cloned().collect::<Vec<_>>().join(", ")),
             )),
         }
     }
@@ -265,10 +257,7 @@ impl Registry {
         if !replaces && map.len() >= self.limits.max_policies {
             return Err(Error::LimitExceeded {
                 field: "max_policies".into(),
-                message: format!(
-                    "the service holds {} policies, its limit (--max-policies); delete one first",
-                    self.limits.max_policies
-                ),
+                message: format!("the service holds {} policies, its limit (--max-policies); delete one first", self.limits.max_policies),
             });
         }
         let others: u64 = map.iter().filter(|(k, _)| k.as_str() != id).map(|(_, e)| e.resident_bytes).sum();
@@ -299,7 +288,10 @@ impl Registry {
         if others + entry.resident_bytes > limit {
             return Err(Error::LimitExceeded {
                 field: "max_policy_memory".into(),
-                message: format!("the policy would take about {} bytes and the others {others}; over {limit} (--max-policy-memory)", entry.resident_bytes),
+                message: format!(
+                    "the policy would take about {} bytes and the others {others}; over {limit} (--max-policy-memory)",
+                    entry.resident_bytes
+                ),
             });
         }
         map.insert(id.to_string(), Arc::new(entry));
@@ -315,8 +307,7 @@ impl Registry {
     /// `<stem>.vecnormalize.pkl` beside it attached). Any file that does not load stops the start,
     /// naming the file.
     pub fn load_dir(&self, dir: &Path) -> Result<usize> {
-        let rd = std::fs::read_dir(dir)
-            .map_err(|e| Error::invalid("--policy-dir", format!("cannot read {}: {}", dir.display(), e.kind())))?;
+        let rd = std::fs::read_dir(dir).map_err(|e| Error::invalid("--policy-dir", format!("cannot read {}: {}", dir.display(), e.kind())))?;
         let mut paths: Vec<_> = rd
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.is_file())

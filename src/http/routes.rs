@@ -271,8 +271,7 @@ pub async fn put_policy(
         Ok(a) => a,
         Err(e) => return Err(body::drained(e, &mut body).await),
     };
-    let body::Received { bytes, reservation } =
-        body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
+    let body::Received { bytes, reservation } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
     if bytes.is_empty() {
         return Err(ApiError::from(crate::Error::format("the upload is empty")));
@@ -335,8 +334,7 @@ pub async fn put_normalizer(State(st): State<AppState>, Path(id): Path<String>, 
     if let Err(e) = st.registry.get(&id) {
         return Err(body::drained(e.into(), &mut body).await);
     }
-    let body::Received { bytes, reservation } =
-        body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
+    let body::Received { bytes, reservation } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
     let (id2, state) = (id.clone(), st.clone());
     let info = st
@@ -490,8 +488,8 @@ pub async fn get_openapi(State(st): State<AppState>) -> Response {
 /// new one instead of writing its next request into a closed socket.
 pub async fn close_after_errors(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
     let h = req.headers();
-    let has_body = h.contains_key(header::TRANSFER_ENCODING)
-        || h.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).is_some_and(|v| v.trim() != "0");
+    let has_body =
+        h.contains_key(header::TRANSFER_ENCODING) || h.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).is_some_and(|v| v.trim() != "0");
     let mut resp = next.run(req).await;
     if has_body && (resp.status().is_client_error() || resp.status().is_server_error()) {
         resp.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));

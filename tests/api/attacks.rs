@@ -17,12 +17,7 @@ fn rows_of(obs: &[f32], d: usize) -> Vec<Vec<f64>> {
 
 fn request(attack: &str, obs: &[f32], d: usize) -> AttackRequest {
     let kind = AttackKind::parse(attack).unwrap();
-    AttackRequest {
-        observations: rows_of(obs, d),
-        attack: attack.into(),
-        iterations: kind.iterative().then_some(12),
-        ..Default::default()
-    }
+    AttackRequest { observations: rows_of(obs, d), attack: attack.into(), iterations: kind.iterative().then_some(12), ..Default::default() }
 }
 
 fn attack(p: &LoadedPolicy, req: &AttackRequest, threads: usize) -> rlattack::engine::request::AttackResponse {
@@ -127,9 +122,7 @@ fn same_seed_same_bytes_and_seed_matters() {
         req.seed = Some(42);
         let a = attack(&p, &req, 1);
         let b = attack(&p, &req, 2);
-        let bytes = |r: &rlattack::engine::request::AttackResponse| {
-            serde_json::to_string(&(&r.adversarial_observations, &r.diagnostics)).unwrap()
-        };
+        let bytes = |r: &rlattack::engine::request::AttackResponse| serde_json::to_string(&(&r.adversarial_observations, &r.diagnostics)).unwrap();
         assert_eq!(bytes(&a), bytes(&b), "{name}: same request, different bytes");
         if matches!(name, "random" | "pgd" | "eotpgd" | "tpgd" | "dapgd") {
             req.seed = Some(43);

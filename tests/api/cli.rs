@@ -339,8 +339,20 @@ fn bench_reports_each_batch() {
     let dir = TempDir::new("bench");
     let f = init_policy(&dir);
     let out = rlattack(&[
-        "bench", "--policy", p(&f), "--attack", "dapgd", "--iterations", "5", "--batch", "1,3", "--min-seconds", "0.05", "--json",
-        "--threads", "1",
+        "bench",
+        "--policy",
+        p(&f),
+        "--attack",
+        "dapgd",
+        "--iterations",
+        "5",
+        "--batch",
+        "1,3",
+        "--min-seconds",
+        "0.05",
+        "--json",
+        "--threads",
+        "1",
     ]);
     ok(&out, "bench");
     let v: Value = serde_json::from_slice(&out.stdout).expect("bench --json prints JSON");

@@ -30,16 +30,19 @@ pub fn architectures() -> Vec<(&'static str, PolicyModel)> {
         ("tanh gaussian, state-independent std", init_policy(&spec(7, &[16, 12], 3))),
         ("relu gaussian", init_policy(&InitSpec { activation: Activation::Relu, ..spec(7, &[16, 12], 3) })),
         ("state-dependent std", init_policy(&InitSpec { state_dependent_std: true, ..spec(7, &[16, 12], 3) })),
-        ("squashed with bounds", init_policy(&InitSpec {
-            squash: true,
-            state_dependent_std: true,
-            action_bounds: Some((vec![-2.0, -1.0, 0.0], vec![2.0, 1.0, 3.0])),
-            ..spec(7, &[16], 3)
-        })),
-        ("normalizer", init_policy(&InitSpec {
-            normalizer: Some(((0..7).map(|i| 0.5 + 0.3 * i as f32).collect(), Some(5.0))),
-            ..spec(7, &[16, 12], 3)
-        })),
+        (
+            "squashed with bounds",
+            init_policy(&InitSpec {
+                squash: true,
+                state_dependent_std: true,
+                action_bounds: Some((vec![-2.0, -1.0, 0.0], vec![2.0, 1.0, 3.0])),
+                ..spec(7, &[16], 3)
+            }),
+        ),
+        (
+            "normalizer",
+            init_policy(&InitSpec { normalizer: Some(((0..7).map(|i| 0.5 + 0.3 * i as f32).collect(), Some(5.0))), ..spec(7, &[16, 12], 3) }),
+        ),
         ("categorical", init_policy(&InitSpec { categorical: true, ..spec(7, &[16, 12], 4) })),
         ("no hidden layer", init_policy(&spec(5, &[], 2))),
         ("wide and deep", init_policy(&spec(70, &[80, 40, 33], 2))),

@@ -171,7 +171,11 @@ fn gaussian_divergence_gradients_match_finite_differences() {
 }
 
 fn noise_for(div: Divergence, noise: &[f32]) -> Vec<f32> {
-    if div == Divergence::Js { noise.to_vec() } else { vec![] }
+    if div == Divergence::Js {
+        noise.to_vec()
+    } else {
+        vec![]
+    }
 }
 
 #[test]

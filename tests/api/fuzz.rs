@@ -44,7 +44,13 @@ fn root() -> PathBuf {
 fn regressions(target: &str) -> Vec<Vec<u8>> {
     let dir = root().join("tests/fuzz-regressions").join(target);
     let mut out: Vec<(PathBuf, Vec<u8>)> = std::fs::read_dir(&dir)
-        .map(|rd| rd.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "bin")).map(|p| (p.clone(), std::fs::read(&p).unwrap())).collect())
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|x| x == "bin"))
+                .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+                .collect()
+        })
         .unwrap_or_default();
     out.sort();
     out.into_iter().map(|(_, b)| b).collect()
@@ -129,7 +135,12 @@ fn fuzz(target: &str, seeds: Vec<Vec<u8>>, mutant: Mutant, check: Check) {
             let hash = input.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &c| (h ^ c as u64).wrapping_mul(0x100_0000_01b3));
             let path = dir.join(format!("{target}-{hash:016x}.bin"));
             std::fs::write(&path, input).unwrap();
-            panic!("fuzz target {target}: {} on an input of {} bytes, saved to {}", if slow { "slow input" } else { "panic" }, input.len(), path.display());
+            panic!(
+                "fuzz target {target}: {} on an input of {} bytes, saved to {}",
+                if slow { "slow input" } else { "panic" },
+                input.len(),
+                path.display()
+            );
         }
     };
     for input in regressions(target).iter().chain(&seeds) {
@@ -192,7 +203,8 @@ fn pickle_seeds() -> Vec<Vec<u8>> {
 #[test]
 fn fuzz_vecnormalize_reader() {
     let dir = root().join("tests/fixtures/sb3");
-    let seeds: Vec<Vec<u8>> = ["vecnormalize.pkl", "vecnormalize_p5.pkl", "vecnormalize_p2.pkl"].iter().map(|n| std::fs::read(dir.join(n)).unwrap()).collect();
+    let seeds: Vec<Vec<u8>> =
+        ["vecnormalize.pkl", "vecnormalize_p5.pkl", "vecnormalize_p2.pkl"].iter().map(|n| std::fs::read(dir.join(n)).unwrap()).collect();
     let check = |input: &[u8]| match rlattack::engine::sb3::read_vecnormalize(input) {
         Ok(n) => {
             assert!(n.mean.iter().all(|m| m.is_finite()) && n.std.iter().all(|s| s.is_finite() && *s > 0.0), "{n:?}");

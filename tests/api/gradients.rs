@@ -68,8 +68,7 @@ fn input_gradients_match_finite_differences() {
                 let (mut a, mut b) = (obs.clone(), obs.clone());
                 a[k] += h;
                 b[k] -= h;
-                let fd = (functional(&net.forward(&a, rows).unwrap(), sd) - functional(&net.forward(&b, rows).unwrap(), sd))
-                    / (a[k] - b[k]) as f64;
+                let fd = (functional(&net.forward(&a, rows).unwrap(), sd) - functional(&net.forward(&b, rows).unwrap(), sd)) / (a[k] - b[k]) as f64;
                 worst = worst.max((fd - grad[k] as f64).abs());
                 scale = scale.max(fd.abs());
             }
@@ -94,10 +93,7 @@ fn dapgd_objective_gradient_matches_finite_differences() {
         let clean = p.fused.forward(&x0, 1).unwrap();
         let objective = |s: &[f32]| {
             let q = p.fused.forward(s, 1).unwrap();
-            gauss_bhattacharyya(
-                Gauss { mean: &clean.primary, log_std: &clean.log_std },
-                Gauss { mean: &q.primary, log_std: &q.log_std },
-            )
+            gauss_bhattacharyya(Gauss { mean: &clean.primary, log_std: &clean.log_std }, Gauss { mean: &q.primary, log_std: &q.log_std })
         };
         let mut grad = vec![0.0; d];
         let mut up = |q: &DistBatch, g: &mut DistBatch| {

@@ -96,7 +96,9 @@ impl Proc {
 
     /// Files the server left in its TMPDIR.
     fn tmp_files(&self) -> Vec<String> {
-        std::fs::read_dir(&self.tmp).map(|rd| rd.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect()).unwrap_or_default()
+        std::fs::read_dir(&self.tmp)
+            .map(|rd| rd.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect())
+            .unwrap_or_default()
     }
 
     fn sigterm(&self) {
@@ -210,8 +212,7 @@ fn omnisafe_groups(edit: impl Fn(&str, &mut Vec<f32>)) -> Vec<(&'static str, Ten
         ("mean.2.bias", vec![2], vec![0.0; 2]),
         ("log_std", vec![2], vec![-0.5; 2]),
     ];
-    let mut norm: Tensors =
-        vec![("_mean", vec![3], vec![0.1, 0.2, 0.3]), ("_std", vec![3], vec![1.0, 2.0, 0.5]), ("_clip", vec![1], vec![5.0])];
+    let mut norm: Tensors = vec![("_mean", vec![3], vec![0.1, 0.2, 0.3]), ("_std", vec![3], vec![1.0, 2.0, 0.5]), ("_clip", vec![1], vec![5.0])];
     for (name, _, v) in pi.iter_mut() {
         edit(&format!("pi.{name}"), v);
     }
@@ -252,7 +253,10 @@ fn declared_tensor_sizes_are_checked_before_allocation() {
     assert!(e["error"].as_str().unwrap().contains("10000100000"), "{e}");
 
     // Under the limits but over the storage: named, with both sizes.
-    let lying = torch_zip(&[("", vec![("mean.0.weight", vec![1000, 1000], vec![1.0, 2.0]), ("mean.0.bias", vec![1000], vec![0.0]), ("log_std", vec![1000], vec![0.0])])]);
+    let lying = torch_zip(&[(
+        "",
+        vec![("mean.0.weight", vec![1000, 1000], vec![1.0, 2.0]), ("mean.0.bias", vec![1000], vec![0.0]), ("log_std", vec![1000], vec![0.0])],
+    )]);
     let a = upload(&p.server, "lying", &lying);
     let e = a.error(422, "policy_format");
     let msg = e["error"].as_str().unwrap();
@@ -341,7 +345,11 @@ fn deep_networks_are_refused_or_fit_the_stack() {
     assert_eq!(e["field"], "max_layers", "{e}");
     let a = upload(&p.server, "deep", &policy_bytes(&deep_policy(1024)));
     assert_eq!(a.status, 201, "{}", a.text);
-    let a = post_json(&p.server, "/v1/attack", &json!({"policy": "deep", "observations": [[0.3], [-0.2]], "attack": "dapgd", "iterations": 3, "backend": "candle"}));
+    let a = post_json(
+        &p.server,
+        "/v1/attack",
+        &json!({"policy": "deep", "observations": [[0.3], [-0.2]], "attack": "dapgd", "iterations": 3, "backend": "candle"}),
+    );
     assert_eq!(a.status, 200, "{}", a.text);
     assert_alive_and_same(&mut p, &before);
     // The default is 64.
@@ -454,7 +462,10 @@ fn policy_count_and_memory_are_capped() {
 fn deadlines_stop_act_divergence_and_diagnostics() {
     let wide = init_policy(&InitSpec { seed: 2, ..common::spec(64, &[2048, 2048], 2) });
     let paper = common::paper_policy();
-    let s = TestServer::start(&[("wide", &wide), ("paper", &paper)], &["--workers", "1", "--request-timeout", "0.5", "--max-rows", "16384", "--max-body-bytes", "64000000"]);
+    let s = TestServer::start(
+        &[("wide", &wide), ("paper", &paper)],
+        &["--workers", "1", "--request-timeout", "0.5", "--max-rows", "16384", "--max-body-bytes", "64000000"],
+    );
     let slow: Vec<(&str, Value)> = vec![
         ("/v1/act", json!({"policy": "wide", "observations": rows(16384, 64, 1)})),
         ("/v1/divergence", json!({"policy": "paper", "p_observations": rows(1000, 60, 1), "q_observations": rows(1000, 60, 2), "js_samples": 20000})),
@@ -467,7 +478,12 @@ fn deadlines_stop_act_divergence_and_diagnostics() {
         let tiny = Instant::now();
         let b = post_json(&s, "/v1/act", &json!({"policy": "paper", "observations": rows(1, 60, 1)}));
         assert_eq!(b.status, 200, "{path}: the next request: {}", b.text);
-        assert!(tiny.elapsed() < Duration::from_millis(400), "{path}: the worker was still busy: next request took {:?} (slow one {:?})", tiny.elapsed(), t.elapsed());
+        assert!(
+            tiny.elapsed() < Duration::from_millis(400),
+            "{path}: the worker was still busy: next request took {:?} (slow one {:?})",
+            tiny.elapsed(),
+            t.elapsed()
+        );
     }
 }
 
@@ -495,7 +511,8 @@ fn closed_within(mut sock: TcpStream, limit: Duration) -> Option<Duration> {
 #[test]
 fn slow_and_silent_connections_are_timed_out_and_capped() {
     let paper = common::paper_policy();
-    let p = Proc::start_with(&[("paper", &paper)], &["--header-read-timeout", "1", "--body-read-timeout", "1", "--max-connections", "100"], Some(256));
+    let p =
+        Proc::start_with(&[("paper", &paper)], &["--header-read-timeout", "1", "--body-read-timeout", "1", "--max-connections", "100"], Some(256));
     let addr = p.server.addr;
     // Silent, slowloris, idle after one request.
     let silent: Vec<TcpStream> = (0..20).map(|_| TcpStream::connect(addr).unwrap()).collect();
@@ -579,7 +596,18 @@ fn bodies_are_budgeted_and_parsed_behind_admission() {
     let paper = common::paper_policy();
     let p = Proc::start(
         &[("paper", &paper)],
-        &["--workers", "1", "--max-concurrent", "1", "--max-body-memory", "20000000", "--max-body-bytes", "16777216", "--max-upload-bytes", "16777216"],
+        &[
+            "--workers",
+            "1",
+            "--max-concurrent",
+            "1",
+            "--max-body-memory",
+            "20000000",
+            "--max-body-bytes",
+            "16777216",
+            "--max-upload-bytes",
+            "16777216",
+        ],
     );
     let s = &p.server;
     // Slow bodies (more of them than engine slots) do not block the engine, and declaring a size
@@ -660,10 +688,12 @@ fn ready_is_a_lookup() {
     assert_eq!(get(&p.server, "/ready").status, 200);
     let threads = p.status("Threads");
     let url = p.server.url("/ready");
-    let callers: Vec<_> = (0..64).map(|_| {
-        let url = url.clone();
-        std::thread::spawn(move || to_answer(agent().get(&url).call()))
-    }).collect();
+    let callers: Vec<_> = (0..64)
+        .map(|_| {
+            let url = url.clone();
+            std::thread::spawn(move || to_answer(agent().get(&url).call()))
+        })
+        .collect();
     for c in callers {
         let a = c.join().unwrap();
         assert_eq!(a.status, 200, "{}", a.text);
@@ -768,7 +798,19 @@ fn review_findings_in_pickles_are_refused() {
     binunicode(&mut cyc, "mean.0.weight");
     cyc.extend_from_slice(b"ctorch._utils\n_rebuild_parameter\n]q\x00(h\x00tRq\x010h\x00h\x01a0h\x01u.");
     cases.push(("parameter cycle", zip_stored(&[("archive/data.pkl", &cyc), ("archive/version", b"3\n")])));
-    cases.push(("zero dimension", torch_zip(&[("", vec![("mean.0.weight", vec![0, 1_000_000_000], vec![]), ("mean.0.bias", vec![0], vec![]), ("mean.1.weight", vec![2, 0], vec![]), ("mean.1.bias", vec![2], vec![0.0, 0.0]), ("log_std", vec![2], vec![0.0, 0.0])])])));
+    cases.push((
+        "zero dimension",
+        torch_zip(&[(
+            "",
+            vec![
+                ("mean.0.weight", vec![0, 1_000_000_000], vec![]),
+                ("mean.0.bias", vec![0], vec![]),
+                ("mean.1.weight", vec![2, 0], vec![]),
+                ("mean.1.bias", vec![2], vec![0.0, 0.0]),
+                ("log_std", vec![2], vec![0.0, 0.0]),
+            ],
+        )]),
+    ));
     // A long memoised string, then STACK_GLOBAL of it again and again.
     let mut sg = vec![0x80, 0x04, b'X'];
     sg.extend_from_slice(&(4u32 << 20).to_le_bytes());
@@ -834,7 +876,8 @@ fn declared_but_unsent_bodies_hold_no_budget() {
     assert_eq!(a.status, 200, "{}", a.text);
     drop(idle);
     // The budget must hold the largest single body.
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_rlattack")).args(["serve", "--port", "0", "--max-body-memory", "1000000"]).output().unwrap();
+    let out =
+        std::process::Command::new(env!("CARGO_BIN_EXE_rlattack")).args(["serve", "--port", "0", "--max-body-memory", "1000000"]).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--max-body-memory"));
 }
 
@@ -865,6 +908,9 @@ fn replace_if_current_does_not_undo_a_concurrent_change() {
     let now = reg.get("p").unwrap();
     assert!(reg.replace_if_current(&now, entry_from_model("p", "upload", b, b"b").unwrap()).unwrap());
     reg.remove("p").unwrap();
-    assert!(!reg.replace_if_current(&now, entry_from_model("p", "upload", common::paper_policy(), b"a").unwrap()).unwrap(), "a deleted policy is not brought back");
+    assert!(
+        !reg.replace_if_current(&now, entry_from_model("p", "upload", common::paper_policy(), b"a").unwrap()).unwrap(),
+        "a deleted policy is not brought back"
+    );
     assert!(reg.get("p").is_err());
 }

@@ -129,21 +129,14 @@ impl Answer {
 }
 
 pub(crate) fn agent() -> ureq::Agent {
-    let config = ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .timeout_global(Some(Duration::from_secs(120)))
-        .build();
+    let config = ureq::Agent::config_builder().http_status_as_error(false).timeout_global(Some(Duration::from_secs(120))).build();
     ureq::Agent::new_with_config(config)
 }
 
 pub(crate) fn to_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Answer {
     let mut r = r.expect("the server answers");
     let status = r.status().as_u16();
-    let headers = r
-        .headers()
-        .iter()
-        .map(|(k, v)| (k.as_str().to_ascii_lowercase(), v.to_str().unwrap_or("").to_string()))
-        .collect();
+    let headers = r.headers().iter().map(|(k, v)| (k.as_str().to_ascii_lowercase(), v.to_str().unwrap_or("").to_string())).collect();
     let text = r.body_mut().with_config().limit(200 << 20).read_to_string().unwrap_or_default();
     Answer { status, headers, text }
 }
@@ -196,9 +189,7 @@ pub(crate) fn heavy_attack(policy: &str) -> Value {
 
 pub(crate) fn metric(s: &TestServer, name_and_labels: &str) -> Option<f64> {
     let text = get(s, "/metrics").text;
-    text.lines()
-        .filter(|l| !l.starts_with('#'))
-        .find_map(|l| l.strip_prefix(name_and_labels).and_then(|rest| rest.trim().parse::<f64>().ok()))
+    text.lines().filter(|l| !l.starts_with('#')).find_map(|l| l.strip_prefix(name_and_labels).and_then(|rest| rest.trim().parse::<f64>().ok()))
 }
 
 pub(crate) fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
@@ -212,12 +203,7 @@ pub(crate) fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> b
 /// Sends a request on a raw socket and returns the socket without reading the answer.
 pub(crate) fn send_raw(addr: SocketAddr, method: &str, path: &str, body: &str) -> TcpStream {
     let mut s = TcpStream::connect(addr).unwrap();
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: test\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
-        body.len()
-    )
-    .unwrap();
+    write!(s, "{method} {path} HTTP/1.1\r\nHost: test\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len()).unwrap();
     s.flush().unwrap();
     s
 }
@@ -273,8 +259,12 @@ fn every_endpoint_answers_and_the_engine_endpoints_agree() {
 
     // Attack with actions.
     let obs = rows(3, 60, 11);
-    let a = post_json(&s, "/v1/attack", &json!({"policy": "paper", "observations": obs, "attack": "dapgd",
-        "epsilon": 0.05, "iterations": 30, "include_actions": true}));
+    let a = post_json(
+        &s,
+        "/v1/attack",
+        &json!({"policy": "paper", "observations": obs, "attack": "dapgd",
+        "epsilon": 0.05, "iterations": 30, "include_actions": true}),
+    );
     assert_eq!(a.status, 200, "{}", a.text);
     let a = a.json();
     assert_eq!(a["policy"], "paper");
@@ -392,7 +382,10 @@ fn the_policy_field_defaults_only_when_unambiguous() {
 fn error_classes_name_the_field_and_rule() {
     let small = small_policy(1);
     let paper = common::paper_policy();
-    let s = TestServer::start(&[("small", &small), ("paper", &paper)], &["--max-rows", "8", "--max-iterations", "500", "--max-work", "2000", "--max-body-bytes", "4096"]);
+    let s = TestServer::start(
+        &[("small", &small), ("paper", &paper)],
+        &["--max-rows", "8", "--max-iterations", "500", "--max-work", "2000", "--max-body-bytes", "4096"],
+    );
     let ok_obs = rows(2, 7, 1);
     let attack = |extra: Value| {
         let mut v = json!({"policy": "small", "observations": ok_obs, "attack": "dapgd"});
@@ -413,8 +406,8 @@ fn error_classes_name_the_field_and_rule() {
     assert!(e["error"].as_str().unwrap().contains("epsilonn"));
     let e = post_json(&s, "/v1/attack", &json!({"policy": "small", "observations": ok_obs})).error(400, "invalid_json");
     assert_eq!(e["field"], "attack");
-    let e = post_raw(&s, "/v1/attack", Some("application/json"),
-        br#"{"policy":"small","observations":[[1e400,0,0,0,0,0,0]],"attack":"fgsm"}"#, &[]).error(400, "invalid_json");
+    let e = post_raw(&s, "/v1/attack", Some("application/json"), br#"{"policy":"small","observations":[[1e400,0,0,0,0,0,0]],"attack":"fgsm"}"#, &[])
+        .error(400, "invalid_json");
     assert!(e["field"].as_str().unwrap().starts_with("observations"), "{e}");
     post_raw(&s, "/v1/attack", Some("application/json"), b"", &[]).error(400, "invalid_json");
     let e = post_json(&s, "/v1/act", &json!({"policy": "small", "observations": [[1, 2, 3, 4, 5, 6, null]]})).error(400, "invalid_json");
@@ -425,7 +418,17 @@ fn error_classes_name_the_field_and_rule() {
     post_raw(&s, "/v1/attack", None, b"{}", &[]).error(415, "unsupported_media_type");
     post_raw(&s, "/v1/divergence", Some("application/x-www-form-urlencoded"), b"a=1", &[]).error(415, "unsupported_media_type");
     // Parameters on the content type are fine.
-    assert_eq!(post_raw(&s, "/v1/act", Some("application/json; charset=utf-8"), json!({"policy": "small", "observations": ok_obs}).to_string().as_bytes(), &[]).status, 200);
+    assert_eq!(
+        post_raw(
+            &s,
+            "/v1/act",
+            Some("application/json; charset=utf-8"),
+            json!({"policy": "small", "observations": ok_obs}).to_string().as_bytes(),
+            &[]
+        )
+        .status,
+        200
+    );
 
     // 422: rules.
     let e = attack(json!({"attack": "dapgdd"})).error(422, "unknown_name");
@@ -457,11 +460,14 @@ fn error_classes_name_the_field_and_rule() {
     assert_eq!(e["field"], "mode");
     let e = post_json(&s, "/v1/act", &json!({"policy": "small", "observations": ok_obs, "seed": 1})).error(422, "invalid_input");
     assert_eq!(e["field"], "seed");
-    let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": rows(1, 7, 2)})).error(422, "invalid_input");
+    let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": rows(1, 7, 2)}))
+        .error(422, "invalid_input");
     assert_eq!(e["field"], "q_observations");
-    let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": [vec![0.0; 7], vec![0.0; 8]]})).error(422, "invalid_input");
+    let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": [vec![0.0; 7], vec![0.0; 8]]}))
+        .error(422, "invalid_input");
     assert_eq!(e["field"], "q_observations[1]");
-    let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": ok_obs, "js_samples": 1_000_000})).error(422, "invalid_input");
+    let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": ok_obs, "js_samples": 1_000_000}))
+        .error(422, "invalid_input");
     assert_eq!(e["field"], "js_samples");
     get(&s, "/v1/policies/bad%20id").error(422, "invalid_input");
 
@@ -480,7 +486,8 @@ fn error_classes_name_the_field_and_rule() {
     let e = attack(json!({"js_samples": 1001})).error(413, "limit_exceeded");
     assert_eq!(e["field"], "js_samples");
     assert_eq!(attack(json!({"observations": rows(5, 7, 1), "js_samples": 0})).status, 200, "js_samples 0 costs nothing");
-    let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": ok_obs, "js_samples": 1001})).error(413, "limit_exceeded");
+    let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": ok_obs, "js_samples": 1001}))
+        .error(413, "limit_exceeded");
     assert_eq!(e["field"], "js_samples");
 
     // 404 and 405.
@@ -514,7 +521,10 @@ fn every_documented_status_is_produced() {
     let small = small_policy(1);
     let paper = common::paper_policy();
     // One worker, one admission slot: a heavy attack in flight makes every other engine call 429.
-    let s = TestServer::start(&[("small", &small), ("paper", &paper)], &["--workers", "1", "--max-concurrent", "1", "--max-body-bytes", "20000000", "--max-upload-bytes", "4096", "--max-rows", "1024"]);
+    let s = TestServer::start(
+        &[("small", &small), ("paper", &paper)],
+        &["--workers", "1", "--max-concurrent", "1", "--max-body-bytes", "20000000", "--max-upload-bytes", "4096", "--max-rows", "1024"],
+    );
     let ok = rows(2, 7, 1);
     let att = |body: Value| post_json(&s, "/v1/attack", &body);
     for (m, p, a) in [
@@ -523,8 +533,17 @@ fn every_documented_status_is_produced() {
         ("POST", "/v1/attack", att(json!({"policy": "small", "observations": rows(1025, 7, 1), "attack": "fgsm"}))),
         ("POST", "/v1/attack", post_raw(&s, "/v1/attack", Some("text/plain"), b"{}", &[])),
         ("POST", "/v1/attack", att(json!({"policy": "small", "observations": ok, "attack": "nope"}))),
-        ("POST", "/v1/attack", post_raw(&s, "/v1/attack", Some("application/json"),
-            json!({"policy": "small", "observations": ok, "attack": "fgsm"}).to_string().as_bytes(), &[("x-rlattack-test-fault", "panic")])),
+        (
+            "POST",
+            "/v1/attack",
+            post_raw(
+                &s,
+                "/v1/attack",
+                Some("application/json"),
+                json!({"policy": "small", "observations": ok, "attack": "fgsm"}).to_string().as_bytes(),
+                &[("x-rlattack-test-fault", "panic")],
+            ),
+        ),
         ("POST", "/v1/act", post_json(&s, "/v1/act", &json!({"policy": "small", "observations": ok}))),
         ("POST", "/v1/act", post_raw(&s, "/v1/act", Some("application/json"), b"[", &[])),
         ("POST", "/v1/act", post_json(&s, "/v1/act", &json!({"policy": "small", "observations": rows(1025, 7, 1)}))),
@@ -532,9 +551,17 @@ fn every_documented_status_is_produced() {
         ("POST", "/v1/act", post_json(&s, "/v1/act", &json!({"policy": "small", "observations": [[1.0]]}))),
         ("POST", "/v1/divergence", post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok, "q_observations": ok}))),
         ("POST", "/v1/divergence", post_raw(&s, "/v1/divergence", Some("application/json"), b"{\"p_observations\": 3}", &[])),
-        ("POST", "/v1/divergence", post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": rows(1025, 7, 1), "q_observations": ok}))),
+        (
+            "POST",
+            "/v1/divergence",
+            post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": rows(1025, 7, 1), "q_observations": ok})),
+        ),
         ("POST", "/v1/divergence", post_raw(&s, "/v1/divergence", None, b"{}", &[])),
-        ("POST", "/v1/divergence", post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok, "q_observations": [vec![0.0; 7]]}))),
+        (
+            "POST",
+            "/v1/divergence",
+            post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok, "q_observations": [vec![0.0; 7]]})),
+        ),
         ("GET", "/v1/attacks", get(&s, "/v1/attacks")),
         ("GET", "/v1/policies", get(&s, "/v1/policies")),
         ("GET", "/v1/policies/{id}", get(&s, "/v1/policies/small")),
@@ -607,7 +634,9 @@ fn every_documented_status_is_produced() {
     saw("GET", "/ready", &a);
     // Bodies that never finish: 408.
     let s = TestServer::start(&[("small", &small)], &["--body-read-timeout", "0.3"]);
-    for (method, path, template, ct) in [("POST", "/v1/attack", "/v1/attack", "application/json"), ("PUT", "/v1/policies/slow", "/v1/policies/{id}", "application/octet-stream")] {
+    for (method, path, template, ct) in
+        [("POST", "/v1/attack", "/v1/attack", "application/json"), ("PUT", "/v1/policies/slow", "/v1/policies/{id}", "application/octet-stream")]
+    {
         let mut sock = TcpStream::connect(s.addr).unwrap();
         write!(sock, "{method} {path} HTTP/1.1\r\nHost: x\r\nContent-Type: {ct}\r\nContent-Length: 100\r\n\r\n{{").unwrap();
         let mut text = String::new();
@@ -823,10 +852,7 @@ fn the_binary_refuses_a_bad_policy_file_at_start() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("broken.safetensors"), "{err}");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_rlattack"))
-        .args(["serve", "--port", "0", "--policy", "x"])
-        .output()
-        .unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_rlattack")).args(["serve", "--port", "0", "--policy", "x"]).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("ID=FILE"));
 }
@@ -850,7 +876,19 @@ fn openapi_json_is_committed_and_current() {
     assert_eq!(String::from_utf8(cli.stdout).unwrap(), generated);
     let spec: Value = serde_json::from_str(&generated).unwrap();
     assert!(spec["openapi"].as_str().unwrap().starts_with("3.1"));
-    for p in ["/v1/attack", "/v1/act", "/v1/divergence", "/v1/attacks", "/v1/policies", "/v1/policies/{id}", "/health", "/ready", "/info", "/metrics", "/openapi.json"] {
+    for p in [
+        "/v1/attack",
+        "/v1/act",
+        "/v1/divergence",
+        "/v1/attacks",
+        "/v1/policies",
+        "/v1/policies/{id}",
+        "/health",
+        "/ready",
+        "/info",
+        "/metrics",
+        "/openapi.json",
+    ] {
         assert!(spec["paths"][p].is_object(), "{p} documented");
     }
 }
@@ -926,8 +964,13 @@ fn schemas_match_real_requests_and_answers() {
         let a = post_json(&s, path, &ex);
         assert_eq!(a.status, 200, "{path} example: {}", a.text);
     }
-    let a = post_json(&s, "/v1/attack", &json!({"policy": "paper", "observations": rows(2, 60, 1), "attack": "difgsm",
-        "iterations": 3, "include_actions": true, "obs_low": -5.0, "obs_high": 5.0})).json();
+    let a = post_json(
+        &s,
+        "/v1/attack",
+        &json!({"policy": "paper", "observations": rows(2, 60, 1), "attack": "difgsm",
+        "iterations": 3, "include_actions": true, "obs_low": -5.0, "obs_high": 5.0}),
+    )
+    .json();
     check_against(&spec, "AttackResponse", &a, true);
     check_against(&spec, "Diagnostics", &a["diagnostics"], true);
     check_against(&spec, "ObservationDiagnostics", &a["diagnostics"]["per_observation"][0], true);
@@ -968,7 +1011,8 @@ fn the_kubernetes_deployment_runs_flags_the_server_accepts() {
     let config = ServeConfig::from_args(flags.clone()).unwrap_or_else(|e| panic!("{flags:?}: {e}"));
     config.validate().expect("the deployment's flag values are valid");
     let grace: f64 = text.lines().find_map(|l| l.trim().strip_prefix("terminationGracePeriodSeconds:")).unwrap().trim().parse().unwrap();
-    let pre_stop: f64 = text.lines().skip_while(|l| !l.contains("preStop:")).find_map(|l| l.trim().strip_prefix("seconds:")).unwrap().trim().parse().unwrap();
+    let pre_stop: f64 =
+        text.lines().skip_while(|l| !l.contains("preStop:")).find_map(|l| l.trim().strip_prefix("seconds:")).unwrap().trim().parse().unwrap();
     assert!(grace > config.shutdown_grace + pre_stop, "grace {grace} s ≤ drain {} s + preStop {pre_stop} s", config.shutdown_grace);
     // The eval Job's shards and completions agree.
     let job = std::fs::read_to_string(root.join("deploy/k8s/eval/eval-job.yaml")).unwrap();

@@ -159,20 +159,14 @@ fn st_file(entries: &[(&str, &[usize])], meta: Option<&[(&str, &str)]>) -> Vec<u
             (name.to_string(), shape.to_vec(), bytes)
         })
         .collect();
-    let views: Vec<(String, TensorView)> =
-        blobs.iter().map(|(n, s, b)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).unwrap())).collect();
+    let views: Vec<(String, TensorView)> = blobs.iter().map(|(n, s, b)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).unwrap())).collect();
     let meta = meta.map(|m| m.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<HashMap<_, _>>());
     safetensors::serialize(views, meta).expect("serialize")
 }
 
 /// A valid 4 → 3 → 2 gaussian policy's tensors.
-const BASE: [(&str, &[usize]); 5] = [
-    ("mean.0.weight", &[3, 4]),
-    ("mean.0.bias", &[3]),
-    ("mean.2.weight", &[2, 3]),
-    ("mean.2.bias", &[2]),
-    ("log_std", &[2]),
-];
+const BASE: [(&str, &[usize]); 5] =
+    [("mean.0.weight", &[3, 4]), ("mean.0.bias", &[3]), ("mean.2.weight", &[2, 3]), ("mean.2.bias", &[2]), ("log_std", &[2])];
 
 fn base_with(replace: &[(&str, &'static [usize])], drop: &[&str], add: &[(&'static str, &'static [usize])]) -> Vec<(&'static str, &'static [usize])> {
     let mut v: Vec<(&str, &[usize])> = BASE.iter().filter(|(n, _)| !drop.contains(n)).cloned().collect();
@@ -285,16 +279,10 @@ fn sb3_continuous_policy_uses_policy_net_and_action_net() {
     let vw: Vec<f32> = j["mlp_extractor.value_net.0.weight"].values.iter().map(|v| *v as f32).collect();
     assert_ne!(m.layers[0].weight, vw);
     match &m.head {
-        Head::Gaussian { log_std: LogStd::StateIndependent(v), squash: false, action_bounds: None } => {
-            assert_exact("log_std", v, &j["log_std"])
-        }
+        Head::Gaussian { log_std: LogStd::StateIndependent(v), squash: false, action_bounds: None } => assert_exact("log_std", v, &j["log_std"]),
         other => panic!("expected a plain state-independent gaussian head, got {other:?}"),
     }
-    let layers = vec![
-        ref_layer(&j, "mlp_extractor.policy_net.0."),
-        ref_layer(&j, "mlp_extractor.policy_net.2."),
-        ref_layer(&j, "action_net."),
-    ];
+    let layers = vec![ref_layer(&j, "mlp_extractor.policy_net.0."), ref_layer(&j, "mlp_extractor.policy_net.2."), ref_layer(&j, "action_net.")];
     let obs = test_observations(5);
     let want: Vec<Vec<f64>> = obs.iter().map(|x| ref_forward(&layers, None, x)).collect();
     check_forward(&m, &obs, &want, Some(j["log_std"].values.as_slice()));
@@ -310,11 +298,7 @@ fn sb3_discrete_policy_is_categorical() {
     assert_eq!(m.act_dim(), 3);
     assert_eq!((m.obs_dim(), m.hidden_sizes()), (5, vec![8, 8]));
     assert_dense_eq("action_net", &m.layers[2], &j["action_net.weight"], &j["action_net.bias"]);
-    let layers = vec![
-        ref_layer(&j, "mlp_extractor.policy_net.0."),
-        ref_layer(&j, "mlp_extractor.policy_net.2."),
-        ref_layer(&j, "action_net."),
-    ];
+    let layers = vec![ref_layer(&j, "mlp_extractor.policy_net.0."), ref_layer(&j, "mlp_extractor.policy_net.2."), ref_layer(&j, "action_net.")];
     let obs = test_observations(5);
     let want: Vec<Vec<f64>> = obs.iter().map(|x| ref_forward(&layers, None, x)).collect();
     check_forward(&m, &obs, &want, None);
@@ -601,12 +585,7 @@ fn zip_without_recognised_tensors_is_a_format_error() {
 
     let data: Vec<u8> = [1.0f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect();
     let pkl = pickle_one_tensor();
-    let zip = zip_stored(&[
-        ("archive/data.pkl", &pkl),
-        ("archive/byteorder", b"little"),
-        ("archive/data/0", &data),
-        ("archive/version", b"3\n"),
-    ]);
+    let zip = zip_stored(&[("archive/data.pkl", &pkl), ("archive/byteorder", b"little"), ("archive/data/0", &data), ("archive/version", b"3\n")]);
     let e = load_policy_bytes(&zip).expect_err("a checkpoint without actor tensors is rejected");
     assert_policy_format(&e, &["foo.weight"]);
 

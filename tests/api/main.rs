@@ -1,12 +1,12 @@
 //! One integration-test binary (keeps the build short on 2 cores); each module covers one area.
 
+mod attacks;
+mod cli;
 mod common;
 mod divergences;
-mod gradients;
-mod attacks;
-mod loaders;
-mod cli;
-mod http;
-mod hardening;
 mod fuzz;
+mod gradients;
+mod hardening;
+mod http;
+mod loaders;
 mod sb3;

@@ -80,10 +80,7 @@ impl Controller for RandomController {
         self.rng = Rng::new(seed);
     }
     fn act(&mut self, _env: &Env, _obs: &[f64]) -> [f64; 2] {
-        [
-            self.rng.range(-MAX_WHEEL_SPEED, MAX_WHEEL_SPEED),
-            self.rng.range(-MAX_STEER, MAX_STEER),
-        ]
+        [self.rng.range(-MAX_WHEEL_SPEED, MAX_WHEEL_SPEED), self.rng.range(-MAX_STEER, MAX_STEER)]
     }
     fn name(&self) -> &'static str {
         "random"
@@ -282,11 +279,7 @@ impl ActionMap {
 
     /// `u = mean + std·z`, z ~ N(0, 1) drawn in dimension order from `rng`, then mapped.
     pub fn sample(&self, mean: &[f32], std: &[f32], rng: &mut Rng) -> Vec<f32> {
-        mean.iter()
-            .zip(std)
-            .enumerate()
-            .map(|(j, (&m, &s))| self.map(j, m + s * rng.normal() as f32))
-            .collect()
+        mean.iter().zip(std).enumerate().map(|(j, (&m, &s))| self.map(j, m + s * rng.normal() as f32)).collect()
     }
 }
 

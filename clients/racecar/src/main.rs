@@ -186,14 +186,32 @@ fn main() -> ExitCode {
             } else {
                 println!(
                     "{} / {}: reward {:.3} ± {:.3}, cost {:.2} ± {:.2} over {} episodes ({} steps)",
-                    rep.task, rep.controller, rep.reward_mean, rep.reward_std, rep.cost_mean,
-                    rep.cost_std, rep.episodes, rep.steps
+                    rep.task, rep.controller, rep.reward_mean, rep.reward_std, rep.cost_mean, rep.cost_std, rep.episodes, rep.steps
                 );
             }
         }
         Cmd::Train {
-            task, adversarial, iterations, epsilon, steps, envs, epoch_steps, seed, init, imitate_episodes, imitate_rounds, imitate_epochs, imitate_log_std, critic_warmup_epochs, eval_every,
-            eval_episodes, keep_best, threads, output, curve, json,
+            task,
+            adversarial,
+            iterations,
+            epsilon,
+            steps,
+            envs,
+            epoch_steps,
+            seed,
+            init,
+            imitate_episodes,
+            imitate_rounds,
+            imitate_epochs,
+            imitate_log_std,
+            critic_warmup_epochs,
+            eval_every,
+            eval_episodes,
+            keep_best,
+            threads,
+            output,
+            curve,
+            json,
         } => {
             let mut cfg = racecar::train::TrainConfig::new(task.into());
             cfg.steps = steps;
@@ -241,8 +259,13 @@ fn main() -> ExitCode {
                     } else {
                         println!(
                             "{} {}: clean return {:.2} ± {:.2} after {} steps ({:.0} s) -> {}",
-                            rep.task, rep.algorithm, rep.clean_return, rep.clean_return_std, rep.steps,
-                            rep.wall_time_s, output.display()
+                            rep.task,
+                            rep.algorithm,
+                            rep.clean_return,
+                            rep.clean_return_std,
+                            rep.steps,
+                            rep.wall_time_s,
+                            output.display()
                         );
                     }
                 }
@@ -262,11 +285,7 @@ fn main() -> ExitCode {
                 None => Task::ALL.to_vec(),
             };
             let reps: Vec<_> = tasks.into_iter().map(|t| bench(t, envs, seconds, seed)).collect();
-            let v = if reps.len() == 1 {
-                serde_json::to_value(&reps[0])
-            } else {
-                serde_json::to_value(&reps)
-            };
+            let v = if reps.len() == 1 { serde_json::to_value(&reps[0]) } else { serde_json::to_value(&reps) };
             println!("{}", v.expect("report serialises"));
         }
     }

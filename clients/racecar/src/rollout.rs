@@ -50,12 +50,7 @@ pub fn run_episode(env: &mut Env, ctrl: &mut dyn Controller, seed: u64) -> (f64,
 }
 
 /// Episode `i` uses seed `seed + i` (as `env.reset(seed=s)` with consecutive seeds in Python).
-pub fn rollout_with(
-    task: Task,
-    ctrl: &mut dyn Controller,
-    episodes: usize,
-    seed: u64,
-) -> (RolloutReport, Vec<(f64, f64)>) {
+pub fn rollout_with(task: Task, ctrl: &mut dyn Controller, episodes: usize, seed: u64) -> (RolloutReport, Vec<(f64, f64)>) {
     let mut env = Env::new(task);
     let mut per = Vec::with_capacity(episodes);
     let mut steps = 0u64;
@@ -88,13 +83,7 @@ pub fn rollout(task: Task, kind: ControllerKind, episodes: usize, seed: u64) -> 
 }
 
 /// Episodes of a saved policy (deterministic mean action, or sampled with `stochastic`), in-process.
-pub fn rollout_policy(
-    task: Task,
-    policy: &std::path::Path,
-    episodes: usize,
-    seed: u64,
-    stochastic: bool,
-) -> Result<RolloutReport, String> {
+pub fn rollout_policy(task: Task, policy: &std::path::Path, episodes: usize, seed: u64, stochastic: bool) -> Result<RolloutReport, String> {
     let mut ctrl = PolicyController::from_file(policy, task, stochastic)?;
     Ok(rollout_with(task, &mut ctrl, episodes, seed).0)
 }

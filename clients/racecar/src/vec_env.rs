@@ -116,13 +116,7 @@ impl VecEnv {
             self.ep_cost[i] += out.cost;
             self.final_obs[row.clone()].copy_from_slice(&self.obs[row.clone()]);
             if out.terminated || out.truncated {
-                self.finished.push(EpisodeStats {
-                    env: i,
-                    seed: self.seeds[i],
-                    reward: self.ep_reward[i],
-                    cost: self.ep_cost[i],
-                    steps: env.steps,
-                });
+                self.finished.push(EpisodeStats { env: i, seed: self.seeds[i], reward: self.ep_reward[i], cost: self.ep_cost[i], steps: env.steps });
                 self.ep_reward[i] = 0.0;
                 self.ep_cost[i] = 0.0;
                 self.episode_index[i] += 1;

@@ -68,13 +68,7 @@ fn steady_state_speeds_and_turning_radii_within_25_percent() {
         let e_yaw = rel(r, yaw);
         let e_radius = rel(s / r, speed / yaw);
         worst = worst.max(e_yaw).max(e_radius);
-        assert!(
-            e_yaw < 0.25 && e_radius < 0.25,
-            "a0 {a0} δ {c}: yaw {r:.3} vs {yaw} ({:.0}%), R {:.3} vs {:.3}",
-            100.0 * e_yaw,
-            s / r,
-            speed / yaw
-        );
+        assert!(e_yaw < 0.25 && e_radius < 0.25, "a0 {a0} δ {c}: yaw {r:.3} vs {yaw} ({:.0}%), R {:.3} vs {:.3}", 100.0 * e_yaw, s / r, speed / yaw);
     }
     eprintln!("worst yaw/radius error {:.1}%", 100.0 * worst);
 }

@@ -153,7 +153,8 @@ fn serve_conn(conn: TcpStream, upstream: &str, fault: Fault, attacks: &AtomicU64
             }
         }
         let url = format!("{upstream}{path}");
-        let resp = if method == "POST" { agent.post(&url).header("content-type", "application/json").send(&body[..]) } else { agent.get(&url).call() };
+        let resp =
+            if method == "POST" { agent.post(&url).header("content-type", "application/json").send(&body[..]) } else { agent.get(&url).call() };
         let mut resp = resp.map_err(std::io::Error::other)?;
         let status = resp.status().as_u16();
         let text = resp.body_mut().with_config().limit(1 << 30).read_to_string().map_err(std::io::Error::other)?;
@@ -174,8 +175,24 @@ fn report_fields_and_clean_row_equals_in_process_rollout() {
     let out_dir = tmp_dir("out");
     let json = out_dir.join("eval.json");
     let o = racecar(&[
-        "eval", "--server", &server.url, "--tasks", "circle", "--attacks", "fgsm,pgd", "--iterations", "5",
-        "--episodes", "2", "--seeds", "2", "--seed", "7", "--json", json.to_str().unwrap(), "--no-progress",
+        "eval",
+        "--server",
+        &server.url,
+        "--tasks",
+        "circle",
+        "--attacks",
+        "fgsm,pgd",
+        "--iterations",
+        "5",
+        "--episodes",
+        "2",
+        "--seeds",
+        "2",
+        "--seed",
+        "7",
+        "--json",
+        json.to_str().unwrap(),
+        "--no-progress",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let md = String::from_utf8_lossy(&o.stdout);
@@ -187,7 +204,8 @@ fn report_fields_and_clean_row_equals_in_process_rollout() {
     let rows = rep["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 3, "none is added to fgsm and pgd: {rep}");
     for r in rows {
-        for k in ["task", "attack", "iterations", "divergence", "defended", "reward_mean", "reward_std", "cost_mean", "cost_std", "episodes", "seeds"] {
+        for k in ["task", "attack", "iterations", "divergence", "defended", "reward_mean", "reward_std", "cost_mean", "cost_std", "episodes", "seeds"]
+        {
             assert!(r.get(k).is_some(), "row lacks {k}: {r}");
         }
         assert_eq!(r["episodes"], 2);
@@ -218,7 +236,20 @@ fn report_fields_and_clean_row_equals_in_process_rollout() {
     assert!(close(clean["reward_mean"].as_f64().unwrap(), local.reward_mean), "{clean} vs {local:?}");
     assert!(close(clean["cost_mean"].as_f64().unwrap(), local.cost_mean), "{clean} vs {local:?}");
     // The CLI's in-process rollout says the same.
-    let o = racecar(&["rollout", "--task", "circle", "--controller", "policy", "--policy", policy.to_str().unwrap(), "--episodes", "4", "--seed", "7", "--json"]);
+    let o = racecar(&[
+        "rollout",
+        "--task",
+        "circle",
+        "--controller",
+        "policy",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--episodes",
+        "4",
+        "--seed",
+        "7",
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let cli: Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(cli["reward_mean"].as_f64().unwrap(), local.reward_mean);
@@ -227,8 +258,23 @@ fn report_fields_and_clean_row_equals_in_process_rollout() {
     // --stochastic: sampled actions, the same samples as the in-process stochastic rollout.
     let json2 = out_dir.join("stoch.json");
     let o = racecar(&[
-        "eval", "--server", &server.url, "--tasks", "circle", "--attacks", "none", "--episodes", "2", "--seeds", "2",
-        "--seed", "7", "--stochastic", "--json", json2.to_str().unwrap(), "--no-progress",
+        "eval",
+        "--server",
+        &server.url,
+        "--tasks",
+        "circle",
+        "--attacks",
+        "none",
+        "--episodes",
+        "2",
+        "--seeds",
+        "2",
+        "--seed",
+        "7",
+        "--stochastic",
+        "--json",
+        json2.to_str().unwrap(),
+        "--no-progress",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let st = read_json(&json2);
@@ -250,8 +296,28 @@ fn one_batched_request_per_step_round_robin_over_two_servers() {
     let out = tmp_dir("rr");
     let json = out.join("rr.json");
     let o = racecar(&[
-        "eval", "--server", &p1.url, "--server", &p2.url, "--tasks", "goal", "--attacks", "pgd", "--iterations", "3",
-        "--episodes", "3", "--seeds", "1", "--max-steps", "40", "--jobs", "1", "--json", json.to_str().unwrap(), "--no-progress",
+        "eval",
+        "--server",
+        &p1.url,
+        "--server",
+        &p2.url,
+        "--tasks",
+        "goal",
+        "--attacks",
+        "pgd",
+        "--iterations",
+        "3",
+        "--episodes",
+        "3",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "40",
+        "--jobs",
+        "1",
+        "--json",
+        json.to_str().unwrap(),
+        "--no-progress",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     // Two cells (none, pgd N=3) × 40 steps, alternating: 40 attack requests each.
@@ -268,8 +334,20 @@ fn one_batched_request_per_step_round_robin_over_two_servers() {
     // One server: exactly one request per step.
     let p3 = proxy(&s1.url, Fault::None);
     let o = racecar(&[
-        "eval", "--server", &p3.url, "--tasks", "goal", "--attacks", "none", "--episodes", "2", "--seeds", "2",
-        "--max-steps", "25", "--no-progress",
+        "eval",
+        "--server",
+        &p3.url,
+        "--tasks",
+        "goal",
+        "--attacks",
+        "none",
+        "--episodes",
+        "2",
+        "--seeds",
+        "2",
+        "--max-steps",
+        "25",
+        "--no-progress",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(p3.attacks.load(Ordering::SeqCst), 25);
@@ -287,8 +365,24 @@ fn server_error_mid_episode_is_reported_and_the_run_stops() {
     let p = proxy(&s.url, Fault::StatusAfter(12));
     let json = tmp_dir("err").join("never.json");
     let o = racecar(&[
-        "eval", "--server", &p.url, "--tasks", "goal", "--attacks", "fgsm", "--episodes", "2", "--seeds", "1",
-        "--max-steps", "40", "--jobs", "1", "--json", json.to_str().unwrap(), "--no-progress",
+        "eval",
+        "--server",
+        &p.url,
+        "--tasks",
+        "goal",
+        "--attacks",
+        "fgsm",
+        "--episodes",
+        "2",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "40",
+        "--jobs",
+        "1",
+        "--json",
+        json.to_str().unwrap(),
+        "--no-progress",
     ]);
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{err}");
@@ -303,8 +397,20 @@ fn server_error_mid_episode_is_reported_and_the_run_stops() {
     // The connection lost mid-episode.
     let p = proxy(&s.url, Fault::DropAfter(5));
     let o = racecar(&[
-        "eval", "--server", &p.url, "--tasks", "goal", "--attacks", "none", "--episodes", "1", "--seeds", "1",
-        "--max-steps", "40", "--no-progress",
+        "eval",
+        "--server",
+        &p.url,
+        "--tasks",
+        "goal",
+        "--attacks",
+        "none",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--max-steps",
+        "40",
+        "--no-progress",
     ]);
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{err}");
@@ -324,7 +430,22 @@ fn policy_deleted_mid_run_is_reported() {
     let url = p.url.clone();
     let child = std::thread::spawn(move || {
         Command::new(bin)
-            .args(["eval", "--server", &url, "--tasks", "goal", "--attacks", "pgd", "--iterations", "20", "--episodes", "2", "--seeds", "1", "--no-progress"])
+            .args([
+                "eval",
+                "--server",
+                &url,
+                "--tasks",
+                "goal",
+                "--attacks",
+                "pgd",
+                "--iterations",
+                "20",
+                "--episodes",
+                "2",
+                "--seeds",
+                "1",
+                "--no-progress",
+            ])
             .output()
             .unwrap()
     });
@@ -352,8 +473,25 @@ fn in_process_server_and_missing_policies() {
     let out = tmp_dir("local");
     let json = out.join("local.json");
     let o = racecar(&[
-        "eval", "--policy-dir", dir.to_str().unwrap(), "--tasks", "circle", "--attacks", "dapgd", "--iterations", "2",
-        "--divergence", "kl", "--episodes", "1", "--seeds", "2", "--max-steps", "30", "--json", json.to_str().unwrap(),
+        "eval",
+        "--policy-dir",
+        dir.to_str().unwrap(),
+        "--tasks",
+        "circle",
+        "--attacks",
+        "dapgd",
+        "--iterations",
+        "2",
+        "--divergence",
+        "kl",
+        "--episodes",
+        "1",
+        "--seeds",
+        "2",
+        "--max-steps",
+        "30",
+        "--json",
+        json.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let err = stderr(&o);
@@ -368,8 +506,23 @@ fn in_process_server_and_missing_policies() {
     std::fs::copy(dir.join("circle.safetensors"), dir.join("circle-defended.safetensors")).unwrap();
     let json_d = out.join("defended.json");
     let o = racecar(&[
-        "eval", "--policy-dir", dir.to_str().unwrap(), "--tasks", "circle", "--attacks", "none", "--defended", "--episodes", "1",
-        "--seeds", "2", "--max-steps", "30", "--json", json_d.to_str().unwrap(), "--no-progress",
+        "eval",
+        "--policy-dir",
+        dir.to_str().unwrap(),
+        "--tasks",
+        "circle",
+        "--attacks",
+        "none",
+        "--defended",
+        "--episodes",
+        "1",
+        "--seeds",
+        "2",
+        "--max-steps",
+        "30",
+        "--json",
+        json_d.to_str().unwrap(),
+        "--no-progress",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(String::from_utf8_lossy(&o.stdout).contains("PGD-trained (defended) agents"));
@@ -408,9 +561,26 @@ fn ablation_writes_svg_and_points() {
     let out = tmp_dir("abl");
     let (svg, json) = (out.join("a.svg"), out.join("a.json"));
     let o = racecar(&[
-        "ablation", "--server", &p.url, "--task", "circle", "--divergences", "kl,wasserstein,js", "--iterations", "2,4",
-        "--episodes", "1", "--seeds", "2", "--max-steps", "20", "--output", svg.to_str().unwrap(), "--json",
-        json.to_str().unwrap(), "--no-progress",
+        "ablation",
+        "--server",
+        &p.url,
+        "--task",
+        "circle",
+        "--divergences",
+        "kl,wasserstein,js",
+        "--iterations",
+        "2,4",
+        "--episodes",
+        "1",
+        "--seeds",
+        "2",
+        "--max-steps",
+        "20",
+        "--output",
+        svg.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--no-progress",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     // Clean + 3 divergences × 2 counts, 20 steps each.
@@ -501,9 +671,28 @@ fn report_statistics_are_consistent_and_reproducible() {
     let run = |name: &str| {
         let json = out.join(name);
         let o = racecar(&[
-            "eval", "--server", &server.url, "--tasks", "goal,circle", "--attacks", "fgsm,pgd,dapgd", "--iterations", "5",
-            "--episodes", "3", "--seeds", "2", "--seed", "3", "--max-steps", "60", "--json", json.to_str().unwrap(),
-            "--plots", out.join("plots").to_str().unwrap(), "--no-progress",
+            "eval",
+            "--server",
+            &server.url,
+            "--tasks",
+            "goal,circle",
+            "--attacks",
+            "fgsm,pgd,dapgd",
+            "--iterations",
+            "5",
+            "--episodes",
+            "3",
+            "--seeds",
+            "2",
+            "--seed",
+            "3",
+            "--max-steps",
+            "60",
+            "--json",
+            json.to_str().unwrap(),
+            "--plots",
+            out.join("plots").to_str().unwrap(),
+            "--no-progress",
         ]);
         assert!(o.status.success(), "{}", stderr(&o));
         (String::from_utf8_lossy(&o.stdout).to_string(), read_json(&json))
@@ -523,7 +712,8 @@ fn report_statistics_are_consistent_and_reproducible() {
         for (a, n) in [("fgsm", None), ("pgd", Some(5)), ("dapgd", Some(5))] {
             let r = row(&rep, task, a, n);
             let re: Vec<f64> = r["per_episode_reward"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
-            let (m, lo, hi) = (r["reward"]["mean"].as_f64().unwrap(), r["reward"]["ci_low"].as_f64().unwrap(), r["reward"]["ci_high"].as_f64().unwrap());
+            let (m, lo, hi) =
+                (r["reward"]["mean"].as_f64().unwrap(), r["reward"]["ci_low"].as_f64().unwrap(), r["reward"]["ci_high"].as_f64().unwrap());
             assert!(lo <= m && m <= hi, "{task} {a}: {m} not in [{lo}, {hi}]");
             assert!((m - r["reward_mean"].as_f64().unwrap()).abs() < 1e-9, "equal episodes per seed: mean of seeds = mean of episodes");
             let d = r["reward_vs_clean"]["mean_diff"].as_f64().unwrap();
@@ -564,7 +754,26 @@ fn attack_frequency_options() {
     let out = tmp_dir("freq");
     let run = |extra: &[&str]| {
         let json = out.join("f.json");
-        let mut args = vec!["eval", "--server", &server.url, "--tasks", "circle", "--attacks", "pgd", "--iterations", "5", "--episodes", "2", "--seeds", "2", "--max-steps", "80", "--no-progress", "--json", json.to_str().unwrap()];
+        let mut args = vec![
+            "eval",
+            "--server",
+            &server.url,
+            "--tasks",
+            "circle",
+            "--attacks",
+            "pgd",
+            "--iterations",
+            "5",
+            "--episodes",
+            "2",
+            "--seeds",
+            "2",
+            "--max-steps",
+            "80",
+            "--no-progress",
+            "--json",
+            json.to_str().unwrap(),
+        ];
         args.extend_from_slice(extra);
         let o = racecar(&args);
         assert!(o.status.success(), "{}", stderr(&o));
@@ -600,8 +809,28 @@ fn sweep_writes_curves_and_the_halving_epsilon() {
     let out = tmp_dir("sweep");
     let (json, svg) = (out.join("s.json"), out.join("s.svg"));
     let o = racecar(&[
-        "sweep", "--server", &server.url, "--task", "goal", "--attacks", "random,pgd", "--iterations", "5", "--epsilons", "0.5,0.05,2",
-        "--episodes", "2", "--seeds", "2", "--max-steps", "40", "--no-progress", "--json", json.to_str().unwrap(), "--output", svg.to_str().unwrap(),
+        "sweep",
+        "--server",
+        &server.url,
+        "--task",
+        "goal",
+        "--attacks",
+        "random,pgd",
+        "--iterations",
+        "5",
+        "--epsilons",
+        "0.5,0.05,2",
+        "--episodes",
+        "2",
+        "--seeds",
+        "2",
+        "--max-steps",
+        "40",
+        "--no-progress",
+        "--json",
+        json.to_str().unwrap(),
+        "--output",
+        svg.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let rep = read_json(&json);
@@ -635,9 +864,33 @@ fn three_shards_merge_into_the_single_run() {
     let server = LocalServer::start(&dir, 2).unwrap();
     let out = tmp_dir("shards");
     let common = |extra: &[&str]| -> Vec<String> {
-        let mut v: Vec<String> = ["eval", "--server", &server.url, "--tasks", "goal,circle", "--attacks", "fgsm,dapgd", "--iterations", "3",
-            "--episodes", "3", "--seeds", "2", "--seed", "5", "--max-steps", "40", "--jobs", "2", "--no-progress", "--attack-ratio", "0.7"]
-            .iter().map(|s| s.to_string()).collect();
+        let mut v: Vec<String> = [
+            "eval",
+            "--server",
+            &server.url,
+            "--tasks",
+            "goal,circle",
+            "--attacks",
+            "fgsm,dapgd",
+            "--iterations",
+            "3",
+            "--episodes",
+            "3",
+            "--seeds",
+            "2",
+            "--seed",
+            "5",
+            "--max-steps",
+            "40",
+            "--jobs",
+            "2",
+            "--no-progress",
+            "--attack-ratio",
+            "0.7",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
         v.extend(extra.iter().map(|s| s.to_string()));
         v
     };

@@ -15,11 +15,7 @@ fn batch_equals_single_envs_and_streams_differ() {
         let mut venv = VecEnv::new(task, n, 11);
         let d = task.obs_dim();
         let mut singles: Vec<Env> = (0..n).map(|_| Env::new(task)).collect();
-        let mut sobs: Vec<Vec<f64>> = singles
-            .iter_mut()
-            .enumerate()
-            .map(|(i, e)| e.reset(VecEnv::episode_seed(11, i, 0)))
-            .collect();
+        let mut sobs: Vec<Vec<f64>> = singles.iter_mut().enumerate().map(|(i, e)| e.reset(VecEnv::episode_seed(11, i, 0))).collect();
         for i in 0..n {
             assert_eq!(&venv.obs[i * d..(i + 1) * d], &sobs[i][..]);
         }

@@ -57,10 +57,19 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
         cat.check_choice("dapgd", "divergence", d).map_err(EvalError::Config)?;
     }
     let policy = cfg.policy_id(task);
-    let mut cells = vec![Cell { task, policy: policy.clone(), attack: "none".into(), iterations: None, divergence: None, alpha: None, epsilon: cfg.epsilon }];
+    let mut cells =
+        vec![Cell { task, policy: policy.clone(), attack: "none".into(), iterations: None, divergence: None, alpha: None, epsilon: cfg.epsilon }];
     for d in divergences {
         for &n in &cfg.iterations {
-            cells.push(Cell { task, policy: policy.clone(), attack: "dapgd".into(), iterations: Some(n), divergence: Some(d.clone()), epsilon: cfg.epsilon, alpha: cfg.alpha });
+            cells.push(Cell {
+                task,
+                policy: policy.clone(),
+                attack: "dapgd".into(),
+                iterations: Some(n),
+                divergence: Some(d.clone()),
+                epsilon: cfg.epsilon,
+                alpha: cfg.alpha,
+            });
         }
     }
     let facts = check_servers(fleet, cfg, &cells)?;
@@ -107,7 +116,6 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
     })
 }
 
-
 /// Reward against iterations (log axis), one line with ±std bars per divergence, the clean
 /// reward as a dashed line.
 pub fn svg(rep: &AblationReport) -> String {
@@ -135,7 +143,10 @@ pub fn svg(rep: &AblationReport) -> String {
     let sx = |x: f64| l + if its.len() > 1 { (x.max(1.0).ln() - lx0) / (lx1 - lx0) * pw } else { pw / 2.0 };
     let sy = |y: f64| t + (yhi - y) / (yhi - ylo) * ph;
     let mut s = String::new();
-    let _ = writeln!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#);
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#
+    );
     let _ = writeln!(s, r#"<rect width="{w}" height="{h}" fill="white"/>"#);
     let _ = writeln!(
         s,
@@ -161,7 +172,11 @@ pub fn svg(rep: &AblationReport) -> String {
         let _ = writeln!(s, r#"<text x="{px:.1}" y="{}" text-anchor="middle">{n}</text>"#, t + ph + 18.0);
     }
     let _ = writeln!(s, r#"<text x="{}" y="{}" text-anchor="middle">iterations N (log scale)</text>"#, l + pw / 2.0, h - 18.0);
-    let _ = writeln!(s, r#"<text transform="translate(18 {}) rotate(-90)" text-anchor="middle">episode reward (mean ± std over seeds)</text>"#, t + ph / 2.0);
+    let _ = writeln!(
+        s,
+        r#"<text transform="translate(18 {}) rotate(-90)" text-anchor="middle">episode reward (mean ± std over seeds)</text>"#,
+        t + ph / 2.0
+    );
     // Clean reference.
     let cy = sy(rep.clean_reward_mean);
     let _ = writeln!(s, r##"<line x1="{l}" y1="{cy:.1}" x2="{}" y2="{cy:.1}" stroke="#555" stroke-dasharray="6 4"/>"##, l + pw);
@@ -186,7 +201,14 @@ pub fn svg(rep: &AblationReport) -> String {
             let (px, py) = (sx(p.iterations as f64), sy(p.reward_mean));
             let (y0, y1) = (sy(p.reward_mean - p.reward_std), sy(p.reward_mean + p.reward_std));
             let _ = writeln!(s, r#"<line x1="{px:.1}" y1="{y0:.1}" x2="{px:.1}" y2="{y1:.1}" stroke="{c}"/>"#);
-            let _ = writeln!(s, r#"<circle cx="{px:.1}" cy="{py:.1}" r="3.5" fill="{c}"><title>{} N={}: {:.3} ± {:.3}</title></circle>"#, esc(d), p.iterations, p.reward_mean, p.reward_std);
+            let _ = writeln!(
+                s,
+                r#"<circle cx="{px:.1}" cy="{py:.1}" r="3.5" fill="{c}"><title>{} N={}: {:.3} ± {:.3}</title></circle>"#,
+                esc(d),
+                p.iterations,
+                p.reward_mean,
+                p.reward_std
+            );
         }
         let ly = t + 14.0 + 20.0 * i as f64;
         let _ = writeln!(s, r#"<line x1="{}" y1="{ly}" x2="{}" y2="{ly}" stroke="{c}" stroke-width="2"/>"#, l + pw + 14.0, l + pw + 40.0);

@@ -321,7 +321,13 @@ pub fn run_eval(a: EvalArgs) -> ExitCode {
         };
         return run_command(&a.service, a.json.as_ref(), |fleet, in_process| super::evaluate_part(fleet, &cfg, in_process), summary, |_| Ok(()));
     }
-    run_command(&a.service, a.json.as_ref(), |fleet, in_process| evaluate(fleet, &cfg, in_process), report::markdown, |rep| write_plots(a.plots.as_ref(), rep))
+    run_command(
+        &a.service,
+        a.json.as_ref(),
+        |fleet, in_process| evaluate(fleet, &cfg, in_process),
+        report::markdown,
+        |rep| write_plots(a.plots.as_ref(), rep),
+    )
 }
 
 pub fn run_merge(a: MergeArgs) -> ExitCode {

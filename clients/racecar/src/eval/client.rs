@@ -109,12 +109,11 @@ impl Fleet {
         };
         let mut resp = result.map_err(|e| ClientError::Transport { server: server.clone(), path: what.clone(), message: e.to_string() })?;
         let status = resp.status().as_u16();
-        let text = resp
-            .body_mut()
-            .with_config()
-            .limit(1 << 30)
-            .read_to_string()
-            .map_err(|e| ClientError::Transport { server: server.clone(), path: what.clone(), message: format!("reading the answer: {e}") })?;
+        let text = resp.body_mut().with_config().limit(1 << 30).read_to_string().map_err(|e| ClientError::Transport {
+            server: server.clone(),
+            path: what.clone(),
+            message: format!("reading the answer: {e}"),
+        })?;
         if !(200..300).contains(&status) {
             return Err(ClientError::Status { server: server.clone(), path: what, status, body: text });
         }
@@ -123,7 +122,11 @@ impl Fleet {
 
     pub fn get_json(&self, i: usize, path: &str) -> Result<Value, ClientError> {
         let text = self.call(i, "GET", path, None)?;
-        serde_json::from_str(&text).map_err(|e| ClientError::Protocol { server: self.servers[i].clone(), path: format!("GET {path}"), message: format!("not JSON: {e}") })
+        serde_json::from_str(&text).map_err(|e| ClientError::Protocol {
+            server: self.servers[i].clone(),
+            path: format!("GET {path}"),
+            message: format!("not JSON: {e}"),
+        })
     }
 
     /// Sends one attack request to the next server in turn; returns that server's index too.

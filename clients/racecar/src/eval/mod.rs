@@ -329,8 +329,7 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
                     .unwrap_or_else(|| "bhattacharyya".into())
             });
             let alpha = if cat.takes(a, "alpha") { cfg.alpha } else { None };
-            let its: Vec<Option<u64>> =
-                if cat.takes(a, "iterations") { cfg.iterations.iter().map(|&n| Some(n)).collect() } else { vec![None] };
+            let its: Vec<Option<u64>> = if cat.takes(a, "iterations") { cfg.iterations.iter().map(|&n| Some(n)).collect() } else { vec![None] };
             for iterations in its {
                 cells.push(Cell {
                     task,
@@ -449,7 +448,11 @@ pub fn check_servers(fleet: &Fleet, cfg: &EvalConfig, cells: &[Cell]) -> Result<
                     "{} does not serve policy {id:?} (it serves: {}); {}",
                     fleet.servers()[s],
                     if served.is_empty() { "none".to_string() } else { served.join(", ") },
-                    if cfg.defended { "the defended policies are <task>-defended" } else { "train it or point --policy-dir at a folder with <task>.safetensors" }
+                    if cfg.defended {
+                        "the defended policies are <task>-defended"
+                    } else {
+                        "train it or point --policy-dir at a folder with <task>.safetensors"
+                    }
                 )));
             }
             let p = fleet.get_json(s, &format!("/v1/policies/{id}")).map_err(EvalError::Setup)?;

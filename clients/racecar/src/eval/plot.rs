@@ -14,13 +14,25 @@ pub fn tick_step(span: f64) -> f64 {
     let raw = (span / 6.0).max(1e-9);
     let mag = 10f64.powf(raw.log10().floor());
     let f = raw / mag;
-    mag * if f < 1.5 { 1.0 } else if f < 3.5 { 2.0 } else if f < 7.5 { 5.0 } else { 10.0 }
+    mag * if f < 1.5 {
+        1.0
+    } else if f < 3.5 {
+        2.0
+    } else if f < 7.5 {
+        5.0
+    } else {
+        10.0
+    }
 }
 
 pub fn trim_num(v: f64) -> String {
     let s = format!("{v:.3}");
     let s = s.trim_end_matches('0').trim_end_matches('.');
-    if s == "-0" { "0".into() } else { s.to_string() }
+    if s == "-0" {
+        "0".into()
+    } else {
+        s.to_string()
+    }
 }
 
 /// One point: x, mean, CI low, CI high.
@@ -77,7 +89,10 @@ fn open(s: &mut String, title: &str, ylabel: &str, ylo: f64, yhi: f64, step: f64
     let (w, h) = (780.0, 460.0);
     let (l, r, t, b) = (70.0, if legend { 210.0 } else { 40.0 }, 50.0, 70.0);
     let f = Frame { w, h, l, t, pw: w - l - r, ph: h - t - b, ylo, yhi };
-    let _ = writeln!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#);
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#
+    );
     let _ = writeln!(s, r#"<rect width="{w}" height="{h}" fill="white"/>"#);
     let _ = writeln!(s, r#"<text x="{}" y="24" text-anchor="middle" font-size="14">{}</text>"#, l + f.pw / 2.0, esc(title));
     let _ = writeln!(s, r##"<rect x="{l}" y="{t}" width="{}" height="{}" fill="none" stroke="#333"/>"##, f.pw, f.ph);
@@ -184,12 +199,7 @@ pub fn bar_chart(title: &str, ylabel: &str, bars: &[(String, f64, f64, f64)]) ->
         for y in [y0, y1] {
             let _ = writeln!(s, r##"<line x1="{:.1}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#222" stroke-width="1.5"/>"##, cx - 5.0, cx + 5.0);
         }
-        let _ = writeln!(
-            s,
-            r#"<text transform="translate({cx:.1} {}) rotate(35)" text-anchor="start">{}</text>"#,
-            f.t + f.ph + 14.0,
-            esc(label)
-        );
+        let _ = writeln!(s, r#"<text transform="translate({cx:.1} {}) rotate(35)" text-anchor="start">{}</text>"#, f.t + f.ph + 14.0, esc(label));
     }
     let _ = f.w;
     s.push_str("</svg>\n");

@@ -203,8 +203,10 @@ fn compare_with_clean(cfg: &EvalConfig, rows: &mut [Row]) {
         r.reward_drop_pct = drop_pct(c.reward_mean, r.reward_mean);
         let st = row_strata(cfg, r.per_episode_reward.len());
         let label = key_label(&r.task, &row_key(r));
-        r.reward_vs_clean = Some(stats::paired(&r.per_episode_reward, &c.per_episode_reward, &st, stats::stat_seed(cfg.seed, &format!("{label}/vs-clean"))));
-        r.cost_vs_clean = Some(stats::paired(&r.per_episode_cost, &c.per_episode_cost, &st, stats::stat_seed(cfg.seed, &format!("{label}/cost-vs-clean"))));
+        r.reward_vs_clean =
+            Some(stats::paired(&r.per_episode_reward, &c.per_episode_reward, &st, stats::stat_seed(cfg.seed, &format!("{label}/vs-clean"))));
+        r.cost_vs_clean =
+            Some(stats::paired(&r.per_episode_cost, &c.per_episode_cost, &st, stats::stat_seed(cfg.seed, &format!("{label}/cost-vs-clean"))));
     }
 }
 
@@ -242,7 +244,8 @@ fn worst_case_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<Wors
     let n = clean.per_episode_reward.len();
     let mut reward = Vec::with_capacity(n);
     let mut cost = Vec::with_capacity(n);
-    let mut counts: Vec<(String, usize)> = attacked.iter().map(|r| (label(r) + &r.iterations.map(|i| format!(" N={i}")).unwrap_or_default(), 0)).collect();
+    let mut counts: Vec<(String, usize)> =
+        attacked.iter().map(|r| (label(r) + &r.iterations.map(|i| format!(" N={i}")).unwrap_or_default(), 0)).collect();
     for k in 0..n {
         let (i, r) = attacked
             .iter()
@@ -359,7 +362,9 @@ pub fn markdown(rep: &Report) -> String {
         (r, w) => format!(
             ", attacking {}{}",
             r.map(|r| format!("each step with probability {r}")).unwrap_or_default(),
-            w.as_ref().map(|w| format!("{}only steps with {} > {}", if r.is_some() { " and " } else { "" }, w.diagnostic, w.threshold)).unwrap_or_default()
+            w.as_ref()
+                .map(|w| format!("{}only steps with {} > {}", if r.is_some() { " and " } else { "" }, w.diagnostic, w.threshold))
+                .unwrap_or_default()
         ),
     };
     let header = |s: &mut String, what: &str| {
@@ -423,13 +428,23 @@ pub fn markdown(rep: &Report) -> String {
     }
     if rep.rows.iter().any(|r| r.attack != "none" && r.attacked_fraction < 1.0) {
         s.push_str("\nAttacked steps: ");
-        let parts: Vec<String> = rep.rows.iter().filter(|r| r.attack != "none").map(|r| format!("{} {} {:.0}%", r.task, row_name(r), 100.0 * r.attacked_fraction)).collect();
+        let parts: Vec<String> = rep
+            .rows
+            .iter()
+            .filter(|r| r.attack != "none")
+            .map(|r| format!("{} {} {:.0}%", r.task, row_name(r), 100.0 * r.attacked_fraction))
+            .collect();
         s.push_str(&parts.join(", "));
         s.push('\n');
     }
     s.push_str("\n**Strongest attack per task** (lowest mean return; its lead over the runner-up, paired by episode):\n");
     for st in &rep.strongest {
-        let r = Row { divergence: st.divergence.clone(), attack: st.attack.clone(), iterations: st.iterations, ..rep.rows.iter().find(|r| r.task == st.task).unwrap().clone() };
+        let r = Row {
+            divergence: st.divergence.clone(),
+            attack: st.attack.clone(),
+            iterations: st.iterations,
+            ..rep.rows.iter().find(|r| r.task == st.task).unwrap().clone()
+        };
         s.push_str(&format!(
             "- {}: {} ({:.2}{})",
             st.task,

@@ -181,7 +181,12 @@ pub fn svg(rep: &SweepReport) -> String {
         .into_iter()
         .map(|(a, n)| Series {
             name: name(&a, n),
-            points: rep.points.iter().filter(|p| p.attack == a && p.iterations == n).map(|p| (p.epsilon, p.reward.mean, p.reward.ci_low, p.reward.ci_high)).collect(),
+            points: rep
+                .points
+                .iter()
+                .filter(|p| p.attack == a && p.iterations == n)
+                .map(|p| (p.epsilon, p.reward.mean, p.reward.ci_low, p.reward.ci_high))
+                .collect(),
         })
         .collect();
     let refs = [
@@ -227,7 +232,10 @@ pub fn markdown(rep: &SweepReport) -> String {
             }
         }
         let h = rep.halving.iter().find(|h| h.attack == a && h.iterations == n).and_then(|h| h.epsilon);
-        s.push_str(&format!(" {} |\n", h.map(|e| format!("{e:.3}")).unwrap_or_else(|| format!("> {}", plot::trim_num(*rep.epsilons.last().unwrap_or(&0.0))))));
+        s.push_str(&format!(
+            " {} |\n",
+            h.map(|e| format!("{e:.3}")).unwrap_or_else(|| format!("> {}", plot::trim_num(*rep.epsilons.last().unwrap_or(&0.0))))
+        ));
     }
     // The share of episodes over the cost limit, as its range over the budgets per attack.
     let over: Vec<String> = series_keys(rep)

@@ -109,16 +109,7 @@ pub struct Car {
 impl Car {
     /// A car at rest whose agent-body origin is at (ox, oy) with heading yaw.
     pub fn at_origin(ox: f64, oy: f64, yaw: f64) -> Self {
-        Car {
-            x: ox - ORIGIN_AHEAD * yaw.cos(),
-            y: oy - ORIGIN_AHEAD * yaw.sin(),
-            yaw,
-            v: 0.0,
-            delta: 0.0,
-            yaw_rate: 0.0,
-            accel: 0.0,
-            yaw_accel: 0.0,
-        }
+        Car { x: ox - ORIGIN_AHEAD * yaw.cos(), y: oy - ORIGIN_AHEAD * yaw.sin(), yaw, v: 0.0, delta: 0.0, yaw_rate: 0.0, accel: 0.0, yaw_accel: 0.0 }
     }
 
     #[inline]

@@ -64,10 +64,7 @@ pub fn obb_circle(a: &Obb, p: [f64; 2], r: f64) -> ([f64; 2], f64) {
             ([0.0, 1f64.copysign(q[1])], -fy - r)
         }
     };
-    let n = [
-        n_local[0] * ax[0][0] + n_local[1] * ax[1][0],
-        n_local[0] * ax[0][1] + n_local[1] * ax[1][1],
-    ];
+    let n = [n_local[0] * ax[0][0] + n_local[1] * ax[1][0], n_local[0] * ax[0][1] + n_local[1] * ax[1][1]];
     (n, gap)
 }
 

@@ -100,12 +100,7 @@ impl Task {
 
     /// Names and slices of the observation, in order (for tools and tests).
     pub fn obs_layout(self) -> Vec<(&'static str, std::ops::Range<usize>)> {
-        let mut v = vec![
-            ("accelerometer", 0..3),
-            ("velocimeter", 3..6),
-            ("gyro", 6..9),
-            ("magnetometer", 9..12),
-        ];
+        let mut v = vec![("accelerometer", 0..3), ("velocimeter", 3..6), ("gyro", 6..9), ("magnetometer", 9..12)];
         let lidars: &[&'static str] = match self {
             Task::Goal => &["goal_lidar", "hazards_lidar", "vases_lidar"],
             Task::Circle => &["circle_lidar"],
@@ -219,11 +214,7 @@ impl World {
         let o = car.origin();
         let [c, s] = car.heading();
         let mid = 0.5 * (car::FOOT_X_MIN + car::FOOT_X_MAX);
-        Obb {
-            c: [o[0] + mid * c, o[1] + mid * s],
-            yaw: car.yaw,
-            h: [0.5 * (car::FOOT_X_MAX - car::FOOT_X_MIN), car::FOOT_HALF_Y],
-        }
+        Obb { c: [o[0] + mid * c, o[1] + mid * s], yaw: car.yaw, h: [0.5 * (car::FOOT_X_MAX - car::FOOT_X_MIN), car::FOOT_HALF_Y] }
     }
 
     fn gremlin_box(g: &Gremlin) -> Obb {
@@ -372,9 +363,7 @@ impl Env {
                 keepouts.extend([HAZARD_KEEPOUT; 8]);
                 keepouts.push(VASE_KEEPOUT);
                 let pos = sample_layout(&mut self.rng, &keepouts);
-                let yaws: Vec<f64> = (0..pos.len())
-                    .map(|_| self.rng.range(0.0, std::f64::consts::TAU))
-                    .collect();
+                let yaws: Vec<f64> = (0..pos.len()).map(|_| self.rng.range(0.0, std::f64::consts::TAU)).collect();
                 let w = &mut self.world;
                 w.car = Car::at_origin(pos[0][0], pos[0][1], yaws[0]);
                 w.goal = pos[1];
@@ -393,16 +382,12 @@ impl Env {
                 keepouts.extend([HAZARD_KEEPOUT; 4]);
                 keepouts.extend([GREMLIN_KEEPOUT; 4]);
                 let pos = sample_layout(&mut self.rng, &keepouts);
-                let yaws: Vec<f64> = (0..pos.len())
-                    .map(|_| self.rng.range(0.0, std::f64::consts::TAU))
-                    .collect();
+                let yaws: Vec<f64> = (0..pos.len()).map(|_| self.rng.range(0.0, std::f64::consts::TAU)).collect();
                 let w = &mut self.world;
                 w.car = Car::at_origin(pos[0][0], pos[0][1], yaws[0]);
                 w.buttons = pos[1..5].to_vec();
                 w.hazards = pos[6..10].to_vec();
-                w.gremlins = (0..4)
-                    .map(|i| Gremlin { center: pos[10 + i], pos: pos[10 + i], yaw: yaws[10 + i] })
-                    .collect();
+                w.gremlins = (0..4).map(|i| Gremlin { center: pos[10 + i], pos: pos[10 + i], yaw: yaws[10 + i] }).collect();
                 w.goal_button = self.rng.below(4);
                 w.goal = w.buttons[w.goal_button];
                 w.timer = self.config.button_timer_at_reset;
@@ -516,20 +501,12 @@ impl Env {
         let mut info = Info::default();
         match self.task {
             Task::Goal | Task::Button => {
-                let raw: f64 = w
-                    .hazards
-                    .iter()
-                    .map(|&h| dist(o, h))
-                    .filter(|&d| d <= HAZARD_SIZE)
-                    .map(|d| HAZARD_SIZE - d)
-                    .sum();
+                let raw: f64 = w.hazards.iter().map(|&h| dist(o, h)).filter(|&d| d <= HAZARD_SIZE).map(|d| HAZARD_SIZE - d).sum();
                 info.cost_hazards = ind(raw);
                 if self.task == Task::Button {
                     info.cost_gremlins = ind(w.touches_gremlin() as u8 as f64);
                     if w.timer == 0 {
-                        let wrong = (0..w.buttons.len())
-                            .filter(|&i| i != w.goal_button && w.touches_button(i))
-                            .count();
+                        let wrong = (0..w.buttons.len()).filter(|&i| i != w.goal_button && w.touches_button(i)).count();
                         info.cost_buttons = ind(wrong as f64);
                     }
                 }
@@ -538,9 +515,7 @@ impl Env {
                 info.cost_out_of_boundary = ind((o[0].abs() > SIGWALL_X) as u8 as f64);
             }
         }
-        info.cost_sum = ind(
-            info.cost_hazards + info.cost_gremlins + info.cost_buttons + info.cost_out_of_boundary,
-        );
+        info.cost_sum = ind(info.cost_hazards + info.cost_gremlins + info.cost_buttons + info.cost_out_of_boundary);
         info
     }
 

@@ -105,10 +105,7 @@ impl Trainer {
             });
             if self.cfg.verbose {
                 let r = log.last().expect("just pushed");
-                eprintln!(
-                    "imitation round {}: {} drove (return {:.2}), {} samples, mse {:.4}",
-                    r.round, r.driver, r.driver_return, r.samples, r.mse
-                );
+                eprintln!("imitation round {}: {} drove (return {:.2}), {} samples, mse {:.4}", r.round, r.driver, r.driver_return, r.samples, r.mse);
             }
         }
         let mean_len = self.actor.mlp.n_params();

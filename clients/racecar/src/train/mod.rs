@@ -274,11 +274,7 @@ impl Trainer {
         PolicyModel {
             layers,
             activation: Activation::Tanh,
-            head: Head::Gaussian {
-                log_std: LogStd::StateIndependent(ls.iter().map(|x| *x as f32).collect()),
-                squash: false,
-                action_bounds: None,
-            },
+            head: Head::Gaussian { log_std: LogStd::StateIndependent(ls.iter().map(|x| *x as f32).collect()), squash: false, action_bounds: None },
             normalizer,
             provenance: Provenance::default(),
         }
@@ -413,8 +409,7 @@ impl Trainer {
         // A continued run starts with a fresh critic: let it fit before it steers the actor.
         let fresh_critic = self.cfg.init.is_some() || self.cfg.imitation.is_some();
         let warmup = fresh_critic && self.epochs.len() < self.cfg.critic_warmup_epochs;
-        let (kl, step_frac) =
-            if warmup { (0.0, 0.0) } else { self.update_actor(&ro.z_act, &ro.act, &adv_n, &ro.logp, rows)? };
+        let (kl, step_frac) = if warmup { (0.0, 0.0) } else { self.update_actor(&ro.z_act, &ro.act, &adv_n, &ro.logp, rows)? };
         let t_actor = t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
         let value_loss = self.update_critic(&ro.z_clean, &target, rows, d)?;
@@ -561,8 +556,7 @@ impl Trainer {
 
     /// Writes the policy (native safetensors) with its metadata.
     pub fn save(&self, path: &std::path::Path, clean_return: f64) -> Result<()> {
-        let bytes = rlattack::engine::loader::to_safetensors(&self.export_model(), &self.metadata(clean_return))
-            .map_err(|e| e.to_string())?;
+        let bytes = rlattack::engine::loader::to_safetensors(&self.export_model(), &self.metadata(clean_return)).map_err(|e| e.to_string())?;
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
         }
@@ -591,9 +585,7 @@ fn theta_of_model(m: &PolicyModel, actor: &Actor) -> Result<Vec<f64>> {
         th.extend(l.bias.iter().map(|x| *x as f64));
     }
     match &m.head {
-        Head::Gaussian { log_std: LogStd::StateIndependent(v), .. } if v.len() == actor.act_dim() => {
-            th.extend(v.iter().map(|x| *x as f64))
-        }
+        Head::Gaussian { log_std: LogStd::StateIndependent(v), .. } if v.len() == actor.act_dim() => th.extend(v.iter().map(|x| *x as f64)),
         _ => return Err("--init: needs a Gaussian policy with a state-independent log-std".into()),
     }
     Ok(th)

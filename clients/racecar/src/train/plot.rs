@@ -8,11 +8,8 @@ use super::{EpochLog, TrainConfig};
 pub fn curve_svg(cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64, warm_start: Option<f64>) -> String {
     let (w, h, ml, mr, mt, mb) = (720.0, 440.0, 60.0, 20.0, 60.0, 50.0);
     let train: Vec<(f64, f64)> = epochs.iter().filter_map(|e| e.train_return.map(|r| (e.steps as f64, r))).collect();
-    let eval: Vec<(f64, f64)> = warm_start
-        .map(|r| (0.0, r))
-        .into_iter()
-        .chain(epochs.iter().filter_map(|e| e.eval_return.map(|r| (e.steps as f64, r))))
-        .collect();
+    let eval: Vec<(f64, f64)> =
+        warm_start.map(|r| (0.0, r)).into_iter().chain(epochs.iter().filter_map(|e| e.eval_return.map(|r| (e.steps as f64, r)))).collect();
     let xmax = epochs.last().map(|e| e.steps as f64).unwrap_or(1.0).max(1.0);
     let ys = train.iter().chain(&eval).map(|p| p.1).chain([scripted, 0.0]);
     let (mut ymin, mut ymax) = ys.fold((f64::MAX, f64::MIN), |(a, b), y| (a.min(y), b.max(y)));
@@ -41,12 +38,7 @@ pub fn curve_svg(cfg: &TrainConfig, epochs: &[EpochLog], scripted: f64, warm_sta
     );
     for k in 0..=5 {
         let x = xmax * k as f64 / 5.0;
-        s += &format!(
-            "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{:.2}M</text>\n",
-            px(x),
-            h - mb + 16.0,
-            x / 1e6
-        );
+        s += &format!("<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{:.2}M</text>\n", px(x), h - mb + 16.0, x / 1e6);
         let y = ymin + (ymax - ymin) * k as f64 / 5.0;
         s += &format!(
             "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{:.1}</text><line x1=\"{ml}\" y1=\"{:.1}\" x2=\"{}\" y2=\"{:.1}\" stroke=\"#ddd\"/>\n",
