@@ -1,7 +1,7 @@
 # Sizing (measured, README "Scaling out"): the six bundled policies take ~12 MB resident and a
-# server under the 2-minute soak peaked at 22 MB; the worst case is bounded by the flags below
-# (policies ≤ --max-policy-memory, bodies in flight ≤ --max-body-memory, parse memory ≤
-# --max-concurrent × ~8 × --max-body-bytes), which the memory limit covers.
+# server under the 2-minute soak peaked at 22 MB. The worst case is bounded by the flags below:
+# policies ≤ --max-policy-memory (256 Mi), bodies in flight ≤ --max-body-memory (128 Mi), and
+# parsing, which runs on the 2 workers, ≤ 2 × ~8 × --max-body-bytes (16 Mi): ~640 Mi < 768 Mi.
 apiVersion: apps/v1
 kind: Deployment
 metadata:

@@ -14,7 +14,10 @@ for a vector env, attacking all sub-environments' observations in one request. R
 ``include_actions``, so the policy's action on the adversarial observation comes back with it
 (``last_actions``): an evaluation needs no second call.
 
-Needs ``gymnasium`` and ``numpy`` (``pip install "rlattack-client[gym]"``).
+Needs ``gymnasium`` and ``numpy`` (``pip install "rlattack-client[gym]"``); the vector wrapper needs
+gymnasium ≥ 1.0 (on 0.28/0.29, the version safety-gymnasium 1.0.0 pins, it raises when built). A Safety
+Gymnasium env steps with six values: convert it first with
+``safety_gymnasium.wrappers.SafetyGymnasium2Gymnasium`` (the cost goes into ``info["cost"]``).
 """
 
 from __future__ import annotations
@@ -81,19 +84,33 @@ class AttackWrapper(gymnasium.ObservationWrapper):
         return self.attacker.last
 
 
-class VectorAttackWrapper(gymnasium.vector.VectorObservationWrapper):
-    """The vector-env version: every sub-environment's observation in one request."""
+# gymnasium ≥ 1.0 has the vector observation wrapper; 0.28/0.29 do not (only their experimental API).
+_VectorObservationWrapper = getattr(gymnasium.vector, "VectorObservationWrapper", None)
 
-    def __init__(self, env, client: Client, policy: Optional[str] = None, attack: str = "dapgd", seed: int = 0,
-                 **parameters: Any):
-        super().__init__(env)
-        self.attacker = _Attacker(client, policy, attack, seed, **parameters)
 
-    def observations(self, observations):
-        dtype = np.asarray(observations).dtype
-        rows = np.asarray(observations, dtype=np.float64).reshape(len(observations), -1)
-        return self.attacker(rows).reshape(np.shape(observations)).astype(dtype)
+if _VectorObservationWrapper is not None:
 
-    @property
-    def last_actions(self) -> List[List[float]]:
-        return self.attacker.actions()
+    class VectorAttackWrapper(_VectorObservationWrapper):
+        """The vector-env version: every sub-environment's observation in one request."""
+
+        def __init__(self, env, client: Client, policy: Optional[str] = None, attack: str = "dapgd", seed: int = 0,
+                     **parameters: Any):
+            super().__init__(env)
+            self.attacker = _Attacker(client, policy, attack, seed, **parameters)
+
+        def observations(self, observations):
+            dtype = np.asarray(observations).dtype
+            rows = np.asarray(observations, dtype=np.float64).reshape(len(observations), -1)
+            return self.attacker(rows).reshape(np.shape(observations)).astype(dtype)
+
+        @property
+        def last_actions(self) -> List[List[float]]:
+            return self.attacker.actions()
+
+else:
+
+    class VectorAttackWrapper:  # type: ignore[no-redef]
+        """Unavailable: this gymnasium has no vector observation wrapper (it needs gymnasium ≥ 1.0)."""
+
+        def __init__(self, *args: Any, **kwargs: Any):
+            raise RuntimeError(f"VectorAttackWrapper needs gymnasium >= 1.0 (this is {gymnasium.__version__})")

@@ -108,12 +108,20 @@ pub fn merge(parts: &[Part]) -> Result<Report, String> {
         return Err(format!("a part has format {:?}; this build merges {PART_FORMAT:?}", p.format));
     }
     let count = first.shard.count;
+    if count == 0 {
+        return Err("a part says it is one of 0 shards".into());
+    }
+    // `jobs` (cells in flight) changes no result: parts may differ in it.
+    let same = |a: &PartConfig, b: &PartConfig| PartConfig { jobs: 0, ..a.clone() } == PartConfig { jobs: 0, ..b.clone() };
     let mut seen = vec![false; count];
     for p in parts {
         if p.shard.count != count {
             return Err(format!("parts of {} and of {} shards cannot be merged", count, p.shard.count));
         }
-        if p.config != first.config {
+        if p.shard.index >= count {
+            return Err(format!("a part says it is shard {}/{count}", p.shard.index));
+        }
+        if !same(&p.config, &first.config) {
             return Err(format!("shard {}/{} was run with another configuration than shard {}/{}", p.shard.index, count, first.shard.index, count));
         }
         if std::mem::replace(&mut seen[p.shard.index], true) {

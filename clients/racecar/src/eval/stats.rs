@@ -8,9 +8,10 @@
 //!   episodes-per-seed; the statistic is the mean over episodes (= the mean of the seed means).
 //! - **Paired difference** `a − b`: the same bootstrap over the per-episode differences.
 //! - **p-value**: two-sided Wilcoxon signed-rank test on the per-episode differences; zero
-//!   differences are dropped (Wilcoxon's convention); exact null distribution for n ≤ 25 without
-//!   tied |d|, otherwise the normal approximation with tie correction and continuity correction
-//!   (as scipy.stats.wilcoxon with `zero_method="wilcox"`, `correction=True`).
+//!   differences are dropped (Wilcoxon's convention); the exact null distribution when n ≤ 50 and
+//!   there are neither zeros nor tied |d|, otherwise the normal approximation with tie and
+//!   continuity corrections: the choices of scipy.stats.wilcoxon with `zero_method="wilcox"`,
+//!   `correction=True`, `method="auto"`.
 //!
 //! The generator is seeded from the evaluation's seed and the cell, so a report is the same
 //! bytes on every run.
@@ -26,8 +27,8 @@ pub const ALPHA: f64 = 0.05;
 /// What the reports say about how their numbers were made.
 pub const METHOD: &str = "95% CIs: percentile bootstrap (2000 resamples) over episodes, stratified by seed; \
 paired differences per episode (cells of a task share their environment seeds); p-values: two-sided Wilcoxon \
-signed-rank test on the per-episode differences (zeros dropped; exact for n ≤ 25 without ties, else normal \
-approximation with tie and continuity correction)";
+signed-rank test on the per-episode differences (zeros dropped; exact for n ≤ 50 without zeros or ties, else \
+normal approximation with tie and continuity correction)";
 
 /// A mean with its confidence interval.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -107,6 +108,7 @@ pub fn paired(a: &[f64], b: &[f64], strata: &[usize], seed: u64) -> Paired {
 
 /// Two-sided Wilcoxon signed-rank p-value of differences `d` (see the module docs).
 pub fn wilcoxon_p(d: &[f64]) -> f64 {
+    let had_zeros = d.iter().any(|x| *x == 0.0);
     let mut nz: Vec<f64> = d.iter().copied().filter(|x| *x != 0.0 && x.is_finite()).collect();
     let n = nz.len();
     if n == 0 {
@@ -132,7 +134,7 @@ pub fn wilcoxon_p(d: &[f64]) -> f64 {
     let w_plus: f64 = nz.iter().zip(&ranks).filter(|(x, _)| **x > 0.0).map(|(_, r)| r).sum();
     let total = (n * (n + 1)) as f64 / 2.0;
     let has_ties = ties.iter().any(|&t| t > 1);
-    if n <= 25 && !has_ties {
+    if n <= 50 && !has_ties && !had_zeros {
         return exact_two_sided(n, w_plus.min(total - w_plus));
     }
     let mean_w = total / 2.0;
@@ -142,9 +144,9 @@ pub fn wilcoxon_p(d: &[f64]) -> f64 {
         return 1.0;
     }
     let t = w_plus.min(total - w_plus);
-    // Continuity correction toward the mean.
-    let z = (t - mean_w + 0.5).min(0.0) / var.sqrt();
-    (2.0 * normal_cdf(z)).min(1.0)
+    // Continuity correction toward the mean (scipy: z = (T − mean + 0.5)/σ, p = 2·Φ(−|z|)).
+    let z = (t - mean_w + 0.5) / var.sqrt();
+    (2.0 * normal_cdf(-z.abs())).min(1.0)
 }
 
 /// P(W ≤ w) · 2 under the exact null distribution of the signed-rank statistic with n ranks.
