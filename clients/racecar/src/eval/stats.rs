@@ -108,7 +108,7 @@ pub fn paired(a: &[f64], b: &[f64], strata: &[usize], seed: u64) -> Paired {
 
 /// Two-sided Wilcoxon signed-rank p-value of differences `d` (see the module docs).
 pub fn wilcoxon_p(d: &[f64]) -> f64 {
-    let had_zeros = d.iter().any(|x| *x == 0.0);
+    let had_zeros = d.contains(&0.0);
     let mut nz: Vec<f64> = d.iter().copied().filter(|x| *x != 0.0 && x.is_finite()).collect();
     let n = nz.len();
     if n == 0 {
