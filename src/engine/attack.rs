@@ -185,6 +185,8 @@ fn run_rows(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cfg: &A
     run_rows_impl(policy, obs, rows, cfg, cancel)
 }
 
+/// # Safety
+/// The CPU must support AVX2 (the caller checks `is_x86_feature_detected!`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn run_rows_avx2(

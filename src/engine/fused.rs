@@ -193,12 +193,16 @@ fn dispatch(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vj
     Ok(pass::<false>(p, obs, rows, scratch, vjp))
 }
 
+/// # Safety
+/// The CPU must support AVX-512F/VL, AVX2 and FMA ([`isa_choice`] checks it).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
 unsafe fn pass_avx512(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
     pass::<true>(p, obs, rows, scratch, vjp)
 }
 
+/// # Safety
+/// The CPU must support AVX2 and FMA ([`isa_choice`] checks it).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn pass_avx2(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
@@ -238,39 +242,46 @@ fn tile<const W: usize, const R: usize, const FMA: bool>(x: &[f32], xs: usize, k
 
 /// The hot 4-row × 64-column tile, written with AVX-512 intrinsics so the four weight vectors are
 /// loaded once per k and reused by all four rows (LLVM otherwise re-reads them per row).
+///
+/// # Safety
+/// The CPU must support AVX-512F. Slice bounds are asserted inside.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 unsafe fn tile_4x64_avx512(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize, col: usize, y: &mut [f32], ys: usize) {
     use std::arch::x86_64::*;
-    assert!(k == 0 || (3 * xs + k <= x.len() && (k - 1) * ms + col + 64 <= m.len()));
-    assert!(3 * ys + col + 64 <= y.len());
-    let yp = y.as_mut_ptr().add(col);
-    let mut acc = [[_mm512_setzero_ps(); 4]; 4];
-    for r in 0..4 {
-        for j in 0..4 {
-            acc[r][j] = _mm512_loadu_ps(yp.add(r * ys + 16 * j));
-        }
-    }
-    let xp = x.as_ptr();
-    let mp = m.as_ptr().add(col);
-    for kk in 0..k {
-        let row = mp.add(kk * ms);
-        let w0 = _mm512_loadu_ps(row);
-        let w1 = _mm512_loadu_ps(row.add(16));
-        let w2 = _mm512_loadu_ps(row.add(32));
-        let w3 = _mm512_loadu_ps(row.add(48));
+    // SAFETY: the asserts bound every pointer offset below by the slices' lengths; the caller
+    // guarantees AVX-512F.
+    unsafe {
+        assert!(k == 0 || (3 * xs + k <= x.len() && (k - 1) * ms + col + 64 <= m.len()));
+        assert!(3 * ys + col + 64 <= y.len());
+        let yp = y.as_mut_ptr().add(col);
+        let mut acc = [[_mm512_setzero_ps(); 4]; 4];
         for r in 0..4 {
-            let b = _mm512_set1_ps(*xp.add(r * xs + kk));
-            acc[r][0] = _mm512_fmadd_ps(b, w0, acc[r][0]);
-            acc[r][1] = _mm512_fmadd_ps(b, w1, acc[r][1]);
-            acc[r][2] = _mm512_fmadd_ps(b, w2, acc[r][2]);
-            acc[r][3] = _mm512_fmadd_ps(b, w3, acc[r][3]);
+            for j in 0..4 {
+                acc[r][j] = _mm512_loadu_ps(yp.add(r * ys + 16 * j));
+            }
         }
-    }
-    for r in 0..4 {
-        for j in 0..4 {
-            _mm512_storeu_ps(yp.add(r * ys + 16 * j), acc[r][j]);
+        let xp = x.as_ptr();
+        let mp = m.as_ptr().add(col);
+        for kk in 0..k {
+            let row = mp.add(kk * ms);
+            let w0 = _mm512_loadu_ps(row);
+            let w1 = _mm512_loadu_ps(row.add(16));
+            let w2 = _mm512_loadu_ps(row.add(32));
+            let w3 = _mm512_loadu_ps(row.add(48));
+            for r in 0..4 {
+                let b = _mm512_set1_ps(*xp.add(r * xs + kk));
+                acc[r][0] = _mm512_fmadd_ps(b, w0, acc[r][0]);
+                acc[r][1] = _mm512_fmadd_ps(b, w1, acc[r][1]);
+                acc[r][2] = _mm512_fmadd_ps(b, w2, acc[r][2]);
+                acc[r][3] = _mm512_fmadd_ps(b, w3, acc[r][3]);
+            }
+        }
+        for r in 0..4 {
+            for j in 0..4 {
+                _mm512_storeu_ps(yp.add(r * ys + 16 * j), acc[r][j]);
+            }
         }
     }
 }
@@ -359,39 +370,45 @@ fn tanh_slice<const FMA: bool>(v: &mut [f32]) {
 
 /// [`tanh_f32`] 16 lanes at a time, with the division replaced by a refined reciprocal
 /// (rcp14 + one Newton step, relative error ~1e-8): vdivps is the slowest instruction here.
+///
+/// # Safety
+/// The CPU must support AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn tanh_slice_avx512(v: &mut [f32]) {
     use std::arch::x86_64::*;
-    assert!(v.len().is_multiple_of(16));
-    let magic = _mm512_set1_ps(12_582_912.0);
-    let magic_bits = _mm512_set1_epi32(12_582_912.0f32.to_bits() as i32);
-    let sign_mask = _mm512_set1_epi32(i32::MIN);
-    let coeffs = [1.0 / 40320.0f32, 1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
-    for chunk in v.chunks_exact_mut(16) {
-        let x = _mm512_loadu_ps(chunk.as_ptr());
-        let sign = _mm512_and_si512(_mm512_castps_si512(x), sign_mask);
-        let ax = _mm512_castsi512_ps(_mm512_andnot_si512(sign_mask, _mm512_castps_si512(x)));
-        let t = _mm512_mul_ps(_mm512_set1_ps(-2.0), _mm512_min_ps(ax, _mm512_set1_ps(9.0)));
-        let shifted = _mm512_fmadd_ps(t, _mm512_set1_ps(std::f32::consts::LOG2_E), magic);
-        let n = _mm512_sub_ps(shifted, magic);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), t));
-        let mut q = _mm512_set1_ps(coeffs[0]);
-        for c in &coeffs[1..] {
-            q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(*c));
+    // SAFETY: loads and stores stay inside each 16-float chunk; the caller guarantees AVX-512F.
+    unsafe {
+        assert!(v.len().is_multiple_of(16));
+        let magic = _mm512_set1_ps(12_582_912.0);
+        let magic_bits = _mm512_set1_epi32(12_582_912.0f32.to_bits() as i32);
+        let sign_mask = _mm512_set1_epi32(i32::MIN);
+        let coeffs = [1.0 / 40320.0f32, 1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
+        for chunk in v.chunks_exact_mut(16) {
+            let x = _mm512_loadu_ps(chunk.as_ptr());
+            let sign = _mm512_and_si512(_mm512_castps_si512(x), sign_mask);
+            let ax = _mm512_castsi512_ps(_mm512_andnot_si512(sign_mask, _mm512_castps_si512(x)));
+            let t = _mm512_mul_ps(_mm512_set1_ps(-2.0), _mm512_min_ps(ax, _mm512_set1_ps(9.0)));
+            let shifted = _mm512_fmadd_ps(t, _mm512_set1_ps(std::f32::consts::LOG2_E), magic);
+            let n = _mm512_sub_ps(shifted, magic);
+            let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), t));
+            let mut q = _mm512_set1_ps(coeffs[0]);
+            for c in &coeffs[1..] {
+                q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(*c));
+            }
+            q = _mm512_fmadd_ps(_mm512_mul_ps(q, r), r, r);
+            let e = _mm512_add_epi32(_mm512_sub_epi32(_mm512_castps_si512(shifted), magic_bits), _mm512_set1_epi32(127));
+            let two_n = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(e));
+            let em1 = _mm512_fmadd_ps(two_n, q, _mm512_sub_ps(two_n, _mm512_set1_ps(1.0)));
+            let den = _mm512_add_ps(_mm512_set1_ps(2.0), em1);
+            let inv0 = _mm512_rcp14_ps(den);
+            let inv = _mm512_mul_ps(inv0, _mm512_fnmadd_ps(den, inv0, _mm512_set1_ps(2.0)));
+            let y = _mm512_mul_ps(_mm512_sub_ps(_mm512_setzero_ps(), em1), inv);
+            let y = _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(y), sign));
+            // NaN stays NaN.
+            let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
+            _mm512_storeu_ps(chunk.as_mut_ptr(), _mm512_mask_blend_ps(nan, y, x));
         }
-        q = _mm512_fmadd_ps(_mm512_mul_ps(q, r), r, r);
-        let e = _mm512_add_epi32(_mm512_sub_epi32(_mm512_castps_si512(shifted), magic_bits), _mm512_set1_epi32(127));
-        let two_n = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(e));
-        let em1 = _mm512_fmadd_ps(two_n, q, _mm512_sub_ps(two_n, _mm512_set1_ps(1.0)));
-        let den = _mm512_add_ps(_mm512_set1_ps(2.0), em1);
-        let inv0 = _mm512_rcp14_ps(den);
-        let inv = _mm512_mul_ps(inv0, _mm512_fnmadd_ps(den, inv0, _mm512_set1_ps(2.0)));
-        let y = _mm512_mul_ps(_mm512_sub_ps(_mm512_setzero_ps(), em1), inv);
-        let y = _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(y), sign));
-        // NaN stays NaN.
-        let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
-        _mm512_storeu_ps(chunk.as_mut_ptr(), _mm512_mask_blend_ps(nan, y, x));
     }
 }
 
