@@ -178,6 +178,11 @@ impl Default for RegistryLimits {
     }
 }
 
+/// Estimated resident bytes of every policy but the one under `id`.
+fn used_by_others(map: &BTreeMap<String, Arc<PolicyEntry>>, id: &str) -> u64 {
+    map.iter().filter(|(k, _)| k.as_str() != id).map(|(_, e)| e.resident_bytes).sum()
+}
+
 #[derive(Default)]
 pub struct Registry {
     map: RwLock<BTreeMap<String, Arc<PolicyEntry>>>,
@@ -199,8 +204,32 @@ impl Registry {
     /// shapes, before its tensors are copied.
     pub fn load_limits_for(&self, id: &str) -> LoadLimits {
         let map = self.map.read().unwrap_or_else(|p| p.into_inner());
-        let used: u64 = map.iter().filter(|(k, _)| k.as_str() != id).map(|(_, e)| e.resident_bytes).sum();
+        let used = used_by_others(&map, id);
         LoadLimits { max_memory_bytes: self.limits.load.max_memory_bytes.saturating_sub(used), ..self.limits.load.clone() }
+    }
+
+    /// `--max-policy-memory` for `entry` replacing whatever is held under `id`.
+    fn check_memory(&self, map: &BTreeMap<String, Arc<PolicyEntry>>, id: &str, entry: &PolicyEntry) -> Result<()> {
+        let others = used_by_others(map, id);
+        let limit = self.limits.load.max_memory_bytes;
+        if others + entry.resident_bytes > limit {
+            return Err(Error::LimitExceeded {
+                field: "max_policy_memory".into(),
+                message: format!(
+                    "this policy takes about {} bytes and the others {others}; together over the limit of {limit} bytes (--max-policy-memory)",
+                    entry.resident_bytes
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// The policy a request names (see [`Self::resolve`]), filling in the request's `policy`
+    /// field when it was left out.
+    pub fn resolve_named(&self, policy: &mut Option<String>) -> Result<Arc<PolicyEntry>> {
+        let entry = self.resolve(policy.as_deref())?;
+        policy.get_or_insert_with(|| entry.info.id.clone());
+        Ok(entry)
     }
     pub fn ids(&self) -> Vec<String> {
         self.map.read().map(|m| m.keys().cloned().collect()).unwrap_or_default()
@@ -260,17 +289,7 @@ impl Registry {
                 message: format!("the service holds {} policies, its limit (--max-policies); delete one first", self.limits.max_policies),
             });
         }
-        let others: u64 = map.iter().filter(|(k, _)| k.as_str() != id).map(|(_, e)| e.resident_bytes).sum();
-        let limit = self.limits.load.max_memory_bytes;
-        if others + entry.resident_bytes > limit {
-            return Err(Error::LimitExceeded {
-                field: "max_policy_memory".into(),
-                message: format!(
-                    "this policy takes about {} bytes and the others {others}; together over the limit of {limit} bytes (--max-policy-memory)",
-                    entry.resident_bytes
-                ),
-            });
-        }
+        self.check_memory(&map, id, &entry)?;
         Ok(map.insert(entry.info.id.clone(), Arc::new(entry)).is_some())
     }
 
@@ -283,17 +302,7 @@ impl Registry {
         if !map.get(id).is_some_and(|e| Arc::ptr_eq(e, current)) {
             return Ok(false);
         }
-        let others: u64 = map.iter().filter(|(k, _)| k.as_str() != id).map(|(_, e)| e.resident_bytes).sum();
-        let limit = self.limits.load.max_memory_bytes;
-        if others + entry.resident_bytes > limit {
-            return Err(Error::LimitExceeded {
-                field: "max_policy_memory".into(),
-                message: format!(
-                    "the policy would take about {} bytes and the others {others}; over {limit} (--max-policy-memory)",
-                    entry.resident_bytes
-                ),
-            });
-        }
+        self.check_memory(&map, id, &entry)?;
         map.insert(id.to_string(), Arc::new(entry));
         Ok(true)
     }

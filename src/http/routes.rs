@@ -126,7 +126,7 @@ pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: B
 
 /// Validates and runs one attack request (on a worker).
 fn run_attack(st: &AppState, mut req: AttackRequest, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
-    let entry = st.registry.resolve(req.policy.as_deref())?;
+    let entry = st.registry.resolve_named(&mut req.policy)?;
     req.resolve(&entry.policy.model, &st.limits)?;
     // The Monte-Carlo JS diagnostic of a Gaussian policy is work too: cap rows × js_samples by
     // the same limit.
@@ -142,9 +142,6 @@ fn run_attack(st: &AppState, mut req: AttackRequest, cancel: &(dyn Fn() -> bool 
                 ),
             });
         }
-    }
-    if req.policy.is_none() {
-        req.policy = Some(entry.info.id.clone());
     }
     crate::engine::run_attack_request(&entry.policy, &req, &st.limits, st.config.attack_threads, cancel)
 }
@@ -167,10 +164,7 @@ pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body
     let resp = engine_call(&st, &headers, body, move |received, cancel| {
         let mut req: ActRequest = parse_body(&received.bytes)?;
         drop(received);
-        let entry = state.registry.resolve(req.policy.as_deref())?;
-        if req.policy.is_none() {
-            req.policy = Some(entry.info.id.clone());
-        }
+        let entry = state.registry.resolve_named(&mut req.policy)?;
         Ok(ops::act(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
     })
     .await?;
@@ -195,10 +189,7 @@ pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, bod
     let resp = engine_call(&st, &headers, body, move |received, cancel| {
         let mut req: DivergenceRequest = parse_body(&received.bytes)?;
         drop(received);
-        let entry = state.registry.resolve(req.policy.as_deref())?;
-        if req.policy.is_none() {
-            req.policy = Some(entry.info.id.clone());
-        }
+        let entry = state.registry.resolve_named(&mut req.policy)?;
         Ok(ops::divergence(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
     })
     .await?;

@@ -102,7 +102,8 @@ pub struct ServerCount {
     pub attack_requests: u64,
 }
 
-#[derive(Clone, Debug, Serialize)]
+/// The evaluation settings a report (and a shard's part) records.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct ConfigEcho {
     pub tasks: Vec<String>,
     pub epsilon: f64,
@@ -278,6 +279,25 @@ pub fn rows(cfg: &EvalConfig, outcomes: &[CellOutcome]) -> Vec<Row> {
     rows
 }
 
+impl ConfigEcho {
+    pub fn of(cfg: &EvalConfig) -> ConfigEcho {
+        ConfigEcho {
+            tasks: cfg.tasks.iter().map(|t| t.name().to_string()).collect(),
+            epsilon: cfg.epsilon,
+            budget_space: cfg.budget_space.clone(),
+            episodes: cfg.episodes,
+            seeds: cfg.seeds,
+            seed: cfg.seed,
+            defended: cfg.defended,
+            stochastic: cfg.stochastic,
+            max_steps: cfg.max_steps,
+            jobs: cfg.jobs,
+            attack_ratio: cfg.attack_ratio,
+            attack_when: cfg.attack_when.clone(),
+        }
+    }
+}
+
 /// Attack requests per server of a fleet.
 pub fn server_counts(fleet: &Fleet) -> Vec<ServerCount> {
     fleet.servers().iter().zip(fleet.attack_requests()).map(|(s, n)| ServerCount { server: s.clone(), attack_requests: n }).collect()
@@ -293,20 +313,7 @@ pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], servers: Vec<ServerCoun
         strongest,
         worst_case,
         stats_method: stats::METHOD.to_string(),
-        config: ConfigEcho {
-            tasks: cfg.tasks.iter().map(|t| t.name().to_string()).collect(),
-            epsilon: cfg.epsilon,
-            budget_space: cfg.budget_space.clone(),
-            episodes: cfg.episodes,
-            seeds: cfg.seeds,
-            seed: cfg.seed,
-            defended: cfg.defended,
-            stochastic: cfg.stochastic,
-            max_steps: cfg.max_steps,
-            jobs: cfg.jobs,
-            attack_ratio: cfg.attack_ratio,
-            attack_when: cfg.attack_when.clone(),
-        },
+        config: ConfigEcho::of(cfg),
         servers,
         in_process_server: in_process,
         env_steps,

@@ -8,29 +8,12 @@
 //! apart from the wall times, the server counts and `requests` (a part's requests are the steps of
 //! its own longest episode; the merge keeps the largest, which is the single run's).
 
-use super::report::{self, Report, ServerCount};
-use super::{AttackWhen, Cell, CellOutcome, EpisodeResult, EvalConfig, Shard};
+use super::report::{self, ConfigEcho, Report, ServerCount};
+use super::{Cell, CellOutcome, EpisodeResult, EvalConfig, Shard};
 use crate::sim::Task;
 use serde::{Deserialize, Serialize};
 
 pub const PART_FORMAT: &str = "racecar-eval-part-v1";
-
-/// What must agree between parts (and makes the report).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct PartConfig {
-    pub tasks: Vec<String>,
-    pub epsilon: f64,
-    pub budget_space: String,
-    pub episodes: usize,
-    pub seeds: usize,
-    pub seed: u64,
-    pub defended: bool,
-    pub stochastic: bool,
-    pub max_steps: Option<u32>,
-    pub jobs: usize,
-    pub attack_ratio: Option<f64>,
-    pub attack_when: Option<AttackWhen>,
-}
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PartCell {
@@ -44,7 +27,8 @@ pub struct PartCell {
 pub struct Part {
     pub format: String,
     pub shard: Shard,
-    pub config: PartConfig,
+    /// What must agree between parts (`jobs` aside), and makes the report.
+    pub config: ConfigEcho,
     pub in_process_server: bool,
     pub cells: Vec<PartCell>,
     pub servers: Vec<ServerCount>,
@@ -56,20 +40,7 @@ impl Part {
         Part {
             format: PART_FORMAT.into(),
             shard,
-            config: PartConfig {
-                tasks: cfg.tasks.iter().map(|t| t.name().to_string()).collect(),
-                epsilon: cfg.epsilon,
-                budget_space: cfg.budget_space.clone(),
-                episodes: cfg.episodes,
-                seeds: cfg.seeds,
-                seed: cfg.seed,
-                defended: cfg.defended,
-                stochastic: cfg.stochastic,
-                max_steps: cfg.max_steps,
-                jobs: cfg.jobs,
-                attack_ratio: cfg.attack_ratio,
-                attack_when: cfg.attack_when.clone(),
-            },
+            config: ConfigEcho::of(cfg),
             in_process_server: in_process,
             cells: outcomes
                 .iter()
@@ -81,7 +52,7 @@ impl Part {
     }
 }
 
-fn config_of(c: &PartConfig) -> Result<EvalConfig, String> {
+fn config_of(c: &ConfigEcho) -> Result<EvalConfig, String> {
     let tasks = c.tasks.iter().map(|t| t.parse::<Task>()).collect::<Result<Vec<_>, _>>().map_err(|e| format!("a part names an unknown task: {e}"))?;
     Ok(EvalConfig {
         tasks,
@@ -112,7 +83,7 @@ pub fn merge(parts: &[Part]) -> Result<Report, String> {
         return Err("a part says it is one of 0 shards".into());
     }
     // `jobs` (cells in flight) changes no result: parts may differ in it.
-    let same = |a: &PartConfig, b: &PartConfig| PartConfig { jobs: 0, ..a.clone() } == PartConfig { jobs: 0, ..b.clone() };
+    let same = |a: &ConfigEcho, b: &ConfigEcho| ConfigEcho { jobs: 0, ..a.clone() } == ConfigEcho { jobs: 0, ..b.clone() };
     let mut seen = vec![false; count];
     for p in parts {
         if p.shard.count != count {
