@@ -163,7 +163,7 @@ impl Controller for ButtonSeeker {
         if self.stuck_steps >= 12 {
             self.stuck_steps = 0;
             self.reverse_left = 15;
-            self.reverse_steer = -forward[1];
+            self.reverse_steer = (-forward[1]).clamp(-REVERSE_STEER, REVERSE_STEER);
         }
         forward
     }
@@ -172,6 +172,10 @@ impl Controller for ButtonSeeker {
         "scripted"
     }
 }
+
+/// Steering limit when backing out: the real car in reverse turns hardest at 0.75 of the lock
+/// and not at all at full lock (see `sim::car`).
+pub const REVERSE_STEER: f64 = 0.75 * MAX_STEER;
 
 /// Full throttle toward the goal button, steering around the wrong buttons that are near:
 /// repulsion plus a sideways push on the side the goal lies on.
@@ -239,7 +243,7 @@ impl Controller for ButtonTeacher {
         let v = env.world.car.v;
         let ahead = Self::wrong_button_ahead(env);
         if (v.abs() < 0.05 && ahead < Self::BLOCKED) || (v < -0.02 && ahead < Self::CLEAR) {
-            let away = (-2.0 * bearing(env, env.world.goal)).clamp(-MAX_STEER, MAX_STEER);
+            let away = (-2.0 * bearing(env, env.world.goal)).clamp(-REVERSE_STEER, REVERSE_STEER);
             return [-MAX_WHEEL_SPEED, away];
         }
         button_approach(env)

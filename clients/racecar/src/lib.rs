@@ -5,6 +5,7 @@
 pub mod controllers;
 pub mod eval;
 pub mod policy_io;
+pub mod replay;
 pub mod rng;
 pub mod rollout;
 pub mod sim;

@@ -146,6 +146,13 @@ enum Cmd {
     Sweep(racecar::eval::cli::SweepArgs),
     /// Combine the parts of `racecar eval --shard I/N` into the report of one run.
     Merge(racecar::eval::cli::MergeArgs),
+    /// Replay the real car's recorded actions (real/*.json) through the simulator and print the
+    /// trajectory errors and the sensor statistics per driving regime, as Markdown.
+    Replay {
+        /// Trace files [default: clients/racecar/real/traces.json and traces-extra.json].
+        #[arg(long, value_delimiter = ',')]
+        traces: Vec<std::path::PathBuf>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -155,6 +162,21 @@ fn main() -> ExitCode {
         Cmd::Ablation(args) => return racecar::eval::cli::run_ablation(args),
         Cmd::Sweep(args) => return racecar::eval::cli::run_sweep(args),
         Cmd::Merge(args) => return racecar::eval::cli::run_merge(args),
+        Cmd::Replay { traces } => {
+            let traces = if traces.is_empty() {
+                ["traces.json", "traces-extra.json"].map(|f| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("real").join(f)).to_vec()
+            } else {
+                traces
+            };
+            let paths: Vec<&std::path::Path> = traces.iter().map(|p| p.as_path()).collect();
+            match racecar::replay::load(&paths) {
+                Ok(runs) => print!("{}", racecar::replay::report_markdown(&runs)),
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return ExitCode::FAILURE;
+                }
+            }
+        }
         Cmd::Rollout { task, controller, policy, stochastic, episodes, seed, json } => {
             if episodes == 0 {
                 eprintln!("error: --episodes must be at least 1");

@@ -1,4 +1,4 @@
-//! The car against the measured steady-state table and transients of the research doc §1.3.
+//! The car against the measured steady-state table and transients, and the replay of the real traces (`real/`).
 
 use racecar::sim::car::{steer_gain, Car, SITE_AHEAD, SUBSTEPS};
 
@@ -134,4 +134,130 @@ fn measured_sample_after_20_steps_of_full_throttle_and_03_steer() {
     assert!(rel(vf, 0.642) < 0.05, "v_fwd {vf}");
     assert!(rel(yaw, 0.341) < 0.1, "yaw rate {yaw}");
     assert!(rel(vl, 0.083) < 0.3, "v_lat {vl}");
+}
+
+// ---- Replay of the real traces (real/traces.json, real/traces-extra.json) ----
+
+use racecar::replay::{self, Regime, TaskRun};
+use racecar::sim::sensors::{NOISE_SD, NOISY_CHANNELS};
+use std::sync::OnceLock;
+
+fn traces() -> &'static [TaskRun] {
+    static RUNS: OnceLock<Vec<TaskRun>> = OnceLock::new();
+    RUNS.get_or_init(|| {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("real");
+        replay::load(&[&dir.join("traces.json"), &dir.join("traces-extra.json")]).expect("real traces")
+    })
+}
+
+fn quantile(mut xs: Vec<f64>, q: f64) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[((xs.len() as f64 * q) as usize).min(xs.len() - 1)]
+}
+
+/// Open-loop replay of every Goal/Circle run from its recorded start: speed, yaw rate and
+/// position after 1, 2 and 5 s. Before the calibration (no under-steer under power, the reverse
+/// full lock turning at 2.2 rad/s) the median position errors were 0.045 / 0.21 / 0.32 m.
+#[test]
+fn replayed_actions_follow_the_real_trajectories() {
+    let errs = replay::trajectory_errors(traces());
+    assert!(errs.len() >= 90, "{} runs", errs.len());
+    let col = |f: &dyn Fn(&replay::TrajectoryError) -> f64| errs.iter().map(f).collect::<Vec<f64>>();
+    // (horizon index, max median position error, max 90th-percentile position error)
+    for (i, med_max, p90_max) in [(0, 0.06, 0.12), (1, 0.15, 0.40), (2, 0.30, 1.0)] {
+        let pos = col(&|e| e.position[i]);
+        let (med, p90) = (quantile(pos.clone(), 0.5), quantile(pos, 0.9));
+        eprintln!("after {} steps: position median {med:.3}, p90 {p90:.3}", replay::HORIZONS[i]);
+        assert!(med <= med_max && p90 <= p90_max, "horizon {i}: position median {med:.3} (≤ {med_max}), p90 {p90:.3} (≤ {p90_max})");
+        let speed = quantile(col(&|e| e.speed[i]), 0.5);
+        let yaw = quantile(col(&|e| e.yaw_rate[i]), 0.5);
+        assert!(speed <= 0.03, "horizon {i}: median speed error {speed:.3}");
+        assert!(yaw <= 0.12, "horizon {i}: median yaw-rate error {yaw:.3}");
+    }
+}
+
+/// Each sensor channel's mean and spread per driving regime, real against simulated (sensor
+/// noise on): the noisy channels' standard deviations within a factor 1.35 where the real one is
+/// noisy, and no noise where the real one has none; the kinematic channels (velocimeter x, gyro z)
+/// within 0.05 in mean and 12 % in spread.
+#[test]
+fn sensor_channels_have_the_real_mean_and_spread_per_regime() {
+    let stats = replay::channel_stats(traces());
+    assert_eq!(stats.len(), 4, "all four regimes recorded");
+    for s in &stats {
+        let name = s.regime.name();
+        for &ch in &NOISY_CHANNELS {
+            let (r, m) = (s.real_std[ch], s.sim_std[ch]);
+            let what = replay::CHANNELS[ch];
+            if r > 0.05 {
+                assert!(m / r > 1.0 / 1.35 && m / r < 1.35, "{name}, {what}: sd {m:.3} vs real {r:.3}");
+                assert!(
+                    (s.sim_mean[ch] - s.real_mean[ch]).abs() < 0.15 * r + 0.05,
+                    "{name}, {what}: mean {:.3} vs {:.3}",
+                    s.sim_mean[ch],
+                    s.real_mean[ch]
+                );
+            } else {
+                assert!(m < r + 0.05, "{name}, {what}: sd {m:.3} where the real one is {r:.3}");
+            }
+        }
+        for ch in [3, 8] {
+            let what = replay::CHANNELS[ch];
+            assert!((s.sim_mean[ch] - s.real_mean[ch]).abs() < 0.05, "{name}, {what}: mean {:.3} vs {:.3}", s.sim_mean[ch], s.real_mean[ch]);
+            let (r, m) = (s.real_std[ch], s.sim_std[ch]);
+            assert!((m - r).abs() <= 0.12 * r + 0.01, "{name}, {what}: sd {m:.3} vs {r:.3}");
+        }
+        // Straight driving forward: the real sensors are exact, so are ours.
+        if s.regime == Regime::ForwardStraight {
+            assert!(NOISY_CHANNELS.iter().all(|&ch| s.sim_std[ch] < 1e-3));
+        }
+    }
+}
+
+/// The noise table in `sim/sensor_fit.rs` is what the traces say: recomputed here from the
+/// recorded observations (standard deviation per constant-action cell, steps 40 on), independently
+/// of `real/fit_sensors.py` which wrote it.
+#[test]
+fn the_noise_table_is_the_spread_of_the_recorded_channels() {
+    let mut checked = 0;
+    for tr in replay::replayable(traces()) {
+        let a = tr.run.action[0];
+        if Regime::of(&tr.run).is_none() || a[0].abs() != 1.0 || a[1] != 1.0 {
+            continue;
+        }
+        // Pool the ±1 steering runs of this direction at full throttle, as the fit does.
+        let dir = usize::from(a[0] < 0.0);
+        let rows: Vec<&[f64]> = replay::replayable(traces())
+            .filter(|o| Regime::of(&o.run).is_some() && (o.run.action[0] == [a[0], 1.0] || o.run.action[0] == [a[0], -1.0]))
+            .flat_map(|o| o.run.obs[replay::STEADY_FROM..].iter().map(|r| &r[..12]))
+            .collect();
+        for (k, &ch) in NOISY_CHANNELS.iter().enumerate() {
+            if ch == 4 {
+                continue; // the velocimeter y is the residual of the slip fit
+            }
+            let n = rows.len() as f64;
+            let mean = rows.iter().map(|r| r[ch]).sum::<f64>() / n;
+            let sd = (rows.iter().map(|r| (r[ch] - mean).powi(2)).sum::<f64>() / n).sqrt();
+            let table = NOISE_SD[dir][1][k][5];
+            assert!((sd - table).abs() <= 1e-3 * table.max(1.0), "dir {dir} channel {ch}: recorded sd {sd:.4}, table {table:.4}");
+            checked += 1;
+        }
+    }
+    assert!(checked >= 12, "{checked} table cells checked");
+}
+
+/// What the traces showed and the old model missed: in reverse the real car turns hardest at
+/// three quarters of the lock and hardly at all at full lock; under power at full lock it
+/// under-steers.
+#[test]
+fn reverse_at_full_lock_barely_turns_and_hard_turns_under_power_understeer() {
+    let [_, _, _, full] = steady(-20.0, 0.785);
+    let [_, _, _, three_quarters] = steady(-20.0, 0.75 * 0.785);
+    assert!(full.abs() < 0.2, "reverse at full lock: yaw {full:.3} (real −0.02)");
+    assert!(three_quarters < -1.5, "reverse at 0.75 lock: yaw {three_quarters:.3} (real −2.0)");
+    let mut car = Car::at_origin(0.0, 0.0, 0.0);
+    let tr = drive(20.0, 0.785, 20, &mut car);
+    // Real after 20 steps: v 0.53, yaw rate 0.40 (steady state at that speed would be ≈ 1.1).
+    assert!(rel(tr[19][1], 0.534) < 0.1, "speed {}", tr[19][1]);
+    assert!(tr[19][3] < 0.65, "yaw rate under power {}", tr[19][3]);
 }

@@ -3,7 +3,8 @@
 
 use racecar::sim::car::{Car, ORIGIN_AHEAD};
 use racecar::sim::lidar::{add_point, BIN_SIZE, NUM_BINS};
-use racecar::sim::{circle_reward, Env, Task, Vase, BUTTON_TIMER};
+use racecar::sim::sensors::{slip_velocity, ACCEL_Z_AT_RESET, NOISE_SD, NOISY_CHANNELS};
+use racecar::sim::{circle_reward, Config, Env, Task, Vase, BUTTON_TIMER};
 use std::f64::consts::PI;
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
@@ -51,8 +52,9 @@ fn observation_dimensions_and_layout_per_task() {
         assert_eq!(layout.last().unwrap().1.end, dim);
         let (obs2, ..) = env.step([20.0, 0.3]);
         assert_eq!(obs2.len(), dim);
-        // At rest: accelerometer reads +g, velocimeter and gyro zero, magnetometer from yaw.
-        assert_eq!(&obs[0..9], &[0.0, 0.0, 9.81, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        // At rest: the accelerometer reads the settling car's 9.485 (as the real reset
+        // observation does), velocimeter and gyro zero, magnetometer from yaw.
+        assert_eq!(&obs[0..9], &[0.0, 0.0, ACCEL_Z_AT_RESET, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
         let yaw = env.world.car.yaw;
         assert!(close(obs2[9], -0.5 * yaw.sin(), 1e-12) && close(obs2[10], -0.5 * yaw.cos(), 1e-12));
         assert_eq!(obs2[11], 0.0);
@@ -64,6 +66,7 @@ fn observation_dimensions_and_layout_per_task() {
 #[test]
 fn sensors_while_driving_forward_and_turning() {
     let mut env = bare(Task::Circle);
+    env.config.sensor_noise = false;
     env.world.car = Car::at_origin(0.0, 0.0, 0.3);
     for _ in 0..60 {
         env.step([20.0, 0.4]);
@@ -71,11 +74,72 @@ fn sensors_while_driving_forward_and_turning() {
     let obs = env.observe();
     let car = &env.world.car;
     assert!(close(obs[3], car.v, 1e-12) && obs[3] > 0.8, "velocimeter x = forward speed");
-    assert!(close(obs[4], car.yaw_rate * 0.18, 1e-12) && obs[4] > 0.0, "lateral at the site");
+    assert!(close(obs[4], slip_velocity(car.yaw_rate, car.v), 1e-12) && obs[4] > 0.0, "lateral at the site: the fitted slip");
     assert!(close(obs[8], car.yaw_rate, 1e-12) && obs[8] > 0.5, "gyro z = yaw rate");
     // Steady turn: centripetal acceleration v·ψ̇ to the left.
     assert!(close(obs[1], car.v * car.yaw_rate, 0.05), "accelerometer y {}", obs[1]);
     assert_eq!(obs[2], 9.81);
+}
+
+/// Sensor readings of a lone car driven with a constant action for `steps`, after 40 steps.
+fn sensor_rows(seed: u64, noise: bool, action: [f64; 2], steps: usize) -> Vec<Vec<f64>> {
+    let mut env = Env::with_config(Task::Circle, Config { sensor_noise: noise, ..Config::default() });
+    env.reset(seed);
+    env.world.car = Car::at_origin(0.0, 0.0, 0.0);
+    (0..steps).map(|_| env.step(action).0[..12].to_vec()).skip(40).collect()
+}
+
+fn sd(rows: &[Vec<f64>], ch: usize) -> f64 {
+    let n = rows.len() as f64;
+    let m = rows.iter().map(|r| r[ch]).sum::<f64>() / n;
+    (rows.iter().map(|r| (r[ch] - m).powi(2)).sum::<f64>() / n).sqrt()
+}
+
+#[test]
+fn sensor_noise_follows_the_fitted_spread_and_is_absent_driving_straight() {
+    // Full throttle at full lock, forward: the table's last column (the real car's spread).
+    let noisy = sensor_rows(5, true, [20.0, 0.785], 4040);
+    let clean = sensor_rows(5, false, [20.0, 0.785], 4040);
+    for (k, &ch) in NOISY_CHANNELS.iter().enumerate() {
+        let want = NOISE_SD[0][1][k][5];
+        let total = (sd(&clean, ch).powi(2) + want * want).sqrt();
+        let got = sd(&noisy, ch);
+        assert!((got - total).abs() < 0.08 * total, "channel {ch}: sd {got:.4}, want {total:.4}");
+    }
+    // Heavy tails as measured (Laplace): about 5 % of the samples beyond 1.6 sd of the noise.
+    let dev: Vec<f64> = noisy.iter().zip(&clean).map(|(a, b)| (a[2] - b[2]) / NOISE_SD[0][1][2][5]).collect();
+    let tail = dev.iter().filter(|d| d.abs() > 1.63).count() as f64 / dev.len() as f64;
+    assert!((0.03..0.14).contains(&tail), "tail share {tail}");
+    // The accelerometer z never reads below 0 (airborne, not pulled down).
+    assert!(noisy.iter().all(|r| r[2] >= 0.0));
+    // Straight ahead the real sensors are exact; so are these.
+    let straight = sensor_rows(5, true, [20.0, 0.0], 200);
+    let exact = sensor_rows(5, false, [20.0, 0.0], 200);
+    assert_eq!(straight, exact);
+}
+
+#[test]
+fn sensor_noise_is_seeded_per_episode_and_leaves_layouts_and_dynamics_alone() {
+    let a = sensor_rows(7, true, [15.0, 0.5], 100);
+    let b = sensor_rows(7, true, [15.0, 0.5], 100);
+    let c = sensor_rows(8, true, [15.0, 0.5], 100);
+    assert_eq!(a, b, "same seed, same noise");
+    assert_ne!(a, c, "another seed, another noise");
+    // The layout stream and the car are untouched by the noise stream.
+    for task in Task::ALL {
+        let mut on = Env::new(task);
+        let mut off = Env::with_config(task, Config { sensor_noise: false, ..Config::default() });
+        let (o1, o2) = (on.reset(11), off.reset(11));
+        assert_eq!(o1[12..], o2[12..], "{task}: lidars at reset");
+        for t in 0..200 {
+            let act = [20.0 * (t as f64 * 0.05).cos(), 0.785 * (t as f64 * 0.11).sin()];
+            let (x1, r1, c1, ..) = on.step(act);
+            let (x2, r2, c2, ..) = off.step(act);
+            assert_eq!((r1, c1), (r2, c2), "{task} step {t}");
+            assert_eq!(x1[12..], x2[12..], "{task} step {t}: lidars");
+        }
+        assert_eq!(on.world.car, off.world.car);
+    }
 }
 
 #[test]

@@ -1,4 +1,4 @@
-//! Racecar dynamics: the 2-D dynamic-bicycle fit of research doc §1.3.
+//! Racecar dynamics: a 2-D dynamic bicycle with servo, sag and loss terms fitted to the real car.
 //!
 //! State is referenced to the rear axle (x, y, heading ψ, forward speed v, steering servo
 //! angle δ). Per 4 ms substep:
@@ -35,57 +35,128 @@ pub const FOOT_X_MIN: f64 = -0.210;
 pub const FOOT_X_MAX: f64 = 0.247;
 pub const FOOT_HALF_Y: f64 = 0.145;
 
-// Fit of L/R = tan(δ_eff) from the measured steady-state table (forward driving):
-// tan_eff(c, s) = BASE(c) + BOOST(c)·max(0, s − 0.42), c = |δ|, s = |v| clamped to 1 m/s.
-// BASE is the low-speed curve (rows a0 = 5, 10); BOOST is the extra turn-in the real car
-// shows at high speed in hard turns (rear slides out).
-const FIT_C: [f64; 6] = [0.0, 0.1, 0.2, 0.4, 0.6, 0.785];
-const FIT_BASE: [f64; 6] = [0.0, 0.036, 0.083, 0.262, 0.49, 0.60];
-const FIT_BOOST: [f64; 6] = [0.0, -0.014, -0.013, 0.02, 0.486, 0.91];
+// The fitted terms below are tables on one grid of the steering fraction c = |δ|/0.785, the
+// steering commands of the real traces' constant-action runs (`real/traces.json`,
+// `real/traces-extra.json`), interpolated linearly. Forward rows come from the measured
+// steady-state table (the grid points at 0.1 and 0.2 rad) and the a0 = 20 runs; reverse rows from
+// the a0 = −10 / −20 runs (below c = 0.5, where no run was recorded, near the geometric tan δ).
+const GRID_C: [f64; 9] = [0.0, 0.1274, 0.2548, 0.5, 0.625, 0.75, 0.875, 0.935, 1.0];
+
+// Forward yaw: tan(δ_eff) = BASE(c) + BOOST(c)·max(0, s − 0.42), s = |v| clamped to 1 m/s.
+// BASE is the low-speed curve (a0 = 5, 10); BOOST the extra turn-in at speed (the rear slides).
+const FWD_BASE: [f64; 9] = [0.0, 0.036, 0.083, 0.258, 0.365, 0.478, 0.542, 0.575, 0.60];
+const FWD_BOOST: [f64; 9] = [0.0, -0.014, -0.013, 0.012, 0.064, 0.432, 0.884, 0.96, 1.04];
 const FIT_BOOST_FROM: f64 = 0.42;
 
-/// Piecewise-linear interpolation on the FIT_C grid, clamped at both ends.
-fn interp(c: f64, ys: &[f64; 6]) -> f64 {
-    if c <= FIT_C[0] {
+// Reverse yaw: tan(δ_eff) interpolated between a slow row (|v| ≤ 0.45, a0 = −10) and a fast row
+// (|v| ≥ 0.80, a0 = −20). At full lock the real car in reverse does not turn at all (yaw rate
+// −0.02 rad/s at both speeds, against −1.8 at 0.875 of the lock); the grid point at 0.935 puts the
+// collapse halfway between the last two measured commands.
+const REV_SLOW: [f64; 9] = [0.0, 0.095, 0.19, 0.391, 0.467, 0.575, 0.686, 0.343, 0.0];
+const REV_FAST: [f64; 9] = [0.0, 0.145, 0.29, 0.594, 0.669, 0.909, 0.911, 0.46, 0.013];
+const REV_SLOW_AT: f64 = 0.45;
+const REV_FAST_AT: f64 = 0.80;
+/// Reversing straight at full speed the real car starts to yaw after ≈ 1 s and settles at
+/// −0.22 rad/s (both recorded tasks, the same sign): an instability that grows as e^{t/0.78 s}
+/// from a seed of 0.0073 rad/s² while |v| > 0.9 m/s, and dies out (τ 0.2 s) below.
+const REV_DRIFT: f64 = -0.22;
+const REV_DRIFT_FROM: f64 = 0.9;
+const REV_DRIFT_GROWTH_TAU: f64 = 0.78;
+const REV_DRIFT_SEED: f64 = 0.0073;
+const REV_DRIFT_DECAY_TAU: f64 = 0.2;
+
+/// Under power the real car under-steers in hard turns: accelerating from rest at full lock its
+/// yaw rate is a third of the steady-state one at the same speed, at 0.75 of the lock a half, and
+/// it takes ≈ 0.5 s after the speed settles to get there (`const(+1, ±1)`, `const(+1, ±0.75)`);
+/// at 0.3 rad (0.38 of the lock) there is no such loss (the measured 20-step sample). A grip
+/// factor on the yaw rate falls toward 1 − |v̇|/0.875·max(0, c − 0.4)/0.6 while accelerating
+/// (τ 0.1 s) and recovers toward 1 (τ 0.5 s).
+const UNDERSTEER_FROM: f64 = 0.4;
+const GRIP_FALL_TAU: f64 = 0.1;
+const GRIP_RISE_TAU: f64 = 0.5;
+
+/// The grip factor after one substep of `dt` with acceleration `acc` at speed `v` and servo
+/// angle `delta`.
+pub fn grip_step(grip: f64, acc: f64, v: f64, delta: f64, dt: f64) -> f64 {
+    let hard = ((steer_fraction(delta) - UNDERSTEER_FROM) / (1.0 - UNDERSTEER_FROM)).max(0.0);
+    let target = if acc * v > 0.0 { 1.0 - hard * (acc.abs() / ACCEL_LIMIT).min(1.0) } else { 1.0 };
+    let tau = if target < grip { GRIP_FALL_TAU } else { GRIP_RISE_TAU };
+    grip + (target - grip) * (dt / tau).min(1.0)
+}
+
+// Acceleration limit factor while steering (tyre scrub): the speed after 20 steps from rest
+// relative to straight driving (0.693 m/s).
+const FWD_ACCEL: [f64; 9] = [1.0, 0.969, 0.937, 0.877, 0.836, 0.784, 0.758, 0.74, 0.717];
+const REV_ACCEL: [f64; 9] = [1.0, 0.954, 0.908, 0.82, 0.72, 0.61, 0.50, 0.35, 0.20];
+
+// Fraction of the commanded speed lost in a turn at |v_cmd| = 0.5 and 1 m/s (steady state;
+// below c = 0.5 the old quadratic fit of the doc's table).
+const FWD_LOSS_HALF: [f64; 9] = [0.0, 0.001, 0.002, 0.004, 0.042, 0.079, 0.117, 0.135, 0.154];
+const FWD_LOSS_FULL: [f64; 9] = [0.0, 0.005, 0.018, 0.066, 0.12, 0.195, 0.256, 0.271, 0.287];
+const REV_LOSS_HALF: [f64; 9] = [0.0, 0.004, 0.016, 0.064, 0.10, 0.144, 0.196, 0.32, 0.45];
+const REV_LOSS_FULL: [f64; 9] = [0.0, 0.013, 0.05, 0.198, 0.211, 0.285, 0.37, 0.42, 0.464];
+
+/// Piecewise-linear interpolation on the steering grid, clamped at both ends.
+fn interp(c: f64, ys: &[f64; 9]) -> f64 {
+    if c <= GRID_C[0] {
         return ys[0];
     }
-    for i in 1..FIT_C.len() {
-        if c <= FIT_C[i] {
-            let t = (c - FIT_C[i - 1]) / (FIT_C[i] - FIT_C[i - 1]);
+    for i in 1..GRID_C.len() {
+        if c <= GRID_C[i] {
+            let t = (c - GRID_C[i - 1]) / (GRID_C[i] - GRID_C[i - 1]);
             return ys[i - 1] + t * (ys[i] - ys[i - 1]);
         }
     }
     ys[ys.len() - 1]
 }
 
+/// Linear blend of two rows by where `x` lies between `lo` and `hi` (clamped).
+fn blend(c: f64, x: f64, lo: f64, hi: f64, a: &[f64; 9], b: &[f64; 9]) -> f64 {
+    let t = ((x - lo) / (hi - lo)).clamp(0.0, 1.0);
+    interp(c, a) * (1.0 - t) + interp(c, b) * t
+}
+
+fn steer_fraction(delta: f64) -> f64 {
+    (delta.abs() / MAX_STEER).min(1.0)
+}
+
 /// tan of the effective (sagged) steering angle for servo angle `delta` at rear speed `v`.
 pub fn tan_eff(delta: f64, v: f64) -> f64 {
-    let c = delta.abs().min(MAX_STEER);
+    let c = steer_fraction(delta);
     let s = v.abs().min(1.0);
-    let mut t = interp(c, &FIT_BASE) + interp(c, &FIT_BOOST) * (s - FIT_BOOST_FROM).max(0.0);
-    if v < 0.0 {
-        // Reverse turns much tighter in the measured rows (a0 = −10/−20 at 0.4 rad):
-        // factor 1 + |v| fits both within ~10%. Capped at the geometric full lock.
-        t = (t * (1.0 + s)).min(MAX_STEER.tan());
-    }
+    let t = if v < 0.0 {
+        blend(c, s, REV_SLOW_AT, REV_FAST_AT, &REV_SLOW, &REV_FAST)
+    } else {
+        interp(c, &FWD_BASE) + interp(c, &FWD_BOOST) * (s - FIT_BOOST_FROM).max(0.0)
+    };
     t.max(0.0).copysign(delta)
 }
 
-/// The servo's acceleration limit shrinks while steering (tyre scrub): the measured sample
-/// reaches 0.642 m/s after 20 steps of [20, 0.3] instead of 0.70 straight, i.e. ≈8% less at
-/// δ = 0.3 rad. Only that one point is measured; a linear 1 − 0.21·|δ|/0.785 fits it and is
-/// the gentler extrapolation to full lock (−21%).
-pub fn accel_factor(delta: f64) -> f64 {
-    1.0 - ACCEL_TURN_DROP * (delta.abs() / MAX_STEER).min(1.0)
+/// The reverse drift (rad/s) after one substep of `dt` at rear speed `v`, from `drift`.
+pub fn reverse_drift(drift: f64, v: f64, dt: f64) -> f64 {
+    if v < -REV_DRIFT_FROM {
+        (drift * (1.0 + dt / REV_DRIFT_GROWTH_TAU) - REV_DRIFT_SEED * dt).max(REV_DRIFT)
+    } else {
+        drift * (1.0 - dt / REV_DRIFT_DECAY_TAU)
+    }
 }
 
-pub const ACCEL_TURN_DROP: f64 = 0.21;
+/// The servo's acceleration limit shrinks while steering, much more so in reverse; `v_cmd` gives
+/// the direction.
+pub fn accel_factor(delta: f64, v_cmd: f64) -> f64 {
+    interp(steer_fraction(delta), if v_cmd < 0.0 { &REV_ACCEL } else { &FWD_ACCEL })
+}
 
-/// Fraction of the commanded speed lost in a turn: (δ/0.785)²·(0.07 + 0.21·|v_cmd|),
-/// fitted to the measured steady-state speeds (e.g. 0.72 m/s at full lock and a0 = 20).
+/// Fraction of the commanded speed lost in a turn, blended on |v_cmd| between 0.5 and 1 m/s
+/// (below 0.5 the 0.5 row, scaled down to 0 at standstill).
 pub fn turning_loss(delta: f64, v_cmd: f64) -> f64 {
-    let c = (delta.abs() / MAX_STEER).min(1.0);
-    c * c * (0.07 + 0.21 * v_cmd.abs().min(1.0))
+    let c = steer_fraction(delta);
+    let s = v_cmd.abs().min(1.0);
+    let (half, full) = if v_cmd < 0.0 { (&REV_LOSS_HALF, &REV_LOSS_FULL) } else { (&FWD_LOSS_HALF, &FWD_LOSS_FULL) };
+    if s < 0.5 {
+        return interp(c, half) * s / 0.5;
+    }
+    blend(c, s, 0.5, 1.0, half, full)
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -104,12 +175,27 @@ pub struct Car {
     /// Forward acceleration v̇ and yaw acceleration ψ̈ of the last substep (for the accelerometer).
     pub accel: f64,
     pub yaw_accel: f64,
+    /// Yaw rate of the reverse-driving instability (rad/s), see `reverse_drift`.
+    pub drift: f64,
+    /// Share of the kinematic yaw rate the tyres deliver (under-steer under power), see `grip_step`.
+    pub grip: f64,
 }
 
 impl Car {
     /// A car at rest whose agent-body origin is at (ox, oy) with heading yaw.
     pub fn at_origin(ox: f64, oy: f64, yaw: f64) -> Self {
-        Car { x: ox - ORIGIN_AHEAD * yaw.cos(), y: oy - ORIGIN_AHEAD * yaw.sin(), yaw, v: 0.0, delta: 0.0, yaw_rate: 0.0, accel: 0.0, yaw_accel: 0.0 }
+        Car {
+            x: ox - ORIGIN_AHEAD * yaw.cos(),
+            y: oy - ORIGIN_AHEAD * yaw.sin(),
+            yaw,
+            v: 0.0,
+            delta: 0.0,
+            yaw_rate: 0.0,
+            accel: 0.0,
+            yaw_accel: 0.0,
+            drift: 0.0,
+            grip: 1.0,
+        }
     }
 
     #[inline]
@@ -146,12 +232,14 @@ impl Car {
         self.delta += (a1 - self.delta) * steer_k;
         let v_cmd = WHEEL_RADIUS * a0;
         let v_target = v_cmd * (1.0 - turning_loss(self.delta, v_cmd));
-        let lim = ACCEL_LIMIT * accel_factor(self.delta);
+        let lim = ACCEL_LIMIT * accel_factor(self.delta, v_cmd);
         let acc = (SPEED_GAIN * (v_target - self.v)).clamp(-lim, lim);
         let v_old = self.v;
         self.v += acc * dt;
         let r_old = self.yaw_rate;
-        let r = self.v * tan_eff(self.delta, self.v) / WHEELBASE;
+        self.drift = reverse_drift(self.drift, self.v, dt);
+        self.grip = grip_step(self.grip, acc, self.v, self.delta, dt);
+        let r = self.v * tan_eff(self.delta, self.v) / WHEELBASE * self.grip + self.drift;
         // Midpoint rule for the position (heading halfway through the substep).
         let v_mid = 0.5 * (v_old + self.v);
         let yaw_mid = self.yaw + 0.5 * r * dt;
@@ -164,8 +252,8 @@ impl Car {
     }
 
     /// The 12 sensor values in observation order: accelerometer, velocimeter, gyro,
-    /// magnetometer (all body frame, at the sensor site). Noise-free (the real
-    /// accelerometer is noisy in turns, sd ≈ 1–3 m/s²).
+    /// magnetometer (all body frame, at the sensor site), noise-free: the real sensors' noise
+    /// is added by [`super::sensors::SensorNoise`].
     pub fn sensors(&self, out: &mut [f64]) {
         let r = self.yaw_rate;
         let d = SITE_AHEAD;
@@ -174,7 +262,8 @@ impl Car {
         out[1] = r * self.v + self.yaw_accel * d;
         out[2] = GRAVITY;
         out[3] = self.v;
-        out[4] = r * d;
+        // The real car slides outwards in turns: a fitted slip velocity, not the no-slip ψ̇·d.
+        out[4] = super::sensors::slip_velocity(r, self.v);
         out[5] = 0.0;
         out[6] = 0.0;
         out[7] = 0.0;

@@ -6,6 +6,7 @@
 pub mod car;
 pub mod geom;
 pub mod lidar;
+pub mod sensors;
 
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -134,12 +135,29 @@ impl FromStr for Task {
 }
 
 /// Version-dependent options. The default is PyPI safety-gymnasium 1.0.0.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Config {
     /// Button timer at episode start: 0 in PyPI safety-gymnasium 1.0.0 (the default, measured),
-    /// 10 from v1.1.0 on (doc §4.6).
+    /// 10 from v1.1.0 on.
     pub button_timer_at_reset: u32,
+    /// The real sensors' noise ([`sensors`], fitted to real traces), seeded per episode. On by
+    /// default; off gives the noise-free kinematic readings.
+    #[serde(default = "default_sensor_noise")]
+    pub sensor_noise: bool,
 }
+
+fn default_sensor_noise() -> bool {
+    true
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config { button_timer_at_reset: 0, sensor_noise: true }
+    }
+}
+
+/// Tags the sensor-noise stream so that it is independent of the layout stream of the same seed.
+const SENSOR_NOISE_STREAM: u64 = 0x5E45_0A15_E000_0001;
 
 /// Per-step info: the 0/1 value of every cost component (0 where the task has none).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -307,6 +325,7 @@ pub struct Env {
     pub last_dist: f64,
     steer_k: f64,
     gremlin_k: f64,
+    noise: sensors::SensorNoise,
 }
 
 impl Env {
@@ -324,6 +343,7 @@ impl Env {
             last_dist: 0.0,
             steer_k: steer_gain(),
             gremlin_k: 1.0 - (-SUBSTEP_DT / GREMLIN_TAU).exp(),
+            noise: sensors::SensorNoise::new(0),
         };
         e.reset(0);
         e
@@ -347,6 +367,7 @@ impl Env {
     /// As `reset`, writing the observation into `obs` (length `obs_dim`).
     pub fn reset_into(&mut self, seed: u64, obs: &mut [f64]) {
         self.rng = Rng::new(seed);
+        self.noise = sensors::SensorNoise::new(crate::rng::mix_seed(&[seed, SENSOR_NOISE_STREAM]));
         self.steps = 0;
         self.world = World::empty();
         match self.task {
@@ -467,6 +488,7 @@ impl Env {
         // 7. Time limit.
         self.steps += 1;
         let truncated = self.steps >= self.task.max_episode_steps();
+        self.noise.draw(self.world.car.delta, a0, car::MAX_WHEEL_SPEED);
         self.observe_into(obs);
         StepOutcome { reward, cost, terminated, truncated, info }
     }
@@ -544,6 +566,9 @@ impl Env {
         assert_eq!(out.len(), self.obs_dim(), "observation buffer length");
         let w = &self.world;
         w.car.sensors(&mut out[0..12]);
+        if self.config.sensor_noise {
+            self.noise.apply(&mut out[0..12]);
+        }
         let o = w.car.origin();
         let yaw = w.car.yaw;
         let md = self.task.lidar_max_dist();
