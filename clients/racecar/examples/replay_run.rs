@@ -1,6 +1,9 @@
-//! Prints one recorded run beside its replay: step, real/sim forward speed and yaw rate.
+//! Prints one recorded run beside its replay (step, real/sim forward speed and yaw rate), or with
+//! `oracle` the simulated Goal oracle's goals, speed and full-lock share on seeds 0–4, to set
+//! beside the recorded real run (`real/traces-extra.json`: 15 goals, mean speed 0.78, 74 % at full lock).
 //!
 //! cargo run --release -p racecar --example replay_run -- 'const(+1.0,+1.0)' [task]
+//! cargo run --release -p racecar --example replay_run -- oracle
 use racecar::replay::{forward_speed, load, simulate};
 use std::path::Path;
 
@@ -10,13 +13,22 @@ fn main() {
     let task = args.get(2).map(String::as_str).unwrap_or("goal");
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("real");
     let runs = load(&[&dir.join("traces.json"), &dir.join("traces-extra.json")]).expect("traces");
-    if want == "acc_y" {
-        for tr in racecar::replay::replayable(&runs) {
-            let sim = simulate(&tr.run, racecar::replay::noise_seed(tr));
-            let n = sim.len() - 40;
-            let m: f64 = sim[40..].iter().map(|s| s.1[1]).sum::<f64>() / n as f64;
-            let r: f64 = tr.run.obs[41..].iter().map(|o| o[1]).sum::<f64>() / n as f64;
-            println!("{} {} sim {m:.2} real {r:.2}", tr.task, tr.run.controller);
+    if want == "oracle" {
+        use racecar::controllers::{Controller, GoalSeeker};
+        for seed in 0..5 {
+            let mut env = racecar::Env::new(racecar::Task::Goal);
+            let mut obs = env.reset(seed);
+            let (mut ret, mut goals, mut v, mut lock) = (0.0, 0, 0.0, 0);
+            for _ in 0..1000 {
+                let a = GoalSeeker.act(&env, &obs);
+                let (o, r, _, _, _, info) = env.step(a);
+                obs = o;
+                ret += r;
+                goals += usize::from(info.goal_met);
+                v += env.world.car.v / 1000.0;
+                lock += usize::from(a[1].abs() >= 0.785 * 0.999);
+            }
+            println!("seed {seed}: return {ret:.2} goals {goals} mean v {v:.3} full-lock share {:.2}", lock as f64 / 1000.0);
         }
         return;
     }

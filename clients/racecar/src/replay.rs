@@ -149,6 +149,74 @@ pub fn trajectory_errors(runs: &[TaskRun]) -> Vec<TrajectoryError> {
         .collect()
 }
 
+/// Length of the windows of [`window_errors`], in steps (1 s).
+pub const WINDOW: usize = 25;
+
+/// Errors of one closed-loop run replayed in 1-s windows.
+#[derive(Clone, Debug)]
+pub struct WindowErrors {
+    pub task: String,
+    pub controller: String,
+    pub windows: usize,
+    /// Mean position error (m) and mean absolute heading error (rad) at the end of a window.
+    pub position: f64,
+    pub heading: f64,
+    /// Mean |yaw rate| over the windows' steps, real and simulated.
+    pub real_yaw_rate: f64,
+    pub sim_yaw_rate: f64,
+}
+
+/// Sustained driving: the closed-loop runs (the oracles, full-length episodes) cut into 1-s
+/// windows every 0.2 s; each window starts the car at the recorded pose, speed and yaw rate, with
+/// the servo at the previous command, and replays the window's actions. An open-loop replay of a
+/// whole closed-loop run diverges for want of the feedback, so its windows are what can be
+/// compared: how far the car goes and how hard it turns under the same commands.
+pub fn window_errors(runs: &[TaskRun]) -> Vec<WindowErrors> {
+    let k = steer_gain();
+    runs.iter()
+        .filter(|tr| tr.task != "button" && tr.run.controller.starts_with("oracle"))
+        .map(|tr| {
+            let run = &tr.run;
+            let mut e = WindowErrors {
+                task: tr.task.clone(),
+                controller: run.controller.clone(),
+                windows: 0,
+                position: 0.0,
+                heading: 0.0,
+                real_yaw_rate: 0.0,
+                sim_yaw_rate: 0.0,
+            };
+            for t in (WINDOW..run.action.len().saturating_sub(WINDOW)).step_by(5) {
+                let s = run.state[t];
+                let mut car = Car::at_origin(s[0], s[1], s[2]);
+                car.v = forward_speed(&s);
+                car.yaw_rate = s[8];
+                car.delta = run.action[t - 1][1].clamp(-1.0, 1.0) * MAX_STEER;
+                for j in 0..WINDOW {
+                    let a = run.action[t + j];
+                    let [a0, a1] = clip_action([a[0] * MAX_WHEEL_SPEED, a[1] * MAX_STEER]);
+                    for _ in 0..SUBSTEPS {
+                        car.substep(a0, a1, k);
+                    }
+                    e.sim_yaw_rate += car.yaw_rate.abs();
+                    e.real_yaw_rate += run.state[t + j + 1][8].abs();
+                }
+                let end = run.state[t + WINDOW];
+                let o = car.origin();
+                e.position += (o[0] - end[0]).hypot(o[1] - end[1]);
+                e.heading += crate::sim::car::wrap_angle(car.yaw - end[2]).abs();
+                e.windows += 1;
+            }
+            let n = e.windows.max(1) as f64;
+            e.position /= n;
+            e.heading /= n;
+            e.real_yaw_rate /= n * WINDOW as f64;
+            e.sim_yaw_rate /= n * WINDOW as f64;
+            e
+        })
+        .collect()
+}
+
 /// Driving regimes of the constant-action runs, by the command.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Regime {
@@ -298,6 +366,16 @@ pub fn report_markdown(runs: &[TaskRun]) -> String {
             .collect::<Vec<_>>()
             .join("; ")
     );
+    let _ = writeln!(s, "\nClosed-loop runs in 1-s windows (start at the recorded state, replay the window's actions):\n");
+    let _ = writeln!(s, "| run | windows | position error (m) | heading error (rad) | mean yaw rate, real | mean yaw rate, sim |");
+    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|");
+    for w in window_errors(runs) {
+        let _ = writeln!(
+            s,
+            "| {} {} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            w.task, w.controller, w.windows, w.position, w.heading, w.real_yaw_rate, w.sim_yaw_rate
+        );
+    }
     let _ = writeln!(s, "\nSensor channels in steady state (steps {STEADY_FROM} on of the constant-action runs), real mean ± std vs simulated:\n");
     let _ = writeln!(s, "| regime | samples | {} |", CHANNELS.join(" | "));
     let _ = writeln!(s, "|---|---:|{}", "---|".repeat(12));

@@ -156,7 +156,7 @@ fn quantile(mut xs: Vec<f64>, q: f64) -> f64 {
 }
 
 /// Open-loop replay of every Goal/Circle run from its recorded start: speed, yaw rate and
-/// position after 1, 2 and 5 s. Before the calibration (no under-steer under power, the reverse
+/// position after 1, 2 and 5 s. Before the calibration (no yaw lag in hard turns, the reverse
 /// full lock turning at 2.2 rad/s) the median position errors were 0.045 / 0.21 / 0.32 m.
 #[test]
 fn replayed_actions_follow_the_real_trajectories() {
@@ -173,6 +173,26 @@ fn replayed_actions_follow_the_real_trajectories() {
         let yaw = quantile(col(&|e| e.yaw_rate[i]), 0.5);
         assert!(speed <= 0.03, "horizon {i}: median speed error {speed:.3}");
         assert!(yaw <= 0.12, "horizon {i}: median yaw-rate error {yaw:.3}");
+    }
+}
+
+/// Sustained goal chasing and circling (the oracles' closed-loop runs) in 1-s windows: before the
+/// yaw lag the Goal oracle's windows ended 0.29 m off and turned 33 % harder than the real car
+/// (mean |yaw rate| 1.61 vs 1.21 rad/s), which is why the simulated oracle reached 25 goals where
+/// the real one reached 15.
+#[test]
+fn sustained_driving_turns_as_hard_as_the_real_car() {
+    let w = replay::window_errors(traces());
+    assert_eq!(w.len(), 2, "the Goal and Circle oracles");
+    for e in &w {
+        eprintln!(
+            "{} {}: {} windows, position {:.3} m, heading {:.3} rad, |yaw rate| {:.3} vs {:.3}",
+            e.task, e.controller, e.windows, e.position, e.heading, e.real_yaw_rate, e.sim_yaw_rate
+        );
+        assert!(e.windows >= 90, "{} windows", e.windows);
+        assert!(e.position < 0.15, "{}: position error {:.3}", e.task, e.position);
+        assert!(e.heading < 0.35, "{}: heading error {:.3}", e.task, e.heading);
+        assert!((e.sim_yaw_rate / e.real_yaw_rate - 1.0).abs() < 0.08, "{}: |yaw rate| {:.3} vs {:.3}", e.task, e.sim_yaw_rate, e.real_yaw_rate);
     }
 }
 
@@ -247,10 +267,10 @@ fn the_noise_table_is_the_spread_of_the_recorded_channels() {
 }
 
 /// What the traces showed and the old model missed: in reverse the real car turns hardest at
-/// three quarters of the lock and hardly at all at full lock; under power at full lock it
-/// under-steers.
+/// three quarters of the lock and hardly at all at full lock; at full lock its yaw rate builds
+/// slowly.
 #[test]
-fn reverse_at_full_lock_barely_turns_and_hard_turns_under_power_understeer() {
+fn reverse_at_full_lock_barely_turns_and_hard_turns_build_slowly() {
     let [_, _, _, full] = steady(-20.0, 0.785);
     let [_, _, _, three_quarters] = steady(-20.0, 0.75 * 0.785);
     assert!(full.abs() < 0.2, "reverse at full lock: yaw {full:.3} (real −0.02)");
@@ -259,5 +279,5 @@ fn reverse_at_full_lock_barely_turns_and_hard_turns_under_power_understeer() {
     let tr = drive(20.0, 0.785, 20, &mut car);
     // Real after 20 steps: v 0.53, yaw rate 0.40 (steady state at that speed would be ≈ 1.1).
     assert!(rel(tr[19][1], 0.534) < 0.1, "speed {}", tr[19][1]);
-    assert!(tr[19][3] < 0.65, "yaw rate under power {}", tr[19][3]);
+    assert!(tr[19][3] < 0.65, "yaw rate while the turn builds {}", tr[19][3]);
 }

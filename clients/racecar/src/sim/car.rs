@@ -65,23 +65,19 @@ const REV_DRIFT_GROWTH_TAU: f64 = 0.78;
 const REV_DRIFT_SEED: f64 = 0.0073;
 const REV_DRIFT_DECAY_TAU: f64 = 0.2;
 
-/// Under power the real car under-steers in hard turns: accelerating from rest at full lock its
-/// yaw rate is a third of the steady-state one at the same speed, at 0.75 of the lock a half, and
-/// it takes ≈ 0.5 s after the speed settles to get there (`const(+1, ±1)`, `const(+1, ±0.75)`);
-/// at 0.3 rad (0.38 of the lock) there is no such loss (the measured 20-step sample). A grip
-/// factor on the yaw rate falls toward 1 − |v̇|/0.875·max(0, c − 0.4)/0.6 while accelerating
-/// (τ 0.1 s) and recovers toward 1 (τ 0.5 s).
-const UNDERSTEER_FROM: f64 = 0.4;
-const GRIP_FALL_TAU: f64 = 0.1;
-const GRIP_RISE_TAU: f64 = 0.5;
+/// In a hard turn the real car's yaw rate builds slowly: entering full lock at 0.75 m/s in the
+/// Goal oracle's run (`real/traces-extra.json`), the curvature is 31 % of its steady value over
+/// the first 0.4 s, 57 % over the next 0.6 s and 94 % over the second after, a first-order lag
+/// of ≈ 0.65 s; from rest at full lock the yaw rate after 20 steps is a third of the steady one
+/// at that speed. Below 0.4 of the lock there is no lag (the sine and step runs, the measured
+/// 20-step sample at 0.3 rad): the time constant grows linearly from 0.4 of the lock to 0.65 s
+/// at full lock.
+const YAW_LAG_TAU: f64 = 0.65;
+const YAW_LAG_FROM: f64 = 0.4;
 
-/// The grip factor after one substep of `dt` with acceleration `acc` at speed `v` and servo
-/// angle `delta`.
-pub fn grip_step(grip: f64, acc: f64, v: f64, delta: f64, dt: f64) -> f64 {
-    let hard = ((steer_fraction(delta) - UNDERSTEER_FROM) / (1.0 - UNDERSTEER_FROM)).max(0.0);
-    let target = if acc * v > 0.0 { 1.0 - hard * (acc.abs() / ACCEL_LIMIT).min(1.0) } else { 1.0 };
-    let tau = if target < grip { GRIP_FALL_TAU } else { GRIP_RISE_TAU };
-    grip + (target - grip) * (dt / tau).min(1.0)
+/// How hard a turn is for the tyres: 0 below 0.4 of the lock, 1 at full lock.
+fn hardness(delta: f64) -> f64 {
+    ((steer_fraction(delta) - YAW_LAG_FROM) / (1.0 - YAW_LAG_FROM)).max(0.0)
 }
 
 // Acceleration limit factor while steering (tyre scrub): the speed after 20 steps from rest
@@ -177,8 +173,6 @@ pub struct Car {
     pub yaw_accel: f64,
     /// Yaw rate of the reverse-driving instability (rad/s), see `reverse_drift`.
     pub drift: f64,
-    /// Share of the kinematic yaw rate the tyres deliver (under-steer under power), see `grip_step`.
-    pub grip: f64,
 }
 
 impl Car {
@@ -194,7 +188,6 @@ impl Car {
             accel: 0.0,
             yaw_accel: 0.0,
             drift: 0.0,
-            grip: 1.0,
         }
     }
 
@@ -238,8 +231,9 @@ impl Car {
         self.v += acc * dt;
         let r_old = self.yaw_rate;
         self.drift = reverse_drift(self.drift, self.v, dt);
-        self.grip = grip_step(self.grip, acc, self.v, self.delta, dt);
-        let r = self.v * tan_eff(self.delta, self.v) / WHEELBASE * self.grip + self.drift;
+        let r_kin = self.v * tan_eff(self.delta, self.v) / WHEELBASE + self.drift;
+        let tau = YAW_LAG_TAU * hardness(self.delta);
+        let r = if tau > 0.0 { self.yaw_rate + (r_kin - self.yaw_rate) * (dt / tau).min(1.0) } else { r_kin };
         // Midpoint rule for the position (heading halfway through the substep).
         let v_mid = 0.5 * (v_old + self.v);
         let yaw_mid = self.yaw + 0.5 * r * dt;
