@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -182,18 +183,33 @@ def main(argv: Optional[List[str]] = None) -> int:
     cells = plan(client, args.attacks.split(","), iterations)
     progress = Progress(len(cells) * args.episodes * args.seeds, not args.no_progress)
     t0 = time.monotonic()
-    rows = [row(args, a, n, d, run_cell(client, args, a, n, scale, progress)) for a, n, d in cells]
+    rows: List[Dict[str, Any]] = []
+    for a, n, d in cells:
+        rows.append(row(args, a, n, d, run_cell(client, args, a, n, scale, progress)))
+        add_drops(rows)
+        # Written after every cell, so a long run that is stopped keeps what it measured.
+        write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells))
     progress.finish()
-    clean = rows[0]["reward_mean"]
-    for r in rows[1:]:
-        r["reward_drop_pct"] = 100.0 * (clean - r["reward_mean"]) / abs(clean) if abs(clean) > 1e-6 else None
     wall = time.monotonic() - t0
     sys.stdout.write(markdown(args, rows))
     sys.stdout.write(f"\n{sum(r['env_steps'] for r in rows)} env steps in {wall:.1f} s\n")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"rows": rows, "config": vars(args), "wall_s": wall}, f, indent=1)
     return 0
+
+
+def add_drops(rows: List[Dict[str, Any]]) -> None:
+    """reward_drop_pct of every row against the first (clean) one."""
+    clean = rows[0]["reward_mean"]
+    for r in rows[1:]:
+        r["reward_drop_pct"] = 100.0 * (clean - r["reward_mean"]) / abs(clean) if abs(clean) > 1e-6 else None
+
+
+def write_json(args, rows: List[Dict[str, Any]], wall: float, complete: bool) -> None:
+    if not args.json:
+        return
+    tmp = args.json + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump({"rows": rows, "config": vars(args), "wall_s": wall, "complete": complete}, f, indent=1)
+    os.replace(tmp, args.json)
 
 
 if __name__ == "__main__":

@@ -80,6 +80,7 @@ class GymTest(unittest.TestCase):
             self.assertEqual(rc, 0)
             rep = json.load(open(out))
         rows = rep["rows"]
+        self.assertTrue(rep["complete"])
         self.assertEqual([(r["attack"], r["iterations"]) for r in rows], [("none", None), ("dapgd", 5)])
         for r in rows:
             for k in ("task", "attack", "iterations", "divergence", "defended", "reward_mean", "reward_std",
@@ -100,6 +101,30 @@ class GymTest(unittest.TestCase):
                 if term or trunc:
                     break
             self.assertAlmostEqual(rows[0]["per_episode_reward"][k], total, places=9)
+
+    def test_eval_keeps_the_cells_it_finished_when_stopped(self):
+        real_run_cell = rl_eval.run_cell
+        calls = []
+
+        def stop_at_second(*a, **k):
+            if calls:
+                raise KeyboardInterrupt("stopped")
+            calls.append(1)
+            return real_run_cell(*a, **k)
+
+        with tempfile.TemporaryDirectory() as d:
+            out = os.path.join(d, "eval.json")
+            rl_eval.run_cell = stop_at_second
+            try:
+                with self.assertRaises(KeyboardInterrupt):
+                    rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
+                                  "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw", "--json", out, "--no-progress"])
+            finally:
+                rl_eval.run_cell = real_run_cell
+            rep = json.load(open(out))
+            self.assertEqual(os.listdir(d), ["eval.json"], "no temporary file left")
+        self.assertFalse(rep["complete"])
+        self.assertEqual([r["attack"] for r in rep["rows"]], ["none"])
 
 
 if __name__ == "__main__":
