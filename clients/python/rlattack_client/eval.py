@@ -69,10 +69,13 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def run_cell(client: Client, args, attack: str, iterations: Optional[int], action_scale: np.ndarray, progress: Progress) -> Dict[str, Any]:
-    """All episodes of one (attack, N) cell, side by side, one request per step."""
+def run_cell(client: Client, args, attack: str, iterations: Optional[int], action_scale: np.ndarray, progress: Progress,
+             envs: List[Any]) -> Dict[str, Any]:
+    """All episodes of one (attack, N) cell, side by side, one request per step. `envs` (one per
+    episode) are reset here and reused by every cell: Safety Gymnasium's MuJoCo environments do not
+    give their memory back on close (≈ 130 MB each), so a fresh set per cell grew a 17-cell run
+    past 11 GB."""
     n = args.episodes * args.seeds
-    envs = [make_env(args.env) for _ in range(n)]
     obs = [np.asarray(e.reset(seed=args.seed + k)[0], dtype=np.float64).ravel() for k, e in enumerate(envs)]
     reward, cost, steps = [0.0] * n, [0.0] * n, [0] * n
     live = list(range(n))
@@ -102,7 +105,6 @@ def run_cell(client: Client, args, attack: str, iterations: Optional[int], actio
                 done.append(k)
         for k in done:
             live.remove(k)
-            envs[k].close()
         progress.add(len(done), f"{attack}{'' if iterations is None else f' N={iterations}'}")
         step += 1
     return {"reward": reward, "cost": cost, "steps": steps}
@@ -173,6 +175,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--max-steps", type=int, default=0, help="end episodes after this many steps (0: the env's own limit)")
     ap.add_argument("--defended", action="store_true", help="only recorded in the rows (policy naming is yours)")
     ap.add_argument("--json")
+    ap.add_argument("--resume", action="store_true", help="keep the finished cells of an earlier, stopped run of the same command (its --json)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.seeds < 1:
@@ -183,17 +186,39 @@ def main(argv: Optional[List[str]] = None) -> int:
     cells = plan(client, args.attacks.split(","), iterations)
     progress = Progress(len(cells) * args.episodes * args.seeds, not args.no_progress)
     t0 = time.monotonic()
-    rows: List[Dict[str, Any]] = []
-    for a, n, d in cells:
-        rows.append(row(args, a, n, d, run_cell(client, args, a, n, scale, progress)))
-        add_drops(rows)
-        # Written after every cell, so a long run that is stopped keeps what it measured.
-        write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells))
+    rows = resumed_rows(args, cells) if args.resume else []
+    progress.add(len(rows) * args.episodes * args.seeds, "resumed")
+    envs = [make_env(args.env) for _ in range(args.episodes * args.seeds)]
+    try:
+        for a, n, d in cells[len(rows):]:
+            rows.append(row(args, a, n, d, run_cell(client, args, a, n, scale, progress, envs)))
+            add_drops(rows)
+            # Written after every cell, so a long run that is stopped keeps what it measured.
+            write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells))
+    finally:
+        for e in envs:
+            e.close()
     progress.finish()
     wall = time.monotonic() - t0
     sys.stdout.write(markdown(args, rows))
     sys.stdout.write(f"\n{sum(r['env_steps'] for r in rows)} env steps in {wall:.1f} s\n")
     return 0
+
+
+def resumed_rows(args, cells) -> List[Dict[str, Any]]:
+    """The finished cells of an earlier run of the same command (`--resume`): its `--json` rows, when
+    they are the first cells of this plan with the same environment, policy, budget and sizes."""
+    if not args.json or not os.path.exists(args.json):
+        return []
+    with open(args.json) as f:
+        old = json.load(f)
+    same = ("env", "policy", "epsilon", "budget_space", "episodes", "seeds", "seed", "action_scale", "max_steps")
+    if any(old["config"].get(k) != getattr(args, k) for k in same):
+        raise SystemExit(f"error: --resume: {args.json} was written by a run with other settings")
+    rows = old["rows"]
+    if [(r["attack"], r["iterations"], r["divergence"]) for r in rows] != [tuple(c) for c in cells[:len(rows)]]:
+        raise SystemExit(f"error: --resume: the cells in {args.json} are not the first cells of this run")
+    return rows
 
 
 def add_drops(rows: List[Dict[str, Any]]) -> None:

@@ -123,8 +123,23 @@ class GymTest(unittest.TestCase):
                 rl_eval.run_cell = real_run_cell
             rep = json.load(open(out))
             self.assertEqual(os.listdir(d), ["eval.json"], "no temporary file left")
-        self.assertFalse(rep["complete"])
-        self.assertEqual([r["attack"] for r in rep["rows"]], ["none"])
+            self.assertFalse(rep["complete"])
+            self.assertEqual([r["attack"] for r in rep["rows"]], ["none"])
+            # --resume keeps the finished cell (not rerun: its per-episode values are the same) and
+            # runs the rest.
+            rc = rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
+                               "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw", "--json", out,
+                               "--no-progress", "--resume"])
+            self.assertEqual(rc, 0)
+            done = json.load(open(out))
+            self.assertTrue(done["complete"])
+            self.assertEqual([r["attack"] for r in done["rows"]], ["none", "fgsm"])
+            self.assertEqual(done["rows"][0], rep["rows"][0] | {"reward_drop_pct": None})
+            # Another budget is another run: refused.
+            with self.assertRaises(SystemExit):
+                rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
+                              "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw", "--epsilon", "0.2",
+                              "--json", out, "--no-progress", "--resume"])
 
 
 if __name__ == "__main__":
