@@ -23,15 +23,24 @@
 //!   candle, and the engine never touches axum.
 //!   - [`http::config`]: the serve flags (clap, each also an `RLATTACK_*` environment variable).
 //!   - [`http::routes`]: the handlers, each with its OpenAPI annotation; [`http::schema`]: the
-//!     OpenAPI descriptions of the engine's types.
+//!     service's own answers (info, policies, health) and the document's examples.
 //!   - [`http::pool`]: the engine's dedicated worker threads, admission limit, cancellation.
 //!   - [`http::registry`]: the policies by id; [`http::error`]: the one JSON error body;
 //!     [`http::metrics`]: Prometheus.
+//! - [`openapi`]: the schema derive the engine's wire types carry, re-exported, so that the engine
+//!   names no web crate.
 //! - [`error`]: the one domain error enum every layer shares.
 //! - `src/main.rs`: the `rlattack` binary (offline commands, `serve`, `openapi`).
+//!
+//! The feature `openapi` (on by default) builds [`http`] and [`openapi`], and makes the engine's
+//! request and answer types derive their OpenAPI schemas; without it the crate is the engine and
+//! the offline commands, and compiles none of the web stack.
 
 pub mod engine;
 pub mod error;
+#[cfg(feature = "openapi")]
 pub mod http;
+#[cfg(feature = "openapi")]
+pub mod openapi;
 
 pub use error::{Error, Result};

@@ -101,8 +101,10 @@ enum Command {
         read: PolicyArgs,
     },
     /// Serve the HTTP/JSON API (every flag is also an RLATTACK_* environment variable).
+    #[cfg(feature = "openapi")]
     Serve(Box<rlattack::http::ServeConfig>),
     /// Print the OpenAPI 3.1 document of the HTTP API (what openapi/openapi.json holds).
+    #[cfg(feature = "openapi")]
     Openapi,
     /// Write a freshly initialised MLP policy (PyTorch's default Linear init).
     InitPolicy {
@@ -255,6 +257,7 @@ fn bench(
 
 fn run(cli: Cli) -> Result<(), Error> {
     match cli.command {
+        #[cfg(feature = "openapi")]
         Command::Serve(config) => {
             // One thread per gemm call unless told otherwise: small matmuls lose to rayon's
             // overhead (set before any engine call starts a pool).
@@ -264,6 +267,7 @@ fn run(cli: Cli) -> Result<(), Error> {
             rlattack::http::init_logging(config.log_format);
             rlattack::http::serve_blocking(*config)
         }
+        #[cfg(feature = "openapi")]
         Command::Openapi => {
             print!("{}", rlattack::http::openapi_json());
             Ok(())
@@ -276,12 +280,11 @@ fn run(cli: Cli) -> Result<(), Error> {
             write_output(&output, &serde_json::to_string(&resp).map_err(|e| Error::internal(e.to_string()))?)
         }
         Command::Attacks { json } => {
-            let cat = catalogue::catalogue();
             if json {
-                let v = json!({"attacks": cat, "request_options": catalogue::request_options()});
-                println!("{}", serde_json::to_string_pretty(&v).unwrap());
+                // Through a `Value`, whose keys are sorted (as `GET /v1/attacks` sends them).
+                println!("{}", serde_json::to_string_pretty(&json!(catalogue::Catalogue::full())).unwrap());
             } else {
-                for a in cat {
+                for a in catalogue::catalogue() {
                     println!("{:<8} {}", a.name, a.description);
                     for p in a.parameters {
                         let range = match (p.minimum, p.maximum) {

@@ -24,16 +24,19 @@ pub const MAX_EOT_SAMPLES: u64 = 1000;
 pub const MAX_JS_SAMPLES: u64 = 100_000;
 pub const MAX_MAGNITUDE: f64 = 1e6;
 
+/// One attack parameter: type, default, range or choices.
 #[derive(Clone, Debug, Serialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct ParamSpec {
     pub name: &'static str,
-    /// `number`, `integer`, `number_or_array`, `bound`, `string`.
+    /// `number`, `integer`, `number_or_array`, `bound`, `string`, `boolean`.
     #[serde(rename = "type")]
     pub kind: &'static str,
+    #[cfg_attr(feature = "openapi", schema(value_type = Value))]
     pub default: Value,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub minimum: Option<f64>,
-    /// True when the minimum itself is not allowed (α > 0).
+    /// Present (true) when the minimum itself is not allowed.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub exclusive_minimum: bool,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -44,6 +47,7 @@ pub struct ParamSpec {
 }
 
 #[derive(Clone, Debug, Serialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct AttackSpec {
     pub name: &'static str,
     pub description: &'static str,
@@ -51,6 +55,21 @@ pub struct AttackSpec {
     pub start: &'static str,
     pub action_spaces: Vec<&'static str>,
     pub parameters: Vec<ParamSpec>,
+}
+
+/// `GET /v1/attacks`: the same content as `rlattack attacks --json`.
+#[derive(Clone, Debug, Serialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+pub struct Catalogue {
+    pub attacks: Vec<AttackSpec>,
+    pub request_options: Vec<ParamSpec>,
+}
+
+impl Catalogue {
+    /// Every attack with its parameters, and the request-level options.
+    pub fn full() -> Catalogue {
+        Catalogue { attacks: catalogue(), request_options: request_options() }
+    }
 }
 
 fn p(name: &'static str, kind: &'static str, default: Value, min: Option<f64>, max: Option<f64>, description: &'static str) -> ParamSpec {

@@ -8,12 +8,14 @@ use super::rng::Rng;
 use crate::error::Result;
 use serde::{Deserialize, Serialize};
 
-/// Diagnostics of one observation. Divergences are in nats, from the clean distribution P to the
-/// adversarial one Q.
+/// Divergences from one action distribution P to another Q, in nats, and the distances between
+/// their observations and their actions: of one observation (clean P, adversarial Q), of one row
+/// pair of `POST /v1/divergence`, or a batch's means (a null value is left out of its mean).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct ObservationDiagnostics {
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+pub struct Divergences {
     pub bhattacharyya: f64,
-    /// KL(P ‖ Q), clean ‖ adversarial.
+    /// KL(P ‖ Q).
     pub kl: f64,
     /// Jensen–Shannon: exact for categorical policies, a seeded Monte-Carlo estimate for Gaussian
     /// ones (`js_samples` draws from each distribution); null when `js_samples` is 0.
@@ -23,38 +25,83 @@ pub struct ObservationDiagnostics {
     pub js_upper: f64,
     /// W2 (not squared) in action space; null for categorical policies.
     pub wasserstein: Option<f64>,
-    /// ‖s* − s‖∞ and ‖s* − s‖₂ in raw observation units.
+    /// ‖q − p‖∞ and ‖q − p‖₂ between the two observations (adversarial minus clean), in raw units.
     pub linf: f64,
     pub l2: f64,
-    /// ‖a(s*) − a(s)‖₂ between the deterministic actions (categorical: between the probability vectors).
+    /// ‖a(q) − a(p)‖₂ between the deterministic actions (categorical: between the probability vectors).
     pub action_shift: f64,
+}
+
+/// What the batch means of an attack's diagnostics were called before there was one divergence
+/// type (code that reads `diagnostics.mean` still names it).
+pub type MeanDiagnostics = Divergences;
+
+impl Divergences {
+    /// The mean of each value over `rows`; a null value is left out of its mean (null when every
+    /// row has none), and no rows give zeros.
+    pub fn mean<'a>(rows: impl IntoIterator<Item = &'a Divergences>) -> Divergences {
+        let rows: Vec<&Divergences> = rows.into_iter().collect();
+        let n = rows.len().max(1) as f64;
+        let mean = |f: fn(&Divergences) -> f64| rows.iter().map(|r| f(r)).sum::<f64>() / n;
+        let mean_opt = |f: fn(&Divergences) -> Option<f64>| {
+            let v: Vec<f64> = rows.iter().filter_map(|r| f(r)).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        Divergences {
+            bhattacharyya: mean(|d| d.bhattacharyya),
+            kl: mean(|d| d.kl),
+            js: mean_opt(|d| d.js),
+            js_lower: mean(|d| d.js_lower),
+            js_upper: mean(|d| d.js_upper),
+            wasserstein: mean_opt(|d| d.wasserstein),
+            linf: mean(|d| d.linf),
+            l2: mean(|d| d.l2),
+            action_shift: mean(|d| d.action_shift),
+        }
+    }
+}
+
+/// ‖q − p‖∞ and ‖q − p‖₂ of two observation rows, summed in f64.
+pub fn distances(p: &[f32], q: &[f32]) -> (f64, f64) {
+    let (mut linf, mut l2) = (0.0f64, 0.0f64);
+    for (a, b) in p.iter().zip(q) {
+        let v = (*b as f64 - *a as f64).abs();
+        linf = linf.max(v);
+        l2 += v * v;
+    }
+    (linf, l2.sqrt())
+}
+
+/// Diagnostics of one observation: its divergences, and the steps its attack skipped.
+// Flattened: the answer carries the ten values side by side. The OpenAPI schema is written by hand
+// in `crate::openapi` (a derive would publish the flattening as an `allOf`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ObservationDiagnostics {
+    #[serde(flatten)]
+    pub divergences: Divergences,
     /// Steps of this observation skipped because its gradient held a NaN or infinity.
     pub nan_gradients: u32,
 }
 
-/// Batch means of the per-observation values (null fields are left out of the mean).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct MeanDiagnostics {
-    pub bhattacharyya: f64,
-    pub kl: f64,
-    pub js: Option<f64>,
-    pub js_lower: f64,
-    pub js_upper: f64,
-    pub wasserstein: Option<f64>,
-    pub linf: f64,
-    pub l2: f64,
-    pub action_shift: f64,
+/// A row reads as the divergences it carries (`row.kl`), as it did before they were a type.
+impl std::ops::Deref for ObservationDiagnostics {
+    type Target = Divergences;
+    fn deref(&self) -> &Divergences {
+        &self.divergences
+    }
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct Diagnostics {
     pub per_observation: Vec<ObservationDiagnostics>,
-    pub mean: MeanDiagnostics,
+    pub mean: Divergences,
     /// Total skipped steps over the batch.
     pub nan_gradients: u64,
     /// `exact` (categorical) or `monte_carlo` (Gaussian).
     pub js_method: String,
     /// Monte-Carlo draws per distribution behind each Gaussian `js`.
+    #[cfg_attr(feature = "openapi", schema(value_type = u64))]
     pub js_samples: usize,
 }
 
@@ -101,9 +148,10 @@ pub fn squash_half_widths(model: &PolicyModel) -> Option<Vec<f32>> {
     })
 }
 
-/// Divergences between two distributions of one row (no perturbation sizes).
-pub fn row_divergences(model: &PolicyModel, p: &DistBatch, q: &DistBatch, r: usize, js_samples: usize, rng: &mut Rng) -> ObservationDiagnostics {
-    let mut o = ObservationDiagnostics::default();
+/// Divergences between two distributions of one row (the observation distances are left at 0:
+/// see [`distances`]).
+pub fn row_divergences(model: &PolicyModel, p: &DistBatch, q: &DistBatch, r: usize, js_samples: usize, rng: &mut Rng) -> Divergences {
+    let mut o = Divergences::default();
     match model.kind() {
         DistKind::Gaussian => {
             let gp = Gauss { mean: p.row_primary(r), log_std: p.row_log_std(r) };
@@ -153,45 +201,17 @@ pub fn diagnose(
         if cancel() {
             return Err(crate::Error::Cancelled { message: "the request was cancelled".into() });
         }
-        let mut rng = Rng::for_values(seed, 0x6a73, &x[r * d..(r + 1) * d]);
-        let mut o = row_divergences(model, clean, adv, r, js_samples, &mut rng);
-        let delta = x0[r * d..(r + 1) * d].iter().zip(&x[r * d..(r + 1) * d]).map(|(a, b)| (*b as f64 - *a as f64).abs());
-        let (mut linf, mut l2) = (0.0f64, 0.0f64);
-        for v in delta {
-            linf = linf.max(v);
-            l2 += v * v;
-        }
-        o.linf = linf;
-        o.l2 = l2.sqrt();
-        o.nan_gradients = nan.get(r).copied().unwrap_or(0);
-        per.push(o);
+        let (clean_row, adv_row) = (&x0[r * d..(r + 1) * d], &x[r * d..(r + 1) * d]);
+        let mut rng = Rng::for_values(seed, 0x6a73, adv_row);
+        let mut divergences = row_divergences(model, clean, adv, r, js_samples, &mut rng);
+        (divergences.linf, divergences.l2) = distances(clean_row, adv_row);
+        per.push(ObservationDiagnostics { divergences, nan_gradients: nan.get(r).copied().unwrap_or(0) });
     }
-    let n = rows.max(1) as f64;
-    let mean_of = |f: &dyn Fn(&ObservationDiagnostics) -> f64| per.iter().map(f).sum::<f64>() / n;
-    let mean_opt = |f: &dyn Fn(&ObservationDiagnostics) -> Option<f64>| {
-        let v: Vec<f64> = per.iter().filter_map(f).collect();
-        if v.is_empty() {
-            None
-        } else {
-            Some(v.iter().sum::<f64>() / v.len() as f64)
-        }
-    };
-    let mean = MeanDiagnostics {
-        bhattacharyya: mean_of(&|o| o.bhattacharyya),
-        kl: mean_of(&|o| o.kl),
-        js: mean_opt(&|o| o.js),
-        js_lower: mean_of(&|o| o.js_lower),
-        js_upper: mean_of(&|o| o.js_upper),
-        wasserstein: mean_opt(&|o| o.wasserstein),
-        linf: mean_of(&|o| o.linf),
-        l2: mean_of(&|o| o.l2),
-        action_shift: mean_of(&|o| o.action_shift),
-    };
     let categorical = model.kind() == DistKind::Categorical;
     Ok(Diagnostics {
         nan_gradients: per.iter().map(|o| o.nan_gradients as u64).sum(),
+        mean: Divergences::mean(per.iter().map(|o| &o.divergences)),
         per_observation: per,
-        mean,
         js_method: if categorical { "exact".into() } else { "monte_carlo".into() },
         js_samples: if categorical { 0 } else { js_samples },
     })

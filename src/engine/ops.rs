@@ -2,21 +2,21 @@
 //! and the divergences between its distributions at two batches (`POST /v1/divergence`).
 //!
 //! Like [`super::request`], these are serde types plus validation whose errors name the field and
-//! the rule; nothing here knows about HTTP. The `ToSchema` derives only describe the JSON shape
-//! for the OpenAPI document.
+//! the rule; nothing here knows about HTTP. With the `openapi` feature they also derive the
+//! schemas of their JSON for the OpenAPI document.
 
 use super::attack::CancelCheck;
 use super::catalogue;
-use super::diagnostics::{self, action_infos};
+use super::diagnostics::{self, action_infos, Divergences};
 use super::model::{DifferentiablePolicy, DistKind, PolicyModel};
 use super::request::{ActionInfo, Limits};
 use super::rng::Rng;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
-use utoipa::ToSchema;
 
 /// `POST /v1/act`: the policy's action distribution and action at each observation.
-#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct ActRequest {
     /// Policy id (see `GET /v1/policies`).
@@ -34,7 +34,8 @@ pub struct ActRequest {
 }
 
 /// The answer to an [`ActRequest`].
-#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct ActResponse {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub policy: Option<String>,
@@ -46,12 +47,12 @@ pub struct ActResponse {
     /// The action each observation gets in this mode (categorical: `[index]`).
     pub actions: Vec<Vec<f32>>,
     /// The distribution behind each action, and its deterministic action.
-    #[schema(value_type = Vec<Object>)]
     pub distributions: Vec<ActionInfo>,
 }
 
 /// `POST /v1/divergence`: divergences from π(·|p) to π(·|q), row by row.
-#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct DivergenceRequest {
     /// Policy id (see `GET /v1/policies`).
@@ -70,34 +71,17 @@ pub struct DivergenceRequest {
     pub seed: Option<u64>,
 }
 
-/// Divergences of one row pair, in nats, from P to Q.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct DivergenceRow {
-    pub bhattacharyya: f64,
-    /// KL(P ‖ Q).
-    pub kl: f64,
-    /// Jensen–Shannon: exact (categorical) or a seeded Monte-Carlo estimate (Gaussian); null when js_samples is 0.
-    pub js: Option<f64>,
-    /// Closed-form bounds ln2·H² ≤ JS ≤ H², H² = 1 − exp(−bhattacharyya).
-    pub js_lower: f64,
-    pub js_upper: f64,
-    /// W2 in action space; null for categorical policies.
-    pub wasserstein: Option<f64>,
-    /// ‖a(q) − a(p)‖₂ between the deterministic actions (categorical: between the probability vectors).
-    pub action_shift: f64,
-    /// ‖q − p‖∞ and ‖q − p‖₂ between the two observations, in raw units.
-    pub linf: f64,
-    pub l2: f64,
-}
-
 /// The answer to a [`DivergenceRequest`].
-#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct DivergenceResponse {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub policy: Option<String>,
-    pub per_observation: Vec<DivergenceRow>,
+    #[serde(serialize_with = "in_row_order::rows")]
+    pub per_observation: Vec<Divergences>,
     /// Batch means (null fields are left out of the mean).
-    pub mean: DivergenceRow,
+    #[serde(serialize_with = "in_row_order::one")]
+    pub mean: Divergences,
     /// `exact` (categorical) or `monte_carlo` (Gaussian).
     pub js_method: String,
     pub js_samples: u64,
@@ -174,6 +158,37 @@ fn sample_action(model: &PolicyModel, info: &ActionInfo, rng: &mut Rng) -> Vec<f
 /// `cancel` is polled between blocks of rows and between rows of the Monte-Carlo JS.
 pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limits: &Limits, cancel: CancelCheck<'_>) -> Result<DivergenceResponse> {
     let model = net.model();
+    let (p, q, js_samples) = validate_divergence(req, model, limits)?;
+    let rows = req.p_observations.len();
+    let dp = net.forward_blocks(&p, rows, cancel)?;
+    let dq = net.forward_blocks(&q, rows, cancel)?;
+    let seed = req.seed.unwrap_or(0);
+    let d = model.obs_dim();
+    let per: Vec<Divergences> = (0..rows)
+        .map(|r| {
+            if cancel() {
+                return Err(Error::Cancelled { message: "the request was cancelled".into() });
+            }
+            let (p_row, q_row) = (&p[r * d..(r + 1) * d], &q[r * d..(r + 1) * d]);
+            let mut rng = Rng::for_values(seed, 0x6476, q_row);
+            let mut o = diagnostics::row_divergences(model, &dp, &dq, r, js_samples as usize, &mut rng);
+            (o.linf, o.l2) = diagnostics::distances(p_row, q_row);
+            Ok(o)
+        })
+        .collect::<Result<_>>()?;
+    let categorical = model.kind() == DistKind::Categorical;
+    Ok(DivergenceResponse {
+        policy: req.policy.clone(),
+        mean: Divergences::mean(&per),
+        per_observation: per,
+        js_method: if categorical { "exact".into() } else { "monte_carlo".into() },
+        js_samples: if categorical { 0 } else { js_samples },
+    })
+}
+
+/// Checks a divergence request before any work: both batches, their row counts, `js_samples` and
+/// the work it makes. Gives both batches as f32 rows and the Monte-Carlo draws per row.
+fn validate_divergence(req: &DivergenceRequest, model: &PolicyModel, limits: &Limits) -> Result<(Vec<f32>, Vec<f32>, u64)> {
     let js_samples = req.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
     if js_samples > catalogue::MAX_JS_SAMPLES {
         return Err(Error::invalid("js_samples", format!("must be ≤ {}, got {js_samples}", catalogue::MAX_JS_SAMPLES)));
@@ -194,63 +209,40 @@ pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limit
             message: format!("rows × js_samples = {work} exceeds the limit of {} per request", limits.max_work),
         });
     }
-    let d = model.obs_dim();
-    let dp = net.forward_blocks(&p, rows, cancel)?;
-    let dq = net.forward_blocks(&q, rows, cancel)?;
-    let seed = req.seed.unwrap_or(0);
-    let per: Vec<DivergenceRow> = (0..rows)
-        .map(|r| {
-            if cancel() {
-                return Err(Error::Cancelled { message: "the request was cancelled".into() });
-            }
-            let mut rng = Rng::for_values(seed, 0x6476, &q[r * d..(r + 1) * d]);
-            let o = diagnostics::row_divergences(model, &dp, &dq, r, js_samples as usize, &mut rng);
-            let (mut linf, mut l2) = (0.0f64, 0.0f64);
-            for i in 0..d {
-                let v = (q[r * d + i] as f64 - p[r * d + i] as f64).abs();
-                linf = linf.max(v);
-                l2 += v * v;
-            }
-            Ok(DivergenceRow {
-                bhattacharyya: o.bhattacharyya,
-                kl: o.kl,
-                js: o.js,
-                js_lower: o.js_lower,
-                js_upper: o.js_upper,
-                wasserstein: o.wasserstein,
-                action_shift: o.action_shift,
-                linf,
-                l2: l2.sqrt(),
-            })
-        })
-        .collect::<Result<_>>()?;
-    let n = rows as f64;
-    let mean = |f: &dyn Fn(&DivergenceRow) -> f64| per.iter().map(f).sum::<f64>() / n;
-    let mean_opt = |f: &dyn Fn(&DivergenceRow) -> Option<f64>| {
-        let v: Vec<f64> = per.iter().filter_map(f).collect();
-        if v.is_empty() {
-            None
-        } else {
-            Some(v.iter().sum::<f64>() / v.len() as f64)
+    Ok((p, q, js_samples))
+}
+
+/// `POST /v1/divergence` has always sent `action_shift` before `linf` and `l2` (an attack's
+/// diagnostics send it after them): the same values in this answer's own key order, so that its
+/// bytes stay what they were.
+mod in_row_order {
+    use super::Divergences;
+    use serde::ser::{Serialize, SerializeStruct, Serializer};
+
+    struct InRowOrder<'a>(&'a Divergences);
+
+    impl Serialize for InRowOrder<'_> {
+        fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+            let d = self.0;
+            let mut m = s.serialize_struct("Divergences", 9)?;
+            m.serialize_field("bhattacharyya", &d.bhattacharyya)?;
+            m.serialize_field("kl", &d.kl)?;
+            m.serialize_field("js", &d.js)?;
+            m.serialize_field("js_lower", &d.js_lower)?;
+            m.serialize_field("js_upper", &d.js_upper)?;
+            m.serialize_field("wasserstein", &d.wasserstein)?;
+            m.serialize_field("action_shift", &d.action_shift)?;
+            m.serialize_field("linf", &d.linf)?;
+            m.serialize_field("l2", &d.l2)?;
+            m.end()
         }
-    };
-    let mean_row = DivergenceRow {
-        bhattacharyya: mean(&|o| o.bhattacharyya),
-        kl: mean(&|o| o.kl),
-        js: mean_opt(&|o| o.js),
-        js_lower: mean(&|o| o.js_lower),
-        js_upper: mean(&|o| o.js_upper),
-        wasserstein: mean_opt(&|o| o.wasserstein),
-        action_shift: mean(&|o| o.action_shift),
-        linf: mean(&|o| o.linf),
-        l2: mean(&|o| o.l2),
-    };
-    let categorical = model.kind() == DistKind::Categorical;
-    Ok(DivergenceResponse {
-        policy: req.policy.clone(),
-        per_observation: per,
-        mean: mean_row,
-        js_method: if categorical { "exact".into() } else { "monte_carlo".into() },
-        js_samples: if categorical { 0 } else { js_samples },
-    })
+    }
+
+    pub fn one<S: Serializer>(d: &Divergences, s: S) -> Result<S::Ok, S::Error> {
+        InRowOrder(d).serialize(s)
+    }
+
+    pub fn rows<S: Serializer>(rows: &[Divergences], s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(rows.iter().map(InRowOrder))
+    }
 }

@@ -11,16 +11,20 @@ use super::model::{DistKind, PolicyModel};
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 
-/// A budget: one number, or one per observation dimension.
+/// A number, or one number per observation dimension.
+// A budget: ε, or one ε per dimension.
 #[derive(Clone, Debug, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 #[serde(untagged)]
 pub enum NumberOrVec {
     Scalar(f64),
     PerDim(Vec<f64>),
 }
 
-/// An observation bound: one number for every dimension, or one per dimension (null = none).
+/// One bound for every dimension, or one per dimension (null = unbounded).
+// An observation bound: obs_low or obs_high.
 #[derive(Clone, Debug, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 #[serde(untagged)]
 pub enum Bound {
     Scalar(f64),
@@ -73,56 +77,76 @@ impl<'de> Deserialize<'de> for Bound {
     }
 }
 
-/// `POST /v1/attack` and `rlattack attack --input`. Every parameter is optional but `observations`
-/// and `attack`; see `rlattack attacks` for which parameters each attack takes.
+/// `POST /v1/attack`. Only `observations` and `attack` are required; every other parameter
+/// defaults as `GET /v1/attacks` says, and a parameter the attack does not take is an error.
+// Also `rlattack attack --input`, where `policy` is not used (the CLI takes `--policy FILE`).
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct AttackRequest {
-    /// Policy id (HTTP API only; the CLI takes `--policy FILE`).
+    /// Policy id; may be left out when the service holds exactly one policy.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy: Option<String>,
-    /// Clean observations, one row per observation.
+    /// Clean observations, one row per observation, each of the policy's observation dimension;
+    /// finite numbers only.
     pub observations: Vec<Vec<f64>>,
-    /// Attack name (`rlattack attacks` lists them).
+    /// Attack name: none, random, fgsm, pgd, tpgd, eotpgd, mifgsm, nifgsm, difgsm, dapgd.
     pub attack: String,
+    /// Budget ε ≥ 0: one number, or one per dimension (linf only). Default 0.1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub epsilon: Option<NumberOrVec>,
+    /// Step size α > 0 (iterative attacks). Default 2/255.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub alpha: Option<f64>,
+    /// Iterations N ≥ 1 (iterative attacks), at most the server's `max_iterations`. Default 50.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub iterations: Option<u64>,
+    /// `linf` (default) or `l2`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub norm: Option<String>,
+    /// Scale of the Gaussian random start (tpgd, dapgd). Default 0.001.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_scale: Option<f64>,
+    /// Momentum decay μ (mifgsm, nifgsm, difgsm).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub decay: Option<f64>,
+    /// Action samples per step (eotpgd). Default 2.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub eot_samples: Option<u64>,
+    /// Probability of the input-diversity transform (difgsm). Default 0.5.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub diversity_prob: Option<f64>,
+    /// Shrink rate of the input-diversity transform (difgsm). Default 0.9.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub resize_rate: Option<f64>,
+    /// Divergence DAPGD maximises: bhattacharyya (default), kl, js, wasserstein.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub divergence: Option<String>,
+    /// `raw` (default) or `normalized` (ε in units of the policy's normalizer std).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub budget_space: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub obs_low: Option<Bound>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub obs_high: Option<Bound>,
+    /// Random seed (default 0): the same request and seed give the same bytes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// Monte-Carlo draws for the js diagnostic of Gaussian policies (default 1000).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub js_samples: Option<u64>,
+    /// `fused` (default, hand-written gradients) or `candle` (autograd reference).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub backend: Option<String>,
+    /// Also return the action distributions and deterministic actions at the clean and
+    /// adversarial observations.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub include_actions: Option<bool>,
 }
 
-/// The values an attack ran with, defaults filled in (echoed in the response).
+/// The values the attack ran with, defaults filled in.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct ResolvedParameters {
     pub epsilon: NumberOrVec,
     pub norm: String,
@@ -154,38 +178,47 @@ pub struct ResolvedParameters {
 
 /// Action distribution and deterministic action of one observation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct ActionInfo {
-    /// Gaussian: the mean (pre-squash) and standard deviation.
+    /// Gaussian: the mean (pre-squash).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub mean: Option<Vec<f32>>,
+    /// Gaussian: the standard deviation.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub std: Option<Vec<f32>>,
     /// Categorical: the action probabilities.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub probabilities: Option<Vec<f32>>,
-    /// The deterministic action: the mean mapped into the action space (squashed and scaled, or
-    /// clipped to the bounds), or `[index]` of the most probable discrete action.
+    /// The deterministic action (squashed/scaled or clipped mean; `[index]` for categorical).
+    // The mean mapped into the action space (squashed and scaled, or clipped to the bounds), or
+    // the index of the most probable discrete action.
     pub action: Vec<f32>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct ActionsPair {
     pub clean: Vec<ActionInfo>,
     pub adversarial: Vec<ActionInfo>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct Timings {
     pub attack_ms: f64,
     pub diagnostics_ms: f64,
     pub total_ms: f64,
 }
 
-/// The answer to an [`AttackRequest`].
+/// The answer to `POST /v1/attack`.
+// Also what `rlattack attack` writes.
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct AttackResponse {
+    /// One row per input row, within the budget.
     pub adversarial_observations: Vec<Vec<f32>>,
     pub diagnostics: Diagnostics,
+    /// Present when the request set `include_actions`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub actions: Option<ActionsPair>,
     #[serde(skip_serializing_if = "Option::is_none")]

@@ -11,7 +11,7 @@
 //! - [`pool`]: dedicated worker threads, admission limit (429), cancellation, panic capture.
 //! - [`registry`]: policies by id; uploads are validated before they are swapped in.
 //! - [`routes`]: the handlers, each with its `#[utoipa::path]`.
-//! - [`schema`]: OpenAPI descriptions of the engine's attack types.
+//! - [`schema`]: the service's own answers (info, policies, health) and the document's examples.
 //! - [`metrics`]: the Prometheus recorder and the per-route request metrics.
 
 pub mod body;

@@ -6,11 +6,11 @@
 use super::body::{self, check_json_content_type};
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::registry::{self, PolicyInfo};
-use super::schema::{self, AttackRequestSchema, AttackResponseSchema, CatalogueSchema, Info, LimitsInfo, PolicyList, Status};
+use super::schema::{self, Info, LimitsInfo, PolicyList, Status};
 use super::AppState;
 use crate::engine::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
 use crate::engine::request::{parse_json, AttackRequest, AttackResponse};
-use crate::engine::{attack::AttackKind, catalogue, model::DifferentiablePolicy};
+use crate::engine::{attack::AttackKind, catalogue, catalogue::Catalogue, model::DifferentiablePolicy};
 use axum::body::Body;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
@@ -95,9 +95,9 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
 /// answer is 429 with `Retry-After`; a request whose client disconnects stops within one iteration.
 #[utoipa::path(
     post, path = "/v1/attack", tag = TAG_ENGINE, operation_id = "attack",
-    request_body(content = AttackRequestSchema, content_type = "application/json", example = schema::attack_example),
+    request_body(content = AttackRequest, content_type = "application/json", example = schema::attack_example),
     responses(
-        (status = 200, description = "Adversarial observations and diagnostics", body = AttackResponseSchema, example = schema::attack_response_example),
+        (status = 200, description = "Adversarial observations and diagnostics", body = AttackResponse, example = schema::attack_response_example),
         (status = 400, description = "Malformed JSON, a wrong type or an unknown field (`invalid_json`)", body = ErrorBody,
             example = json!({"error": "`observations[0][1]`: invalid type: string \"x\", expected f64", "error_type": "invalid_json", "field": "observations[0][1]"})),
         (status = 408, description = "The body did not arrive within `body_read_timeout_s` (`body_timeout`)", body = ErrorBody),
@@ -198,9 +198,10 @@ pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, bod
 
 /// The attack catalogue: every attack, its parameters, defaults and ranges (same content as `rlattack attacks --json`).
 #[utoipa::path(get, path = "/v1/attacks", tag = TAG_ENGINE, operation_id = "list_attacks",
-    responses((status = 200, description = "The catalogue", body = CatalogueSchema)))]
+    responses((status = 200, description = "The catalogue", body = Catalogue)))]
 pub async fn get_attacks() -> Json<serde_json::Value> {
-    Json(serde_json::json!({"attacks": catalogue::catalogue(), "request_options": catalogue::request_options()}))
+    // Through a `Value`, whose keys are sorted: the order this answer has always had.
+    Json(serde_json::json!(Catalogue::full()))
 }
 
 /// The loaded policies.

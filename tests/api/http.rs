@@ -974,16 +974,18 @@ fn schemas_match_real_requests_and_answers() {
     check_against(&spec, "AttackResponse", &a, true);
     check_against(&spec, "Diagnostics", &a["diagnostics"], true);
     check_against(&spec, "ObservationDiagnostics", &a["diagnostics"]["per_observation"][0], true);
-    check_against(&spec, "MeanDiagnostics", &a["diagnostics"]["mean"], true);
+    check_against(&spec, "Divergences", &a["diagnostics"]["mean"], true);
     check_against(&spec, "ResolvedParameters", &a["parameters"], false);
     check_against(&spec, "Timings", &a["timings"], true);
     check_against(&spec, "ActionsPair", &a["actions"], true);
     check_against(&spec, "ActionInfo", &a["actions"]["clean"][0], false);
     let act = post_json(&s, "/v1/act", &json!({"policy": "paper", "observations": rows(1, 60, 1), "mode": "sample"})).json();
     check_against(&spec, "ActResponse", &act, true);
+    check_against(&spec, "ActionInfo", &act["distributions"][0], false);
     let d = post_json(&s, "/v1/divergence", &json!({"policy": "paper", "p_observations": rows(1, 60, 1), "q_observations": rows(1, 60, 2)})).json();
     check_against(&spec, "DivergenceResponse", &d, true);
-    check_against(&spec, "DivergenceRow", &d["per_observation"][0], true);
+    check_against(&spec, "Divergences", &d["per_observation"][0], true);
+    check_against(&spec, "Divergences", &d["mean"], true);
     check_against(&spec, "Info", &get(&s, "/info").json(), true);
     check_against(&spec, "LimitsInfo", &get(&s, "/info").json()["limits"], true);
     check_against(&spec, "PolicyInfo", &get(&s, "/v1/policies/paper").json(), true);
@@ -992,6 +994,51 @@ fn schemas_match_real_requests_and_answers() {
     check_against(&spec, "AttackSpec", &cat["attacks"][9], true);
     check_against(&spec, "ParamSpec", &cat["attacks"][9]["parameters"][0], false);
     check_against(&spec, "ErrorBody", &get(&s, "/v1/policies/zz").json(), true);
+}
+
+/// The spec publishes the engine's own types under their own names, and refers to them wherever
+/// an answer carries one (issue #10: the mirrors it was written from had drifted).
+#[test]
+fn schemas_are_the_engine_types() {
+    let spec: Value = serde_json::from_str(&rlattack::http::openapi_json()).unwrap();
+    let schemas = spec["components"]["schemas"].as_object().unwrap();
+    for name in ["NumberOrVec", "Bound", "Divergences", "ObservationDiagnostics"] {
+        assert!(schemas.contains_key(name), "schema {name}");
+    }
+    for gone in ["NumberOrArray", "BoundSchema", "MeanDiagnostics", "DivergenceRow"] {
+        assert!(!schemas.contains_key(gone), "schema {gone} is still published");
+    }
+    let reference = |schema: &str, property: &str| schemas[schema]["properties"][property].clone();
+    assert_eq!(reference("ActResponse", "distributions")["items"]["$ref"], "#/components/schemas/ActionInfo");
+    assert_eq!(reference("Diagnostics", "mean")["$ref"], "#/components/schemas/Divergences");
+    assert_eq!(reference("DivergenceResponse", "per_observation")["items"]["$ref"], "#/components/schemas/Divergences");
+    assert_eq!(reference("ResolvedParameters", "epsilon")["$ref"], "#/components/schemas/NumberOrVec");
+}
+
+/// The keys of the first divergence object after `from` in an answer's text, in their order.
+fn divergence_keys<'a>(text: &'a str, from: &str) -> Vec<&'a str> {
+    let start = text.find(from).unwrap_or_else(|| panic!("{from} in {text}")) + from.len();
+    let start = start + text[start..].find("{\"bhattacharyya\"").unwrap() + 1;
+    let end = start + text[start..].find('}').unwrap();
+    text[start..end].split(',').map(|kv| kv.split(':').next().unwrap().trim_matches('"')).collect()
+}
+
+/// The answers keep their bytes, key order included: `/v1/divergence` sends `action_shift` before
+/// `linf` and `l2`, an attack's diagnostics after them (one type serves both).
+#[test]
+fn divergence_answers_keep_their_key_order() {
+    let small = small_policy(3);
+    let s = TestServer::start(&[("small", &small)], &[]);
+    let head = ["bhattacharyya", "kl", "js", "js_lower", "js_upper", "wasserstein"];
+    let attack = post_json(&s, "/v1/attack", &json!({"policy": "small", "observations": rows(2, 7, 1), "attack": "pgd", "iterations": 2}));
+    assert_eq!(attack.status, 200, "{}", attack.text);
+    let with = |tail: &[&'static str]| head.iter().copied().chain(tail.iter().copied()).collect::<Vec<_>>();
+    assert_eq!(divergence_keys(&attack.text, "\"per_observation\":"), with(&["linf", "l2", "action_shift", "nan_gradients"]));
+    assert_eq!(divergence_keys(&attack.text, "\"mean\":"), with(&["linf", "l2", "action_shift"]));
+    let d = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": rows(2, 7, 1), "q_observations": rows(2, 7, 2)}));
+    assert_eq!(d.status, 200, "{}", d.text);
+    assert_eq!(divergence_keys(&d.text, "\"per_observation\":"), with(&["action_shift", "linf", "l2"]));
+    assert_eq!(divergence_keys(&d.text, "\"mean\":"), with(&["action_shift", "linf", "l2"]));
 }
 
 /// The Kubernetes Deployment's flags are flags the server takes, with values it accepts, and
