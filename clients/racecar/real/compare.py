@@ -9,8 +9,8 @@ and of `racecar eval` (simulator, all tasks), run with the same attacks, sizes a
 the mean return and its change against the clean row in %, with a 95 % bootstrap interval of that
 change (episodes resampled in pairs: episode k of every cell starts from the same seed, so the clean
 and attacked returns of episode k are paired; 2000 resamples, seeded). The strongest attack of a
-column is the one with the largest mean drop; "clear" when its interval lies wholly below the
-runner-up's mean change, else a tie within noise. Needs numpy.
+column is the cell with the largest mean drop; "clear" when its interval lies wholly below the mean
+change of the best cell of any other attack (the runner-up), else a tie within noise. Needs numpy.
 """
 
 import argparse
@@ -53,9 +53,11 @@ def strongest(col):
     scored = [(ci[0], ci, key) for key, (_, ci) in col.items() if ci is not None and key[0] != "random"]
     scored.sort(key=lambda t: t[0])
     if len(scored) < 2:
-        return None, False
-    (best, ci, key), (second, _, _) = scored[0], scored[1]
-    return key, ci[2] < second
+        return None, False, None
+    best, ci, key = scored[0]
+    # The runner-up is the best cell of another attack (the same attack at the other N is no rival).
+    others = [t for t in scored[1:] if t[2][0] != key[0]]
+    return key, bool(others) and ci[2] < others[0][0], others[0] if others else None
 
 
 def fmt(mean, ci):
@@ -97,10 +99,11 @@ def main():
             out.append(f"| {name(key)} | {fmt(*real_cell) if real_cell else 'not run'} | {fmt(*sc[key])} |")
         verdicts = []
         for label, col in (("real", rc), ("simulator", sc)):
-            key, clear = strongest(col)
+            key, clear, rival = strongest(col)
             verdicts.append((label, key, clear))
             if key:
-                out.append(f"\nStrongest ({label}): **{name(key)}**, " + ("clear of the runner-up." if clear else "within noise of the runner-up."))
+                vs = f" (runner-up {name(rival[2])}, {rival[0]:+.1f} %)" if rival else ""
+                out.append(f"\nStrongest ({label}): **{name(key)}**, " + ("clear of" if clear else "within noise of") + f" the runner-up{vs}.")
         (_, kr, _), (_, ks, _) = verdicts
         if not real.get("complete", True):
             out.append("\n(The real column's strongest is among the cells that ran.)")
