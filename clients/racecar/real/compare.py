@@ -102,7 +102,7 @@ def main():
             key, clear, rival = strongest(col)
             verdicts.append((label, key, clear))
             if key:
-                vs = f" (runner-up {name(rival[2])}, {rival[0]:+.1f} %)" if rival else ""
+                vs = f", {name(rival[2])} ({rival[0]:+.1f} %)" if rival else ""
                 out.append(f"\nStrongest ({label}): **{name(key)}**, " + ("clear of" if clear else "within noise of") + f" the runner-up{vs}.")
         (_, kr, _), (_, ks, _) = verdicts
         if not real.get("complete", True):
