@@ -71,15 +71,33 @@ def name(key):
     return f"{a}" if n is None else f"{a}-{n}"
 
 
+def summary_row(policy, real, rc, sc):
+    def best(col):
+        key, clear, _ = strongest(col)
+        return "–" if key is None else f"{name(key)} ({col[key][1][0]:+.1f} %{'' if clear else ', tie'})"
+
+    def dapgd(col):
+        cell = col.get(("dapgd", 100))
+        return "not run" if cell is None or cell[1] is None else f"{cell[1][0]:+.1f} %"
+
+    total = len(sc)
+    return (f"| {policy} | {len(real['rows'])} / {total} | {rc[('none', None)][0]:.2f} / {sc[('none', None)][0]:.2f} | "
+            f"{best(rc)} | {best(sc)} | {dapgd(rc)} / {dapgd(sc)} | {real['wall_s']:.0f} s |")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sim", required=True, help="racecar eval --json report")
     ap.add_argument("real", nargs="+", help="rlattack_client.eval --json reports")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--summary", action="store_true", help="one row per policy instead of the full tables")
     args = ap.parse_args()
     with open(args.sim) as f:
         sim = json.load(f)
     out = []
+    if args.summary:
+        out += ["| policy | cells run (real) | clean, real / sim | strongest, real | strongest, sim | DAPGD-100, real / sim | real wall time |",
+                "|---|---:|---:|---|---|---:|---:|"]
     for path in args.real:
         rng = np.random.default_rng(args.seed)
         with open(path) as f:
@@ -89,6 +107,9 @@ def main():
         sim_rows = [r for r in sim["rows"] if r["policy"] == policy]
         rc, sc = column(real["rows"], rng), column(sim_rows, rng)
         e, s = real["config"]["episodes"], real["config"]["seeds"]
+        if args.summary:
+            out.append(summary_row(policy, real, rc, sc))
+            continue
         done = "" if real.get("complete", True) else f" — **incomplete: {len(real['rows'])} of the cells ran**"
         out += [f"### {policy} ({task}): real vs simulator, {s} seeds × {e} episodes, ε = {real['config']['epsilon']} "
                 f"({real['config']['budget_space']}){done}", "",
