@@ -450,6 +450,7 @@ impl AttackRequest {
                 message: format!("rows × iterations × eot_samples = {work} exceeds the limit of {} per request", limits.max_work),
             });
         }
+        check_js_work(model, rows, js_samples, limits)?;
         let seed = self.seed.unwrap_or(0);
         let config = AttackConfig {
             kind,
@@ -496,6 +497,25 @@ impl AttackRequest {
             include_actions: self.include_actions.unwrap_or(false),
         })
     }
+}
+
+/// The Monte-Carlo JS diagnostic of a Gaussian policy is work too: rows × js_samples is capped by
+/// the same limit as the attack's own work, here so that the CLI and HTTP refuse the same requests.
+fn check_js_work(model: &PolicyModel, rows: usize, js_samples: u64, limits: &Limits) -> Result<()> {
+    if model.kind() != DistKind::Gaussian {
+        return Ok(());
+    }
+    let work = rows as u64 * js_samples;
+    if work > limits.max_work {
+        return Err(Error::LimitExceeded {
+            field: "js_samples".into(),
+            message: format!(
+                "rows × js_samples = {work} exceeds the limit of {} per request (js_samples 0 skips the Monte-Carlo JS)",
+                limits.max_work
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// Validates a batch of observations against the policy and the row limit; errors name `field[r][i]`.

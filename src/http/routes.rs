@@ -10,7 +10,7 @@ use super::schema::{self, Info, LimitsInfo, PolicyList, Status};
 use super::AppState;
 use crate::engine::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
 use crate::engine::request::{parse_json, AttackRequest, AttackResponse};
-use crate::engine::{attack::AttackKind, catalogue, catalogue::Catalogue, model::DifferentiablePolicy};
+use crate::engine::{attack::AttackKind, catalogue::Catalogue, model::DifferentiablePolicy};
 use axum::body::Body;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
@@ -124,25 +124,9 @@ pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: B
     Ok(Json(resp))
 }
 
-/// Validates and runs one attack request (on a worker).
+/// Validates and runs one attack request (on a worker); the engine validates it, once.
 fn run_attack(st: &AppState, mut req: AttackRequest, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
     let entry = st.registry.resolve_named(&mut req.policy)?;
-    req.resolve(&entry.policy.model, &st.limits)?;
-    // The Monte-Carlo JS diagnostic of a Gaussian policy is work too: cap rows × js_samples by
-    // the same limit.
-    if entry.policy.model.kind() == crate::engine::model::DistKind::Gaussian {
-        let js = req.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
-        let work = req.observations.len() as u64 * js;
-        if work > st.limits.max_work {
-            return Err(crate::Error::LimitExceeded {
-                field: "js_samples".into(),
-                message: format!(
-                    "rows × js_samples = {work} exceeds the limit of {} per request (js_samples 0 skips the Monte-Carlo JS)",
-                    st.limits.max_work
-                ),
-            });
-        }
-    }
     crate::engine::run_attack_request(&entry.policy, &req, &st.limits, st.config.attack_threads, cancel)
 }
 

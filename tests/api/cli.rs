@@ -282,6 +282,23 @@ fn attack_request_errors_name_the_field() {
     assert!(v["error"].as_str().unwrap().contains("cannot read"), "{v}");
 }
 
+/// The rows × js_samples cap of a Gaussian policy lives in the engine: the CLI refuses what HTTP
+/// refuses, with the same message (the HTTP side is in `http.rs`).
+#[test]
+fn attack_refuses_rows_times_js_samples_over_the_work_limit() {
+    let dir = TempDir::new("js-work");
+    let f = init_policy(&dir);
+    // 20 001 rows × 100 000 draws just passes the default limit of 2·10⁹ work units.
+    let rows = vec![json!([0.0, 0.0, 0.0, 0.0, 0.0, 0.0]); 20_001];
+    let req = json!({"observations": rows, "attack": "none", "js_samples": 100_000});
+    let (v, _) = expect_attack_error(&f, &req, "js_samples");
+    assert_eq!(v["error_type"], json!("limit_exceeded"));
+    assert_eq!(
+        v["error"],
+        json!("`js_samples`: rows × js_samples = 2000100000 exceeds the limit of 2000000000 per request (js_samples 0 skips the Monte-Carlo JS)")
+    );
+}
+
 fn catalogue() -> Value {
     let out = rlattack(&["attacks", "--json"]);
     ok(&out, "attacks --json");
