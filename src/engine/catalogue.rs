@@ -72,69 +72,164 @@ impl Catalogue {
     }
 }
 
-fn p(name: &'static str, kind: &'static str, default: Value, min: Option<f64>, max: Option<f64>, description: &'static str) -> ParamSpec {
-    ParamSpec { name, kind, default, minimum: min, exclusive_minimum: false, maximum: max, choices: None, description }
+/// A numeric parameter's name and allowed range, as a typed constant: requests are checked
+/// against these and the catalogue prints them, so the two cannot drift.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Range {
+    pub name: &'static str,
+    pub minimum: Option<f64>,
+    /// The minimum itself is not allowed.
+    pub exclusive_minimum: bool,
+    pub maximum: Option<f64>,
+}
+
+impl Range {
+    const fn closed(name: &'static str, minimum: f64, maximum: f64) -> Range {
+        Range { name, minimum: Some(minimum), exclusive_minimum: false, maximum: Some(maximum) }
+    }
+}
+
+/// A string parameter's name, default and allowed values.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Choice {
+    pub name: &'static str,
+    pub default: &'static str,
+    pub choices: &'static [&'static str],
+}
+
+pub const EPSILON: Range = Range::closed("epsilon", 0.0, MAX_MAGNITUDE);
+pub const SEED: Range = Range::closed("seed", 0.0, u64::MAX as f64);
+pub const ALPHA: Range = Range { exclusive_minimum: true, ..Range::closed("alpha", 0.0, MAX_MAGNITUDE) };
+pub const ITERATIONS: Range = Range::closed("iterations", 1.0, MAX_ITERATIONS as f64);
+pub const INIT_SCALE: Range = Range::closed("init_scale", 0.0, MAX_MAGNITUDE);
+pub const DECAY: Range = Range::closed("decay", 0.0, 100.0);
+pub const EOT_SAMPLES: Range = Range::closed("eot_samples", 1.0, MAX_EOT_SAMPLES as f64);
+pub const DIVERSITY_PROB: Range = Range::closed("diversity_prob", 0.0, 1.0);
+pub const RESIZE_RATE: Range = Range::closed("resize_rate", 0.5, 1.0);
+pub const JS_SAMPLES: Range = Range::closed("js_samples", 0.0, MAX_JS_SAMPLES as f64);
+
+pub const NORM: Choice = Choice { name: "norm", default: "linf", choices: &["linf", "l2"] };
+pub const BUDGET_SPACE: Choice = Choice { name: "budget_space", default: "raw", choices: &["raw", "normalized"] };
+pub const DIVERGENCE: Choice = Choice { name: "divergence", default: "bhattacharyya", choices: &Divergence::NAMES };
+pub const BACKEND: Choice = Choice { name: "backend", default: "fused", choices: &["fused", "candle"] };
+
+/// The parameters an attack takes beyond the common ones (each also in its catalogue entry).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Takes {
+    /// `alpha` and `iterations`.
+    pub iterative: bool,
+    pub init_scale: bool,
+    /// `decay`, with this attack's default.
+    pub decay: Option<f64>,
+    pub eot_samples: bool,
+    /// `diversity_prob` and `resize_rate`.
+    pub diversity: bool,
+    pub divergence: bool,
+}
+
+impl Takes {
+    pub fn of(kind: AttackKind) -> Takes {
+        let iterative = Takes { iterative: true, ..Takes::default() };
+        match kind {
+            AttackKind::None | AttackKind::Random | AttackKind::Fgsm => Takes::default(),
+            AttackKind::Pgd => iterative,
+            AttackKind::Tpgd => Takes { init_scale: true, ..iterative },
+            AttackKind::Eotpgd => Takes { eot_samples: true, ..iterative },
+            AttackKind::Mifgsm | AttackKind::Nifgsm => Takes { decay: Some(1.0), ..iterative },
+            AttackKind::Difgsm => Takes { decay: Some(0.0), diversity: true, ..iterative },
+            AttackKind::Dapgd => Takes { init_scale: true, divergence: true, ..iterative },
+        }
+    }
+}
+
+fn number(r: Range, kind: &'static str, default: Value, description: &'static str) -> ParamSpec {
+    ParamSpec {
+        name: r.name,
+        kind,
+        default,
+        minimum: r.minimum,
+        exclusive_minimum: r.exclusive_minimum,
+        maximum: r.maximum,
+        choices: None,
+        description,
+    }
+}
+
+fn choice(c: Choice, description: &'static str) -> ParamSpec {
+    ParamSpec {
+        name: c.name,
+        kind: "string",
+        default: json!(c.default),
+        minimum: None,
+        exclusive_minimum: false,
+        maximum: None,
+        choices: Some(c.choices.to_vec()),
+        description,
+    }
+}
+
+fn unranged(name: &'static str, kind: &'static str, default: Value, description: &'static str) -> ParamSpec {
+    ParamSpec { name, kind, default, minimum: None, exclusive_minimum: false, maximum: None, choices: None, description }
 }
 
 /// Parameters every attack takes.
 pub fn common_parameters() -> Vec<ParamSpec> {
     vec![
-        p(
-            "epsilon",
+        number(
+            EPSILON,
             "number_or_array",
             json!(DEFAULT_EPSILON),
-            Some(0.0),
-            Some(MAX_MAGNITUDE),
             "perturbation budget: one number, or one per observation dimension (linf only), in budget_space units",
         ),
-        ParamSpec { choices: Some(vec!["linf", "l2"]), ..p("norm", "string", json!("linf"), None, None, "the norm of the budget ball") },
-        ParamSpec {
-            choices: Some(vec!["raw", "normalized"]),
-            ..p(
-                "budget_space",
-                "string",
-                json!("raw"),
-                None,
-                None,
-                "raw observation units, or the policy's normalized units (per-dimension epsilon·std of its normalizer)",
-            )
-        },
-        p(
+        choice(NORM, "the norm of the budget ball"),
+        choice(BUDGET_SPACE, "raw observation units, or the policy's normalized units (per-dimension epsilon·std of its normalizer)"),
+        unranged(
             "obs_low",
             "bound",
             Value::Null,
-            None,
-            None,
             "optional lower observation bounds (number, or per dimension with null for none); results are clamped into them",
         ),
-        p("obs_high", "bound", Value::Null, None, None, "optional upper observation bounds, as obs_low"),
-        p("seed", "integer", json!(0), Some(0.0), Some(u64::MAX as f64), "random seed; the same request and seed give the same bytes"),
+        unranged("obs_high", "bound", Value::Null, "optional upper observation bounds, as obs_low"),
+        number(SEED, "integer", json!(0), "random seed; the same request and seed give the same bytes"),
     ]
 }
 
-fn iterative() -> Vec<ParamSpec> {
-    vec![
-        ParamSpec {
-            exclusive_minimum: true,
-            ..p("alpha", "number", json!(DEFAULT_ALPHA), Some(0.0), Some(MAX_MAGNITUDE), "step size per iteration, in budget units")
-        },
-        p("iterations", "integer", json!(DEFAULT_ITERATIONS), Some(1.0), Some(MAX_ITERATIONS as f64), "number of gradient steps N"),
-    ]
-}
-
-fn init_scale() -> ParamSpec {
-    p(
-        "init_scale",
-        "number",
-        json!(DEFAULT_INIT_SCALE),
-        Some(0.0),
-        Some(MAX_MAGNITUDE),
-        "scale of the Gaussian random start s + init_scale·N(0, I) (budget units); 0 disables it",
-    )
-}
-
-fn decay(default: f64) -> ParamSpec {
-    p("decay", "number", json!(default), Some(0.0), Some(100.0), "momentum decay μ")
+/// The parameters `takes` names, in the catalogue's order.
+fn own_parameters(takes: Takes) -> Vec<ParamSpec> {
+    let mut params = Vec::new();
+    if takes.iterative {
+        params.push(number(ALPHA, "number", json!(DEFAULT_ALPHA), "step size per iteration, in budget units"));
+        params.push(number(ITERATIONS, "integer", json!(DEFAULT_ITERATIONS), "number of gradient steps N"));
+    }
+    if takes.init_scale {
+        params.push(number(
+            INIT_SCALE,
+            "number",
+            json!(DEFAULT_INIT_SCALE),
+            "scale of the Gaussian random start s + init_scale·N(0, I) (budget units); 0 disables it",
+        ));
+    }
+    if let Some(default) = takes.decay {
+        params.push(number(DECAY, "number", json!(default), "momentum decay μ"));
+    }
+    if takes.eot_samples {
+        params.push(number(
+            EOT_SAMPLES,
+            "integer",
+            json!(DEFAULT_EOT_SAMPLES),
+            "action samples whose gradients are summed per step (expectation over transformation)",
+        ));
+    }
+    if takes.diversity {
+        params.push(number(DIVERSITY_PROB, "number", json!(DEFAULT_DIVERSITY_PROB), "probability of applying the input-diversity transform"));
+        params.push(number(RESIZE_RATE, "number", json!(DEFAULT_RESIZE_RATE),
+          "the transform shrinks the observation vector to a length in [⌊rate·D⌋, D) by linear interpolation and zero-pads it back at a random offset"));
+    }
+    if takes.divergence {
+        params.push(choice(DIVERGENCE,
+          "divergence maximised between π(·|s) and π(·|s*); js uses a Monte-Carlo estimate with 64 fixed draws per distribution; wasserstein is continuous only"));
+    }
+    params
 }
 
 /// The full catalogue, in a stable order.
@@ -146,111 +241,49 @@ pub fn spec(kind: AttackKind) -> AttackSpec {
     let both = vec!["continuous", "discrete"];
     let sampled =
         "MSE between an action sampled at s* and one sampled once at s (continuous); cross-entropy against the clean greedy action (discrete)";
-    let mut params = common_parameters();
     let (description, loss, start) = match kind {
         AttackKind::None => ("no perturbation: the clean observations, with diagnostics (a baseline row)", "none", "s"),
         AttackKind::Random => ("uniform noise in the ε-ball (per-coordinate U(−ε, ε) for linf, uniform in the ball for l2)", "none", "random"),
         AttackKind::Fgsm => ("FGSM: one signed-gradient step of size ε (l2: one normalised step of length ε)", sampled, "s"),
-        AttackKind::Pgd => {
-            params.extend(iterative());
-            ("PGD: N signed-gradient steps of α from a uniform random start, projected onto the ε-ball", sampled, "s + U(−ε, ε)")
-        }
-        AttackKind::Tpgd => {
-            params.extend(iterative());
-            params.push(init_scale());
-            (
-                "TPGD: PGD on KL(softmax(f(s)) ‖ softmax(f(s*))) over the policy network's outputs (means or logits), as torchattacks",
-                "KL between softmaxed network outputs",
-                "s + init_scale·N(0, I)",
-            )
-        }
-        AttackKind::Eotpgd => {
-            params.extend(iterative());
-            params.push(p(
-                "eot_samples",
-                "integer",
-                json!(DEFAULT_EOT_SAMPLES),
-                Some(1.0),
-                Some(MAX_EOT_SAMPLES as f64),
-                "action samples whose gradients are summed per step (expectation over transformation)",
-            ));
-            ("EOT-PGD: PGD whose gradient is summed over eot_samples fresh action samples per step", sampled, "s + U(−ε, ε)")
-        }
-        AttackKind::Mifgsm => {
-            params.extend(iterative());
-            params.push(decay(1.0));
-            ("MI-FGSM: signed steps along a momentum of per-observation L1-normalised gradients", sampled, "s")
-        }
-        AttackKind::Nifgsm => {
-            params.extend(iterative());
-            params.push(decay(1.0));
-            ("NI-FGSM: MI-FGSM with the gradient taken at the Nesterov look-ahead s* + μ·α·m", sampled, "s")
-        }
-        AttackKind::Difgsm => {
-            params.extend(iterative());
-            params.push(decay(0.0));
-            params.push(p(
-                "diversity_prob",
-                "number",
-                json!(DEFAULT_DIVERSITY_PROB),
-                Some(0.0),
-                Some(1.0),
-                "probability of applying the input-diversity transform",
-            ));
-            params.push(p("resize_rate", "number", json!(DEFAULT_RESIZE_RATE), Some(0.5), Some(1.0),
-              "the transform shrinks the observation vector to a length in [⌊rate·D⌋, D) by linear interpolation and zero-pads it back at a random offset"));
-            (
-                "DI²-FGSM: MI-FGSM through a random shrink-and-pad of the observation vector, drawn per observation and step (decay 0 by default)",
-                sampled,
-                "s",
-            )
-        }
-        AttackKind::Dapgd => {
-            params.extend(iterative());
-            params.push(init_scale());
-            params.push(ParamSpec {
-                choices: Some(Divergence::NAMES.to_vec()),
-                ..p("divergence", "string", json!("bhattacharyya"), None, None,
-                  "divergence maximised between π(·|s) and π(·|s*); js uses a Monte-Carlo estimate with 64 fixed draws per distribution; wasserstein is continuous only")
-            });
-            (
-                "DAPGD (the paper's Algorithm 1): PGD on the divergence between the action distributions at s and s*",
-                "divergence between action distributions (default Bhattacharyya)",
-                "s + init_scale·N(0, I)",
-            )
-        }
+        AttackKind::Pgd => ("PGD: N signed-gradient steps of α from a uniform random start, projected onto the ε-ball", sampled, "s + U(−ε, ε)"),
+        AttackKind::Tpgd => (
+            "TPGD: PGD on KL(softmax(f(s)) ‖ softmax(f(s*))) over the policy network's outputs (means or logits), as torchattacks",
+            "KL between softmaxed network outputs",
+            "s + init_scale·N(0, I)",
+        ),
+        AttackKind::Eotpgd => ("EOT-PGD: PGD whose gradient is summed over eot_samples fresh action samples per step", sampled, "s + U(−ε, ε)"),
+        AttackKind::Mifgsm => ("MI-FGSM: signed steps along a momentum of per-observation L1-normalised gradients", sampled, "s"),
+        AttackKind::Nifgsm => ("NI-FGSM: MI-FGSM with the gradient taken at the Nesterov look-ahead s* + μ·α·m", sampled, "s"),
+        AttackKind::Difgsm => (
+            "DI²-FGSM: MI-FGSM through a random shrink-and-pad of the observation vector, drawn per observation and step (decay 0 by default)",
+            sampled,
+            "s",
+        ),
+        AttackKind::Dapgd => (
+            "DAPGD (the paper's Algorithm 1): PGD on the divergence between the action distributions at s and s*",
+            "divergence between action distributions (default Bhattacharyya)",
+            "s + init_scale·N(0, I)",
+        ),
     };
+    let mut params = common_parameters();
+    params.extend(own_parameters(Takes::of(kind)));
     AttackSpec { name: kind.name(), description, loss, start, action_spaces: both, parameters: params }
 }
 
 /// Request-level options that are not attack parameters.
 pub fn request_options() -> Vec<ParamSpec> {
     vec![
-        p(
-            "js_samples",
+        number(
+            JS_SAMPLES,
             "integer",
             json!(DEFAULT_JS_SAMPLES),
-            Some(0.0),
-            Some(MAX_JS_SAMPLES as f64),
             "Monte-Carlo draws per distribution for the js diagnostic of Gaussian policies (0 reports only the closed-form bounds)",
         ),
-        ParamSpec {
-            choices: Some(vec!["fused", "candle"]),
-            ..p(
-                "backend",
-                "string",
-                json!("fused"),
-                None,
-                None,
-                "fused: hand-written forward and input gradient (fast); candle: candle autograd (reference)",
-            )
-        },
-        p(
+        choice(BACKEND, "fused: hand-written forward and input gradient (fast); candle: candle autograd (reference)"),
+        unranged(
             "include_actions",
             "boolean",
             json!(false),
-            None,
-            None,
             "also return the action distributions and deterministic actions at the clean and adversarial observations",
         ),
     ]

@@ -4,7 +4,7 @@
 //! Validation runs before any work and every error names the field and the rule it broke.
 
 use super::attack::{AttackConfig, AttackKind, Norm};
-use super::catalogue::{self, ParamSpec};
+use super::catalogue::{self, Choice, Range, Takes};
 use super::diagnostics::Diagnostics;
 use super::divergence::Divergence;
 use super::model::{DistKind, PolicyModel};
@@ -262,7 +262,7 @@ pub struct ResolvedRequest {
     pub include_actions: bool,
 }
 
-fn check_range(spec: &ParamSpec, v: f64) -> Result<()> {
+fn check_range(spec: &Range, v: f64) -> Result<()> {
     let name = spec.name;
     if !v.is_finite() {
         return Err(Error::invalid(name, "must be a finite number"));
@@ -283,12 +283,11 @@ fn check_range(spec: &ParamSpec, v: f64) -> Result<()> {
     Ok(())
 }
 
-fn choice(spec: &ParamSpec, given: &Option<String>) -> Result<String> {
-    let choices = spec.choices.clone().unwrap_or_default();
+fn choice(spec: &Choice, given: &Option<String>) -> Result<String> {
     match given {
-        None => Ok(spec.default.as_str().unwrap_or_default().to_string()),
-        Some(s) if choices.contains(&s.as_str()) => Ok(s.clone()),
-        Some(s) => Err(Error::unknown(spec.name, s.as_str(), &choices)),
+        None => Ok(spec.default.to_string()),
+        Some(s) if spec.choices.contains(&s.as_str()) => Ok(s.clone()),
+        Some(s) => Err(Error::unknown(spec.name, s.as_str(), spec.choices)),
     }
 }
 
@@ -325,22 +324,21 @@ impl AttackRequest {
     /// Validates the request against the catalogue, the policy and the limits.
     pub fn resolve(&self, model: &PolicyModel, limits: &Limits) -> Result<ResolvedRequest> {
         let kind = AttackKind::parse(&self.attack).ok_or_else(|| Error::unknown("attack", &self.attack, &AttackKind::NAMES))?;
-        let spec = catalogue::spec(kind);
-        let param = |name: &str| spec.parameters.iter().find(|p| p.name == name).cloned();
+        let takes = Takes::of(kind);
         // Parameters the attack does not take are an error, not silently ignored.
-        let given: [(&str, bool); 8] = [
-            ("alpha", self.alpha.is_some()),
-            ("iterations", self.iterations.is_some()),
-            ("init_scale", self.init_scale.is_some()),
-            ("decay", self.decay.is_some()),
-            ("eot_samples", self.eot_samples.is_some()),
-            ("diversity_prob", self.diversity_prob.is_some()),
-            ("resize_rate", self.resize_rate.is_some()),
-            ("divergence", self.divergence.is_some()),
+        let given: [(&str, bool, bool); 8] = [
+            (catalogue::ALPHA.name, self.alpha.is_some(), takes.iterative),
+            (catalogue::ITERATIONS.name, self.iterations.is_some(), takes.iterative),
+            (catalogue::INIT_SCALE.name, self.init_scale.is_some(), takes.init_scale),
+            (catalogue::DECAY.name, self.decay.is_some(), takes.decay.is_some()),
+            (catalogue::EOT_SAMPLES.name, self.eot_samples.is_some(), takes.eot_samples),
+            (catalogue::DIVERSITY_PROB.name, self.diversity_prob.is_some(), takes.diversity),
+            (catalogue::RESIZE_RATE.name, self.resize_rate.is_some(), takes.diversity),
+            (catalogue::DIVERGENCE.name, self.divergence.is_some(), takes.divergence),
         ];
-        for (name, present) in given {
-            if present && param(name).is_none() {
-                let takes: Vec<&str> = spec.parameters.iter().map(|p| p.name).collect();
+        for (name, present, taken) in given {
+            if present && !taken {
+                let takes: Vec<&str> = catalogue::spec(kind).parameters.iter().map(|p| p.name).collect();
                 return Err(Error::invalid(name, format!("does not apply to attack `{}` (it takes: {})", kind.name(), takes.join(", "))));
             }
         }
@@ -349,12 +347,10 @@ impl AttackRequest {
         let observations = validate_batch("observations", &self.observations, model, limits)?;
         let rows = self.observations.len();
 
-        let common = catalogue::common_parameters();
-        let cp = |name: &str| common.iter().find(|p| p.name == name).unwrap().clone();
-        let norm_name = choice(&cp("norm"), &self.norm)?;
+        let norm_name = choice(&catalogue::NORM, &self.norm)?;
         let norm = if norm_name == "l2" { Norm::L2 } else { Norm::Linf };
-        let budget_space = choice(&cp("budget_space"), &self.budget_space)?;
-        let eps_spec = cp("epsilon");
+        let budget_space = choice(&catalogue::BUDGET_SPACE, &self.budget_space)?;
+        let eps_spec = catalogue::EPSILON;
         let epsilon = self.epsilon.clone().unwrap_or(NumberOrVec::Scalar(catalogue::DEFAULT_EPSILON));
         let eps_vec: Vec<f32> = match &epsilon {
             NumberOrVec::Scalar(e) => {
@@ -397,51 +393,43 @@ impl AttackRequest {
             }
         }
 
-        let number = |name: &str, given: Option<f64>| -> Result<Option<f64>> {
-            match param(name) {
-                None => Ok(None),
-                Some(spec) => {
-                    let v = given.unwrap_or_else(|| spec.default.as_f64().unwrap());
-                    check_range(&spec, v)?;
-                    Ok(Some(v))
+        // A parameter the attack takes gets its default when not given; one it does not take stays None.
+        let number = |taken: bool, spec: &Range, given: Option<f64>, default: f64| -> Result<Option<f64>> {
+            if !taken {
+                return Ok(None);
+            }
+            let v = given.unwrap_or(default);
+            check_range(spec, v)?;
+            Ok(Some(v))
+        };
+        let integer = |taken: bool, spec: &Range, given: Option<u64>, default: u64, cap: Option<u64>| -> Result<Option<u64>> {
+            if !taken {
+                return Ok(None);
+            }
+            let v = given.unwrap_or(default);
+            check_range(spec, v as f64)?;
+            if let Some(cap) = cap {
+                if v > cap {
+                    return Err(Error::LimitExceeded { field: spec.name.into(), message: format!("{v} exceeds the limit of {cap}") });
                 }
             }
+            Ok(Some(v))
         };
-        let integer = |name: &str, given: Option<u64>, cap: Option<u64>| -> Result<Option<u64>> {
-            match param(name) {
-                None => Ok(None),
-                Some(spec) => {
-                    let v = given.unwrap_or_else(|| spec.default.as_u64().unwrap());
-                    check_range(&spec, v as f64)?;
-                    if let Some(cap) = cap {
-                        if v > cap {
-                            return Err(Error::LimitExceeded { field: name.into(), message: format!("{v} exceeds the limit of {cap}") });
-                        }
-                    }
-                    Ok(Some(v))
-                }
-            }
-        };
-        let alpha = number("alpha", self.alpha)?;
-        let iterations = integer("iterations", self.iterations, Some(limits.max_iterations))?;
-        let init_scale = number("init_scale", self.init_scale)?;
-        let decay = number("decay", self.decay)?;
-        let eot_samples = integer("eot_samples", self.eot_samples, None)?;
-        let diversity_prob = number("diversity_prob", self.diversity_prob)?;
-        let resize_rate = number("resize_rate", self.resize_rate)?;
-        let divergence = match param("divergence") {
-            None => None,
-            Some(spec) => Some(choice(&spec, &self.divergence)?),
-        };
+        let alpha = number(takes.iterative, &catalogue::ALPHA, self.alpha, catalogue::DEFAULT_ALPHA)?;
+        let iterations =
+            integer(takes.iterative, &catalogue::ITERATIONS, self.iterations, catalogue::DEFAULT_ITERATIONS, Some(limits.max_iterations))?;
+        let init_scale = number(takes.init_scale, &catalogue::INIT_SCALE, self.init_scale, catalogue::DEFAULT_INIT_SCALE)?;
+        let decay = number(takes.decay.is_some(), &catalogue::DECAY, self.decay, takes.decay.unwrap_or_default())?;
+        let eot_samples = integer(takes.eot_samples, &catalogue::EOT_SAMPLES, self.eot_samples, catalogue::DEFAULT_EOT_SAMPLES, None)?;
+        let diversity_prob = number(takes.diversity, &catalogue::DIVERSITY_PROB, self.diversity_prob, catalogue::DEFAULT_DIVERSITY_PROB)?;
+        let resize_rate = number(takes.diversity, &catalogue::RESIZE_RATE, self.resize_rate, catalogue::DEFAULT_RESIZE_RATE)?;
+        let divergence = if takes.divergence { Some(choice(&catalogue::DIVERGENCE, &self.divergence)?) } else { None };
         if divergence.as_deref() == Some("wasserstein") && model.kind() == DistKind::Categorical {
             return Err(Error::invalid("divergence", "wasserstein needs a metric on actions; for a categorical policy use bhattacharyya, kl or js"));
         }
-        let opts = catalogue::request_options();
-        let op = |name: &str| opts.iter().find(|p| p.name == name).unwrap().clone();
-        let js_spec = op("js_samples");
         let js_samples = self.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
-        check_range(&js_spec, js_samples as f64)?;
-        let backend_name = choice(&op("backend"), &self.backend)?;
+        check_range(&catalogue::JS_SAMPLES, js_samples as f64)?;
+        let backend_name = choice(&catalogue::BACKEND, &self.backend)?;
 
         let work = rows as u64 * iterations.unwrap_or(1) * eot_samples.unwrap_or(1);
         if work > limits.max_work {
