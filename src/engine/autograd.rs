@@ -4,7 +4,7 @@
 //! no hand-derived backward pass, so it is the reference the fused path is checked against, and
 //! the path any architecture without a fused kernel would take.
 
-use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, PolicyModel, LOG_STD_MAX, LOG_STD_MIN};
+use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel, LOG_STD_MAX, LOG_STD_MIN};
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor, Var};
 
@@ -28,6 +28,12 @@ fn dense(d: &super::model::Dense, dev: &Device) -> Result<(Tensor, Tensor)> {
     Ok((w, b))
 }
 
+/// The normalizer as `(mean, std, clip)` tensors; `None` when absent.
+fn normalizer_tensors(model: &PolicyModel, dev: &Device) -> Result<Option<(Tensor, Tensor, Option<f32>)>> {
+    let Some(n) = &model.normalizer else { return Ok(None) };
+    Ok(Some((Tensor::from_slice(&n.mean, n.mean.len(), dev).map_err(cerr)?, Tensor::from_slice(&n.std, n.std.len(), dev).map_err(cerr)?, n.clip)))
+}
+
 impl CandleMlp {
     pub fn new(model: PolicyModel) -> Result<Self> {
         model.validate()?;
@@ -37,15 +43,15 @@ impl CandleMlp {
             Head::Gaussian { log_std: LogStd::StateDependent(d), .. } => Some(dense(d, &device)?),
             _ => None,
         };
-        let normalizer = match &model.normalizer {
-            Some(n) => Some((
-                Tensor::from_slice(&n.mean, n.mean.len(), &device).map_err(cerr)?,
-                Tensor::from_slice(&n.std, n.std.len(), &device).map_err(cerr)?,
-                n.clip,
-            )),
-            None => None,
-        };
+        let normalizer = normalizer_tensors(&model, &device)?;
         Ok(CandleMlp { model, device, layers, std_head, normalizer })
+    }
+
+    /// Swaps the observation normalizer (the caller validates it).
+    pub(crate) fn set_normalizer(&mut self, normalizer: Option<Normalizer>) -> Result<()> {
+        self.model.normalizer = normalizer;
+        self.normalizer = normalizer_tensors(&self.model, &self.device)?;
+        Ok(())
     }
 
     /// Returns (mean or logits, state-dependent log-std if any).

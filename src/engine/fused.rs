@@ -9,7 +9,7 @@
 //! bytes as that row attacked alone. Tests compare this path with candle autograd and with
 //! finite differences.
 
-use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, PolicyModel, LOG_STD_MAX, LOG_STD_MIN};
+use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel, LOG_STD_MAX, LOG_STD_MIN};
 use crate::error::{Error, Result};
 use std::cell::RefCell;
 
@@ -65,6 +65,15 @@ pub struct FusedMlp {
     relu: bool,
 }
 
+/// The normalizer as `(mean, 1/std, clip)`; identity when absent.
+fn normalizer_parts(model: &PolicyModel) -> (Vec<f32>, Vec<f32>, f32) {
+    let d = model.obs_dim();
+    match &model.normalizer {
+        Some(n) => (n.mean.clone(), n.std.iter().map(|s| 1.0 / s).collect(), n.clip.unwrap_or(f32::INFINITY)),
+        None => (vec![0.0; d], vec![1.0; d], f32::INFINITY),
+    }
+}
+
 /// Scratch a thread keeps between calls (4 MiB): enough for the attack's 64-row blocks of any
 /// policy up to ~8000 units of total padded width; larger calls allocate and free their own.
 const SCRATCH_KEEP_FLOATS: usize = 1 << 20;
@@ -82,13 +91,15 @@ impl FusedMlp {
             Head::Gaussian { log_std: LogStd::StateIndependent(v), .. } => (None, v.clone()),
             Head::Categorical => (None, vec![]),
         };
-        let d = model.obs_dim();
-        let (norm_mean, norm_inv_std, norm_clip) = match &model.normalizer {
-            Some(n) => (n.mean.clone(), n.std.iter().map(|s| 1.0 / s).collect(), n.clip.unwrap_or(f32::INFINITY)),
-            None => (vec![0.0; d], vec![1.0; d], f32::INFINITY),
-        };
+        let (norm_mean, norm_inv_std, norm_clip) = normalizer_parts(&model);
         let relu = model.activation == Activation::Relu;
         Ok(FusedMlp { model, layers, std_head, fixed_log_std, norm_mean, norm_inv_std, norm_clip, relu })
+    }
+
+    /// Swaps the observation normalizer (the caller validates it).
+    pub(crate) fn set_normalizer(&mut self, normalizer: Option<Normalizer>) {
+        self.model.normalizer = normalizer;
+        (self.norm_mean, self.norm_inv_std, self.norm_clip) = normalizer_parts(&self.model);
     }
 
     /// Floats of scratch one call needs for `rows` rows.

@@ -52,6 +52,24 @@ impl LoadedPolicy {
         Ok(())
     }
 
+    /// Replaces the observation normalizer, keeping the networks: cheaper than building the
+    /// policy again when only the normalizer moves (the racecar trainer's running statistics).
+    /// Checked like a new policy; on an error the policy keeps its old normalizer.
+    pub fn set_normalizer(&mut self, normalizer: Option<model::Normalizer>) -> Result<()> {
+        let old = self.model.normalizer.clone();
+        let checked = self.apply_normalizer(normalizer).and_then(|()| self.model.validate()).and_then(|()| self.self_check());
+        if checked.is_err() {
+            self.apply_normalizer(old)?;
+        }
+        checked
+    }
+
+    fn apply_normalizer(&mut self, normalizer: Option<model::Normalizer>) -> Result<()> {
+        self.model.normalizer = normalizer.clone();
+        self.fused.set_normalizer(normalizer.clone());
+        self.candle.set_normalizer(normalizer)
+    }
+
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
         Self::new(loader::load_policy_file(path)?)
     }

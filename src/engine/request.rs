@@ -487,6 +487,85 @@ impl AttackRequest {
     }
 }
 
+/// Builds an [`AttackConfig`] in code, for callers without a request (the racecar trainer's
+/// adversarial training): it starts from what a request naming only the attack resolves to, and
+/// [`AttackConfigBuilder::build`] checks the values by the same rules as a request.
+#[derive(Clone, Debug)]
+pub struct AttackConfigBuilder {
+    config: AttackConfig,
+    epsilon: f64,
+    alpha: f64,
+    iterations: u64,
+}
+
+impl AttackConfig {
+    /// A builder for `kind` on observations of `obs_dim` dimensions: linf, ε = 0.1 in raw units,
+    /// the catalogue's defaults for the parameters `kind` takes, no bounds, seed 0.
+    pub fn builder(kind: AttackKind, obs_dim: usize) -> AttackConfigBuilder {
+        let takes = Takes::of(kind);
+        let given = |taken: bool, default: f64, otherwise: f64| (if taken { default } else { otherwise }) as f32;
+        let config = AttackConfig {
+            kind,
+            norm: Norm::Linf,
+            epsilon: Vec::new(),
+            alpha: 0.0,
+            iterations: 0,
+            init_scale: given(takes.init_scale, catalogue::DEFAULT_INIT_SCALE, 0.0),
+            decay: takes.decay.unwrap_or(0.0) as f32,
+            eot_samples: if takes.eot_samples { catalogue::DEFAULT_EOT_SAMPLES as usize } else { 1 },
+            diversity_prob: given(takes.diversity, catalogue::DEFAULT_DIVERSITY_PROB, 0.0),
+            resize_rate: given(takes.diversity, catalogue::DEFAULT_RESIZE_RATE, 1.0),
+            divergence: Divergence::Bhattacharyya,
+            scale: vec![1.0; obs_dim],
+            obs_low: None,
+            obs_high: None,
+            seed: 0,
+        };
+        let iterations = if takes.iterative { catalogue::DEFAULT_ITERATIONS } else { 1 };
+        AttackConfigBuilder { config, epsilon: catalogue::DEFAULT_EPSILON, alpha: catalogue::DEFAULT_ALPHA, iterations }
+    }
+}
+
+impl AttackConfigBuilder {
+    /// One budget ε for every dimension, in budget units.
+    pub fn epsilon(mut self, epsilon: f64) -> Self {
+        self.epsilon = epsilon;
+        self
+    }
+
+    /// Iterations of an iterative attack.
+    pub fn iterations(mut self, iterations: u64) -> Self {
+        self.iterations = iterations;
+        self
+    }
+
+    pub fn seed(mut self, seed: u64) -> Self {
+        self.config.seed = seed;
+        self
+    }
+
+    /// Budget units → raw units per dimension (`budget_space: normalized` is the normalizer's
+    /// std, [`PolicyModel::obs_scale`]).
+    pub fn scale(mut self, scale: Vec<f32>) -> Self {
+        self.config.scale = scale;
+        self
+    }
+
+    /// Checks ε, α and the iterations as a request's are checked, and gives the config.
+    pub fn build(self) -> Result<AttackConfig> {
+        let AttackConfigBuilder { mut config, epsilon, alpha, iterations } = self;
+        check_range(&catalogue::EPSILON, epsilon)?;
+        check_range(&catalogue::ALPHA, alpha)?;
+        if config.kind.iterative() {
+            check_range(&catalogue::ITERATIONS, iterations as f64)?;
+        }
+        config.epsilon = vec![epsilon as f32; config.scale.len()];
+        config.alpha = alpha as f32;
+        config.iterations = iterations as usize;
+        Ok(config)
+    }
+}
+
 /// The Monte-Carlo JS diagnostic of a Gaussian policy is work too: rows × js_samples is capped by
 /// the same limit as the attack's own work, here so that the CLI and HTTP refuse the same requests.
 fn check_js_work(model: &PolicyModel, rows: usize, js_samples: u64, limits: &Limits) -> Result<()> {

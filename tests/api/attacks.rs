@@ -3,10 +3,10 @@
 
 use crate::common::{architectures, observations, spec};
 use proptest::prelude::*;
-use rlattack::engine::attack::{run_attack, AttackKind};
+use rlattack::engine::attack::{run_attack, AttackConfig, AttackKind};
 use rlattack::engine::init::{init_policy, InitSpec};
-use rlattack::engine::model::{DifferentiablePolicy, DistBatch, PolicyModel};
-use rlattack::engine::request::{AttackRequest, Bound, Limits, NumberOrVec};
+use rlattack::engine::model::{DifferentiablePolicy, DistBatch, Normalizer, PolicyModel};
+use rlattack::engine::request::{AttackRequest, Backend, Bound, Limits, NumberOrVec};
 use rlattack::engine::{run_attack_request, LoadedPolicy};
 
 const NEVER: &(dyn Fn() -> bool + Sync) = &|| false;
@@ -383,4 +383,65 @@ fn validation_names_fields_and_rules() {
     let limits = Limits { max_rows: 10, max_iterations: 100, max_work: 20 };
     let err = run_attack_request(&p, &AttackRequest { iterations: Some(11), ..base.clone() }, &limits, 1, NEVER).unwrap_err();
     assert!(err.to_string().contains("rows × iterations"), "{err}");
+}
+
+/// A config from the builder is the one a request naming only the attack resolves to.
+#[test]
+fn the_config_builder_starts_where_a_minimal_request_resolves() {
+    let model = crate::common::paper_policy();
+    let d = model.obs_dim();
+    for kind in AttackKind::ALL {
+        let req = AttackRequest { observations: vec![vec![0.0; d]], attack: kind.name().into(), ..Default::default() };
+        let resolved = req.resolve(&model, &Limits::default()).unwrap().config;
+        let built = AttackConfig::builder(kind, d).build().unwrap();
+        assert_eq!(format!("{built:?}"), format!("{resolved:?}"), "{}", kind.name());
+    }
+    let bad = AttackConfig::builder(AttackKind::Pgd, d).epsilon(-1.0).build().unwrap_err();
+    assert_eq!(bad.to_string(), "`epsilon`: must be ≥ 0, got -1");
+    let bad = AttackConfig::builder(AttackKind::Pgd, d).iterations(0).build().unwrap_err();
+    assert_eq!(bad.to_string(), "`iterations`: must be ≥ 1, got 0");
+}
+
+/// The racecar trainer builds the attacked policy once per epoch and swaps in the running
+/// normalizer at each step, with a config from the builder: that attacks bit for bit as a policy
+/// built with that normalizer and attacked through a request did.
+#[test]
+fn a_swapped_normalizer_attacks_as_a_policy_built_with_it() {
+    let model = crate::common::paper_policy();
+    let d = model.obs_dim();
+    let rows = 5;
+    let obs = observations(rows, d, 7);
+    let mut target = model.clone();
+    target.normalizer =
+        Some(Normalizer { mean: (0..d).map(|i| 0.01 * i as f32).collect(), std: (0..d).map(|i| 0.5 + 0.02 * i as f32).collect(), clip: Some(5.0) });
+    let req = AttackRequest {
+        observations: rows_of(&obs, d),
+        attack: "pgd".into(),
+        iterations: Some(7),
+        epsilon: Some(NumberOrVec::Scalar(0.05)),
+        budget_space: Some("normalized".into()),
+        seed: Some(11),
+        ..Default::default()
+    };
+    let fresh = LoadedPolicy::new(target.clone()).unwrap();
+    let resolved = req.resolve(&target, &Limits::default()).unwrap().config;
+    let mut swapped = LoadedPolicy::new(model.clone()).unwrap();
+    swapped.set_normalizer(target.normalizer.clone()).unwrap();
+    let built = AttackConfig::builder(AttackKind::Pgd, d).epsilon(0.05).iterations(7).scale(target.obs_scale()).seed(11).build().unwrap();
+    assert_eq!(format!("{built:?}"), format!("{resolved:?}"));
+    for backend in [Backend::Fused, Backend::Candle] {
+        let want = run_attack(fresh.backend(backend), &obs, rows, &resolved, 1, NEVER).unwrap().adversarial;
+        let got = run_attack(swapped.backend(backend), &obs, rows, &built, 1, NEVER).unwrap().adversarial;
+        assert_eq!(bits(&got), bits(&want), "{backend:?}");
+    }
+    // A normalizer that does not fit is refused and the policy keeps the one it had.
+    let bad = Normalizer { mean: vec![0.0; d], std: vec![0.0; d], clip: None };
+    assert!(swapped.set_normalizer(Some(bad)).is_err());
+    assert_eq!(swapped.model.normalizer, target.normalizer);
+    let want = run_attack(fresh.backend(Backend::Fused), &obs, rows, &resolved, 1, NEVER).unwrap().adversarial;
+    assert_eq!(bits(&run_attack(swapped.backend(Backend::Fused), &obs, rows, &built, 1, NEVER).unwrap().adversarial), bits(&want));
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
 }

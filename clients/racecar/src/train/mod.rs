@@ -19,9 +19,9 @@ use crate::sim::Task;
 use crate::vec_env::VecEnv;
 use algo::{conjugate_gradient, dot, gae, RunningNorm};
 use nets::{clip_grad_norm, Actor, ActorBatch, Adam, Mlp};
-use rlattack::engine::attack::{run_attack, AttackConfig};
+use rlattack::engine::attack::{run_attack, AttackConfig, AttackKind};
 use rlattack::engine::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
-use rlattack::engine::request::{AttackRequest, Backend, Limits, NumberOrVec};
+use rlattack::engine::request::Backend;
 use rlattack::engine::LoadedPolicy;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -176,9 +176,6 @@ pub struct Trainer {
     rng: Rng,
     pub steps_done: u64,
     pub epochs: Vec<EpochLog>,
-    /// The PGD request; resolved against the current model at every step, so its normalized
-    /// budget follows the normalizer's current std.
-    attack_req: Option<AttackRequest>,
     started: Instant,
 }
 
@@ -220,34 +217,10 @@ impl Trainer {
         }
         let venv = VecEnv::new(cfg.task, cfg.envs, cfg.seed);
         let adam = Adam::new(critic.n_params(), cfg.critic_lr);
-        let mut t = Trainer {
-            actor,
-            theta,
-            critic,
-            phi,
-            adam,
-            norm,
-            venv,
-            rng,
-            steps_done: 0,
-            epochs: Vec::new(),
-            attack_req: None,
-            started: Instant::now(),
-            cfg,
-        };
-        if let Some(adv) = t.cfg.adversary.clone() {
-            let model = t.export_model();
-            let req = AttackRequest {
-                observations: vec![vec![0.0; d]],
-                attack: "pgd".into(),
-                iterations: Some(adv.iterations),
-                epsilon: Some(NumberOrVec::Scalar(adv.epsilon)),
-                budget_space: Some("normalized".into()),
-                seed: Some(t.cfg.seed),
-                ..Default::default()
-            };
-            req.resolve(&model, &Limits::default()).map_err(|e| e.to_string())?;
-            t.attack_req = Some(req);
+        let t = Trainer { actor, theta, critic, phi, adam, norm, venv, rng, steps_done: 0, epochs: Vec::new(), started: Instant::now(), cfg };
+        // A bad adversary (ε, iterations) is refused here, before any training.
+        if let Some(adv) = &t.cfg.adversary {
+            t.attack_config(adv, &t.export_model())?;
         }
         Ok(t)
     }
@@ -266,11 +239,7 @@ impl Trainer {
                 Dense::new(i, o, w, b).expect("consistent layer sizes")
             })
             .collect();
-        let normalizer = (self.norm.count > 1).then(|| Normalizer {
-            mean: self.norm.mean.iter().map(|x| *x as f32).collect(),
-            std: self.norm.std().iter().map(|x| *x as f32).collect(),
-            clip: Some(self.cfg.obs_clip as f32),
-        });
+        let normalizer = self.normalizer();
         PolicyModel {
             layers,
             activation: Activation::Tanh,
@@ -280,18 +249,55 @@ impl Trainer {
         }
     }
 
+    /// The running normalizer in rlattack's form, frozen at its current stats (none before two samples).
+    fn normalizer(&self) -> Option<Normalizer> {
+        (self.norm.count > 1).then(|| Normalizer {
+            mean: self.norm.mean.iter().map(|x| *x as f32).collect(),
+            std: self.norm.std().iter().map(|x| *x as f32).collect(),
+            clip: Some(self.cfg.obs_clip as f32),
+        })
+    }
+
+    /// PGD with the L∞ budget in normalized units: its raw-unit scale is `model`'s normalizer std.
+    fn attack_config(&self, adv: &Adversary, model: &PolicyModel) -> Result<AttackConfig> {
+        AttackConfig::builder(AttackKind::Pgd, model.obs_dim())
+            .epsilon(adv.epsilon)
+            .iterations(adv.iterations)
+            .scale(model.obs_scale())
+            .seed(self.cfg.seed)
+            .build()
+            .map_err(|e| e.to_string())
+    }
+
+    /// The policy PGD attacks, under adversarial training: the actor moves only between epochs, so
+    /// a rollout builds it once and [`Self::follow_normalizer`] keeps its normalizer current.
+    fn attacked_policy(&self) -> Result<Option<LoadedPolicy>> {
+        self.cfg.adversary.as_ref().map(|_| LoadedPolicy::new(self.export_model()).map_err(|e| e.to_string())).transpose()
+    }
+
+    /// Gives `policy` the running normalizer as it is now (it moves on every step).
+    fn follow_normalizer(&self, policy: &mut Option<LoadedPolicy>) -> Result<()> {
+        match policy {
+            Some(p) => p.set_normalizer(self.normalizer()).map_err(|e| e.to_string()),
+            None => Ok(()),
+        }
+    }
+
     /// Normalized clean observations (what the critic sees) and the ones the agent acts on: the
     /// same, or under adversarial training the PGD-perturbed raw observations, normalized. The
     /// attacked network includes the normalizer as it is now.
     pub fn observe(&self, raw: &[f64], n: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+        self.observe_with(self.attacked_policy()?.as_ref(), raw, n)
+    }
+
+    /// [`Self::observe`] against `policy`, the current policy when adversarial (else `None`).
+    fn observe_with(&self, policy: Option<&LoadedPolicy>, raw: &[f64], n: usize) -> Result<(Vec<f64>, Vec<f64>)> {
         let mut zc = vec![0.0; raw.len()];
         self.norm.normalize(raw, &mut zc);
-        let Some(req) = &self.attack_req else {
+        let (Some(pol), Some(adv)) = (policy, &self.cfg.adversary) else {
             return Ok((zc.clone(), zc));
         };
-        let model = self.export_model();
-        let cfg: AttackConfig = req.resolve(&model, &Limits::default()).map_err(|e| e.to_string())?.config;
-        let pol = LoadedPolicy::new(model).map_err(|e| e.to_string())?;
+        let cfg = self.attack_config(adv, &pol.model)?;
         let x: Vec<f32> = raw.iter().map(|v| *v as f32).collect();
         let out = run_attack(pol.backend(Backend::Fused), &x, n, &cfg, self.cfg.threads, &|| false).map_err(|e| e.to_string())?;
         let xa: Vec<f64> = out.adversarial.iter().map(|v| *v as f64).collect();
@@ -320,10 +326,11 @@ impl Trainer {
         };
         let mut z = vec![0.0; n * d];
         let mut acts = vec![[0.0f64; 2]; n];
+        let mut attacked = self.attacked_policy()?;
         for t in 0..t_len {
             self.norm.update(&self.venv.obs);
             let raw = std::mem::take(&mut self.venv.obs);
-            let obs = self.observe(&raw, n);
+            let obs = self.follow_normalizer(&mut attacked).and_then(|()| self.observe_with(attacked.as_ref(), &raw, n));
             self.venv.obs = raw;
             let (zc, za) = obs?;
             ro.z_clean.extend_from_slice(&zc);
