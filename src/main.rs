@@ -207,12 +207,12 @@ fn bench(
     threads: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value, Error> {
-    let d = policy.model.obs_dim();
+    let d = policy.model().obs_dim();
     let mut results = Vec::new();
     for &b in batches {
         let mut rng = engine::rng::Rng::new(b as u64);
-        let scale = policy.model.obs_scale();
-        let mean = policy.model.normalizer.as_ref().map(|n| n.mean.clone()).unwrap_or(vec![0.0; d]);
+        let scale = policy.model().obs_scale();
+        let mean = policy.model().normalizer.as_ref().map(|n| n.mean.clone()).unwrap_or(vec![0.0; d]);
         let obs: Vec<Vec<f64>> = (0..b).map(|_| (0..d).map(|i| mean[i] as f64 + scale[i] as f64 * rng.normal()).collect()).collect();
         let kind = attack::AttackKind::parse(attack_name).ok_or_else(|| Error::unknown("attack", attack_name, &attack::AttackKind::NAMES))?;
         let req = request::AttackRequest {
@@ -222,7 +222,7 @@ fn bench(
             ..Default::default()
         };
         let limits = request::Limits { max_rows: usize::MAX, max_iterations: u64::MAX, max_work: u64::MAX };
-        let resolved = req.resolve(&policy.model, &limits)?;
+        let resolved = req.resolve(policy.model(), &limits)?;
         let net = policy.backend(backend);
         let never = || false;
         // Warm-up (page faults, thread-local scratch).
@@ -249,8 +249,8 @@ fn bench(
         "threads": threads,
         "rayon_num_threads": std::env::var("RAYON_NUM_THREADS").ok(),
         "obs_dim": d,
-        "hidden": policy.model.hidden_sizes(),
-        "act_dim": policy.model.act_dim(),
+        "hidden": policy.model().hidden_sizes(),
+        "act_dim": policy.model().act_dim(),
         "results": results,
     }))
 }
@@ -338,12 +338,12 @@ fn run(cli: Cli) -> Result<(), Error> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&v).unwrap());
             } else {
-                let hidden: Vec<String> = policy.model.hidden_sizes().iter().map(|h| h.to_string()).collect();
+                let hidden: Vec<String> = policy.model().hidden_sizes().iter().map(|h| h.to_string()).collect();
                 println!(
                     "{attack} on {}→{}→{} ({} backend, {} threads)",
-                    policy.model.obs_dim(),
+                    policy.model().obs_dim(),
                     hidden.join("→"),
-                    policy.model.act_dim(),
+                    policy.model().act_dim(),
                     v["backend"].as_str().unwrap_or(""),
                     v["threads"]
                 );

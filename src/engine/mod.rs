@@ -25,9 +25,9 @@ use std::time::Instant;
 
 /// A policy ready to attack, with both implementations built.
 pub struct LoadedPolicy {
-    pub model: PolicyModel,
-    pub fused: fused::FusedMlp,
-    pub candle: autograd::CandleMlp,
+    model: PolicyModel,
+    fused: fused::FusedMlp,
+    candle: autograd::CandleMlp,
 }
 
 impl LoadedPolicy {
@@ -74,6 +74,20 @@ impl LoadedPolicy {
         Self::new(loader::load_policy_file(path)?)
     }
 
+    pub fn model(&self) -> &PolicyModel {
+        &self.model
+    }
+
+    /// The hand-written implementation (the fast path).
+    pub fn fused(&self) -> &fused::FusedMlp {
+        &self.fused
+    }
+
+    /// The candle autograd implementation (the reference path).
+    pub fn candle(&self) -> &autograd::CandleMlp {
+        &self.candle
+    }
+
     pub fn backend(&self, b: Backend) -> &dyn DifferentiablePolicy {
         match b {
             Backend::Fused => &self.fused,
@@ -91,17 +105,17 @@ pub fn run_attack_request(
     cancel: CancelCheck<'_>,
 ) -> Result<AttackResponse> {
     let started = Instant::now();
-    let resolved = req.resolve(&policy.model, limits)?;
+    let resolved = req.resolve(policy.model(), limits)?;
     let net = policy.backend(resolved.backend);
     let rows = resolved.rows;
-    let d = policy.model.obs_dim();
+    let d = policy.model().obs_dim();
     let out = attack::run_attack(net, &resolved.observations, rows, &resolved.config, threads, cancel)?;
     let attack_ms = started.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
     let clean = net.forward_blocks(&resolved.observations, rows, cancel)?;
     let adv = net.forward_blocks(&out.adversarial, rows, cancel)?;
     let diagnostics = diagnostics::diagnose(
-        &policy.model,
+        policy.model(),
         &clean,
         &adv,
         &resolved.observations,
@@ -112,8 +126,8 @@ pub fn run_attack_request(
         cancel,
     )?;
     let actions = resolved.include_actions.then(|| request::ActionsPair {
-        clean: diagnostics::action_infos(&policy.model, &clean),
-        adversarial: diagnostics::action_infos(&policy.model, &adv),
+        clean: diagnostics::action_infos(policy.model(), &clean),
+        adversarial: diagnostics::action_infos(policy.model(), &adv),
     });
     let diagnostics_ms = t1.elapsed().as_secs_f64() * 1e3;
     Ok(AttackResponse {

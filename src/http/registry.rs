@@ -151,7 +151,7 @@ pub fn entry_from_model(id: &str, source: &str, model: PolicyModel, bytes: &[u8]
 /// The entry with VecNormalize statistics attached (`PUT /v1/policies/{id}/normalizer`).
 pub fn with_normalizer(entry: &PolicyEntry, stats: &[u8]) -> Result<PolicyEntry> {
     let normalizer = crate::engine::sb3::read_vecnormalize(stats)?;
-    let mut model = entry.policy.model.clone();
+    let mut model = entry.policy.model().clone();
     let digest = format!("{:x}", sha2::Sha256::digest(stats));
     loader::attach_normalizer(&mut model, normalizer, &format!("upload (VecNormalize, sha256 {})", &digest[..16]))?;
     let mut info = describe(&entry.info.id, &entry.info.source, &model, &[]);

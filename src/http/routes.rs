@@ -149,7 +149,7 @@ pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body
         let mut req: ActRequest = parse_body(&received.bytes)?;
         drop(received);
         let entry = state.registry.resolve_named(&mut req.policy)?;
-        Ok(ops::act(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
+        Ok(ops::act(entry.policy.fused() as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
     })
     .await?;
     Ok(Json(resp))
@@ -174,7 +174,7 @@ pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, bod
         let mut req: DivergenceRequest = parse_body(&received.bytes)?;
         drop(received);
         let entry = state.registry.resolve_named(&mut req.policy)?;
-        Ok(ops::divergence(&entry.policy.fused as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
+        Ok(ops::divergence(entry.policy.fused() as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
     })
     .await?;
     Ok(Json(resp))

@@ -109,7 +109,7 @@ proptest! {
         }
         if AttackKind::parse(name).unwrap().iterative() { req.alpha = Some(alpha); }
         let resp = attack(&p, &req, 1);
-        assert_within_budget(&req, &p.model, &resp.adversarial_observations);
+        assert_within_budget(&req, p.model(), &resp.adversarial_observations);
     }
 }
 
@@ -137,13 +137,13 @@ fn same_seed_same_bytes_and_seed_matters() {
 fn batch_row_equals_row_alone() {
     for (arch, model) in architectures() {
         let p = LoadedPolicy::new(model).unwrap();
-        let d = p.model.obs_dim();
+        let d = p.model().obs_dim();
         let rows = 70; // more than one 64-row block, split over two threads
         let obs = observations(rows, d, 77);
         for name in AttackKind::NAMES {
             let mut req = request(name, &obs, d);
             req.seed = Some(5);
-            if name == "dapgd" && p.model.kind() == rlattack::engine::model::DistKind::Gaussian {
+            if name == "dapgd" && p.model().kind() == rlattack::engine::model::DistKind::Gaussian {
                 req.divergence = Some("js".into());
             }
             let batch = attack(&p, &req, 2);
@@ -237,15 +237,15 @@ fn nan_gradients_are_counted_and_skipped() {
     let p = normalized_policy();
     let obs = observations(3, 9, 9);
     for name in ["pgd", "mifgsm", "dapgd"] {
-        let poisoned = NanEvery { inner: &p.fused, calls: Default::default() };
+        let poisoned = NanEvery { inner: p.fused(), calls: Default::default() };
         let req = request(name, &obs, 9);
-        let resolved = req.resolve(&p.model, &Limits::default()).unwrap();
+        let resolved = req.resolve(p.model(), &Limits::default()).unwrap();
         let out = run_attack(&poisoned, &resolved.observations, 3, &resolved.config, 1, NEVER).unwrap();
         // 12 iterations, poisoned on calls 0, 3, 6, 9.
         assert_eq!(out.nan_gradients, vec![0, 4, 0], "{name}");
         assert!(out.adversarial.iter().all(|v| v.is_finite()), "{name}: NaN leaked into the observation");
         // The other rows are unaffected by row 1's NaN.
-        let clean = run_attack(&p.fused, &resolved.observations, 3, &resolved.config, 1, NEVER).unwrap();
+        let clean = run_attack(p.fused(), &resolved.observations, 3, &resolved.config, 1, NEVER).unwrap();
         assert_eq!(clean.adversarial[..9], out.adversarial[..9], "{name}: row 0 changed");
         assert_eq!(clean.nan_gradients, vec![0, 0, 0]);
     }
@@ -437,7 +437,7 @@ fn a_swapped_normalizer_attacks_as_a_policy_built_with_it() {
     // A normalizer that does not fit is refused and the policy keeps the one it had.
     let bad = Normalizer { mean: vec![0.0; d], std: vec![0.0; d], clip: None };
     assert!(swapped.set_normalizer(Some(bad)).is_err());
-    assert_eq!(swapped.model.normalizer, target.normalizer);
+    assert_eq!(swapped.model().normalizer, target.normalizer);
     let want = run_attack(fresh.backend(Backend::Fused), &obs, rows, &resolved, 1, NEVER).unwrap().adversarial;
     assert_eq!(bits(&run_attack(swapped.backend(Backend::Fused), &obs, rows, &built, 1, NEVER).unwrap().adversarial), bits(&want));
 }

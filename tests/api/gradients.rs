@@ -34,11 +34,11 @@ fn vjp(net: &dyn DifferentiablePolicy, obs: &[f32], rows: usize) -> (DistBatch, 
 fn fused_and_candle_agree_on_outputs_and_input_gradients() {
     for (name, model) in architectures() {
         let p = LoadedPolicy::new(model).unwrap();
-        let d = p.model.obs_dim();
+        let d = p.model().obs_dim();
         let rows = 11;
         let obs = observations(rows, d, 4);
-        let (df, gf) = vjp(&p.fused, &obs, rows);
-        let (dc, gc) = vjp(&p.candle, &obs, rows);
+        let (df, gf) = vjp(p.fused(), &obs, rows);
+        let (dc, gc) = vjp(p.candle(), &obs, rows);
         for (a, b) in df.primary.iter().chain(&df.log_std).zip(dc.primary.iter().chain(&dc.log_std)) {
             assert!((a - b).abs() <= 2e-5 * (1.0 + b.abs()), "{name}: output {a} vs candle {b}");
         }
@@ -54,12 +54,12 @@ fn fused_and_candle_agree_on_outputs_and_input_gradients() {
 fn input_gradients_match_finite_differences() {
     for (name, model) in architectures() {
         let p = LoadedPolicy::new(model).unwrap();
-        let sd = p.model.state_dependent_std();
-        let d = p.model.obs_dim();
+        let sd = p.model().state_dependent_std();
+        let d = p.model().obs_dim();
         let rows = 3;
         // Inside the normalizer's clip range so the finite difference sees the same branch.
         let obs: Vec<f32> = observations(rows, d, 8).iter().map(|v| 0.5 * v).collect();
-        for net in [&p.fused as &dyn DifferentiablePolicy, &p.candle] {
+        for net in [p.fused() as &dyn DifferentiablePolicy, p.candle()] {
             let (_, grad) = vjp(net, &obs, rows);
             let h = 2e-3f32;
             let mut worst = 0.0f64;
@@ -87,12 +87,12 @@ fn dapgd_objective_gradient_matches_finite_differences() {
             continue;
         }
         let p = LoadedPolicy::new(model).unwrap();
-        let d = p.model.obs_dim();
+        let d = p.model().obs_dim();
         let x0 = observations(1, d, 21).iter().map(|v| 0.5 * v).collect::<Vec<f32>>();
         let x: Vec<f32> = x0.iter().enumerate().map(|(i, v)| v + 0.05 * ((i as f32) * 1.7).sin()).collect();
-        let clean = p.fused.forward(&x0, 1).unwrap();
+        let clean = p.fused().forward(&x0, 1).unwrap();
         let objective = |s: &[f32]| {
-            let q = p.fused.forward(s, 1).unwrap();
+            let q = p.fused().forward(s, 1).unwrap();
             gauss_bhattacharyya(Gauss { mean: &clean.primary, log_std: &clean.log_std }, Gauss { mean: &q.primary, log_std: &q.log_std })
         };
         let mut grad = vec![0.0; d];
@@ -108,7 +108,7 @@ fn dapgd_objective_gradient_matches_finite_differences() {
                 gl,
             );
         };
-        p.fused.forward_vjp(&x, 1, &mut up, &mut grad).unwrap();
+        p.fused().forward_vjp(&x, 1, &mut up, &mut grad).unwrap();
         let h = 2e-3f32;
         let mut scale = 0.0f64;
         let mut worst = 0.0f64;

@@ -904,7 +904,7 @@ fn replace_if_current_does_not_undo_a_concurrent_change() {
     reg.insert(entry_from_model("p", "upload", b.clone(), b"b").unwrap()).unwrap();
     let stale = entry_from_model("p", "upload", a, b"a").unwrap();
     assert!(!reg.replace_if_current(&seen, stale).unwrap(), "the entry changed: no swap");
-    assert_eq!(reg.get("p").unwrap().policy.model, b, "the newer upload stays");
+    assert_eq!(reg.get("p").unwrap().policy.model(), &b, "the newer upload stays");
     let now = reg.get("p").unwrap();
     assert!(reg.replace_if_current(&now, entry_from_model("p", "upload", b, b"b").unwrap()).unwrap());
     reg.remove("p").unwrap();

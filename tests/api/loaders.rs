@@ -95,7 +95,7 @@ fn check_forward(model: &PolicyModel, obs: &[Vec<f64>], want: &[Vec<f64>], want_
     let d = model.obs_dim();
     let flat: Vec<f32> = obs.iter().flat_map(|r| r.iter().map(|v| *v as f32)).collect();
     assert_eq!(flat.len(), obs.len() * d);
-    let nets: [(&str, &dyn DifferentiablePolicy); 2] = [("fused", &policy.fused), ("candle", &policy.candle)];
+    let nets: [(&str, &dyn DifferentiablePolicy); 2] = [("fused", policy.fused()), ("candle", policy.candle())];
     for (name, net) in nets {
         let out = net.forward(&flat, obs.len()).expect("forward");
         assert_eq!(out.rows, obs.len());

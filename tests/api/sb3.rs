@@ -46,12 +46,12 @@ fn check_against_numpy(name: &str, model: PolicyModel, want: &Value) {
     let obs = observations();
     let rows = obs.len() / model.obs_dim();
     let policy = LoadedPolicy::new(model).unwrap();
-    for (backend, net) in [("fused", &policy.fused as &dyn DifferentiablePolicy), ("candle", &policy.candle as &dyn DifferentiablePolicy)] {
+    for (backend, net) in [("fused", policy.fused() as &dyn DifferentiablePolicy), ("candle", policy.candle() as &dyn DifferentiablePolicy)] {
         let d = net.forward(&obs, rows).unwrap();
-        let infos = action_infos(&policy.model, &d);
+        let infos = action_infos(policy.model(), &d);
         for r in 0..rows {
             let what = format!("{name} ({backend}) row {r}");
-            match policy.model.kind() {
+            match policy.model().kind() {
                 DistKind::Gaussian => {
                     close(&format!("{what} mean"), d.row_primary(r), &rows_of(&want["mean"])[r], 1e-5);
                     close(&format!("{what} log_std"), d.row_log_std(r), &rows_of(&want["log_std"])[r], 1e-5);
@@ -118,7 +118,7 @@ fn a_bare_relu_policy_pth_is_marked_assumed_and_can_be_overridden() {
     let want = &expected()["ppo_relu"];
     let policy = LoadedPolicy::new(m.clone()).unwrap();
     let obs = observations();
-    let d = policy.fused.forward(&obs, 6).unwrap();
+    let d = policy.fused().forward(&obs, 6).unwrap();
     let diff = d.primary.iter().zip(rows_of(&want["mean"]).iter().flatten()).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
     assert!(diff > 1e-3, "tanh and relu must differ on the fixture ({diff})");
     // Overridden (as --policy ID=FILE:relu does), it matches numpy.

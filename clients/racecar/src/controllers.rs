@@ -305,7 +305,7 @@ pub struct PolicyController {
 
 impl PolicyController {
     pub fn new(policy: LoadedPolicy, task: Task, stochastic: bool) -> Result<Self, String> {
-        let m = &policy.model;
+        let m = policy.model();
         if m.kind() != DistKind::Gaussian || m.act_dim() != 2 {
             return Err(format!("the racecar needs a Gaussian policy with 2 actions, this one has {} {:?} actions", m.act_dim(), m.kind()));
         }
@@ -327,12 +327,12 @@ impl PolicyController {
         self.buf.clear();
         self.buf.extend(obs.iter().map(|&x| x as f32));
         // Dimensions were checked in `new`, so the forward pass cannot fail on shape.
-        let dist = self.policy.fused.forward(&self.buf, 1).expect("policy forward pass");
+        let dist = self.policy.fused().forward(&self.buf, 1).expect("policy forward pass");
         if self.stochastic {
             let std: Vec<f32> = dist.row_log_std(0).iter().map(|l| l.exp()).collect();
             self.map.sample(dist.row_primary(0), &std, &mut self.rng)
         } else {
-            deterministic_action(&self.policy.model, &dist, 0)
+            deterministic_action(self.policy.model(), &dist, 0)
         }
     }
 }

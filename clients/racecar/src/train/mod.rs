@@ -297,7 +297,7 @@ impl Trainer {
         let (Some(pol), Some(adv)) = (policy, &self.cfg.adversary) else {
             return Ok((zc.clone(), zc));
         };
-        let cfg = self.attack_config(adv, &pol.model)?;
+        let cfg = self.attack_config(adv, pol.model())?;
         let x: Vec<f32> = raw.iter().map(|v| *v as f32).collect();
         let out = run_attack(pol.backend(Backend::Fused), &x, n, &cfg, self.cfg.threads, &|| false).map_err(|e| e.to_string())?;
         let xa: Vec<f64> = out.adversarial.iter().map(|v| *v as f64).collect();
