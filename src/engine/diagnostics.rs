@@ -110,11 +110,7 @@ pub fn deterministic_action(model: &PolicyModel, dist: &DistBatch, r: usize) -> 
     let out = dist.row_primary(r);
     match &model.head {
         Head::Categorical => vec![super::attack::argmax(out) as f32],
-        Head::Gaussian { squash: true, .. } => (0..out.len()).map(|i| model.action_of(i, out[i]).0).collect(),
-        Head::Gaussian { squash: false, action_bounds, .. } => match action_bounds {
-            Some((lo, hi)) => (0..out.len()).map(|i| out[i].clamp(lo[i], hi[i])).collect(),
-            None => out.to_vec(),
-        },
+        Head::Gaussian { .. } => (0..out.len()).map(|i| model.to_action(i, out[i])).collect(),
     }
 }
 

@@ -230,22 +230,40 @@ impl PolicyModel {
         }
     }
 
-    /// Maps a pre-squash value to the action the environment receives, and its derivative.
+    /// The action the environment receives for the pre-squash value `u` of dimension `dim`
+    /// ([`map_action`] with this policy's head).
+    pub fn to_action(&self, dim: usize, u: f32) -> f32 {
+        map_action(self.squash(), self.action_bounds(), dim, u)
+    }
+
+    /// Maps a pre-squash value through the squash, and its derivative: unsquashed policies pass
+    /// `u` through (their bounds clamp the action, which the attack does not differentiate).
     pub fn action_of(&self, dim: usize, u: f32) -> (f32, f32) {
-        match &self.head {
-            Head::Gaussian { squash: true, action_bounds, .. } => {
-                let t = u.tanh();
-                let d = 1.0 - t * t;
-                match action_bounds {
-                    Some((lo, hi)) => {
-                        let half = 0.5 * (hi[dim] - lo[dim]);
-                        (lo[dim] + (t + 1.0) * half, d * half)
-                    }
-                    None => (t, d),
-                }
-            }
-            _ => (u, 1.0),
+        if !self.squash() {
+            return (u, 1.0);
         }
+        let t = u.tanh();
+        let d = 1.0 - t * t;
+        match self.action_bounds() {
+            Some((lo, hi)) => (self.to_action(dim, u), d * (0.5 * (hi[dim] - lo[dim]))),
+            None => (self.to_action(dim, u), d),
+        }
+    }
+}
+
+/// The raw output → action mapping, written once: a squashed policy's tanh (scaled into the
+/// bounds when it has some), or an unsquashed policy's value clamped into its bounds. Diagnostics,
+/// `/v1/act` and the racecar client (which knows a served policy only by its squash and bounds)
+/// all map through it.
+pub fn map_action(squash: bool, bounds: Option<(&[f32], &[f32])>, dim: usize, u: f32) -> f32 {
+    match (squash, bounds) {
+        (true, Some((lo, hi))) => {
+            let half = 0.5 * (hi[dim] - lo[dim]);
+            lo[dim] + (u.tanh() + 1.0) * half
+        }
+        (true, None) => u.tanh(),
+        (false, Some((lo, hi))) => u.clamp(lo[dim], hi[dim]),
+        (false, None) => u,
     }
 }
 

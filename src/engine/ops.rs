@@ -139,17 +139,7 @@ fn sample_action(model: &PolicyModel, info: &ActionInfo, rng: &mut Rng) -> Vec<f
         DistKind::Gaussian => {
             let mean = info.mean.as_deref().unwrap_or(&[]);
             let std = info.std.as_deref().unwrap_or(&[]);
-            let bounds = model.action_bounds();
-            (0..mean.len())
-                .map(|i| {
-                    let u = mean[i] + std[i] * rng.normal() as f32;
-                    let a = model.action_of(i, u).0;
-                    match (model.squash(), bounds) {
-                        (false, Some((lo, hi))) => a.clamp(lo[i], hi[i]),
-                        _ => a,
-                    }
-                })
-                .collect()
+            (0..mean.len()).map(|i| model.to_action(i, mean[i] + std[i] * rng.normal() as f32)).collect()
         }
     }
 }

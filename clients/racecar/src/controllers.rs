@@ -7,7 +7,7 @@ use crate::rng::Rng;
 use crate::sim::car::{MAX_STEER, MAX_WHEEL_SPEED, WHEELBASE};
 use crate::sim::{Env, Task, BUTTON_RADIUS, CIRCLE_RADIUS};
 use rlattack::engine::diagnostics::deterministic_action;
-use rlattack::engine::model::{DifferentiablePolicy, DistKind, Head, PolicyModel};
+use rlattack::engine::model::{map_action, DifferentiablePolicy, DistKind, Head, PolicyModel};
 use rlattack::engine::LoadedPolicy;
 use std::f64::consts::PI;
 use std::path::Path;
@@ -254,8 +254,8 @@ impl Controller for ButtonTeacher {
     }
 }
 
-/// How a Gaussian policy's pre-squash value `u` becomes its action (the same arithmetic as the
-/// engine's `PolicyModel::action_of` / deterministic action), for sampled actions. The evaluator
+/// How a Gaussian policy's pre-squash value `u` becomes its action (the engine's
+/// [`map_action`], as its deterministic actions), for sampled actions. The evaluator
 /// builds it from `GET /v1/policies/{id}`, the in-process controller from the model, so a seed
 /// gives the same samples through both.
 #[derive(Clone, Debug, PartialEq)]
@@ -269,16 +269,9 @@ impl ActionMap {
         ActionMap { squash: m.squash(), bounds: m.action_bounds().map(|(l, h)| (l.to_vec(), h.to_vec())) }
     }
 
+    /// The engine's mapping, from the squash and bounds a server reports.
     pub fn map(&self, j: usize, u: f32) -> f32 {
-        match (&self.bounds, self.squash) {
-            (Some((lo, hi)), true) => {
-                let half = 0.5 * (hi[j] - lo[j]);
-                lo[j] + (u.tanh() + 1.0) * half
-            }
-            (None, true) => u.tanh(),
-            (Some((lo, hi)), false) => u.clamp(lo[j], hi[j]),
-            (None, false) => u,
-        }
+        map_action(self.squash, self.bounds.as_ref().map(|(lo, hi)| (lo.as_slice(), hi.as_slice())), j, u)
     }
 
     /// `u = mean + std·z`, z ~ N(0, 1) drawn in dimension order from `rng`, then mapped.
