@@ -213,6 +213,69 @@ impl Server {
         tracing::info!("rlattack stopped");
         result
     }
+
+    /// Serves on a free loopback port from a thread of its own (with its own runtime): the
+    /// tests' server and the racecar evaluator's in-process one. Returns once it listens.
+    pub fn spawn_local(self) -> std::io::Result<LocalServer> {
+        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let thread = std::thread::Builder::new().name("rlattack-local".into()).spawn(move || {
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+            rt.block_on(async move {
+                let listener = match tokio::net::TcpListener::bind("127.0.0.1:0").await.and_then(|l| Ok((l.local_addr()?, l))) {
+                    Ok((addr, l)) => {
+                        let _ = addr_tx.send(Ok(addr));
+                        l
+                    }
+                    Err(e) => {
+                        let _ = addr_tx.send(Err(e));
+                        return Ok(());
+                    }
+                };
+                self.run(listener, async move {
+                    let _ = stop_rx.await;
+                })
+                .await
+            })
+        })?;
+        let addr = match addr_rx.recv_timeout(Duration::from_secs(30)) {
+            Ok(bound) => bound.map_err(|e| std::io::Error::new(e.kind(), format!("cannot bind 127.0.0.1:0: {e}")))?,
+            Err(_) => return Err(std::io::Error::other("the in-process server did not start")),
+        };
+        Ok(LocalServer { addr, stop: Some(stop_tx), thread: Some(thread) })
+    }
+}
+
+/// A server from [`Server::spawn_local`]; dropping it shuts the server down.
+pub struct LocalServer {
+    addr: std::net::SocketAddr,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<std::io::Result<()>>>,
+}
+
+impl LocalServer {
+    pub fn addr(&self) -> std::net::SocketAddr {
+        self.addr
+    }
+
+    /// Stops accepting, lets the requests in flight finish, joins the server's thread and gives
+    /// what [`Server::run`] returned (Ok after the first call).
+    pub fn shutdown(&mut self) -> std::io::Result<()> {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        match self.thread.take().map(|t| t.join()) {
+            None => Ok(()),
+            Some(Ok(result)) => result,
+            Some(Err(_)) => Err(std::io::Error::other("the in-process server's thread panicked")),
+        }
+    }
+}
+
+impl Drop for LocalServer {
+    fn drop(&mut self) {
+        let _ = self.shutdown();
+    }
 }
 
 /// SIGINT or SIGTERM.

@@ -69,7 +69,7 @@ impl Proc {
         let mut line = String::new();
         std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
         let addr: SocketAddr = line.trim().strip_prefix("rlattack: listening on http://").unwrap_or_else(|| panic!("{line:?}")).parse().unwrap();
-        Proc { server: TestServer { addr, dir, stop: None, thread: None }, child, tmp }
+        Proc { server: TestServer { addr, dir, local: None }, child, tmp }
     }
 
     /// A `/proc/PID/status` field in kB (VmRSS, VmHWM) or a count (Threads).

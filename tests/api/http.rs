@@ -47,8 +47,8 @@ pub(crate) struct TestServer {
     pub(crate) addr: SocketAddr,
     /// The policy folder it serves.
     pub(crate) dir: PathBuf,
-    pub(crate) stop: Option<tokio::sync::oneshot::Sender<()>>,
-    pub(crate) thread: Option<std::thread::JoinHandle<std::io::Result<()>>>,
+    /// The in-process server (None: a server in another process, stopped by its owner).
+    pub(crate) local: Option<rlattack::http::LocalServer>,
 }
 
 impl TestServer {
@@ -64,23 +64,8 @@ impl TestServer {
         all.extend(args.iter().map(|s| s.to_string()));
         let mut config = ServeConfig::from_args(all).expect("valid test flags");
         config.test_hooks = true;
-        let server = Server::build(config).expect("server builds");
-        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let thread = std::thread::spawn(move || {
-            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-            rt.block_on(async move {
-                let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-                addr_tx.send(listener.local_addr()?).unwrap();
-                server
-                    .run(listener, async move {
-                        let _ = stop_rx.await;
-                    })
-                    .await
-            })
-        });
-        let addr = addr_rx.recv_timeout(Duration::from_secs(10)).expect("server bound");
-        TestServer { addr, dir: served, stop: Some(stop_tx), thread: Some(thread) }
+        let server = Server::build(config).expect("server builds").spawn_local().expect("server bound");
+        TestServer { addr: server.addr(), dir: served, local: Some(server) }
     }
 
     pub(crate) fn url(&self, path: &str) -> String {
@@ -89,10 +74,7 @@ impl TestServer {
 
     /// Signals shutdown and waits for `run` to return.
     fn shutdown(&mut self) -> std::io::Result<()> {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        self.thread.take().map(|t| t.join().expect("server thread")).unwrap_or(Ok(()))
+        self.local.as_mut().map(|l| l.shutdown()).unwrap_or(Ok(()))
     }
 }
 
@@ -821,7 +803,7 @@ fn the_binary_serves_and_exits_0_on_sigterm() {
     let mut line = String::new();
     std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
     let addr: SocketAddr = line.trim().strip_prefix("rlattack: listening on http://").expect(&line).parse().unwrap();
-    let s = TestServer { addr, dir: dir.clone(), stop: None, thread: None };
+    let s = TestServer { addr, dir: dir.clone(), local: None };
     let info = get(&s, "/info").json();
     assert_eq!(info["limits"]["rayon_num_threads"], "1", "serve defaults RAYON_NUM_THREADS to 1");
     let url = s.url("/v1/attack");
