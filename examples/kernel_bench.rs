@@ -1,7 +1,7 @@
 //! Micro-benchmark of the fused forward and forward+VJP passes alone (no attack loop):
 //! `cargo run --release --example kernel_bench`.
+use rlattack::engine::FusedMlp;
 use rlattack::engine::{
-    fused::FusedMlp,
     init,
     model::{Activation, DifferentiablePolicy, DistBatch},
 };

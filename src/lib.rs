@@ -10,8 +10,8 @@
 //! - [`engine`]: everything numerical, and nothing about HTTP.
 //!   - [`engine::model`]: the policy as plain data and the [`engine::model::DifferentiablePolicy`]
 //!     trait (forward + input vector-Jacobian product).
-//!   - [`engine::fused`]: hand-written MLP forward/backward (the fast path);
-//!     [`engine::autograd`]: the same through candle autograd (the reference path).
+//!   - [`engine::FusedMlp`]: hand-written MLP forward/backward (the fast path);
+//!     [`engine::CandleMlp`]: the same through candle autograd (the reference path).
 //!   - [`engine::loader`]: safetensors, OmniSafe `.pt`, SB3 `policy.pth`.
 //!   - [`engine::divergence`]: closed forms, Monte-Carlo JS, and their gradients.
 //!   - [`engine::attack`]: the attack loops, projections and the budget check.

@@ -1,21 +1,26 @@
 //! The attack engine: policies, divergences, attacks and diagnostics. It knows nothing about HTTP.
 
 pub mod attack;
-pub mod autograd;
+pub(crate) mod autograd;
 pub mod catalogue;
 pub mod diagnostics;
 pub mod divergence;
-pub mod fused;
+pub(crate) mod fused;
 pub mod init;
 pub mod loader;
 pub mod model;
 pub mod ops;
-pub mod pickle;
+// The file readers behind `loader`: a bounded pickle reader and PyTorch's checkpoint layout.
+pub(crate) mod pickle;
 pub mod request;
 pub mod rng;
 pub mod sb3;
-pub mod torchfile;
+pub(crate) mod torchfile;
 pub mod zipread;
+
+// The two implementations of a policy, by name; their modules are internal.
+pub use autograd::CandleMlp;
+pub use fused::FusedMlp;
 
 use crate::error::Result;
 use attack::CancelCheck;
@@ -26,14 +31,14 @@ use std::time::Instant;
 /// A policy ready to attack, with both implementations built.
 pub struct LoadedPolicy {
     model: PolicyModel,
-    fused: fused::FusedMlp,
-    candle: autograd::CandleMlp,
+    fused: FusedMlp,
+    candle: CandleMlp,
 }
 
 impl LoadedPolicy {
     pub fn new(model: PolicyModel) -> Result<Self> {
         model.validate()?;
-        let p = LoadedPolicy { fused: fused::FusedMlp::new(model.clone())?, candle: autograd::CandleMlp::new(model.clone())?, model };
+        let p = LoadedPolicy { fused: FusedMlp::new(model.clone())?, candle: CandleMlp::new(model.clone())?, model };
         p.self_check()?;
         Ok(p)
     }
@@ -79,12 +84,12 @@ impl LoadedPolicy {
     }
 
     /// The hand-written implementation (the fast path).
-    pub fn fused(&self) -> &fused::FusedMlp {
+    pub fn fused(&self) -> &FusedMlp {
         &self.fused
     }
 
     /// The candle autograd implementation (the reference path).
-    pub fn candle(&self) -> &autograd::CandleMlp {
+    pub fn candle(&self) -> &CandleMlp {
         &self.candle
     }
 

@@ -1,9 +1,9 @@
 //! The policy as plain data (weights in f32, row-major), and the differentiable-policy trait that
 //! the attacks run against.
 //!
-//! Two implementations of [`DifferentiablePolicy`] exist: [`crate::engine::fused::FusedMlp`]
+//! Two implementations of [`DifferentiablePolicy`] exist: [`crate::engine::FusedMlp`]
 //! (hand-written forward and input vector-Jacobian product, the fast path) and
-//! [`crate::engine::autograd::CandleMlp`] (candle autograd, the generic path). Tests cross-check them.
+//! [`crate::engine::CandleMlp`] (candle autograd, the generic path). Tests cross-check them.
 
 use crate::error::{Error, Result};
 use serde::Serialize;
