@@ -8,6 +8,7 @@
 //! checked against the budget; a violation is an error, never a returned observation.
 
 use super::divergence::{self, Divergence, Gauss, JS_LOSS_SAMPLES};
+use super::math::{argmax, softmax};
 use super::model::{DifferentiablePolicy, DistBatch, DistKind};
 use super::rng::Rng;
 use crate::error::{Error, Result};
@@ -228,7 +229,7 @@ fn run_rows_impl(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cf
         }
     }
 
-    let squash_half = super::diagnostics::squash_half_widths(model);
+    let squash_half = model.squash_half_widths();
     let x0 = obs;
     let x = &mut out.adversarial;
     let (lo, hi) = box_bounds(x0, rows, d, cfg);
@@ -394,16 +395,6 @@ fn sign(v: f32) -> f32 {
     }
 }
 
-pub(crate) fn argmax(v: &[f32]) -> usize {
-    let mut best = 0;
-    for i in 1..v.len() {
-        if v[i] > v[best] {
-            best = i;
-        }
-    }
-    best
-}
-
 /// dLoss/d(distribution parameters at s*) for every row.
 #[allow(clippy::too_many_arguments)]
 fn loss_gradient(
@@ -470,13 +461,6 @@ fn loss_gradient(
             }
         }
     }
-}
-
-pub(crate) fn softmax(v: &[f32]) -> Vec<f32> {
-    let m = v.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
-    let e: Vec<f32> = v.iter().map(|x| (x - m).exp()).collect();
-    let s: f32 = e.iter().sum();
-    e.iter().map(|x| x / s).collect()
 }
 
 /// Per-element box: the L∞ ball (for L∞) intersected with the finite observation bounds.

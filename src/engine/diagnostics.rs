@@ -2,8 +2,8 @@
 //! distributions, plus the size of each perturbation.
 
 use super::divergence::{self, Gauss};
+use super::math::{argmax, softmax};
 use super::model::{DistBatch, DistKind, Head, PolicyModel};
-use super::request::ActionInfo;
 use super::rng::Rng;
 use crate::error::Result;
 use serde::{Deserialize, Serialize};
@@ -105,11 +105,30 @@ pub struct Diagnostics {
     pub js_samples: usize,
 }
 
+/// Action distribution and deterministic action of one observation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+pub struct ActionInfo {
+    /// Gaussian: the mean (pre-squash).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean: Option<Vec<f32>>,
+    /// Gaussian: the standard deviation.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub std: Option<Vec<f32>>,
+    /// Categorical: the action probabilities.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub probabilities: Option<Vec<f32>>,
+    /// The deterministic action (squashed/scaled or clipped mean; `[index]` for categorical).
+    // The mean mapped into the action space (squashed and scaled, or clipped to the bounds), or
+    // the index of the most probable discrete action.
+    pub action: Vec<f32>,
+}
+
 /// The deterministic action for a row of distribution parameters.
 pub fn deterministic_action(model: &PolicyModel, dist: &DistBatch, r: usize) -> Vec<f32> {
     let out = dist.row_primary(r);
     match &model.head {
-        Head::Categorical => vec![super::attack::argmax(out) as f32],
+        Head::Categorical => vec![argmax(out) as f32],
         Head::Gaussian { .. } => (0..out.len()).map(|i| model.to_action(i, out[i])).collect(),
     }
 }
@@ -123,25 +142,11 @@ pub fn action_infos(model: &PolicyModel, dist: &DistBatch) -> Vec<ActionInfo> {
                 probabilities: None,
                 action: deterministic_action(model, dist, r),
             },
-            DistKind::Categorical => ActionInfo {
-                mean: None,
-                std: None,
-                probabilities: Some(super::attack::softmax(dist.row_primary(r))),
-                action: deterministic_action(model, dist, r),
-            },
+            DistKind::Categorical => {
+                ActionInfo { mean: None, std: None, probabilities: Some(softmax(dist.row_primary(r))), action: deterministic_action(model, dist, r) }
+            }
         })
         .collect()
-}
-
-/// Half-widths of the squashed action range (None when the policy is not squashed).
-pub fn squash_half_widths(model: &PolicyModel) -> Option<Vec<f32>> {
-    if !model.squash() {
-        return None;
-    }
-    Some(match model.action_bounds() {
-        Some((lo, hi)) => lo.iter().zip(hi).map(|(l, h)| 0.5 * (h - l)).collect(),
-        None => vec![1.0; model.act_dim()],
-    })
 }
 
 /// Divergences between two distributions of one row (the observation distances are left at 0:
@@ -155,7 +160,7 @@ pub fn row_divergences(model: &PolicyModel, p: &DistBatch, q: &DistBatch, r: usi
             o.bhattacharyya = divergence::gauss_bhattacharyya(gp, gq);
             o.kl = divergence::gauss_kl(gp, gq);
             o.js = if js_samples > 0 { Some(divergence::gauss_js_mc(gp, gq, js_samples, rng)) } else { None };
-            let half = squash_half_widths(model);
+            let half = model.squash_half_widths();
             o.wasserstein = Some(divergence::gauss_w2_sq(gp, gq, half.as_deref()).max(0.0).sqrt());
         }
         DistKind::Categorical => {
@@ -170,7 +175,7 @@ pub fn row_divergences(model: &PolicyModel, p: &DistBatch, q: &DistBatch, r: usi
     o.js_upper = hi;
     let (a, b) = match model.kind() {
         DistKind::Gaussian => (deterministic_action(model, p, r), deterministic_action(model, q, r)),
-        DistKind::Categorical => (super::attack::softmax(p.row_primary(r)), super::attack::softmax(q.row_primary(r))),
+        DistKind::Categorical => (softmax(p.row_primary(r)), softmax(q.row_primary(r))),
     };
     o.action_shift = a.iter().zip(&b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt();
     o

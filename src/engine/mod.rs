@@ -8,6 +8,7 @@ pub mod divergence;
 pub(crate) mod fused;
 pub mod init;
 pub mod loader;
+pub mod math;
 pub mod model;
 pub mod ops;
 // The file readers behind `loader`: a bounded pickle reader and PyTorch's checkpoint layout.

@@ -230,6 +230,17 @@ impl PolicyModel {
         }
     }
 
+    /// Half-widths of the squashed action range (None when the policy is not squashed).
+    pub fn squash_half_widths(&self) -> Option<Vec<f32>> {
+        if !self.squash() {
+            return None;
+        }
+        Some(match self.action_bounds() {
+            Some((lo, hi)) => lo.iter().zip(hi).map(|(l, h)| 0.5 * (h - l)).collect(),
+            None => vec![1.0; self.act_dim()],
+        })
+    }
+
     /// The action the environment receives for the pre-squash value `u` of dimension `dim`
     /// ([`map_action`] with this policy's head).
     pub fn to_action(&self, dim: usize, u: f32) -> f32 {

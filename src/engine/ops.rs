@@ -7,9 +7,9 @@
 
 use super::attack::CancelCheck;
 use super::catalogue;
-use super::diagnostics::{self, action_infos, Divergences};
+use super::diagnostics::{self, action_infos, ActionInfo, Divergences};
 use super::model::{DifferentiablePolicy, DistKind, PolicyModel};
-use super::request::{ActionInfo, Limits};
+use super::request::Limits;
 use super::rng::Rng;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};

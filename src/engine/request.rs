@@ -5,6 +5,7 @@
 
 use super::attack::{AttackConfig, AttackKind, Norm};
 use super::catalogue::{self, Choice, Range, Takes};
+pub use super::diagnostics::ActionInfo;
 use super::diagnostics::Diagnostics;
 use super::divergence::Divergence;
 use super::model::{DistKind, PolicyModel};
@@ -174,25 +175,6 @@ pub struct ResolvedParameters {
     pub divergence: Option<String>,
     pub js_samples: u64,
     pub backend: String,
-}
-
-/// Action distribution and deterministic action of one observation.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
-pub struct ActionInfo {
-    /// Gaussian: the mean (pre-squash).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub mean: Option<Vec<f32>>,
-    /// Gaussian: the standard deviation.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub std: Option<Vec<f32>>,
-    /// Categorical: the action probabilities.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub probabilities: Option<Vec<f32>>,
-    /// The deterministic action (squashed/scaled or clipped mean; `[index]` for categorical).
-    // The mean mapped into the action space (squashed and scaled, or clipped to the bounds), or
-    // the index of the most probable discrete action.
-    pub action: Vec<f32>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
