@@ -302,12 +302,131 @@ fn resolve_bound(field: &str, b: &Option<Bound>, d: usize) -> Result<Option<Vec<
     Ok(Some(v))
 }
 
+/// The budget a request names: its norm, space and ε, as the attack uses them.
+struct Budget {
+    norm_name: String,
+    norm: Norm,
+    budget_space: String,
+    epsilon: NumberOrVec,
+    /// ε per dimension, in budget units.
+    per_dim: Vec<f32>,
+    /// Budget units → raw units per dimension.
+    scale: Vec<f32>,
+}
+
+/// The observation bounds as given (for the answer) and as the attack clamps into them.
+struct Bounds {
+    given_low: Option<Vec<Option<f64>>>,
+    given_high: Option<Vec<Option<f64>>>,
+    low: Option<Vec<f32>>,
+    high: Option<Vec<f32>>,
+}
+
+/// The attack's own parameters, defaults filled in; None for those it does not take.
+struct Parameters {
+    alpha: Option<f64>,
+    iterations: Option<u64>,
+    init_scale: Option<f64>,
+    decay: Option<f64>,
+    eot_samples: Option<u64>,
+    diversity_prob: Option<f64>,
+    resize_rate: Option<f64>,
+    divergence: Option<String>,
+}
+
+/// A parameter the attack takes gets its default when not given; one it does not take stays None.
+fn number(taken: bool, spec: &Range, given: Option<f64>, default: f64) -> Result<Option<f64>> {
+    if !taken {
+        return Ok(None);
+    }
+    let v = given.unwrap_or(default);
+    check_range(spec, v)?;
+    Ok(Some(v))
+}
+
+/// As [`number`], for an integer with an optional server limit.
+fn integer(taken: bool, spec: &Range, given: Option<u64>, default: u64, cap: Option<u64>) -> Result<Option<u64>> {
+    if !taken {
+        return Ok(None);
+    }
+    let v = given.unwrap_or(default);
+    check_range(spec, v as f64)?;
+    if let Some(cap) = cap {
+        if v > cap {
+            return Err(Error::LimitExceeded { field: spec.name.into(), message: format!("{v} exceeds the limit of {cap}") });
+        }
+    }
+    Ok(Some(v))
+}
+
 impl AttackRequest {
-    /// Validates the request against the catalogue, the policy and the limits.
+    /// Validates the request against the catalogue, the policy and the limits, in this order:
+    /// the parameters it names, the observations, the budget, the bounds, the attack's
+    /// parameters, the request options, the work.
     pub fn resolve(&self, model: &PolicyModel, limits: &Limits) -> Result<ResolvedRequest> {
         let kind = AttackKind::parse(&self.attack).ok_or_else(|| Error::unknown("attack", &self.attack, &AttackKind::NAMES))?;
         let takes = Takes::of(kind);
-        // Parameters the attack does not take are an error, not silently ignored.
+        self.check_applies(kind, takes)?;
+        let observations = validate_batch("observations", &self.observations, model, limits)?;
+        let rows = self.observations.len();
+        let budget = self.resolve_budget(model)?;
+        let bounds = self.resolve_bounds(model.obs_dim(), &observations)?;
+        let params = self.resolve_parameters(takes, model, limits)?;
+        let js_samples = self.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
+        check_range(&catalogue::JS_SAMPLES, js_samples as f64)?;
+        let backend_name = choice(&catalogue::BACKEND, &self.backend)?;
+        check_work(rows, &params, limits)?;
+        check_js_work(model, rows, js_samples, limits)?;
+
+        let seed = self.seed.unwrap_or(0);
+        let config = AttackConfig {
+            kind,
+            norm: budget.norm,
+            epsilon: budget.per_dim,
+            alpha: params.alpha.unwrap_or(catalogue::DEFAULT_ALPHA) as f32,
+            iterations: params.iterations.unwrap_or(1) as usize,
+            init_scale: params.init_scale.unwrap_or(0.0) as f32,
+            decay: params.decay.unwrap_or(0.0) as f32,
+            eot_samples: params.eot_samples.unwrap_or(1) as usize,
+            diversity_prob: params.diversity_prob.unwrap_or(0.0) as f32,
+            resize_rate: params.resize_rate.unwrap_or(1.0) as f32,
+            divergence: params.divergence.as_deref().and_then(Divergence::parse).unwrap_or(Divergence::Bhattacharyya),
+            scale: budget.scale,
+            obs_low: bounds.low,
+            obs_high: bounds.high,
+            seed,
+        };
+        let parameters = ResolvedParameters {
+            epsilon: budget.epsilon,
+            norm: budget.norm_name,
+            budget_space: budget.budget_space,
+            obs_low: bounds.given_low,
+            obs_high: bounds.given_high,
+            seed,
+            alpha: params.alpha,
+            iterations: params.iterations,
+            init_scale: params.init_scale,
+            decay: params.decay,
+            eot_samples: params.eot_samples,
+            diversity_prob: params.diversity_prob,
+            resize_rate: params.resize_rate,
+            divergence: params.divergence,
+            js_samples,
+            backend: backend_name.clone(),
+        };
+        Ok(ResolvedRequest {
+            config,
+            parameters,
+            observations,
+            rows,
+            js_samples: js_samples as usize,
+            backend: if backend_name == "candle" { Backend::Candle } else { Backend::Fused },
+            include_actions: self.include_actions.unwrap_or(false),
+        })
+    }
+
+    /// Parameters the attack does not take are an error, not silently ignored.
+    fn check_applies(&self, kind: AttackKind, takes: Takes) -> Result<()> {
         let given: [(&str, bool, bool); 8] = [
             (catalogue::ALPHA.name, self.alpha.is_some(), takes.iterative),
             (catalogue::ITERATIONS.name, self.iterations.is_some(), takes.iterative),
@@ -324,17 +443,18 @@ impl AttackRequest {
                 return Err(Error::invalid(name, format!("does not apply to attack `{}` (it takes: {})", kind.name(), takes.join(", "))));
             }
         }
+        Ok(())
+    }
 
+    /// Norm, budget space and ε (one, or one per dimension for linf).
+    fn resolve_budget(&self, model: &PolicyModel) -> Result<Budget> {
         let d = model.obs_dim();
-        let observations = validate_batch("observations", &self.observations, model, limits)?;
-        let rows = self.observations.len();
-
         let norm_name = choice(&catalogue::NORM, &self.norm)?;
         let norm = if norm_name == "l2" { Norm::L2 } else { Norm::Linf };
         let budget_space = choice(&catalogue::BUDGET_SPACE, &self.budget_space)?;
         let eps_spec = catalogue::EPSILON;
         let epsilon = self.epsilon.clone().unwrap_or(NumberOrVec::Scalar(catalogue::DEFAULT_EPSILON));
-        let eps_vec: Vec<f32> = match &epsilon {
+        let per_dim: Vec<f32> = match &epsilon {
             NumberOrVec::Scalar(e) => {
                 check_range(&eps_spec, *e)?;
                 vec![*e as f32; d]
@@ -355,18 +475,23 @@ impl AttackRequest {
             }
         };
         let scale = if budget_space == "normalized" { model.obs_scale() } else { vec![1.0; d] };
-        let obs_low = resolve_bound("obs_low", &self.obs_low, d)?;
-        let obs_high = resolve_bound("obs_high", &self.obs_high, d)?;
+        Ok(Budget { norm_name, norm, budget_space, epsilon, per_dim, scale })
+    }
+
+    /// obs_low / obs_high: each in the f32 range, low ≤ high, and every observation inside them.
+    fn resolve_bounds(&self, d: usize, observations: &[f32]) -> Result<Bounds> {
+        let given_low = resolve_bound("obs_low", &self.obs_low, d)?;
+        let given_high = resolve_bound("obs_high", &self.obs_high, d)?;
         let to_vec =
             |b: &Option<Vec<Option<f64>>>, fill: f32| b.as_ref().map(|v| v.iter().map(|x| x.map(|x| x as f32).unwrap_or(fill)).collect::<Vec<f32>>());
-        let low = to_vec(&obs_low, f32::NEG_INFINITY);
-        let high = to_vec(&obs_high, f32::INFINITY);
+        let low = to_vec(&given_low, f32::NEG_INFINITY);
+        let high = to_vec(&given_high, f32::INFINITY);
         if let (Some(l), Some(h)) = (&low, &high) {
             if let Some(i) = (0..d).find(|&i| l[i] > h[i]) {
                 return Err(Error::invalid("obs_low", format!("dimension {i}: obs_low {} > obs_high {}", l[i], h[i])));
             }
         }
-        for r in 0..rows {
+        for r in 0..observations.len() / d.max(1) {
             for i in 0..d {
                 let v = observations[r * d + i];
                 if low.as_ref().is_some_and(|l| v < l[i]) || high.as_ref().is_some_and(|h| v > h[i]) {
@@ -374,29 +499,11 @@ impl AttackRequest {
                 }
             }
         }
+        Ok(Bounds { given_low, given_high, low, high })
+    }
 
-        // A parameter the attack takes gets its default when not given; one it does not take stays None.
-        let number = |taken: bool, spec: &Range, given: Option<f64>, default: f64| -> Result<Option<f64>> {
-            if !taken {
-                return Ok(None);
-            }
-            let v = given.unwrap_or(default);
-            check_range(spec, v)?;
-            Ok(Some(v))
-        };
-        let integer = |taken: bool, spec: &Range, given: Option<u64>, default: u64, cap: Option<u64>| -> Result<Option<u64>> {
-            if !taken {
-                return Ok(None);
-            }
-            let v = given.unwrap_or(default);
-            check_range(spec, v as f64)?;
-            if let Some(cap) = cap {
-                if v > cap {
-                    return Err(Error::LimitExceeded { field: spec.name.into(), message: format!("{v} exceeds the limit of {cap}") });
-                }
-            }
-            Ok(Some(v))
-        };
+    /// The attack's own parameters against the catalogue's ranges and the iteration limit.
+    fn resolve_parameters(&self, takes: Takes, model: &PolicyModel, limits: &Limits) -> Result<Parameters> {
         let alpha = number(takes.iterative, &catalogue::ALPHA, self.alpha, catalogue::DEFAULT_ALPHA)?;
         let iterations =
             integer(takes.iterative, &catalogue::ITERATIONS, self.iterations, catalogue::DEFAULT_ITERATIONS, Some(limits.max_iterations))?;
@@ -409,64 +516,20 @@ impl AttackRequest {
         if divergence.as_deref() == Some("wasserstein") && model.kind() == DistKind::Categorical {
             return Err(Error::invalid("divergence", "wasserstein needs a metric on actions; for a categorical policy use bhattacharyya, kl or js"));
         }
-        let js_samples = self.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
-        check_range(&catalogue::JS_SAMPLES, js_samples as f64)?;
-        let backend_name = choice(&catalogue::BACKEND, &self.backend)?;
-
-        let work = rows as u64 * iterations.unwrap_or(1) * eot_samples.unwrap_or(1);
-        if work > limits.max_work {
-            return Err(Error::LimitExceeded {
-                field: "observations".into(),
-                message: format!("rows × iterations × eot_samples = {work} exceeds the limit of {} per request", limits.max_work),
-            });
-        }
-        check_js_work(model, rows, js_samples, limits)?;
-        let seed = self.seed.unwrap_or(0);
-        let config = AttackConfig {
-            kind,
-            norm,
-            epsilon: eps_vec,
-            alpha: alpha.unwrap_or(catalogue::DEFAULT_ALPHA) as f32,
-            iterations: iterations.unwrap_or(1) as usize,
-            init_scale: init_scale.unwrap_or(0.0) as f32,
-            decay: decay.unwrap_or(0.0) as f32,
-            eot_samples: eot_samples.unwrap_or(1) as usize,
-            diversity_prob: diversity_prob.unwrap_or(0.0) as f32,
-            resize_rate: resize_rate.unwrap_or(1.0) as f32,
-            divergence: divergence.as_deref().and_then(Divergence::parse).unwrap_or(Divergence::Bhattacharyya),
-            scale,
-            obs_low: low,
-            obs_high: high,
-            seed,
-        };
-        let parameters = ResolvedParameters {
-            epsilon,
-            norm: norm_name,
-            budget_space,
-            obs_low,
-            obs_high,
-            seed,
-            alpha,
-            iterations,
-            init_scale,
-            decay,
-            eot_samples,
-            diversity_prob,
-            resize_rate,
-            divergence,
-            js_samples,
-            backend: backend_name.clone(),
-        };
-        Ok(ResolvedRequest {
-            config,
-            parameters,
-            observations,
-            rows,
-            js_samples: js_samples as usize,
-            backend: if backend_name == "candle" { Backend::Candle } else { Backend::Fused },
-            include_actions: self.include_actions.unwrap_or(false),
-        })
+        Ok(Parameters { alpha, iterations, init_scale, decay, eot_samples, diversity_prob, resize_rate, divergence })
     }
+}
+
+/// rows × iterations × eot_samples against the work limit.
+fn check_work(rows: usize, params: &Parameters, limits: &Limits) -> Result<()> {
+    let work = rows as u64 * params.iterations.unwrap_or(1) * params.eot_samples.unwrap_or(1);
+    if work > limits.max_work {
+        return Err(Error::LimitExceeded {
+            field: "observations".into(),
+            message: format!("rows × iterations × eot_samples = {work} exceeds the limit of {} per request", limits.max_work),
+        });
+    }
+    Ok(())
 }
 
 /// Builds an [`AttackConfig`] in code, for callers without a request (the racecar trainer's
