@@ -119,10 +119,17 @@ pub fn run_attack(
                 std::thread::Builder::new()
                     .stack_size(super::loader::WORKER_STACK_BYTES)
                     .spawn_scoped(s, move || run_blocks(policy, chunk, end - start, cfg, cancel))
-                    .expect("spawning an attack thread")
             })
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(Error::internal("an attack worker thread panicked")))).collect()
+        // A thread that cannot start fails the request, not the process (the scope still joins
+        // the ones that did start).
+        handles
+            .into_iter()
+            .map(|h| match h {
+                Ok(h) => h.join().unwrap_or_else(|_| Err(Error::internal("an attack worker thread panicked"))),
+                Err(e) => Err(Error::internal(format!("cannot start an attack thread: {e}"))),
+            })
+            .collect()
     });
     let mut out = AttackOutput { adversarial: Vec::with_capacity(obs.len()), nan_gradients: Vec::with_capacity(rows) };
     for r in results {
