@@ -18,6 +18,7 @@
 //!   - [`engine::catalogue`]: attacks, parameters, defaults and ranges as data.
 //!   - [`engine::request`]: request/response types and validation.
 //!   - [`engine::diagnostics`]: per-observation divergences and perturbation sizes.
+//!   - [`engine::math`]: argmax and softmax, shared by the attack and the diagnostics.
 //!   - [`engine::ops`]: actions (`/v1/act`) and divergences between two batches (`/v1/divergence`).
 //! - [`http`]: the HTTP/JSON service (`rlattack serve`), and nothing numerical; it never touches
 //!   candle, and the engine never touches axum.
