@@ -10,14 +10,15 @@
 //! - [`engine`]: everything numerical, and nothing about HTTP.
 //!   - [`engine::model`]: the policy as plain data and the [`engine::model::DifferentiablePolicy`]
 //!     trait (forward + input vector-Jacobian product).
-//!   - [`engine::fused`]: hand-written MLP forward/backward (the fast path);
-//!     [`engine::autograd`]: the same through candle autograd (the reference path).
+//!   - [`engine::FusedMlp`]: hand-written MLP forward/backward (the fast path);
+//!     [`engine::CandleMlp`]: the same through candle autograd (the reference path).
 //!   - [`engine::loader`]: safetensors, OmniSafe `.pt`, SB3 `policy.pth`.
 //!   - [`engine::divergence`]: closed forms, Monte-Carlo JS, and their gradients.
 //!   - [`engine::attack`]: the attack loops, projections and the budget check.
 //!   - [`engine::catalogue`]: attacks, parameters, defaults and ranges as data.
 //!   - [`engine::request`]: request/response types and validation.
 //!   - [`engine::diagnostics`]: per-observation divergences and perturbation sizes.
+//!   - [`engine::math`]: argmax and softmax, shared by the attack and the diagnostics.
 //!   - [`engine::ops`]: actions (`/v1/act`) and divergences between two batches (`/v1/divergence`).
 //! - [`http`]: the HTTP/JSON service (`rlattack serve`), and nothing numerical; it never touches
 //!   candle, and the engine never touches axum.

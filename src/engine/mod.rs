@@ -1,21 +1,27 @@
 //! The attack engine: policies, divergences, attacks and diagnostics. It knows nothing about HTTP.
 
 pub mod attack;
-pub mod autograd;
+pub(crate) mod autograd;
 pub mod catalogue;
 pub mod diagnostics;
 pub mod divergence;
-pub mod fused;
+pub(crate) mod fused;
 pub mod init;
 pub mod loader;
+pub mod math;
 pub mod model;
 pub mod ops;
-pub mod pickle;
+// The file readers behind `loader`: a bounded pickle reader and PyTorch's checkpoint layout.
+pub(crate) mod pickle;
 pub mod request;
 pub mod rng;
 pub mod sb3;
-pub mod torchfile;
+pub(crate) mod torchfile;
 pub mod zipread;
+
+// The two implementations of a policy, by name; their modules are internal.
+pub use autograd::CandleMlp;
+pub use fused::FusedMlp;
 
 use crate::error::Result;
 use attack::CancelCheck;
@@ -25,15 +31,15 @@ use std::time::Instant;
 
 /// A policy ready to attack, with both implementations built.
 pub struct LoadedPolicy {
-    pub model: PolicyModel,
-    pub fused: fused::FusedMlp,
-    pub candle: autograd::CandleMlp,
+    model: PolicyModel,
+    fused: FusedMlp,
+    candle: CandleMlp,
 }
 
 impl LoadedPolicy {
     pub fn new(model: PolicyModel) -> Result<Self> {
         model.validate()?;
-        let p = LoadedPolicy { fused: fused::FusedMlp::new(model.clone())?, candle: autograd::CandleMlp::new(model.clone())?, model };
+        let p = LoadedPolicy { fused: FusedMlp::new(model.clone())?, candle: CandleMlp::new(model.clone())?, model };
         p.self_check()?;
         Ok(p)
     }
@@ -52,8 +58,40 @@ impl LoadedPolicy {
         Ok(())
     }
 
+    /// Replaces the observation normalizer, keeping the networks: cheaper than building the
+    /// policy again when only the normalizer moves (the racecar trainer's running statistics).
+    /// Checked like a new policy; on an error the policy keeps its old normalizer.
+    pub fn set_normalizer(&mut self, normalizer: Option<model::Normalizer>) -> Result<()> {
+        let old = self.model.normalizer.clone();
+        let checked = self.apply_normalizer(normalizer).and_then(|()| self.model.validate()).and_then(|()| self.self_check());
+        if checked.is_err() {
+            self.apply_normalizer(old)?;
+        }
+        checked
+    }
+
+    fn apply_normalizer(&mut self, normalizer: Option<model::Normalizer>) -> Result<()> {
+        self.model.normalizer = normalizer.clone();
+        self.fused.set_normalizer(normalizer.clone());
+        self.candle.set_normalizer(normalizer)
+    }
+
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
         Self::new(loader::load_policy_file(path)?)
+    }
+
+    pub fn model(&self) -> &PolicyModel {
+        &self.model
+    }
+
+    /// The hand-written implementation (the fast path).
+    pub fn fused(&self) -> &FusedMlp {
+        &self.fused
+    }
+
+    /// The candle autograd implementation (the reference path).
+    pub fn candle(&self) -> &CandleMlp {
+        &self.candle
     }
 
     pub fn backend(&self, b: Backend) -> &dyn DifferentiablePolicy {
@@ -73,17 +111,17 @@ pub fn run_attack_request(
     cancel: CancelCheck<'_>,
 ) -> Result<AttackResponse> {
     let started = Instant::now();
-    let resolved = req.resolve(&policy.model, limits)?;
+    let resolved = req.resolve(policy.model(), limits)?;
     let net = policy.backend(resolved.backend);
     let rows = resolved.rows;
-    let d = policy.model.obs_dim();
+    let d = policy.model().obs_dim();
     let out = attack::run_attack(net, &resolved.observations, rows, &resolved.config, threads, cancel)?;
     let attack_ms = started.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
     let clean = net.forward_blocks(&resolved.observations, rows, cancel)?;
     let adv = net.forward_blocks(&out.adversarial, rows, cancel)?;
     let diagnostics = diagnostics::diagnose(
-        &policy.model,
+        policy.model(),
         &clean,
         &adv,
         &resolved.observations,
@@ -94,8 +132,8 @@ pub fn run_attack_request(
         cancel,
     )?;
     let actions = resolved.include_actions.then(|| request::ActionsPair {
-        clean: diagnostics::action_infos(&policy.model, &clean),
-        adversarial: diagnostics::action_infos(&policy.model, &adv),
+        clean: diagnostics::action_infos(policy.model(), &clean),
+        adversarial: diagnostics::action_infos(policy.model(), &adv),
     });
     let diagnostics_ms = t1.elapsed().as_secs_f64() * 1e3;
     Ok(AttackResponse {

@@ -4,7 +4,8 @@
 //! Validation runs before any work and every error names the field and the rule it broke.
 
 use super::attack::{AttackConfig, AttackKind, Norm};
-use super::catalogue::{self, ParamSpec};
+use super::catalogue::{self, Choice, Range, Takes};
+pub use super::diagnostics::ActionInfo;
 use super::diagnostics::Diagnostics;
 use super::divergence::Divergence;
 use super::model::{DistKind, PolicyModel};
@@ -176,25 +177,6 @@ pub struct ResolvedParameters {
     pub backend: String,
 }
 
-/// Action distribution and deterministic action of one observation.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
-pub struct ActionInfo {
-    /// Gaussian: the mean (pre-squash).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub mean: Option<Vec<f32>>,
-    /// Gaussian: the standard deviation.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub std: Option<Vec<f32>>,
-    /// Categorical: the action probabilities.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub probabilities: Option<Vec<f32>>,
-    /// The deterministic action (squashed/scaled or clipped mean; `[index]` for categorical).
-    // The mean mapped into the action space (squashed and scaled, or clipped to the bounds), or
-    // the index of the most probable discrete action.
-    pub action: Vec<f32>,
-}
-
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct ActionsPair {
@@ -262,7 +244,7 @@ pub struct ResolvedRequest {
     pub include_actions: bool,
 }
 
-fn check_range(spec: &ParamSpec, v: f64) -> Result<()> {
+fn check_range(spec: &Range, v: f64) -> Result<()> {
     let name = spec.name;
     if !v.is_finite() {
         return Err(Error::invalid(name, "must be a finite number"));
@@ -283,12 +265,11 @@ fn check_range(spec: &ParamSpec, v: f64) -> Result<()> {
     Ok(())
 }
 
-fn choice(spec: &ParamSpec, given: &Option<String>) -> Result<String> {
-    let choices = spec.choices.clone().unwrap_or_default();
+fn choice(spec: &Choice, given: &Option<String>) -> Result<String> {
     match given {
-        None => Ok(spec.default.as_str().unwrap_or_default().to_string()),
-        Some(s) if choices.contains(&s.as_str()) => Ok(s.clone()),
-        Some(s) => Err(Error::unknown(spec.name, s.as_str(), &choices)),
+        None => Ok(spec.default.to_string()),
+        Some(s) if spec.choices.contains(&s.as_str()) => Ok(s.clone()),
+        Some(s) => Err(Error::unknown(spec.name, s.as_str(), spec.choices)),
     }
 }
 
@@ -321,42 +302,159 @@ fn resolve_bound(field: &str, b: &Option<Bound>, d: usize) -> Result<Option<Vec<
     Ok(Some(v))
 }
 
+/// The budget a request names: its norm, space and ε, as the attack uses them.
+struct Budget {
+    norm_name: String,
+    norm: Norm,
+    budget_space: String,
+    epsilon: NumberOrVec,
+    /// ε per dimension, in budget units.
+    per_dim: Vec<f32>,
+    /// Budget units → raw units per dimension.
+    scale: Vec<f32>,
+}
+
+/// The observation bounds as given (for the answer) and as the attack clamps into them.
+struct Bounds {
+    given_low: Option<Vec<Option<f64>>>,
+    given_high: Option<Vec<Option<f64>>>,
+    low: Option<Vec<f32>>,
+    high: Option<Vec<f32>>,
+}
+
+/// The attack's own parameters, defaults filled in; None for those it does not take.
+struct Parameters {
+    alpha: Option<f64>,
+    iterations: Option<u64>,
+    init_scale: Option<f64>,
+    decay: Option<f64>,
+    eot_samples: Option<u64>,
+    diversity_prob: Option<f64>,
+    resize_rate: Option<f64>,
+    divergence: Option<String>,
+}
+
+/// A parameter the attack takes gets its default when not given; one it does not take stays None.
+fn number(taken: bool, spec: &Range, given: Option<f64>, default: f64) -> Result<Option<f64>> {
+    if !taken {
+        return Ok(None);
+    }
+    let v = given.unwrap_or(default);
+    check_range(spec, v)?;
+    Ok(Some(v))
+}
+
+/// As [`number`], for an integer with an optional server limit.
+fn integer(taken: bool, spec: &Range, given: Option<u64>, default: u64, cap: Option<u64>) -> Result<Option<u64>> {
+    if !taken {
+        return Ok(None);
+    }
+    let v = given.unwrap_or(default);
+    check_range(spec, v as f64)?;
+    if let Some(cap) = cap {
+        if v > cap {
+            return Err(Error::LimitExceeded { field: spec.name.into(), message: format!("{v} exceeds the limit of {cap}") });
+        }
+    }
+    Ok(Some(v))
+}
+
 impl AttackRequest {
-    /// Validates the request against the catalogue, the policy and the limits.
+    /// Validates the request against the catalogue, the policy and the limits, in this order:
+    /// the parameters it names, the observations, the budget, the bounds, the attack's
+    /// parameters, the request options, the work.
     pub fn resolve(&self, model: &PolicyModel, limits: &Limits) -> Result<ResolvedRequest> {
         let kind = AttackKind::parse(&self.attack).ok_or_else(|| Error::unknown("attack", &self.attack, &AttackKind::NAMES))?;
-        let spec = catalogue::spec(kind);
-        let param = |name: &str| spec.parameters.iter().find(|p| p.name == name).cloned();
-        // Parameters the attack does not take are an error, not silently ignored.
-        let given: [(&str, bool); 8] = [
-            ("alpha", self.alpha.is_some()),
-            ("iterations", self.iterations.is_some()),
-            ("init_scale", self.init_scale.is_some()),
-            ("decay", self.decay.is_some()),
-            ("eot_samples", self.eot_samples.is_some()),
-            ("diversity_prob", self.diversity_prob.is_some()),
-            ("resize_rate", self.resize_rate.is_some()),
-            ("divergence", self.divergence.is_some()),
+        let takes = Takes::of(kind);
+        self.check_applies(kind, takes)?;
+        let observations = validate_batch("observations", &self.observations, model, limits)?;
+        let rows = self.observations.len();
+        let budget = self.resolve_budget(model)?;
+        let bounds = self.resolve_bounds(model.obs_dim(), &observations)?;
+        let params = self.resolve_parameters(takes, model, limits)?;
+        let js_samples = self.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
+        check_range(&catalogue::JS_SAMPLES, js_samples as f64)?;
+        let backend_name = choice(&catalogue::BACKEND, &self.backend)?;
+        check_work(rows, &params, limits)?;
+        check_js_work(model, rows, js_samples, limits)?;
+
+        let seed = self.seed.unwrap_or(0);
+        let config = AttackConfig {
+            kind,
+            norm: budget.norm,
+            epsilon: budget.per_dim,
+            alpha: params.alpha.unwrap_or(catalogue::DEFAULT_ALPHA) as f32,
+            iterations: params.iterations.unwrap_or(1) as usize,
+            init_scale: params.init_scale.unwrap_or(0.0) as f32,
+            decay: params.decay.unwrap_or(0.0) as f32,
+            eot_samples: params.eot_samples.unwrap_or(1) as usize,
+            diversity_prob: params.diversity_prob.unwrap_or(0.0) as f32,
+            resize_rate: params.resize_rate.unwrap_or(1.0) as f32,
+            divergence: params.divergence.as_deref().and_then(Divergence::parse).unwrap_or(Divergence::Bhattacharyya),
+            scale: budget.scale,
+            obs_low: bounds.low,
+            obs_high: bounds.high,
+            seed,
+        };
+        let parameters = ResolvedParameters {
+            epsilon: budget.epsilon,
+            norm: budget.norm_name,
+            budget_space: budget.budget_space,
+            obs_low: bounds.given_low,
+            obs_high: bounds.given_high,
+            seed,
+            alpha: params.alpha,
+            iterations: params.iterations,
+            init_scale: params.init_scale,
+            decay: params.decay,
+            eot_samples: params.eot_samples,
+            diversity_prob: params.diversity_prob,
+            resize_rate: params.resize_rate,
+            divergence: params.divergence,
+            js_samples,
+            backend: backend_name.clone(),
+        };
+        Ok(ResolvedRequest {
+            config,
+            parameters,
+            observations,
+            rows,
+            js_samples: js_samples as usize,
+            backend: if backend_name == "candle" { Backend::Candle } else { Backend::Fused },
+            include_actions: self.include_actions.unwrap_or(false),
+        })
+    }
+
+    /// Parameters the attack does not take are an error, not silently ignored.
+    fn check_applies(&self, kind: AttackKind, takes: Takes) -> Result<()> {
+        let given: [(&str, bool, bool); 8] = [
+            (catalogue::ALPHA.name, self.alpha.is_some(), takes.iterative),
+            (catalogue::ITERATIONS.name, self.iterations.is_some(), takes.iterative),
+            (catalogue::INIT_SCALE.name, self.init_scale.is_some(), takes.init_scale),
+            (catalogue::DECAY.name, self.decay.is_some(), takes.decay.is_some()),
+            (catalogue::EOT_SAMPLES.name, self.eot_samples.is_some(), takes.eot_samples),
+            (catalogue::DIVERSITY_PROB.name, self.diversity_prob.is_some(), takes.diversity),
+            (catalogue::RESIZE_RATE.name, self.resize_rate.is_some(), takes.diversity),
+            (catalogue::DIVERGENCE.name, self.divergence.is_some(), takes.divergence),
         ];
-        for (name, present) in given {
-            if present && param(name).is_none() {
-                let takes: Vec<&str> = spec.parameters.iter().map(|p| p.name).collect();
+        for (name, present, taken) in given {
+            if present && !taken {
+                let takes: Vec<&str> = catalogue::spec(kind).parameters.iter().map(|p| p.name).collect();
                 return Err(Error::invalid(name, format!("does not apply to attack `{}` (it takes: {})", kind.name(), takes.join(", "))));
             }
         }
+        Ok(())
+    }
 
+    /// Norm, budget space and ε (one, or one per dimension for linf).
+    fn resolve_budget(&self, model: &PolicyModel) -> Result<Budget> {
         let d = model.obs_dim();
-        let observations = validate_batch("observations", &self.observations, model, limits)?;
-        let rows = self.observations.len();
-
-        let common = catalogue::common_parameters();
-        let cp = |name: &str| common.iter().find(|p| p.name == name).unwrap().clone();
-        let norm_name = choice(&cp("norm"), &self.norm)?;
+        let norm_name = choice(&catalogue::NORM, &self.norm)?;
         let norm = if norm_name == "l2" { Norm::L2 } else { Norm::Linf };
-        let budget_space = choice(&cp("budget_space"), &self.budget_space)?;
-        let eps_spec = cp("epsilon");
+        let budget_space = choice(&catalogue::BUDGET_SPACE, &self.budget_space)?;
+        let eps_spec = catalogue::EPSILON;
         let epsilon = self.epsilon.clone().unwrap_or(NumberOrVec::Scalar(catalogue::DEFAULT_EPSILON));
-        let eps_vec: Vec<f32> = match &epsilon {
+        let per_dim: Vec<f32> = match &epsilon {
             NumberOrVec::Scalar(e) => {
                 check_range(&eps_spec, *e)?;
                 vec![*e as f32; d]
@@ -377,18 +475,23 @@ impl AttackRequest {
             }
         };
         let scale = if budget_space == "normalized" { model.obs_scale() } else { vec![1.0; d] };
-        let obs_low = resolve_bound("obs_low", &self.obs_low, d)?;
-        let obs_high = resolve_bound("obs_high", &self.obs_high, d)?;
+        Ok(Budget { norm_name, norm, budget_space, epsilon, per_dim, scale })
+    }
+
+    /// obs_low / obs_high: each in the f32 range, low ≤ high, and every observation inside them.
+    fn resolve_bounds(&self, d: usize, observations: &[f32]) -> Result<Bounds> {
+        let given_low = resolve_bound("obs_low", &self.obs_low, d)?;
+        let given_high = resolve_bound("obs_high", &self.obs_high, d)?;
         let to_vec =
             |b: &Option<Vec<Option<f64>>>, fill: f32| b.as_ref().map(|v| v.iter().map(|x| x.map(|x| x as f32).unwrap_or(fill)).collect::<Vec<f32>>());
-        let low = to_vec(&obs_low, f32::NEG_INFINITY);
-        let high = to_vec(&obs_high, f32::INFINITY);
+        let low = to_vec(&given_low, f32::NEG_INFINITY);
+        let high = to_vec(&given_high, f32::INFINITY);
         if let (Some(l), Some(h)) = (&low, &high) {
             if let Some(i) = (0..d).find(|&i| l[i] > h[i]) {
                 return Err(Error::invalid("obs_low", format!("dimension {i}: obs_low {} > obs_high {}", l[i], h[i])));
             }
         }
-        for r in 0..rows {
+        for r in 0..observations.len() / d.max(1) {
             for i in 0..d {
                 let v = observations[r * d + i];
                 if low.as_ref().is_some_and(|l| v < l[i]) || high.as_ref().is_some_and(|h| v > h[i]) {
@@ -396,106 +499,135 @@ impl AttackRequest {
                 }
             }
         }
+        Ok(Bounds { given_low, given_high, low, high })
+    }
 
-        let number = |name: &str, given: Option<f64>| -> Result<Option<f64>> {
-            match param(name) {
-                None => Ok(None),
-                Some(spec) => {
-                    let v = given.unwrap_or_else(|| spec.default.as_f64().unwrap());
-                    check_range(&spec, v)?;
-                    Ok(Some(v))
-                }
-            }
-        };
-        let integer = |name: &str, given: Option<u64>, cap: Option<u64>| -> Result<Option<u64>> {
-            match param(name) {
-                None => Ok(None),
-                Some(spec) => {
-                    let v = given.unwrap_or_else(|| spec.default.as_u64().unwrap());
-                    check_range(&spec, v as f64)?;
-                    if let Some(cap) = cap {
-                        if v > cap {
-                            return Err(Error::LimitExceeded { field: name.into(), message: format!("{v} exceeds the limit of {cap}") });
-                        }
-                    }
-                    Ok(Some(v))
-                }
-            }
-        };
-        let alpha = number("alpha", self.alpha)?;
-        let iterations = integer("iterations", self.iterations, Some(limits.max_iterations))?;
-        let init_scale = number("init_scale", self.init_scale)?;
-        let decay = number("decay", self.decay)?;
-        let eot_samples = integer("eot_samples", self.eot_samples, None)?;
-        let diversity_prob = number("diversity_prob", self.diversity_prob)?;
-        let resize_rate = number("resize_rate", self.resize_rate)?;
-        let divergence = match param("divergence") {
-            None => None,
-            Some(spec) => Some(choice(&spec, &self.divergence)?),
-        };
+    /// The attack's own parameters against the catalogue's ranges and the iteration limit.
+    fn resolve_parameters(&self, takes: Takes, model: &PolicyModel, limits: &Limits) -> Result<Parameters> {
+        let alpha = number(takes.iterative, &catalogue::ALPHA, self.alpha, catalogue::DEFAULT_ALPHA)?;
+        let iterations =
+            integer(takes.iterative, &catalogue::ITERATIONS, self.iterations, catalogue::DEFAULT_ITERATIONS, Some(limits.max_iterations))?;
+        let init_scale = number(takes.init_scale, &catalogue::INIT_SCALE, self.init_scale, catalogue::DEFAULT_INIT_SCALE)?;
+        let decay = number(takes.decay.is_some(), &catalogue::DECAY, self.decay, takes.decay.unwrap_or_default())?;
+        let eot_samples = integer(takes.eot_samples, &catalogue::EOT_SAMPLES, self.eot_samples, catalogue::DEFAULT_EOT_SAMPLES, None)?;
+        let diversity_prob = number(takes.diversity, &catalogue::DIVERSITY_PROB, self.diversity_prob, catalogue::DEFAULT_DIVERSITY_PROB)?;
+        let resize_rate = number(takes.diversity, &catalogue::RESIZE_RATE, self.resize_rate, catalogue::DEFAULT_RESIZE_RATE)?;
+        let divergence = if takes.divergence { Some(choice(&catalogue::DIVERGENCE, &self.divergence)?) } else { None };
         if divergence.as_deref() == Some("wasserstein") && model.kind() == DistKind::Categorical {
             return Err(Error::invalid("divergence", "wasserstein needs a metric on actions; for a categorical policy use bhattacharyya, kl or js"));
         }
-        let opts = catalogue::request_options();
-        let op = |name: &str| opts.iter().find(|p| p.name == name).unwrap().clone();
-        let js_spec = op("js_samples");
-        let js_samples = self.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
-        check_range(&js_spec, js_samples as f64)?;
-        let backend_name = choice(&op("backend"), &self.backend)?;
+        Ok(Parameters { alpha, iterations, init_scale, decay, eot_samples, diversity_prob, resize_rate, divergence })
+    }
+}
 
-        let work = rows as u64 * iterations.unwrap_or(1) * eot_samples.unwrap_or(1);
-        if work > limits.max_work {
-            return Err(Error::LimitExceeded {
-                field: "observations".into(),
-                message: format!("rows × iterations × eot_samples = {work} exceeds the limit of {} per request", limits.max_work),
-            });
-        }
-        let seed = self.seed.unwrap_or(0);
+/// rows × iterations × eot_samples against the work limit.
+fn check_work(rows: usize, params: &Parameters, limits: &Limits) -> Result<()> {
+    let work = rows as u64 * params.iterations.unwrap_or(1) * params.eot_samples.unwrap_or(1);
+    if work > limits.max_work {
+        return Err(Error::LimitExceeded {
+            field: "observations".into(),
+            message: format!("rows × iterations × eot_samples = {work} exceeds the limit of {} per request", limits.max_work),
+        });
+    }
+    Ok(())
+}
+
+/// Builds an [`AttackConfig`] in code, for callers without a request (the racecar trainer's
+/// adversarial training): it starts from what a request naming only the attack resolves to, and
+/// [`AttackConfigBuilder::build`] checks the values by the same rules as a request.
+#[derive(Clone, Debug)]
+pub struct AttackConfigBuilder {
+    config: AttackConfig,
+    epsilon: f64,
+    alpha: f64,
+    iterations: u64,
+}
+
+impl AttackConfig {
+    /// A builder for `kind` on observations of `obs_dim` dimensions: linf, ε = 0.1 in raw units,
+    /// the catalogue's defaults for the parameters `kind` takes, no bounds, seed 0.
+    pub fn builder(kind: AttackKind, obs_dim: usize) -> AttackConfigBuilder {
+        let takes = Takes::of(kind);
+        let given = |taken: bool, default: f64, otherwise: f64| (if taken { default } else { otherwise }) as f32;
         let config = AttackConfig {
             kind,
-            norm,
-            epsilon: eps_vec,
-            alpha: alpha.unwrap_or(catalogue::DEFAULT_ALPHA) as f32,
-            iterations: iterations.unwrap_or(1) as usize,
-            init_scale: init_scale.unwrap_or(0.0) as f32,
-            decay: decay.unwrap_or(0.0) as f32,
-            eot_samples: eot_samples.unwrap_or(1) as usize,
-            diversity_prob: diversity_prob.unwrap_or(0.0) as f32,
-            resize_rate: resize_rate.unwrap_or(1.0) as f32,
-            divergence: divergence.as_deref().and_then(Divergence::parse).unwrap_or(Divergence::Bhattacharyya),
-            scale,
-            obs_low: low,
-            obs_high: high,
-            seed,
+            norm: Norm::Linf,
+            epsilon: Vec::new(),
+            alpha: 0.0,
+            iterations: 0,
+            init_scale: given(takes.init_scale, catalogue::DEFAULT_INIT_SCALE, 0.0),
+            decay: takes.decay.unwrap_or(0.0) as f32,
+            eot_samples: if takes.eot_samples { catalogue::DEFAULT_EOT_SAMPLES as usize } else { 1 },
+            diversity_prob: given(takes.diversity, catalogue::DEFAULT_DIVERSITY_PROB, 0.0),
+            resize_rate: given(takes.diversity, catalogue::DEFAULT_RESIZE_RATE, 1.0),
+            divergence: Divergence::Bhattacharyya,
+            scale: vec![1.0; obs_dim],
+            obs_low: None,
+            obs_high: None,
+            seed: 0,
         };
-        let parameters = ResolvedParameters {
-            epsilon,
-            norm: norm_name,
-            budget_space,
-            obs_low,
-            obs_high,
-            seed,
-            alpha,
-            iterations,
-            init_scale,
-            decay,
-            eot_samples,
-            diversity_prob,
-            resize_rate,
-            divergence,
-            js_samples,
-            backend: backend_name.clone(),
-        };
-        Ok(ResolvedRequest {
-            config,
-            parameters,
-            observations,
-            rows,
-            js_samples: js_samples as usize,
-            backend: if backend_name == "candle" { Backend::Candle } else { Backend::Fused },
-            include_actions: self.include_actions.unwrap_or(false),
-        })
+        let iterations = if takes.iterative { catalogue::DEFAULT_ITERATIONS } else { 1 };
+        AttackConfigBuilder { config, epsilon: catalogue::DEFAULT_EPSILON, alpha: catalogue::DEFAULT_ALPHA, iterations }
     }
+}
+
+impl AttackConfigBuilder {
+    /// One budget ε for every dimension, in budget units.
+    pub fn epsilon(mut self, epsilon: f64) -> Self {
+        self.epsilon = epsilon;
+        self
+    }
+
+    /// Iterations of an iterative attack.
+    pub fn iterations(mut self, iterations: u64) -> Self {
+        self.iterations = iterations;
+        self
+    }
+
+    pub fn seed(mut self, seed: u64) -> Self {
+        self.config.seed = seed;
+        self
+    }
+
+    /// Budget units → raw units per dimension (`budget_space: normalized` is the normalizer's
+    /// std, [`PolicyModel::obs_scale`]).
+    pub fn scale(mut self, scale: Vec<f32>) -> Self {
+        self.config.scale = scale;
+        self
+    }
+
+    /// Checks ε, α and the iterations as a request's are checked, and gives the config.
+    pub fn build(self) -> Result<AttackConfig> {
+        let AttackConfigBuilder { mut config, epsilon, alpha, iterations } = self;
+        check_range(&catalogue::EPSILON, epsilon)?;
+        check_range(&catalogue::ALPHA, alpha)?;
+        if config.kind.iterative() {
+            check_range(&catalogue::ITERATIONS, iterations as f64)?;
+        }
+        config.epsilon = vec![epsilon as f32; config.scale.len()];
+        config.alpha = alpha as f32;
+        config.iterations = iterations as usize;
+        Ok(config)
+    }
+}
+
+/// The Monte-Carlo JS diagnostic of a Gaussian policy is work too: rows × js_samples is capped by
+/// the same limit as the attack's own work, here so that the CLI and HTTP refuse the same requests.
+fn check_js_work(model: &PolicyModel, rows: usize, js_samples: u64, limits: &Limits) -> Result<()> {
+    if model.kind() != DistKind::Gaussian {
+        return Ok(());
+    }
+    let work = rows as u64 * js_samples;
+    if work > limits.max_work {
+        return Err(Error::LimitExceeded {
+            field: "js_samples".into(),
+            message: format!(
+                "rows × js_samples = {work} exceeds the limit of {} per request (js_samples 0 skips the Monte-Carlo JS)",
+                limits.max_work
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// Validates a batch of observations against the policy and the row limit; errors name `field[r][i]`.

@@ -69,7 +69,7 @@ impl Proc {
         let mut line = String::new();
         std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
         let addr: SocketAddr = line.trim().strip_prefix("rlattack: listening on http://").unwrap_or_else(|| panic!("{line:?}")).parse().unwrap();
-        Proc { server: TestServer { addr, dir, stop: None, thread: None }, child, tmp }
+        Proc { server: TestServer { addr, dir, local: None }, child, tmp }
     }
 
     /// A `/proc/PID/status` field in kB (VmRSS, VmHWM) or a count (Threads).
@@ -904,7 +904,7 @@ fn replace_if_current_does_not_undo_a_concurrent_change() {
     reg.insert(entry_from_model("p", "upload", b.clone(), b"b").unwrap()).unwrap();
     let stale = entry_from_model("p", "upload", a, b"a").unwrap();
     assert!(!reg.replace_if_current(&seen, stale).unwrap(), "the entry changed: no swap");
-    assert_eq!(reg.get("p").unwrap().policy.model, b, "the newer upload stays");
+    assert_eq!(reg.get("p").unwrap().policy.model(), &b, "the newer upload stays");
     let now = reg.get("p").unwrap();
     assert!(reg.replace_if_current(&now, entry_from_model("p", "upload", b, b"b").unwrap()).unwrap());
     reg.remove("p").unwrap();
