@@ -29,7 +29,8 @@ pub const ACCEL_LIMIT: f64 = 0.875;
 /// Steering lag: the doc suggests ~30 ms; the real servo reaches the command in ~2 steps with
 /// overshoot at step 1, which 20 ms matches better (86% after 1 step, 98% after 2).
 pub const STEER_TAU: f64 = 0.02;
-pub const GRAVITY: f64 = 9.81;
+/// What the accelerometer reads at rest on z (defined with the sensors).
+pub use super::sensors::GRAVITY;
 /// Collision footprint in the agent-origin frame (union of the car's collidable geoms).
 pub const FOOT_X_MIN: f64 = -0.210;
 pub const FOOT_X_MAX: f64 = 0.247;

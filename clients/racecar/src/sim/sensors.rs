@@ -33,6 +33,9 @@ pub const THROTTLE_KNOTS: [f64; 3] = [0.0, 0.5, 1.0];
 
 include!("sensor_fit.rs");
 
+/// Standard gravity, what the accelerometer reads on z at rest (m/s²).
+pub const GRAVITY: f64 = 9.81;
+
 /// Accelerometer z of the reset observation (m/s²).
 pub const ACCEL_Z_AT_RESET: f64 = 9.485;
 
@@ -92,7 +95,7 @@ impl SensorNoise {
     /// The reset observation's offsets: only the settling accelerometer.
     pub fn at_reset(&mut self) {
         self.offset = [0.0; 12];
-        self.offset[2] = ACCEL_Z_AT_RESET - super::car::GRAVITY;
+        self.offset[2] = ACCEL_Z_AT_RESET - GRAVITY;
     }
 
     /// Draws the offsets of the next observation after a step with servo angle `delta` and
