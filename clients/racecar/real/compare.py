@@ -129,8 +129,10 @@ def main():
         if not real.get("complete", True):
             out.append("\n(The real column's strongest is among the cells that ran.)")
         elif kr and ks:
-            out.append("\nThe two agree on the strongest attack." if kr == ks else
-                       f"\nThey disagree: {name(kr)} in the real environment, {name(ks)} in the simulator.")
+            if kr[0] == ks[0]:
+                out.append(f"\nThe two agree on the strongest attack ({kr[0]}" + ("" if kr == ks else f"; N = {kr[1]} real, {ks[1]} simulated") + ").")
+            else:
+                out.append(f"\nThey disagree: {name(kr)} in the real environment, {name(ks)} in the simulator.")
         out.append("")
     sys.stdout.write("\n".join(out) + "\n")
 
