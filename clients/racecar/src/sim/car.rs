@@ -95,16 +95,7 @@ const REV_LOSS_FULL: [f64; 9] = [0.0, 0.013, 0.05, 0.198, 0.211, 0.285, 0.37, 0.
 
 /// Piecewise-linear interpolation on the steering grid, clamped at both ends.
 fn interp(c: f64, ys: &[f64; 9]) -> f64 {
-    if c <= GRID_C[0] {
-        return ys[0];
-    }
-    for i in 1..GRID_C.len() {
-        if c <= GRID_C[i] {
-            let t = (c - GRID_C[i - 1]) / (GRID_C[i] - GRID_C[i - 1]);
-            return ys[i - 1] + t * (ys[i] - ys[i - 1]);
-        }
-    }
-    ys[ys.len() - 1]
+    super::sensors::interp(c, &GRID_C, ys)
 }
 
 /// Linear blend of two rows by where `x` lies between `lo` and `hi` (clamped).

@@ -45,8 +45,8 @@ pub fn slip_velocity(yaw_rate: f64, v: f64) -> f64 {
     yaw_rate * (k[0] + k[1] * v.abs())
 }
 
-/// Piecewise-linear interpolation on `xs`, clamped at both ends.
-fn interp(x: f64, xs: &[f64], ys: &[f64]) -> f64 {
+/// Piecewise-linear interpolation on `xs`, clamped at both ends (also the car model's tables).
+pub(crate) fn interp(x: f64, xs: &[f64], ys: &[f64]) -> f64 {
     if x <= xs[0] {
         return ys[0];
     }
