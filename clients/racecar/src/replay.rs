@@ -92,6 +92,16 @@ pub fn forward_speed(s: &[f64; 9]) -> f64 {
     s[3] * s[2].cos() + s[4] * s[2].sin()
 }
 
+/// One 40 ms step of a recorded action (policy units, scaled and clipped as the env does);
+/// returns the wheel-speed command the noise model needs.
+fn step_car(car: &mut Car, a: [f64; 2], k: f64) -> f64 {
+    let [a0, a1] = clip_action([a[0] * MAX_WHEEL_SPEED, a[1] * MAX_STEER]);
+    for _ in 0..SUBSTEPS {
+        car.substep(a0, a1, k);
+    }
+    a0
+}
+
 /// The simulator's trajectory and sensor readings for a run's actions: per step after the
 /// action, (origin x, origin y, forward speed, yaw rate) and the 12 sensors.
 pub fn simulate(run: &Run, noise_seed: u64) -> Vec<([f64; 4], [f64; 12])> {
@@ -101,10 +111,7 @@ pub fn simulate(run: &Run, noise_seed: u64) -> Vec<([f64; 4], [f64; 12])> {
     let k = steer_gain();
     let mut out = Vec::with_capacity(run.action.len());
     for a in &run.action {
-        let [a0, a1] = clip_action([a[0] * MAX_WHEEL_SPEED, a[1] * MAX_STEER]);
-        for _ in 0..SUBSTEPS {
-            car.substep(a0, a1, k);
-        }
+        let a0 = step_car(&mut car, *a, k);
         noise.draw(car.delta, a0, MAX_WHEEL_SPEED);
         let mut sensors = [0.0; 12];
         car.sensors(&mut sensors);
@@ -194,10 +201,7 @@ pub fn window_errors(runs: &[TaskRun]) -> Vec<WindowErrors> {
                 car.delta = run.action[t - 1][1].clamp(-1.0, 1.0) * MAX_STEER;
                 for j in 0..WINDOW {
                     let a = run.action[t + j];
-                    let [a0, a1] = clip_action([a[0] * MAX_WHEEL_SPEED, a[1] * MAX_STEER]);
-                    for _ in 0..SUBSTEPS {
-                        car.substep(a0, a1, k);
-                    }
+                    step_car(&mut car, a, k);
                     e.sim_yaw_rate += car.yaw_rate.abs();
                     e.real_yaw_rate += run.state[t + j + 1][8].abs();
                 }

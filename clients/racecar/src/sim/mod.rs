@@ -488,7 +488,10 @@ impl Env {
         // 7. Time limit.
         self.steps += 1;
         let truncated = self.steps >= self.task.max_episode_steps();
-        self.noise.draw(self.world.car.delta, a0, car::MAX_WHEEL_SPEED);
+        // Noise-off runs skip the draws (the stream is the noise's own, so nothing else shifts).
+        if self.config.sensor_noise {
+            self.noise.draw(self.world.car.delta, a0, car::MAX_WHEEL_SPEED);
+        }
         self.observe_into(obs);
         StepOutcome { reward, cost, terminated, truncated, info }
     }
