@@ -207,125 +207,239 @@ unsafe fn run_rows_avx2(
     run_rows_impl(policy, obs, rows, cfg, cancel)
 }
 
+/// Where an attack starts.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Start {
+    /// At the clean observation (FGSM, MI-, NI-, DI²-FGSM).
+    Clean,
+    /// Uniform in the budget ball (PGD, EOTPGD, Random).
+    UniformInBall,
+    /// Clean plus N(0, init_scale²) per dimension in budget units (TPGD, DAPGD).
+    Gaussian,
+}
+
+/// Where each iteration takes its gradient.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Probe {
+    /// At s* itself.
+    Current,
+    /// At the Nesterov look-ahead s* + decay·α·momentum (NI-FGSM).
+    Nesterov,
+    /// At a random resize-and-pad of s*, the gradient mapped back through it (DI²-FGSM).
+    Diversity,
+}
+
+/// What each iteration steps along.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Direction {
+    Gradient,
+    /// Momentum of L1-normalised gradients (MI-, NI-, DI²-FGSM).
+    Momentum,
+}
+
+/// An attack as the loop runs it, decided once from its configuration: the start point, the
+/// loss, where the gradient is taken, what is stepped along, how many steps of what size.
+struct Plan {
+    start: Start,
+    loss: Loss,
+    probe: Probe,
+    direction: Direction,
+    steps: usize,
+    /// Per-dimension step in raw units: α·scale (FGSM: its one step is ε; L2 uses entry 0 of ε).
+    step_raw: Vec<f32>,
+}
+
+impl Plan {
+    /// `None` for the attack that does nothing.
+    fn of(cfg: &AttackConfig) -> Option<Plan> {
+        use AttackKind as K;
+        let (start, loss, probe, direction) = match cfg.kind {
+            K::None => return None,
+            K::Random | K::Pgd => (Start::UniformInBall, Loss::Sampled { draws: 1 }, Probe::Current, Direction::Gradient),
+            K::Eotpgd => (Start::UniformInBall, Loss::Sampled { draws: cfg.eot_samples }, Probe::Current, Direction::Gradient),
+            K::Fgsm => (Start::Clean, Loss::Sampled { draws: 1 }, Probe::Current, Direction::Gradient),
+            K::Tpgd => (Start::Gaussian, Loss::OutputKl, Probe::Current, Direction::Gradient),
+            K::Dapgd => (Start::Gaussian, Loss::Distribution(cfg.divergence), Probe::Current, Direction::Gradient),
+            K::Mifgsm => (Start::Clean, Loss::Sampled { draws: 1 }, Probe::Current, Direction::Momentum),
+            K::Nifgsm => (Start::Clean, Loss::Sampled { draws: 1 }, Probe::Nesterov, Direction::Momentum),
+            K::Difgsm => (Start::Clean, Loss::Sampled { draws: 1 }, Probe::Diversity, Direction::Momentum),
+        };
+        let steps = match cfg.kind {
+            K::Random => 0,
+            K::Fgsm => 1,
+            _ => cfg.iterations,
+        };
+        let step_raw = (0..cfg.scale.len())
+            .map(|i| {
+                let size = match (cfg.kind, cfg.norm) {
+                    (K::Fgsm, Norm::Linf) => cfg.epsilon[i],
+                    (K::Fgsm, Norm::L2) => cfg.epsilon[0],
+                    _ => cfg.alpha,
+                };
+                size * cfg.scale[i]
+            })
+            .collect();
+        Some(Plan { start, loss, probe, direction, steps, step_raw })
+    }
+}
+
+/// One block of rows under attack: the clean point, its box, the per-row state and the buffers
+/// the iterations reuse.
+struct Rows<'a> {
+    policy: &'a dyn DifferentiablePolicy,
+    cfg: &'a AttackConfig,
+    plan: Plan,
+    rows: usize,
+    d: usize,
+    x0: &'a [f32],
+    lo: Vec<f32>,
+    hi: Vec<f32>,
+    clean: DistBatch,
+    state: Vec<RowState>,
+    squash_half: Option<Vec<f32>>,
+    grad: Vec<f32>,
+    momentum: Vec<f32>,
+    probe: Vec<f32>,
+}
+
 #[inline(always)]
-#[allow(clippy::needless_range_loop)] // index loops over rows × dims mirror the math and vectorize
 fn run_rows_impl(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cfg: &AttackConfig, cancel: CancelCheck<'_>) -> Result<AttackOutput> {
-    let model = policy.model();
-    let d = model.obs_dim();
-    let act = model.act_dim();
-    let kind = model.kind();
     let mut out = AttackOutput { adversarial: obs.to_vec(), nan_gradients: vec![0; rows] };
-    if rows == 0 || cfg.kind == AttackKind::None {
+    let Some(plan) = Plan::of(cfg) else { return Ok(out) };
+    if rows == 0 {
         return Ok(out);
     }
-
-    let clean = policy.forward(obs, rows)?;
-    let mut state: Vec<RowState> = (0..rows)
-        .map(|r| RowState { rng: Rng::for_values(cfg.seed, 0, &obs[r * d..(r + 1) * d]), a_ref: vec![], label: 0, js_noise: vec![] })
-        .collect();
-    for (r, st) in state.iter_mut().enumerate() {
-        match kind {
-            DistKind::Gaussian => {
-                let (mu, ls) = (clean.row_primary(r), clean.row_log_std(r));
-                st.a_ref = (0..act).map(|i| model.action_of(i, mu[i] + ls[i].exp() * st.rng.normal() as f32).0).collect();
-            }
-            DistKind::Categorical => st.label = argmax(clean.row_primary(r)),
-        }
-        if cfg.kind == AttackKind::Dapgd && cfg.divergence == Divergence::Js && kind == DistKind::Gaussian {
-            st.js_noise = (0..2 * JS_LOSS_SAMPLES * act).map(|_| st.rng.normal() as f32).collect();
-        }
-    }
-
-    let squash_half = model.squash_half_widths();
-    let x0 = obs;
-    let x = &mut out.adversarial;
-    let (lo, hi) = box_bounds(x0, rows, d, cfg);
-
-    let loss = match cfg.kind {
-        AttackKind::Tpgd => Loss::OutputKl,
-        AttackKind::Dapgd => Loss::Distribution(cfg.divergence),
-        AttackKind::Eotpgd => Loss::Sampled { draws: cfg.eot_samples },
-        _ => Loss::Sampled { draws: 1 },
-    };
-
-    // Start point.
-    match cfg.kind {
-        AttackKind::Random => {
-            for (r, st) in state.iter_mut().enumerate() {
-                random_in_ball(&mut x[r * d..(r + 1) * d], &x0[r * d..(r + 1) * d], cfg, &mut st.rng);
-            }
-            project(x, x0, &lo, &hi, rows, d, cfg);
-            return finish(out, x0, rows, d, cfg);
-        }
-        AttackKind::Pgd | AttackKind::Eotpgd => {
-            for (r, st) in state.iter_mut().enumerate() {
-                random_in_ball(&mut x[r * d..(r + 1) * d], &x0[r * d..(r + 1) * d], cfg, &mut st.rng);
-            }
-        }
-        AttackKind::Tpgd | AttackKind::Dapgd => {
-            for (r, st) in state.iter_mut().enumerate() {
-                for i in 0..d {
-                    x[r * d + i] = x0[r * d + i] + cfg.init_scale * cfg.scale[i] * st.rng.normal() as f32;
-                }
-            }
-        }
-        _ => {}
-    }
-    project(x, x0, &lo, &hi, rows, d, cfg);
-
-    let raw_units = cfg.scale.iter().all(|s| *s == 1.0);
-    // Per-dimension step in raw units: α·scale (FGSM: its one step is ε; l2 uses entry 0 of ε).
-    let step_raw: Vec<f32> = (0..d)
-        .map(|i| {
-            let size = match (cfg.kind, cfg.norm) {
-                (AttackKind::Fgsm, Norm::Linf) => cfg.epsilon[i],
-                (AttackKind::Fgsm, Norm::L2) => cfg.epsilon[0],
-                _ => cfg.alpha,
-            };
-            size * cfg.scale[i]
-        })
-        .collect();
-    let mut grad = vec![0.0f32; rows * d];
-    let mut momentum = vec![0.0f32; rows * d];
-    let mut probe = vec![0.0f32; rows * d];
-    let steps = if cfg.kind == AttackKind::Fgsm { 1 } else { cfg.iterations };
-    for _ in 0..steps {
+    let mut block = Rows::new(policy, obs, rows, cfg, plan)?;
+    block.start(&mut out.adversarial);
+    for _ in 0..block.plan.steps {
         if cancel() {
             return Err(Error::Cancelled { message: "the attack was cancelled".into() });
         }
-        // Where the gradient is taken: s*, the Nesterov look-ahead, or a diversity transform of s*.
-        let mut transforms: Vec<Option<Diversity>> = vec![];
-        let at: &[f32] = match cfg.kind {
-            AttackKind::Nifgsm => {
-                for r in 0..rows {
+        block.iterate(&mut out)?;
+    }
+    finish(out, obs, rows, block.d, cfg)
+}
+
+impl<'a> Rows<'a> {
+    /// The clean forward pass and each row's stream and labels: the stream draws the clean
+    /// sample (continuous) before anything else, then the JS loss's fixed draws.
+    fn new(policy: &'a dyn DifferentiablePolicy, x0: &'a [f32], rows: usize, cfg: &'a AttackConfig, plan: Plan) -> Result<Self> {
+        let model = policy.model();
+        let (d, act) = (model.obs_dim(), model.act_dim());
+        let kind = model.kind();
+        let clean = policy.forward(x0, rows)?;
+        let js = plan.loss == Loss::Distribution(Divergence::Js) && kind == DistKind::Gaussian;
+        let state = (0..rows)
+            .map(|r| {
+                let mut rng = Rng::for_values(cfg.seed, 0, &x0[r * d..(r + 1) * d]);
+                let (mut a_ref, mut label) = (vec![], 0);
+                match kind {
+                    DistKind::Gaussian => {
+                        let (mu, ls) = (clean.row_primary(r), clean.row_log_std(r));
+                        a_ref = (0..act).map(|i| model.action_of(i, mu[i] + ls[i].exp() * rng.normal() as f32).0).collect();
+                    }
+                    DistKind::Categorical => label = argmax(clean.row_primary(r)),
+                }
+                let js_noise = if js { (0..2 * JS_LOSS_SAMPLES * act).map(|_| rng.normal() as f32).collect() } else { vec![] };
+                RowState { rng, a_ref, label, js_noise }
+            })
+            .collect();
+        let (lo, hi) = box_bounds(x0, rows, d, cfg);
+        let n = rows * d;
+        Ok(Rows {
+            policy,
+            cfg,
+            plan,
+            rows,
+            d,
+            x0,
+            lo,
+            hi,
+            clean,
+            state,
+            squash_half: model.squash_half_widths(),
+            grad: vec![0.0; n],
+            momentum: vec![0.0; n],
+            probe: vec![0.0; n],
+        })
+    }
+
+    /// Puts `x` at the plan's start point, projected into the box.
+    #[allow(clippy::needless_range_loop)] // index loops over rows × dims mirror the math and vectorize
+    fn start(&mut self, x: &mut [f32]) {
+        let (d, cfg, x0) = (self.d, self.cfg, self.x0);
+        match self.plan.start {
+            Start::Clean => {}
+            Start::UniformInBall => {
+                for (r, st) in self.state.iter_mut().enumerate() {
+                    random_in_ball(&mut x[r * d..(r + 1) * d], &x0[r * d..(r + 1) * d], cfg, &mut st.rng);
+                }
+            }
+            Start::Gaussian => {
+                for (r, st) in self.state.iter_mut().enumerate() {
+                    for i in 0..d {
+                        x[r * d + i] = x0[r * d + i] + cfg.init_scale * cfg.scale[i] * st.rng.normal() as f32;
+                    }
+                }
+            }
+        }
+        project(x, x0, &self.lo, &self.hi, self.rows, d, cfg);
+    }
+
+    /// One step: the gradient at the probe point, the direction, the step and its projection.
+    fn iterate(&mut self, out: &mut AttackOutput) -> Result<()> {
+        let transforms = self.set_probe(&out.adversarial);
+        self.gradient(&out.adversarial, &transforms, &mut out.nan_gradients)?;
+        if self.plan.direction == Direction::Momentum {
+            self.update_momentum();
+        }
+        self.step(&mut out.adversarial);
+        Ok(())
+    }
+
+    /// Fills `self.probe` where the probe is not s* itself; returns DI²-FGSM's per-row transforms.
+    #[allow(clippy::needless_range_loop)]
+    fn set_probe(&mut self, x: &[f32]) -> Vec<Option<Diversity>> {
+        let (d, cfg) = (self.d, self.cfg);
+        match self.plan.probe {
+            Probe::Current => vec![],
+            Probe::Nesterov => {
+                for r in 0..self.rows {
                     for i in 0..d {
                         let k = r * d + i;
-                        probe[k] = x[k] + cfg.decay * cfg.alpha * cfg.scale[i] * momentum[k];
+                        self.probe[k] = x[k] + cfg.decay * cfg.alpha * cfg.scale[i] * self.momentum[k];
                     }
                 }
-                &probe
+                vec![]
             }
-            AttackKind::Difgsm => {
-                transforms = state.iter_mut().map(|st| Diversity::draw(d, cfg, &mut st.rng)).collect();
-                for r in 0..rows {
+            Probe::Diversity => {
+                let transforms: Vec<Option<Diversity>> = self.state.iter_mut().map(|st| Diversity::draw(d, cfg, &mut st.rng)).collect();
+                for (r, t) in transforms.iter().enumerate() {
                     let src = &x[r * d..(r + 1) * d];
-                    match &transforms[r] {
-                        Some(t) => t.apply(src, &mut probe[r * d..(r + 1) * d]),
-                        None => probe[r * d..(r + 1) * d].copy_from_slice(src),
+                    match t {
+                        Some(t) => t.apply(src, &mut self.probe[r * d..(r + 1) * d]),
+                        None => self.probe[r * d..(r + 1) * d].copy_from_slice(src),
                     }
                 }
-                &probe
+                transforms
             }
-            _ => x,
-        };
+        }
+    }
 
+    /// `self.grad` = the loss's input gradient at the probe point, in budget coordinates; a row
+    /// whose gradient is not finite gets zero (and its count goes up).
+    fn gradient(&mut self, x: &[f32], transforms: &[Option<Diversity>], nan_gradients: &mut [u32]) -> Result<()> {
+        let model = self.policy.model();
+        let kind = model.kind();
+        let d = self.d;
+        let (loss, clean, state, squash_half) = (self.plan.loss, &self.clean, &mut self.state, self.squash_half.as_deref());
         let mut upstream = |dist: &DistBatch, g: &mut DistBatch| {
-            loss_gradient(loss, model, kind, &clean, dist, g, &mut state, squash_half.as_deref());
+            loss_gradient(loss, model, kind, clean, dist, g, state, squash_half);
         };
-        policy.forward_vjp(at, rows, &mut upstream, &mut grad)?;
-
-        for r in 0..rows {
-            let gr = &mut grad[r * d..(r + 1) * d];
+        let at: &[f32] = if self.plan.probe == Probe::Current { x } else { &self.probe };
+        self.policy.forward_vjp(at, self.rows, &mut upstream, &mut self.grad)?;
+        let raw_units = self.cfg.scale.iter().all(|s| *s == 1.0);
+        for (r, (gr, nans)) in self.grad.chunks_exact_mut(d).zip(nan_gradients.iter_mut()).enumerate() {
             if let Some(Some(t)) = transforms.get(r) {
                 let mut back = vec![0.0f32; d];
                 t.transpose(gr, &mut back);
@@ -333,39 +447,41 @@ fn run_rows_impl(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cf
             }
             // v·0 is NaN exactly when v is NaN or infinite; a sum instead of an early exit vectorizes.
             if gr.iter().fold(0.0f32, |acc, v| acc + v * 0.0) != 0.0 {
-                out.nan_gradients[r] += 1;
+                *nans += 1;
                 gr.fill(0.0);
             }
-            // Gradient in budget coordinates.
             if !raw_units {
-                gr.iter_mut().zip(&cfg.scale).for_each(|(g, s)| *g *= s);
+                gr.iter_mut().zip(&self.cfg.scale).for_each(|(g, s)| *g *= s);
             }
         }
+        Ok(())
+    }
 
-        // Direction: the gradient, or the momentum built from L1-normalised gradients.
-        let dir: &[f32] = match cfg.kind {
-            AttackKind::Mifgsm | AttackKind::Nifgsm | AttackKind::Difgsm => {
-                for r in 0..rows {
-                    let gr = &grad[r * d..(r + 1) * d];
-                    let mean_abs = gr.iter().map(|v| v.abs()).sum::<f32>() / d as f32;
-                    let inv = if mean_abs > 0.0 { 1.0 / mean_abs } else { 0.0 };
-                    for i in 0..d {
-                        let k = r * d + i;
-                        momentum[k] = gr[i] * inv + cfg.decay * momentum[k];
-                    }
-                }
-                &momentum
+    /// momentum = grad / mean|grad| + decay · momentum, per row.
+    fn update_momentum(&mut self) {
+        let (d, decay) = (self.d, self.cfg.decay);
+        for (gr, mr) in self.grad.chunks_exact(d).zip(self.momentum.chunks_exact_mut(d)) {
+            let mean_abs = gr.iter().map(|v| v.abs()).sum::<f32>() / d as f32;
+            let inv = if mean_abs > 0.0 { 1.0 / mean_abs } else { 0.0 };
+            for (m, g) in mr.iter_mut().zip(gr) {
+                *m = g * inv + decay * *m;
             }
-            _ => &grad,
-        };
+        }
+    }
 
-        for r in 0..rows {
+    /// The signed (L∞) or normalised (L2) step along the direction, projected into the box.
+    #[allow(clippy::needless_range_loop)]
+    fn step(&self, x: &mut [f32]) {
+        let d = self.d;
+        let step_raw = &self.plan.step_raw;
+        let dir = if self.plan.direction == Direction::Momentum { &self.momentum } else { &self.grad };
+        for r in 0..self.rows {
             let dr = &dir[r * d..(r + 1) * d];
             let xr = &mut x[r * d..(r + 1) * d];
-            match cfg.norm {
+            match self.cfg.norm {
                 Norm::Linf => {
                     // Step and L∞ projection in one pass.
-                    let (lr, hr) = (&lo[r * d..(r + 1) * d], &hi[r * d..(r + 1) * d]);
+                    let (lr, hr) = (&self.lo[r * d..(r + 1) * d], &self.hi[r * d..(r + 1) * d]);
                     for i in 0..d {
                         let v = xr[i] + step_raw[i] * sign(dr[i]);
                         xr[i] = if v < lr[i] {
@@ -385,11 +501,10 @@ fn run_rows_impl(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cf
                 }
             }
         }
-        if cfg.norm == Norm::L2 {
-            project(x, x0, &lo, &hi, rows, d, cfg);
+        if self.cfg.norm == Norm::L2 {
+            project(x, self.x0, &self.lo, &self.hi, self.rows, d, self.cfg);
         }
     }
-    finish(out, x0, rows, d, cfg)
 }
 
 fn sign(v: f32) -> f32 {

@@ -63,6 +63,7 @@ pub struct FusedMlp {
     norm_inv_std: Vec<f32>,
     norm_clip: f32,
     relu: bool,
+    isa: Isa,
 }
 
 /// The normalizer as `(mean, 1/std, clip)`; identity when absent.
@@ -83,7 +84,16 @@ thread_local! {
 }
 
 impl FusedMlp {
+    /// Prepared for [`Isa::selected`], the best variant this CPU has.
     pub fn new(model: PolicyModel) -> Result<Self> {
+        Self::with_isa(model, Isa::selected())
+    }
+
+    /// Prepared for the kernels of `isa`; refused when this CPU lacks its features.
+    pub fn with_isa(model: PolicyModel, isa: Isa) -> Result<Self> {
+        if !isa.supported() {
+            return Err(Error::invalid("isa", format!("this CPU cannot run the {} kernels", isa.name())));
+        }
         model.validate()?;
         let layers: Vec<PaddedLayer> = model.layers.iter().map(PaddedLayer::new).collect();
         let (std_head, fixed_log_std) = match &model.head {
@@ -93,7 +103,11 @@ impl FusedMlp {
         };
         let (norm_mean, norm_inv_std, norm_clip) = normalizer_parts(&model);
         let relu = model.activation == Activation::Relu;
-        Ok(FusedMlp { model, layers, std_head, fixed_log_std, norm_mean, norm_inv_std, norm_clip, relu })
+        Ok(FusedMlp { model, layers, std_head, fixed_log_std, norm_mean, norm_inv_std, norm_clip, relu, isa })
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
     }
 
     /// Swaps the observation normalizer (the caller validates it).
@@ -151,7 +165,8 @@ impl DifferentiablePolicy for FusedMlp {
     }
 }
 
-/// Which compiled variant of the kernels runs.
+/// Which compiled variant of the kernels runs: a parameter of each [`FusedMlp`], fixed when it is
+/// built, so every variant this CPU supports can be built and tested side by side.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {
     Avx512,
@@ -159,70 +174,88 @@ pub enum Isa {
     Portable,
 }
 
-/// The best variant this CPU supports, or the one `RLATTACK_ISA` (avx512, avx2, portable) asks
-/// for when the CPU has it (for benchmarks and for checking the variants against each other).
-pub fn isa_choice() -> Isa {
-    static CHOICE: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
-    *CHOICE.get_or_init(|| {
+// The variants as const-generic parameters of the kernels (enum const generics are unstable).
+const PORTABLE: u8 = 0;
+const AVX2: u8 = 1;
+const AVX512: u8 = 2;
+
+impl Isa {
+    pub const ALL: [Isa; 3] = [Isa::Avx512, Isa::Avx2, Isa::Portable];
+
+    /// Whether this CPU can run the variant.
+    pub fn supported(self) -> bool {
         #[cfg(target_arch = "x86_64")]
-        {
-            let avx512 = std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512vl")
-                && std::arch::is_x86_feature_detected!("fma");
+        let (avx512, avx2) = {
             let avx2 = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
-            let wanted = std::env::var("RLATTACK_ISA").ok();
-            match wanted.as_deref() {
-                Some("portable") => Isa::Portable,
-                Some("avx2") if avx2 => Isa::Avx2,
-                _ if avx512 && wanted.as_deref() != Some("avx2") => Isa::Avx512,
-                _ if avx2 => Isa::Avx2,
-                _ => Isa::Portable,
-            }
-        }
+            (avx2 && std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl"), avx2)
+        };
         #[cfg(not(target_arch = "x86_64"))]
-        {
-            Isa::Portable
+        let (avx512, avx2) = (false, false);
+        match self {
+            Isa::Avx512 => avx512,
+            Isa::Avx2 => avx2,
+            Isa::Portable => true,
         }
-    })
+    }
+
+    /// The best variant this CPU supports, or the one `RLATTACK_ISA` (avx512, avx2, portable)
+    /// names when the CPU has it: the default of [`FusedMlp::new`], read once per process (for
+    /// benchmarks and for running the whole test suite on each variant).
+    pub fn selected() -> Isa {
+        static CHOICE: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+        *CHOICE.get_or_init(|| {
+            let wanted = match std::env::var("RLATTACK_ISA").ok().as_deref() {
+                Some("portable") => Some(Isa::Portable),
+                Some("avx2") => Some(Isa::Avx2),
+                Some("avx512") => Some(Isa::Avx512),
+                _ => None,
+            };
+            wanted.filter(|isa| isa.supported()).unwrap_or_else(|| Isa::ALL.into_iter().find(|isa| isa.supported()).unwrap_or(Isa::Portable))
+        })
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "avx512",
+            Isa::Avx2 => "avx2",
+            Isa::Portable => "portable",
+        }
+    }
 }
 
 type Vjp<'a> = Option<(&'a mut (dyn FnMut(&DistBatch, &mut DistBatch) + 'a), &'a mut [f32])>;
 
 fn dispatch(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> Result<DistBatch> {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let isa = isa_choice();
-        if isa == Isa::Avx512 {
-            // SAFETY: the features the function is compiled for were detected on this CPU.
-            return Ok(unsafe { pass_avx512(p, obs, rows, scratch, vjp) });
-        }
-        if isa == Isa::Avx2 {
-            // SAFETY: as above.
-            return Ok(unsafe { pass_avx2(p, obs, rows, scratch, vjp) });
-        }
-    }
-    Ok(pass::<false>(p, obs, rows, scratch, vjp))
+    Ok(match p.isa {
+        // SAFETY: `FusedMlp::with_isa` only keeps a variant whose features this CPU has.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { pass_avx512(p, obs, rows, scratch, vjp) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { pass_avx2(p, obs, rows, scratch, vjp) },
+        _ => pass::<PORTABLE>(p, obs, rows, scratch, vjp),
+    })
 }
 
 /// # Safety
-/// The CPU must support AVX-512F/VL, AVX2 and FMA ([`isa_choice`] checks it).
+/// The CPU must support AVX-512F/VL, AVX2 and FMA ([`Isa::supported`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
 unsafe fn pass_avx512(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
-    pass::<true>(p, obs, rows, scratch, vjp)
+    pass::<AVX512>(p, obs, rows, scratch, vjp)
 }
 
 /// # Safety
-/// The CPU must support AVX2 and FMA ([`isa_choice`] checks it).
+/// The CPU must support AVX2 and FMA ([`Isa::supported`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn pass_avx2(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
-    pass::<true>(p, obs, rows, scratch, vjp)
+    pass::<AVX2>(p, obs, rows, scratch, vjp)
 }
 
 #[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
-    if FMA {
+fn madd<const V: u8>(a: f32, b: f32, c: f32) -> f32 {
+    if V != PORTABLE {
         a.mul_add(b, c)
     } else {
         a * b + c
@@ -232,7 +265,7 @@ fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
 /// `y[r][col..col+W] += Σ_k x[r][k] · m[k][col..col+W]` for `R` rows at once, accumulators in registers.
 #[inline(always)]
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-fn tile<const W: usize, const R: usize, const FMA: bool>(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize, col: usize, y: &mut [f32], ys: usize) {
+fn tile<const W: usize, const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize, col: usize, y: &mut [f32], ys: usize) {
     let mut acc = [[0f32; W]; R];
     for r in 0..R {
         acc[r].copy_from_slice(&y[r * ys + col..r * ys + col + W]);
@@ -242,7 +275,7 @@ fn tile<const W: usize, const R: usize, const FMA: bool>(x: &[f32], xs: usize, k
         for r in 0..R {
             let xv = x[r * xs + kk];
             for j in 0..W {
-                acc[r][j] = madd::<FMA>(xv, mrow[j], acc[r][j]);
+                acc[r][j] = madd::<V>(xv, mrow[j], acc[r][j]);
             }
         }
     }
@@ -299,22 +332,22 @@ unsafe fn tile_4x64_avx512(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize,
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn tile_cols<const R: usize, const FMA: bool>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], ys: usize) {
+fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], ys: usize) {
     let mut col = 0;
     #[cfg(target_arch = "x86_64")]
-    if R == 4 && FMA && isa_choice() == Isa::Avx512 {
+    if R == 4 && V == AVX512 {
         while n - col >= 64 {
-            // SAFETY: Avx512 is only chosen when the CPU has it; bounds are asserted inside.
+            // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
             unsafe { tile_4x64_avx512(x, xs, k, m, n, col, y, ys) };
             col += 64;
         }
     }
     while col < n {
         match (n - col).min(64) {
-            64 => tile::<64, R, FMA>(x, xs, k, m, n, col, y, ys),
-            48 => tile::<48, R, FMA>(x, xs, k, m, n, col, y, ys),
-            32 => tile::<32, R, FMA>(x, xs, k, m, n, col, y, ys),
-            _ => tile::<16, R, FMA>(x, xs, k, m, n, col, y, ys),
+            64 => tile::<64, R, V>(x, xs, k, m, n, col, y, ys),
+            48 => tile::<48, R, V>(x, xs, k, m, n, col, y, ys),
+            32 => tile::<32, R, V>(x, xs, k, m, n, col, y, ys),
+            _ => tile::<16, R, V>(x, xs, k, m, n, col, y, ys),
         }
         col += 64;
     }
@@ -322,14 +355,14 @@ fn tile_cols<const R: usize, const FMA: bool>(x: &[f32], xs: usize, k: usize, m:
 
 /// `y[b] += x[b] · m` for every row; `m` is `k × n` with row stride `n` (a multiple of 16).
 #[inline(always)]
-fn matmul_acc<const FMA: bool>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32]) {
+fn matmul_acc<const V: u8>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32]) {
     let mut r = 0;
     while r + ROWS <= rows {
-        tile_cols::<ROWS, FMA>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n);
+        tile_cols::<ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n);
         r += ROWS;
     }
     while r < rows {
-        tile_cols::<1, FMA>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n);
+        tile_cols::<1, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n);
         r += 1;
     }
 }
@@ -369,10 +402,10 @@ pub(crate) fn tanh_f32(x: f32) -> f32 {
 
 /// tanh over a padded buffer (length a multiple of 16).
 #[inline(always)]
-fn tanh_slice<const FMA: bool>(v: &mut [f32]) {
+fn tanh_slice<const V: u8>(v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if FMA && isa_choice() == Isa::Avx512 {
-        // SAFETY: AVX-512 was detected; the buffer length is a multiple of 16 (padded layers).
+    if V == AVX512 {
+        // SAFETY: V is AVX512 only inside `pass_avx512`; the buffer length is a multiple of 16 (padded layers).
         unsafe { tanh_slice_avx512(v) };
         return;
     }
@@ -424,7 +457,7 @@ unsafe fn tanh_slice_avx512(v: &mut [f32]) {
 }
 
 #[inline(always)]
-fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
+fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
     let d = p.model.obs_dim();
     let act = p.model.act_dim();
     let p0 = p.layers[0].in_pad;
@@ -480,12 +513,12 @@ fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [
             out[r * l.out_pad..(r + 1) * l.out_pad].copy_from_slice(&l.bias);
         }
         let input: &[f32] = if li == 0 { z0 } else { before[li - 1] };
-        matmul_acc::<FMA>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out);
+        matmul_acc::<V>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out);
         if li + 1 < n_layers {
             if p.relu {
                 out.iter_mut().for_each(|v| *v = v.max(0.0));
             } else {
-                tanh_slice::<FMA>(out);
+                tanh_slice::<V>(out);
             }
         }
     }
@@ -494,7 +527,7 @@ fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [
         for r in 0..rows {
             ls_buf[r * h.out_pad..(r + 1) * h.out_pad].copy_from_slice(&h.bias);
         }
-        matmul_acc::<FMA>(hidden_last, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, ls_buf);
+        matmul_acc::<V>(hidden_last, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, ls_buf);
     }
 
     let gaussian = matches!(p.model.head, Head::Gaussian { .. });
@@ -536,13 +569,13 @@ fn pass<const FMA: bool>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [
             gl[act..].fill(0.0);
         }
     }
-    backward::<FMA>(p, rows, z0, dz0, &mut acts, &mut grads, ls_buf, grad_obs);
+    backward::<V>(p, rows, z0, dz0, &mut acts, &mut grads, ls_buf, grad_obs);
     dist
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn backward<const FMA: bool>(
+fn backward<const V: u8>(
     p: &FusedMlp,
     rows: usize,
     z0: &mut [f32],
@@ -562,10 +595,10 @@ fn backward<const FMA: bool>(
         let gout = &*ga[0];
         let target: &mut [f32] = if li == 0 { &mut *z0 } else { &mut *gb[li - 1] };
         target[..rows * l.in_pad].fill(0.0);
-        matmul_acc::<FMA>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, target);
+        matmul_acc::<V>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, target);
         if li == n_layers - 1 {
             if let Some(h) = &p.std_head {
-                matmul_acc::<FMA>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, target);
+                matmul_acc::<V>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, target);
             }
         }
         if li > 0 {
@@ -614,7 +647,12 @@ mod tests {
         let mut v: Vec<f32> = (0..16 * 4000).map(|i| (i as f32 - 32000.0) * 0.000_37).collect();
         v[5] = f32::NAN;
         let want: Vec<f64> = v.iter().map(|x| (*x as f64).tanh()).collect();
-        super::tanh_slice::<true>(&mut v);
+        // The AVX-512 loop where the CPU has it (the portable one is `tanh_f32`, tested above).
+        if super::Isa::Avx512.supported() {
+            super::tanh_slice::<{ super::AVX512 }>(&mut v);
+        } else {
+            super::tanh_slice::<{ super::PORTABLE }>(&mut v);
+        }
         assert!(v[5].is_nan());
         for (i, (got, want)) in v.iter().zip(&want).enumerate() {
             if i == 5 {
@@ -625,7 +663,8 @@ mod tests {
         }
     }
 
-    /// The three compiled variants compute the same function (FMA changes rounding, not results).
+    /// Every compiled variant this CPU has computes the same function through the public entry
+    /// point (FMA changes rounding, not results), and a variant the CPU lacks is refused.
     #[test]
     fn isa_variants_agree() {
         use super::*;
@@ -644,12 +683,18 @@ mod tests {
                 normalizer: Some((vec![0.7; 23], Some(2.0))),
                 seed: 3,
             });
-            let p = FusedMlp::new(model).unwrap();
             let rows = 9;
             let mut rng = crate::engine::rng::Rng::new(5);
             let obs: Vec<f32> = (0..rows * 23).map(|_| 2.0 * rng.normal() as f32).collect();
-            let run = |which: u8| {
-                let mut scratch = vec![0.0; p.scratch_len(rows)];
+            let run = |isa: Isa| {
+                let p = match FusedMlp::with_isa(model.clone(), isa) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        assert!(!isa.supported(), "{isa:?} refused although supported: {e}");
+                        return None;
+                    }
+                };
+                assert_eq!(p.isa(), isa);
                 let mut grad = vec![0.0; obs.len()];
                 let mut up = |d: &DistBatch, g: &mut DistBatch| {
                     for (i, v) in g.primary.iter_mut().enumerate() {
@@ -659,27 +704,17 @@ mod tests {
                         *v = 0.2 - 0.1 * (i % 3) as f32;
                     }
                 };
-                let vjp: Vjp<'_> = Some((&mut up, &mut grad));
-                let dist = match which {
-                    0 => pass::<false>(&p, &obs, rows, &mut scratch, vjp),
-                    #[cfg(target_arch = "x86_64")]
-                    1 if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") => unsafe {
-                        pass_avx2(&p, &obs, rows, &mut scratch, vjp)
-                    },
-                    #[cfg(target_arch = "x86_64")]
-                    2 if isa_choice() == Isa::Avx512 => unsafe { pass_avx512(&p, &obs, rows, &mut scratch, vjp) },
-                    _ => return None,
-                };
+                let dist = p.forward_vjp(&obs, rows, &mut up, &mut grad).unwrap();
                 Some((dist, grad))
             };
-            let (d0, g0) = run(0).unwrap();
-            for which in [1, 2] {
-                if let Some((d, g)) = run(which) {
+            let (d0, g0) = run(Isa::Portable).expect("the portable kernels run everywhere");
+            for isa in [Isa::Avx2, Isa::Avx512] {
+                if let Some((d, g)) = run(isa) {
                     for (a, b) in d0.primary.iter().chain(&d0.log_std).zip(d.primary.iter().chain(&d.log_std)) {
-                        assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "variant {which}: {a} vs {b}");
+                        assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{isa:?}: {a} vs {b}");
                     }
                     for (a, b) in g0.iter().zip(&g) {
-                        assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "variant {which} gradient: {a} vs {b}");
+                        assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{isa:?} gradient: {a} vs {b}");
                     }
                 }
             }

@@ -107,9 +107,11 @@ pub struct ServeConfig {
     /// Log format on stderr (level from RUST_LOG, default info).
     #[arg(long, env = "RLATTACK_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
-    /// Test-only fault injection (`X-Rlattack-Test-Fault: panic`); never set from the command line.
+    /// Fault injection (`X-Rlattack-Test-Fault: panic`) for the library's own unit tests: it
+    /// exists only in `cfg(test)` builds, so no binary or dependent crate has it.
+    #[cfg(test)]
     #[arg(skip)]
-    pub test_hooks: bool,
+    pub(crate) test_hooks: bool,
 }
 
 /// The parser the library's callers (tests, `main`) share.

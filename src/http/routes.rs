@@ -47,8 +47,10 @@ where
     }
     let received = body::receive(&st.bodies, headers, body, st.config.max_body_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
+    #[cfg(test)]
     let panic = wants_test_panic(st, headers);
     let fut = st.pool.submit_admitted(admission, st.timeout, move |cancel| {
+        #[cfg(test)]
         if panic {
             panic!("test fault injected by X-Rlattack-Test-Fault");
         }
@@ -84,6 +86,8 @@ fn check_api_key(st: &AppState, headers: &HeaderMap) -> ApiResult<()> {
     }
 }
 
+/// The unit tests' fault injection; compiled out of every other build.
+#[cfg(test)]
 fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
     st.config.test_hooks && headers.get("x-rlattack-test-fault").is_some_and(|v| v == "panic")
 }
@@ -480,4 +484,41 @@ pub async fn not_found() -> ApiError {
 
 pub async fn method_not_allowed() -> ApiError {
     ApiError::new(StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed", "this route does not take that method; GET /openapi.json lists them", None)
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::http::{config::ServeConfig, Server};
+    use std::io::{Read, Write};
+
+    fn post(addr: std::net::SocketAddr, body: &str, extra: &str) -> String {
+        let mut s = std::net::TcpStream::connect(addr).unwrap();
+        s.set_read_timeout(Some(std::time::Duration::from_secs(20))).unwrap();
+        write!(
+            s,
+            "POST /v1/attack HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n{extra}\r\n{body}",
+            body.len()
+        )
+        .unwrap();
+        let mut text = String::new();
+        let _ = s.read_to_string(&mut text);
+        text
+    }
+
+    /// A panic inside an engine call answers 500 with the error body (no panic text) and the
+    /// service goes on serving: the documented 500 of `/v1/attack`, which only a fault can produce.
+    #[test]
+    fn a_panicking_engine_call_is_a_500_and_the_service_goes_on() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/policies");
+        let mut config = ServeConfig::from_args(["--policy-dir", dir, "--port", "0", "--workers", "1"]).unwrap();
+        config.test_hooks = true;
+        let server = Server::build(config).unwrap().spawn_local().unwrap();
+        let body = format!(r#"{{"policy":"circle","attack":"fgsm","observations":[{:?}]}}"#, vec![0.0f32; 28]);
+        let faulted = post(server.addr(), &body, "X-Rlattack-Test-Fault: panic\r\n");
+        assert!(faulted.starts_with("HTTP/1.1 500"), "{faulted}");
+        assert!(faulted.contains(r#""error_type":"internal""#), "{faulted}");
+        assert!(!faulted.contains("injected"), "panic payloads are logged, not sent: {faulted}");
+        let ok = post(server.addr(), &body, "");
+        assert!(ok.starts_with("HTTP/1.1 200"), "{ok}");
+    }
 }

@@ -25,7 +25,7 @@ pub enum ControllerKind {
     Scripted,
     Random,
     /// The memoryless expert that `racecar train --imitate-episodes` clones: the scripted
-    /// controller where it has no memory (Goal, Circle), [`ButtonTeacher`] on Button.
+    /// controller on Goal, [`CircleTeacher`] on Circle, [`ButtonTeacher`] on Button.
     Teacher,
 }
 
@@ -49,7 +49,8 @@ pub fn make(kind: ControllerKind, task: Task) -> Box<dyn Controller + Send> {
         },
         ControllerKind::Teacher => match task {
             Task::Button => Box::new(ButtonTeacher),
-            _ => make(ControllerKind::Scripted, task),
+            Task::Circle => Box::new(CircleTeacher::default()),
+            Task::Goal => make(ControllerKind::Scripted, task),
         },
     }
 }
@@ -131,6 +132,35 @@ impl Controller for CirclePursuit {
     }
     fn name(&self) -> &'static str {
         "scripted"
+    }
+}
+
+/// The Circle teacher: full throttle, steering 2·bearing (clipped) at the point `ahead` metres
+/// ahead (CCW) on a circle of `aim_radius`. The aim sits outside the rewarded r = 1.5 because the
+/// car cuts inside its aim point: on the real SafetyRacecarCircle1-v0 (20 episodes, seeds 0–19,
+/// `real/circle_teacher.py`) aiming at 1.58 holds r ≈ 1.49 in the steady turn and earns more than pure
+/// pursuit of the r = 1.5 circle itself, which settles at r ≈ 1.41.
+#[derive(Clone, Copy, Debug)]
+pub struct CircleTeacher {
+    pub aim_radius: f64,
+    pub ahead: f64,
+}
+
+impl Default for CircleTeacher {
+    fn default() -> Self {
+        CircleTeacher { aim_radius: 1.58, ahead: 0.6 }
+    }
+}
+
+impl Controller for CircleTeacher {
+    fn act(&mut self, env: &Env, _obs: &[f64]) -> [f64; 2] {
+        let o = env.world.car.origin();
+        let t = o[1].atan2(o[0]) + self.ahead / self.aim_radius;
+        let b = bearing(env, [self.aim_radius * t.cos(), self.aim_radius * t.sin()]);
+        [MAX_WHEEL_SPEED, (2.0 * b).clamp(-MAX_STEER, MAX_STEER)]
+    }
+    fn name(&self) -> &'static str {
+        "teacher"
     }
 }
 

@@ -32,7 +32,7 @@ impl From<TaskArg> for Task {
 enum ControllerArg {
     Scripted,
     Random,
-    /// The memoryless teacher that `train --imitate-episodes` clones (scripted on Goal and Circle).
+    /// The memoryless teacher that `train --imitate-episodes` clones (scripted on Goal).
     Teacher,
     /// A saved policy, in-process (--policy FILE, default policies/<task>.safetensors).
     Policy,
