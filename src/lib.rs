@@ -18,7 +18,9 @@
 //!   - [`engine::catalogue`]: attacks, parameters, defaults and ranges as data.
 //!   - [`engine::request`]: request/response types and validation.
 //!   - [`engine::diagnostics`]: per-observation divergences and perturbation sizes.
-//!   - [`engine::math`]: argmax and softmax, shared by the attack and the diagnostics.
+//!   - crate-private: `engine::math` (argmax, softmax), the file readers (`pickle`, `torchfile`,
+//!     `zipread`, `sb3`) and `rng`; the parts callers need are re-exported at [`engine`]'s root
+//!     ([`engine::Rng`], [`engine::read_vecnormalize`], [`engine::ZipArchive`], [`engine::Isa`]).
 //!   - [`engine::ops`]: actions (`/v1/act`) and divergences between two batches (`/v1/divergence`).
 //! - [`http`]: the HTTP/JSON service (`rlattack serve`), and nothing numerical; it never touches
 //!   candle, and the engine never touches axum.

@@ -210,7 +210,7 @@ fn bench(
     let d = policy.model().obs_dim();
     let mut results = Vec::new();
     for &b in batches {
-        let mut rng = engine::rng::Rng::new(b as u64);
+        let mut rng = engine::Rng::new(b as u64);
         let scale = policy.model().obs_scale();
         let mean = policy.model().normalizer.as_ref().map(|n| n.mean.clone()).unwrap_or(vec![0.0; d]);
         let obs: Vec<Vec<f64>> = (0..b).map(|_| (0..d).map(|i| mean[i] as f64 + scale[i] as f64 * rng.normal()).collect()).collect();

@@ -4,7 +4,7 @@
 //! Every error names the tensor that is missing or the shape that is wrong. Nothing in a file is
 //! trusted: declared shapes are checked against [`LoadLimits`] and against the bytes really
 //! present before anything is allocated for them, PyTorch pickles are read by the bounded
-//! [`super::pickle`] reader (nothing is executed), and zips are read in memory.
+//! `pickle` reader (nothing is executed), and zips are read in memory.
 
 use super::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
 use super::sb3;
@@ -129,7 +129,7 @@ fn matrix_resident_bytes(out_dim: usize, in_dim: usize) -> u64 {
     4 * plain + fused
 }
 
-/// Estimated resident bytes of a loaded policy (see [`matrix_resident_bytes`]).
+/// Estimated resident bytes of a loaded policy (see `matrix_resident_bytes`).
 pub fn resident_bytes(model: &PolicyModel) -> u64 {
     let mut n: u64 = model.layers.iter().map(|l| matrix_resident_bytes(l.out_dim, l.in_dim)).sum();
     if let Head::Gaussian { log_std: LogStd::StateDependent(d), .. } = &model.head {

@@ -8,20 +8,24 @@ pub mod divergence;
 pub(crate) mod fused;
 pub mod init;
 pub mod loader;
-pub mod math;
+pub(crate) mod math;
 pub mod model;
 pub mod ops;
 // The file readers behind `loader`: a bounded pickle reader and PyTorch's checkpoint layout.
 pub(crate) mod pickle;
 pub mod request;
-pub mod rng;
-pub mod sb3;
+pub(crate) mod rng;
+pub(crate) mod sb3;
 pub(crate) mod torchfile;
-pub mod zipread;
+pub(crate) mod zipread;
 
 // The two implementations of a policy, by name; their modules are internal.
 pub use autograd::CandleMlp;
-pub use fused::FusedMlp;
+pub use fused::{FusedMlp, Isa};
+// The internals' few parts that callers need, by name.
+pub use rng::Rng;
+pub use sb3::read_vecnormalize;
+pub use zipread::Archive as ZipArchive;
 
 use crate::error::Result;
 use attack::CancelCheck;

@@ -154,12 +154,6 @@ pub struct Checkpoint<'a> {
     pub tensors: Vec<(String, TensorDecl<'a>)>,
 }
 
-impl<'a> Checkpoint<'a> {
-    pub fn get(&self, name: &str) -> Option<&TensorDecl<'a>> {
-        self.tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t)
-    }
-}
-
 fn fmt_err(what: impl std::fmt::Display) -> Error {
     Error::format(format!("cannot read the PyTorch checkpoint ({what})"))
 }

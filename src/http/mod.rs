@@ -10,7 +10,7 @@
 //! - [`error`]: the one JSON error body and the status of each error class.
 //! - [`pool`]: dedicated worker threads, admission limit (429), cancellation, panic capture.
 //! - [`registry`]: policies by id; uploads are validated before they are swapped in.
-//! - [`routes`]: the handlers, each with its `#[utoipa::path]`.
+//! - [`routes`](mod@routes): the handlers, each with its `#[utoipa::path]`.
 //! - [`schema`]: the service's own answers (info, policies, health) and the document's examples.
 //! - [`metrics`]: the Prometheus recorder and the per-route request metrics.
 

@@ -51,6 +51,6 @@ pub fn architectures() -> Vec<(&'static str, PolicyModel)> {
 
 /// Deterministic pseudo-random observations.
 pub fn observations(rows: usize, dim: usize, seed: u64) -> Vec<f32> {
-    let mut rng = rlattack::engine::rng::Rng::new(seed);
+    let mut rng = rlattack::engine::Rng::new(seed);
     (0..rows * dim).map(|_| rng.normal() as f32).collect()
 }

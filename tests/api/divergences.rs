@@ -3,7 +3,7 @@
 //! distributions below) and their gradients against finite differences.
 
 use rlattack::engine::divergence::*;
-use rlattack::engine::rng::Rng;
+use rlattack::engine::Rng;
 
 fn close(got: f64, want: f64, tol: f64, what: &str) {
     assert!((got - want).abs() <= tol, "{what}: got {got}, want {want} (tol {tol})");

@@ -18,8 +18,8 @@ use crate::common;
 use crate::loaders::{binunicode, zip_stored};
 use rlattack::engine::loader::{load_policy_bytes, to_safetensors};
 use rlattack::engine::request::{parse_json, AttackRequest, Limits};
-use rlattack::engine::rng::Rng;
 use rlattack::engine::LoadedPolicy;
+use rlattack::engine::Rng;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -205,7 +205,7 @@ fn fuzz_vecnormalize_reader() {
     let dir = root().join("tests/fixtures/sb3");
     let seeds: Vec<Vec<u8>> =
         ["vecnormalize.pkl", "vecnormalize_p5.pkl", "vecnormalize_p2.pkl"].iter().map(|n| std::fs::read(dir.join(n)).unwrap()).collect();
-    let check = |input: &[u8]| match rlattack::engine::sb3::read_vecnormalize(input) {
+    let check = |input: &[u8]| match rlattack::engine::read_vecnormalize(input) {
         Ok(n) => {
             assert!(n.mean.iter().all(|m| m.is_finite()) && n.std.iter().all(|s| s.is_finite() && *s > 0.0), "{n:?}");
             true
@@ -232,7 +232,7 @@ fn fuzz_pytorch_loader() {
         if rng.uniform() < 0.5 {
             return mutate(rng, &seeds[i], seeds);
         }
-        let Ok(archive) = rlattack::engine::zipread::Archive::parse(&seeds[i]) else { return mutate(rng, &seeds[i], seeds) };
+        let Ok(archive) = rlattack::engine::ZipArchive::parse(&seeds[i]) else { return mutate(rng, &seeds[i], seeds) };
         let pkls: Vec<Vec<u8>> = archive.entries.iter().filter(|e| e.name.ends_with("data.pkl")).map(|e| e.data.to_vec()).collect();
         let entries: Vec<(String, Vec<u8>)> = archive
             .entries

@@ -8,7 +8,7 @@ use crate::http::{get, post_json, put, TestServer};
 use rlattack::engine::diagnostics::action_infos;
 use rlattack::engine::loader::{load_policy_bytes, PolicyFile};
 use rlattack::engine::model::{Activation, DifferentiablePolicy, DistKind, Head, LogStd, PolicyModel};
-use rlattack::engine::sb3::read_vecnormalize;
+use rlattack::engine::read_vecnormalize;
 use rlattack::engine::LoadedPolicy;
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -227,7 +227,7 @@ fn the_service_reads_sb3_files() {
 
 /// An SB3 zip with its `data` edited (the rest as `model.save()` wrote it).
 fn with_data(zip: &[u8], edit: impl Fn(&mut Value)) -> Vec<u8> {
-    let archive = rlattack::engine::zipread::Archive::parse(zip).unwrap();
+    let archive = rlattack::engine::ZipArchive::parse(zip).unwrap();
     let mut entries: Vec<(String, Vec<u8>)> = archive.entries.iter().map(|e| (e.name.clone(), e.data.to_vec())).collect();
     for (name, data) in entries.iter_mut() {
         if name == "data" {
