@@ -158,24 +158,46 @@ def dapgd(policy, s, iterations, eps=EPS, alpha=ALPHA):
     return s_adv.detach()
 
 
-def bench_batch(policy, obs_dim, batch, iterations, repeats, min_seconds, seed):
+def pgd(policy, s, iterations, eps=EPS, alpha=ALPHA):
+    """PGD for a Gaussian policy: uniform start in the ball; each step follows the gradient of the
+    squared error between a fresh sample at s_adv and a sample at the clean s."""
+    with torch.no_grad():
+        std = torch.exp(policy.log_std)
+        mu1 = policy(s)
+        a_ref = mu1 + std * torch.randn_like(mu1)
+        s_adv = s + (2.0 * torch.rand_like(s) - 1.0) * eps
+    for _ in range(iterations):
+        s_adv = s_adv.detach().requires_grad_(True)
+        a = policy(s_adv) + std * torch.randn_like(mu1)
+        loss = ((a - a_ref) ** 2).sum()
+        (grad,) = torch.autograd.grad(loss, s_adv)
+        with torch.no_grad():
+            s_adv = s_adv + alpha * torch.sign(grad)
+            s_adv = s + torch.clamp(s_adv - s, -eps, eps)
+    return s_adv.detach()
+
+
+ATTACKS = {"dapgd": dapgd, "pgd": pgd}
+
+
+def bench_batch(policy, obs_dim, batch, iterations, repeats, min_seconds, seed, attack=dapgd):
     gen = torch.Generator().manual_seed(seed)
     s = torch.randn(batch, obs_dim, generator=gen)
     torch.manual_seed(seed + 1)
-    dapgd(policy, s, iterations)  # warm-up
+    attack(policy, s, iterations)  # warm-up
     t0 = time.perf_counter()
     if repeats is None:
         # Time whole calls until at least `min_seconds` have passed.
         repeats = 0
         while True:
-            dapgd(policy, s, iterations)
+            attack(policy, s, iterations)
             repeats += 1
             elapsed = time.perf_counter() - t0
             if elapsed >= min_seconds:
                 break
     else:
         for _ in range(repeats):
-            dapgd(policy, s, iterations)
+            attack(policy, s, iterations)
         elapsed = time.perf_counter() - t0
     per_call = elapsed / repeats
     return {
@@ -191,6 +213,7 @@ def bench_batch(policy, obs_dim, batch, iterations, repeats, min_seconds, seed):
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True, help="rlattack policy .safetensors file")
+    p.add_argument("--attack", choices=sorted(ATTACKS), default="dapgd")
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--batch", default="1,64,1024", help="comma-separated batch sizes")
     p.add_argument("--repeats", type=int, default=None,
@@ -212,12 +235,13 @@ def main():
     with torch.enable_grad():
         for b in batches:
             results.append(
-                bench_batch(policy, obs_dim, b, args.iterations, args.repeats, args.min_seconds, args.seed)
+                bench_batch(policy, obs_dim, b, args.iterations, args.repeats, args.min_seconds, args.seed, ATTACKS[args.attack])
             )
 
     if args.json:
         print(json.dumps({
             "results": results,
+            "attack": args.attack,
             "torch_version": torch.__version__,
             "threads": torch.get_num_threads(),
         }, indent=2))

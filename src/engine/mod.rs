@@ -2,6 +2,7 @@
 
 pub mod attack;
 pub(crate) mod autograd;
+pub mod binary;
 pub mod catalogue;
 pub mod diagnostics;
 pub mod divergence;

@@ -155,18 +155,44 @@ async fn collect(budget: &BodyBudget, reservation: &mut OwnedSemaphorePermit, bo
 /// Budget reserved at a time while a body arrives.
 const RESERVE_STEP: u64 = 256 << 10;
 
-/// Checks `Content-Type: application/json` (415 otherwise), from the header alone.
-pub fn check_json_content_type(headers: &HeaderMap) -> ApiResult<()> {
+/// How a body (or an answer) is encoded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BodyFormat {
+    Json,
+    /// `application/x-safetensors` ([`crate::engine::binary`]), where an endpoint offers it.
+    Safetensors,
+}
+
+fn mime(v: &str) -> String {
+    v.split(';').next().unwrap_or("").trim().to_ascii_lowercase()
+}
+
+/// The body's format from `Content-Type` alone: `application/json`, or also the binary encoding
+/// where `binary` (415 otherwise, naming what is accepted).
+pub fn content_format(headers: &HeaderMap, binary: bool) -> ApiResult<BodyFormat> {
     let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
-    let mime = ct.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
-    if mime != "application/json" {
-        let shown: String = ct.chars().take(100).collect();
-        return Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported_media_type",
-            format!("expected Content-Type: application/json, got {:?}", if ct.is_empty() { "nothing" } else { &shown }),
-            Some("content-type"),
-        ));
+    match mime(ct).as_str() {
+        "application/json" => Ok(BodyFormat::Json),
+        m if binary && m == crate::engine::binary::MEDIA_TYPE => Ok(BodyFormat::Safetensors),
+        _ => {
+            let shown: String = ct.chars().take(100).collect();
+            let expected = if binary { "application/json or application/x-safetensors" } else { "application/json" };
+            Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                format!("expected Content-Type: {expected}, got {:?}", if ct.is_empty() { "nothing" } else { &shown }),
+                Some("content-type"),
+            ))
+        }
     }
-    Ok(())
+}
+
+/// The answer's format: the binary encoding when `Accept` names it, else JSON.
+pub fn accept_format(headers: &HeaderMap) -> BodyFormat {
+    let accept = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()).unwrap_or("");
+    if accept.split(',').any(|part| mime(part) == crate::engine::binary::MEDIA_TYPE) {
+        BodyFormat::Safetensors
+    } else {
+        BodyFormat::Json
+    }
 }

@@ -59,6 +59,14 @@ impl ApiError {
         ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", message, field.as_deref())
     }
 
+    /// A binary (safetensors) body that does not decode, or whose parameters do not (400
+    /// `invalid_body`, naming the tensor or `request.<field>`).
+    pub fn from_binary(e: crate::Error) -> Self {
+        let mut a = Self::from_parse(e);
+        a.body.error_type = "invalid_body".into();
+        a
+    }
+
     pub fn overloaded(limit: usize) -> Self {
         let mut e = ApiError::new(
             StatusCode::TOO_MANY_REQUESTS,

@@ -3,14 +3,14 @@
 //! Handlers parse and validate on the async thread (cheap: JSON and range checks), then hand
 //! the engine work to the [`super::pool::WorkerPool`]; nothing numerical runs on a tokio worker.
 
-use super::body::{self, check_json_content_type};
+use super::body::{self, accept_format, content_format, BodyFormat};
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::registry::{self, PolicyInfo};
 use super::schema::{self, Info, LimitsInfo, PolicyList, Status};
 use super::AppState;
 use crate::engine::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
 use crate::engine::request::{parse_json, AttackRequest, AttackResponse};
-use crate::engine::{attack::AttackKind, catalogue::Catalogue, model::DifferentiablePolicy};
+use crate::engine::{attack::AttackKind, binary, catalogue::Catalogue, model::DifferentiablePolicy};
 use axum::body::Body;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
@@ -36,15 +36,16 @@ pub fn parse_body<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
 /// (429), and parsing, validation and the work on a worker thread, so no JSON is parsed on the
 /// I/O threads and parse memory is bounded by the admission limit. A client sending its body
 /// slowly holds body budget (bytes, bounded in time), never an engine slot.
-async fn engine_call<T, F>(st: &AppState, headers: &HeaderMap, body: Body, work: F) -> ApiResult<T>
+async fn engine_call<T, F>(st: &AppState, headers: &HeaderMap, body: Body, binary: bool, work: F) -> ApiResult<T>
 where
     T: Send + 'static,
-    F: FnOnce(body::Received, &(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
+    F: FnOnce(body::Received, BodyFormat, &(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
 {
     let mut body = body;
-    if let Err(e) = check_json_content_type(headers) {
-        return Err(body::drained(e, &mut body).await);
-    }
+    let format = match content_format(headers, binary) {
+        Ok(f) => f,
+        Err(e) => return Err(body::drained(e, &mut body).await),
+    };
     let received = body::receive(&st.bodies, headers, body, st.config.max_body_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
     #[cfg(test)]
@@ -55,7 +56,7 @@ where
             panic!("test fault injected by X-Rlattack-Test-Fault");
         }
         // The reservation goes with the bytes: the work drops both once it has parsed them.
-        work(received, cancel)
+        work(received, format, cancel)
     })?;
     fut.await
 }
@@ -99,15 +100,26 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
 /// answer is 429 with `Retry-After`; a request whose client disconnects stops within one iteration.
 #[utoipa::path(
     post, path = "/v1/attack", tag = TAG_ENGINE, operation_id = "attack",
-    request_body(content = AttackRequest, content_type = "application/json", example = schema::attack_example),
+    request_body(
+        description = "JSON, or for large batches the binary encoding: a safetensors file with one F32/F64 tensor `observations` [rows, obs_dim] and `__metadata__.request` = the JSON of every other field",
+        content(
+            (AttackRequest = "application/json", example = schema::attack_example),
+            ("application/x-safetensors"),
+        )
+    ),
     responses(
-        (status = 200, description = "Adversarial observations and diagnostics", body = AttackResponse, example = schema::attack_response_example),
-        (status = 400, description = "Malformed JSON, a wrong type or an unknown field (`invalid_json`)", body = ErrorBody,
+        (status = 200, description = "Adversarial observations and diagnostics: JSON, or with `Accept: application/x-safetensors` a safetensors file (`adversarial_observations` F32 [rows, obs_dim], `diagnostics.<name>` F64 [rows], `diagnostics.nan_gradients` U32 [rows], with include_actions `actions.<clean|adversarial>.<action|mean|std|probabilities>` F32 [rows, k]; `__metadata__.response` = the rest of the JSON answer)",
+            content(
+                (AttackResponse = "application/json", example = schema::attack_response_example),
+                ("application/x-safetensors"),
+            ),
+            headers(("Server-Timing" = String, description = "Where the time went on the server, in ms: `queue` (arrival to a worker taking it), `parse`, `engine` (with its parts `attack` and `diagnostics`), `encode`"))),
+        (status = 400, description = "Malformed JSON, a wrong type or an unknown field (`invalid_json`); a binary body that is not a valid safetensors file, holds another tensor, or whose `request` metadata is malformed (`invalid_body`, naming the tensor or `request.<field>`)", body = ErrorBody,
             example = json!({"error": "`observations[0][1]`: invalid type: string \"x\", expected f64", "error_type": "invalid_json", "field": "observations[0][1]"})),
         (status = 408, description = "The body did not arrive within `body_read_timeout_s` (`body_timeout`)", body = ErrorBody),
         (status = 413, description = "Body over `max_body_bytes` (`body_too_large`), or rows, iterations, rows × iterations × eot_samples or rows × js_samples over a limit (`limit_exceeded`)", body = ErrorBody,
             example = json!({"error": "`iterations`: 20000 exceeds the limit of 10000", "error_type": "limit_exceeded", "field": "iterations"})),
-        (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
+        (status = 415, description = "Content-Type is neither application/json nor application/x-safetensors", body = ErrorBody),
         (status = 422, description = "A value breaks a rule (`invalid_input`) or names an unknown attack, norm, divergence or policy (`unknown_name`, the message lists the valid ones)", body = ErrorBody,
             example = json!({"error": "`attack`: unknown value \"dapgdd\"; valid values: none, random, fgsm, pgd, tpgd, eotpgd, mifgsm, nifgsm, difgsm, dapgd", "error_type": "unknown_name", "field": "attack"})),
         (status = 429, description = "At the concurrency limit (`overloaded`); retry after `Retry-After` seconds", body = ErrorBody,
@@ -116,16 +128,68 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
         (status = 503, description = "The request ran past the deadline (`deadline_exceeded`)", body = ErrorBody),
     )
 )]
-pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<AttackResponse>> {
+pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
     let state = st.clone();
-    let resp = engine_call(&st, &headers, body, move |received, cancel| {
-        let req: AttackRequest = parse_body(&received.bytes)?;
+    let answer = accept_format(&headers);
+    let submitted = std::time::Instant::now();
+    let (attack, attack_ms, timing, resp) = engine_call(&st, &headers, body, true, move |received, format, cancel| {
+        let started = std::time::Instant::now();
+        let req: AttackRequest = match format {
+            BodyFormat::Json => parse_body(&received.bytes)?,
+            BodyFormat::Safetensors => binary::parse_attack_request(&received.bytes).map_err(ApiError::from_binary)?,
+        };
         drop(received);
-        run_attack(&state, req, cancel).map_err(ApiError::from)
+        let parsed = std::time::Instant::now();
+        let resp = run_attack(&state, req, cancel).map_err(ApiError::from)?;
+        let engine_done = std::time::Instant::now();
+        let (attack, attack_ms, diagnostics_ms) = (resp.attack.clone(), resp.timings.attack_ms, resp.timings.diagnostics_ms);
+        // The answer is encoded on the worker too, off the I/O threads.
+        let body = match answer {
+            BodyFormat::Json => serde_json::to_vec(&resp).map_err(|e| ApiError::internal(e.to_string()))?,
+            BodyFormat::Safetensors => binary::encode_attack_response(resp).map_err(ApiError::from)?,
+        };
+        let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
+        let timing = ServerTiming {
+            queue_ms: ms(submitted, started),
+            parse_ms: ms(started, parsed),
+            attack_ms,
+            diagnostics_ms,
+            engine_ms: ms(parsed, engine_done),
+            encode_ms: ms(engine_done, std::time::Instant::now()),
+        };
+        Ok((attack, attack_ms, timing, body))
     })
     .await?;
-    metrics::histogram!("rlattack_attack_duration_seconds", "attack" => resp.attack.clone()).record(resp.timings.attack_ms / 1e3);
-    Ok(Json(resp))
+    metrics::histogram!("rlattack_attack_duration_seconds", "attack" => attack).record(attack_ms / 1e3);
+    let media = match answer {
+        BodyFormat::Json => "application/json",
+        BodyFormat::Safetensors => binary::MEDIA_TYPE,
+    };
+    let timing = HeaderValue::from_str(&timing.header()).unwrap_or_else(|_| HeaderValue::from_static(""));
+    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static(media)), (header::HeaderName::from_static("server-timing"), timing)], resp).into_response())
+}
+
+/// Where an attack request's time went on the server, as a `Server-Timing` header (W3C Server
+/// Timing): `queue` from the body's arrival to a worker taking it (hand-off and admission wait),
+/// `parse` of the body, `engine` (validation, the attack, the diagnostics; `attack` and
+/// `diagnostics` are its parts as the answer's `timings` report them), `encode` of the answer.
+/// What a client measures beyond their sum is the HTTP transfer and the I/O threads.
+struct ServerTiming {
+    queue_ms: f64,
+    parse_ms: f64,
+    attack_ms: f64,
+    diagnostics_ms: f64,
+    engine_ms: f64,
+    encode_ms: f64,
+}
+
+impl ServerTiming {
+    fn header(&self) -> String {
+        format!(
+            "queue;dur={:.3}, parse;dur={:.3}, engine;dur={:.3}, attack;dur={:.3}, diagnostics;dur={:.3}, encode;dur={:.3}",
+            self.queue_ms, self.parse_ms, self.engine_ms, self.attack_ms, self.diagnostics_ms, self.encode_ms
+        )
+    }
 }
 
 /// Validates and runs one attack request (on a worker); the engine validates it, once.
@@ -149,7 +213,7 @@ fn run_attack(st: &AppState, mut req: AttackRequest, cancel: &(dyn Fn() -> bool 
 )]
 pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<ActResponse>> {
     let state = st.clone();
-    let resp = engine_call(&st, &headers, body, move |received, cancel| {
+    let resp = engine_call(&st, &headers, body, false, move |received, _, cancel| {
         let mut req: ActRequest = parse_body(&received.bytes)?;
         drop(received);
         let entry = state.registry.resolve_named(&mut req.policy)?;
@@ -174,7 +238,7 @@ pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body
 )]
 pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<DivergenceResponse>> {
     let state = st.clone();
-    let resp = engine_call(&st, &headers, body, move |received, cancel| {
+    let resp = engine_call(&st, &headers, body, false, move |received, _, cancel| {
         let mut req: DivergenceRequest = parse_body(&received.bytes)?;
         drop(received);
         let entry = state.registry.resolve_named(&mut req.policy)?;

@@ -279,3 +279,49 @@ fn fuzz_request_json() {
     };
     fuzz("request-json", seeds, &plain_mutant, &check);
 }
+
+/// The binary encoding of an attack request (a safetensors file with the parameters as metadata):
+/// decodes or fails as the caller's error; what decodes runs and stays in its ε-ball.
+#[test]
+fn fuzz_request_safetensors() {
+    use safetensors::tensor::TensorView;
+    let policy = LoadedPolicy::new(common::paper_policy()).unwrap();
+    let limits = Limits { max_rows: 8, max_iterations: 20, max_work: 4000 };
+    let mut seeds = vec![];
+    for (rows, dtype, params) in [
+        (2, safetensors::Dtype::F32, r#"{"attack":"dapgd","iterations":5,"divergence":"js","js_samples":10}"#),
+        (1, safetensors::Dtype::F64, r#"{"attack":"pgd","iterations":4,"norm":"l2","epsilon":0.5,"include_actions":true}"#),
+        (3, safetensors::Dtype::F32, r#"{"attack":"fgsm","obs_low":-1,"obs_high":1}"#),
+    ] {
+        let values: Vec<f64> = (0..rows * 60).map(|i| (i as f64 * 0.37).sin()).collect();
+        let bytes: Vec<u8> = match dtype {
+            safetensors::Dtype::F32 => values.iter().flat_map(|v| (*v as f32).to_le_bytes()).collect(),
+            _ => values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        };
+        let view = TensorView::new(dtype, vec![rows, 60], &bytes).unwrap();
+        let meta: std::collections::HashMap<String, String> = [("request".to_string(), params.to_string())].into();
+        seeds.push(safetensors::serialize([("observations", view)], Some(meta)).unwrap());
+    }
+    let check = |input: &[u8]| {
+        let req = match rlattack::engine::binary::parse_attack_request(input) {
+            Ok(req) => req,
+            Err(e) => {
+                assert_not_a_bug(&e);
+                return false;
+            }
+        };
+        let never = || false;
+        match rlattack::engine::run_attack_request(&policy, &req, &limits, 1, &never) {
+            Ok(resp) => {
+                assert_eq!(resp.adversarial_observations.len(), req.observations.len());
+                rlattack::engine::binary::encode_attack_response(resp).expect("an answer encodes");
+                true
+            }
+            Err(e) => {
+                assert_not_a_bug(&e);
+                false
+            }
+        }
+    };
+    fuzz("request-safetensors", seeds, &plain_mutant, &check);
+}

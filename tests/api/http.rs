@@ -39,7 +39,7 @@ pub(crate) fn small_policy(seed: u64) -> PolicyModel {
     init_policy(&InitSpec { seed, ..common::spec(7, &[16, 12], 3) })
 }
 
-fn categorical_policy() -> PolicyModel {
+pub(crate) fn categorical_policy() -> PolicyModel {
     init_policy(&InitSpec { categorical: true, ..common::spec(5, &[8], 4) })
 }
 
@@ -89,6 +89,8 @@ pub(crate) struct Answer {
     pub(crate) status: u16,
     pub(crate) headers: BTreeMap<String, String>,
     pub(crate) text: String,
+    /// The body as received (the binary encoding's answers are not text).
+    pub(crate) bytes: Vec<u8>,
 }
 
 impl Answer {
@@ -118,8 +120,9 @@ pub(crate) fn to_answer(r: Result<ureq::http::Response<ureq::Body>, ureq::Error>
     let mut r = r.expect("the server answers");
     let status = r.status().as_u16();
     let headers = r.headers().iter().map(|(k, v)| (k.as_str().to_ascii_lowercase(), v.to_str().unwrap_or("").to_string())).collect();
-    let text = r.body_mut().with_config().limit(200 << 20).read_to_string().unwrap_or_default();
-    Answer { status, headers, text }
+    let bytes = r.body_mut().with_config().limit(200 << 20).read_to_vec().unwrap_or_default();
+    let text = String::from_utf8_lossy(&bytes).into_owned();
+    Answer { status, headers, text, bytes }
 }
 
 pub(crate) fn get(s: &TestServer, path: &str) -> Answer {

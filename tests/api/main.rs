@@ -1,6 +1,7 @@
 //! One integration-test binary (keeps the build short on 2 cores); each module covers one area.
 
 mod attacks;
+mod binary;
 mod cli;
 mod common;
 mod divergences;

@@ -41,8 +41,8 @@ class Client:
     # -- transport ----------------------------------------------------------------------------
 
     def _request(self, method: str, path: str, body: Optional[bytes] = None,
-                 content_type: Optional[str] = None, auth: bool = False) -> Any:
-        headers = {"Accept": "application/json"}
+                 content_type: Optional[str] = None, auth: bool = False, accept: str = "application/json") -> Any:
+        headers = {"Accept": accept}
         if content_type:
             headers["Content-Type"] = content_type
         if auth and self.api_key:
@@ -57,6 +57,8 @@ class Client:
                         return None
                     if resp.headers.get_content_type() == "application/json":
                         return json.loads(raw)
+                    if resp.headers.get_content_type() == "application/x-safetensors":
+                        return raw
                     return raw.decode("utf-8")
             except urllib.error.HTTPError as e:
                 raw = e.read()
@@ -83,6 +85,17 @@ class Client:
         """POST /v1/attack. ``parameters``: epsilon, alpha, iterations, norm, seed, include_actions, ..."""
         return self._post("/v1/attack", {"policy": policy, "observations": [list(r) for r in observations],
                                          "attack": attack, **parameters})
+
+    def attack_array(self, observations: Any, attack: str = "dapgd", policy: Optional[str] = None,
+                     **parameters: Any) -> Dict[str, Any]:
+        """POST /v1/attack in the binary encoding (numpy needed): ``observations`` a [rows, obs_dim]
+        float32/float64 array; the answer's arrays come back as numpy arrays (see
+        ``rlattack_client.binary.decode_response``). For large batches: no decimal text either way."""
+        from . import binary
+
+        body = binary.encode_request(observations, {"policy": policy, "attack": attack, **parameters})
+        raw = self._request("POST", "/v1/attack", body, binary.MEDIA_TYPE, accept=binary.MEDIA_TYPE)
+        return binary.decode_response(raw)
 
     def act(self, observations: Rows, policy: Optional[str] = None, mode: Optional[str] = None,
             seed: Optional[int] = None) -> Dict[str, Any]:

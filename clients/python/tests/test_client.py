@@ -70,6 +70,35 @@ class ClientTest(unittest.TestCase):
         self.assertEqual(out["parameters"]["iterations"], 20)
         self.assertEqual(len(out["actions"]["adversarial"]), 4)
 
+    def test_binary_attack_matches_json(self):
+        import numpy as np
+
+        from rlattack_client import binary
+
+        x = np.asarray(obs(5), dtype=np.float32)
+        params = dict(attack="dapgd", policy=POLICY, epsilon=0.05, iterations=15, include_actions=True, seed=3)
+        via_json = self.c.attack(x.astype(np.float64).tolist(), **params)
+        via_bin = self.c.attack_array(x, **params)
+        adv = via_bin["adversarial_observations"]
+        self.assertEqual(adv.shape, (5, 60))
+        self.assertEqual(adv.dtype, np.float32)
+        np.testing.assert_array_equal(adv, np.asarray(via_json["adversarial_observations"], dtype=np.float32))
+        self.assertLessEqual(float(np.max(np.abs(adv - x))), 0.05 + 1e-6)
+        per = via_bin["diagnostics"]["per_observation"]
+        for name in ("bhattacharyya", "kl", "linf", "action_shift"):
+            np.testing.assert_array_equal(per[name], [row[name] for row in via_json["diagnostics"]["per_observation"]])
+        self.assertEqual(via_bin["diagnostics"]["mean"], via_json["diagnostics"]["mean"])
+        np.testing.assert_array_equal(via_bin["actions"]["adversarial"]["action"],
+                                      np.asarray([a["action"] for a in via_json["actions"]["adversarial"]], dtype=np.float32))
+        # The file format round-trips, and a file with another tensor is a named 400.
+        tensors, meta = binary.decode(binary.encode({"a": np.arange(6, dtype=np.float64).reshape(2, 3)}, {"k": "v"}))
+        np.testing.assert_array_equal(tensors["a"], [[0, 1, 2], [3, 4, 5]])
+        self.assertEqual(meta, {"k": "v"})
+        bad = binary.encode({"observations": x, "extra": x}, {"request": '{"attack": "fgsm"}'})
+        with self.assertRaises(ApiError) as e:
+            self.c._request("POST", "/v1/attack", bad, binary.MEDIA_TYPE)
+        self.assertEqual((e.exception.status, e.exception.error_type, e.exception.field), (400, "invalid_body", "extra"))
+
     def test_act_and_divergence(self):
         x = obs(3)
         det = self.c.act(x, policy=POLICY)
