@@ -323,6 +323,7 @@ fn run_rows_impl(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cf
 impl<'a> Rows<'a> {
     /// The clean forward pass and each row's stream and labels: the stream draws the clean
     /// sample (continuous) before anything else, then the JS loss's fixed draws.
+    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
     fn new(policy: &'a dyn DifferentiablePolicy, x0: &'a [f32], rows: usize, cfg: &'a AttackConfig, plan: Plan) -> Result<Self> {
         let model = policy.model();
         let (d, act) = (model.obs_dim(), model.act_dim());
@@ -366,6 +367,7 @@ impl<'a> Rows<'a> {
 
     /// Puts `x` at the plan's start point, projected into the box.
     #[allow(clippy::needless_range_loop)] // index loops over rows × dims mirror the math and vectorize
+    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
     fn start(&mut self, x: &mut [f32]) {
         let (d, cfg, x0) = (self.d, self.cfg, self.x0);
         match self.plan.start {
@@ -387,6 +389,7 @@ impl<'a> Rows<'a> {
     }
 
     /// One step: the gradient at the probe point, the direction, the step and its projection.
+    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
     fn iterate(&mut self, out: &mut AttackOutput) -> Result<()> {
         let transforms = self.set_probe(&out.adversarial);
         self.gradient(&out.adversarial, &transforms, &mut out.nan_gradients)?;
@@ -399,6 +402,7 @@ impl<'a> Rows<'a> {
 
     /// Fills `self.probe` where the probe is not s* itself; returns DI²-FGSM's per-row transforms.
     #[allow(clippy::needless_range_loop)]
+    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
     fn set_probe(&mut self, x: &[f32]) -> Vec<Option<Diversity>> {
         let (d, cfg) = (self.d, self.cfg);
         match self.plan.probe {
@@ -428,6 +432,7 @@ impl<'a> Rows<'a> {
 
     /// `self.grad` = the loss's input gradient at the probe point, in budget coordinates; a row
     /// whose gradient is not finite gets zero (and its count goes up).
+    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
     fn gradient(&mut self, x: &[f32], transforms: &[Option<Diversity>], nan_gradients: &mut [u32]) -> Result<()> {
         let model = self.policy.model();
         let kind = model.kind();
@@ -445,8 +450,7 @@ impl<'a> Rows<'a> {
                 t.transpose(gr, &mut back);
                 gr.copy_from_slice(&back);
             }
-            // v·0 is NaN exactly when v is NaN or infinite; a sum instead of an early exit vectorizes.
-            if gr.iter().fold(0.0f32, |acc, v| acc + v * 0.0) != 0.0 {
+            if !all_finite(gr) {
                 *nans += 1;
                 gr.fill(0.0);
             }
@@ -458,6 +462,7 @@ impl<'a> Rows<'a> {
     }
 
     /// momentum = grad / mean|grad| + decay · momentum, per row.
+    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
     fn update_momentum(&mut self) {
         let (d, decay) = (self.d, self.cfg.decay);
         for (gr, mr) in self.grad.chunks_exact(d).zip(self.momentum.chunks_exact_mut(d)) {
@@ -471,6 +476,7 @@ impl<'a> Rows<'a> {
 
     /// The signed (L∞) or normalised (L2) step along the direction, projected into the box.
     #[allow(clippy::needless_range_loop)]
+    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
     fn step(&self, x: &mut [f32]) {
         let d = self.d;
         let step_raw = &self.plan.step_raw;
@@ -480,14 +486,15 @@ impl<'a> Rows<'a> {
             let xr = &mut x[r * d..(r + 1) * d];
             match self.cfg.norm {
                 Norm::Linf => {
-                    // Step and L∞ projection in one pass.
+                    // Step and L∞ projection in one pass, over equal-length zipped slices (no
+                    // bounds checks, branch-free selects: it vectorizes).
                     let (lr, hr) = (&self.lo[r * d..(r + 1) * d], &self.hi[r * d..(r + 1) * d]);
-                    for i in 0..d {
-                        let v = xr[i] + step_raw[i] * sign(dr[i]);
-                        xr[i] = if v < lr[i] {
-                            lr[i]
-                        } else if v > hr[i] {
-                            hr[i]
+                    for ((((x, &g), &lo), &hi), &step) in xr.iter_mut().zip(dr).zip(lr).zip(hr).zip(step_raw) {
+                        let v = *x + signed_step(step, g);
+                        *x = if v < lo {
+                            lo
+                        } else if v > hi {
+                            hi
                         } else {
                             v
                         };
@@ -507,14 +514,23 @@ impl<'a> Rows<'a> {
     }
 }
 
-fn sign(v: f32) -> f32 {
-    if v > 0.0 {
-        1.0
-    } else if v < 0.0 {
-        -1.0
+/// `step · sign(g)`, with sign(0) = 0 (and NaN, which the gradient check has zeroed, 0).
+#[inline(always)]
+fn signed_step(step: f32, g: f32) -> f32 {
+    let s = if g > 0.0 { step } else { 0.0 };
+    if g < 0.0 {
+        -step
     } else {
-        0.0
+        s
     }
+}
+
+/// No NaN or infinity: an OR over the exponent bits, which vectorizes (a float sum would be a
+/// serial chain, an early exit a branch per element).
+#[inline(always)]
+fn all_finite(v: &[f32]) -> bool {
+    const EXP: u32 = 0x7f80_0000;
+    v.iter().fold(0u32, |bad, x| bad | ((x.to_bits() & EXP == EXP) as u32)) == 0
 }
 
 /// dLoss/d(distribution parameters at s*) for every row.

@@ -90,7 +90,7 @@ struct Owned {
 
 fn f32s(rows: usize, values: impl Iterator<Item = f32>) -> Option<Owned> {
     let bytes: Vec<u8> = values.flat_map(f32::to_le_bytes).collect();
-    let k = if rows == 0 { 0 } else { bytes.len() / 4 / rows };
+    let k = (bytes.len() / 4).checked_div(rows).unwrap_or(0);
     (k * rows * 4 == bytes.len()).then_some(Owned { dtype: Dtype::F32, shape: vec![rows, k], bytes })
 }
 

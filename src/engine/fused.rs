@@ -16,6 +16,8 @@ use std::cell::RefCell;
 const LANES: usize = 16;
 /// Rows per register tile.
 const ROWS: usize = 4;
+/// Rows per AVX-512 tile where that many are left (see [`tile_rx64_avx512`]).
+const WIDE_ROWS: usize = 6;
 
 fn pad(n: usize) -> usize {
     n.div_ceil(LANES) * LANES
@@ -262,13 +264,28 @@ fn madd<const V: u8>(a: f32, b: f32, c: f32) -> f32 {
     }
 }
 
-/// `y[r][col..col+W] += Σ_k x[r][k] · m[k][col..col+W]` for `R` rows at once, accumulators in registers.
+/// `y[r][col..col+W] = init[r][col..col+W] + Σ_k x[r][k] · m[k][col..col+W]` for `R` rows at
+/// once, accumulators in registers; the start is `y` itself ([`Init::Accumulate`]), the bias or zero.
 #[inline(always)]
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-fn tile<const W: usize, const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize, col: usize, y: &mut [f32], ys: usize) {
+fn tile<const W: usize, const R: usize, const V: u8>(
+    x: &[f32],
+    xs: usize,
+    k: usize,
+    m: &[f32],
+    ms: usize,
+    col: usize,
+    y: &mut [f32],
+    ys: usize,
+    init: Init<'_>,
+) {
     let mut acc = [[0f32; W]; R];
     for r in 0..R {
-        acc[r].copy_from_slice(&y[r * ys + col..r * ys + col + W]);
+        match init {
+            Init::Accumulate => acc[r].copy_from_slice(&y[r * ys + col..r * ys + col + W]),
+            Init::Bias(b) => acc[r].copy_from_slice(&b[col..col + W]),
+            Init::Zero => {}
+        }
     }
     for kk in 0..k {
         let mrow: &[f32; W] = m[kk * ms + col..kk * ms + col + W].try_into().unwrap();
@@ -284,26 +301,45 @@ fn tile<const W: usize, const R: usize, const V: u8>(x: &[f32], xs: usize, k: us
     }
 }
 
-/// The hot 4-row × 64-column tile, written with AVX-512 intrinsics so the four weight vectors are
-/// loaded once per k and reused by all four rows (LLVM otherwise re-reads them per row).
+/// The hot R-row × 64-column tile, written with AVX-512 intrinsics so the four weight vectors are
+/// loaded once per k and reused by all R rows (LLVM otherwise re-reads them per row). R = 6 fills
+/// the register file (24 accumulators, 4 weight vectors, the broadcast) and reads each weight row
+/// once per 6 rows; R = 4 serves the remainder.
 ///
 /// # Safety
 /// The CPU must support AVX-512F. Slice bounds are asserted inside.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-unsafe fn tile_4x64_avx512(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize, col: usize, y: &mut [f32], ys: usize) {
+unsafe fn tile_rx64_avx512<const R: usize>(
+    x: &[f32],
+    xs: usize,
+    k: usize,
+    m: &[f32],
+    ms: usize,
+    col: usize,
+    y: &mut [f32],
+    ys: usize,
+    init: Init<'_>,
+) {
     use std::arch::x86_64::*;
     // SAFETY: the asserts bound every pointer offset below by the slices' lengths; the caller
     // guarantees AVX-512F.
     unsafe {
-        assert!(k == 0 || (3 * xs + k <= x.len() && (k - 1) * ms + col + 64 <= m.len()));
-        assert!(3 * ys + col + 64 <= y.len());
+        assert!(R >= 1 && (k == 0 || ((R - 1) * xs + k <= x.len() && (k - 1) * ms + col + 64 <= m.len())));
+        assert!((R - 1) * ys + col + 64 <= y.len());
         let yp = y.as_mut_ptr().add(col);
-        let mut acc = [[_mm512_setzero_ps(); 4]; 4];
-        for r in 0..4 {
+        let mut acc = [[_mm512_setzero_ps(); 4]; R];
+        for r in 0..R {
             for j in 0..4 {
-                acc[r][j] = _mm512_loadu_ps(yp.add(r * ys + 16 * j));
+                acc[r][j] = match init {
+                    Init::Accumulate => _mm512_loadu_ps(yp.add(r * ys + 16 * j)),
+                    Init::Bias(b) => {
+                        assert!(col + 64 <= b.len());
+                        _mm512_loadu_ps(b.as_ptr().add(col + 16 * j))
+                    }
+                    Init::Zero => _mm512_setzero_ps(),
+                };
             }
         }
         let xp = x.as_ptr();
@@ -314,7 +350,7 @@ unsafe fn tile_4x64_avx512(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize,
             let w1 = _mm512_loadu_ps(row.add(16));
             let w2 = _mm512_loadu_ps(row.add(32));
             let w3 = _mm512_loadu_ps(row.add(48));
-            for r in 0..4 {
+            for r in 0..R {
                 let b = _mm512_set1_ps(*xp.add(r * xs + kk));
                 acc[r][0] = _mm512_fmadd_ps(b, w0, acc[r][0]);
                 acc[r][1] = _mm512_fmadd_ps(b, w1, acc[r][1]);
@@ -322,7 +358,7 @@ unsafe fn tile_4x64_avx512(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize,
                 acc[r][3] = _mm512_fmadd_ps(b, w3, acc[r][3]);
             }
         }
-        for r in 0..4 {
+        for r in 0..R {
             for j in 0..4 {
                 _mm512_storeu_ps(yp.add(r * ys + 16 * j), acc[r][j]);
             }
@@ -332,37 +368,57 @@ unsafe fn tile_4x64_avx512(x: &[f32], xs: usize, k: usize, m: &[f32], ms: usize,
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], ys: usize) {
+fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], ys: usize, init: Init<'_>) {
     let mut col = 0;
     #[cfg(target_arch = "x86_64")]
-    if R == 4 && V == AVX512 {
+    if (R == 4 || R == WIDE_ROWS) && V == AVX512 {
         while n - col >= 64 {
             // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
-            unsafe { tile_4x64_avx512(x, xs, k, m, n, col, y, ys) };
+            unsafe { tile_rx64_avx512::<R>(x, xs, k, m, n, col, y, ys, init) };
             col += 64;
         }
     }
     while col < n {
         match (n - col).min(64) {
-            64 => tile::<64, R, V>(x, xs, k, m, n, col, y, ys),
-            48 => tile::<48, R, V>(x, xs, k, m, n, col, y, ys),
-            32 => tile::<32, R, V>(x, xs, k, m, n, col, y, ys),
-            _ => tile::<16, R, V>(x, xs, k, m, n, col, y, ys),
+            64 => tile::<64, R, V>(x, xs, k, m, n, col, y, ys, init),
+            48 => tile::<48, R, V>(x, xs, k, m, n, col, y, ys, init),
+            32 => tile::<32, R, V>(x, xs, k, m, n, col, y, ys, init),
+            _ => tile::<16, R, V>(x, xs, k, m, n, col, y, ys, init),
         }
         col += 64;
     }
 }
 
-/// `y[b] += x[b] · m` for every row; `m` is `k × n` with row stride `n` (a multiple of 16).
+/// Where a product's accumulators start.
+#[derive(Clone, Copy)]
+enum Init<'a> {
+    /// At `y`'s values (`y += x · m`).
+    Accumulate,
+    /// At the layer's bias, the same for every row (`y = b + x · m`): no copy into `y` first.
+    Bias(&'a [f32]),
+    /// At zero (`y = x · m`): no fill first.
+    Zero,
+}
+
+/// `y[b] = init + x[b] · m` for every row; `m` is `k × n` with row stride `n` (a multiple of 16).
 #[inline(always)]
-fn matmul_acc<const V: u8>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32]) {
+#[allow(clippy::too_many_arguments)]
+fn matmul<const V: u8>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
     let mut r = 0;
+    // Every row gets the same operations in the same order in each tile shape, so which tile a
+    // row falls in changes no result.
+    if V == AVX512 {
+        while r + WIDE_ROWS <= rows {
+            tile_cols::<WIDE_ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n, init);
+            r += WIDE_ROWS;
+        }
+    }
     while r + ROWS <= rows {
-        tile_cols::<ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n);
+        tile_cols::<ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n, init);
         r += ROWS;
     }
     while r < rows {
-        tile_cols::<1, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n);
+        tile_cols::<1, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n, init);
         r += 1;
     }
 }
@@ -474,18 +530,19 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
             z[..d].copy_from_slice(x);
             dz[..d].fill(1.0);
         } else {
-            for i in 0..d {
-                let v = (x[i] - p.norm_mean[i]) * p.norm_inv_std[i];
+            // Zipped equal-length slices (no bounds checks) so the loop vectorizes.
+            for ((((z, dz), &x), &mean), &inv) in z[..d].iter_mut().zip(&mut dz[..d]).zip(x).zip(&p.norm_mean).zip(&p.norm_inv_std) {
+                let v = (x - mean) * inv;
                 // Comparisons and selects (not f32::max/min, whose NaN rules keep this scalar).
                 let inside = v >= -clip && v <= clip;
-                z[i] = if v < -clip {
+                *z = if v < -clip {
                     -clip
                 } else if v > clip {
                     clip
                 } else {
                     v
                 };
-                dz[i] = if inside { p.norm_inv_std[i] } else { 0.0 };
+                *dz = if inside { inv } else { 0.0 };
             }
         }
         z[d..].fill(0.0);
@@ -509,11 +566,8 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     for (li, l) in p.layers.iter().enumerate() {
         let (before, after) = acts.split_at_mut(li);
         let out = &mut *after[0];
-        for r in 0..rows {
-            out[r * l.out_pad..(r + 1) * l.out_pad].copy_from_slice(&l.bias);
-        }
         let input: &[f32] = if li == 0 { z0 } else { before[li - 1] };
-        matmul_acc::<V>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out);
+        matmul::<V>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
         if li + 1 < n_layers {
             if p.relu {
                 out.iter_mut().for_each(|v| *v = v.max(0.0));
@@ -524,10 +578,7 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     }
     let hidden_last: &[f32] = if n_layers >= 2 { &*acts[n_layers - 2] } else { &*z0 };
     if let Some(h) = &p.std_head {
-        for r in 0..rows {
-            ls_buf[r * h.out_pad..(r + 1) * h.out_pad].copy_from_slice(&h.bias);
-        }
-        matmul_acc::<V>(hidden_last, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, ls_buf);
+        matmul::<V>(hidden_last, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, ls_buf, Init::Bias(&h.bias));
     }
 
     let gaussian = matches!(p.model.head, Head::Gaussian { .. });
@@ -594,11 +645,10 @@ fn backward<const V: u8>(
         let (gb, ga) = grads.split_at_mut(li);
         let gout = &*ga[0];
         let target: &mut [f32] = if li == 0 { &mut *z0 } else { &mut *gb[li - 1] };
-        target[..rows * l.in_pad].fill(0.0);
-        matmul_acc::<V>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, target);
+        matmul::<V>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, target, Init::Zero);
         if li == n_layers - 1 {
             if let Some(h) = &p.std_head {
-                matmul_acc::<V>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, target);
+                matmul::<V>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, target, Init::Accumulate);
             }
         }
         if li > 0 {
@@ -612,9 +662,9 @@ fn backward<const V: u8>(
             }
         }
     }
-    for r in 0..rows {
-        for i in 0..d {
-            grad_obs[r * d + i] = z0[r * p0 + i] * dz0[r * p0 + i];
+    for ((g, z), dz) in grad_obs.chunks_exact_mut(d).zip(z0.chunks_exact(p0)).zip(dz0.chunks_exact(p0)).take(rows) {
+        for ((g, z), dz) in g.iter_mut().zip(&z[..d]).zip(&dz[..d]) {
+            *g = z * dz;
         }
     }
 }
