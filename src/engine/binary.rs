@@ -168,3 +168,109 @@ pub fn encode_attack_response(mut resp: AttackResponse) -> Result<Vec<u8>> {
     let meta: HashMap<String, String> = [(RESPONSE_KEY.to_string(), json)].into();
     safetensors::serialize(views, Some(meta)).map_err(|e| Error::internal(format!("safetensors: {e}")))
 }
+
+/// A binary attack request (the client side of [`parse_attack_request`]): the observations as
+/// F32 (what the engine computes in), every other field as the `request` metadata.
+pub fn encode_attack_request(req: &AttackRequest) -> Result<Vec<u8>> {
+    let rows = req.observations.len();
+    let dim = req.observations.first().map_or(0, Vec::len);
+    if req.observations.iter().any(|r| r.len() != dim) {
+        return Err(bad(OBSERVATIONS, "rows of different lengths cannot form a [rows, obs_dim] tensor"));
+    }
+    let bytes: Vec<u8> = req.observations.iter().flatten().flat_map(|v| (*v as f32).to_le_bytes()).collect();
+    let mut params = serde_json::to_value(req).map_err(|e| Error::internal(e.to_string()))?;
+    if let Some(m) = params.as_object_mut() {
+        m.remove(OBSERVATIONS);
+    }
+    let view = TensorView::new(Dtype::F32, vec![rows, dim], &bytes).map_err(|e| Error::internal(format!("safetensors: {e}")))?;
+    let meta: HashMap<String, String> = [(REQUEST_KEY.to_string(), params.to_string())].into();
+    safetensors::serialize([(OBSERVATIONS, view)], Some(meta)).map_err(|e| Error::internal(format!("safetensors: {e}")))
+}
+
+fn read_f32(st: &SafeTensors<'_>, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
+    let t = st.tensor(name).map_err(|_| bad(name, "missing tensor"))?;
+    if t.dtype() != Dtype::F32 {
+        return Err(bad(name, format!("dtype {:?}, expected F32", t.dtype())));
+    }
+    Ok((t.shape().to_vec(), t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()))
+}
+
+fn read_f64(st: &SafeTensors<'_>, name: &str, rows: usize) -> Result<Option<Vec<f64>>> {
+    let Ok(t) = st.tensor(name) else { return Ok(None) };
+    if t.dtype() != Dtype::F64 || t.shape() != [rows] {
+        return Err(bad(name, format!("expected F64 [{rows}], got {:?} {:?}", t.dtype(), t.shape())));
+    }
+    Ok(Some(t.data().chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()))
+}
+
+/// `[rows, k]` → one vector per row.
+fn split_rows(shape: &[usize], values: Vec<f32>, rows: usize, name: &str) -> Result<Vec<Vec<f32>>> {
+    match shape {
+        [r, k] if *r == rows => Ok(if *k == 0 { vec![vec![]; rows] } else { values.chunks_exact(*k).map(<[f32]>::to_vec).collect() }),
+        other => Err(bad(name, format!("expected [{rows}, k], got {other:?}"))),
+    }
+}
+
+/// Reads a binary answer back into the [`AttackResponse`] the JSON answer would have been (the
+/// client side of [`encode_attack_response`]).
+pub fn decode_attack_response(bytes: &[u8]) -> Result<AttackResponse> {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| bad("body", format!("not a valid safetensors file ({e})")))?;
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| bad("body", format!("not a valid safetensors file ({e})")))?;
+    let json = meta.metadata().as_ref().and_then(|m| m.get(RESPONSE_KEY)).ok_or_else(|| bad(RESPONSE_KEY, "missing metadata"))?;
+    let mut resp: AttackResponse = parse_json(json.as_bytes())?;
+    let (shape, adv) = read_f32(&st, "adversarial_observations")?;
+    let rows = shape.first().copied().unwrap_or(0);
+    resp.adversarial_observations = split_rows(&shape, adv, rows, "adversarial_observations")?;
+    let col = |name: &str| -> Result<Vec<f64>> { read_f64(&st, &format!("diagnostics.{name}"), rows)?.ok_or_else(|| bad(name, "missing tensor")) };
+    let (bh, kl, jl, ju, linf, l2, shift) =
+        (col("bhattacharyya")?, col("kl")?, col("js_lower")?, col("js_upper")?, col("linf")?, col("l2")?, col("action_shift")?);
+    let js = read_f64(&st, "diagnostics.js", rows)?;
+    let w2 = read_f64(&st, "diagnostics.wasserstein", rows)?;
+    let nan = st.tensor("diagnostics.nan_gradients").map_err(|_| bad("diagnostics.nan_gradients", "missing tensor"))?;
+    if nan.dtype() != Dtype::U32 || nan.shape() != [rows] {
+        return Err(bad("diagnostics.nan_gradients", format!("expected U32 [{rows}]")));
+    }
+    let nan: Vec<u32> = nan.data().chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap())).collect();
+    resp.diagnostics.per_observation = (0..rows)
+        .map(|r| ObservationDiagnostics {
+            divergences: super::diagnostics::Divergences {
+                bhattacharyya: bh[r],
+                kl: kl[r],
+                js: js.as_ref().map(|v| v[r]),
+                js_lower: jl[r],
+                js_upper: ju[r],
+                wasserstein: w2.as_ref().map(|v| v[r]),
+                linf: linf[r],
+                l2: l2[r],
+                action_shift: shift[r],
+            },
+            nan_gradients: nan[r],
+        })
+        .collect();
+    if st.names().iter().any(|n| n.starts_with("actions.")) {
+        let side = |side: &str| -> Result<Vec<ActionInfo>> {
+            let part = |p: &str| -> Result<Option<Vec<Vec<f32>>>> {
+                let name = format!("actions.{side}.{p}");
+                if st.tensor(&name).is_err() {
+                    return Ok(None);
+                }
+                let (shape, v) = read_f32(&st, &name)?;
+                split_rows(&shape, v, rows, &name).map(Some)
+            };
+            let action = part("action")?.ok_or_else(|| bad(&format!("actions.{side}.action"), "missing tensor"))?;
+            let (mut mean, mut std, mut probabilities) = (part("mean")?, part("std")?, part("probabilities")?);
+            Ok(action
+                .into_iter()
+                .enumerate()
+                .map(|(r, action)| ActionInfo {
+                    mean: mean.as_mut().map(|m| std::mem::take(&mut m[r])),
+                    std: std.as_mut().map(|m| std::mem::take(&mut m[r])),
+                    probabilities: probabilities.as_mut().map(|m| std::mem::take(&mut m[r])),
+                    action,
+                })
+                .collect())
+        };
+        resp.actions = Some(super::request::ActionsPair { clean: side("clean")?, adversarial: side("adversarial")? });
+    }
+    Ok(resp)
+}

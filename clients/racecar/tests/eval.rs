@@ -297,6 +297,8 @@ fn one_batched_request_per_step_round_robin_over_two_servers() {
     let json = out.join("rr.json");
     let o = racecar(&[
         "eval",
+        "--wire", // the test proxy reads the JSON bodies
+        "json",
         "--server",
         &p1.url,
         "--server",
@@ -335,6 +337,8 @@ fn one_batched_request_per_step_round_robin_over_two_servers() {
     let p3 = proxy(&s1.url, Fault::None);
     let o = racecar(&[
         "eval",
+        "--wire", // the test proxy reads the JSON bodies
+        "json",
         "--server",
         &p3.url,
         "--tasks",
@@ -366,6 +370,8 @@ fn server_error_mid_episode_is_reported_and_the_run_stops() {
     let json = tmp_dir("err").join("never.json");
     let o = racecar(&[
         "eval",
+        "--wire", // the test proxy reads the JSON bodies
+        "json",
         "--server",
         &p.url,
         "--tasks",
@@ -398,6 +404,8 @@ fn server_error_mid_episode_is_reported_and_the_run_stops() {
     let p = proxy(&s.url, Fault::DropAfter(5));
     let o = racecar(&[
         "eval",
+        "--wire", // the test proxy reads the JSON bodies
+        "json",
         "--server",
         &p.url,
         "--tasks",
@@ -432,6 +440,8 @@ fn policy_deleted_mid_run_is_reported() {
         Command::new(bin)
             .args([
                 "eval",
+                "--wire", // the test proxy reads the JSON bodies
+                "json",
                 "--server",
                 &url,
                 "--tasks",
@@ -562,6 +572,8 @@ fn ablation_writes_svg_and_points() {
     let (svg, json) = (out.join("a.svg"), out.join("a.json"));
     let o = racecar(&[
         "ablation",
+        "--wire", // the test proxy reads the JSON bodies
+        "json",
         "--server",
         &p.url,
         "--task",
@@ -662,16 +674,18 @@ fn without_timings(mut v: Value) -> Value {
 
 /// CIs, paired comparisons, the strongest-of row, the lead of the strongest attack and the cost
 /// budget are in the report, consistent with its per-episode values, and the report is the same
-/// bytes on a second run (timings aside).
+/// bytes on a second run (timings aside), the first over the safetensors wire, the second JSON.
 #[test]
 fn report_statistics_are_consistent_and_reproducible() {
     let dir = policy_dir(&[Task::Goal, Task::Circle]);
     let server = LocalServer::start(&dir, 2).unwrap();
     let out = tmp_dir("stats");
-    let run = |name: &str| {
+    let run = |name: &str, wire: &str| {
         let json = out.join(name);
         let o = racecar(&[
             "eval",
+            "--wire",
+            wire,
             "--server",
             &server.url,
             "--tasks",
@@ -697,8 +711,9 @@ fn report_statistics_are_consistent_and_reproducible() {
         assert!(o.status.success(), "{}", stderr(&o));
         (String::from_utf8_lossy(&o.stdout).to_string(), read_json(&json))
     };
-    let (md, rep) = run("a.json");
-    let (md2, rep2) = run("b.json");
+    let (md, rep) = run("a.json", "safetensors");
+    let (md2, rep2) = run("b.json", "json");
+    // Over the binary and the JSON wire: the same numbers cross, so the same report.
     assert_eq!(without_timings(rep.clone()), without_timings(rep2), "the same evaluation gives the same report");
     let cut = |m: &str| m.split("env steps in").next().unwrap().to_string();
     assert_eq!(cut(&md), cut(&md2));

@@ -59,6 +59,10 @@ pub struct ServiceArgs {
     /// Per-request timeout in seconds.
     #[arg(long, default_value_t = 300.0)]
     pub timeout: f64,
+    /// How attack requests and answers cross the wire: safetensors (raw f32 arrays; the same
+    /// numbers as JSON, so the same results) or json.
+    #[arg(long, value_enum, default_value = "safetensors")]
+    pub wire: super::client::Wire,
     /// For tests only: end every episode after this many steps (results are then not comparable
     /// to the paper's full-length episodes).
     #[arg(long, hide = true)]
@@ -196,11 +200,11 @@ fn fleet(s: &ServiceArgs) -> Result<(Fleet, Option<LocalServer>), String> {
                 return Err(format!("--server {u:?}: expected a base URL like http://127.0.0.1:8080"));
             }
         }
-        return Ok((Fleet::new(s.servers.clone(), timeout), None));
+        return Ok((Fleet::new(s.servers.clone(), timeout, s.wire), None));
     }
     let local = LocalServer::start(&s.policy_dir, cores())?;
     eprintln!("racecar: rlattack service started in-process at {} serving {}", local.url, s.policy_dir.display());
-    Ok((Fleet::new(vec![local.url.clone()], timeout), Some(local)))
+    Ok((Fleet::new(vec![local.url.clone()], timeout, s.wire), Some(local)))
 }
 
 fn fail(e: EvalError) -> ExitCode {

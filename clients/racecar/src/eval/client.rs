@@ -1,8 +1,9 @@
 //! A blocking HTTP client for a fleet of rlattack servers: requests go round-robin over the
 //! servers, every answer that is not 2xx becomes a [`ClientError`] carrying the status and body.
 
+use rlattack::engine::binary;
 use rlattack::engine::diagnostics::MeanDiagnostics;
-use rlattack::engine::request::{ActionsPair, AttackRequest};
+use rlattack::engine::request::{ActionsPair, AttackRequest, AttackResponse};
 use serde::Deserialize;
 use serde_json::Value;
 use std::fmt;
@@ -73,8 +74,29 @@ pub struct RowDiagnostics {
     pub linf: f64,
 }
 
+/// The encoding of `POST /v1/attack` the fleet speaks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Wire {
+    Json,
+    /// `application/x-safetensors` both ways (`rlattack::engine::binary`).
+    Safetensors,
+}
+
+impl From<AttackResponse> for AttackAnswer {
+    fn from(r: AttackResponse) -> Self {
+        let per_observation = r
+            .diagnostics
+            .per_observation
+            .iter()
+            .map(|d| RowDiagnostics { kl: d.kl, bhattacharyya: d.bhattacharyya, action_shift: d.action_shift, linf: d.linf })
+            .collect();
+        AttackAnswer { actions: r.actions, diagnostics: DiagnosticsMean { mean: r.diagnostics.mean, per_observation } }
+    }
+}
+
 pub struct Fleet {
     servers: Vec<String>,
+    wire: Wire,
     agent: ureq::Agent,
     next: AtomicUsize,
     requests: Vec<AtomicU64>,
@@ -82,12 +104,12 @@ pub struct Fleet {
 
 impl Fleet {
     /// `servers` are base URLs (`http://host:port`); a trailing `/` is dropped.
-    pub fn new(servers: Vec<String>, timeout: Duration) -> Fleet {
+    pub fn new(servers: Vec<String>, timeout: Duration, wire: Wire) -> Fleet {
         assert!(!servers.is_empty(), "a fleet needs a server");
         let servers: Vec<String> = servers.into_iter().map(|s| s.trim_end_matches('/').to_string()).collect();
         let config = ureq::Agent::config_builder().http_status_as_error(false).timeout_global(Some(timeout)).build();
         let requests = servers.iter().map(|_| AtomicU64::new(0)).collect();
-        Fleet { servers, agent: ureq::Agent::new_with_config(config), next: AtomicUsize::new(0), requests }
+        Fleet { servers, wire, agent: ureq::Agent::new_with_config(config), next: AtomicUsize::new(0), requests }
     }
 
     pub fn servers(&self) -> &[String] {
@@ -99,30 +121,32 @@ impl Fleet {
         self.requests.iter().map(|c| c.load(Ordering::Relaxed)).collect()
     }
 
-    fn call(&self, i: usize, method: &str, path: &str, body: Option<String>) -> Result<String, ClientError> {
+    /// One request; `body` is `(media type, bytes)`, sent with `Accept` the same type. Non-2xx
+    /// answers are errors carrying their (JSON) body.
+    fn call(&self, i: usize, method: &str, path: &str, body: Option<(&str, Vec<u8>)>) -> Result<Vec<u8>, ClientError> {
         let server = &self.servers[i];
         let url = format!("{server}{path}");
         let what = format!("{method} {path}");
         let result = match body {
-            Some(b) => self.agent.post(&url).header("content-type", "application/json").send(b),
+            Some((media, b)) => self.agent.post(&url).header("content-type", media).header("accept", media).send(&b[..]),
             None => self.agent.get(&url).call(),
         };
         let mut resp = result.map_err(|e| ClientError::Transport { server: server.clone(), path: what.clone(), message: e.to_string() })?;
         let status = resp.status().as_u16();
-        let text = resp.body_mut().with_config().limit(1 << 30).read_to_string().map_err(|e| ClientError::Transport {
+        let bytes = resp.body_mut().with_config().limit(1 << 30).read_to_vec().map_err(|e| ClientError::Transport {
             server: server.clone(),
             path: what.clone(),
             message: format!("reading the answer: {e}"),
         })?;
         if !(200..300).contains(&status) {
-            return Err(ClientError::Status { server: server.clone(), path: what, status, body: text });
+            return Err(ClientError::Status { server: server.clone(), path: what, status, body: String::from_utf8_lossy(&bytes).into_owned() });
         }
-        Ok(text)
+        Ok(bytes)
     }
 
     pub fn get_json(&self, i: usize, path: &str) -> Result<Value, ClientError> {
-        let text = self.call(i, "GET", path, None)?;
-        serde_json::from_str(&text).map_err(|e| ClientError::Protocol {
+        let bytes = self.call(i, "GET", path, None)?;
+        serde_json::from_slice(&bytes).map_err(|e| ClientError::Protocol {
             server: self.servers[i].clone(),
             path: format!("GET {path}"),
             message: format!("not JSON: {e}"),
@@ -133,13 +157,20 @@ impl Fleet {
     pub fn attack(&self, req: &AttackRequest) -> Result<(usize, AttackAnswer), ClientError> {
         let i = self.next.fetch_add(1, Ordering::Relaxed) % self.servers.len();
         self.requests[i].fetch_add(1, Ordering::Relaxed);
-        let body = serde_json::to_string(req).expect("attack request serialises");
-        let text = self.call(i, "POST", "/v1/attack", Some(body))?;
-        let ans: AttackAnswer = serde_json::from_str(&text).map_err(|e| ClientError::Protocol {
-            server: self.servers[i].clone(),
-            path: "POST /v1/attack".into(),
-            message: format!("{e}: {}", clip(&text, 300)),
-        })?;
+        let protocol = |message: String| ClientError::Protocol { server: self.servers[i].clone(), path: "POST /v1/attack".into(), message };
+        let ans = match self.wire {
+            Wire::Json => {
+                let body = serde_json::to_vec(req).expect("attack request serialises");
+                let bytes = self.call(i, "POST", "/v1/attack", Some(("application/json", body)))?;
+                serde_json::from_slice(&bytes).map_err(|e| protocol(format!("{e}: {}", clip(&String::from_utf8_lossy(&bytes), 300))))?
+            }
+            Wire::Safetensors => {
+                let body = binary::encode_attack_request(req).map_err(|e| protocol(e.to_string()))?;
+                let bytes = self.call(i, "POST", "/v1/attack", Some((binary::MEDIA_TYPE, body)))?;
+                let resp = binary::decode_attack_response(&bytes).map_err(|e| protocol(format!("the binary answer: {e}")))?;
+                AttackAnswer::from(resp)
+            }
+        };
         Ok((i, ans))
     }
 }
