@@ -32,7 +32,11 @@ pub const REQUEST_KEY: &str = "request";
 pub const RESPONSE_KEY: &str = "response";
 pub const OBSERVATIONS: &str = "observations";
 
+/// Client-given names (tensor names, up to the header's size) are echoed shortened, as the JSON
+/// path does.
 fn bad(field: &str, message: impl Into<String>) -> Error {
+    const MAX: usize = 64;
+    let field = if field.chars().count() > MAX { format!("{}…", field.chars().take(MAX).collect::<String>()) } else { field.to_string() };
     Error::invalid(field, message)
 }
 
@@ -52,6 +56,11 @@ pub fn parse_attack_request(bytes: &[u8]) -> Result<AttackRequest> {
         [r, d] => (*r, *d),
         other => return Err(bad(OBSERVATIONS, format!("must be 2-D [rows, obs_dim], got shape {other:?}"))),
     };
+    // With obs_dim ≥ 1 the declared rows are backed by data bytes (the body limit bounds them);
+    // a zero width would let a few bytes declare any number of empty rows.
+    if dim == 0 {
+        return Err(bad(OBSERVATIONS, format!("obs_dim must be ≥ 1, got shape [{rows}, 0]")));
+    }
     let data = obs.data();
     let values: Vec<f64> = match obs.dtype() {
         Dtype::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
@@ -66,7 +75,7 @@ pub fn parse_attack_request(bytes: &[u8]) -> Result<AttackRequest> {
     object.insert(OBSERVATIONS.into(), serde_json::Value::Array(vec![]));
     let text = serde_json::to_vec(&object).map_err(|e| Error::internal(e.to_string()))?;
     let mut req: AttackRequest = parse_json(&text).map_err(|e| prefixed(e, REQUEST_KEY))?;
-    req.observations = if dim == 0 { vec![vec![]; rows] } else { values.chunks_exact(dim).map(<[f64]>::to_vec).collect() };
+    req.observations = values.chunks_exact(dim).map(<[f64]>::to_vec).collect();
     Ok(req)
 }
 
@@ -94,19 +103,30 @@ fn f32s(rows: usize, values: impl Iterator<Item = f32>) -> Option<Owned> {
     (k * rows * 4 == bytes.len()).then_some(Owned { dtype: Dtype::F32, shape: vec![rows, k], bytes })
 }
 
-/// `[rows, k]` from one vector per row, when every row has one of the same length.
-fn per_row(rows: &[&ActionInfo], pick: impl Fn(&ActionInfo) -> Option<&Vec<f32>>) -> Option<Owned> {
-    let vecs: Option<Vec<&Vec<f32>>> = rows.iter().map(|r| pick(r)).collect();
-    let vecs = vecs?;
-    let k = vecs.first().map_or(0, |v| v.len());
-    if vecs.iter().any(|v| v.len() != k) {
-        return None;
+/// `[rows, k]` from one vector per row; `None` when no row has the part. Rows of one answer come
+/// from one policy, so they agree; a mix would be an engine bug, not a shape to guess at.
+fn per_row(rows: &[&ActionInfo], name: &str, pick: impl Fn(&ActionInfo) -> Option<&Vec<f32>>) -> Result<Option<Owned>> {
+    let vecs: Vec<Option<&Vec<f32>>> = rows.iter().map(|r| pick(r)).collect();
+    if vecs.iter().all(Option::is_none) {
+        return Ok(None);
     }
-    f32s(rows.len(), vecs.into_iter().flatten().copied())
+    let k = vecs.iter().flatten().next().map_or(0, |v| v.len());
+    if vecs.iter().any(|v| v.is_none_or(|v| v.len() != k)) {
+        return Err(Error::internal(format!("`{name}`: the rows' action parts differ in presence or length")));
+    }
+    Ok(f32s(rows.len(), vecs.into_iter().flatten().flatten().copied()))
 }
 
-fn diagnostics_tensors(per: &[ObservationDiagnostics], out: &mut Vec<(String, Owned)>) {
+fn diagnostics_tensors(per: &[ObservationDiagnostics], out: &mut Vec<(String, Owned)>) -> Result<()> {
     let rows = per.len();
+    // js and wasserstein are absent on every row or on none (one policy, one js_samples).
+    for (name, some) in
+        [("js", per.iter().filter(|d| d.js.is_some()).count()), ("wasserstein", per.iter().filter(|d| d.wasserstein.is_some()).count())]
+    {
+        if some != 0 && some != rows {
+            return Err(Error::internal(format!("`diagnostics.{name}`: present on {some} of {rows} rows")));
+        }
+    }
     let f64s = |values: Option<Vec<f64>>| {
         values.map(|v| Owned { dtype: Dtype::F64, shape: vec![rows], bytes: v.iter().flat_map(|x| x.to_le_bytes()).collect() })
     };
@@ -128,6 +148,7 @@ fn diagnostics_tensors(per: &[ObservationDiagnostics], out: &mut Vec<(String, Ow
     }
     let nan = Owned { dtype: Dtype::U32, shape: vec![rows], bytes: per.iter().flat_map(|d| d.nan_gradients.to_le_bytes()).collect() };
     out.push(("diagnostics.nan_gradients".into(), nan));
+    Ok(())
 }
 
 /// Encodes an attack's answer (see the module docs).
@@ -141,16 +162,16 @@ pub fn encode_attack_response(mut resp: AttackResponse) -> Result<Vec<u8>> {
         bytes: std::mem::take(&mut resp.adversarial_observations).into_iter().flatten().flat_map(f32::to_le_bytes).collect(),
     };
     tensors.push(("adversarial_observations".into(), adv));
-    diagnostics_tensors(&resp.diagnostics.per_observation, &mut tensors);
+    diagnostics_tensors(&resp.diagnostics.per_observation, &mut tensors)?;
     resp.diagnostics.per_observation.clear();
     if let Some(actions) = resp.actions.take() {
         for (side, infos) in [("clean", &actions.clean), ("adversarial", &actions.adversarial)] {
             let refs: Vec<&ActionInfo> = infos.iter().collect();
             let parts: [(&str, Option<Owned>); 4] = [
-                ("action", per_row(&refs, |a| Some(&a.action))),
-                ("mean", per_row(&refs, |a| a.mean.as_ref())),
-                ("std", per_row(&refs, |a| a.std.as_ref())),
-                ("probabilities", per_row(&refs, |a| a.probabilities.as_ref())),
+                ("action", per_row(&refs, "action", |a| Some(&a.action))?),
+                ("mean", per_row(&refs, "mean", |a| a.mean.as_ref())?),
+                ("std", per_row(&refs, "std", |a| a.std.as_ref())?),
+                ("probabilities", per_row(&refs, "probabilities", |a| a.probabilities.as_ref())?),
             ];
             for (name, t) in parts {
                 if let Some(t) = t {
@@ -206,7 +227,9 @@ fn read_f64(st: &SafeTensors<'_>, name: &str, rows: usize) -> Result<Option<Vec<
 /// `[rows, k]` → one vector per row.
 fn split_rows(shape: &[usize], values: Vec<f32>, rows: usize, name: &str) -> Result<Vec<Vec<f32>>> {
     match shape {
-        [r, k] if *r == rows => Ok(if *k == 0 { vec![vec![]; rows] } else { values.chunks_exact(*k).map(<[f32]>::to_vec).collect() }),
+        [0, _] if rows == 0 => Ok(vec![]),
+        // A zero width would let a few bytes declare any number of empty rows.
+        [r, k] if *r == rows && *k > 0 => Ok(values.chunks_exact(*k).map(<[f32]>::to_vec).collect()),
         other => Err(bad(name, format!("expected [{rows}, k], got {other:?}"))),
     }
 }
@@ -217,11 +240,14 @@ pub fn decode_attack_response(bytes: &[u8]) -> Result<AttackResponse> {
     let st = SafeTensors::deserialize(bytes).map_err(|e| bad("body", format!("not a valid safetensors file ({e})")))?;
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| bad("body", format!("not a valid safetensors file ({e})")))?;
     let json = meta.metadata().as_ref().and_then(|m| m.get(RESPONSE_KEY)).ok_or_else(|| bad(RESPONSE_KEY, "missing metadata"))?;
-    let mut resp: AttackResponse = parse_json(json.as_bytes())?;
+    let mut resp: AttackResponse = parse_json(json.as_bytes()).map_err(|e| prefixed(e, RESPONSE_KEY))?;
     let (shape, adv) = read_f32(&st, "adversarial_observations")?;
     let rows = shape.first().copied().unwrap_or(0);
     resp.adversarial_observations = split_rows(&shape, adv, rows, "adversarial_observations")?;
-    let col = |name: &str| -> Result<Vec<f64>> { read_f64(&st, &format!("diagnostics.{name}"), rows)?.ok_or_else(|| bad(name, "missing tensor")) };
+    let col = |name: &str| -> Result<Vec<f64>> {
+        let name = format!("diagnostics.{name}");
+        read_f64(&st, &name, rows)?.ok_or_else(|| bad(&name, "missing tensor"))
+    };
     let (bh, kl, jl, ju, linf, l2, shift) =
         (col("bhattacharyya")?, col("kl")?, col("js_lower")?, col("js_upper")?, col("linf")?, col("l2")?, col("action_shift")?);
     let js = read_f64(&st, "diagnostics.js", rows)?;

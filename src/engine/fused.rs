@@ -662,6 +662,7 @@ fn backward<const V: u8>(
             }
         }
     }
+    assert_eq!(grad_obs.len(), rows * d, "the gradient buffer holds every row");
     for ((g, z), dz) in grad_obs.chunks_exact_mut(d).zip(z0.chunks_exact(p0)).zip(dz0.chunks_exact(p0)).take(rows) {
         for ((g, z), dz) in g.iter_mut().zip(&z[..d]).zip(&dz[..d]) {
             *g = z * dz;
@@ -722,7 +723,8 @@ mod tests {
         for (sd, relu) in [(false, false), (true, false), (true, true)] {
             let model = init_policy(&InitSpec {
                 obs_dim: 23,
-                hidden: vec![70, 33],
+                // 64 + 16 columns and 64: the AVX-512 64-column tiles and the generic ones.
+                hidden: vec![70, 64],
                 act_dim: 3,
                 activation: if relu { Activation::Relu } else { Activation::Tanh },
                 categorical: false,
@@ -733,7 +735,7 @@ mod tests {
                 normalizer: Some((vec![0.7; 23], Some(2.0))),
                 seed: 3,
             });
-            let rows = 9;
+            let rows = 11; // one 6-row, one 4-row and one 1-row tile
             let mut rng = crate::engine::rng::Rng::new(5);
             let obs: Vec<f32> = (0..rows * 23).map(|_| 2.0 * rng.normal() as f32).collect();
             let run = |isa: Isa| {

@@ -64,6 +64,8 @@ impl BodyBudget {
 pub struct Received {
     pub bytes: Bytes,
     pub reservation: OwnedSemaphorePermit,
+    /// When the last byte arrived (the start of `Server-Timing`'s `queue`).
+    pub at: std::time::Instant,
 }
 
 fn too_large(limit: usize) -> ApiError {
@@ -106,7 +108,7 @@ pub async fn receive(budget: &BodyBudget, headers: &HeaderMap, mut body: Body, l
     }
     let mut reservation = budget.reserve(0)?;
     match tokio::time::timeout(timeout, collect(budget, &mut reservation, &mut body, limit)).await {
-        Ok(Ok(bytes)) => Ok(Received { bytes, reservation }),
+        Ok(Ok(bytes)) => Ok(Received { bytes, reservation, at: std::time::Instant::now() }),
         Ok(Err(Some(e))) => {
             drop(reservation);
             Err(drained(e, &mut body).await)
@@ -187,12 +189,31 @@ pub fn content_format(headers: &HeaderMap, binary: bool) -> ApiResult<BodyFormat
     }
 }
 
-/// The answer's format: the binary encoding when `Accept` names it, else JSON.
+/// The answer's format from `Accept` (every such header, RFC 9110 §12.5.1 q-values): the binary
+/// encoding when it is named with q > 0 and at least JSON's q (JSON's own, or that of `*/*` or
+/// `application/*`); JSON otherwise, and without an `Accept` header.
 pub fn accept_format(headers: &HeaderMap) -> BodyFormat {
-    let accept = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()).unwrap_or("");
-    if accept.split(',').any(|part| mime(part) == crate::engine::binary::MEDIA_TYPE) {
-        BodyFormat::Safetensors
-    } else {
-        BodyFormat::Json
+    let (mut binary, mut json, mut wildcard) = (None::<f32>, None::<f32>, None::<f32>);
+    for value in headers.get_all(header::ACCEPT) {
+        for part in value.to_str().unwrap_or("").split(',') {
+            let mut fields = part.split(';');
+            let media = mime(fields.next().unwrap_or(""));
+            let q = fields
+                .filter_map(|p| p.trim().strip_prefix("q=").or_else(|| p.trim().strip_prefix("Q=")))
+                .map(|q| q.trim().parse::<f32>().ok().filter(|q| (0.0..=1.0).contains(q)).unwrap_or(0.0))
+                .next()
+                .unwrap_or(1.0);
+            let slot = match media.as_str() {
+                m if m == crate::engine::binary::MEDIA_TYPE => &mut binary,
+                "application/json" => &mut json,
+                "*/*" | "application/*" => &mut wildcard,
+                _ => continue,
+            };
+            *slot = Some(slot.map_or(q, |s| s.max(q)));
+        }
+    }
+    match binary {
+        Some(b) if b > 0.0 && b >= json.or(wildcard).unwrap_or(0.0) => BodyFormat::Safetensors,
+        _ => BodyFormat::Json,
     }
 }

@@ -131,9 +131,8 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
 pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
     let state = st.clone();
     let answer = accept_format(&headers);
-    let submitted = std::time::Instant::now();
     let (attack, attack_ms, timing, resp) = engine_call(&st, &headers, body, true, move |received, format, cancel| {
-        let started = std::time::Instant::now();
+        let (submitted, started) = (received.at, std::time::Instant::now());
         let req: AttackRequest = match format {
             BodyFormat::Json => parse_body(&received.bytes)?,
             BodyFormat::Safetensors => binary::parse_attack_request(&received.bytes).map_err(ApiError::from_binary)?,
@@ -170,7 +169,7 @@ pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: B
 }
 
 /// Where an attack request's time went on the server, as a `Server-Timing` header (W3C Server
-/// Timing): `queue` from the body's arrival to a worker taking it (hand-off and admission wait),
+/// Timing): `queue` from the body's last byte to a worker taking it (hand-off and admission wait),
 /// `parse` of the body, `engine` (validation, the attack, the diagnostics; `attack` and
 /// `diagnostics` are its parts as the answer's `timings` report them), `encode` of the answer.
 /// What a client measures beyond their sum is the HTTP transfer and the I/O threads.
@@ -315,7 +314,7 @@ pub async fn put_policy(
         Ok(a) => a,
         Err(e) => return Err(body::drained(e, &mut body).await),
     };
-    let body::Received { bytes, reservation } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
+    let body::Received { bytes, reservation, .. } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
     if bytes.is_empty() {
         return Err(ApiError::from(crate::Error::format("the upload is empty")));
@@ -378,7 +377,7 @@ pub async fn put_normalizer(State(st): State<AppState>, Path(id): Path<String>, 
     if let Err(e) = st.registry.get(&id) {
         return Err(body::drained(e.into(), &mut body).await);
     }
-    let body::Received { bytes, reservation } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
+    let body::Received { bytes, reservation, .. } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
     let (id2, state) = (id.clone(), st.clone());
     let info = st

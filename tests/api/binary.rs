@@ -135,14 +135,23 @@ fn binary_and_json_give_the_same_answer() {
                 assert_eq!(a.headers["content-type"], "application/json");
                 assert_eq!(without_timings(a.json()), want);
             }
-            let a = post_raw(
-                &s,
-                "/v1/attack",
-                Some("application/json"),
-                full.to_string().as_bytes(),
-                &[("accept", "application/json, application/x-safetensors;q=0.9")],
-            );
-            assert_eq!(without_timings(reassemble(&a.bytes)), want);
+            // Accept with q-values: the binary answer only where it is preferred (or tied).
+            for (accept, binary) in [
+                ("application/x-safetensors, application/json;q=0.5", true),
+                ("application/json;q=0.8, application/x-safetensors;q=0.8", true),
+                ("*/*;q=0.1, application/x-safetensors;q=0.2", true),
+                ("application/json, application/x-safetensors;q=0.9", false),
+                ("application/x-safetensors;q=0", false),
+                ("text/html, application/x-safetensors;q=bogus", false),
+            ] {
+                let a = post_raw(&s, "/v1/attack", Some("application/json"), full.to_string().as_bytes(), &[("accept", accept)]);
+                if binary {
+                    assert_eq!(a.headers["content-type"], MEDIA_TYPE, "{accept}");
+                    assert_eq!(without_timings(reassemble(&a.bytes)), want);
+                } else {
+                    assert_eq!(a.headers["content-type"], "application/json", "{accept}");
+                }
+            }
         }
     }
 }
@@ -179,6 +188,14 @@ fn malformed_binary_requests_are_named_400s() {
     let ints: Vec<u8> = (0..21i32).flat_map(i32::to_le_bytes).collect();
     let int_file = safetensors::serialize([("observations", TensorView::new(Dtype::I32, vec![3, 7], &ints).unwrap())], None).unwrap();
     assert_eq!(field(&send(&int_file), 400, "invalid_body"), "observations");
+    // A zero width: any number of rows in no bytes (2^40 here) is refused before anything is allocated.
+    let wide_header = format!(
+        r#"{{"observations":{{"dtype":"F32","shape":[{},0],"data_offsets":[0,0]}},"__metadata__":{{"request":"{{\"attack\":\"fgsm\"}}"}}}}"#,
+        1u64 << 40
+    );
+    let mut zero_width = (wide_header.len() as u64).to_le_bytes().to_vec();
+    zero_width.extend_from_slice(wide_header.as_bytes());
+    assert_eq!(field(&send(&zero_width), 400, "invalid_body"), "observations");
     let flat = safetensors::serialize([("observations", TensorView::new(Dtype::F32, vec![21], &obs_bytes).unwrap())], None).unwrap();
     assert_eq!(field(&send(&flat), 400, "invalid_body"), "observations");
     let none = safetensors::serialize([("other", TensorView::new(Dtype::F32, vec![1], &extra_bytes).unwrap())], None).unwrap();

@@ -95,6 +95,8 @@ class Client:
 
         body = binary.encode_request(observations, {"policy": policy, "attack": attack, **parameters})
         raw = self._request("POST", "/v1/attack", body, binary.MEDIA_TYPE, accept=binary.MEDIA_TYPE)
+        if not isinstance(raw, bytes):
+            raise ValueError("the server did not answer in the binary encoding (an rlattack older than the safetensors wire?)")
         return binary.decode_response(raw)
 
     def act(self, observations: Rows, policy: Optional[str] = None, mode: Optional[str] = None,
