@@ -300,6 +300,8 @@ struct Rows<'a> {
     grad: Vec<f32>,
     momentum: Vec<f32>,
     probe: Vec<f32>,
+    /// One row's gradient mapped back through DI²-FGSM's transform.
+    back: Vec<f32>,
 }
 
 #[inline(always)]
@@ -362,6 +364,7 @@ impl<'a> Rows<'a> {
             grad: vec![0.0; n],
             momentum: vec![0.0; n],
             probe: vec![0.0; n],
+            back: vec![0.0; d],
         })
     }
 
@@ -408,10 +411,10 @@ impl<'a> Rows<'a> {
         match self.plan.probe {
             Probe::Current => vec![],
             Probe::Nesterov => {
-                for r in 0..self.rows {
-                    for i in 0..d {
-                        let k = r * d + i;
-                        self.probe[k] = x[k] + cfg.decay * cfg.alpha * cfg.scale[i] * self.momentum[k];
+                // Zipped equal-length rows (no bounds checks), so it vectorizes.
+                for ((pr, xr), mr) in self.probe.chunks_exact_mut(d).zip(x.chunks_exact(d)).zip(self.momentum.chunks_exact(d)) {
+                    for (((p, &x), &m), &scale) in pr.iter_mut().zip(xr).zip(mr).zip(&cfg.scale) {
+                        *p = x + cfg.decay * cfg.alpha * scale * m;
                     }
                 }
                 vec![]
@@ -444,11 +447,11 @@ impl<'a> Rows<'a> {
         let at: &[f32] = if self.plan.probe == Probe::Current { x } else { &self.probe };
         self.policy.forward_vjp(at, self.rows, &mut upstream, &mut self.grad)?;
         let raw_units = self.cfg.scale.iter().all(|s| *s == 1.0);
+        let back = &mut self.back;
         for (r, (gr, nans)) in self.grad.chunks_exact_mut(d).zip(nan_gradients.iter_mut()).enumerate() {
             if let Some(Some(t)) = transforms.get(r) {
-                let mut back = vec![0.0f32; d];
-                t.transpose(gr, &mut back);
-                gr.copy_from_slice(&back);
+                t.transpose(gr, back);
+                gr.copy_from_slice(back);
             }
             if !all_finite(gr) {
                 *nans += 1;
@@ -677,6 +680,8 @@ struct Diversity {
     len: usize,
     offset: usize,
     d: usize,
+    /// d / len, once per draw (not per tap: a division per element was most of DI²-FGSM's cost).
+    scale: f32,
 }
 
 impl Diversity {
@@ -687,20 +692,23 @@ impl Diversity {
         let len = if low < d { rng.range(low.max(1), d) } else { d };
         let offset = if len < d { rng.range(0, d - len) } else { 0 };
         if coin < cfg.diversity_prob as f64 && len < d {
-            Some(Diversity { len, offset, d })
+            Some(Diversity { len, offset, d, scale: d as f32 / len as f32 })
         } else {
             None
         }
     }
 
+    // Inlined into the AVX2 copy of the attack loop, where floor is one instruction (in the
+    // baseline x86-64 build it is a libm call).
+    #[inline(always)]
     fn taps(&self, j: usize) -> (usize, usize, f32) {
-        let scale = self.d as f32 / self.len as f32;
-        let src = ((j as f32 + 0.5) * scale - 0.5).max(0.0);
+        let src = ((j as f32 + 0.5) * self.scale - 0.5).max(0.0);
         let i0 = (src.floor() as usize).min(self.d - 1);
         let i1 = (i0 + 1).min(self.d - 1);
         (i0, i1, src - i0 as f32)
     }
 
+    #[inline(always)]
     fn apply(&self, x: &[f32], out: &mut [f32]) {
         out.fill(0.0);
         for j in 0..self.len {
@@ -709,6 +717,7 @@ impl Diversity {
         }
     }
 
+    #[inline(always)]
     fn transpose(&self, g: &[f32], out: &mut [f32]) {
         out.fill(0.0);
         for j in 0..self.len {
