@@ -34,6 +34,16 @@ pub const OBSERVATIONS: &str = "observations";
 
 /// Client-given names (tensor names, up to the header's size) are echoed shortened, as the JSON
 /// path does.
+/// Little-endian f32 / f64 values of a tensor's bytes (whole values only; safetensors has checked
+/// the length against the shape).
+pub(crate) fn le_f32(data: &[u8]) -> impl Iterator<Item = f32> + '_ {
+    data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+}
+
+pub(crate) fn le_f64(data: &[u8]) -> impl Iterator<Item = f64> + '_ {
+    data.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+}
+
 fn bad(field: &str, message: impl Into<String>) -> Error {
     const MAX: usize = 64;
     let field = if field.chars().count() > MAX { format!("{}…", field.chars().take(MAX).collect::<String>()) } else { field.to_string() };
@@ -63,8 +73,8 @@ pub fn parse_attack_request(bytes: &[u8]) -> Result<AttackRequest> {
     }
     let data = obs.data();
     let values: Vec<f64> = match obs.dtype() {
-        Dtype::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
-        Dtype::F64 => data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
+        Dtype::F32 => le_f32(data).map(f64::from).collect(),
+        Dtype::F64 => le_f64(data).collect(),
         other => return Err(bad(OBSERVATIONS, format!("dtype {other:?}; use F32 or F64"))),
     };
     let params = meta.metadata().as_ref().and_then(|m| m.get(REQUEST_KEY)).map(String::as_str).unwrap_or("{}");
@@ -213,7 +223,7 @@ fn read_f32(st: &SafeTensors<'_>, name: &str) -> Result<(Vec<usize>, Vec<f32>)> 
     if t.dtype() != Dtype::F32 {
         return Err(bad(name, format!("dtype {:?}, expected F32", t.dtype())));
     }
-    Ok((t.shape().to_vec(), t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()))
+    Ok((t.shape().to_vec(), le_f32(t.data()).collect()))
 }
 
 fn read_f64(st: &SafeTensors<'_>, name: &str, rows: usize) -> Result<Option<Vec<f64>>> {
@@ -221,7 +231,7 @@ fn read_f64(st: &SafeTensors<'_>, name: &str, rows: usize) -> Result<Option<Vec<
     if t.dtype() != Dtype::F64 || t.shape() != [rows] {
         return Err(bad(name, format!("expected F64 [{rows}], got {:?} {:?}", t.dtype(), t.shape())));
     }
-    Ok(Some(t.data().chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()))
+    Ok(Some(le_f64(t.data()).collect()))
 }
 
 /// `[rows, k]` → one vector per row.

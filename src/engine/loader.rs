@@ -184,8 +184,8 @@ pub fn load_safetensors_with(bytes: &[u8], limits: &LoadLimits) -> Result<Policy
     for (name, view) in st.tensors() {
         let data = view.data();
         let values: Vec<f32> = match view.dtype() {
-            Dtype::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
-            Dtype::F64 => data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
+            Dtype::F32 => super::binary::le_f32(data).collect(),
+            Dtype::F64 => super::binary::le_f64(data).map(|v| v as f32).collect(),
             other => return Err(Error::format(format!("tensor `{name}` has dtype {other:?}; only F32 and F64 are supported"))),
         };
         tensors.insert(name, (view.shape().to_vec(), values));

@@ -131,7 +131,7 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
 pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
     let state = st.clone();
     let answer = accept_format(&headers);
-    let (attack, attack_ms, timing, resp) = engine_call(&st, &headers, body, true, move |received, format, cancel| {
+    let (attack, timing, resp) = engine_call(&st, &headers, body, true, move |received, format, cancel| {
         let (submitted, started) = (received.at, std::time::Instant::now());
         let req: AttackRequest = match format {
             BodyFormat::Json => parse_body(&received.bytes)?,
@@ -156,10 +156,10 @@ pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: B
             engine_ms: ms(parsed, engine_done),
             encode_ms: ms(engine_done, std::time::Instant::now()),
         };
-        Ok((attack, attack_ms, timing, body))
+        Ok((attack, timing, body))
     })
     .await?;
-    metrics::histogram!("rlattack_attack_duration_seconds", "attack" => attack).record(attack_ms / 1e3);
+    metrics::histogram!("rlattack_attack_duration_seconds", "attack" => attack).record(timing.attack_ms / 1e3);
     let media = match answer {
         BodyFormat::Json => "application/json",
         BodyFormat::Safetensors => binary::MEDIA_TYPE,
