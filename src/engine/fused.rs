@@ -267,18 +267,10 @@ fn madd<const V: u8>(a: f32, b: f32, c: f32) -> f32 {
 /// `y[r][col..col+W] = init[r][col..col+W] + Σ_k x[r][k] · m[k][col..col+W]` for `R` rows at
 /// once, accumulators in registers; the start is `y` itself ([`Init::Accumulate`]), the bias or zero.
 #[inline(always)]
-#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-fn tile<const W: usize, const R: usize, const V: u8>(
-    x: &[f32],
-    xs: usize,
-    k: usize,
-    m: &[f32],
-    ms: usize,
-    col: usize,
-    y: &mut [f32],
-    ys: usize,
-    init: Init<'_>,
-) {
+#[allow(clippy::needless_range_loop)]
+fn tile<const W: usize, const R: usize, const V: u8>(t: &Tile<'_>, y: &mut [f32]) {
+    let Tile { x, xs, k, m, n: ms, col, init } = *t;
+    let ys = ms;
     let mut acc = [[0f32; W]; R];
     for r in 0..R {
         match init {
@@ -310,19 +302,11 @@ fn tile<const W: usize, const R: usize, const V: u8>(
 /// The CPU must support AVX-512F. Slice bounds are asserted inside.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-unsafe fn tile_rx64_avx512<const R: usize>(
-    x: &[f32],
-    xs: usize,
-    k: usize,
-    m: &[f32],
-    ms: usize,
-    col: usize,
-    y: &mut [f32],
-    ys: usize,
-    init: Init<'_>,
-) {
+#[allow(clippy::needless_range_loop)]
+unsafe fn tile_rx64_avx512<const R: usize>(t: &Tile<'_>, y: &mut [f32]) {
     use std::arch::x86_64::*;
+    let Tile { x, xs, k, m, n: ms, col, init } = *t;
+    let ys = ms;
     // SAFETY: the asserts bound every pointer offset below by the slices' lengths; the caller
     // guarantees AVX-512F.
     unsafe {
@@ -368,25 +352,40 @@ unsafe fn tile_rx64_avx512<const R: usize>(
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], ys: usize, init: Init<'_>) {
+fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
+    let tile_at = |col| Tile { x, xs, k, m, n, col, init };
     let mut col = 0;
     #[cfg(target_arch = "x86_64")]
     if (R == 4 || R == WIDE_ROWS) && V == AVX512 {
         while n - col >= 64 {
             // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
-            unsafe { tile_rx64_avx512::<R>(x, xs, k, m, n, col, y, ys, init) };
+            unsafe { tile_rx64_avx512::<R>(&tile_at(col), y) };
             col += 64;
         }
     }
     while col < n {
         match (n - col).min(64) {
-            64 => tile::<64, R, V>(x, xs, k, m, n, col, y, ys, init),
-            48 => tile::<48, R, V>(x, xs, k, m, n, col, y, ys, init),
-            32 => tile::<32, R, V>(x, xs, k, m, n, col, y, ys, init),
-            _ => tile::<16, R, V>(x, xs, k, m, n, col, y, ys, init),
+            64 => tile::<64, R, V>(&tile_at(col), y),
+            48 => tile::<48, R, V>(&tile_at(col), y),
+            32 => tile::<32, R, V>(&tile_at(col), y),
+            _ => tile::<16, R, V>(&tile_at(col), y),
         }
         col += 64;
     }
+}
+
+/// One register tile's operands: rows of `x` (row stride `xs`, the first `k` columns used) times
+/// the `k × n` matrix `m` (row stride `n`), into the same rows of `y` (row stride `n`), columns
+/// `col..`; the accumulators start at `init`.
+#[derive(Clone, Copy)]
+struct Tile<'a> {
+    x: &'a [f32],
+    xs: usize,
+    k: usize,
+    m: &'a [f32],
+    n: usize,
+    col: usize,
+    init: Init<'a>,
 }
 
 /// Where a product's accumulators start.
@@ -409,16 +408,16 @@ fn matmul<const V: u8>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n
     // row falls in changes no result.
     if V == AVX512 {
         while r + WIDE_ROWS <= rows {
-            tile_cols::<WIDE_ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n, init);
+            tile_cols::<WIDE_ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
             r += WIDE_ROWS;
         }
     }
     while r + ROWS <= rows {
-        tile_cols::<ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n, init);
+        tile_cols::<ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
         r += ROWS;
     }
     while r < rows {
-        tile_cols::<1, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], n, init);
+        tile_cols::<1, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
         r += 1;
     }
 }
