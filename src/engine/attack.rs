@@ -302,6 +302,8 @@ struct Rows<'a> {
     probe: Vec<f32>,
     /// One row's gradient mapped back through DI²-FGSM's transform.
     back: Vec<f32>,
+    /// DI²-FGSM's interpolation taps per shrunk length, built on first use.
+    taps: Vec<Option<Taps>>,
 }
 
 #[inline(always)]
@@ -349,6 +351,7 @@ impl<'a> Rows<'a> {
             .collect();
         let (lo, hi) = box_bounds(x0, rows, d, cfg);
         let n = rows * d;
+        let taps = if plan.probe == Probe::Diversity { (0..=d).map(|_| None).collect() } else { vec![] };
         Ok(Rows {
             policy,
             cfg,
@@ -365,6 +368,7 @@ impl<'a> Rows<'a> {
             momentum: vec![0.0; n],
             probe: vec![0.0; n],
             back: vec![0.0; d],
+            taps,
         })
     }
 
@@ -423,9 +427,10 @@ impl<'a> Rows<'a> {
                 let transforms: Vec<Option<Diversity>> = self.state.iter_mut().map(|st| Diversity::draw(d, cfg, &mut st.rng)).collect();
                 for (r, t) in transforms.iter().enumerate() {
                     let src = &x[r * d..(r + 1) * d];
+                    let dst = &mut self.probe[r * d..(r + 1) * d];
                     match t {
-                        Some(t) => t.apply(src, &mut self.probe[r * d..(r + 1) * d]),
-                        None => self.probe[r * d..(r + 1) * d].copy_from_slice(src),
+                        Some(t) => self.taps[t.len].get_or_insert_with(|| Taps::new(t.len, d)).apply(t.offset, src, dst),
+                        None => dst.copy_from_slice(src),
                     }
                 }
                 transforms
@@ -450,7 +455,7 @@ impl<'a> Rows<'a> {
         let back = &mut self.back;
         for (r, (gr, nans)) in self.grad.chunks_exact_mut(d).zip(nan_gradients.iter_mut()).enumerate() {
             if let Some(Some(t)) = transforms.get(r) {
-                t.transpose(gr, back);
+                self.taps[t.len].as_ref().expect("set_probe built this length's taps").transpose(t.offset, gr, back);
                 gr.copy_from_slice(back);
             }
             if !all_finite(gr) {
@@ -674,14 +679,11 @@ fn random_in_ball(x: &mut [f32], x0: &[f32], cfg: &AttackConfig, rng: &mut Rng) 
     }
 }
 
-/// DI²-FGSM's input diversity for a flat vector: shrink to length r by linear interpolation
-/// (align_corners = false) and zero-pad back to D at a random offset. Drawn per row.
+/// DI²-FGSM's input diversity for a flat vector: shrink to length `len` by linear interpolation
+/// (align_corners = false) and zero-pad back to D at a random `offset`. Drawn per row.
 struct Diversity {
     len: usize,
     offset: usize,
-    d: usize,
-    /// d / len, once per draw (not per tap: a division per element was most of DI²-FGSM's cost).
-    scale: f32,
 }
 
 impl Diversity {
@@ -692,39 +694,78 @@ impl Diversity {
         let len = if low < d { rng.range(low.max(1), d) } else { d };
         let offset = if len < d { rng.range(0, d - len) } else { 0 };
         if coin < cfg.diversity_prob as f64 && len < d {
-            Some(Diversity { len, offset, d, scale: d as f32 / len as f32 })
+            Some(Diversity { len, offset })
         } else {
             None
         }
     }
+}
 
-    // Inlined into the AVX2 copy of the attack loop, where floor is one instruction (in the
-    // baseline x86-64 build it is a libm call).
-    #[inline(always)]
-    fn taps(&self, j: usize) -> (usize, usize, f32) {
-        let src = ((j as f32 + 0.5) * self.scale - 0.5).max(0.0);
-        let i0 = (src.floor() as usize).min(self.d - 1);
-        let i1 = (i0 + 1).min(self.d - 1);
-        (i0, i1, src - i0 as f32)
+/// The interpolation of one shrunk length, computed once per attack block instead of per row and
+/// iteration (the float-to-index work and the transpose's scattered read-modify-writes were
+/// most of DI²-FGSM's cost). The transpose is stored as a gather: for each source index, its
+/// contributions in the order the scatter `out[i0] += (1-w)·g; out[i1] += w·g` (j ascending)
+/// adds them, so the sums round exactly as that scatter's would.
+struct Taps {
+    /// Per output position j: the two source indices and their weights.
+    i0: Vec<usize>,
+    i1: Vec<usize>,
+    w0: Vec<f32>,
+    w1: Vec<f32>,
+    /// Source index i's contributions are `from[starts[i]..starts[i+1]]` (position j, weight).
+    starts: Vec<usize>,
+    from: Vec<(usize, f32)>,
+}
+
+impl Taps {
+    fn new(len: usize, d: usize) -> Taps {
+        let scale = d as f32 / len as f32;
+        let (mut i0, mut i1, mut w0, mut w1) = (vec![], vec![], vec![], vec![]);
+        let mut scatter: Vec<(usize, usize, f32)> = Vec::with_capacity(2 * len);
+        for j in 0..len {
+            let src = ((j as f32 + 0.5) * scale - 0.5).max(0.0);
+            let a = (src.floor() as usize).min(d - 1);
+            let b = (a + 1).min(d - 1);
+            let w = src - a as f32;
+            i0.push(a);
+            i1.push(b);
+            w0.push(1.0 - w);
+            w1.push(w);
+            scatter.push((a, j, 1.0 - w));
+            scatter.push((b, j, w));
+        }
+        // Stable: each index keeps the scatter's order of additions.
+        scatter.sort_by_key(|&(i, _, _)| i);
+        let mut starts = vec![0; d + 1];
+        for &(i, _, _) in &scatter {
+            starts[i + 1] += 1;
+        }
+        for i in 0..d {
+            starts[i + 1] += starts[i];
+        }
+        let from = scatter.into_iter().map(|(_, j, w)| (j, w)).collect();
+        Taps { i0, i1, w0, w1, starts, from }
     }
 
     #[inline(always)]
-    fn apply(&self, x: &[f32], out: &mut [f32]) {
+    fn apply(&self, offset: usize, x: &[f32], out: &mut [f32]) {
         out.fill(0.0);
-        for j in 0..self.len {
-            let (i0, i1, w) = self.taps(j);
-            out[self.offset + j] = (1.0 - w) * x[i0] + w * x[i1];
+        let len = self.i0.len();
+        for (j, o) in out[offset..offset + len].iter_mut().enumerate() {
+            *o = self.w0[j] * x[self.i0[j]] + self.w1[j] * x[self.i1[j]];
         }
     }
 
+    /// `out` = the transform's transpose applied to `g` (the chain rule back to the unshrunk row).
     #[inline(always)]
-    fn transpose(&self, g: &[f32], out: &mut [f32]) {
-        out.fill(0.0);
-        for j in 0..self.len {
-            let (i0, i1, w) = self.taps(j);
-            let gj = g[self.offset + j];
-            out[i0] += (1.0 - w) * gj;
-            out[i1] += w * gj;
+    fn transpose(&self, offset: usize, g: &[f32], out: &mut [f32]) {
+        let g = &g[offset..offset + self.i0.len()];
+        for (i, o) in out.iter_mut().enumerate() {
+            let mut sum = 0.0f32;
+            for &(j, w) in &self.from[self.starts[i]..self.starts[i + 1]] {
+                sum += w * g[j];
+            }
+            *o = sum;
         }
     }
 }
@@ -769,4 +810,53 @@ pub fn check_budget(x: &[f32], x0: &[f32], rows: usize, d: usize, cfg: &AttackCo
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Taps;
+
+    /// The interpolation's transpose, written as the scatter it replaced (the reference).
+    fn scatter_transpose(len: usize, d: usize, offset: usize, g: &[f32]) -> Vec<f32> {
+        let scale = d as f32 / len as f32;
+        let mut out = vec![0.0f32; d];
+        for j in 0..len {
+            let src = ((j as f32 + 0.5) * scale - 0.5).max(0.0);
+            let i0 = (src.floor() as usize).min(d - 1);
+            let i1 = (i0 + 1).min(d - 1);
+            let w = src - i0 as f32;
+            out[i0] += (1.0 - w) * g[offset + j];
+            out[i1] += w * g[offset + j];
+        }
+        out
+    }
+
+    #[test]
+    fn diversity_taps_transpose_is_the_scatter_bit_for_bit_and_the_adjoint_of_apply() {
+        let mut rng = crate::engine::Rng::new(11);
+        for d in [2usize, 7, 28, 60, 76] {
+            for len in (d / 2).max(1)..d {
+                let taps = Taps::new(len, d);
+                for offset in [0, (d - len) / 2, d - len] {
+                    let x: Vec<f32> = (0..d).map(|_| rng.normal() as f32).collect();
+                    let g: Vec<f32> = (0..d).map(|_| rng.normal() as f32).collect();
+                    let mut back = vec![f32::NAN; d];
+                    taps.transpose(offset, &g, &mut back);
+                    let want = scatter_transpose(len, d, offset, &g);
+                    assert_eq!(
+                        back.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                        want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                        "d {d} len {len} offset {offset}"
+                    );
+                    // <T x, g> = <x, Tᵀ g>, and T x is zero outside [offset, offset + len).
+                    let mut tx = vec![f32::NAN; d];
+                    taps.apply(offset, &x, &mut tx);
+                    assert!(tx.iter().enumerate().all(|(i, v)| (offset..offset + len).contains(&i) || *v == 0.0));
+                    let lhs: f64 = tx.iter().zip(&g).map(|(a, b)| *a as f64 * *b as f64).sum();
+                    let rhs: f64 = x.iter().zip(&back).map(|(a, b)| *a as f64 * *b as f64).sum();
+                    assert!((lhs - rhs).abs() <= 1e-5 * (1.0 + lhs.abs()), "d {d} len {len}: {lhs} vs {rhs}");
+                }
+            }
+        }
+    }
 }

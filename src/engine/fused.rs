@@ -16,7 +16,7 @@ use std::cell::RefCell;
 const LANES: usize = 16;
 /// Rows per register tile.
 const ROWS: usize = 4;
-/// Rows per AVX-512 tile where that many are left (see [`tile_rx64_avx512`]).
+/// Rows per AVX-512 tile where that many are left (see [`tile_avx512`]).
 const WIDE_ROWS: usize = 6;
 
 fn pad(n: usize) -> usize {
@@ -293,33 +293,36 @@ fn tile<const W: usize, const R: usize, const V: u8>(t: &Tile<'_>, y: &mut [f32]
     }
 }
 
-/// The hot R-row × 64-column tile, written with AVX-512 intrinsics so the four weight vectors are
-/// loaded once per k and reused by all R rows (LLVM otherwise re-reads them per row). R = 6 fills
-/// the register file (24 accumulators, 4 weight vectors, the broadcast) and reads each weight row
-/// once per 6 rows; R = 4 serves the remainder.
+/// The hot tile: R rows × (16·NV) columns, written with AVX-512 intrinsics so the NV weight
+/// vectors are loaded once per k and reused by all R rows (LLVM otherwise re-reads them per row,
+/// and for widths under 64 it spilled the accumulators: a 64→32 product ran ~4× slower per FLOP).
+/// R = 6, NV = 4 fills the register file (24 accumulators, 4 weight vectors, the broadcast) and
+/// reads each weight row once per 6 rows. Every width and row count does the same FMAs in the
+/// same order as the generic [`tile`], so which path a product takes changes no result.
 ///
 /// # Safety
 /// The CPU must support AVX-512F. Slice bounds are asserted inside.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::needless_range_loop)]
-unsafe fn tile_rx64_avx512<const R: usize>(t: &Tile<'_>, y: &mut [f32]) {
+unsafe fn tile_avx512<const R: usize, const NV: usize>(t: &Tile<'_>, y: &mut [f32]) {
     use std::arch::x86_64::*;
     let Tile { x, xs, k, m, n: ms, col, init } = *t;
     let ys = ms;
+    let w = 16 * NV;
     // SAFETY: the asserts bound every pointer offset below by the slices' lengths; the caller
     // guarantees AVX-512F.
     unsafe {
-        assert!(R >= 1 && (k == 0 || ((R - 1) * xs + k <= x.len() && (k - 1) * ms + col + 64 <= m.len())));
-        assert!((R - 1) * ys + col + 64 <= y.len());
+        assert!(R >= 1 && (1..=4).contains(&NV) && (k == 0 || ((R - 1) * xs + k <= x.len() && (k - 1) * ms + col + w <= m.len())));
+        assert!((R - 1) * ys + col + w <= y.len());
         let yp = y.as_mut_ptr().add(col);
-        let mut acc = [[_mm512_setzero_ps(); 4]; R];
+        let mut acc = [[_mm512_setzero_ps(); NV]; R];
         for r in 0..R {
-            for j in 0..4 {
+            for j in 0..NV {
                 acc[r][j] = match init {
                     Init::Accumulate => _mm512_loadu_ps(yp.add(r * ys + 16 * j)),
                     Init::Bias(b) => {
-                        assert!(col + 64 <= b.len());
+                        assert!(col + w <= b.len());
                         _mm512_loadu_ps(b.as_ptr().add(col + 16 * j))
                     }
                     Init::Zero => _mm512_setzero_ps(),
@@ -330,20 +333,19 @@ unsafe fn tile_rx64_avx512<const R: usize>(t: &Tile<'_>, y: &mut [f32]) {
         let mp = m.as_ptr().add(col);
         for kk in 0..k {
             let row = mp.add(kk * ms);
-            let w0 = _mm512_loadu_ps(row);
-            let w1 = _mm512_loadu_ps(row.add(16));
-            let w2 = _mm512_loadu_ps(row.add(32));
-            let w3 = _mm512_loadu_ps(row.add(48));
+            let mut wv = [_mm512_setzero_ps(); NV];
+            for j in 0..NV {
+                wv[j] = _mm512_loadu_ps(row.add(16 * j));
+            }
             for r in 0..R {
                 let b = _mm512_set1_ps(*xp.add(r * xs + kk));
-                acc[r][0] = _mm512_fmadd_ps(b, w0, acc[r][0]);
-                acc[r][1] = _mm512_fmadd_ps(b, w1, acc[r][1]);
-                acc[r][2] = _mm512_fmadd_ps(b, w2, acc[r][2]);
-                acc[r][3] = _mm512_fmadd_ps(b, w3, acc[r][3]);
+                for j in 0..NV {
+                    acc[r][j] = _mm512_fmadd_ps(b, wv[j], acc[r][j]);
+                }
             }
         }
         for r in 0..R {
-            for j in 0..4 {
+            for j in 0..NV {
                 _mm512_storeu_ps(yp.add(r * ys + 16 * j), acc[r][j]);
             }
         }
@@ -356,12 +358,18 @@ fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f
     let tile_at = |col| Tile { x, xs, k, m, n, col, init };
     let mut col = 0;
     #[cfg(target_arch = "x86_64")]
-    if (R == 4 || R == WIDE_ROWS) && V == AVX512 {
-        while n - col >= 64 {
-            // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
-            unsafe { tile_rx64_avx512::<R>(&tile_at(col), y) };
+    if V == AVX512 {
+        // SAFETY (all four): V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
+        while col < n {
+            match (n - col).min(64) {
+                64 => unsafe { tile_avx512::<R, 4>(&tile_at(col), y) },
+                48 => unsafe { tile_avx512::<R, 3>(&tile_at(col), y) },
+                32 => unsafe { tile_avx512::<R, 2>(&tile_at(col), y) },
+                _ => unsafe { tile_avx512::<R, 1>(&tile_at(col), y) },
+            }
             col += 64;
         }
+        return;
     }
     while col < n {
         match (n - col).min(64) {

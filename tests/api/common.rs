@@ -46,6 +46,8 @@ pub fn architectures() -> Vec<(&'static str, PolicyModel)> {
         ("categorical", init_policy(&InitSpec { categorical: true, ..spec(7, &[16, 12], 4) })),
         ("no hidden layer", init_policy(&spec(5, &[], 2))),
         ("wide and deep", init_policy(&spec(70, &[80, 40, 33], 2))),
+        // The racecar Circle shape: its 28 inputs pad to 32, the one tile width the others miss.
+        ("racecar circle shape", init_policy(&spec(28, &[64, 64], 2))),
     ]
 }
 
