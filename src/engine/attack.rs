@@ -303,7 +303,7 @@ struct Rows<'a> {
     /// One row's gradient mapped back through DI²-FGSM's transform.
     back: Vec<f32>,
     /// DI²-FGSM's interpolation taps per shrunk length, built on first use.
-    taps: Vec<Option<Taps>>,
+    taps: TapsCache,
 }
 
 #[inline(always)]
@@ -351,7 +351,6 @@ impl<'a> Rows<'a> {
             .collect();
         let (lo, hi) = box_bounds(x0, rows, d, cfg);
         let n = rows * d;
-        let taps = if plan.probe == Probe::Diversity { (0..=d).map(|_| None).collect() } else { vec![] };
         Ok(Rows {
             policy,
             cfg,
@@ -368,7 +367,7 @@ impl<'a> Rows<'a> {
             momentum: vec![0.0; n],
             probe: vec![0.0; n],
             back: vec![0.0; d],
-            taps,
+            taps: TapsCache::default(),
         })
     }
 
@@ -429,7 +428,7 @@ impl<'a> Rows<'a> {
                     let src = &x[r * d..(r + 1) * d];
                     let dst = &mut self.probe[r * d..(r + 1) * d];
                     match t {
-                        Some(t) => self.taps[t.len].get_or_insert_with(|| Taps::new(t.len, d)).apply(t.offset, src, dst),
+                        Some(t) => self.taps.get(t.len, d).apply(t.offset, src, dst),
                         None => dst.copy_from_slice(src),
                     }
                 }
@@ -455,7 +454,7 @@ impl<'a> Rows<'a> {
         let back = &mut self.back;
         for (r, (gr, nans)) in self.grad.chunks_exact_mut(d).zip(nan_gradients.iter_mut()).enumerate() {
             if let Some(Some(t)) = transforms.get(r) {
-                self.taps[t.len].as_ref().expect("set_probe built this length's taps").transpose(t.offset, gr, back);
+                self.taps.get(t.len, d).transpose(t.offset, gr, back);
                 gr.copy_from_slice(back);
             }
             if !all_finite(gr) {
@@ -701,6 +700,36 @@ impl Diversity {
     }
 }
 
+/// The [`Taps`] of the lengths a block has drawn, at most [`TapsCache::MAX_BYTES`] of them (an
+/// uploaded policy may have a huge observation; past the budget the cache starts over, so memory
+/// stays O(d) while a rebuild costs O(d log d)).
+#[derive(Default)]
+struct TapsCache {
+    entries: Vec<(usize, Taps)>,
+    bytes: usize,
+}
+
+impl TapsCache {
+    /// 1 MiB: every length of a D = 60 observation at resize_rate 0.5 takes ~50 kB.
+    const MAX_BYTES: usize = 1 << 20;
+
+    #[inline(always)]
+    fn get(&mut self, len: usize, d: usize) -> &Taps {
+        if let Some(i) = self.entries.iter().position(|(l, _)| *l == len) {
+            return &self.entries[i].1;
+        }
+        let taps = Taps::new(len, d);
+        let size = taps.bytes();
+        if self.bytes + size > Self::MAX_BYTES {
+            self.entries.clear();
+            self.bytes = 0;
+        }
+        self.bytes += size;
+        self.entries.push((len, taps));
+        &self.entries.last().expect("just pushed").1
+    }
+}
+
 /// The interpolation of one shrunk length, computed once per attack block instead of per row and
 /// iteration (the float-to-index work and the transpose's scattered read-modify-writes were
 /// most of DI²-FGSM's cost). The transpose is stored as a gather: for each source index, its
@@ -745,6 +774,14 @@ impl Taps {
         }
         let from = scatter.into_iter().map(|(_, j, w)| (j, w)).collect();
         Taps { i0, i1, w0, w1, starts, from }
+    }
+
+    /// Heap bytes held.
+    fn bytes(&self) -> usize {
+        use std::mem::size_of;
+        (self.i0.len() + self.i1.len() + self.starts.len()) * size_of::<usize>()
+            + (self.w0.len() + self.w1.len()) * size_of::<f32>()
+            + self.from.len() * size_of::<(usize, f32)>()
     }
 
     #[inline(always)]
@@ -814,7 +851,7 @@ pub fn check_budget(x: &[f32], x0: &[f32], rows: usize, d: usize, cfg: &AttackCo
 
 #[cfg(test)]
 mod tests {
-    use super::Taps;
+    use super::{Taps, TapsCache};
 
     /// The interpolation's transpose, written as the scatter it replaced (the reference).
     fn scatter_transpose(len: usize, d: usize, offset: usize, g: &[f32]) -> Vec<f32> {
@@ -858,5 +895,23 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_taps_cache_stays_within_its_budget_and_gives_the_taps_of_each_length() {
+        // A wide observation: each length's taps are ~200 kB, so only a few fit.
+        let d = 4000;
+        let mut cache = TapsCache::default();
+        let g: Vec<f32> = (0..d).map(|i| (i as f32 * 0.37).sin()).collect();
+        for len in (d / 2..d).step_by(97).chain([d / 2, d - 1, d / 2]) {
+            let (mut got, mut want) = (vec![0.0; d], vec![0.0; d]);
+            cache.get(len, d).transpose(0, &g, &mut got);
+            Taps::new(len, d).transpose(0, &g, &mut want);
+            assert_eq!(got, want, "len {len}");
+            let largest = Taps::new(d - 1, d).bytes();
+            assert!(cache.bytes <= TapsCache::MAX_BYTES + largest, "{} bytes cached", cache.bytes);
+            assert_eq!(cache.bytes, cache.entries.iter().map(|(_, t)| t.bytes()).sum::<usize>());
+        }
+        assert!(cache.entries.len() < 10, "{} lengths kept", cache.entries.len());
     }
 }

@@ -330,7 +330,8 @@ unsafe fn tile_avx512<const R: usize, const NV: usize>(t: &Tile<'_>, y: &mut [f3
             }
         }
         let xp = x.as_ptr();
-        let mp = m.as_ptr().add(col);
+        // wrapping: with k == 0 nothing is read, and `col` may lie past an empty `m`.
+        let mp = m.as_ptr().wrapping_add(col);
         for kk in 0..k {
             let row = mp.add(kk * ms);
             let mut wv = [_mm512_setzero_ps(); NV];
@@ -365,7 +366,8 @@ fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f
                 64 => unsafe { tile_avx512::<R, 4>(&tile_at(col), y) },
                 48 => unsafe { tile_avx512::<R, 3>(&tile_at(col), y) },
                 32 => unsafe { tile_avx512::<R, 2>(&tile_at(col), y) },
-                _ => unsafe { tile_avx512::<R, 1>(&tile_at(col), y) },
+                16 => unsafe { tile_avx512::<R, 1>(&tile_at(col), y) },
+                _ => unreachable!("padded widths are multiples of 16"),
             }
             col += 64;
         }
@@ -376,7 +378,8 @@ fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f
             64 => tile::<64, R, V>(&tile_at(col), y),
             48 => tile::<48, R, V>(&tile_at(col), y),
             32 => tile::<32, R, V>(&tile_at(col), y),
-            _ => tile::<16, R, V>(&tile_at(col), y),
+            16 => tile::<16, R, V>(&tile_at(col), y),
+            _ => unreachable!("padded widths are multiples of 16"),
         }
         col += 64;
     }
@@ -411,6 +414,7 @@ enum Init<'a> {
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn matmul<const V: u8>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
+    debug_assert!(n.is_multiple_of(LANES), "padded widths are multiples of 16");
     let mut r = 0;
     // Every row gets the same operations in the same order in each tile shape, so which tile a
     // row falls in changes no result.

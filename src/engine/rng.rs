@@ -55,10 +55,12 @@ impl Rng {
         (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
 
-    /// Uniform integer in [lo, hi) (hi > lo).
+    /// Uniform integer in [lo, hi) (hi > lo); `lo` for an empty range (one draw is still
+    /// consumed, so the stream does not depend on the range).
     pub fn range(&mut self, lo: usize, hi: usize) -> usize {
-        debug_assert!(hi > lo);
-        lo + ((self.uniform() * (hi - lo) as f64) as usize).min(hi - lo - 1)
+        debug_assert!(hi >= lo);
+        let n = hi.saturating_sub(lo);
+        lo + ((self.uniform() * n as f64) as usize).min(n.saturating_sub(1))
     }
 
     pub fn normal(&mut self) -> f64 {
