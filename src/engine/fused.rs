@@ -295,7 +295,8 @@ fn tile<const W: usize, const R: usize, const V: u8>(t: &Tile<'_>, y: &mut [f32]
 
 /// The hot tile: R rows × (16·NV) columns, written with AVX-512 intrinsics so the NV weight
 /// vectors are loaded once per k and reused by all R rows (LLVM otherwise re-reads them per row,
-/// and for widths under 64 it spilled the accumulators: a 64→32 product ran ~4× slower per FLOP).
+/// and for widths under 64 it spilled the accumulators: the Circle policy, whose 64→32 input gradient
+/// took that path, ran its attacks 2.8× slower than with this tile).
 /// R = 6, NV = 4 fills the register file (24 accumulators, 4 weight vectors, the broadcast) and
 /// reads each weight row once per 6 rows. Every width and row count does the same FMAs in the
 /// same order as the generic [`tile`], so which path a product takes changes no result.
