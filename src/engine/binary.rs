@@ -32,8 +32,6 @@ pub const REQUEST_KEY: &str = "request";
 pub const RESPONSE_KEY: &str = "response";
 pub const OBSERVATIONS: &str = "observations";
 
-/// Client-given names (tensor names, up to the header's size) are echoed shortened, as the JSON
-/// path does.
 /// Little-endian f32 / f64 values of a tensor's bytes (whole values only; safetensors has checked
 /// the length against the shape).
 pub(crate) fn le_f32(data: &[u8]) -> impl Iterator<Item = f32> + '_ {
@@ -44,6 +42,8 @@ pub(crate) fn le_f64(data: &[u8]) -> impl Iterator<Item = f64> + '_ {
     data.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
 }
 
+/// Client-given names (tensor names, up to the header's size) are echoed shortened, as the JSON
+/// path does.
 fn bad(field: &str, message: impl Into<String>) -> Error {
     const MAX: usize = 64;
     let field = if field.chars().count() > MAX { format!("{}…", field.chars().take(MAX).collect::<String>()) } else { field.to_string() };

@@ -354,32 +354,29 @@ unsafe fn tile_avx512<const R: usize, const NV: usize>(t: &Tile<'_>, y: &mut [f3
     }
 }
 
+/// One tile of width `W` = 16·`NV`: the AVX-512 intrinsics in `pass_avx512`, else the generic tile.
+#[inline(always)]
+fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8>(t: &Tile<'_>, y: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX512 {
+        // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
+        unsafe { tile_avx512::<R, NV>(t, y) };
+        return;
+    }
+    tile::<W, R, V>(t, y)
+}
+
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
     let tile_at = |col| Tile { x, xs, k, m, n, col, init };
     let mut col = 0;
-    #[cfg(target_arch = "x86_64")]
-    if V == AVX512 {
-        // SAFETY (all four): V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
-        while col < n {
-            match (n - col).min(64) {
-                64 => unsafe { tile_avx512::<R, 4>(&tile_at(col), y) },
-                48 => unsafe { tile_avx512::<R, 3>(&tile_at(col), y) },
-                32 => unsafe { tile_avx512::<R, 2>(&tile_at(col), y) },
-                16 => unsafe { tile_avx512::<R, 1>(&tile_at(col), y) },
-                _ => unreachable!("padded widths are multiples of 16"),
-            }
-            col += 64;
-        }
-        return;
-    }
     while col < n {
         match (n - col).min(64) {
-            64 => tile::<64, R, V>(&tile_at(col), y),
-            48 => tile::<48, R, V>(&tile_at(col), y),
-            32 => tile::<32, R, V>(&tile_at(col), y),
-            16 => tile::<16, R, V>(&tile_at(col), y),
+            64 => tile_of_width::<64, 4, R, V>(&tile_at(col), y),
+            48 => tile_of_width::<48, 3, R, V>(&tile_at(col), y),
+            32 => tile_of_width::<32, 2, R, V>(&tile_at(col), y),
+            16 => tile_of_width::<16, 1, R, V>(&tile_at(col), y),
             _ => unreachable!("padded widths are multiples of 16"),
         }
         col += 64;
