@@ -38,7 +38,7 @@ struct PolicyArgs {
 impl PolicyArgs {
     fn file(&self, path: &std::path::Path) -> Result<loader::PolicyFile, Error> {
         let activation = self.activation.as_deref().map(|a| loader::parse_activation("--activation", a)).transpose()?;
-        Ok(loader::PolicyFile { path: path.to_path_buf(), activation, normalizer: self.normalizer.clone() })
+        Ok(loader::PolicyFile { path: path.to_path_buf(), activation, normalizer: self.normalizer.clone(), owns_folder: true })
     }
 
     fn load(&self, path: &std::path::Path) -> Result<(engine::model::PolicyModel, Vec<u8>), Error> {
@@ -174,7 +174,7 @@ fn describe(m: &engine::model::PolicyModel) -> serde_json::Value {
         Head::Gaussian { log_std, squash, action_bounds } => (
             Some(match log_std {
                 LogStd::StateIndependent(_) => "state_independent",
-                LogStd::StateDependent(_) => "state_dependent",
+                LogStd::StateDependent { .. } => "state_dependent",
             }),
             *squash,
             action_bounds.clone(),

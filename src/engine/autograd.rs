@@ -4,7 +4,7 @@
 //! no hand-derived backward pass, so it is the reference the fused path is checked against, and
 //! the path any architecture without a fused kernel would take.
 
-use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel, LOG_STD_MAX, LOG_STD_MIN};
+use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel};
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor, Var};
 
@@ -40,7 +40,7 @@ impl CandleMlp {
         let device = Device::Cpu;
         let layers = model.layers.iter().map(|d| dense(d, &device)).collect::<Result<Vec<_>>>()?;
         let std_head = match &model.head {
-            Head::Gaussian { log_std: LogStd::StateDependent(d), .. } => Some(dense(d, &device)?),
+            Head::Gaussian { log_std: LogStd::StateDependent { head: d, .. }, .. } => Some(dense(d, &device)?),
             _ => None,
         };
         let normalizer = normalizer_tensors(&model, &device)?;
@@ -78,7 +78,13 @@ impl CandleMlp {
             }
         }
         let ls = match &self.std_head {
-            Some((w, b)) => Some(hidden_last.matmul(&w.t()?)?.broadcast_add(b)?.clamp(LOG_STD_MIN, LOG_STD_MAX)?),
+            Some((w, b)) => {
+                let raw = hidden_last.matmul(&w.t()?)?.broadcast_add(b)?;
+                Some(match self.model.log_std_clamp() {
+                    Some(c) => raw.clamp(c.min, c.max)?,
+                    None => raw,
+                })
+            }
             None => None,
         };
         Ok((h, ls))

@@ -177,7 +177,8 @@ pub fn row_divergences(model: &PolicyModel, p: &DistBatch, q: &DistBatch, r: usi
         DistKind::Gaussian => (deterministic_action(model, p, r), deterministic_action(model, q, r)),
         DistKind::Categorical => (softmax(p.row_primary(r)), softmax(q.row_primary(r))),
     };
-    o.action_shift = a.iter().zip(&b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt();
+    // In f64: two f32 actions near ±3.4e38 differ by more than f32 holds.
+    o.action_shift = a.iter().zip(&b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum::<f64>().sqrt();
     o
 }
 

@@ -9,7 +9,7 @@
 //! bytes as that row attacked alone. Tests compare this path with candle autograd and with
 //! finite differences.
 
-use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel, LOG_STD_MAX, LOG_STD_MIN};
+use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel};
 use crate::error::{Error, Result};
 use std::cell::RefCell;
 
@@ -99,7 +99,7 @@ impl FusedMlp {
         model.validate()?;
         let layers: Vec<PaddedLayer> = model.layers.iter().map(PaddedLayer::new).collect();
         let (std_head, fixed_log_std) = match &model.head {
-            Head::Gaussian { log_std: LogStd::StateDependent(d), .. } => (Some(PaddedLayer::new(d)), vec![]),
+            Head::Gaussian { log_std: LogStd::StateDependent { head: d, .. }, .. } => (Some(PaddedLayer::new(d)), vec![]),
             Head::Gaussian { log_std: LogStd::StateIndependent(v), .. } => (None, v.clone()),
             Head::Categorical => (None, vec![]),
         };
@@ -599,8 +599,10 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
             let dst = &mut dist.log_std[r * act..(r + 1) * act];
             match &p.std_head {
                 Some(h) => {
-                    for (d, v) in dst.iter_mut().zip(&ls_buf[r * h.out_pad..r * h.out_pad + act]) {
-                        *d = v.clamp(LOG_STD_MIN, LOG_STD_MAX);
+                    let head = &ls_buf[r * h.out_pad..r * h.out_pad + act];
+                    match p.model.log_std_clamp() {
+                        Some(c) => dst.iter_mut().zip(head).for_each(|(d, v)| *d = c.apply(*v)),
+                        None => dst.copy_from_slice(head),
                     }
                 }
                 None => dst.copy_from_slice(&p.fixed_log_std),
@@ -622,8 +624,9 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
         for r in 0..rows {
             let gl = &mut ls_buf[r * h.out_pad..(r + 1) * h.out_pad];
             // The clamp passes the gradient only where the head's output lies inside it.
+            let clamp = p.model.log_std_clamp();
             for (k, x) in gl[..act].iter_mut().enumerate() {
-                let inside = (LOG_STD_MIN..=LOG_STD_MAX).contains(x);
+                let inside = clamp.is_none_or(|c| c.passes(*x));
                 *x = if inside { g.log_std[r * act + k] } else { 0.0 };
             }
             gl[act..].fill(0.0);

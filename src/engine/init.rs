@@ -1,7 +1,7 @@
 //! Freshly initialised policies (PyTorch's default Linear init), for benchmarks, tests and as a
 //! starting point for training.
 
-use super::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
+use super::model::{Activation, Dense, Head, LogStd, LogStdClamp, Normalizer, PolicyModel, Provenance};
 use super::rng::Rng;
 
 #[derive(Clone, Debug)]
@@ -41,7 +41,8 @@ pub fn init_policy(spec: &InitSpec) -> PolicyModel {
         Head::Categorical
     } else {
         let log_std = if spec.state_dependent_std {
-            LogStd::StateDependent(dense(&mut rng, last_hidden, spec.act_dim))
+            // SAC-style, with SB3's clamp.
+            LogStd::StateDependent { head: dense(&mut rng, last_hidden, spec.act_dim), clamp: Some(LogStdClamp::SAC) }
         } else {
             LogStd::StateIndependent(vec![spec.log_std; spec.act_dim])
         };

@@ -6,7 +6,7 @@
 //! present before anything is allocated for them, PyTorch pickles are read by the bounded
 //! `pickle` reader (nothing is executed), and zips are read in memory.
 
-use super::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
+use super::model::{Activation, Dense, Head, LogStd, LogStdClamp, Normalizer, PolicyModel, Provenance};
 use super::sb3;
 use super::torchfile;
 use super::zipread::Archive;
@@ -132,7 +132,7 @@ fn matrix_resident_bytes(out_dim: usize, in_dim: usize) -> u64 {
 /// Estimated resident bytes of a loaded policy (see `matrix_resident_bytes`).
 pub fn resident_bytes(model: &PolicyModel) -> u64 {
     let mut n: u64 = model.layers.iter().map(|l| matrix_resident_bytes(l.out_dim, l.in_dim)).sum();
-    if let Head::Gaussian { log_std: LogStd::StateDependent(d), .. } = &model.head {
+    if let Head::Gaussian { log_std: LogStd::StateDependent { head: d, .. }, .. } = &model.head {
         n += matrix_resident_bytes(d.out_dim, d.in_dim);
     }
     n + model.normalizer.as_ref().map_or(0, |norm| norm.mean.len() as u64 * 16)
@@ -383,8 +383,11 @@ fn from_named(
         let log_std = if has_head {
             let d = linear(t, &format!("{log_std_name}."), Some(last_hidden))?;
             expect_shape(&format!("{log_std_name}.weight"), &[d.out_dim, d.in_dim], &[act, last_hidden])?;
-            LogStd::StateDependent(d)
+            LogStd::StateDependent { head: d, clamp: log_std_clamp(meta, source)? }
         } else if has_vec {
+            if meta.contains_key("log_std_clamp") {
+                return Err(Error::format("metadata `log_std_clamp` applies to a state-dependent log_std head (`log_std.weight`), not a log_std vector"));
+            }
             let (s, v) = get(t, log_std_name)?;
             expect_shape(log_std_name, s, &[act])?;
             LogStd::StateIndependent(v.clone())
@@ -418,14 +421,16 @@ fn from_named(
             expect_shape(&std_name, ss, &[d])?;
             let clip = match meta.get("obs_clip") {
                 None => None,
-                Some(s) => Some(s.parse::<f32>().map_err(|_| Error::format(format!("metadata `obs_clip` must be a number, got {s:?}")))?),
+                Some(s) => super::model::clip_from(
+                    s.trim().parse::<f64>().map_err(|_| Error::format(format!("metadata `obs_clip` must be a number, got {s:?}")))?,
+                ),
             };
             Some(Normalizer { mean: mv.clone(), std: sv.clone(), clip })
         }
     };
     // Structural keys live in the model itself; keep the free-form rest (task, algorithm, ...).
     let mut metadata = meta.clone();
-    for key in ["format", "distribution", "activation", "squash", "action_low", "action_high", "obs_clip"] {
+    for key in ["format", "distribution", "activation", "squash", "action_low", "action_high", "obs_clip", "log_std_clamp"] {
         metadata.remove(key);
     }
     let model = PolicyModel {
@@ -437,6 +442,18 @@ fn from_named(
     };
     model.validate()?;
     Ok(model)
+}
+
+/// The clamp of a state-dependent log-std head: a native file's `log_std_clamp` metadata
+/// (`[min, max]`; absent: the head's output is used as it is, as the file's own network computes
+/// it), or OmniSafe's SAC actor's `clamp(log_std, -20, 2)` for an OmniSafe checkpoint.
+fn log_std_clamp(meta: &BTreeMap<String, String>, source: &str) -> Result<Option<LogStdClamp>> {
+    match parse_meta_vec(meta, "log_std_clamp")? {
+        Some(v) if v.len() == 2 => Ok(Some(LogStdClamp { min: v[0], max: v[1] })),
+        Some(v) => Err(Error::format(format!("metadata `log_std_clamp` must be [min, max], got {} numbers", v.len()))),
+        None if source == "omnisafe-pt" => Ok(Some(LogStdClamp::SAC)),
+        None => Ok(None),
+    }
 }
 
 /// What `activation_source` says of an OmniSafe `.pt` whose run's `config.json` was not found.
@@ -488,9 +505,13 @@ pub fn attach_normalizer(model: &mut PolicyModel, normalizer: Normalizer, how: &
             model.obs_dim()
         )));
     }
-    model.normalizer = Some(normalizer);
-    model.provenance.metadata.insert("normalizer_source".into(), how.to_string());
-    model.validate()
+    let mut with = model.clone();
+    with.normalizer = Some(normalizer);
+    with.provenance.metadata.insert("normalizer_source".into(), how.to_string());
+    // Checked before it replaces the model: a refused normalizer leaves the policy as it was.
+    with.validate()?;
+    *model = with;
+    Ok(())
 }
 
 /// A policy file and what the user said about it.
@@ -499,8 +520,27 @@ pub struct PolicyFile {
     pub path: std::path::PathBuf,
     /// `--policy ID=FILE:relu`, `--activation relu`.
     pub activation: Option<Activation>,
-    /// `--normalizer FILE`; without it `<stem>.vecnormalize.pkl` beside the file is used if present.
+    /// `--normalizer FILE`; without it the statistics are looked for beside the file
+    /// ([`PolicyFile::normalizer_candidates`]).
     pub normalizer: Option<std::path::PathBuf>,
+    /// The file is the only policy of its folder (or was named on its own): the folder-wide
+    /// names SB3 and rl-baselines3-zoo write (`vec_normalize.pkl`, `vecnormalize.pkl`) are its.
+    pub owns_folder: bool,
+}
+
+/// VecNormalize file names SB3's documentation (`vec_normalize.pkl`) and rl-baselines3-zoo
+/// (`vecnormalize.pkl`) use for a run's statistics.
+pub const FOLDER_NORMALIZER_NAMES: [&str; 2] = ["vec_normalize.pkl", "vecnormalize.pkl"];
+
+/// A loaded policy file, and where its observation normalizer came from.
+#[derive(Debug)]
+pub struct LoadedFile {
+    pub model: PolicyModel,
+    pub bytes: Vec<u8>,
+    /// `in the file`, the statistics file attached, or `none`.
+    pub normalizer: String,
+    /// Statistics files found beside the policy and not attached, each with the reason.
+    pub not_attached: Vec<(std::path::PathBuf, String)>,
 }
 
 impl PolicyFile {
@@ -508,14 +548,14 @@ impl PolicyFile {
         PolicyFile { path: path.into(), ..Default::default() }
     }
 
-    /// `FILE` or `FILE:tanh` / `FILE:relu`.
+    /// `FILE` or `FILE:tanh` / `FILE:relu`, named on its own (it owns its folder's statistics).
     pub fn parse(spec: &str) -> Result<Self> {
         if let Some((file, act)) = spec.rsplit_once(':') {
             if matches!(act.to_ascii_lowercase().as_str(), "tanh" | "relu") {
-                return Ok(PolicyFile { path: file.into(), activation: Some(parse_activation("--policy", act)?), normalizer: None });
+                return Ok(PolicyFile { path: file.into(), activation: Some(parse_activation("--policy", act)?), normalizer: None, owns_folder: true });
             }
         }
-        Ok(PolicyFile::new(spec))
+        Ok(PolicyFile { owns_folder: true, ..PolicyFile::new(spec) })
     }
 
     /// The run's `config.json` of an OmniSafe checkpoint: beside the file, or one folder up when
@@ -535,10 +575,29 @@ impl PolicyFile {
         self.path.with_file_name(format!("{stem}.vecnormalize.pkl"))
     }
 
+    /// Where this file's VecNormalize statistics may be, in the order they are tried: its own
+    /// sidecar `<stem>.vecnormalize.pkl`, rl-baselines3-zoo's `<stem>/vecnormalize.pkl`, and when
+    /// the file owns its folder, the folder-wide [`FOLDER_NORMALIZER_NAMES`].
+    pub fn normalizer_candidates(&self) -> Vec<std::path::PathBuf> {
+        let stem = self.path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+        let dir = self.path.parent().unwrap_or(Path::new(""));
+        let mut c = vec![self.sidecar_normalizer(), dir.join(stem).join("vecnormalize.pkl")];
+        if self.owns_folder {
+            c.extend(FOLDER_NORMALIZER_NAMES.iter().map(|n| dir.join(n)));
+        }
+        c
+    }
+
     /// Loads the file, then applies, in order: the activation the user gave, or an OmniSafe run's
     /// `config.json` (beside the file, or one folder up as in OmniSafe's `torch_save/` layout);
     /// the VecNormalize statistics given or found beside the file.
     pub fn load(&self, limits: &LoadLimits) -> Result<(PolicyModel, Vec<u8>)> {
+        self.load_reporting(limits).map(|l| (l.model, l.bytes))
+    }
+
+    /// [`Self::load`], saying where the normalizer came from and which statistics files beside
+    /// the policy were not attached (and why): nothing found beside a file is skipped silently.
+    pub fn load_reporting(&self, limits: &LoadLimits) -> Result<LoadedFile> {
         let bytes = std::fs::read(&self.path).map_err(|e| Error::format(format!("cannot read {}: {}", self.path.display(), e.kind())))?;
         let mut model = load_policy_bytes_with(&bytes, limits)?;
         match self.activation {
@@ -557,18 +616,33 @@ impl PolicyFile {
             }
             None => {}
         }
-        let sidecar = self.sidecar_normalizer();
-        let stats = match &self.normalizer {
-            Some(p) => Some(p.clone()),
-            None => sidecar.is_file().then_some(sidecar),
-        };
-        if let Some(p) = stats {
-            let raw = std::fs::read(&p).map_err(|e| Error::format(format!("cannot read {}: {}", p.display(), e.kind())))?;
-            let n = sb3::read_vecnormalize(&raw)?;
-            attach_normalizer(&mut model, n, &format!("{}", p.display()))?;
+        let mut normalizer = if model.normalizer.is_some() { "in the file".to_string() } else { "none".to_string() };
+        let mut not_attached = Vec::new();
+        // Given by the user, or the policy's own sidecar: attached, or the load fails.
+        let named = self.normalizer.clone().or_else(|| Some(self.sidecar_normalizer()).filter(|p| p.is_file()));
+        if let Some(p) = &named {
+            attach_from(&mut model, p)?;
+            normalizer = p.display().to_string();
         }
-        Ok((model, bytes))
+        for p in self.normalizer_candidates().into_iter().filter(|p| p.is_file() && Some(p) != named.as_ref()) {
+            if model.normalizer.is_some() {
+                not_attached.push((p, format!("the policy already has a normalizer ({normalizer})")));
+                continue;
+            }
+            match attach_from(&mut model, &p) {
+                Ok(()) => normalizer = p.display().to_string(),
+                Err(e) => not_attached.push((p, e.to_string())),
+            }
+        }
+        Ok(LoadedFile { model, bytes, normalizer, not_attached })
     }
+}
+
+/// Reads VecNormalize statistics from `path` and attaches them to `model`.
+fn attach_from(model: &mut PolicyModel, path: &Path) -> Result<()> {
+    let raw = std::fs::read(path).map_err(|e| Error::format(format!("cannot read {}: {}", path.display(), e.kind())))?;
+    let n = sb3::read_vecnormalize(&raw)?;
+    attach_normalizer(model, n, &format!("{}", path.display()))
 }
 
 /// Writes a model in rlattack's safetensors format. `extra` metadata (task, algorithm, steps, ...)
@@ -591,9 +665,12 @@ pub fn to_safetensors(model: &PolicyModel, extra: &BTreeMap<String, String>) -> 
             meta.insert("squash".into(), squash.to_string());
             match log_std {
                 LogStd::StateIndependent(v) => named.push(("log_std".into(), vec![v.len()], bytes(v))),
-                LogStd::StateDependent(d) => {
+                LogStd::StateDependent { head: d, clamp } => {
                     named.push(("log_std.weight".into(), vec![d.out_dim, d.in_dim], bytes(&d.weight)));
                     named.push(("log_std.bias".into(), vec![d.out_dim], bytes(&d.bias)));
+                    if let Some(c) = clamp {
+                        meta.insert("log_std_clamp".into(), serde_json::to_string(&[c.min, c.max]).unwrap());
+                    }
                 }
             }
             if let Some((lo, hi)) = action_bounds {

@@ -6,6 +6,7 @@ pub mod binary;
 pub mod catalogue;
 pub mod diagnostics;
 pub mod divergence;
+pub mod finite;
 pub(crate) mod fused;
 pub mod init;
 pub mod loader;
@@ -124,7 +125,9 @@ pub fn run_attack_request(
     let attack_ms = started.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
     let clean = net.forward_blocks(&resolved.observations, rows, cancel)?;
+    clean.check_representable("observations", "at this observation")?;
     let adv = net.forward_blocks(&out.adversarial, rows, cancel)?;
+    adv.check_representable("observations", "at this row's adversarial observation")?;
     let diagnostics = diagnostics::diagnose(
         policy.model(),
         &clean,
@@ -141,7 +144,7 @@ pub fn run_attack_request(
         adversarial: diagnostics::action_infos(policy.model(), &adv),
     });
     let diagnostics_ms = t1.elapsed().as_secs_f64() * 1e3;
-    Ok(AttackResponse {
+    let response = AttackResponse {
         adversarial_observations: out.adversarial.chunks(d).map(|c| c.to_vec()).collect(),
         diagnostics,
         actions,
@@ -149,5 +152,7 @@ pub fn run_attack_request(
         attack: req.attack.clone(),
         parameters: resolved.parameters,
         timings: Timings { attack_ms, diagnostics_ms, total_ms: started.elapsed().as_secs_f64() * 1e3 },
-    })
+    };
+    finite::check(&response)?;
+    Ok(response)
 }

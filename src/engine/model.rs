@@ -47,10 +47,37 @@ impl Activation {
 pub enum LogStd {
     /// One learned vector for every state (OmniSafe's TRPO actor, SB3 PPO).
     StateIndependent(Vec<f32>),
-    /// A Linear head on the last hidden layer (SAC-style), its output clamped to
-    /// [[`LOG_STD_MIN`], [`LOG_STD_MAX`]] as SB3's SAC does (the gradient is 0 outside).
-    StateDependent(Dense),
+    /// A Linear head on the last hidden layer (SAC-style). Its output is clamped only where the
+    /// file's library clamps it (`clamp`: SB3's and OmniSafe's SAC actors, or a native file's
+    /// `log_std_clamp` metadata); the gradient is 0 outside the clamp.
+    StateDependent { head: Dense, clamp: Option<LogStdClamp> },
 }
+
+/// The range a state-dependent log-std head's output is clamped to.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct LogStdClamp {
+    pub min: f32,
+    pub max: f32,
+}
+
+impl LogStdClamp {
+    /// SB3's and OmniSafe's SAC actors: `clamp(log_std, -20, 2)`.
+    pub const SAC: LogStdClamp = LogStdClamp { min: LOG_STD_MIN, max: LOG_STD_MAX };
+
+    pub fn apply(self, v: f32) -> f32 {
+        v.clamp(self.min, self.max)
+    }
+
+    /// Whether the clamp passes the gradient at the head's output `v`.
+    pub fn passes(self, v: f32) -> bool {
+        (self.min..=self.max).contains(&v)
+    }
+}
+
+/// The log standard deviations the engine represents: σ = e^{log σ} finite and normal in f32. A
+/// state-dependent head without a clamp that gives a value outside at some observation makes that
+/// request a 422 (naming the row), never a silent clamp.
+pub const LOG_STD_REPRESENTABLE: (f32, f32) = (-87.0, 88.0);
 
 /// Action distribution family and its post-processing.
 #[derive(Clone, Debug, PartialEq)]
@@ -72,6 +99,43 @@ pub struct Normalizer {
     pub mean: Vec<f32>,
     pub std: Vec<f32>,
     pub clip: Option<f32>,
+}
+
+impl Normalizer {
+    /// The one rule for a normalizer, whatever file it came from: every mean finite, every std
+    /// finite and > 0, the clip (if any) finite and > 0.
+    pub fn check(&self) -> Result<()> {
+        if let Some((i, x)) = self.mean.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+            return Err(Error::format(format!("observation normalizer mean[{i}] is {x}; it must be finite in f32")));
+        }
+        if let Some((i, s)) = self.std.iter().enumerate().find(|(_, s)| !(s.is_finite() && **s > 0.0)) {
+            return Err(Error::format(format!("observation normalizer std[{i}] is {s}; it must be finite in f32 and > 0")));
+        }
+        if let Some(c) = self.clip {
+            if !(c.is_finite() && c > 0.0) {
+                return Err(Error::format(format!("obs_clip is {c}; it must be finite and > 0 (no clip: leave it out, or +inf)")));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A normalizer clip as a file gives it (native `obs_clip` metadata, OmniSafe's `_clip` buffer,
+/// SB3's `clip_obs`), read by one rule: +inf (or beyond f32) clips nothing and is no clip; NaN, 0
+/// and negative values are refused by [`Normalizer::check`].
+pub fn clip_from(value: f64) -> Option<f32> {
+    if value == f64::INFINITY || (value.is_finite() && value > f32::MAX as f64) {
+        None
+    } else {
+        Some(value as f32)
+    }
+}
+
+/// The largest |output| of `layer` when every input lies in [−bound, bound] (None: unbounded).
+fn output_bound(layer: &Dense, input: Option<f64>) -> Option<f64> {
+    let b = input?;
+    let rows = layer.weight.chunks(layer.in_dim.max(1));
+    rows.zip(&layer.bias).map(|(w, bias)| w.iter().map(|x| (*x as f64).abs()).sum::<f64>() * b + (*bias as f64).abs()).reduce(f64::max)
 }
 
 /// Where a policy came from and what its file said about it.
@@ -130,7 +194,14 @@ impl PolicyModel {
         matches!(self.head, Head::Gaussian { squash: true, .. })
     }
     pub fn state_dependent_std(&self) -> bool {
-        matches!(self.head, Head::Gaussian { log_std: LogStd::StateDependent(_), .. })
+        matches!(self.head, Head::Gaussian { log_std: LogStd::StateDependent { .. }, .. })
+    }
+    /// The clamp of a state-dependent log-std head, where it has one.
+    pub fn log_std_clamp(&self) -> Option<LogStdClamp> {
+        match &self.head {
+            Head::Gaussian { log_std: LogStd::StateDependent { clamp, .. }, .. } => *clamp,
+            _ => None,
+        }
     }
     pub fn action_bounds(&self) -> Option<(&[f32], &[f32])> {
         match &self.head {
@@ -165,8 +236,16 @@ impl PolicyModel {
                 LogStd::StateIndependent(v) if v.len() != act => {
                     return Err(Error::format(format!("log_std has {} entries, expected {act}", v.len())))
                 }
-                LogStd::StateDependent(d) if d.in_dim != last_hidden || d.out_dim != act => {
+                LogStd::StateDependent { head: d, .. } if d.in_dim != last_hidden || d.out_dim != act => {
                     return Err(Error::format(format!("log_std head is {}→{}, expected {last_hidden}→{act}", d.in_dim, d.out_dim)))
+                }
+                LogStd::StateDependent { clamp: Some(c), .. }
+                    if !(c.min.is_finite() && c.max.is_finite() && c.min < c.max && LOG_STD_REPRESENTABLE.0 <= c.min && c.max <= LOG_STD_REPRESENTABLE.1) =>
+                {
+                    return Err(Error::format(format!(
+                        "log_std_clamp is [{}, {}]; it must be finite with min < max, within [{}, {}]",
+                        c.min, c.max, LOG_STD_REPRESENTABLE.0, LOG_STD_REPRESENTABLE.1
+                    )))
                 }
                 _ => {}
             }
@@ -177,6 +256,15 @@ impl PolicyModel {
                 if lo.iter().zip(hi).any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h)) {
                     return Err(Error::format("action bounds must be finite with low < high"));
                 }
+                // A squashed action is low + (tanh(u) + 1)·(high − low)/2 in f32: the width must be
+                // too. (Unsquashed bounds only clip; ±f32::MAX there stands for "no bound".)
+                let squash = matches!(self.head, Head::Gaussian { squash: true, .. });
+                if let Some(i) = lo.iter().zip(hi).position(|(l, h)| squash && !(h - l).is_finite()) {
+                    return Err(Error::format(format!(
+                        "action bounds of dimension {i}: high − low = {} − ({}) overflows f32; the width of every bound must be finite",
+                        hi[i], lo[i]
+                    )));
+                }
             }
         }
         if let Some(n) = &self.normalizer {
@@ -184,14 +272,7 @@ impl PolicyModel {
             if n.mean.len() != d || n.std.len() != d {
                 return Err(Error::format(format!("observation normalizer has {} means and {} stds, expected {d}", n.mean.len(), n.std.len())));
             }
-            if n.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
-                return Err(Error::format("observation normalizer std must be finite and > 0"));
-            }
-            if let Some(c) = n.clip {
-                if !(c.is_finite() && c > 0.0) {
-                    return Err(Error::format("obs_clip must be finite and > 0"));
-                }
-            }
+            n.check()?;
         }
         for (i, l) in self.layers.iter().enumerate() {
             if let Some(v) = l.weight.iter().chain(&l.bias).find(|v| !v.is_finite()) {
@@ -207,16 +288,46 @@ impl PolicyModel {
                         )));
                     }
                 }
-                LogStd::StateDependent(d) => {
+                LogStd::StateDependent { head: d, .. } => {
                     if let Some(x) = d.weight.iter().chain(&d.bias).find(|x| !x.is_finite()) {
                         return Err(Error::format(format!("the log_std head holds a non-finite parameter ({x})")));
                     }
                 }
             }
         }
-        if let Some(n) = &self.normalizer {
-            if let Some(x) = n.mean.iter().find(|x| !x.is_finite()) {
-                return Err(Error::format(format!("observation normalizer mean holds a non-finite value ({x})")));
+        self.check_output_range()
+    }
+
+    /// Refuses a network that can leave f32's range for every input it may get: the bound of each
+    /// layer's output, propagated from the input's (the normalizer's clip; tanh bounds a hidden
+    /// layer by 1; an unclipped input or a relu output without a bound leaves the next bound
+    /// open), must be finite in f32. What stays open is checked per request instead.
+    fn check_output_range(&self) -> Result<()> {
+        let mut bound: Option<f64> = self.normalizer.as_ref().and_then(|n| n.clip).map(f64::from);
+        let mut hidden_last = bound;
+        let n = self.layers.len();
+        for (i, l) in self.layers.iter().enumerate() {
+            if i + 1 == n {
+                hidden_last = bound;
+            }
+            let out = output_bound(l, bound);
+            if let Some(b) = out.filter(|b| *b > f32::MAX as f64) {
+                return Err(Error::format(format!(
+                    "the mean network's layer {i} can reach {b:.3e} for inputs in range (its weights are too large for f32, whose limit is 3.4e38)"
+                )));
+            }
+            bound = if i + 1 == n {
+                out
+            } else {
+                match self.activation {
+                    Activation::Tanh => Some(1.0),
+                    Activation::Relu => out,
+                }
+            };
+        }
+        if let Head::Gaussian { log_std: LogStd::StateDependent { head, .. }, .. } = &self.head {
+            if let Some(b) = output_bound(head, hidden_last).filter(|b| *b > f32::MAX as f64) {
+                return Err(Error::format(format!("the log_std head can reach {b:.3e} for inputs in range, beyond f32's 3.4e38")));
             }
         }
         Ok(())
@@ -303,6 +414,29 @@ impl DistBatch {
         } else {
             &self.log_std[r * self.act_dim..(r + 1) * self.act_dim]
         }
+    }
+
+    /// Every row's outputs must be ones the engine can answer with: finite means or logits, and
+    /// log-stds in [`LOG_STD_REPRESENTABLE`]. Otherwise a 422 names the row (`{field}[r]`): a
+    /// finite input that takes the policy out of f32's range is the request's problem, and an
+    /// answer with `null`s would be silent.
+    pub fn check_representable(&self, field: &str, what: &str) -> Result<()> {
+        let (lo, hi) = LOG_STD_REPRESENTABLE;
+        for r in 0..self.rows {
+            if let Some(v) = self.row_primary(r).iter().find(|v| !v.is_finite()) {
+                return Err(Error::invalid(
+                    format!("{field}[{r}]"),
+                    format!("the policy's output {what} is {v}: these values take it beyond f32's range"),
+                ));
+            }
+            if let Some(v) = self.row_log_std(r).iter().find(|v| !(lo..=hi).contains(*v)) {
+                return Err(Error::invalid(
+                    format!("{field}[{r}]"),
+                    format!("the policy's log-std {what} is {v}, outside the [{lo}, {hi}] the engine represents (its head has no clamp)"),
+                ));
+            }
+        }
+        Ok(())
     }
 }
 

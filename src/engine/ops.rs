@@ -107,16 +107,25 @@ pub fn act(net: &dyn DifferentiablePolicy, req: &ActRequest, limits: &Limits, ca
     let obs = validate_batch("observations", &req.observations, model, limits)?;
     let rows = req.observations.len();
     let dist = net.forward_blocks(&obs, rows, cancel)?;
+    dist.check_representable("observations", "at this observation")?;
     let infos = action_infos(model, &dist);
     let (actions, seed) = if mode == "deterministic" {
         (infos.iter().map(|i| i.action.clone()).collect(), None)
     } else {
         let seed = req.seed.unwrap_or(0);
         let mut rng = Rng::new(seed);
-        let actions = infos.iter().map(|info| sample_action(model, info, &mut rng)).collect();
+        let actions: Vec<Vec<f32>> = infos.iter().map(|info| sample_action(model, info, &mut rng)).collect();
+        if let Some(r) = actions.iter().position(|a| a.iter().any(|v| !v.is_finite())) {
+            return Err(Error::invalid(
+                format!("observations[{r}]"),
+                "the action sampled here lies beyond f32's range (the policy's σ at this observation is too large for an unbounded action)",
+            ));
+        }
         (actions, Some(seed))
     };
-    Ok(ActResponse { policy: req.policy.clone(), mode: mode.into(), seed, actions, distributions: infos })
+    let response = ActResponse { policy: req.policy.clone(), mode: mode.into(), seed, actions, distributions: infos };
+    super::finite::check(&response)?;
+    Ok(response)
 }
 
 /// One draw from a row's distribution, mapped into the action space like the deterministic action.
@@ -151,7 +160,9 @@ pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limit
     let (p, q, js_samples) = validate_divergence(req, model, limits)?;
     let rows = req.p_observations.len();
     let dp = net.forward_blocks(&p, rows, cancel)?;
+    dp.check_representable("p_observations", "at this observation")?;
     let dq = net.forward_blocks(&q, rows, cancel)?;
+    dq.check_representable("q_observations", "at this observation")?;
     let seed = req.seed.unwrap_or(0);
     let d = model.obs_dim();
     let per: Vec<Divergences> = (0..rows)
@@ -167,13 +178,15 @@ pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limit
         })
         .collect::<Result<_>>()?;
     let categorical = model.kind() == DistKind::Categorical;
-    Ok(DivergenceResponse {
+    let response = DivergenceResponse {
         policy: req.policy.clone(),
         mean: Divergences::mean(&per),
         per_observation: per,
         js_method: if categorical { "exact".into() } else { "monte_carlo".into() },
         js_samples: if categorical { 0 } else { js_samples },
-    })
+    };
+    super::finite::check(&response)?;
+    Ok(response)
 }
 
 /// Checks a divergence request before any work: both batches, their row counts, `js_samples` and

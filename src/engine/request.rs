@@ -367,11 +367,19 @@ impl AttackRequest {
         let kind = AttackKind::parse(&self.attack).ok_or_else(|| Error::unknown("attack", &self.attack, &AttackKind::NAMES))?;
         let takes = Takes::of(kind);
         self.check_applies(kind, takes)?;
+        if kind == AttackKind::Tpgd && model.act_dim() < 2 {
+            return Err(Error::invalid(
+                "attack",
+                "`tpgd` maximises the KL between softmaxes of the policy's outputs, and a softmax over this policy's one output is constant: \
+                     the attack could not move it. Use `dapgd` (the divergence between the action distributions) or `pgd`",
+            ));
+        }
         let observations = validate_batch("observations", &self.observations, model, limits)?;
         let rows = self.observations.len();
         let budget = self.resolve_budget(model)?;
         let bounds = self.resolve_bounds(model.obs_dim(), &observations)?;
         let params = self.resolve_parameters(takes, model, limits)?;
+        check_reach(&budget, &params, &observations, model.obs_dim())?;
         let js_samples = self.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
         check_range(&catalogue::JS_SAMPLES, js_samples as f64)?;
         let backend_name = choice(&catalogue::BACKEND, &self.backend)?;
@@ -474,6 +482,13 @@ impl AttackRequest {
                 v.iter().map(|e| *e as f32).collect()
             }
         };
+        if budget_space == "normalized" && model.normalizer.is_none() {
+            return Err(Error::invalid(
+                "budget_space",
+                "`normalized` measures ε in the policy's normalized input units, and this policy has no observation normalizer; \
+                 use `raw`, or attach its VecNormalize statistics (PUT /v1/policies/{id}/normalizer)",
+            ));
+        }
         let scale = if budget_space == "normalized" { model.obs_scale() } else { vec![1.0; d] };
         Ok(Budget { norm_name, norm, budget_space, epsilon, per_dim, scale })
     }
@@ -518,6 +533,43 @@ impl AttackRequest {
         }
         Ok(Parameters { alpha, iterations, init_scale, decay, eot_samples, diversity_prob, resize_rate, divergence })
     }
+}
+
+/// Every point an attack may visit must stay inside f32's range: ε (and α, and the Gaussian start)
+/// times the budget's scale, and each observation moved by them. A 422 names what overflows
+/// (a normalizer's std of 3e38 with a normalized ε makes ε·std infinite), where the attack would
+/// otherwise produce a non-finite observation.
+fn check_reach(budget: &Budget, params: &Parameters, observations: &[f32], d: usize) -> Result<()> {
+    let max = f32::MAX as f64;
+    let space = if budget.budget_space == "normalized" { " (budget_space normalized: ε times the normalizer's std)" } else { "" };
+    let mut reach = vec![0.0f64; d];
+    for i in 0..d {
+        let scale = budget.scale[i] as f64;
+        let eps = budget.per_dim[i] as f64 * scale;
+        if eps > max {
+            return Err(Error::invalid("epsilon", format!("ε of dimension {i} is {eps:.3e} in raw units{space}, beyond f32's range")));
+        }
+        let alpha = params.alpha.unwrap_or(0.0) * scale;
+        if alpha > max {
+            return Err(Error::invalid("alpha", format!("α of dimension {i} is {alpha:.3e} in raw units{space}, beyond f32's range")));
+        }
+        // The Gaussian start s + init_scale·N(0, 1): its draws stay within 8 standard deviations.
+        let start = 8.0 * params.init_scale.unwrap_or(0.0) * scale;
+        if start > max {
+            return Err(Error::invalid("init_scale", format!("init_scale of dimension {i} is {:.3e} in raw units{space}, beyond f32's range", start / 8.0)));
+        }
+        reach[i] = eps.max(alpha).max(start);
+    }
+    for (k, x) in observations.iter().enumerate() {
+        let i = k % d;
+        if (*x as f64).abs() + reach[i] > max {
+            return Err(Error::invalid(
+                format!("observations[{}][{i}]", k / d),
+                format!("{x} moved by the attack's steps ({:.3e}) leaves f32's range", reach[i]),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// rows × iterations × eot_samples against the work limit.

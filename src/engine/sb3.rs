@@ -15,7 +15,7 @@
 //! protocol 2's `_codecs.encode` bytes).
 
 use super::loader::{self, LoadLimits, TensorMap};
-use super::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
+use super::model::{Activation, Dense, Head, LogStd, LogStdClamp, Normalizer, PolicyModel, Provenance};
 use super::pickle::{self, Node, Pickle, V};
 use super::torchfile;
 use super::zipread::Archive;
@@ -323,7 +323,8 @@ fn build(
                 // A bare actor: SB3 squashes into [-1, 1] before scaling to the (unknown) space.
                 None => None,
             };
-            Head::Gaussian { log_std: LogStd::StateDependent(head), squash: true, action_bounds: bounds }
+            // SB3's SAC actor clamps log σ to [-20, 2] (LOG_STD_MIN/MAX in sb3's sac/policies.py).
+            Head::Gaussian { log_std: LogStd::StateDependent { head, clamp: Some(LogStdClamp::SAC) }, squash: true, action_bounds: bounds }
         }
     };
     let mut metadata = BTreeMap::new();
@@ -499,5 +500,8 @@ pub fn read_vecnormalize(bytes: &[u8]) -> Result<Normalizer> {
     if mean.iter().chain(&std).any(|v| !v.is_finite()) {
         return Err(vn_err("obs_rms holds a mean or variance beyond float32's range"));
     }
-    Ok(Normalizer { mean, std, clip: clip.filter(|c| c.is_finite() && *c > 0.0).map(|c| c as f32) })
+    // The clip by the rule every format shares (+inf: none; 0, negative or NaN: refused).
+    let normalizer = Normalizer { mean, std, clip: clip.and_then(super::model::clip_from) };
+    normalizer.check().map_err(|e| vn_err(e.to_string()))?;
+    Ok(normalizer)
 }

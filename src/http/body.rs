@@ -14,25 +14,39 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
-/// Bytes of an over-limit body read and thrown away before the 413 is sent, and for how long: a
-/// client that writes its whole body before reading (Python's urllib, requests) then reads the
-/// 413 instead of a broken pipe. Past either bound the connection is closed.
-pub const DRAIN_MAX_BYTES: u64 = 64 << 20;
-pub const DRAIN_MAX_TIME: Duration = Duration::from_secs(5);
+/// How long an over-limit body (or one answered 401/404/415 before it was read) is read and
+/// thrown away before the answer is sent, so that a client that writes its whole body before
+/// reading (Python's urllib, requests) reads the 413 instead of a broken pipe. Bounded by time,
+/// as nginx's lingering close is, not by bytes (discarded bytes cost no memory): at most
+/// [`DRAIN_MAX_TIME`] in all, and [`DRAIN_IDLE_TIME`] without a byte; then the connection is
+/// closed. A client that sent `Expect: 100-continue` has sent no body yet: it gets the answer at
+/// once, and no `100 Continue`.
+pub const DRAIN_MAX_TIME: Duration = Duration::from_secs(30);
+pub const DRAIN_IDLE_TIME: Duration = Duration::from_secs(5);
 
 /// The budget's unit: reservations are rounded up to whole KiB (a semaphore counts in u32).
 const UNIT: u64 = 1024;
 
-/// Bytes of request bodies in memory at once, all requests together.
+/// What a [`BodyBudget`] counts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BudgetKind {
+    /// Request bodies being received or waiting to be parsed (`--max-body-memory`).
+    Requests,
+    /// Answers built and not yet sent (`--max-response-memory`).
+    Answers,
+}
+
+/// Bytes of bodies in memory at once, all requests together: request bodies, or answers.
 pub struct BodyBudget {
     permits: Arc<Semaphore>,
     bytes: u64,
+    kind: BudgetKind,
 }
 
 impl BodyBudget {
-    pub fn new(bytes: u64) -> Self {
+    pub fn new(bytes: u64, kind: BudgetKind) -> Self {
         let units = (bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS as u64);
-        BodyBudget { permits: Arc::new(Semaphore::new(units as usize)), bytes }
+        BodyBudget { permits: Arc::new(Semaphore::new(units as usize)), bytes, kind }
     }
 
     /// Bytes reserved now.
@@ -44,13 +58,17 @@ impl BodyBudget {
     fn reserve(&self, bytes: u64) -> ApiResult<OwnedSemaphorePermit> {
         let units = bytes.div_ceil(UNIT).min(u32::MAX as u64) as u32;
         self.permits.clone().try_acquire_many_owned(units).map_err(|_| {
-            metrics::counter!("rlattack_rejected_total", "reason" => "body_memory").increment(1);
+            let (reason, what) = match self.kind {
+                BudgetKind::Requests => ("body_memory", "is receiving {} bytes of request bodies, its limit (--max-body-memory)"),
+                BudgetKind::Answers => ("response_memory", "holds {} bytes of answers not yet sent, its limit (--max-response-memory)"),
+            };
+            metrics::counter!("rlattack_rejected_total", "reason" => reason).increment(1);
             let mut e = ApiError::new(
                 StatusCode::TOO_MANY_REQUESTS,
                 "overloaded",
                 format!(
-                    "the service is receiving {} bytes of request bodies, its limit (--max-body-memory) leaves no room for {bytes} more; retry after the Retry-After seconds",
-                    self.in_use()
+                    "the service {} leaves no room for {bytes} more; retry after the Retry-After seconds",
+                    what.replace("{}", &self.in_use().to_string())
                 ),
                 None,
             );
@@ -75,25 +93,28 @@ fn too_large(limit: usize) -> ApiError {
     e
 }
 
-/// Reads and discards what is left of `body`, within [`DRAIN_MAX_BYTES`] and [`DRAIN_MAX_TIME`].
+/// Reads and discards what is left of `body`, within [`DRAIN_MAX_TIME`] and [`DRAIN_IDLE_TIME`].
 pub async fn drain(body: &mut Body) {
     use http_body_util::BodyExt;
-    let mut seen = 0u64;
     let _ = tokio::time::timeout(DRAIN_MAX_TIME, async {
-        while let Some(Ok(frame)) = body.frame().await {
-            seen += frame.data_ref().map_or(0, |d| d.len() as u64);
-            if seen > DRAIN_MAX_BYTES {
-                break;
-            }
-        }
+        while let Ok(Some(Ok(_))) = tokio::time::timeout(DRAIN_IDLE_TIME, body.frame()).await {}
     })
     .await;
 }
 
+/// `Expect: 100-continue`: the client waits for a go-ahead before it sends the body. hyper sends
+/// `100 Continue` when the body is first read, so a request answered without its body must not
+/// read it.
+pub fn expects_continue(headers: &HeaderMap) -> bool {
+    headers.get(header::EXPECT).and_then(|v| v.to_str().ok()).is_some_and(|v| v.trim().eq_ignore_ascii_case("100-continue"))
+}
+
 /// An error answered before the body was read: drain the body (bounded) so the client reads the
-/// answer, and close the connection after it.
-pub async fn drained(mut e: ApiError, body: &mut Body) -> ApiError {
-    drain(body).await;
+/// answer, unless it waits for `100 Continue`; close the connection after it.
+pub async fn drained(mut e: ApiError, headers: &HeaderMap, body: &mut Body) -> ApiError {
+    if !expects_continue(headers) {
+        drain(body).await;
+    }
     e.close = true;
     e
 }
@@ -104,16 +125,16 @@ pub async fn drained(mut e: ApiError, body: &mut Body) -> ApiError {
 pub async fn receive(budget: &BodyBudget, headers: &HeaderMap, mut body: Body, limit: usize, timeout: Duration) -> ApiResult<Received> {
     let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<u64>().ok());
     if declared.is_some_and(|n| n > limit as u64) {
-        return Err(drained(too_large(limit), &mut body).await);
+        return Err(drained(too_large(limit), headers, &mut body).await);
     }
     let mut reservation = budget.reserve(0)?;
     match tokio::time::timeout(timeout, collect(budget, &mut reservation, &mut body, limit)).await {
         Ok(Ok(bytes)) => Ok(Received { bytes, reservation, at: std::time::Instant::now() }),
         Ok(Err(Some(e))) => {
             drop(reservation);
-            Err(drained(e, &mut body).await)
+            Err(drained(e, headers, &mut body).await)
         }
-        Ok(Err(None)) => Err(drained(too_large(limit), &mut body).await),
+        Ok(Err(None)) => Err(drained(too_large(limit), headers, &mut body).await),
         Err(_) => {
             let mut e = ApiError::new(
                 StatusCode::REQUEST_TIMEOUT,
@@ -152,6 +173,81 @@ async fn collect(budget: &BodyBudget, reservation: &mut OwnedSemaphorePermit, bo
         }
     }
     Ok(buf.freeze())
+}
+
+/// Every answer holds its size in `--max-response-memory` until hyper has taken its last chunk or
+/// dropped it (a client that does not read it: the write timeout drops the connection); an
+/// answer that does not fit is dropped and the request answered 429 instead (small: its bytes
+/// are not counted, so the refusal itself always fits). A large answer is handed to hyper in
+/// copied chunks of [`ANSWER_CHUNK`], which hyper takes only as its write queue drains (at most
+/// 16 buffers), so what it holds outside the budget is bounded per connection.
+pub async fn account_answer(
+    axum::extract::State(st): axum::extract::State<super::AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    use http_body::Body as _;
+    let resp = next.run(req).await;
+    let size = resp.body().size_hint().upper().unwrap_or(resp.body().size_hint().lower());
+    match st.answers.reserve(size) {
+        Ok(permit) => resp.map(|b| Body::new(Held { inner: b, pending: Bytes::new(), permit: Some(permit) })),
+        Err(e) => e.into_response(),
+    }
+}
+
+/// Bytes of an answer handed to hyper at a time.
+pub const ANSWER_CHUNK: usize = 16 << 10;
+
+/// An answer with its share of the budget, released once hyper has taken the last chunk.
+struct Held {
+    inner: Body,
+    /// What is left of the inner body's current frame.
+    pending: Bytes,
+    permit: Option<OwnedSemaphorePermit>,
+}
+
+impl http_body::Body for Held {
+    type Data = Bytes;
+    type Error = axum::Error;
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<Bytes>, axum::Error>>> {
+        use std::task::Poll;
+        loop {
+            if !self.pending.is_empty() {
+                // Copied, so that what hyper queues does not keep the whole answer alive.
+                let n = self.pending.len().min(ANSWER_CHUNK);
+                let chunk = Bytes::copy_from_slice(&self.pending.split_to(n));
+                return Poll::Ready(Some(Ok(http_body::Frame::data(chunk))));
+            }
+            match std::pin::Pin::new(&mut self.inner).poll_frame(cx) {
+                Poll::Ready(Some(Ok(frame))) => match frame.into_data() {
+                    Ok(data) if data.len() > ANSWER_CHUNK => self.pending = data,
+                    Ok(data) => return Poll::Ready(Some(Ok(http_body::Frame::data(data)))),
+                    Err(frame) => return Poll::Ready(Some(Ok(frame))),
+                },
+                Poll::Ready(None) => {
+                    self.permit = None;
+                    return Poll::Ready(None);
+                }
+                other => return other,
+            }
+        }
+    }
+    fn is_end_stream(&self) -> bool {
+        self.pending.is_empty() && self.inner.is_end_stream()
+    }
+    fn size_hint(&self) -> http_body::SizeHint {
+        let mut h = self.inner.size_hint();
+        let extra = self.pending.len() as u64;
+        h.set_lower(h.lower() + extra);
+        if let Some(u) = h.upper() {
+            h.set_upper(u + extra);
+        }
+        h
+    }
 }
 
 /// Budget reserved at a time while a body arrives.

@@ -33,13 +33,34 @@ pub struct ServeConfig {
     /// `<stem>.vecnormalize.pkl` beside FILE is attached as its observation normalizer.
     #[arg(long = "policy", env = "RLATTACK_POLICIES", value_name = "ID=FILE[:ACT]", value_delimiter = ',')]
     pub policies: Vec<String>,
+    /// Attach the SB3 `VecNormalize.save()` statistics in PKL to the policy ID as its
+    /// observation normalizer (repeatable; in the environment, comma-separated). Without it a
+    /// policy takes `<stem>.vecnormalize.pkl` or `<stem>/vecnormalize.pkl` beside its file, and
+    /// a policy alone in its folder (or named with --policy) also `vec_normalize.pkl` or
+    /// `vecnormalize.pkl`; each policy's normalizer is logged at start.
+    #[arg(long = "normalizer", env = "RLATTACK_NORMALIZERS", value_name = "ID=PKL", value_delimiter = ',')]
+    pub normalizers: Vec<String>,
     /// Largest JSON request body in bytes (413 above it).
     #[arg(long, env = "RLATTACK_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,
-    /// Bytes of request bodies in memory at once, all requests together (each reserves its
-    /// Content-Length, or its endpoint's limit when undeclared, before it is read); past it: 429.
+    /// Bytes of request bodies in memory at once, all requests together (a body reserves its
+    /// bytes as they arrive, in steps of 256 KiB, and keeps them until a worker has parsed it);
+    /// past it: 429.
     #[arg(long, env = "RLATTACK_MAX_BODY_MEMORY", default_value_t = 256 << 20)]
     pub max_body_memory: u64,
+    /// Bytes of answers built and not yet sent, all connections together (an answer holds its
+    /// size until its last byte is handed to the kernel or its connection is dropped); an answer
+    /// past it is dropped and the request answered 429.
+    #[arg(long, env = "RLATTACK_MAX_RESPONSE_MEMORY", default_value_t = 256 << 20)]
+    pub max_response_memory: u64,
+    /// Seconds a write of an answer may make no progress (the client reads nothing) before the
+    /// connection is closed and the answer dropped.
+    #[arg(long, env = "RLATTACK_WRITE_TIMEOUT", default_value_t = 30.0)]
+    pub write_timeout: f64,
+    /// SO_SNDBUF of every connection in bytes: what the kernel may hold of an unsent answer
+    /// (Linux doubles it for its bookkeeping; no autotuning past it).
+    #[arg(long, env = "RLATTACK_SEND_BUFFER_BYTES", default_value_t = 128 << 10)]
+    pub send_buffer_bytes: usize,
     /// Largest policy upload (PUT /v1/policies/{id}) in bytes.
     #[arg(long, env = "RLATTACK_MAX_UPLOAD_BYTES", default_value_t = 64 * 1024 * 1024)]
     pub max_upload_bytes: usize,
@@ -197,6 +218,7 @@ impl ServeConfig {
             ("--max-policies", self.max_policies as u64),
             ("--max-connections", self.max_connections as u64),
             ("--max-body-memory", self.max_body_memory),
+            ("--max-response-memory", self.max_response_memory),
         ] {
             if v == 0 {
                 return Err(Error::invalid(name, "must be ≥ 1"));
@@ -215,10 +237,14 @@ impl ServeConfig {
             ("--header-read-timeout", self.header_read_timeout),
             ("--body-read-timeout", self.body_read_timeout),
             ("--shutdown-grace", self.shutdown_grace),
+            ("--write-timeout", self.write_timeout),
         ] {
             if !(v.is_finite() && v > 0.0 && v <= 3600.0) {
                 return Err(Error::invalid(name, "must be a number of seconds in (0, 3600]"));
             }
+        }
+        if !(4096..=(64 << 20)).contains(&self.send_buffer_bytes) {
+            return Err(Error::invalid("--send-buffer-bytes", "must be 4096 to 67108864"));
         }
         Ok(())
     }
@@ -228,6 +254,17 @@ impl ServeConfig {
             max_policies: self.max_policies,
             load: LoadLimits { max_layers: self.max_layers, max_params: self.max_policy_params, max_memory_bytes: self.max_policy_memory },
         }
+    }
+
+    /// `--normalizer ID=PKL` pairs.
+    pub fn normalizer_pairs(&self) -> Result<Vec<(String, PathBuf)>> {
+        self.normalizers
+            .iter()
+            .map(|s| match s.split_once('=') {
+                Some((id, file)) if !id.is_empty() && !file.is_empty() => Ok((id.to_string(), PathBuf::from(file))),
+                _ => Err(Error::invalid("--normalizer", format!("expected ID=PKL, got {s:?}"))),
+            })
+            .collect()
     }
 
     /// `--policy ID=FILE[:tanh|relu]` pairs.

@@ -9,7 +9,13 @@
 //!   closed, so the process stays under its file-descriptor limit and `/health` keeps answering
 //!   once the excess is shed;
 //! - on shutdown every connection is asked to finish its request in flight and close; after
-//!   `--shutdown-grace` the remaining ones are dropped, which also cancels their engine jobs.
+//!   `--shutdown-grace` the remaining ones are dropped, which also cancels their engine jobs;
+//! - an answer the client does not read is dropped with its connection once a write has made no
+//!   progress for `--write-timeout`, and the kernel holds at most `--send-buffer-bytes` (doubled
+//!   by Linux for its bookkeeping) of it: unsent answers cost a bounded, documented amount;
+//! - a client that half-closes its sending side after a whole request (`shutdown(SHUT_WR)`, as
+//!   some HTTP/1.0 tools do) still gets its answer: a read EOF is not a disconnect. A job is
+//!   cancelled when its connection fails (a reset, a failed write), not on a half-close.
 
 use hyper::server::conn::http1;
 use hyper_util::rt::{TokioIo, TokioTimer};
@@ -28,6 +34,114 @@ pub struct ConnLimits {
     pub header_read_timeout: Duration,
     pub max_connections: usize,
     pub shutdown_grace: Duration,
+    /// `--write-timeout`: how long a write may make no progress before the connection is dropped.
+    pub write_timeout: Duration,
+    /// `--send-buffer-bytes`: the socket's SO_SNDBUF (the kernel doubles it).
+    pub send_buffer_bytes: usize,
+}
+
+/// A connection's socket, shared with the task that watches it for a reset, with a write
+/// timeout: a write that stays pending (the client reads nothing, its window is full) for longer
+/// than the timeout fails with `TimedOut`, and hyper then closes the connection and drops the
+/// answer it held.
+struct Socket {
+    stream: Arc<tokio::net::TcpStream>,
+    timeout: Duration,
+    stalled_since: Option<std::pin::Pin<Box<tokio::time::Sleep>>>,
+}
+
+type IoPoll<T> = std::task::Poll<std::io::Result<T>>;
+
+impl Socket {
+    /// Fails a write that has waited for room longer than the timeout; any progress resets it.
+    fn watch<T>(&mut self, cx: &mut std::task::Context<'_>, r: IoPoll<T>) -> IoPoll<T> {
+        use std::task::Poll;
+        match r {
+            Poll::Ready(v) => {
+                self.stalled_since = None;
+                Poll::Ready(v)
+            }
+            Poll::Pending => {
+                let timeout = self.timeout;
+                let timer = self.stalled_since.get_or_insert_with(|| Box::pin(tokio::time::sleep(timeout)));
+                if timer.as_mut().poll(cx).is_ready() {
+                    metrics::counter!("rlattack_write_timeouts_total").increment(1);
+                    Poll::Ready(Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "the client read nothing within --write-timeout")))
+                } else {
+                    Poll::Pending
+                }
+            }
+        }
+    }
+
+    /// One non-blocking write attempt after the socket says it has room.
+    fn write_with(&self, cx: &mut std::task::Context<'_>, write: impl Fn(&tokio::net::TcpStream) -> std::io::Result<usize>) -> IoPoll<usize> {
+        use std::task::Poll;
+        loop {
+            match self.stream.poll_write_ready(cx) {
+                Poll::Ready(Ok(())) => {}
+                other => return other.map(|r| r.map(|()| 0)),
+            }
+            match write(&self.stream) {
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => continue,
+                r => return Poll::Ready(r),
+            }
+        }
+    }
+}
+
+impl tokio::io::AsyncRead for Socket {
+    fn poll_read(self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, buf: &mut tokio::io::ReadBuf<'_>) -> IoPoll<()> {
+        use std::task::Poll;
+        loop {
+            match self.stream.poll_read_ready(cx) {
+                Poll::Ready(Ok(())) => {}
+                other => return other,
+            }
+            match self.stream.try_read(buf.initialize_unfilled()) {
+                Ok(n) => {
+                    buf.advance(n);
+                    return Poll::Ready(Ok(()));
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => continue,
+                Err(e) => return Poll::Ready(Err(e)),
+            }
+        }
+    }
+}
+
+impl tokio::io::AsyncWrite for Socket {
+    fn poll_write(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, buf: &[u8]) -> IoPoll<usize> {
+        let r = self.write_with(cx, |s| s.try_write(buf));
+        self.watch(cx, r)
+    }
+    fn poll_write_vectored(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, bufs: &[std::io::IoSlice<'_>]) -> IoPoll<usize> {
+        let r = self.write_with(cx, |s| s.try_write_vectored(bufs));
+        self.watch(cx, r)
+    }
+    fn is_write_vectored(&self) -> bool {
+        true
+    }
+    fn poll_flush(self: std::pin::Pin<&mut Self>, _cx: &mut std::task::Context<'_>) -> IoPoll<()> {
+        // Writes go straight to the socket: nothing is buffered here.
+        std::task::Poll::Ready(Ok(()))
+    }
+    fn poll_shutdown(self: std::pin::Pin<&mut Self>, _cx: &mut std::task::Context<'_>) -> IoPoll<()> {
+        std::task::Poll::Ready(socket2::SockRef::from(&*self.stream).shutdown(std::net::Shutdown::Write))
+    }
+}
+
+/// Resolves when the socket reports an error (a reset: the client closed with data unread, or
+/// aborted). hyper reads nothing while a request is being answered (it lets a half-closed client
+/// wait for its answer), so this is how a client that went away cancels its job.
+async fn reset(stream: &tokio::net::TcpStream) {
+    loop {
+        match stream.ready(tokio::io::Interest::ERROR).await {
+            Ok(r) if r.is_error() => return,
+            Ok(_) => continue,
+            Err(_) => return,
+        }
+    }
 }
 
 /// The answer a connection over the cap gets before it is closed.
@@ -67,6 +181,9 @@ pub async fn serve(
             },
         };
         let _ = stream.set_nodelay(true);
+        // A fixed send buffer (no autotuning up to tcp_wmem's 4 MiB): what the kernel holds of
+        // unsent answers is bounded per connection.
+        let _ = socket2::SockRef::from(&stream).set_send_buffer_size(limits.send_buffer_bytes);
         let Ok(slot) = slots.clone().try_acquire_owned() else {
             metrics::counter!("rlattack_rejected_total", "reason" => "connections").increment(1);
             conns.spawn(async move {
@@ -78,15 +195,19 @@ pub async fn serve(
         };
         let service = TowerToHyperService::new(router.clone());
         let header_timeout = limits.header_read_timeout;
+        let stream = Arc::new(stream);
+        let io = Socket { stream: stream.clone(), timeout: limits.write_timeout, stalled_since: None };
         let mut stop = stop_rx.clone();
         conns.spawn(async move {
             let _slot = slot;
             let mut builder = http1::Builder::new();
-            builder.timer(TokioTimer::new()).header_read_timeout(header_timeout).keep_alive(true);
-            let conn = builder.serve_connection(TokioIo::new(stream), service);
+            builder.timer(TokioTimer::new()).header_read_timeout(header_timeout).keep_alive(true).half_close(true);
+            let conn = builder.serve_connection(TokioIo::new(io), service);
             let mut conn = std::pin::pin!(conn);
             tokio::select! {
                 _ = conn.as_mut() => {}
+                // Dropping the connection drops the handler, which cancels its job.
+                _ = reset(&stream) => {}
                 _ = async { let _ = stop.wait_for(|s| *s).await; } => {
                     conn.as_mut().graceful_shutdown();
                     let _ = conn.await;

@@ -79,6 +79,8 @@ pub struct Inner {
     pub body_timeout: Duration,
     /// `--max-body-memory`.
     pub bodies: body::BodyBudget,
+    /// `--max-response-memory`: the answers built and not yet sent.
+    pub answers: body::BodyBudget,
     pub api_key: Option<String>,
     pub registry: registry::Registry,
     pub pool: Arc<pool::WorkerPool>,
@@ -154,6 +156,9 @@ impl Server {
         for (id, file) in config.policy_pairs()? {
             registry.load_file(&id, &file)?;
         }
+        for (id, path) in config.normalizer_pairs()? {
+            registry.attach_file(&id, &path)?;
+        }
         let pool = pool::WorkerPool::new(config.workers(), config.max_concurrent());
         let (router, api) = api_router().split_for_parts();
         let openapi_json = Arc::new(api.to_pretty_json().map_err(|e| Error::internal(e.to_string()))?);
@@ -161,7 +166,8 @@ impl Server {
             limits: config.limits(),
             timeout: config.timeout(),
             body_timeout: Duration::from_secs_f64(config.body_read_timeout),
-            bodies: body::BodyBudget::new(config.max_body_memory),
+            bodies: body::BodyBudget::new(config.max_body_memory, body::BudgetKind::Requests),
+            answers: body::BodyBudget::new(config.max_response_memory, body::BudgetKind::Answers),
             api_key,
             registry,
             pool,
@@ -176,7 +182,9 @@ impl Server {
             .merge(swagger)
             .fallback(routes::not_found)
             .method_not_allowed_fallback(routes::method_not_allowed)
+            .layer(axum::middleware::from_fn(routes::one_error_body))
             .layer(axum::middleware::from_fn(routes::close_after_errors))
+            .layer(axum::middleware::from_fn_with_state(state.clone(), body::account_answer))
             .with_state(state.clone());
         Ok(Server { state, router })
     }
@@ -205,6 +213,8 @@ impl Server {
             header_read_timeout: Duration::from_secs_f64(state.config.header_read_timeout),
             max_connections: state.config.max_connections,
             shutdown_grace: Duration::from_secs_f64(state.config.shutdown_grace),
+            write_timeout: Duration::from_secs_f64(state.config.write_timeout),
+            send_buffer_bytes: state.config.send_buffer_bytes,
         };
         let result = conn::serve(listener, router, limits, shutdown).await;
         let pool = state.pool.clone();

@@ -97,7 +97,7 @@ fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> Policy
         Head::Gaussian { log_std, squash, action_bounds } => (
             Some(match log_std {
                 LogStd::StateIndependent(_) => "state_independent".to_string(),
-                LogStd::StateDependent(_) => "state_dependent".to_string(),
+                LogStd::StateDependent { .. } => "state_dependent".to_string(),
             }),
             *squash,
             action_bounds.clone(),
@@ -312,9 +312,11 @@ impl Registry {
         map.remove(id).map(|_| ()).ok_or_else(|| Error::PolicyNotFound { id: id.to_string() })
     }
 
-    /// Loads every `*.safetensors|*.pt|*.pth|*.zip` file in `dir` under its file stem (with a
-    /// `<stem>.vecnormalize.pkl` beside it attached). Any file that does not load stops the start,
-    /// naming the file.
+    /// Loads every `*.safetensors|*.pt|*.pth|*.zip` file in `dir` under its file stem, with its
+    /// VecNormalize statistics attached ([`loader::PolicyFile::normalizer_candidates`]; the
+    /// folder-wide `vec_normalize.pkl` / `vecnormalize.pkl` when the folder holds one policy).
+    /// Any file that does not load stops the start, naming the file; any other `*.pkl` in the
+    /// folder that holds VecNormalize statistics is reported with a warning.
     pub fn load_dir(&self, dir: &Path) -> Result<usize> {
         let rd = std::fs::read_dir(dir).map_err(|e| Error::invalid("--policy-dir", format!("cannot read {}: {}", dir.display(), e.kind())))?;
         let mut paths: Vec<_> = rd
@@ -324,25 +326,69 @@ impl Registry {
             .collect();
         paths.sort();
         let mut seen = std::collections::BTreeSet::new();
+        let mut considered = std::collections::BTreeSet::new();
         for p in &paths {
             let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
             if !seen.insert(stem.clone()) {
                 return Err(Error::invalid("--policy-dir", format!("two files have the stem {stem:?}; ids must be unique")));
             }
-            self.load_file(&stem, &loader::PolicyFile::new(p))?;
+            let file = loader::PolicyFile { owns_folder: paths.len() == 1, ..loader::PolicyFile::new(p) };
+            considered.extend(file.normalizer_candidates());
+            self.load_file(&stem, &file)?;
         }
+        self.report_stray_statistics(dir, &considered);
         Ok(paths.len())
     }
 
+    /// Warns about every `*.pkl` in `dir` that holds VecNormalize statistics and that no policy
+    /// tried: such a file would otherwise be ignored without a word.
+    fn report_stray_statistics(&self, dir: &Path, considered: &std::collections::BTreeSet<std::path::PathBuf>) {
+        let Ok(rd) = std::fs::read_dir(dir) else { return };
+        let mut strays: Vec<_> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file() && p.extension().is_some_and(|e| e == "pkl") && !considered.contains(p))
+            .filter(|p| std::fs::read(p).ok().is_some_and(|b| crate::engine::read_vecnormalize(&b).is_ok()))
+            .collect();
+        strays.sort();
+        for p in strays {
+            let name = p.display().to_string();
+            tracing::warn!(
+                file = %name,
+                "VecNormalize statistics not attached to any policy: name the file <stem>.vecnormalize.pkl beside its policy, or pass --normalizer ID={name}"
+            );
+        }
+    }
+
     /// Loads a policy file (with its activation override, and the VecNormalize statistics and
-    /// OmniSafe `config.json` found beside it; see [`loader::PolicyFile::load`]).
+    /// OmniSafe `config.json` found beside it; see [`loader::PolicyFile::load_reporting`]), and
+    /// logs one line naming the policy and its normalizer, and a warning for each statistics
+    /// file beside it that was not attached.
     pub fn load_file(&self, id: &str, file: &loader::PolicyFile) -> Result<()> {
         validate_id("--policy", id)?;
         let path = &file.path;
-        file.load(&self.load_limits_for(id))
-            .and_then(|(model, bytes)| entry_from_model(id, "file", model, &bytes))
+        let loaded = file.load_reporting(&self.load_limits_for(id)).map_err(|e| Error::format(format!("{} (id {id:?}): {e}", path.display())))?;
+        let (normalizer, not_attached) = (loaded.normalizer, loaded.not_attached);
+        entry_from_model(id, "file", loaded.model, &loaded.bytes)
             .and_then(|entry| self.insert(entry))
             .map_err(|e| Error::format(format!("{} (id {id:?}): {e}", path.display())))?;
+        tracing::info!(policy = id, file = %path.display(), normalizer = %normalizer, "policy loaded");
+        for (p, why) in not_attached {
+            tracing::warn!(policy = id, file = %p.display(), reason = %why, "VecNormalize statistics beside the policy not attached");
+        }
+        Ok(())
+    }
+
+    /// Attaches the VecNormalize statistics in `path` to the policy held under `id`
+    /// (`--normalizer ID=PKL`); fails naming the flag when the policy is absent or refuses them.
+    pub fn attach_file(&self, id: &str, path: &Path) -> Result<()> {
+        let fail = |e: String| Error::invalid("--normalizer", format!("{id}={}: {e}", path.display()));
+        let current = self.get(id).map_err(|_| fail(format!("no policy {id:?} is loaded (ids: {})", self.ids().join(", "))))?;
+        let stats = std::fs::read(path).map_err(|e| fail(format!("cannot read it: {}", e.kind())))?;
+        let entry = with_normalizer(&current, &stats).map_err(|e| fail(e.to_string()))?;
+        if !self.replace_if_current(&current, entry).map_err(|e| fail(e.to_string()))? {
+            return Err(fail("the policy changed while the statistics were attached".into()));
+        }
+        tracing::info!(policy = id, normalizer = %path.display(), "normalizer attached");
         Ok(())
     }
 }

@@ -44,7 +44,7 @@ where
     let mut body = body;
     let format = match content_format(headers, binary) {
         Ok(f) => f,
-        Err(e) => return Err(body::drained(e, &mut body).await),
+        Err(e) => return Err(body::drained(e, headers, &mut body).await),
     };
     let received = body::receive(&st.bodies, headers, body, st.config.max_body_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
@@ -312,7 +312,7 @@ pub async fn put_policy(
         .and_then(|_| upload_activation(query.as_deref()));
     let activation = match checked {
         Ok(a) => a,
-        Err(e) => return Err(body::drained(e, &mut body).await),
+        Err(e) => return Err(body::drained(e, &headers, &mut body).await),
     };
     let body::Received { bytes, reservation, .. } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
@@ -335,13 +335,18 @@ pub async fn put_policy(
     Ok((status, Json(info)).into_response())
 }
 
-/// The `?activation=` of an upload; any other query parameter is refused.
+/// The `?activation=` of an upload; any other query parameter, and a repeated one (as a repeated
+/// JSON field is), is refused. Keys and values are percent-decoded (`+` is a space).
 fn upload_activation(query: Option<&str>) -> ApiResult<Option<crate::engine::model::Activation>> {
     let mut activation = None;
     for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
         let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
-        match k {
-            "activation" => activation = Some(crate::engine::loader::parse_activation("activation", v)?),
+        let (k, v) = (percent_decode("query", k)?, percent_decode("activation", v)?);
+        match k.as_str() {
+            "activation" if activation.is_some() => {
+                return Err(crate::Error::invalid("activation", "is given twice in the query; give it once").into());
+            }
+            "activation" => activation = Some(crate::engine::loader::parse_activation("activation", &v)?),
             other => {
                 let shown: String = other.chars().take(64).collect();
                 return Err(crate::Error::unknown("query", shown, &["activation"]).into());
@@ -349,6 +354,27 @@ fn upload_activation(query: Option<&str>) -> ApiResult<Option<crate::engine::mod
         }
     }
     Ok(activation)
+}
+
+/// `application/x-www-form-urlencoded` decoding of one query key or value, to UTF-8.
+fn percent_decode(field: &str, s: &str) -> crate::Result<String> {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        match b[i] {
+            b'+' => out.push(b' '),
+            b'%' => {
+                let hex = b.get(i + 1..i + 3).and_then(|h| std::str::from_utf8(h).ok()).and_then(|h| u8::from_str_radix(h, 16).ok());
+                let Some(byte) = hex else { return Err(crate::Error::invalid(field, "holds a `%` not followed by two hex digits")) };
+                out.push(byte);
+                i += 2;
+            }
+            c => out.push(c),
+        }
+        i += 1;
+    }
+    String::from_utf8(out).map_err(|_| crate::Error::invalid(field, "is not UTF-8 once percent-decoded"))
 }
 
 /// Attach SB3 `VecNormalize.save()` statistics to a policy as its observation normalizer.
@@ -372,10 +398,10 @@ pub async fn put_normalizer(State(st): State<AppState>, Path(id): Path<String>, 
     let mut body = body;
     let checked = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from));
     if let Err(e) = checked {
-        return Err(body::drained(e, &mut body).await);
+        return Err(body::drained(e, &headers, &mut body).await);
     }
     if let Err(e) = st.registry.get(&id) {
-        return Err(body::drained(e.into(), &mut body).await);
+        return Err(body::drained(e.into(), &headers, &mut body).await);
     }
     let body::Received { bytes, reservation, .. } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
@@ -538,6 +564,41 @@ pub async fn close_after_errors(req: axum::extract::Request, next: axum::middlew
         resp.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
     }
     resp
+}
+
+/// Every error is the one JSON body, including those produced before a handler runs (axum's
+/// path, query and extractor rejections, Swagger UI's 404s): a non-JSON error answer is
+/// rewritten to [`ErrorBody`], keeping its status and headers and (shortened) its message.
+pub async fn one_error_body(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let resp = next.run(req).await;
+    let status = resp.status();
+    let is_json = resp.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).is_some_and(|v| v.starts_with("application/json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_json {
+        return resp;
+    }
+    let (mut parts, body) = resp.into_parts();
+    // axum's rejections are short texts; more than this is not read.
+    let text = match http_body_util::BodyExt::collect(http_body_util::Limited::new(body, 4096)).await {
+        Ok(c) => String::from_utf8_lossy(&c.to_bytes()).trim().to_string(),
+        Err(_) => String::new(),
+    };
+    let shown: String = text.chars().take(200).collect();
+    let (error_type, fallback) = match status {
+        StatusCode::BAD_REQUEST => ("invalid_request", "the request could not be read"),
+        StatusCode::NOT_FOUND => ("not_found", "no such route; GET /openapi.json lists them"),
+        StatusCode::METHOD_NOT_ALLOWED => ("method_not_allowed", "this route does not take that method"),
+        StatusCode::PAYLOAD_TOO_LARGE => ("body_too_large", "the request body is too large"),
+        StatusCode::UNSUPPORTED_MEDIA_TYPE => ("unsupported_media_type", "unsupported Content-Type"),
+        StatusCode::UNPROCESSABLE_ENTITY => ("invalid_input", "the request breaks a rule"),
+        s if s.is_server_error() => ("internal", "the service failed on this request"),
+        _ => ("invalid_request", "the request was refused"),
+    };
+    // Server errors are logged, not sent; a client error's text is axum's own message.
+    let message = if status.is_server_error() || shown.is_empty() { fallback.to_string() } else { shown };
+    let body = ErrorBody { error: message, error_type: error_type.into(), field: None };
+    parts.headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/json"));
+    parts.headers.remove(header::CONTENT_LENGTH);
+    Response::from_parts(parts, Body::from(serde_json::to_vec(&body).unwrap_or_default()))
 }
 
 pub async fn not_found() -> ApiError {

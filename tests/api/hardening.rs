@@ -417,7 +417,7 @@ fn non_finite_parameters_are_refused() {
     assert_eq!(upload(&p.server, "good", &torch_zip(&omnisafe_groups(|_, _| {}))).status, 201);
     // A state-dependent head (safetensors) with a NaN bias.
     let mut sd = init_policy(&InitSpec { state_dependent_std: true, ..common::spec(7, &[16], 3) });
-    if let rlattack::engine::model::Head::Gaussian { log_std: rlattack::engine::model::LogStd::StateDependent(d), .. } = &mut sd.head {
+    if let rlattack::engine::model::Head::Gaussian { log_std: rlattack::engine::model::LogStd::StateDependent { head: d, .. }, .. } = &mut sd.head {
         d.bias[1] = f32::NAN;
     }
     let bytes = rlattack::engine::loader::to_safetensors(&sd, &Default::default()).unwrap();

@@ -737,8 +737,9 @@ fn overload_sheds_with_429_and_the_service_recovers() {
     assert_eq!(a.status, 200, "{}", a.text);
 }
 
-/// A client that disconnects mid-attack stops the work: in-flight work drops to zero long before
-/// the attack would have finished, and the cancellation is counted.
+/// A client whose connection fails mid-attack (a reset: the socket closed with data unread, or
+/// SO_LINGER 0) stops the work: in-flight work drops to zero long before the attack would have
+/// finished, and the cancellation is counted.
 #[test]
 fn a_client_that_goes_away_stops_the_work() {
     let paper = common::paper_policy();
@@ -747,12 +748,35 @@ fn a_client_that_goes_away_stops_the_work() {
     let sock = send_raw(s.addr, "POST", "/v1/attack", &heavy_attack("paper").to_string());
     wait_until("the attack to start", Duration::from_secs(20), || metric(&s, "rlattack_in_flight") == Some(1.0));
     let t = Instant::now();
+    socket2::SockRef::from(&sock).set_linger(Some(Duration::ZERO)).unwrap();
     drop(sock);
     wait_until("the attack to stop", Duration::from_secs(3), || metric(&s, "rlattack_in_flight") == Some(0.0));
     assert!(t.elapsed() < Duration::from_secs(3));
     let after = metric(&s, "rlattack_cancelled_total{reason=\"client_gone\"}").unwrap_or(0.0);
     assert!(after >= before + 1.0, "cancellation counted ({before} → {after})");
     assert_eq!(post_json(&s, "/v1/act", &json!({"policy": "paper", "observations": rows(1, 60, 1)})).status, 200);
+}
+
+/// A client that half-closes its sending side after a whole request (shutdown(SHUT_WR), as some
+/// HTTP/1.0 tools do) still gets its answer: a read EOF after a complete request is not a
+/// disconnect. Also for an engine call that runs a while.
+#[test]
+fn a_half_closed_client_gets_its_answer() {
+    let paper = common::paper_policy();
+    let s = TestServer::start(&[("paper", &paper)], &["--workers", "1"]);
+    for (method, path, body) in [
+        ("GET", "/health", String::new()),
+        ("POST", "/v1/attack", json!({"policy": "paper", "observations": rows(64, 60, 1), "attack": "dapgd", "iterations": 400}).to_string()),
+    ] {
+        let mut sock = TcpStream::connect(s.addr).unwrap();
+        sock.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+        let ct = if body.is_empty() { String::new() } else { "Content-Type: application/json\r\n".to_string() };
+        write!(sock, "{method} {path} HTTP/1.1\r\nHost: t\r\n{ct}Content-Length: {}\r\n\r\n{body}", body.len()).unwrap();
+        sock.shutdown(std::net::Shutdown::Write).unwrap();
+        let mut answer = String::new();
+        let _ = sock.read_to_string(&mut answer);
+        assert!(answer.starts_with("HTTP/1.1 200"), "{method} {path} after a half-close: {:?}", &answer[..answer.len().min(200)]);
+    }
 }
 
 /// Shutdown while requests are in flight: they finish with 200, `run` returns Ok, and the port

@@ -90,7 +90,7 @@ fn sb3_zips_load_and_match_numpy() {
     assert!(relu.provenance.activation_source.contains("ReLU"), "{}", relu.provenance.activation_source);
     // SAC: squashed into the bounds, state-dependent std clamped to [-20, 2] as SB3 does.
     let sac = load_policy_bytes(&fixture("sac.zip")).unwrap();
-    assert!(matches!(&sac.head, Head::Gaussian { log_std: LogStd::StateDependent(_), squash: true, action_bounds: Some(_) }));
+    assert!(matches!(&sac.head, Head::Gaussian { log_std: LogStd::StateDependent { .. }, squash: true, action_bounds: Some(_) }));
     let ls = rows_of(&e["sac"]["log_std"]);
     assert!(ls.iter().flatten().any(|v| *v == 2.0) && ls.iter().flatten().any(|v| *v == -20.0), "the fixture exercises both clamps");
 }

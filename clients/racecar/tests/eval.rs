@@ -45,7 +45,8 @@ fn policy_dir(tasks: &[Task]) -> PathBuf {
             state_dependent_std: false,
             squash: false,
             action_bounds: None,
-            normalizer: None,
+            // A unit normalizer: the evaluator's default normalized budget is then raw units.
+            normalizer: Some((vec![1.0; t.obs_dim()], None)),
             seed: 11 + i as u64,
         });
         std::fs::write(d.join(format!("{}.safetensors", t.name())), to_safetensors(&m, &BTreeMap::new()).unwrap()).unwrap();
@@ -222,7 +223,7 @@ fn report_fields_and_clean_row_equals_in_process_rollout() {
     assert_eq!(row(&rep, "circle", "fgsm", None)["iterations"], Value::Null);
     assert_eq!(clean["reward_drop_pct"], Value::Null);
     assert!(pgd["reward_drop_pct"].is_f64());
-    // The budget holds (no normalizer: normalized = raw units) and the attack moved the input.
+    // The budget holds (a unit normalizer: normalized = raw units) and the attack moved the input.
     let linf = pgd["mean_linf"].as_f64().unwrap();
     assert!(linf > 0.01 && linf <= 0.1 + 1e-6, "mean linf {linf}");
     assert_eq!(clean["mean_linf"].as_f64().unwrap(), 0.0);
