@@ -190,6 +190,7 @@ fn describe(m: &engine::model::PolicyModel) -> serde_json::Value {
         "activation_source": m.provenance.activation_source,
         "distribution": m.kind(),
         "log_std": log_std,
+        "log_std_clamp": m.log_std_clamp().map(|c| [c.min, c.max]),
         "squash": squash,
         "action_low": bounds.as_ref().map(|b| b.0.clone()),
         "action_high": bounds.as_ref().map(|b| b.1.clone()),

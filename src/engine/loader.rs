@@ -17,6 +17,10 @@ use std::path::Path;
 /// The `format` metadata value of files this crate writes.
 pub const FORMAT_V1: &str = "rlattack-policy-v1";
 
+/// Bytes of a policy's safetensors header (its tensor table and metadata). A few dozen tensors
+/// and bounded metadata (action bounds of a few thousand dimensions as JSON) fit with room.
+pub const MAX_HEADER_BYTES: u64 = 4 << 20;
+
 /// Named f32 tensors: name → (shape, values).
 pub type TensorMap = HashMap<String, (Vec<usize>, Vec<f32>)>;
 
@@ -173,6 +177,15 @@ pub fn load_safetensors(bytes: &[u8]) -> Result<PolicyModel> {
 /// [`load_safetensors`] under explicit limits.
 pub fn load_safetensors_with(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
     use safetensors::{Dtype, SafeTensors};
+    // The header (tensor table and metadata) is JSON parsed into maps: bounded before it is.
+    let header = bytes.get(..8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes"))).unwrap_or(0);
+    // (A length past the file's end is not a safetensors file: left to the parser to say so.)
+    if header > MAX_HEADER_BYTES && header <= bytes.len() as u64 - 8 {
+        return Err(Error::LimitExceeded {
+            field: "metadata".into(),
+            message: format!("the safetensors header declares {header} bytes; a policy file's header holds at most {MAX_HEADER_BYTES}"),
+        });
+    }
     let (_, meta) =
         SafeTensors::read_metadata(bytes).map_err(|e| Error::format(format!("not a safetensors file or a PyTorch zip checkpoint ({e})")))?;
     let declared = meta.tensors();
@@ -386,7 +399,9 @@ fn from_named(
             LogStd::StateDependent { head: d, clamp: log_std_clamp(meta, source)? }
         } else if has_vec {
             if meta.contains_key("log_std_clamp") {
-                return Err(Error::format("metadata `log_std_clamp` applies to a state-dependent log_std head (`log_std.weight`), not a log_std vector"));
+                return Err(Error::format(
+                    "metadata `log_std_clamp` applies to a state-dependent log_std head (`log_std.weight`), not a log_std vector",
+                ));
             }
             let (s, v) = get(t, log_std_name)?;
             expect_shape(log_std_name, s, &[act])?;
@@ -507,7 +522,7 @@ pub fn attach_normalizer(model: &mut PolicyModel, normalizer: Normalizer, how: &
     }
     let mut with = model.clone();
     with.normalizer = Some(normalizer);
-    with.provenance.metadata.insert("normalizer_source".into(), how.to_string());
+    with.provenance.metadata.insert("normalizer_source".into(), how.chars().take(512).collect());
     // Checked before it replaces the model: a refused normalizer leaves the policy as it was.
     with.validate()?;
     *model = with;
@@ -552,7 +567,12 @@ impl PolicyFile {
     pub fn parse(spec: &str) -> Result<Self> {
         if let Some((file, act)) = spec.rsplit_once(':') {
             if matches!(act.to_ascii_lowercase().as_str(), "tanh" | "relu") {
-                return Ok(PolicyFile { path: file.into(), activation: Some(parse_activation("--policy", act)?), normalizer: None, owns_folder: true });
+                return Ok(PolicyFile {
+                    path: file.into(),
+                    activation: Some(parse_activation("--policy", act)?),
+                    normalizer: None,
+                    owns_folder: true,
+                });
             }
         }
         Ok(PolicyFile { owns_folder: true, ..PolicyFile::new(spec) })

@@ -150,6 +150,13 @@ pub struct Provenance {
     pub metadata: std::collections::BTreeMap<String, String>,
 }
 
+/// What the free-form metadata a policy keeps may hold (a file's own keys beyond the structural
+/// ones): it is echoed in `GET /v1/policies/{id}` and `inspect`, so its size is bounded at load.
+pub const MAX_METADATA_ENTRIES: usize = 64;
+pub const MAX_METADATA_KEY_BYTES: usize = 128;
+pub const MAX_METADATA_VALUE_BYTES: usize = 4096;
+pub const MAX_METADATA_BYTES: usize = 16 << 10;
+
 /// Bounds of a state-independent log-std (SB3's SAC clamps to the same range): outside it the
 /// distribution is degenerate (std below 2e-9) or meaningless for a bounded action (std above 7.4),
 /// and divergences overflow.
@@ -212,6 +219,7 @@ impl PolicyModel {
 
     /// Checks that the layer chain, heads and normalizer fit together; the message names the part.
     pub fn validate(&self) -> Result<()> {
+        self.check_metadata()?;
         if self.layers.is_empty() {
             return Err(Error::format("the mean network has no Linear layers"));
         }
@@ -240,7 +248,11 @@ impl PolicyModel {
                     return Err(Error::format(format!("log_std head is {}→{}, expected {last_hidden}→{act}", d.in_dim, d.out_dim)))
                 }
                 LogStd::StateDependent { clamp: Some(c), .. }
-                    if !(c.min.is_finite() && c.max.is_finite() && c.min < c.max && LOG_STD_REPRESENTABLE.0 <= c.min && c.max <= LOG_STD_REPRESENTABLE.1) =>
+                    if !(c.min.is_finite()
+                        && c.max.is_finite()
+                        && c.min < c.max
+                        && LOG_STD_REPRESENTABLE.0 <= c.min
+                        && c.max <= LOG_STD_REPRESENTABLE.1) =>
                 {
                     return Err(Error::format(format!(
                         "log_std_clamp is [{}, {}]; it must be finite with min < max, within [{}, {}]",
@@ -296,6 +308,30 @@ impl PolicyModel {
             }
         }
         self.check_output_range()
+    }
+
+    /// The metadata bounds ([`MAX_METADATA_ENTRIES`] and the others), a 413 naming `metadata`.
+    fn check_metadata(&self) -> Result<()> {
+        let m = &self.provenance.metadata;
+        let over = |message: String| Err(Error::LimitExceeded { field: "metadata".into(), message });
+        if m.len() > MAX_METADATA_ENTRIES {
+            return over(format!("the file's metadata has {} keys; a policy keeps at most {MAX_METADATA_ENTRIES}", m.len()));
+        }
+        let mut total = 0;
+        for (k, v) in m {
+            let shown: String = k.chars().take(64).collect();
+            if k.len() > MAX_METADATA_KEY_BYTES {
+                return over(format!("metadata key `{shown}` is {} bytes; at most {MAX_METADATA_KEY_BYTES}", k.len()));
+            }
+            if v.len() > MAX_METADATA_VALUE_BYTES {
+                return over(format!("metadata `{shown}` is {} bytes; a value holds at most {MAX_METADATA_VALUE_BYTES}", v.len()));
+            }
+            total += k.len() + v.len();
+        }
+        if total > MAX_METADATA_BYTES {
+            return over(format!("the file's metadata is {total} bytes; a policy keeps at most {MAX_METADATA_BYTES}"));
+        }
+        Ok(())
     }
 
     /// Refuses a network that can leave f32's range for every input it may get: the bound of each

@@ -543,7 +543,7 @@ fn check_reach(budget: &Budget, params: &Parameters, observations: &[f32], d: us
     let max = f32::MAX as f64;
     let space = if budget.budget_space == "normalized" { " (budget_space normalized: ε times the normalizer's std)" } else { "" };
     let mut reach = vec![0.0f64; d];
-    for i in 0..d {
+    for (i, reach) in reach.iter_mut().enumerate() {
         let scale = budget.scale[i] as f64;
         let eps = budget.per_dim[i] as f64 * scale;
         if eps > max {
@@ -556,13 +556,17 @@ fn check_reach(budget: &Budget, params: &Parameters, observations: &[f32], d: us
         // The Gaussian start s + init_scale·N(0, 1): its draws stay within 8 standard deviations.
         let start = 8.0 * params.init_scale.unwrap_or(0.0) * scale;
         if start > max {
-            return Err(Error::invalid("init_scale", format!("init_scale of dimension {i} is {:.3e} in raw units{space}, beyond f32's range", start / 8.0)));
+            return Err(Error::invalid(
+                "init_scale",
+                format!("init_scale of dimension {i} is {:.3e} in raw units{space}, beyond f32's range", start / 8.0),
+            ));
         }
-        reach[i] = eps.max(alpha).max(start);
+        *reach = eps.max(alpha).max(start);
     }
     for (k, x) in observations.iter().enumerate() {
         let i = k % d;
-        if (*x as f64).abs() + reach[i] > max {
+        // In f32, as the attack computes: a step far below x's ulp leaves x as it is.
+        if !(x.abs() + reach[i] as f32).is_finite() {
             return Err(Error::invalid(
                 format!("observations[{}][{i}]", k / d),
                 format!("{x} moved by the attack's steps ({:.3e}) leaves f32's range", reach[i]),

@@ -158,7 +158,12 @@ impl<'a> Archive<'a> {
         }
         let mut index = std::collections::HashMap::with_capacity(entries.len());
         for (i, e) in entries.iter().enumerate() {
-            index.entry(e.name.clone()).or_insert(i);
+            // Readers differ on which of two same-named members they take (the first, the
+            // last): such an archive has no one meaning, so it is refused.
+            if index.insert(e.name.clone(), i).is_some() {
+                let shown: String = e.name.chars().take(64).collect();
+                return Err(bad(format!("two members are named `{shown}`")));
+            }
         }
         Ok(Archive { entries, index })
     }

@@ -49,7 +49,7 @@ impl BodyBudget {
         BodyBudget { permits: Arc::new(Semaphore::new(units as usize)), bytes, kind }
     }
 
-    /// Bytes reserved now.
+    /// Bytes reserved now (rounded up to whole KiB per reservation).
     pub fn in_use(&self) -> u64 {
         let total = (self.bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS as u64);
         (total - self.permits.available_permits() as u64) * UNIT
@@ -96,10 +96,8 @@ fn too_large(limit: usize) -> ApiError {
 /// Reads and discards what is left of `body`, within [`DRAIN_MAX_TIME`] and [`DRAIN_IDLE_TIME`].
 pub async fn drain(body: &mut Body) {
     use http_body_util::BodyExt;
-    let _ = tokio::time::timeout(DRAIN_MAX_TIME, async {
-        while let Ok(Some(Ok(_))) = tokio::time::timeout(DRAIN_IDLE_TIME, body.frame()).await {}
-    })
-    .await;
+    let _ = tokio::time::timeout(DRAIN_MAX_TIME, async { while let Ok(Some(Ok(_))) = tokio::time::timeout(DRAIN_IDLE_TIME, body.frame()).await {} })
+        .await;
 }
 
 /// `Expect: 100-continue`: the client waits for a go-ahead before it sends the body. hyper sends

@@ -8,6 +8,9 @@ use crate::error::{Error, Result};
 use std::path::PathBuf;
 use std::time::Duration;
 
+/// Rows a request may have on the small-request lane.
+pub const SMALL_LANE_ROWS: usize = 256;
+
 /// Log line format.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum LogFormat {
@@ -81,6 +84,18 @@ pub struct ServeConfig {
     /// Engine worker threads (dedicated OS threads) [default: the number of cores].
     #[arg(long, env = "RLATTACK_WORKERS")]
     pub workers: Option<usize>,
+    /// Worker threads of the small-request lane (0: none). When every main admission slot is
+    /// taken, a request with a body of at most 64 KiB is admitted there instead and served if it
+    /// fits --small-work, so that long attacks cannot shut small requests out.
+    #[arg(long, env = "RLATTACK_SMALL_LANE_WORKERS", default_value_t = 1)]
+    pub small_lane_workers: usize,
+    /// Requests admitted at once to the small-request lane (running + waiting).
+    #[arg(long, env = "RLATTACK_SMALL_LANE_CONCURRENT", default_value_t = 8)]
+    pub small_lane_concurrent: usize,
+    /// Work a request may have on the small-request lane (rows × iterations × eot_samples, rows ×
+    /// js_samples; at most 256 rows); a larger one is answered 429 while the main workers are full.
+    #[arg(long, env = "RLATTACK_SMALL_WORK", default_value_t = 100_000)]
+    pub small_work: u64,
     /// Threads one attack may split its rows over (rows are split in blocks of ≥ 32).
     #[arg(long, env = "RLATTACK_ATTACK_THREADS", default_value_t = 1)]
     pub attack_threads: usize,
@@ -168,6 +183,11 @@ impl ServeConfig {
         Limits { max_rows: self.max_rows, max_iterations: self.max_iterations, max_work: self.max_work }
     }
 
+    /// The limits of the small-request lane.
+    pub fn small_limits(&self) -> Limits {
+        Limits { max_rows: self.max_rows.min(SMALL_LANE_ROWS), max_iterations: self.max_iterations, max_work: self.small_work.min(self.max_work) }
+    }
+
     pub fn timeout(&self) -> Duration {
         Duration::from_secs_f64(self.request_timeout)
     }
@@ -219,6 +239,8 @@ impl ServeConfig {
             ("--max-connections", self.max_connections as u64),
             ("--max-body-memory", self.max_body_memory),
             ("--max-response-memory", self.max_response_memory),
+            ("--small-lane-concurrent", self.small_lane_concurrent as u64),
+            ("--small-work", self.small_work),
         ] {
             if v == 0 {
                 return Err(Error::invalid(name, "must be ≥ 1"));

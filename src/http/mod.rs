@@ -84,7 +84,16 @@ pub struct Inner {
     pub api_key: Option<String>,
     pub registry: registry::Registry,
     pub pool: Arc<pool::WorkerPool>,
+    /// The small-request lane (`--small-lane-workers`), when there is one.
+    pub small_lane: Option<SmallLane>,
     pub openapi_json: Arc<String>,
+}
+
+/// Worker threads of their own for small requests, used when the main workers' admission is
+/// full, with the limits a request must fit there.
+pub struct SmallLane {
+    pub pool: Arc<pool::WorkerPool>,
+    pub limits: Limits,
 }
 
 #[derive(Clone)]
@@ -160,6 +169,10 @@ impl Server {
             registry.attach_file(&id, &path)?;
         }
         let pool = pool::WorkerPool::new(config.workers(), config.max_concurrent());
+        let small_lane = (config.small_lane_workers > 0).then(|| SmallLane {
+            pool: pool::WorkerPool::new(config.small_lane_workers, config.small_lane_concurrent),
+            limits: config.small_limits(),
+        });
         let (router, api) = api_router().split_for_parts();
         let openapi_json = Arc::new(api.to_pretty_json().map_err(|e| Error::internal(e.to_string()))?);
         let state = AppState(Arc::new(Inner {
@@ -171,6 +184,7 @@ impl Server {
             api_key,
             registry,
             pool,
+            small_lane,
             openapi_json,
             config,
         }));
@@ -217,9 +231,9 @@ impl Server {
             send_buffer_bytes: state.config.send_buffer_bytes,
         };
         let result = conn::serve(listener, router, limits, shutdown).await;
-        let pool = state.pool.clone();
+        let pools: Vec<_> = std::iter::once(state.pool.clone()).chain(state.small_lane.as_ref().map(|l| l.pool.clone())).collect();
         drop(state);
-        tokio::task::spawn_blocking(move || pool.join()).await.ok();
+        tokio::task::spawn_blocking(move || pools.iter().for_each(|p| p.join())).await.ok();
         tracing::info!("rlattack stopped");
         result
     }

@@ -35,7 +35,7 @@ pub struct NormalizerInfo {
 #[schema(example = json!({
     "id": "paper-shape-untrained", "source": "file", "source_format": "rlattack-safetensors",
     "obs_dim": 60, "act_dim": 2, "hidden": [64, 64], "activation": "tanh", "distribution": "gaussian",
-    "log_std": "state_independent", "squash": false, "action_low": null, "action_high": null,
+    "log_std": "state_independent", "log_std_clamp": null, "squash": false, "action_low": null, "action_high": null,
     "normalizer": null, "sha256": "5f1c…", "file_size": 34208, "metadata": {"algorithm": "untrained"}
 }))]
 pub struct PolicyInfo {
@@ -57,6 +57,10 @@ pub struct PolicyInfo {
     pub distribution: String,
     /// `state_independent`, `state_dependent`, or null (categorical).
     pub log_std: Option<String>,
+    /// `[min, max]` the state-dependent log-std head's output is clamped to, where the file's
+    /// library clamps it (SB3's and OmniSafe's SAC: [-20, 2]; a native file's `log_std_clamp`
+    /// metadata); null: the head's output is used as the file's network computes it.
+    pub log_std_clamp: Option<[f32; 2]>,
     pub squash: bool,
     pub action_low: Option<Vec<f32>>,
     pub action_high: Option<Vec<f32>>,
@@ -65,6 +69,38 @@ pub struct PolicyInfo {
     pub sha256: String,
     pub file_size: u64,
     pub metadata: BTreeMap<String, String>,
+}
+
+/// One entry of `GET /v1/policies`: a fixed handful of short fields, whatever the file held
+/// (its metadata, bounds and normalizer are in `GET /v1/policies/{id}`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PolicySummary {
+    pub id: String,
+    /// `file` or `upload`.
+    pub source: String,
+    pub source_format: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// `gaussian` or `categorical`.
+    pub distribution: String,
+    /// Whether the policy has an observation normalizer.
+    pub normalizer: bool,
+    pub sha256: String,
+}
+
+impl From<&PolicyInfo> for PolicySummary {
+    fn from(i: &PolicyInfo) -> Self {
+        PolicySummary {
+            id: i.id.clone(),
+            source: i.source.clone(),
+            source_format: i.source_format.clone(),
+            obs_dim: i.obs_dim,
+            act_dim: i.act_dim,
+            distribution: i.distribution.clone(),
+            normalizer: i.normalizer.is_some(),
+            sha256: i.sha256.clone(),
+        }
+    }
 }
 
 pub struct PolicyEntry {
@@ -118,6 +154,7 @@ fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> Policy
             crate::engine::model::DistKind::Categorical => "categorical".into(),
         },
         log_std,
+        log_std_clamp: model.log_std_clamp().map(|c| [c.min, c.max]),
         squash,
         action_low: bounds.as_ref().map(|b| b.0.clone()),
         action_high: bounds.as_ref().map(|b| b.1.clone()),
@@ -235,8 +272,8 @@ impl Registry {
         self.map.read().map(|m| m.keys().cloned().collect()).unwrap_or_default()
     }
 
-    pub fn list(&self) -> Vec<PolicyInfo> {
-        self.map.read().map(|m| m.values().map(|e| e.info.clone()).collect()).unwrap_or_default()
+    pub fn list(&self) -> Vec<PolicySummary> {
+        self.map.read().map(|m| m.values().map(|e| PolicySummary::from(&e.info)).collect()).unwrap_or_default()
     }
 
     pub fn entries(&self) -> Vec<Arc<PolicyEntry>> {

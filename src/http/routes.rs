@@ -9,7 +9,7 @@ use super::registry::{self, PolicyInfo};
 use super::schema::{self, Info, LimitsInfo, PolicyList, Status};
 use super::AppState;
 use crate::engine::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
-use crate::engine::request::{parse_json, AttackRequest, AttackResponse};
+use crate::engine::request::{parse_json, AttackRequest, AttackResponse, Limits};
 use crate::engine::{attack::AttackKind, binary, catalogue::Catalogue, model::DifferentiablePolicy};
 use axum::body::Body;
 use axum::extract::{Path, RawQuery, State};
@@ -17,6 +17,7 @@ use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::de::DeserializeOwned;
+use std::sync::Arc;
 
 pub const TAG_ENGINE: &str = "engine";
 pub const TAG_POLICIES: &str = "policies";
@@ -36,10 +37,15 @@ pub fn parse_body<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
 /// (429), and parsing, validation and the work on a worker thread, so no JSON is parsed on the
 /// I/O threads and parse memory is bounded by the admission limit. A client sending its body
 /// slowly holds body budget (bytes, bounded in time), never an engine slot.
+///
+/// Fairness: when the main workers' admission is full, a request whose body is small is admitted
+/// to the small-request lane instead (its own worker and admission limit), where it runs under
+/// the small limits (`--small-work`); one that turns out larger is answered 429 there. Clients
+/// that keep every main worker busy with long attacks then cannot shut out small requests.
 async fn engine_call<T, F>(st: &AppState, headers: &HeaderMap, body: Body, binary: bool, work: F) -> ApiResult<T>
 where
     T: Send + 'static,
-    F: FnOnce(body::Received, BodyFormat, &(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
+    F: FnOnce(body::Received, BodyFormat, &Limits, &(dyn Fn() -> bool + Sync)) -> ApiResult<T> + Send + 'static,
 {
     let mut body = body;
     let format = match content_format(headers, binary) {
@@ -47,18 +53,48 @@ where
         Err(e) => return Err(body::drained(e, headers, &mut body).await),
     };
     let received = body::receive(&st.bodies, headers, body, st.config.max_body_bytes, st.body_timeout).await?;
-    let admission = st.pool.admit()?;
+    let (pool, limits, small) = match st.pool.admit() {
+        Ok(a) => (&st.pool, st.limits.clone(), a),
+        Err(full) => match &st.small_lane {
+            Some(lane) if received.bytes.len() <= SMALL_BODY_BYTES => (&lane.pool, lane.limits.clone(), lane.pool.admit().map_err(|_| full)?),
+            _ => return Err(full),
+        },
+    };
+    let in_small_lane = !Arc::ptr_eq(pool, &st.pool);
     #[cfg(test)]
     let panic = wants_test_panic(st, headers);
-    let fut = st.pool.submit_admitted(admission, st.timeout, move |cancel| {
+    let fut = pool.submit_admitted(small, st.timeout, move |cancel| {
         #[cfg(test)]
         if panic {
             panic!("test fault injected by X-Rlattack-Test-Fault");
         }
         // The reservation goes with the bytes: the work drops both once it has parsed them.
-        work(received, format, cancel)
+        let r = work(received, format, &limits, cancel);
+        match r {
+            Err(e) if in_small_lane && e.body.error_type == "limit_exceeded" => Err(small_lane_refusal(&limits)),
+            r => r,
+        }
     })?;
     fut.await
+}
+
+/// Bodies small enough to be parsed on the small-request lane.
+pub const SMALL_BODY_BYTES: usize = 64 << 10;
+
+/// The answer of a request too large for the small-request lane while the main workers are full.
+fn small_lane_refusal(limits: &Limits) -> ApiError {
+    metrics::counter!("rlattack_rejected_total", "reason" => "overloaded").increment(1);
+    let mut e = ApiError::new(
+        StatusCode::TOO_MANY_REQUESTS,
+        "overloaded",
+        format!(
+            "the engine's workers are all busy; only small requests (work ≤ {}, ≤ {} rows) are served beside them now; retry after the Retry-After seconds",
+            limits.max_work, limits.max_rows
+        ),
+        None,
+    );
+    e.retry_after_s = Some(1);
+    e
 }
 
 /// `Authorization: <scheme> KEY` with the scheme `bearer` in any case (RFC 9110 §11.1).
@@ -131,7 +167,7 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
 pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
     let state = st.clone();
     let answer = accept_format(&headers);
-    let (attack, timing, resp) = engine_call(&st, &headers, body, true, move |received, format, cancel| {
+    let (attack, timing, resp) = engine_call(&st, &headers, body, true, move |received, format, limits, cancel| {
         let (submitted, started) = (received.at, std::time::Instant::now());
         let req: AttackRequest = match format {
             BodyFormat::Json => parse_body(&received.bytes)?,
@@ -139,7 +175,7 @@ pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: B
         };
         drop(received);
         let parsed = std::time::Instant::now();
-        let resp = run_attack(&state, req, cancel).map_err(ApiError::from)?;
+        let resp = run_attack(&state, req, limits, cancel).map_err(ApiError::from)?;
         let engine_done = std::time::Instant::now();
         let (attack, attack_ms, diagnostics_ms) = (resp.attack.clone(), resp.timings.attack_ms, resp.timings.diagnostics_ms);
         // The answer is encoded on the worker too, off the I/O threads.
@@ -192,9 +228,9 @@ impl ServerTiming {
 }
 
 /// Validates and runs one attack request (on a worker); the engine validates it, once.
-fn run_attack(st: &AppState, mut req: AttackRequest, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
+fn run_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
     let entry = st.registry.resolve_named(&mut req.policy)?;
-    crate::engine::run_attack_request(&entry.policy, &req, &st.limits, st.config.attack_threads, cancel)
+    crate::engine::run_attack_request(&entry.policy, &req, limits, st.config.attack_threads, cancel)
 }
 
 /// The policy's action distribution and action for a batch: deterministic, or sampled with a seed.
@@ -212,11 +248,11 @@ fn run_attack(st: &AppState, mut req: AttackRequest, cancel: &(dyn Fn() -> bool 
 )]
 pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<ActResponse>> {
     let state = st.clone();
-    let resp = engine_call(&st, &headers, body, false, move |received, _, cancel| {
+    let resp = engine_call(&st, &headers, body, false, move |received, _, limits, cancel| {
         let mut req: ActRequest = parse_body(&received.bytes)?;
         drop(received);
         let entry = state.registry.resolve_named(&mut req.policy)?;
-        Ok(ops::act(entry.policy.fused() as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
+        Ok(ops::act(entry.policy.fused() as &dyn DifferentiablePolicy, &req, limits, cancel)?)
     })
     .await?;
     Ok(Json(resp))
@@ -237,11 +273,11 @@ pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body
 )]
 pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<DivergenceResponse>> {
     let state = st.clone();
-    let resp = engine_call(&st, &headers, body, false, move |received, _, cancel| {
+    let resp = engine_call(&st, &headers, body, false, move |received, _, limits, cancel| {
         let mut req: DivergenceRequest = parse_body(&received.bytes)?;
         drop(received);
         let entry = state.registry.resolve_named(&mut req.policy)?;
-        Ok(ops::divergence(entry.policy.fused() as &dyn DifferentiablePolicy, &req, &state.limits, cancel)?)
+        Ok(ops::divergence(entry.policy.fused() as &dyn DifferentiablePolicy, &req, limits, cancel)?)
     })
     .await?;
     Ok(Json(resp))
@@ -257,7 +293,7 @@ pub async fn get_attacks() -> Json<serde_json::Value> {
 
 /// The loaded policies.
 #[utoipa::path(get, path = "/v1/policies", tag = TAG_POLICIES, operation_id = "list_policies",
-    responses((status = 200, description = "Every loaded policy", body = PolicyList)))]
+    responses((status = 200, description = "A short summary of every loaded policy (the detail is per id)", body = PolicyList)))]
 pub async fn list_policies(State(st): State<AppState>) -> Json<PolicyList> {
     Json(PolicyList { policies: st.registry.list() })
 }
@@ -515,6 +551,13 @@ pub fn build_info(st: &AppState) -> Info {
             max_body_memory: c.max_body_memory,
             max_connections: c.max_connections,
             shutdown_grace_s: c.shutdown_grace,
+            max_response_memory: c.max_response_memory,
+            write_timeout_s: c.write_timeout,
+            send_buffer_bytes: c.send_buffer_bytes,
+            small_lane_workers: c.small_lane_workers,
+            small_lane_concurrent: c.small_lane_concurrent,
+            small_work: c.small_limits().max_work,
+            small_rows: c.small_limits().max_rows,
         },
         policies: st.registry.ids(),
         attacks: AttackKind::NAMES.iter().map(|s| s.to_string()).collect(),
@@ -535,6 +578,13 @@ pub async fn get_metrics(State(st): State<AppState>) -> Response {
         ("rlattack_queue_depth", "engine requests admitted and waiting for a worker", st.pool.stats.queued.load(Ordering::SeqCst)),
         ("rlattack_in_flight", "engine requests running on a worker", st.pool.stats.running.load(Ordering::SeqCst)),
         ("rlattack_policies_loaded", "policies in the registry", st.registry.len()),
+        ("rlattack_response_memory_bytes", "bytes of answers built and not yet handed to the kernel", st.answers.in_use() as usize),
+        ("rlattack_body_memory_bytes", "bytes of request bodies being received or waiting to be parsed", st.bodies.in_use() as usize),
+        (
+            "rlattack_small_lane_in_flight",
+            "engine requests running or waiting on the small-request lane",
+            st.small_lane.as_ref().map_or(0, |l| l.pool.stats.running.load(Ordering::SeqCst) + l.pool.stats.queued.load(Ordering::SeqCst)),
+        ),
     ] {
         let _ = write!(text, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}\n\n");
     }

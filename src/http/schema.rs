@@ -118,12 +118,27 @@ pub struct LimitsInfo {
     pub max_connections: usize,
     /// Seconds shutdown waits for requests in flight (`--shutdown-grace`).
     pub shutdown_grace_s: f64,
+    /// Bytes of answers built and not yet sent, all connections together.
+    pub max_response_memory: u64,
+    /// Seconds a write of an answer may make no progress before the connection is closed.
+    pub write_timeout_s: f64,
+    /// SO_SNDBUF of each connection (Linux doubles it).
+    pub send_buffer_bytes: usize,
+    /// Worker threads of the small-request lane (0: none).
+    pub small_lane_workers: usize,
+    /// Requests the small-request lane admits at once.
+    pub small_lane_concurrent: usize,
+    /// Work and rows a request may have on the small-request lane.
+    pub small_work: u64,
+    pub small_rows: usize,
 }
 
 /// `GET /v1/policies`.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize, ToSchema)]
 pub struct PolicyList {
-    pub policies: Vec<super::registry::PolicyInfo>,
+    /// One short summary per policy (ids are at most 128 characters, so the whole list is
+    /// bounded by `--max-policies`); `GET /v1/policies/{id}` has the detail.
+    pub policies: Vec<super::registry::PolicySummary>,
 }
 
 /// `GET /health` and `GET /ready`.

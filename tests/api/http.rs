@@ -504,10 +504,24 @@ fn every_documented_status_is_produced() {
 
     let small = small_policy(1);
     let paper = common::paper_policy();
-    // One worker, one admission slot: a heavy attack in flight makes every other engine call 429.
+    // One worker, one admission slot, no small-request lane: a heavy attack in flight makes every
+    // other engine call 429.
     let s = TestServer::start(
         &[("small", &small), ("paper", &paper)],
-        &["--workers", "1", "--max-concurrent", "1", "--max-body-bytes", "20000000", "--max-upload-bytes", "4096", "--max-rows", "1024"],
+        &[
+            "--workers",
+            "1",
+            "--max-concurrent",
+            "1",
+            "--small-lane-workers",
+            "0",
+            "--max-body-bytes",
+            "20000000",
+            "--max-upload-bytes",
+            "4096",
+            "--max-rows",
+            "1024",
+        ],
     );
     let ok = rows(2, 7, 1);
     let att = |body: Value| post_json(&s, "/v1/attack", &body);

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 import urllib.error
 import urllib.request
@@ -127,6 +128,15 @@ class Client:
     def upload_policy(self, policy_id: str, data: bytes) -> Dict[str, Any]:
         """PUT /v1/policies/{id} with a policy file's bytes (any format the engine loads)."""
         return self._request("PUT", f"/v1/policies/{policy_id}", data, "application/octet-stream", auth=True)
+
+    def put_normalizer(self, policy_id: str, data: bytes) -> Dict[str, Any]:
+        """PUT /v1/policies/{id}/normalizer with the bytes of an SB3 ``VecNormalize.save()`` file
+        (``vec_normalize.pkl``): the statistics become the policy's observation normalizer, as
+        ``VecNormalize`` applies them. ``data`` may also be a path to the file."""
+        if isinstance(data, (str, os.PathLike)):
+            with open(data, "rb") as f:
+                data = f.read()
+        return self._request("PUT", f"/v1/policies/{policy_id}/normalizer", data, "application/octet-stream", auth=True)
 
     def delete_policy(self, policy_id: str) -> None:
         self._request("DELETE", f"/v1/policies/{policy_id}", auth=True)

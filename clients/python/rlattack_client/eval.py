@@ -137,14 +137,15 @@ def markdown(args, rows: List[Dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
-def plan(client: Client, requested: List[str], iterations: List[int]):
-    """(attack, N, divergence) cells in the paper's order; `none` first."""
+def plan(client: Client, requested: List[str], iterations: List[int], act_dim: int = 2):
+    """(attack, N, divergence) cells in the paper's order; `none` first. `all` leaves out TPGD
+    for a policy with one output (a softmax over one output is constant; the server refuses it)."""
     cat = {a["name"]: a for a in client.attacks()["attacks"]}
     names = ["none"]
     for a in requested:
         a = a.strip().lower()
         if a == "all":
-            names += [n for n in PAPER_ATTACKS if n in cat]
+            names += [n for n in PAPER_ATTACKS if n in cat and not (n == "tpgd" and act_dim < 2)]
         elif a in cat:
             names.append(a)
         else:
@@ -183,7 +184,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     client = Client(args.url, retries=5)
     iterations = [int(x) for x in args.iterations.split(",") if x.strip()]
     scale = np.asarray([float(x) for x in args.action_scale.split(",")], dtype=np.float64)
-    cells = plan(client, args.attacks.split(","), iterations)
+    info = client.policy(args.policy)
+    if args.budget_space == "normalized" and info.get("normalizer") is None:
+        raise SystemExit(f"error: policy {args.policy!r} has no observation normalizer, so --budget-space normalized has no meaning; "
+                         "pass --budget-space raw, or attach its VecNormalize statistics (Client.put_normalizer)")
+    cells = plan(client, args.attacks.split(","), iterations, info.get("act_dim", 2))
     progress = Progress(len(cells) * args.episodes * args.seeds, not args.no_progress)
     t0 = time.monotonic()
     rows = resumed_rows(args, cells) if args.resume else []

@@ -5,6 +5,7 @@ The server is the one at $RLATTACK_URL (what .ci/run starts, with $RLATTACK_CLIE
 Run from clients/python: python3 -m unittest
 """
 
+import json
 import os
 import pathlib
 import subprocess
@@ -144,6 +145,29 @@ class ClientTest(unittest.TestCase):
         self.assertEqual(out["policy"], "py-upload")
         self.c.delete_policy("py-upload")
         self.assertNotIn("py-upload", [p["id"] for p in self.c.policies()])
+
+    def test_put_normalizer_attaches_vecnormalize_statistics(self):
+        fixtures = REPO / "tests" / "fixtures" / "sb3"
+        self.c.upload_policy("py-ppo", (fixtures / "ppo_tanh.zip").read_bytes())
+        try:
+            self.assertIsNone(self.c.policy("py-ppo")["normalizer"])
+            # A normalized budget on a policy without a normalizer is refused, naming the field.
+            with self.assertRaises(ApiError) as e:
+                self.c.attack([[0.1] * 5], policy="py-ppo", attack="fgsm", budget_space="normalized")
+            self.assertEqual((e.exception.status, e.exception.field), (422, "budget_space"))
+            info = self.c.put_normalizer("py-ppo", fixtures / "vecnormalize.pkl")
+            want = json.loads((fixtures / "expected.json").read_text())["vecnormalize"]
+            self.assertEqual(info["normalizer"]["clip"], want["clip"])
+            for got, exp in zip(info["normalizer"]["std"], want["std"]):
+                self.assertAlmostEqual(got, exp, places=5)
+            out = self.c.attack([[0.1] * 5], policy="py-ppo", attack="fgsm", budget_space="normalized", epsilon=0.1)
+            self.assertEqual(out["parameters"]["budget_space"], "normalized")
+            # A second normalizer is refused: the policy keeps the one it has.
+            with self.assertRaises(ApiError) as e:
+                self.c.put_normalizer("py-ppo", (fixtures / "vecnormalize.pkl").read_bytes())
+            self.assertEqual(e.exception.status, 422)
+        finally:
+            self.c.delete_policy("py-ppo")
 
     def test_over_limit_bodies_answer_413_not_a_broken_pipe(self):
         # urllib writes the whole body before it reads: the server must drain it and answer.
