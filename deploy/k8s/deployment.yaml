@@ -1,7 +1,11 @@
-# Sizing (measured, README "Scaling out"): the six bundled policies take ~12 MB resident and a
-# server under the 2-minute soak peaked at 22 MB. The worst case is bounded by the flags below:
-# policies ≤ --max-policy-memory (256 Mi), bodies in flight ≤ --max-body-memory (128 Mi), and
-# parsing, which runs on the 2 workers, ≤ 2 × ~8 × --max-body-bytes (16 Mi): ~640 Mi < 768 Mi.
+# Sizing (measured, README "Scaling out" and results/unread-answers-2026-12-18.md): the six bundled
+# policies take ~12 MB resident and a server under the 2-minute soak peaked at 22 MB. The worst case
+# is bounded by the flags below: policies ≤ --max-policy-memory (256 Mi), request bodies in flight ≤
+# --max-body-memory (64 Mi), parsing on the 2 workers ≤ 2 × ~8 × --max-body-bytes (16 Mi), answers not
+# yet sent ≤ --max-response-memory (64 Mi), and per connection (≤ 128) hyper's write queue
+# (≤ 256 KiB) plus the kernel's send buffer (≤ 2 × 128 KiB, counted in the pod's memory): ~704 Mi
+# < 768 Mi. Measured with these flags, 120 clients that never read 6 MB answers: RSS peak 142 MB,
+# kernel TCP memory peak 8.5-43 MB, all of it returned at the 30 s write timeout.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -78,7 +82,9 @@ spec:
             - --attack-threads=1
             - --max-concurrent=8
             - --max-policy-memory=268435456
-            - --max-body-memory=134217728
+            - --max-body-memory=67108864
+            - --max-response-memory=67108864
+            - --max-connections=128
             - --shutdown-grace=20
             - --log-format=json
           env:

@@ -66,6 +66,10 @@ impl Socket {
                 let timer = self.stalled_since.get_or_insert_with(|| Box::pin(tokio::time::sleep(timeout)));
                 if timer.as_mut().poll(cx).is_ready() {
                     metrics::counter!("rlattack_write_timeouts_total").increment(1);
+                    // An abortive close (RST, as nginx's reset_timedout_connection): a plain close
+                    // would leave the unsent bytes in the kernel, retried to a client that reads
+                    // nothing, for minutes after the connection is gone.
+                    let _ = socket2::SockRef::from(&*self.stream).set_linger(Some(Duration::ZERO));
                     Poll::Ready(Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "the client read nothing within --write-timeout")))
                 } else {
                     Poll::Pending

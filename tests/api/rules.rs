@@ -378,3 +378,53 @@ fn long_attacks_do_not_shut_out_small_requests() {
         socket2::SockRef::from(&h).set_linger(Some(Duration::ZERO)).unwrap();
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// The same rules on generated inputs
+
+mod generated {
+    use proptest::prelude::*;
+    use rlattack::engine::init::init_policy;
+    use rlattack::engine::loader::{load_policy_bytes, to_safetensors};
+    use rlattack::engine::model::{clip_from, Normalizer, MAX_METADATA_BYTES, MAX_METADATA_ENTRIES, MAX_METADATA_KEY_BYTES, MAX_METADATA_VALUE_BYTES};
+    use std::collections::BTreeMap;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 64, .. ProptestConfig::default() })]
+
+        /// Metadata is kept iff it is within every cap; past one, the load is a 413 naming
+        /// `metadata`, never a policy that echoes it.
+        #[test]
+        fn metadata_is_kept_iff_within_the_caps(keys in 0usize..80, key_len in 1usize..160, value_len in 0usize..6000) {
+            let m = init_policy(&crate::common::spec(3, &[4], 2));
+            let meta: BTreeMap<String, String> = (0..keys).map(|i| (format!("{i:0>width$}", width = key_len), "v".repeat(value_len))).collect();
+            let total: usize = meta.iter().map(|(k, v)| k.len() + v.len()).sum();
+            let within = keys <= MAX_METADATA_ENTRIES && (keys == 0 || key_len.max(keys.to_string().len()) <= MAX_METADATA_KEY_BYTES)
+                && value_len <= MAX_METADATA_VALUE_BYTES && total <= MAX_METADATA_BYTES;
+            match load_policy_bytes(&to_safetensors(&m, &meta).unwrap()) {
+                Ok(loaded) => {
+                    prop_assert!(within, "{keys} keys of {key_len}, values of {value_len}: kept");
+                    prop_assert_eq!(loaded.provenance.metadata, meta);
+                }
+                Err(e) => {
+                    prop_assert!(!within, "refused within the caps: {e}");
+                    prop_assert_eq!(e.field(), Some("metadata"));
+                }
+            }
+        }
+
+        /// A clip reads by one rule in the native format and in the VecNormalize/OmniSafe path
+        /// (`clip_from` + `Normalizer::check`): accepted or refused alike, to the same value.
+        #[test]
+        fn a_clip_reads_alike_in_every_format(v in prop_oneof![any::<f64>(), Just(0.0), Just(f64::INFINITY), Just(-1.0), Just(1e39), Just(f64::NAN)]) {
+            let m = init_policy(&rlattack::engine::init::InitSpec { normalizer: Some((vec![1.0; 3], None)), ..crate::common::spec(3, &[4], 2) });
+            let native = load_policy_bytes(&to_safetensors(&m, &[("obs_clip".to_string(), format!("{v:e}"))].into()).unwrap());
+            let shared = Normalizer { mean: vec![0.0; 3], std: vec![1.0; 3], clip: clip_from(v) };
+            match (&native, shared.check()) {
+                (Ok(p), Ok(())) => prop_assert_eq!(p.normalizer.as_ref().unwrap().clip.map(f32::to_bits), shared.clip.map(f32::to_bits)),
+                (Err(_), Err(_)) => {}
+                (n, s) => prop_assert!(false, "clip {v}: native {:?}, shared {:?}", n.as_ref().map(|_| ()), s),
+            }
+        }
+    }
+}
