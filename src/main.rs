@@ -38,7 +38,12 @@ struct PolicyArgs {
 impl PolicyArgs {
     fn file(&self, path: &std::path::Path) -> Result<loader::PolicyFile, Error> {
         let activation = self.activation.as_deref().map(|a| loader::parse_activation("--activation", a)).transpose()?;
-        Ok(loader::PolicyFile { path: path.to_path_buf(), activation, normalizer: self.normalizer.clone(), owns_folder: true })
+        Ok(loader::PolicyFile {
+            path: path.to_path_buf(),
+            activation,
+            normalizer: self.normalizer.clone(),
+            owns_folder: loader::alone_in_folder(path),
+        })
     }
 
     fn load(&self, path: &std::path::Path) -> Result<(engine::model::PolicyModel, Vec<u8>), Error> {

@@ -455,6 +455,7 @@ fn from_named(
         normalizer,
         provenance: Provenance { source_format: source.to_string(), activation_source, metadata },
     };
+    model.check_metadata()?;
     model.validate()?;
     Ok(model)
 }
@@ -543,6 +544,19 @@ pub struct PolicyFile {
     pub owns_folder: bool,
 }
 
+/// Extensions of the policy files a folder may hold (`--policy-dir` serves these).
+pub const POLICY_EXTENSIONS: [&str; 4] = ["safetensors", "pt", "pth", "zip"];
+
+/// Whether `path` is the only policy file (by [`POLICY_EXTENSIONS`]) of its folder.
+pub fn alone_in_folder(path: &Path) -> bool {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let Ok(rd) = std::fs::read_dir(dir) else { return true };
+    let others = rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| {
+        p.is_file() && p.file_name() != path.file_name() && p.extension().and_then(|e| e.to_str()).is_some_and(|e| POLICY_EXTENSIONS.contains(&e))
+    });
+    others.count() == 0
+}
+
 /// VecNormalize file names SB3's documentation (`vec_normalize.pkl`) and rl-baselines3-zoo
 /// (`vecnormalize.pkl`) use for a run's statistics.
 pub const FOLDER_NORMALIZER_NAMES: [&str; 2] = ["vec_normalize.pkl", "vecnormalize.pkl"];
@@ -563,19 +577,14 @@ impl PolicyFile {
         PolicyFile { path: path.into(), ..Default::default() }
     }
 
-    /// `FILE` or `FILE:tanh` / `FILE:relu`, named on its own (it owns its folder's statistics).
+    /// `FILE` or `FILE:tanh` / `FILE:relu`, named on its own: it owns its folder's statistics
+    /// when no other policy file shares the folder.
     pub fn parse(spec: &str) -> Result<Self> {
-        if let Some((file, act)) = spec.rsplit_once(':') {
-            if matches!(act.to_ascii_lowercase().as_str(), "tanh" | "relu") {
-                return Ok(PolicyFile {
-                    path: file.into(),
-                    activation: Some(parse_activation("--policy", act)?),
-                    normalizer: None,
-                    owns_folder: true,
-                });
-            }
-        }
-        Ok(PolicyFile { owns_folder: true, ..PolicyFile::new(spec) })
+        let (path, activation) = match spec.rsplit_once(':') {
+            Some((file, act)) if matches!(act.to_ascii_lowercase().as_str(), "tanh" | "relu") => (file, Some(parse_activation("--policy", act)?)),
+            _ => (spec, None),
+        };
+        Ok(PolicyFile { activation, owns_folder: alone_in_folder(Path::new(path)), ..PolicyFile::new(path) })
     }
 
     /// The run's `config.json` of an OmniSafe checkpoint: beside the file, or one folder up when

@@ -219,7 +219,6 @@ impl PolicyModel {
 
     /// Checks that the layer chain, heads and normalizer fit together; the message names the part.
     pub fn validate(&self) -> Result<()> {
-        self.check_metadata()?;
         if self.layers.is_empty() {
             return Err(Error::format("the mean network has no Linear layers"));
         }
@@ -310,8 +309,9 @@ impl PolicyModel {
         self.check_output_range()
     }
 
-    /// The metadata bounds ([`MAX_METADATA_ENTRIES`] and the others), a 413 naming `metadata`.
-    fn check_metadata(&self) -> Result<()> {
+    /// The metadata bounds ([`MAX_METADATA_ENTRIES`] and the others) on what a file brought, a 413
+    /// naming `metadata` (keys the engine adds later, `normalizer_source`, are its own).
+    pub fn check_metadata(&self) -> Result<()> {
         let m = &self.provenance.metadata;
         let over = |message: String| Err(Error::LimitExceeded { field: "metadata".into(), message });
         if m.len() > MAX_METADATA_ENTRIES {
@@ -334,10 +334,11 @@ impl PolicyModel {
         Ok(())
     }
 
-    /// Refuses a network that can leave f32's range for every input it may get: the bound of each
-    /// layer's output, propagated from the input's (the normalizer's clip; tanh bounds a hidden
-    /// layer by 1; an unclipped input or a relu output without a bound leaves the next bound
-    /// open), must be finite in f32. What stays open is checked per request instead.
+    /// Refuses a network that can leave f32's range for inputs in range: the bound of a layer's
+    /// output given a bounded input (the normalizer's clip for the first layer, tanh's ±1 for the
+    /// others) must be finite in f32. A relu output is left unbounded (its worst case compounds
+    /// over the layers and would refuse deep networks that never get near it), as is an unclipped
+    /// input: what stays open is checked per request instead.
     fn check_output_range(&self) -> Result<()> {
         let mut bound: Option<f64> = self.normalizer.as_ref().and_then(|n| n.clip).map(f64::from);
         let mut hidden_last = bound;
@@ -357,7 +358,7 @@ impl PolicyModel {
             } else {
                 match self.activation {
                     Activation::Tanh => Some(1.0),
-                    Activation::Relu => out,
+                    Activation::Relu => None,
                 }
             };
         }

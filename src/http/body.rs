@@ -108,11 +108,21 @@ pub fn expects_continue(headers: &HeaderMap) -> bool {
 }
 
 /// An error answered before the body was read: drain the body (bounded) so the client reads the
-/// answer, unless it waits for `100 Continue`; close the connection after it.
-pub async fn drained(mut e: ApiError, headers: &HeaderMap, body: &mut Body) -> ApiError {
-    if !expects_continue(headers) {
-        drain(body).await;
+/// answer, unless it waits for `100 Continue` (nothing was read, so none was sent, and the client
+/// sends nothing); close the connection after it.
+pub async fn drained(e: ApiError, headers: &HeaderMap, body: &mut Body) -> ApiError {
+    if expects_continue(headers) {
+        let mut e = e;
+        e.close = true;
+        return e;
     }
+    drained_after_reading(e, body).await
+}
+
+/// An error found while the body was being read: the client is sending it (after a
+/// `100 Continue` too), so what is left is drained (bounded) before the answer.
+async fn drained_after_reading(mut e: ApiError, body: &mut Body) -> ApiError {
+    drain(body).await;
     e.close = true;
     e
 }
@@ -128,11 +138,15 @@ pub async fn receive(budget: &BodyBudget, headers: &HeaderMap, mut body: Body, l
     let mut reservation = budget.reserve(0)?;
     match tokio::time::timeout(timeout, collect(budget, &mut reservation, &mut body, limit)).await {
         Ok(Ok(bytes)) => Ok(Received { bytes, reservation, at: std::time::Instant::now() }),
+        // The reservation is released before the drain: the bytes it counted are gone.
         Ok(Err(Some(e))) => {
             drop(reservation);
-            Err(drained(e, headers, &mut body).await)
+            Err(drained_after_reading(e, &mut body).await)
         }
-        Ok(Err(None)) => Err(drained(too_large(limit), headers, &mut body).await),
+        Ok(Err(None)) => {
+            drop(reservation);
+            Err(drained_after_reading(too_large(limit), &mut body).await)
+        }
         Err(_) => {
             let mut e = ApiError::new(
                 StatusCode::REQUEST_TIMEOUT,
@@ -173,12 +187,14 @@ async fn collect(budget: &BodyBudget, reservation: &mut OwnedSemaphorePermit, bo
     Ok(buf.freeze())
 }
 
-/// Every answer holds its size in `--max-response-memory` until hyper has taken its last chunk or
-/// dropped it (a client that does not read it: the write timeout drops the connection); an
-/// answer that does not fit is dropped and the request answered 429 instead (small: its bytes
-/// are not counted, so the refusal itself always fits). A large answer is handed to hyper in
-/// copied chunks of [`ANSWER_CHUNK`], which hyper takes only as its write queue drains (at most
-/// 16 buffers), so what it holds outside the budget is bounded per connection.
+/// Every answer larger than [`ANSWER_CHUNK`] holds its size in `--max-response-memory` until hyper
+/// has taken its last chunk or dropped it (a client that does not read it: the write timeout
+/// drops the connection). It is handed to hyper in copied chunks of [`ANSWER_CHUNK`], which hyper
+/// takes only as its write queue drains (at most 16 buffers), so what hyper holds outside the
+/// budget is bounded per connection; a smaller answer goes to hyper whole, within that bound.
+/// An answer that does not fit now is dropped and the request answered 429 (retry); one larger
+/// than the whole budget 413 (it never would). Answers to PUT and DELETE, whose change is made,
+/// are never refused.
 pub async fn account_answer(
     axum::extract::State(st): axum::extract::State<super::AppState>,
     req: axum::extract::Request,
@@ -186,8 +202,22 @@ pub async fn account_answer(
 ) -> axum::response::Response {
     use axum::response::IntoResponse;
     use http_body::Body as _;
+    let changes_state = matches!(*req.method(), axum::http::Method::PUT | axum::http::Method::DELETE);
     let resp = next.run(req).await;
     let size = resp.body().size_hint().upper().unwrap_or(resp.body().size_hint().lower());
+    if size <= ANSWER_CHUNK as u64 || changes_state {
+        return resp;
+    }
+    if size > st.answers.bytes {
+        let mut e = ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "limit_exceeded",
+            format!("the answer is {size} bytes, more than the service holds of unsent answers (--max-response-memory {}); ask for fewer rows, or the binary encoding", st.answers.bytes),
+            None,
+        );
+        e.close = true;
+        return e.into_response();
+    }
     match st.answers.reserve(size) {
         Ok(permit) => resp.map(|b| Body::new(Held { inner: b, pending: Bytes::new(), permit: Some(permit) })),
         Err(e) => e.into_response(),

@@ -27,13 +27,16 @@ pub struct ServeConfig {
     #[arg(long, env = "RLATTACK_PORT", default_value_t = 8080)]
     pub port: u16,
     /// Serve every *.safetensors, *.pt, *.pth and *.zip (SB3 model.save) file in this folder under
-    /// its file stem, with `<stem>.vecnormalize.pkl` attached when present [default: policies,
-    /// skipped with a warning when absent].
+    /// its file stem, with its VecNormalize statistics attached when present (`<stem>.vecnormalize.pkl`,
+    /// `<stem>/vecnormalize.pkl`, and for a policy alone in the folder `vec_normalize.pkl` or
+    /// `vecnormalize.pkl`; other statistics files are reported) [default: policies, skipped with a
+    /// warning when absent].
     #[arg(long, env = "RLATTACK_POLICY_DIR")]
     pub policy_dir: Option<PathBuf>,
     /// Also serve FILE under ID (repeatable; in the environment, comma-separated). `ID=FILE:relu`
-    /// (or `:tanh`) sets the activation for formats that do not record it; a
-    /// `<stem>.vecnormalize.pkl` beside FILE is attached as its observation normalizer.
+    /// (or `:tanh`) sets the activation for formats that do not record it; VecNormalize statistics
+    /// beside FILE (`<stem>.vecnormalize.pkl`, `vec_normalize.pkl`, `vecnormalize.pkl`) are
+    /// attached as its observation normalizer.
     #[arg(long = "policy", env = "RLATTACK_POLICIES", value_name = "ID=FILE[:ACT]", value_delimiter = ',')]
     pub policies: Vec<String>,
     /// Attach the SB3 `VecNormalize.save()` statistics in PKL to the policy ID as its
@@ -51,15 +54,23 @@ pub struct ServeConfig {
     /// past it: 429.
     #[arg(long, env = "RLATTACK_MAX_BODY_MEMORY", default_value_t = 256 << 20)]
     pub max_body_memory: u64,
-    /// Bytes of answers built and not yet sent, all connections together (an answer holds its
-    /// size until its last byte is handed to the kernel or its connection is dropped); an answer
-    /// past it is dropped and the request answered 429.
+    /// Bytes of answers built and not yet handed to the connection, all connections together (an
+    /// answer over 16 KiB holds its size until hyper has taken its last 16 KiB chunk, or its
+    /// connection is dropped); an answer past it is dropped and the request answered 429 (413
+    /// when it is larger than the whole budget).
     #[arg(long, env = "RLATTACK_MAX_RESPONSE_MEMORY", default_value_t = 256 << 20)]
     pub max_response_memory: u64,
     /// Seconds a write of an answer may make no progress (the client reads nothing) before the
-    /// connection is closed and the answer dropped.
+    /// connection is reset and the answer dropped.
     #[arg(long, env = "RLATTACK_WRITE_TIMEOUT", default_value_t = 30.0)]
     pub write_timeout: f64,
+    /// Treat a read EOF while a request is being answered as a client that left (cancel its job)
+    /// instead of a half-close that waits for its answer. Off: half-closing clients (some
+    /// HTTP/1.0 tools) get their answers, and a job is cancelled only when its connection fails
+    /// (a reset, a failed write), so a client that closes cleanly mid-request leaves its job to
+    /// run on to --request-timeout. On: such jobs stop at once; half-closing clients get nothing.
+    #[arg(long, env = "RLATTACK_EOF_CANCELS")]
+    pub eof_cancels: bool,
     /// SO_SNDBUF of every connection in bytes: what the kernel may hold of an unsent answer
     /// (Linux doubles it for its bookkeeping; no autotuning past it).
     #[arg(long, env = "RLATTACK_SEND_BUFFER_BYTES", default_value_t = 128 << 10)]

@@ -15,7 +15,10 @@
 //!   by Linux for its bookkeeping) of it: unsent answers cost a bounded, documented amount;
 //! - a client that half-closes its sending side after a whole request (`shutdown(SHUT_WR)`, as
 //!   some HTTP/1.0 tools do) still gets its answer: a read EOF is not a disconnect. A job is
-//!   cancelled when its connection fails (a reset, a failed write), not on a half-close.
+//!   cancelled when its connection fails (a reset, a failed write), not on a half-close
+//!   (`--eof-cancels` chooses the other way). A client that reads slowly cannot keep its answer
+//!   alive by reading a byte now and then: the kernel wakes a writer only once a third of the
+//!   send buffer is free, so until then the write stays pending and the timeout runs.
 
 use hyper::server::conn::http1;
 use hyper_util::rt::{TokioIo, TokioTimer};
@@ -38,6 +41,8 @@ pub struct ConnLimits {
     pub write_timeout: Duration,
     /// `--send-buffer-bytes`: the socket's SO_SNDBUF (the kernel doubles it).
     pub send_buffer_bytes: usize,
+    /// `--eof-cancels`: a read EOF mid-request closes the connection (no half-close).
+    pub eof_cancels: bool,
 }
 
 /// A connection's socket, shared with the task that watches it for a reset, with a write
@@ -97,6 +102,10 @@ impl Socket {
 impl tokio::io::AsyncRead for Socket {
     fn poll_read(self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, buf: &mut tokio::io::ReadBuf<'_>) -> IoPoll<()> {
         use std::task::Poll;
+        if buf.remaining() == 0 {
+            // Nothing to read into (a read of 0 bytes would look like an EOF).
+            return Poll::Ready(Ok(()));
+        }
         loop {
             match self.stream.poll_read_ready(cx) {
                 Poll::Ready(Ok(())) => {}
@@ -198,14 +207,14 @@ pub async fn serve(
             continue;
         };
         let service = TowerToHyperService::new(router.clone());
-        let header_timeout = limits.header_read_timeout;
+        let (header_timeout, eof_cancels) = (limits.header_read_timeout, limits.eof_cancels);
         let stream = Arc::new(stream);
         let io = Socket { stream: stream.clone(), timeout: limits.write_timeout, stalled_since: None };
         let mut stop = stop_rx.clone();
         conns.spawn(async move {
             let _slot = slot;
             let mut builder = http1::Builder::new();
-            builder.timer(TokioTimer::new()).header_read_timeout(header_timeout).keep_alive(true).half_close(true);
+            builder.timer(TokioTimer::new()).header_read_timeout(header_timeout).keep_alive(true).half_close(!eof_cancels);
             let conn = builder.serve_connection(TokioIo::new(io), service);
             let mut conn = std::pin::pin!(conn);
             tokio::select! {

@@ -149,24 +149,28 @@ impl Server {
             tracing::warn!("no API key (--api-key-file): anyone who reaches this port can upload and delete policies");
         }
         let registry = registry::Registry::new(config.registry_limits());
+        // `--normalizer ID=PKL` names a policy's statistics before it is loaded: they take the
+        // place of any found beside its file.
+        let mut named: std::collections::BTreeMap<String, std::path::PathBuf> = config.normalizer_pairs()?.into_iter().collect();
         match &config.policy_dir {
             Some(dir) => {
-                registry.load_dir(dir)?;
+                registry.load_dir(dir, &mut named)?;
             }
             None => {
                 let dir = std::path::Path::new("policies");
                 if dir.is_dir() {
-                    registry.load_dir(dir)?;
+                    registry.load_dir(dir, &mut named)?;
                 } else {
                     tracing::warn!("no policies/ folder here; serving only --policy files and uploads");
                 }
             }
         }
-        for (id, file) in config.policy_pairs()? {
+        for (id, mut file) in config.policy_pairs()? {
+            file.normalizer = named.remove(&id).or(file.normalizer);
             registry.load_file(&id, &file)?;
         }
-        for (id, path) in config.normalizer_pairs()? {
-            registry.attach_file(&id, &path)?;
+        if let Some((id, path)) = named.into_iter().next() {
+            return Err(Error::invalid("--normalizer", format!("{id}={}: no policy {id:?} is loaded from a file", path.display())));
         }
         let pool = pool::WorkerPool::new(config.workers(), config.max_concurrent());
         let small_lane = (config.small_lane_workers > 0).then(|| SmallLane {
@@ -229,6 +233,7 @@ impl Server {
             shutdown_grace: Duration::from_secs_f64(state.config.shutdown_grace),
             write_timeout: Duration::from_secs_f64(state.config.write_timeout),
             send_buffer_bytes: state.config.send_buffer_bytes,
+            eof_cancels: state.config.eof_cancels,
         };
         let result = conn::serve(listener, router, limits, shutdown).await;
         let pools: Vec<_> = std::iter::once(state.pool.clone()).chain(state.small_lane.as_ref().map(|l| l.pool.clone())).collect();

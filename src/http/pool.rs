@@ -109,11 +109,18 @@ impl WorkerPool {
     /// Takes one of the `limit` admission permits, or answers 429 at once. Handlers take it
     /// before they read the request body, so bodies in memory are bounded too.
     pub fn admit(&self) -> ApiResult<Admission> {
-        let permit = self.permits.clone().try_acquire_owned().map_err(|_| {
-            metrics::counter!("rlattack_rejected_total", "reason" => "overloaded").increment(1);
-            ApiError::overloaded(self.limit)
-        })?;
-        Ok(Admission(permit))
+        self.try_admit().ok_or_else(|| self.refusal())
+    }
+
+    /// The 429 of a full pool, counted.
+    pub fn refusal(&self) -> ApiError {
+        metrics::counter!("rlattack_rejected_total", "reason" => "overloaded").increment(1);
+        ApiError::overloaded(self.limit)
+    }
+
+    /// [`Self::admit`] without an answer or a count, for a caller that has somewhere else to go.
+    pub fn try_admit(&self) -> Option<Admission> {
+        self.permits.clone().try_acquire_owned().ok().map(Admission)
     }
 
     /// Admits `work` or answers 429 at once; see [`Self::submit_admitted`].

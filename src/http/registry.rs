@@ -20,7 +20,7 @@ use utoipa::ToSchema;
 pub const MAX_ID_LEN: usize = 128;
 
 /// File extensions `--policy-dir` serves.
-pub const POLICY_EXTENSIONS: [&str; 4] = ["safetensors", "pt", "pth", "zip"];
+pub use crate::engine::loader::POLICY_EXTENSIONS;
 
 /// The normalizer inside a policy.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -354,7 +354,8 @@ impl Registry {
     /// folder-wide `vec_normalize.pkl` / `vecnormalize.pkl` when the folder holds one policy).
     /// Any file that does not load stops the start, naming the file; any other `*.pkl` in the
     /// folder that holds VecNormalize statistics is reported with a warning.
-    pub fn load_dir(&self, dir: &Path) -> Result<usize> {
+    /// `normalizers`: statistics named by id (`--normalizer`); those used are taken out.
+    pub fn load_dir(&self, dir: &Path, normalizers: &mut BTreeMap<String, std::path::PathBuf>) -> Result<usize> {
         let rd = std::fs::read_dir(dir).map_err(|e| Error::invalid("--policy-dir", format!("cannot read {}: {}", dir.display(), e.kind())))?;
         let mut paths: Vec<_> = rd
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -369,8 +370,8 @@ impl Registry {
             if !seen.insert(stem.clone()) {
                 return Err(Error::invalid("--policy-dir", format!("two files have the stem {stem:?}; ids must be unique")));
             }
-            let file = loader::PolicyFile { owns_folder: paths.len() == 1, ..loader::PolicyFile::new(p) };
-            considered.extend(file.normalizer_candidates());
+            let file = loader::PolicyFile { owns_folder: paths.len() == 1, normalizer: normalizers.remove(&stem), ..loader::PolicyFile::new(p) };
+            considered.extend(file.normalizer_candidates().into_iter().chain(file.normalizer.clone()));
             self.load_file(&stem, &file)?;
         }
         self.report_stray_statistics(dir, &considered);
@@ -412,20 +413,6 @@ impl Registry {
         for (p, why) in not_attached {
             tracing::warn!(policy = id, file = %p.display(), reason = %why, "VecNormalize statistics beside the policy not attached");
         }
-        Ok(())
-    }
-
-    /// Attaches the VecNormalize statistics in `path` to the policy held under `id`
-    /// (`--normalizer ID=PKL`); fails naming the flag when the policy is absent or refuses them.
-    pub fn attach_file(&self, id: &str, path: &Path) -> Result<()> {
-        let fail = |e: String| Error::invalid("--normalizer", format!("{id}={}: {e}", path.display()));
-        let current = self.get(id).map_err(|_| fail(format!("no policy {id:?} is loaded (ids: {})", self.ids().join(", "))))?;
-        let stats = std::fs::read(path).map_err(|e| fail(format!("cannot read it: {}", e.kind())))?;
-        let entry = with_normalizer(&current, &stats).map_err(|e| fail(e.to_string()))?;
-        if !self.replace_if_current(&current, entry).map_err(|e| fail(e.to_string()))? {
-            return Err(fail("the policy changed while the statistics were attached".into()));
-        }
-        tracing::info!(policy = id, normalizer = %path.display(), "normalizer attached");
         Ok(())
     }
 }

@@ -53,17 +53,19 @@ where
         Err(e) => return Err(body::drained(e, headers, &mut body).await),
     };
     let received = body::receive(&st.bodies, headers, body, st.config.max_body_bytes, st.body_timeout).await?;
-    let (pool, limits, small) = match st.pool.admit() {
-        Ok(a) => (&st.pool, st.limits.clone(), a),
-        Err(full) => match &st.small_lane {
-            Some(lane) if received.bytes.len() <= SMALL_BODY_BYTES => (&lane.pool, lane.limits.clone(), lane.pool.admit().map_err(|_| full)?),
-            _ => return Err(full),
+    let small_lane = st.small_lane.as_ref().filter(|_| received.bytes.len() <= SMALL_BODY_BYTES);
+    let (pool, limits, admission, timeout) = match (st.pool.try_admit(), small_lane) {
+        (Some(a), _) => (&st.pool, st.limits.clone(), a, st.timeout),
+        (None, Some(lane)) => match lane.pool.try_admit() {
+            Some(a) => (&lane.pool, lane.limits.clone(), a, st.timeout.min(SMALL_LANE_TIMEOUT)),
+            None => return Err(st.pool.refusal()),
         },
+        (None, None) => return Err(st.pool.refusal()),
     };
     let in_small_lane = !Arc::ptr_eq(pool, &st.pool);
     #[cfg(test)]
     let panic = wants_test_panic(st, headers);
-    let fut = pool.submit_admitted(small, st.timeout, move |cancel| {
+    let fut = pool.submit_admitted(admission, timeout, move |cancel| {
         #[cfg(test)]
         if panic {
             panic!("test fault injected by X-Rlattack-Test-Fault");
@@ -80,6 +82,11 @@ where
 
 /// Bodies small enough to be parsed on the small-request lane.
 pub const SMALL_BODY_BYTES: usize = 64 << 10;
+
+/// The deadline of a request on the small-request lane (or `--request-timeout` if shorter): its
+/// work limit counts rows and iterations, not the policy's size, so a small request on a huge
+/// policy is stopped here rather than holding the lane.
+pub const SMALL_LANE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// The answer of a request too large for the small-request lane while the main workers are full.
 fn small_lane_refusal(limits: &Limits) -> ApiError {
@@ -578,7 +585,7 @@ pub async fn get_metrics(State(st): State<AppState>) -> Response {
         ("rlattack_queue_depth", "engine requests admitted and waiting for a worker", st.pool.stats.queued.load(Ordering::SeqCst)),
         ("rlattack_in_flight", "engine requests running on a worker", st.pool.stats.running.load(Ordering::SeqCst)),
         ("rlattack_policies_loaded", "policies in the registry", st.registry.len()),
-        ("rlattack_response_memory_bytes", "bytes of answers built and not yet handed to the kernel", st.answers.in_use() as usize),
+        ("rlattack_response_memory_bytes", "bytes of answers built and not yet handed to the connection", st.answers.in_use() as usize),
         ("rlattack_body_memory_bytes", "bytes of request bodies being received or waiting to be parsed", st.bodies.in_use() as usize),
         (
             "rlattack_small_lane_in_flight",

@@ -118,16 +118,33 @@ fn an_unread_answer_is_dropped_after_the_write_timeout() {
     assert!(got.len() < body.len(), "the answer was cut ({} bytes read)", got.len());
 }
 
-/// Past `--max-response-memory`, a built answer is dropped and the request answered 429; small
-/// answers still fit.
+/// Past `--max-response-memory`, a built answer is dropped and the request answered 429 while
+/// unsent answers hold the budget, 413 when it is larger than the whole budget; small answers
+/// and the answers of uploads are never refused.
 #[test]
-fn answers_past_the_response_budget_are_429() {
-    let s = TestServer::start(&[("small", &small_policy(1))], &["--max-response-memory", "16384"]);
-    let big = post_json(&s, "/v1/attack", &json!({"policy": "small", "observations": rows(256, 7, 1), "attack": "fgsm"}));
-    let e = big.error(429, "overloaded");
+fn answers_past_the_response_budget_are_refused() {
+    let s = TestServer::start(
+        &[("small", &small_policy(1))],
+        &["--max-response-memory", "1000000", "--write-timeout", "5", "--send-buffer-bytes", "4096"],
+    );
+    let attack = |n: usize| json!({"policy": "small", "observations": rows(n, 7, 1), "attack": "fgsm"});
+    // ~660 KB held by a client that does not read (more than hyper's queue of 16 chunks takes).
+    let body = attack(1500).to_string();
+    let sock = socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::STREAM, None).unwrap();
+    sock.set_recv_buffer_size(4096).unwrap();
+    sock.connect(&s.addr.into()).unwrap();
+    let mut sock: TcpStream = sock.into();
+    write!(sock, "POST /v1/attack HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len()).unwrap();
+    wait_until("the answer to be held", Duration::from_secs(20), || metric(&s, "rlattack_response_memory_bytes").unwrap_or(0.0) > 1e5);
+    let busy = post_json(&s, "/v1/attack", &attack(1500));
+    let e = busy.error(429, "overloaded");
     assert!(e["error"].as_str().unwrap().contains("--max-response-memory"), "{e}");
-    assert_eq!(big.headers.get("retry-after").map(String::as_str), Some("1"));
-    assert_eq!(post_json(&s, "/v1/attack", &json!({"policy": "small", "observations": rows(1, 7, 1), "attack": "fgsm"})).status, 200);
+    assert_eq!(busy.headers.get("retry-after").map(String::as_str), Some("1"));
+    assert_eq!(post_json(&s, "/v1/attack", &attack(1)).status, 200, "a small answer fits");
+    assert_eq!(put(&s, "/v1/policies/up", &policy_bytes(&small_policy(4)), &[]).status, 201, "an upload's answer is never refused");
+    let e = post_json(&s, "/v1/attack", &attack(3000)).error(413, "limit_exceeded");
+    assert!(e["error"].as_str().unwrap().contains("more than the service holds"), "{e}");
+    drop(sock);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -386,7 +403,9 @@ mod generated {
     use proptest::prelude::*;
     use rlattack::engine::init::init_policy;
     use rlattack::engine::loader::{load_policy_bytes, to_safetensors};
-    use rlattack::engine::model::{clip_from, Normalizer, MAX_METADATA_BYTES, MAX_METADATA_ENTRIES, MAX_METADATA_KEY_BYTES, MAX_METADATA_VALUE_BYTES};
+    use rlattack::engine::model::{
+        clip_from, Normalizer, MAX_METADATA_BYTES, MAX_METADATA_ENTRIES, MAX_METADATA_KEY_BYTES, MAX_METADATA_VALUE_BYTES,
+    };
     use std::collections::BTreeMap;
 
     proptest! {
@@ -399,8 +418,11 @@ mod generated {
             let m = init_policy(&crate::common::spec(3, &[4], 2));
             let meta: BTreeMap<String, String> = (0..keys).map(|i| (format!("{i:0>width$}", width = key_len), "v".repeat(value_len))).collect();
             let total: usize = meta.iter().map(|(k, v)| k.len() + v.len()).sum();
-            let within = keys <= MAX_METADATA_ENTRIES && (keys == 0 || key_len.max(keys.to_string().len()) <= MAX_METADATA_KEY_BYTES)
-                && value_len <= MAX_METADATA_VALUE_BYTES && total <= MAX_METADATA_BYTES;
+            let within = keys == 0
+                || (keys <= MAX_METADATA_ENTRIES
+                    && key_len.max(keys.to_string().len()) <= MAX_METADATA_KEY_BYTES
+                    && value_len <= MAX_METADATA_VALUE_BYTES
+                    && total <= MAX_METADATA_BYTES);
             match load_policy_bytes(&to_safetensors(&m, &meta).unwrap()) {
                 Ok(loaded) => {
                     prop_assert!(within, "{keys} keys of {key_len}, values of {value_len}: kept");
