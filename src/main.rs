@@ -66,6 +66,10 @@ enum Command {
         /// Worker threads for large batches (default: the number of cores).
         #[arg(long)]
         threads: Option<usize>,
+        /// A learned adversary file for `sa-rl` / `pa-ad` (the request's `adversary` names it;
+        /// it must have been trained against --policy's file).
+        #[arg(long)]
+        adversary: Option<PathBuf>,
         #[command(flatten)]
         read: PolicyArgs,
     },
@@ -200,6 +204,7 @@ fn describe(m: &engine::model::PolicyModel) -> serde_json::Value {
         "action_low": bounds.as_ref().map(|b| b.0.clone()),
         "action_high": bounds.as_ref().map(|b| b.1.clone()),
         "normalizer": m.normalizer.as_ref().map(|n| json!({"clip": n.clip, "mean": n.mean, "std": n.std})),
+        "adversary": engine::adversary::AdversarySpec::from_metadata(&m.provenance.metadata).ok().flatten(),
         "metadata": m.provenance.metadata,
     })
 }
@@ -278,11 +283,20 @@ fn run(cli: Cli) -> Result<(), Error> {
             print!("{}", rlattack::http::openapi_json());
             Ok(())
         }
-        Command::Attack { policy, input, output, threads, read } => {
-            let policy = LoadedPolicy::new(read.load(&policy)?.0)?;
+        Command::Attack { policy, input, output, threads, adversary, read } => {
+            let (model, bytes) = read.load(&policy)?;
+            let victim_sha256 = format!("{:x}", <sha2::Sha256 as sha2::Digest>::digest(&bytes));
+            let policy = LoadedPolicy::new(model)?;
             let req = request::parse_attack_request(&read_input(&input)?)?;
+            let adversary = adversary
+                .map(|p| engine::loader::load_policy_file(&p).and_then(engine::adversary::LoadedAdversary::new))
+                .transpose()
+                .map_err(|e| Error::invalid("--adversary", e.to_string()))?;
+            let id = req.adversary.clone().unwrap_or_default();
+            let used = adversary.as_ref().map(|a| a.as_ref(&id, &victim_sha256));
             let never = || false;
-            let resp = engine::run_attack_request(&policy, &req, &request::Limits::default(), threads.unwrap_or_else(threads_default), &never)?;
+            let resp =
+                engine::run_attack_request_with(&policy, used, &req, &request::Limits::default(), threads.unwrap_or_else(threads_default), &never)?;
             write_output(&output, &serde_json::to_string(&resp).map_err(|e| Error::internal(e.to_string()))?)
         }
         Command::Attacks { json } => {

@@ -25,10 +25,15 @@ pub enum AttackKind {
     Nifgsm,
     Difgsm,
     Dapgd,
+    /// A learned SA-RL adversary's perturbation, δ = ε·tanh(u(s)) per dimension.
+    SaRl,
+    /// PA-AD: a learned director's direction v̂ in action space, and a projected sign-gradient
+    /// actor that moves the victim's action along it.
+    PaAd,
 }
 
 impl AttackKind {
-    pub const ALL: [AttackKind; 10] = [
+    pub const ALL: [AttackKind; 12] = [
         AttackKind::None,
         AttackKind::Random,
         AttackKind::Fgsm,
@@ -39,8 +44,11 @@ impl AttackKind {
         AttackKind::Nifgsm,
         AttackKind::Difgsm,
         AttackKind::Dapgd,
+        AttackKind::SaRl,
+        AttackKind::PaAd,
     ];
-    pub const NAMES: [&'static str; 10] = ["none", "random", "fgsm", "pgd", "tpgd", "eotpgd", "mifgsm", "nifgsm", "difgsm", "dapgd"];
+    pub const NAMES: [&'static str; 12] =
+        ["none", "random", "fgsm", "pgd", "tpgd", "eotpgd", "mifgsm", "nifgsm", "difgsm", "dapgd", "sa-rl", "pa-ad"];
 
     pub fn name(self) -> &'static str {
         Self::NAMES[self as usize]
@@ -50,7 +58,11 @@ impl AttackKind {
     }
     /// Attacks that take `alpha` and `iterations`.
     pub fn iterative(self) -> bool {
-        !matches!(self, AttackKind::None | AttackKind::Random | AttackKind::Fgsm)
+        !matches!(self, AttackKind::None | AttackKind::Random | AttackKind::Fgsm | AttackKind::SaRl)
+    }
+    /// Attacks driven by a learned adversary (the request names it).
+    pub fn learned(self) -> bool {
+        matches!(self, AttackKind::SaRl | AttackKind::PaAd)
     }
 }
 
@@ -80,6 +92,12 @@ pub struct AttackConfig {
     pub obs_low: Option<Vec<f32>>,
     pub obs_high: Option<Vec<f32>>,
     pub seed: u64,
+    /// A learned adversary's output per row (`rows × width`, row-major): SA-RL's u(s) (width =
+    /// the observation's), PA-AD's direction in action space (width = the action's). Empty for
+    /// the other attacks.
+    pub guide: Vec<f32>,
+    /// Values per row in `guide`.
+    pub guide_width: usize,
 }
 
 /// What an attack produced.
@@ -106,7 +124,7 @@ pub fn run_attack(
     // Below ~32 rows a share is too small to pay for a thread.
     let threads = threads.max(1).min(rows.div_ceil(32)).max(1);
     if threads == 1 {
-        return run_blocks(policy, obs, rows, cfg, cancel);
+        return run_blocks(policy, obs, 0, rows, cfg, cancel);
     }
     let per = rows.div_ceil(threads);
     let results: Vec<Result<AttackOutput>> = std::thread::scope(|s| {
@@ -118,7 +136,7 @@ pub fn run_attack(
                 // The same stack as the engine's workers: candle's backward pass recurses per layer.
                 std::thread::Builder::new()
                     .stack_size(super::loader::WORKER_STACK_BYTES)
-                    .spawn_scoped(s, move || run_blocks(policy, chunk, end - start, cfg, cancel))
+                    .spawn_scoped(s, move || run_blocks(policy, chunk, start, end - start, cfg, cancel))
             })
             .collect();
         // A thread that cannot start fails the request, not the process (the scope still joins
@@ -144,15 +162,23 @@ pub fn run_attack(
 const BLOCK_ROWS: usize = 64;
 
 /// Runs the rows block by block (rows are independent, so this changes no result).
-fn run_blocks(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cfg: &AttackConfig, cancel: CancelCheck<'_>) -> Result<AttackOutput> {
+/// `first`: the index of `obs`'s first row in the request (where its `cfg.guide` row is).
+fn run_blocks(
+    policy: &dyn DifferentiablePolicy,
+    obs: &[f32],
+    first: usize,
+    rows: usize,
+    cfg: &AttackConfig,
+    cancel: CancelCheck<'_>,
+) -> Result<AttackOutput> {
     let d = policy.model().obs_dim();
     if rows <= BLOCK_ROWS {
-        return run_rows(policy, obs, rows, cfg, cancel);
+        return run_rows(policy, obs, first, rows, cfg, cancel);
     }
     let mut out = AttackOutput { adversarial: Vec::with_capacity(obs.len()), nan_gradients: Vec::with_capacity(rows) };
     for start in (0..rows).step_by(BLOCK_ROWS) {
         let end = (start + BLOCK_ROWS).min(rows);
-        let r = run_rows(policy, &obs[start * d..end * d], end - start, cfg, cancel)?;
+        let r = run_rows(policy, &obs[start * d..end * d], first + start, end - start, cfg, cancel)?;
         out.adversarial.extend(r.adversarial);
         out.nan_gradients.extend(r.nan_gradients);
     }
@@ -168,6 +194,23 @@ struct RowState {
     label: usize,
     /// JS loss draws (fixed for the whole attack).
     js_noise: Vec<f32>,
+    /// This row's learned-adversary output (SA-RL's u(s), PA-AD's unit direction v̂).
+    guide: Vec<f32>,
+}
+
+/// Row `r`'s slice of `cfg.guide` (empty when the attack has none); PA-AD's direction is
+/// normalised to unit length here (a zero direction stays zero).
+fn guide_row(cfg: &AttackConfig, r: usize) -> Vec<f32> {
+    if cfg.guide.is_empty() {
+        return vec![];
+    }
+    let width = cfg.guide_width;
+    let g = &cfg.guide[r * width..(r + 1) * width];
+    if cfg.kind != AttackKind::PaAd {
+        return g.to_vec();
+    }
+    let n = g.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
+    g.iter().map(|v| if n > 0.0 { (*v as f64 / n) as f32 } else { 0.0 }).collect()
 }
 
 /// The loss whose input gradient the attack follows.
@@ -180,17 +223,27 @@ enum Loss {
     OutputKl,
     /// D(π(·|s), π(·|s*)) between the action distributions (DAPGD).
     Distribution(Divergence),
+    /// PA-AD's actor: cos(a(s*) − a(s), v̂) + ‖a(s*) − a(s)‖₂ for the row's direction v̂, a the
+    /// deterministic action.
+    ActionDirection,
 }
 
 /// The attack loop, compiled with AVX2 where the CPU has it (the per-row loops are plain +, ×,
 /// comparisons: the same results either way, only wider).
-fn run_rows(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cfg: &AttackConfig, cancel: CancelCheck<'_>) -> Result<AttackOutput> {
+fn run_rows(
+    policy: &dyn DifferentiablePolicy,
+    obs: &[f32],
+    first: usize,
+    rows: usize,
+    cfg: &AttackConfig,
+    cancel: CancelCheck<'_>,
+) -> Result<AttackOutput> {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: AVX2 was detected on this CPU.
-        return unsafe { run_rows_avx2(policy, obs, rows, cfg, cancel) };
+        return unsafe { run_rows_avx2(policy, obs, first, rows, cfg, cancel) };
     }
-    run_rows_impl(policy, obs, rows, cfg, cancel)
+    run_rows_impl(policy, obs, first, rows, cfg, cancel)
 }
 
 /// # Safety
@@ -200,16 +253,19 @@ fn run_rows(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cfg: &A
 unsafe fn run_rows_avx2(
     policy: &dyn DifferentiablePolicy,
     obs: &[f32],
+    first: usize,
     rows: usize,
     cfg: &AttackConfig,
     cancel: CancelCheck<'_>,
 ) -> Result<AttackOutput> {
-    run_rows_impl(policy, obs, rows, cfg, cancel)
+    run_rows_impl(policy, obs, first, rows, cfg, cancel)
 }
 
 /// Where an attack starts.
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum Start {
+    /// SA-RL: s + ε·scale·tanh(u(s)) per dimension, u the adversary's output.
+    Learned,
     /// At the clean observation (FGSM, MI-, NI-, DI²-FGSM).
     Clean,
     /// Uniform in the budget ball (PGD, EOTPGD, Random).
@@ -263,9 +319,11 @@ impl Plan {
             K::Mifgsm => (Start::Clean, Loss::Sampled { draws: 1 }, Probe::Current, Direction::Momentum),
             K::Nifgsm => (Start::Clean, Loss::Sampled { draws: 1 }, Probe::Nesterov, Direction::Momentum),
             K::Difgsm => (Start::Clean, Loss::Sampled { draws: 1 }, Probe::Diversity, Direction::Momentum),
+            K::SaRl => (Start::Learned, Loss::Sampled { draws: 1 }, Probe::Current, Direction::Gradient),
+            K::PaAd => (Start::UniformInBall, Loss::ActionDirection, Probe::Current, Direction::Gradient),
         };
         let steps = match cfg.kind {
-            K::Random => 0,
+            K::Random | K::SaRl => 0,
             K::Fgsm => 1,
             _ => cfg.iterations,
         };
@@ -307,13 +365,20 @@ struct Rows<'a> {
 }
 
 #[inline(always)]
-fn run_rows_impl(policy: &dyn DifferentiablePolicy, obs: &[f32], rows: usize, cfg: &AttackConfig, cancel: CancelCheck<'_>) -> Result<AttackOutput> {
+fn run_rows_impl(
+    policy: &dyn DifferentiablePolicy,
+    obs: &[f32],
+    first: usize,
+    rows: usize,
+    cfg: &AttackConfig,
+    cancel: CancelCheck<'_>,
+) -> Result<AttackOutput> {
     let mut out = AttackOutput { adversarial: obs.to_vec(), nan_gradients: vec![0; rows] };
     let Some(plan) = Plan::of(cfg) else { return Ok(out) };
     if rows == 0 {
         return Ok(out);
     }
-    let mut block = Rows::new(policy, obs, rows, cfg, plan)?;
+    let mut block = Rows::new(policy, obs, first, rows, cfg, plan)?;
     block.start(&mut out.adversarial);
     for _ in 0..block.plan.steps {
         if cancel() {
@@ -328,7 +393,7 @@ impl<'a> Rows<'a> {
     /// The clean forward pass and each row's stream and labels: the stream draws the clean
     /// sample (continuous) before anything else, then the JS loss's fixed draws.
     #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
-    fn new(policy: &'a dyn DifferentiablePolicy, x0: &'a [f32], rows: usize, cfg: &'a AttackConfig, plan: Plan) -> Result<Self> {
+    fn new(policy: &'a dyn DifferentiablePolicy, x0: &'a [f32], first: usize, rows: usize, cfg: &'a AttackConfig, plan: Plan) -> Result<Self> {
         let model = policy.model();
         let (d, act) = (model.obs_dim(), model.act_dim());
         let kind = model.kind();
@@ -346,7 +411,8 @@ impl<'a> Rows<'a> {
                     DistKind::Categorical => label = argmax(clean.row_primary(r)),
                 }
                 let js_noise = if js { (0..2 * JS_LOSS_SAMPLES * act).map(|_| rng.normal() as f32).collect() } else { vec![] };
-                RowState { rng, a_ref, label, js_noise }
+                let guide = guide_row(cfg, first + r);
+                RowState { rng, a_ref, label, js_noise, guide }
             })
             .collect();
         let (lo, hi) = box_bounds(x0, rows, d, cfg);
@@ -378,6 +444,13 @@ impl<'a> Rows<'a> {
         let (d, cfg, x0) = (self.d, self.cfg, self.x0);
         match self.plan.start {
             Start::Clean => {}
+            Start::Learned => {
+                for (r, st) in self.state.iter().enumerate() {
+                    for i in 0..d {
+                        x[r * d + i] = x0[r * d + i] + cfg.epsilon[i] * cfg.scale[i] * st.guide[i].tanh();
+                    }
+                }
+            }
             Start::UniformInBall => {
                 for (r, st) in self.state.iter_mut().enumerate() {
                     random_in_ball(&mut x[r * d..(r + 1) * d], &x0[r * d..(r + 1) * d], cfg, &mut st.rng);
@@ -604,7 +677,46 @@ fn loss_gradient(
             (Loss::Distribution(div), DistKind::Categorical) => {
                 divergence::categorical_grad_wrt_q(div, clean.row_primary(r), out, gp);
             }
+            (Loss::ActionDirection, DistKind::Gaussian) => {
+                action_direction_gradient(model, clean.row_primary(r), out, &st.guide, gp);
+                gl.fill(0.0);
+            }
+            // Refused when the request is resolved (a direction in a discrete action space has
+            // no meaning here).
+            (Loss::ActionDirection, DistKind::Categorical) => gp.fill(0.0),
         }
+    }
+}
+
+/// PA-AD's actor objective L = cos(Δ, v̂) + ‖Δ‖₂, Δ = a(s*) − a(s) with a the deterministic action
+/// (the mean through the squash), and v̂ a unit vector: `g` = dL/d(mean at s*). Where Δ = 0 both
+/// terms increase fastest along v̂, which is the gradient taken there.
+pub fn action_direction_gradient(model: &super::model::PolicyModel, clean_mean: &[f32], mean: &[f32], v: &[f32], g: &mut [f32]) {
+    let act = mean.len();
+    let mut delta = vec![0.0f64; act];
+    let mut slope = vec![0.0f64; act];
+    for i in 0..act {
+        let (a, da) = model.action_of(i, mean[i]);
+        delta[i] = a as f64 - model.action_of(i, clean_mean[i]).0 as f64;
+        slope[i] = da as f64;
+    }
+    let n = delta.iter().map(|d| d * d).sum::<f64>().sqrt();
+    let dot: f64 = delta.iter().zip(v).map(|(d, v)| d * *v as f64).sum();
+    for i in 0..act {
+        let dl = if n > 1e-30 { v[i] as f64 / n - dot * delta[i] / (n * n * n) + delta[i] / n } else { v[i] as f64 };
+        g[i] = (dl * slope[i]) as f32;
+    }
+}
+
+/// The value of [`action_direction_gradient`]'s objective (for tests and diagnostics).
+pub fn action_direction_objective(model: &super::model::PolicyModel, clean_mean: &[f32], mean: &[f32], v: &[f32]) -> f64 {
+    let delta: Vec<f64> = (0..mean.len()).map(|i| model.action_of(i, mean[i]).0 as f64 - model.action_of(i, clean_mean[i]).0 as f64).collect();
+    let n = delta.iter().map(|d| d * d).sum::<f64>().sqrt();
+    let dot: f64 = delta.iter().zip(v).map(|(d, v)| d * *v as f64).sum();
+    if n > 1e-30 {
+        dot / n + n
+    } else {
+        0.0
     }
 }
 

@@ -125,6 +125,8 @@ pub struct Takes {
     /// `diversity_prob` and `resize_rate`.
     pub diversity: bool,
     pub divergence: bool,
+    /// `adversary`: the id of a learned adversary (sa-rl, pa-ad).
+    pub adversary: bool,
 }
 
 impl Takes {
@@ -138,6 +140,8 @@ impl Takes {
             AttackKind::Mifgsm | AttackKind::Nifgsm => Takes { decay: Some(1.0), ..iterative },
             AttackKind::Difgsm => Takes { decay: Some(0.0), diversity: true, ..iterative },
             AttackKind::Dapgd => Takes { init_scale: true, divergence: true, ..iterative },
+            AttackKind::SaRl => Takes { adversary: true, ..Takes::default() },
+            AttackKind::PaAd => Takes { adversary: true, ..iterative },
         }
     }
 }
@@ -225,6 +229,14 @@ fn own_parameters(takes: Takes) -> Vec<ParamSpec> {
         params.push(number(RESIZE_RATE, "number", json!(DEFAULT_RESIZE_RATE),
           "the transform shrinks the observation vector to a length in [⌊rate·D⌋, D) by linear interpolation and zero-pads it back at a random offset"));
     }
+    if takes.adversary {
+        params.push(unranged(
+            "adversary",
+            "string",
+            Value::Null,
+            "required: the id of a loaded adversary of this kind, trained against this policy (GET /v1/adversaries)",
+        ));
+    }
     if takes.divergence {
         params.push(choice(DIVERGENCE,
           "divergence maximised between π(·|s) and π(·|s*); js uses a Monte-Carlo estimate with 64 fixed draws per distribution; wasserstein is continuous only"));
@@ -241,6 +253,7 @@ pub fn spec(kind: AttackKind) -> AttackSpec {
     let both = vec!["continuous", "discrete"];
     let sampled =
         "MSE between an action sampled at s* and one sampled once at s (continuous); cross-entropy against the clean greedy action (discrete)";
+    let continuous = vec!["continuous"];
     let (description, loss, start) = match kind {
         AttackKind::None => ("no perturbation: the clean observations, with diagnostics (a baseline row)", "none", "s"),
         AttackKind::Random => ("uniform noise in the ε-ball (per-coordinate U(−ε, ε) for linf, uniform in the ball for l2)", "none", "random"),
@@ -264,10 +277,21 @@ pub fn spec(kind: AttackKind) -> AttackSpec {
             "divergence between action distributions (default Bhattacharyya)",
             "s + init_scale·N(0, I)",
         ),
+        AttackKind::SaRl => (
+            "SA-RL optimal attack (Zhang et al., ICLR 2021): a learned adversary's deterministic output u(s) is the perturbation, δ = ε·tanh(u) per dimension (linf)",
+            "none (learned: the adversary was trained on the victim's return or cost)",
+            "s + ε·tanh(u(s))",
+        ),
+        AttackKind::PaAd => (
+            "PA-AD (Sun et al., ICLR 2022): a learned director's direction v̂ in action space; N signed-gradient steps of α from a uniform random start move the victim's deterministic action along it (N = 1, α = ε: the paper's actor)",
+            "cos(a(s*) − a(s), v̂) + ‖a(s*) − a(s)‖₂",
+            "s + U(−ε, ε)",
+        ),
     };
     let mut params = common_parameters();
     params.extend(own_parameters(Takes::of(kind)));
-    AttackSpec { name: kind.name(), description, loss, start, action_spaces: both, parameters: params }
+    let action_spaces = if kind == AttackKind::PaAd { continuous } else { both };
+    AttackSpec { name: kind.name(), description, loss, start, action_spaces, parameters: params }
 }
 
 /// Request-level options that are not attack parameters.

@@ -1,5 +1,6 @@
 //! The attack engine: policies, divergences, attacks and diagnostics. It knows nothing about HTTP.
 
+pub mod adversary;
 pub mod attack;
 pub(crate) mod autograd;
 pub mod binary;
@@ -108,7 +109,8 @@ impl LoadedPolicy {
     }
 }
 
-/// Validates and runs one attack request end to end: attack, budget check, diagnostics.
+/// Validates and runs one attack request end to end: attack, budget check, diagnostics. A
+/// learned attack (`sa-rl`, `pa-ad`) needs [`run_attack_request_with`].
 pub fn run_attack_request(
     policy: &LoadedPolicy,
     req: &AttackRequest,
@@ -116,8 +118,47 @@ pub fn run_attack_request(
     threads: usize,
     cancel: CancelCheck<'_>,
 ) -> Result<AttackResponse> {
+    run_attack_request_with(policy, None, req, limits, threads, cancel)
+}
+
+pub use adversary::AdversaryRef;
+
+/// [`run_attack_request`] with the adversary the request names (checked against the victim,
+/// the attack and the budget space; its output per row guides the attack).
+pub fn run_attack_request_with(
+    policy: &LoadedPolicy,
+    adversary: Option<AdversaryRef<'_>>,
+    req: &AttackRequest,
+    limits: &Limits,
+    threads: usize,
+    cancel: CancelCheck<'_>,
+) -> Result<AttackResponse> {
     let started = Instant::now();
-    let resolved = req.resolve(policy.model(), limits)?;
+    let mut resolved = req.resolve(policy.model(), limits)?;
+    if resolved.config.kind.learned() {
+        let a = adversary.ok_or_else(|| {
+            let id = req.adversary.as_deref().unwrap_or("");
+            crate::Error::invalid(
+                "adversary",
+                format!("no adversary {:?} is loaded (GET /v1/adversaries lists them)", id.chars().take(64).collect::<String>()),
+            )
+        })?;
+        a.check_fits(resolved.config.kind.name(), policy.model(), &resolved.parameters.budget_space)?;
+        resolved.config.guide = a.guide(&resolved.observations, resolved.rows, cancel)?;
+        resolved.config.guide_width = a.net.model().act_dim();
+        let trained = a.spec.epsilon;
+        let asked = match &resolved.parameters.epsilon {
+            request::NumberOrVec::Scalar(e) => Some(*e),
+            request::NumberOrVec::PerDim(_) => None,
+        };
+        let note = match asked {
+            Some(e) if (e - trained).abs() <= 1e-9 * trained.max(1.0) => None,
+            Some(e) => Some(format!("trained for ε = {trained}, run at ε = {e}")),
+            None => Some(format!("trained for ε = {trained}, run with a per-dimension ε")),
+        };
+        resolved.parameters.adversary =
+            Some(request::AdversaryUse { id: a.id.to_string(), objective: a.spec.objective.clone(), trained_epsilon: trained, note });
+    }
     let net = policy.backend(resolved.backend);
     let rows = resolved.rows;
     let d = policy.model().obs_dim();

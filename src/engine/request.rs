@@ -91,8 +91,11 @@ pub struct AttackRequest {
     /// Clean observations, one row per observation, each of the policy's observation dimension;
     /// finite numbers only.
     pub observations: Vec<Vec<f64>>,
-    /// Attack name: none, random, fgsm, pgd, tpgd, eotpgd, mifgsm, nifgsm, difgsm, dapgd.
+    /// Attack name: none, random, fgsm, pgd, tpgd, eotpgd, mifgsm, nifgsm, difgsm, dapgd, sa-rl, pa-ad.
     pub attack: String,
+    /// The id of a learned adversary (sa-rl, pa-ad only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adversary: Option<String>,
     /// Budget ε ≥ 0: one number, or one per dimension (linf only). Default 0.1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub epsilon: Option<NumberOrVec>,
@@ -175,6 +178,23 @@ pub struct ResolvedParameters {
     pub divergence: Option<String>,
     pub js_samples: u64,
     pub backend: String,
+    /// The learned adversary that ran (sa-rl, pa-ad).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adversary: Option<AdversaryUse>,
+}
+
+/// Which learned adversary an attack used, and what it was trained for.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+pub struct AdversaryUse {
+    pub id: String,
+    /// `reward` or `cost`.
+    pub objective: String,
+    /// The ε it was trained with (budget_space units).
+    pub trained_epsilon: f64,
+    /// Set when the request's ε differs from the trained one (allowed, and said).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -374,9 +394,18 @@ impl AttackRequest {
                      the attack could not move it. Use `dapgd` (the divergence between the action distributions) or `pgd`",
             ));
         }
+        if kind.learned() && self.adversary.is_none() {
+            return Err(Error::invalid("adversary", format!("attack `{}` needs `adversary`: the id of a loaded {0} adversary", kind.name())));
+        }
+        if kind == AttackKind::PaAd && model.kind() == DistKind::Categorical {
+            return Err(Error::invalid("attack", "`pa-ad` moves a continuous action along a direction; this policy is categorical"));
+        }
         let observations = validate_batch("observations", &self.observations, model, limits)?;
         let rows = self.observations.len();
         let budget = self.resolve_budget(model)?;
+        if kind == AttackKind::SaRl && budget.norm == Norm::L2 {
+            return Err(Error::invalid("norm", "`sa-rl` perturbs each dimension by ε·tanh(u): it takes linf only"));
+        }
         let bounds = self.resolve_bounds(model.obs_dim(), &observations)?;
         let params = self.resolve_parameters(takes, model, limits)?;
         check_reach(&budget, &params, &observations, model.obs_dim())?;
@@ -403,6 +432,8 @@ impl AttackRequest {
             obs_low: bounds.low,
             obs_high: bounds.high,
             seed,
+            guide: Vec::new(),
+            guide_width: 0,
         };
         let parameters = ResolvedParameters {
             epsilon: budget.epsilon,
@@ -421,6 +452,7 @@ impl AttackRequest {
             divergence: params.divergence,
             js_samples,
             backend: backend_name.clone(),
+            adversary: None,
         };
         Ok(ResolvedRequest {
             config,
@@ -435,7 +467,8 @@ impl AttackRequest {
 
     /// Parameters the attack does not take are an error, not silently ignored.
     fn check_applies(&self, kind: AttackKind, takes: Takes) -> Result<()> {
-        let given: [(&str, bool, bool); 8] = [
+        let given: [(&str, bool, bool); 9] = [
+            ("adversary", self.adversary.is_some(), takes.adversary),
             (catalogue::ALPHA.name, self.alpha.is_some(), takes.iterative),
             (catalogue::ITERATIONS.name, self.iterations.is_some(), takes.iterative),
             (catalogue::INIT_SCALE.name, self.init_scale.is_some(), takes.init_scale),
@@ -621,6 +654,8 @@ impl AttackConfig {
             obs_low: None,
             obs_high: None,
             seed: 0,
+            guide: Vec::new(),
+            guide_width: 0,
         };
         let iterations = if takes.iterative { catalogue::DEFAULT_ITERATIONS } else { 1 };
         AttackConfigBuilder { config, epsilon: catalogue::DEFAULT_EPSILON, alpha: catalogue::DEFAULT_ALPHA, iterations }

@@ -39,6 +39,11 @@ pub struct ServeConfig {
     /// attached as its observation normalizer.
     #[arg(long = "policy", env = "RLATTACK_POLICIES", value_name = "ID=FILE[:ACT]", value_delimiter = ',')]
     pub policies: Vec<String>,
+    /// Serve every policy file in this folder as a learned adversary (SA-RL, PA-AD) under its file
+    /// stem; each must carry the adversary metadata (`adversary`, `objective`, `epsilon`,
+    /// `budget_space`, `victim_sha256`). Uploads: PUT /v1/adversaries/{id}.
+    #[arg(long, env = "RLATTACK_ADVERSARY_DIR")]
+    pub adversary_dir: Option<PathBuf>,
     /// Attach the SB3 `VecNormalize.save()` statistics in PKL to the policy ID as its
     /// observation normalizer (repeatable; in the environment, comma-separated). Without it a
     /// policy takes `<stem>.vecnormalize.pkl` or `<stem>/vecnormalize.pkl` beside its file, and

@@ -46,6 +46,7 @@ Every error answers `{\"error\", \"error_type\", \"field\"?}`. Limits are listed
     tags(
         (name = "engine", description = "Attacks, actions, divergences"),
         (name = "policies", description = "The policies the service holds"),
+        (name = "adversaries", description = "The learned adversaries (SA-RL, PA-AD) the service holds"),
         (name = "service", description = "Health, readiness, info, metrics, this document"),
     ),
     components(schemas(error::ErrorBody)),
@@ -83,6 +84,8 @@ pub struct Inner {
     pub answers: body::BodyBudget,
     pub api_key: Option<String>,
     pub registry: registry::Registry,
+    /// The learned adversaries by id (`--adversary-dir`, `PUT /v1/adversaries/{id}`).
+    pub adversaries: registry::Registry,
     pub pool: Arc<pool::WorkerPool>,
     /// The small-request lane (`--small-lane-workers`), when there is one.
     pub small_lane: Option<SmallLane>,
@@ -115,6 +118,8 @@ fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(routes::list_policies))
         .routes(routes!(routes::get_policy, routes::put_policy, routes::delete_policy))
         .routes(routes!(routes::put_normalizer))
+        .routes(routes!(routes::list_adversaries))
+        .routes(routes!(routes::get_adversary, routes::put_adversary, routes::delete_adversary))
         .routes(routes!(routes::health))
         .routes(routes!(routes::ready))
         .routes(routes!(routes::info))
@@ -172,6 +177,10 @@ impl Server {
         if let Some((id, path)) = named.into_iter().next() {
             return Err(Error::invalid("--normalizer", format!("{id}={}: no policy {id:?} is loaded from a file", path.display())));
         }
+        let adversaries = registry::Registry::new(config.registry_limits());
+        if let Some(dir) = &config.adversary_dir {
+            adversaries.load_adversary_dir(dir)?;
+        }
         let pool = pool::WorkerPool::new(config.workers(), config.max_concurrent());
         let small_lane = (config.small_lane_workers > 0).then(|| SmallLane {
             pool: pool::WorkerPool::new(config.small_lane_workers, config.small_lane_concurrent),
@@ -187,6 +196,7 @@ impl Server {
             answers: body::BodyBudget::new(config.max_response_memory, body::BudgetKind::Answers),
             api_key,
             registry,
+            adversaries,
             pool,
             small_lane,
             openapi_json,

@@ -5,6 +5,7 @@
 //! registry exactly as it was. Requests hold an `Arc` to the entry they resolved, so a policy
 //! deleted or replaced mid-request finishes on the version it started with.
 
+use crate::engine::adversary::{self, AdversarySpec};
 use crate::engine::loader::{self, LoadLimits};
 use crate::engine::model::{Activation, Head, LogStd, PolicyModel};
 use crate::engine::LoadedPolicy;
@@ -69,6 +70,10 @@ pub struct PolicyInfo {
     pub sha256: String,
     pub file_size: u64,
     pub metadata: BTreeMap<String, String>,
+    /// What a learned adversary is (kind, objective, ε, budget space, victim's sha256); absent
+    /// for a policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adversary: Option<AdversarySpec>,
 }
 
 /// One entry of `GET /v1/policies`: a fixed handful of short fields, whatever the file held
@@ -86,6 +91,9 @@ pub struct PolicySummary {
     /// Whether the policy has an observation normalizer.
     pub normalizer: bool,
     pub sha256: String,
+    /// A learned adversary's spec (`GET /v1/adversaries`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adversary: Option<AdversarySpec>,
 }
 
 impl From<&PolicyInfo> for PolicySummary {
@@ -99,6 +107,7 @@ impl From<&PolicyInfo> for PolicySummary {
             distribution: i.distribution.clone(),
             normalizer: i.normalizer.is_some(),
             sha256: i.sha256.clone(),
+            adversary: i.adversary.clone(),
         }
     }
 }
@@ -162,6 +171,7 @@ fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> Policy
         sha256: format!("{:x}", sha2::Sha256::digest(bytes)),
         file_size: bytes.len() as u64,
         metadata: model.provenance.metadata.clone(),
+        adversary: AdversarySpec::from_metadata(&model.provenance.metadata).ok().flatten(),
     }
 }
 
@@ -174,6 +184,14 @@ pub fn load_entry(id: &str, source: &str, bytes: &[u8], activation: Option<Activ
         loader::override_activation(&mut model, a, "the upload's ?activation= parameter");
     }
     entry_from_model(id, source, model, bytes)
+}
+
+/// [`load_entry`] for a learned adversary: its metadata must say what it is (kind, objective,
+/// ε, budget space, victim), by the rules of [`adversary::spec_of`].
+pub fn load_adversary_entry(id: &str, source: &str, bytes: &[u8], limits: &LoadLimits) -> Result<PolicyEntry> {
+    let entry = load_entry(id, source, bytes, None, limits)?;
+    adversary::spec_of(entry.policy.model())?;
+    Ok(entry)
 }
 
 /// Builds both backends (the load-time self-check included) and the policy's description.
@@ -375,6 +393,27 @@ impl Registry {
             self.load_file(&stem, &file)?;
         }
         self.report_stray_statistics(dir, &considered);
+        Ok(paths.len())
+    }
+
+    /// Loads every policy file in `dir` as a learned adversary, under its file stem (`--adversary-dir`);
+    /// a file that is not one stops the start, naming it.
+    pub fn load_adversary_dir(&self, dir: &Path) -> Result<usize> {
+        let rd = std::fs::read_dir(dir).map_err(|e| Error::invalid("--adversary-dir", format!("cannot read {}: {}", dir.display(), e.kind())))?;
+        let mut paths: Vec<_> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file() && p.extension().and_then(|e| e.to_str()).is_some_and(|e| POLICY_EXTENSIONS.contains(&e)))
+            .collect();
+        paths.sort();
+        for p in &paths {
+            let id = p.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
+            let fail = |e: Error| Error::format(format!("{} (adversary {id:?}): {e}", p.display()));
+            validate_id("--adversary-dir", &id)?;
+            let bytes = std::fs::read(p).map_err(|e| Error::format(format!("cannot read {}: {}", p.display(), e.kind())))?;
+            let entry = load_adversary_entry(&id, "file", &bytes, &self.load_limits_for(&id)).map_err(fail)?;
+            self.insert(entry).map_err(fail)?;
+            tracing::info!(adversary = %id, file = %p.display(), "adversary loaded");
+        }
         Ok(paths.len())
     }
 

@@ -21,6 +21,7 @@ use std::sync::Arc;
 
 pub const TAG_ENGINE: &str = "engine";
 pub const TAG_POLICIES: &str = "policies";
+pub const TAG_ADVERSARIES: &str = "adversaries";
 pub const TAG_SERVICE: &str = "service";
 
 /// Parses a JSON body (400 with the field path on malformed JSON, wrong types, unknown fields or
@@ -237,7 +238,25 @@ impl ServerTiming {
 /// Validates and runs one attack request (on a worker); the engine validates it, once.
 fn run_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
     let entry = st.registry.resolve_named(&mut req.policy)?;
-    crate::engine::run_attack_request(&entry.policy, &req, limits, st.config.attack_threads, cancel)
+    // The adversary a learned attack names (an id given to another attack is refused by the
+    // request's own check, which names the field).
+    let adversary = match req.adversary.as_deref() {
+        Some(id) if crate::engine::attack::AttackKind::parse(&req.attack).is_some_and(|k| k.learned()) => {
+            Some(st.adversaries.resolve(Some(id)).map_err(|e| match e {
+                crate::Error::UnknownName { .. } => {
+                    crate::Error::unknown("adversary", id, &st.adversaries.ids().iter().map(String::as_str).collect::<Vec<_>>())
+                }
+                other => other,
+            })?)
+        }
+        _ => None,
+    };
+    let spec = adversary.as_ref().and_then(|a| a.info.adversary.clone());
+    let used = match (&adversary, &spec) {
+        (Some(a), Some(spec)) => Some(crate::engine::AdversaryRef { id: &a.info.id, spec, net: &a.policy, victim_sha256: &entry.info.sha256 }),
+        _ => None,
+    };
+    crate::engine::run_attack_request_with(&entry.policy, used, &req, limits, st.config.attack_threads, cancel)
 }
 
 /// The policy's action distribution and action for a batch: deterministic, or sampled with a seed.
@@ -496,6 +515,83 @@ pub async fn delete_policy(State(st): State<AppState>, Path(id): Path<String>, h
     Ok(StatusCode::NO_CONTENT)
 }
 
+/// The learned adversaries (SA-RL, PA-AD): a short summary each, with what it is.
+#[utoipa::path(get, path = "/v1/adversaries", tag = TAG_ADVERSARIES, operation_id = "list_adversaries",
+    responses((status = 200, description = "A short summary of every loaded adversary, with its spec", body = PolicyList)))]
+pub async fn list_adversaries(State(st): State<AppState>) -> Json<PolicyList> {
+    Json(PolicyList { policies: st.adversaries.list() })
+}
+
+/// One adversary: its network (as a policy's) and its spec (kind, objective, ε, budget space, victim).
+#[utoipa::path(get, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "get_adversary",
+    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`")),
+    responses(
+        (status = 200, description = "The adversary", body = PolicyInfo),
+        (status = 404, description = "No adversary with that id (`policy_not_found`)", body = ErrorBody),
+        (status = 422, description = "The id breaks the id rule", body = ErrorBody),
+    ))]
+pub async fn get_adversary(State(st): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<PolicyInfo>> {
+    registry::validate_id("id", &id)?;
+    Ok(Json(st.adversaries.get(&id)?.info.clone()))
+}
+
+/// Upload a learned adversary: an rlattack safetensors policy file whose metadata says what it is
+/// (`adversary`: sa-rl or pa-ad, `objective`: reward or cost, `epsilon`, `budget_space`,
+/// `victim_sha256`: the sha256 of the victim policy's file). Loaded by the same bounded loaders
+/// and limits as a policy; validated before it is swapped in. Needs the API key when the server
+/// has one.
+#[utoipa::path(put, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "put_adversary",
+    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The adversary file's bytes"),
+    responses(
+        (status = 200, description = "Replaced", body = PolicyInfo),
+        (status = 201, description = "Added", body = PolicyInfo),
+        (status = 401, description = "The API key is missing or wrong (`unauthorized`)", body = ErrorBody),
+        (status = 413, description = "Upload over `max_upload_bytes`, or over a policy limit", body = ErrorBody),
+        (status = 422, description = "The file does not load, or its metadata does not make it an adversary (`policy_format`)", body = ErrorBody),
+        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+    ),
+    security((), ("api_key" = [])))]
+pub async fn put_adversary(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
+    let mut body = body;
+    if let Err(e) = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from)) {
+        return Err(body::drained(e, &headers, &mut body).await);
+    }
+    let body::Received { bytes, reservation, .. } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
+    let admission = st.pool.admit()?;
+    let (id2, state) = (id.clone(), st.clone());
+    let entry = st
+        .pool
+        .submit_admitted(admission, st.timeout, move |_c| {
+            let entry = registry::load_adversary_entry(&id2, "upload", &bytes, &state.adversaries.load_limits_for(&id2));
+            drop((bytes, reservation));
+            Ok(entry?)
+        })?
+        .await?;
+    let info = entry.info.clone();
+    let replaced = st.adversaries.insert(entry)?;
+    tracing::info!(adversary = %id, replaced, sha256 = %info.sha256, "adversary uploaded");
+    Ok(((if replaced { StatusCode::OK } else { StatusCode::CREATED }), Json(info)).into_response())
+}
+
+/// Remove an adversary. Needs the API key when the server has one.
+#[utoipa::path(delete, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "delete_adversary",
+    params(("id" = String, Path, description = "Adversary id")),
+    responses(
+        (status = 204, description = "Removed"),
+        (status = 401, description = "The API key is missing or wrong", body = ErrorBody),
+        (status = 404, description = "No adversary with that id", body = ErrorBody),
+        (status = 422, description = "The id breaks the id rule", body = ErrorBody),
+    ),
+    security((), ("api_key" = [])))]
+pub async fn delete_adversary(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap) -> ApiResult<StatusCode> {
+    check_api_key(&st, &headers)?;
+    registry::validate_id("id", &id)?;
+    st.adversaries.remove(&id)?;
+    tracing::info!(adversary = %id, "adversary deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
 /// Liveness: the process answers.
 #[utoipa::path(get, path = "/health", tag = TAG_SERVICE, operation_id = "health",
     responses((status = 200, description = "Alive", body = Status, example = json!({"status": "ok"}))))]
@@ -567,6 +663,7 @@ pub fn build_info(st: &AppState) -> Info {
             small_rows: c.small_limits().max_rows,
         },
         policies: st.registry.ids(),
+        adversaries: st.adversaries.ids(),
         attacks: AttackKind::NAMES.iter().map(|s| s.to_string()).collect(),
         api_key_required: st.api_key.is_some(),
     }

@@ -69,6 +69,8 @@ pub struct Info {
     pub limits: LimitsInfo,
     /// Loaded policy ids.
     pub policies: Vec<String>,
+    /// Learned adversaries by id (`GET /v1/adversaries`).
+    pub adversaries: Vec<String>,
     /// Attack names.
     pub attacks: Vec<String>,
     /// Whether PUT/DELETE need an API key.

@@ -15,6 +15,9 @@ fn rows_of(obs: &[f32], d: usize) -> Vec<Vec<f64>> {
     obs.chunks(d).map(|r| r.iter().map(|v| *v as f64).collect()).collect()
 }
 
+/// The attacks that need no learned adversary (those are tested in `adversaries`).
+const GRADIENT_ATTACKS: [&str; 10] = ["none", "random", "fgsm", "pgd", "tpgd", "eotpgd", "mifgsm", "nifgsm", "difgsm", "dapgd"];
+
 fn request(attack: &str, obs: &[f32], d: usize) -> AttackRequest {
     let kind = AttackKind::parse(attack).unwrap();
     AttackRequest { observations: rows_of(obs, d), attack: attack.into(), iterations: kind.iterative().then_some(12), ..Default::default() }
@@ -92,7 +95,7 @@ proptest! {
         let p = normalized_policy();
         let d = 9;
         let obs = observations(5, d, seed);
-        let name = AttackKind::NAMES[attack_idx];
+        let name = GRADIENT_ATTACKS[attack_idx];
         let mut req = request(name, &obs, d);
         req.seed = Some(seed);
         if l2 { req.norm = Some("l2".into()); }
@@ -117,7 +120,7 @@ proptest! {
 fn same_seed_same_bytes_and_seed_matters() {
     let p = normalized_policy();
     let obs = observations(6, 9, 1);
-    for name in AttackKind::NAMES {
+    for name in GRADIENT_ATTACKS {
         let mut req = request(name, &obs, 9);
         req.seed = Some(42);
         let a = attack(&p, &req, 1);
@@ -140,7 +143,7 @@ fn batch_row_equals_row_alone() {
         let d = p.model().obs_dim();
         let rows = 70; // more than one 64-row block, split over two threads
         let obs = observations(rows, d, 77);
-        for name in AttackKind::NAMES {
+        for name in GRADIENT_ATTACKS {
             let mut req = request(name, &obs, d);
             req.seed = Some(5);
             if name == "dapgd" && p.model().kind() == rlattack::engine::model::DistKind::Gaussian {
@@ -318,7 +321,7 @@ fn every_divergence_runs_and_increases_its_own_objective() {
 fn categorical_policies_are_attacked_through_cross_entropy_and_divergences() {
     let p = LoadedPolicy::new(init_policy(&InitSpec { categorical: true, ..spec(10, &[32], 5) })).unwrap();
     let obs = observations(16, 10, 15);
-    for name in AttackKind::NAMES {
+    for name in GRADIENT_ATTACKS {
         let mut req = request(name, &obs, 10);
         req.epsilon = Some(NumberOrVec::Scalar(0.5));
         let resp = attack(&p, &req, 1);
@@ -390,7 +393,7 @@ fn validation_names_fields_and_rules() {
 fn the_config_builder_starts_where_a_minimal_request_resolves() {
     let model = crate::common::paper_policy();
     let d = model.obs_dim();
-    for kind in AttackKind::ALL {
+    for kind in AttackKind::ALL.into_iter().filter(|k| !k.learned()) {
         let req = AttackRequest { observations: vec![vec![0.0; d]], attack: kind.name().into(), ..Default::default() };
         let resolved = req.resolve(&model, &Limits::default()).unwrap().config;
         let built = AttackConfig::builder(kind, d).build().unwrap();

@@ -316,7 +316,7 @@ fn param<'a>(attack: &'a Value, name: &str) -> &'a Value {
 
 #[test]
 fn attacks_catalogue() {
-    let names = ["none", "random", "fgsm", "pgd", "tpgd", "eotpgd", "mifgsm", "nifgsm", "difgsm", "dapgd"];
+    let names = ["none", "random", "fgsm", "pgd", "tpgd", "eotpgd", "mifgsm", "nifgsm", "difgsm", "dapgd", "sa-rl", "pa-ad"];
     let v = catalogue();
     let attacks = v["attacks"].as_array().expect("attacks array");
     let got: Vec<&str> = attacks.iter().map(|a| a["name"].as_str().unwrap()).collect();
@@ -324,7 +324,7 @@ fn attacks_catalogue() {
     sorted_got.sort();
     let mut sorted_want = names.to_vec();
     sorted_want.sort();
-    assert_eq!(sorted_got, sorted_want, "exactly the ten attacks");
+    assert_eq!(sorted_got, sorted_want, "exactly the twelve attacks");
     let by = |n: &str| attacks.iter().find(|a| a["name"] == json!(n)).unwrap();
 
     let div = param(by("dapgd"), "divergence");

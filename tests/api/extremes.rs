@@ -60,7 +60,8 @@ fn case() -> impl Strategy<Value = Case> {
         (1usize..5, prop::collection::vec(1usize..6, 0..3), 1usize..4, any::<bool>(), 0u8..5),
         (extreme_f32(), extreme_f32(), prop::sample::select(vec![1e-30f32, 1e-3, 1.0, 1e20, 3.0e38])),
         (prop::option::of(prop::sample::select(vec![1.0f32, 1e30, f32::MAX])), prop::sample::select(vec![0.0f32, -1.0, 1e20, 3.0e38, -f32::MAX])),
-        (prop::sample::select(vec![0.0f64, 0.1, 1e6]), any::<bool>(), 0usize..AttackKind::NAMES.len()),
+        // The gradient attacks (the first ten; the learned ones need an adversary: `adversaries`).
+        (prop::sample::select(vec![0.0f64, 0.1, 1e6]), any::<bool>(), 0usize..10),
     )
         .prop_map(|((obs, hidden, act, relu, head), (weight_scale, bound, std), (clip, obs_value), (epsilon, normalized, attack))| Case {
             obs,

@@ -39,6 +39,19 @@ pub(crate) fn small_policy(seed: u64) -> PolicyModel {
     init_policy(&InitSpec { seed, ..common::spec(7, &[16, 12], 3) })
 }
 
+/// A small SA-RL adversary file for `small_policy` (its victim hash is a placeholder).
+pub(crate) fn adversary_bytes() -> Vec<u8> {
+    let m = init_policy(&common::spec(7, &[8], 7));
+    let spec = rlattack::engine::adversary::AdversarySpec {
+        kind: "sa-rl".into(),
+        objective: "reward".into(),
+        epsilon: 0.1,
+        budget_space: "raw".into(),
+        victim_sha256: "0".repeat(64),
+    };
+    to_safetensors(&m, &spec.to_metadata()).unwrap()
+}
+
 pub(crate) fn categorical_policy() -> PolicyModel {
     init_policy(&InitSpec { categorical: true, ..common::spec(5, &[8], 4) })
 }
@@ -220,7 +233,7 @@ fn every_endpoint_answers_and_the_engine_endpoints_agree() {
     assert_eq!(info["limits"]["max_iterations"], 10000);
     assert_eq!(info["limits"]["max_work"], 20_000_000);
     assert_eq!(info["limits"]["max_body_bytes"], 16 * 1024 * 1024);
-    assert_eq!(info["attacks"].as_array().unwrap().len(), 10);
+    assert_eq!(info["attacks"].as_array().unwrap().len(), 12);
 
     // The catalogue is byte-for-byte the CLI's.
     let cli = std::process::Command::new(env!("CARGO_BIN_EXE_rlattack")).args(["attacks", "--json"]).output().unwrap();
@@ -564,6 +577,17 @@ fn every_documented_status_is_produced() {
         ("DELETE", "/v1/policies/{id}", delete(&s, "/v1/policies/new", &[])),
         ("DELETE", "/v1/policies/{id}", delete(&s, "/v1/policies/new", &[])),
         ("DELETE", "/v1/policies/{id}", delete(&s, "/v1/policies/.x", &[])),
+        ("PUT", "/v1/adversaries/{id}", put(&s, "/v1/adversaries/adv", &adversary_bytes(), &[])),
+        ("PUT", "/v1/adversaries/{id}", put(&s, "/v1/adversaries/adv", &adversary_bytes(), &[])),
+        ("PUT", "/v1/adversaries/{id}", put(&s, "/v1/adversaries/adv", &vec![0u8; 5000], &[])),
+        ("PUT", "/v1/adversaries/{id}", put(&s, "/v1/adversaries/adv", &policy_bytes(&small), &[])),
+        ("GET", "/v1/adversaries", get(&s, "/v1/adversaries")),
+        ("GET", "/v1/adversaries/{id}", get(&s, "/v1/adversaries/adv")),
+        ("GET", "/v1/adversaries/{id}", get(&s, "/v1/adversaries/nope")),
+        ("GET", "/v1/adversaries/{id}", get(&s, "/v1/adversaries/.x")),
+        ("DELETE", "/v1/adversaries/{id}", delete(&s, "/v1/adversaries/adv", &[])),
+        ("DELETE", "/v1/adversaries/{id}", delete(&s, "/v1/adversaries/adv", &[])),
+        ("DELETE", "/v1/adversaries/{id}", delete(&s, "/v1/adversaries/.x", &[])),
         ("GET", "/health", get(&s, "/health")),
         ("GET", "/ready", get(&s, "/ready")),
         ("GET", "/info", get(&s, "/info")),
@@ -582,6 +606,7 @@ fn every_documented_status_is_produced() {
         ("POST", "/v1/divergence", post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok, "q_observations": ok}))),
         ("PUT", "/v1/policies/{id}", put(&s, "/v1/policies/other", &policy_bytes(&small), &[])),
         ("PUT", "/v1/policies/{id}/normalizer", put(&s, "/v1/policies/small/normalizer", b"x", &[])),
+        ("PUT", "/v1/adversaries/{id}", put(&s, "/v1/adversaries/busy", &adversary_bytes(), &[])),
     ] {
         assert_eq!(a.status, 429, "{p}: {}", a.text);
         assert_eq!(a.headers.get("retry-after").map(String::as_str), Some("1"));
@@ -607,6 +632,12 @@ fn every_documented_status_is_produced() {
     let a = put(&s, "/v1/policies/paper/normalizer", b"x", &[]);
     a.error(401, "unauthorized");
     saw("PUT", "/v1/policies/{id}/normalizer", &a);
+    let a = put(&s, "/v1/adversaries/x", &adversary_bytes(), &[]);
+    a.error(401, "unauthorized");
+    saw("PUT", "/v1/adversaries/{id}", &a);
+    let a = delete(&s, "/v1/adversaries/x", &[]);
+    a.error(401, "unauthorized");
+    saw("DELETE", "/v1/adversaries/{id}", &a);
     // 200: VecNormalize statistics of the right dimension (the SB3 fixture's, on its policy).
     let sb3 = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sb3");
     let auth = [("authorization", "Bearer k3y")];
@@ -938,6 +969,7 @@ fn schemas_match_real_requests_and_answers() {
         policy: Some("p".into()),
         observations: vec![vec![0.0]],
         attack: "dapgd".into(),
+        adversary: Some("a".into()),
         epsilon: Some(rlattack::engine::request::NumberOrVec::Scalar(0.1)),
         alpha: Some(0.1),
         iterations: Some(1),
@@ -1002,7 +1034,13 @@ fn schemas_match_real_requests_and_answers() {
     check_against(&spec, "Divergences", &d["mean"], true);
     check_against(&spec, "Info", &get(&s, "/info").json(), true);
     check_against(&spec, "LimitsInfo", &get(&s, "/info").json()["limits"], true);
-    check_against(&spec, "PolicyInfo", &get(&s, "/v1/policies/paper").json(), true);
+    check_against(&spec, "PolicyInfo", &get(&s, "/v1/policies/paper").json(), false);
+    // An adversary's info has every property (its `adversary` spec too).
+    let up = put(&s, "/v1/adversaries/adv", &adversary_bytes(), &[]);
+    assert_eq!(up.status, 201, "{}", up.text);
+    check_against(&spec, "PolicyInfo", &up.json(), true);
+    check_against(&spec, "AdversarySpec", &up.json()["adversary"], true);
+    check_against(&spec, "PolicySummary", &get(&s, "/v1/adversaries").json()["policies"][0], true);
     let cat = get(&s, "/v1/attacks").json();
     check_against(&spec, "Catalogue", &cat, true);
     check_against(&spec, "AttackSpec", &cat["attacks"][9], true);

@@ -1,5 +1,6 @@
 //! One integration-test binary (keeps the build short on 2 cores); each module covers one area.
 
+mod adversaries;
 mod attacks;
 mod binary;
 mod cli;
