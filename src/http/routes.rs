@@ -376,7 +376,41 @@ pub async fn put_policy(
         Ok(a) => a,
         Err(e) => return Err(body::drained(e, &headers, &mut body).await),
     };
-    let body::Received { bytes, reservation, .. } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
+    let load =
+        move |id: &str, bytes: &[u8], limits: &crate::engine::loader::LoadLimits| registry::load_entry(id, "upload", bytes, activation, limits);
+    upload(&st, Held::Policies, id, &headers, body, load).await
+}
+
+/// Which registry an upload goes to.
+#[derive(Clone, Copy)]
+enum Held {
+    Policies,
+    Adversaries,
+}
+
+impl Held {
+    fn registry(self, st: &AppState) -> &registry::Registry {
+        match self {
+            Held::Policies => &st.registry,
+            Held::Adversaries => &st.adversaries,
+        }
+    }
+    fn noun(self) -> &'static str {
+        match self {
+            Held::Policies => "policy",
+            Held::Adversaries => "adversary",
+        }
+    }
+}
+
+/// An upload whose header has been checked: the body received under the upload limit, then
+/// loaded by `load` on a worker (after admission) and swapped into its registry; 201 added, 200
+/// replaced. A file that does not load leaves the registry as it was.
+async fn upload<F>(st: &AppState, held: Held, id: String, headers: &HeaderMap, body: Body, load: F) -> ApiResult<Response>
+where
+    F: FnOnce(&str, &[u8], &crate::engine::loader::LoadLimits) -> crate::Result<registry::PolicyEntry> + Send + 'static,
+{
+    let body::Received { bytes, reservation, .. } = body::receive(&st.bodies, headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
     if bytes.is_empty() {
         return Err(ApiError::from(crate::Error::format("the upload is empty")));
@@ -385,14 +419,14 @@ pub async fn put_policy(
     let entry = st
         .pool
         .submit_admitted(admission, st.timeout, move |_c| {
-            let entry = registry::load_entry(&id2, "upload", &bytes, activation, &state.registry.load_limits_for(&id2));
+            let entry = load(&id2, &bytes, &held.registry(&state).load_limits_for(&id2));
             drop((bytes, reservation));
             Ok(entry?)
         })?
         .await?;
     let info = entry.info.clone();
-    let replaced = st.registry.insert(entry)?;
-    tracing::info!(policy = %id, replaced, sha256 = %info.sha256, "policy uploaded");
+    let replaced = held.registry(st).insert(entry)?;
+    tracing::info!(id = %id, kind = held.noun(), replaced, sha256 = %info.sha256, "uploaded");
     let status = if replaced { StatusCode::OK } else { StatusCode::CREATED };
     Ok((status, Json(info)).into_response())
 }
@@ -557,21 +591,7 @@ pub async fn put_adversary(State(st): State<AppState>, Path(id): Path<String>, h
     if let Err(e) = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from)) {
         return Err(body::drained(e, &headers, &mut body).await);
     }
-    let body::Received { bytes, reservation, .. } = body::receive(&st.bodies, &headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
-    let admission = st.pool.admit()?;
-    let (id2, state) = (id.clone(), st.clone());
-    let entry = st
-        .pool
-        .submit_admitted(admission, st.timeout, move |_c| {
-            let entry = registry::load_adversary_entry(&id2, "upload", &bytes, &state.adversaries.load_limits_for(&id2));
-            drop((bytes, reservation));
-            Ok(entry?)
-        })?
-        .await?;
-    let info = entry.info.clone();
-    let replaced = st.adversaries.insert(entry)?;
-    tracing::info!(adversary = %id, replaced, sha256 = %info.sha256, "adversary uploaded");
-    Ok(((if replaced { StatusCode::OK } else { StatusCode::CREATED }), Json(info)).into_response())
+    upload(&st, Held::Adversaries, id, &headers, body, |id, bytes, limits| registry::load_adversary_entry(id, "upload", bytes, limits)).await
 }
 
 /// Remove an adversary. Needs the API key when the server has one.
