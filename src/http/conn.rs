@@ -111,11 +111,9 @@ impl tokio::io::AsyncRead for Socket {
                 Poll::Ready(Ok(())) => {}
                 other => return other,
             }
-            match self.stream.try_read(buf.initialize_unfilled()) {
-                Ok(n) => {
-                    buf.advance(n);
-                    return Poll::Ready(Ok(()));
-                }
+            // Into the buffer's unfilled part as it is (no zeroing first).
+            match self.stream.try_read_buf(buf) {
+                Ok(_) => return Poll::Ready(Ok(())),
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => continue,
                 Err(e) => return Poll::Ready(Err(e)),
             }

@@ -643,6 +643,8 @@ fn bodies_are_budgeted_and_parsed_behind_admission() {
     let e = a.error(429, "overloaded");
     assert!(e["error"].as_str().unwrap().contains("concurrent engine requests"), "{e}");
     assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    // The heavy attack's client resets (a clean close would leave the job to its deadline).
+    socket2::SockRef::from(&heavy).set_linger(Some(Duration::ZERO)).unwrap();
     drop(heavy);
     wait_until("the slot to free", Duration::from_secs(10), || crate::http::metric(s, "rlattack_in_flight") == Some(0.0));
 

@@ -612,6 +612,8 @@ fn every_documented_status_is_produced() {
         assert_eq!(a.headers.get("retry-after").map(String::as_str), Some("1"));
         saw(m, p, &a);
     }
+    // Its client goes away with a reset (a clean close would leave the job to its deadline).
+    socket2::SockRef::from(&heavy).set_linger(Some(Duration::ZERO)).unwrap();
     drop(heavy);
     wait_until("the abandoned attack to stop", Duration::from_secs(10), || metric(&s, "rlattack_in_flight") == Some(0.0));
     drop(s);
