@@ -292,6 +292,10 @@ fn run(cli: Cli) -> Result<(), Error> {
                 .map(|p| engine::loader::load_policy_file(&p).and_then(engine::adversary::LoadedAdversary::new))
                 .transpose()
                 .map_err(|e| Error::invalid("--adversary", e.to_string()))?;
+            let learned = engine::attack::AttackKind::parse(&req.attack).is_some_and(|k| k.learned());
+            if adversary.is_some() && !learned {
+                return Err(Error::invalid("--adversary", format!("applies to the sa-rl and pa-ad attacks, not `{}`", req.attack)));
+            }
             let id = req.adversary.clone().unwrap_or_default();
             let used = adversary.as_ref().map(|a| a.as_ref(&id, &victim_sha256));
             let never = || false;

@@ -95,6 +95,10 @@ pub fn spec_of(model: &PolicyModel) -> Result<AdversarySpec> {
     if model.kind() != super::model::DistKind::Gaussian {
         return Err(Error::format("an adversary's network must be Gaussian (its action is the mean)"));
     }
+    // Its action is the raw mean; a squash or bounds would make the trained action another one.
+    if model.squash() || model.action_bounds().is_some() {
+        return Err(Error::format("an adversary's action is its network's raw mean: a squash or action bounds are not supported"));
+    }
     Ok(spec)
 }
 
@@ -138,8 +142,8 @@ impl AdversaryRef<'_> {
         if !victim_sha256.eq_ignore_ascii_case(&self.spec.victim_sha256) {
             return refuse(format!(
                 "was trained against the policy file with sha256 {}…, not this one ({}…)",
-                &self.spec.victim_sha256[..12],
-                &victim_sha256[..victim_sha256.len().min(12)]
+                self.spec.victim_sha256.get(..12).unwrap_or(&self.spec.victim_sha256),
+                victim_sha256.get(..12).unwrap_or(victim_sha256)
             ));
         }
         let m = self.net.model();

@@ -121,6 +121,17 @@ pub fn run_attack(
     cancel: CancelCheck<'_>,
 ) -> Result<AttackOutput> {
     let d = policy.model().obs_dim();
+    if cfg.kind.learned() {
+        let want = if cfg.kind == AttackKind::SaRl { d } else { policy.model().act_dim() };
+        if cfg.guide_width != want || cfg.guide.len() != rows * want {
+            return Err(Error::internal(format!(
+                "{}: the adversary's output is {} values of width {}, the attack needs {rows} rows of {want}",
+                cfg.kind.name(),
+                cfg.guide.len(),
+                cfg.guide_width
+            )));
+        }
+    }
     // Below ~32 rows a share is too small to pay for a thread.
     let threads = threads.max(1).min(rows.div_ceil(32)).max(1);
     if threads == 1 {

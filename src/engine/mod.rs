@@ -134,6 +134,19 @@ pub fn run_attack_request_with(
     cancel: CancelCheck<'_>,
 ) -> Result<AttackResponse> {
     let started = Instant::now();
+    // A learned attack that leaves out ε or the budget space runs at the adversary's own.
+    let learned = attack::AttackKind::parse(&req.attack).is_some_and(|k| k.learned());
+    let defaulted;
+    let req = match &adversary {
+        Some(a) if learned && (req.epsilon.is_none() || req.budget_space.is_none()) => {
+            let mut r = req.clone();
+            r.epsilon = r.epsilon.or(Some(request::NumberOrVec::Scalar(a.spec.epsilon)));
+            r.budget_space = r.budget_space.or(Some(a.spec.budget_space.clone()));
+            defaulted = r;
+            &defaulted
+        }
+        _ => req,
+    };
     let mut resolved = req.resolve(policy.model(), limits)?;
     if resolved.config.kind.learned() {
         let a = adversary.ok_or_else(|| {

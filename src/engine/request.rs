@@ -690,6 +690,9 @@ impl AttackConfigBuilder {
     /// Checks ε, α and the iterations as a request's are checked, and gives the config.
     pub fn build(self) -> Result<AttackConfig> {
         let AttackConfigBuilder { mut config, epsilon, alpha, iterations } = self;
+        if config.kind.learned() {
+            return Err(Error::invalid("attack", format!("`{}` runs a learned adversary: use run_attack_request_with", config.kind.name())));
+        }
         check_range(&catalogue::EPSILON, epsilon)?;
         check_range(&catalogue::ALPHA, alpha)?;
         if config.kind.iterative() {

@@ -177,7 +177,7 @@ impl Server {
         if let Some((id, path)) = named.into_iter().next() {
             return Err(Error::invalid("--normalizer", format!("{id}={}: no policy {id:?} is loaded from a file", path.display())));
         }
-        let adversaries = registry::Registry::new(config.registry_limits());
+        let adversaries = registry::Registry::sharing_memory(config.registry_limits(), &registry);
         if let Some(dir) = &config.adversary_dir {
             adversaries.load_adversary_dir(dir)?;
         }

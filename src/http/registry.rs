@@ -233,39 +233,50 @@ impl Default for RegistryLimits {
     }
 }
 
-/// Estimated resident bytes of every policy but the one under `id`.
-fn used_by_others(map: &BTreeMap<String, Arc<PolicyEntry>>, id: &str) -> u64 {
-    map.iter().filter(|(k, _)| k.as_str() != id).map(|(_, e)| e.resident_bytes).sum()
+/// Resident bytes of every network held, by all the registries that share it (the policies and
+/// the learned adversaries count against one `--max-policy-memory`); changes are made under its
+/// lock, so two uploads into different registries cannot both squeeze in.
+#[derive(Default)]
+pub struct MemoryBudget {
+    held: std::sync::Mutex<u64>,
 }
 
 #[derive(Default)]
 pub struct Registry {
     map: RwLock<BTreeMap<String, Arc<PolicyEntry>>>,
     limits: RegistryLimits,
+    memory: Arc<MemoryBudget>,
 }
 
 impl Registry {
     pub fn new(limits: RegistryLimits) -> Self {
-        Registry { map: RwLock::default(), limits }
+        Registry { map: RwLock::default(), limits, memory: Arc::default() }
     }
 
-    /// Estimated resident bytes of every policy held.
+    /// A registry whose networks count against the same memory budget as `other`'s.
+    pub fn sharing_memory(limits: RegistryLimits, other: &Registry) -> Self {
+        Registry { map: RwLock::default(), limits, memory: other.memory.clone() }
+    }
+
+    /// Estimated resident bytes of every network held in this registry and those sharing its budget.
     pub fn resident_bytes(&self) -> u64 {
-        self.map.read().map(|m| m.values().map(|e| e.resident_bytes).sum()).unwrap_or(0)
+        *self.memory.held.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// The limits a new file under `id` is loaded with: the memory left once `id`'s current
     /// version (if any) is replaced, so an upload that cannot fit is refused on its declared
     /// shapes, before its tensors are copied.
     pub fn load_limits_for(&self, id: &str) -> LoadLimits {
+        let held = self.resident_bytes();
         let map = self.map.read().unwrap_or_else(|p| p.into_inner());
-        let used = used_by_others(&map, id);
+        let used = held.saturating_sub(map.get(id).map_or(0, |e| e.resident_bytes));
         LoadLimits { max_memory_bytes: self.limits.load.max_memory_bytes.saturating_sub(used), ..self.limits.load.clone() }
     }
 
-    /// `--max-policy-memory` for `entry` replacing whatever is held under `id`.
-    fn check_memory(&self, map: &BTreeMap<String, Arc<PolicyEntry>>, id: &str, entry: &PolicyEntry) -> Result<()> {
-        let others = used_by_others(map, id);
+    /// `--max-policy-memory` for `entry` replacing whatever is held under `id` (`held`: the
+    /// budget's bytes now); gives the bytes held after the change.
+    fn check_memory(&self, held: u64, map: &BTreeMap<String, Arc<PolicyEntry>>, id: &str, entry: &PolicyEntry) -> Result<u64> {
+        let others = held.saturating_sub(map.get(id).map_or(0, |e| e.resident_bytes));
         let limit = self.limits.load.max_memory_bytes;
         if others + entry.resident_bytes > limit {
             return Err(Error::LimitExceeded {
@@ -276,7 +287,7 @@ impl Registry {
                 ),
             });
         }
-        Ok(())
+        Ok(others + entry.resident_bytes)
     }
 
     /// The policy a request names (see [`Self::resolve`]), filling in the request's `policy`
@@ -335,6 +346,7 @@ impl Registry {
     /// the registry would hold more than `--max-policies` policies or `--max-policy-memory` bytes;
     /// checked under the write lock, so concurrent uploads cannot both squeeze in.
     pub fn insert(&self, entry: PolicyEntry) -> Result<bool> {
+        let mut held = self.memory.held.lock().unwrap_or_else(|p| p.into_inner());
         let mut map = self.map.write().unwrap_or_else(|p| p.into_inner());
         let id = entry.info.id.as_str();
         let replaces = map.contains_key(id);
@@ -344,7 +356,7 @@ impl Registry {
                 message: format!("the service holds {} policies, its limit (--max-policies); delete one first", self.limits.max_policies),
             });
         }
-        self.check_memory(&map, id, &entry)?;
+        *held = self.check_memory(*held, &map, id, &entry)?;
         Ok(map.insert(entry.info.id.clone(), Arc::new(entry)).is_some())
     }
 
@@ -352,19 +364,23 @@ impl Registry {
     /// its id; false when it was deleted or replaced meanwhile. Memory is checked as in
     /// [`Self::insert`].
     pub fn replace_if_current(&self, current: &Arc<PolicyEntry>, entry: PolicyEntry) -> Result<bool> {
+        let mut held = self.memory.held.lock().unwrap_or_else(|p| p.into_inner());
         let mut map = self.map.write().unwrap_or_else(|p| p.into_inner());
         let id = current.info.id.as_str();
         if !map.get(id).is_some_and(|e| Arc::ptr_eq(e, current)) {
             return Ok(false);
         }
-        self.check_memory(&map, id, &entry)?;
+        *held = self.check_memory(*held, &map, id, &entry)?;
         map.insert(id.to_string(), Arc::new(entry));
         Ok(true)
     }
 
     pub fn remove(&self, id: &str) -> Result<()> {
+        let mut held = self.memory.held.lock().unwrap_or_else(|p| p.into_inner());
         let mut map = self.map.write().unwrap_or_else(|p| p.into_inner());
-        map.remove(id).map(|_| ()).ok_or_else(|| Error::PolicyNotFound { id: id.to_string() })
+        let gone = map.remove(id).ok_or_else(|| Error::PolicyNotFound { id: id.to_string() })?;
+        *held = held.saturating_sub(gone.resident_bytes);
+        Ok(())
     }
 
     /// Loads every `*.safetensors|*.pt|*.pth|*.zip` file in `dir` under its file stem, with its

@@ -242,6 +242,7 @@ fn run_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel: &(
     // request's own check, which names the field).
     let adversary = match req.adversary.as_deref() {
         Some(id) if crate::engine::attack::AttackKind::parse(&req.attack).is_some_and(|k| k.learned()) => {
+            registry::validate_id("adversary", id)?;
             Some(st.adversaries.resolve(Some(id)).map_err(|e| match e {
                 crate::Error::UnknownName { .. } => {
                     crate::Error::unknown("adversary", id, &st.adversaries.ids().iter().map(String::as_str).collect::<Vec<_>>())
@@ -586,9 +587,19 @@ pub async fn get_adversary(State(st): State<AppState>, Path(id): Path<String>) -
         (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
     ),
     security((), ("api_key" = [])))]
-pub async fn put_adversary(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
+pub async fn put_adversary(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    RawQuery(query): RawQuery,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
     let mut body = body;
-    if let Err(e) = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from)) {
+    let no_query = match query.as_deref().filter(|q| !q.is_empty()) {
+        Some(q) => Err(ApiError::from(crate::Error::unknown("query", q.chars().take(64).collect::<String>(), &[]))),
+        None => Ok(()),
+    };
+    if let Err(e) = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from)).and(no_query) {
         return Err(body::drained(e, &headers, &mut body).await);
     }
     upload(&st, Held::Adversaries, id, &headers, body, |id, bytes, limits| registry::load_adversary_entry(id, "upload", bytes, limits)).await

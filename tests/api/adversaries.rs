@@ -95,6 +95,34 @@ fn sa_rl_perturbs_by_epsilon_tanh_of_the_adversary_within_the_bounds() {
     assert_eq!(alone.adversarial_observations[0], resp.adversarial_observations[4]);
 }
 
+/// Rows split over threads and 64-row blocks get their own adversary output: every row of a
+/// 200-row batch on 4 threads is the same bytes as that row alone, for both kinds.
+#[test]
+fn learned_attacks_give_a_row_the_same_bytes_alone_or_in_a_threaded_batch() {
+    let p = victim(false);
+    let x0 = obs(200);
+    for (kind, a) in [("sa-rl", adversary("sa-rl", 5, 0.1, "raw", 3)), ("pa-ad", adversary("pa-ad", 2, 0.1, "raw", 5))] {
+        let body = |rows: &[Vec<f64>]| json!({"observations": rows, "attack": kind, "adversary": "adv", "epsilon": 0.1});
+        let r = a.as_ref("adv", VICTIM_SHA);
+        let batch = run_attack_request_with(&p, Some(r), &request(body(&x0)), &limits(), 4, NEVER).unwrap();
+        for i in [0, 63, 64, 130, 199] {
+            let alone = run(&p, &a, body(&x0[i..i + 1])).unwrap();
+            assert_eq!(alone.adversarial_observations[0], batch.adversarial_observations[i], "{kind} row {i}");
+        }
+    }
+}
+
+/// A learned attack that leaves out ε and the budget space runs at the adversary's own.
+#[test]
+fn a_learned_attack_defaults_to_the_adversarys_budget() {
+    let p = victim(false);
+    let a = adversary("sa-rl", 5, 0.03, "normalized", 3);
+    let r = run(&p, &a, json!({"observations": obs(2), "attack": "sa-rl", "adversary": "adv"})).unwrap();
+    assert_eq!(r.parameters.budget_space, "normalized");
+    assert_eq!(serde_json::to_value(&r.parameters.epsilon).unwrap(), json!(0.03));
+    assert_eq!(r.parameters.adversary.unwrap().note, None);
+}
+
 /// dL/d(mean) of PA-AD's actor objective against central differences of the objective itself,
 /// on an unsquashed and a squashed-with-bounds victim.
 #[test]
@@ -311,12 +339,38 @@ mod served {
         assert_eq!(e["field"], "adversary");
         let e = post_json(&s, "/v1/attack", &json!({"policy": "small", "observations": obs, "attack": "sa-rl"})).error(422, "invalid_input");
         assert_eq!(e["field"], "adversary");
+        let e = post_json(&s, "/v1/attack", &json!({"policy": "small", "observations": obs, "attack": "sa-rl", "adversary": "../x"}))
+            .error(422, "invalid_input");
+        assert_eq!(e["field"], "adversary");
+        put(&s, "/v1/adversaries/q?activation=relu", &adversary_file("sa-rl", 7, &sha), &auth).error(422, "unknown_name");
         // The catalogue lists them with their `adversary` parameter.
         let cat = get(&s, "/v1/attacks").json();
         let sa_rl = cat["attacks"].as_array().unwrap().iter().find(|a| a["name"] == "sa-rl").expect("sa-rl in the catalogue");
         assert!(sa_rl["parameters"].as_array().unwrap().iter().any(|p| p["name"] == "adversary"));
         assert_eq!(delete(&s, "/v1/adversaries/sa", &auth).status, 204);
         get(&s, "/v1/adversaries/sa").error(404, "policy_not_found");
+    }
+
+    /// Policies and adversaries count against one `--max-policy-memory`.
+    #[test]
+    fn policies_and_adversaries_share_the_memory_budget() {
+        let (dir, sha) = victim_dir();
+        let s = TestServer::start_in(dir, &[]);
+        let base = get(&s, "/info").json()["limits"]["policy_memory_used"].as_u64().unwrap();
+        assert_eq!(put(&s, "/v1/adversaries/a1", &adversary_file("sa-rl", 7, &sha), &[]).status, 201);
+        let one = get(&s, "/info").json()["limits"]["policy_memory_used"].as_u64().unwrap();
+        assert!(one > base, "the adversary is counted ({base} → {one})");
+        drop(s);
+        let (dir, _) = victim_dir();
+        let limit = (one + (one - base) / 2).to_string();
+        let s = TestServer::start_in(dir, &["--max-policy-memory", &limit]);
+        assert_eq!(put(&s, "/v1/adversaries/a1", &adversary_file("sa-rl", 7, &sha), &[]).status, 201);
+        let e = put(&s, "/v1/adversaries/a2", &adversary_file("sa-rl", 7, &sha), &[]).error(413, "limit_exceeded");
+        assert_eq!(e["field"], "max_policy_memory");
+        let e = put(&s, "/v1/policies/p2", &policy_bytes(&small_policy(5)), &[]).error(413, "limit_exceeded");
+        assert_eq!(e["field"], "max_policy_memory", "a policy meets the adversary's share too");
+        assert_eq!(crate::http::delete(&s, "/v1/adversaries/a1", &[]).status, 204);
+        assert_eq!(put(&s, "/v1/adversaries/a2", &adversary_file("sa-rl", 7, &sha), &[]).status, 201, "deleting frees its share");
     }
 
     /// `--adversary-dir` serves every file in it as an adversary; one that is not stops the start.
