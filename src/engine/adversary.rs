@@ -21,8 +21,6 @@ use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
-/// The kinds, by the attack name that runs them.
-pub const KINDS: [&str; 2] = ["sa-rl", "pa-ad"];
 /// The objectives an adversary is trained for.
 pub const OBJECTIVES: [&str; 2] = ["reward", "cost"];
 
@@ -50,8 +48,9 @@ impl AdversarySpec {
     /// The spec a policy file's metadata holds; None when it says nothing of an adversary.
     pub fn from_metadata(m: &BTreeMap<String, String>) -> Result<Option<AdversarySpec>> {
         let Some(kind) = m.get("adversary") else { return Ok(None) };
-        if !KINDS.contains(&kind.as_str()) {
-            return Err(Error::format(format!("metadata `adversary` must be one of {}, got {kind:?}", KINDS.join(", "))));
+        // The kinds are the learned attacks, by the name of the attack that runs them.
+        if !super::attack::AttackKind::parse(kind).is_some_and(|k| k.learned()) {
+            return Err(Error::format(format!("metadata `adversary` must be sa-rl or pa-ad, got {kind:?}")));
         }
         let objective = meta(m, "objective")?;
         if !OBJECTIVES.contains(&objective) {
@@ -62,7 +61,7 @@ impl AdversarySpec {
             return Err(Error::format(format!("metadata `epsilon` must be finite and > 0, got {epsilon}")));
         }
         let budget_space = meta(m, "budget_space")?;
-        if !matches!(budget_space, "raw" | "normalized") {
+        if !super::catalogue::BUDGET_SPACE.choices.contains(&budget_space) {
             return Err(Error::format(format!("metadata `budget_space` must be raw or normalized, got {budget_space:?}")));
         }
         let victim = meta(m, "victim_sha256")?.to_ascii_lowercase();
@@ -135,10 +134,10 @@ impl AdversaryRef<'_> {
     /// the request's budget space. Errors name the `adversary` field.
     pub fn check_fits(&self, attack: &str, victim: &PolicyModel, budget_space: &str) -> Result<()> {
         let refuse = |m: String| Err(Error::invalid("adversary", m));
-        let victim_sha256 = self.victim_sha256;
         if self.spec.kind != attack {
             return refuse(format!("is a {} adversary; attack `{attack}` needs a {attack} one", self.spec.kind));
         }
+        let victim_sha256 = self.victim_sha256;
         if !victim_sha256.eq_ignore_ascii_case(&self.spec.victim_sha256) {
             return refuse(format!(
                 "was trained against the policy file with sha256 {}…, not this one ({}…)",

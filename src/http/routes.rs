@@ -252,11 +252,11 @@ fn run_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel: &(
         }
         _ => None,
     };
-    let spec = adversary.as_ref().and_then(|a| a.info.adversary.clone());
-    let used = match (&adversary, &spec) {
-        (Some(a), Some(spec)) => Some(crate::engine::AdversaryRef { id: &a.info.id, spec, net: &a.policy, victim_sha256: &entry.info.sha256 }),
-        _ => None,
-    };
+    // Its spec was read when it was loaded (an entry without one is not in this registry).
+    let used = adversary.as_ref().and_then(|a| {
+        let spec = a.info.adversary.as_ref()?;
+        Some(crate::engine::AdversaryRef { id: &a.info.id, spec, net: &a.policy, victim_sha256: &entry.info.sha256 })
+    });
     crate::engine::run_attack_request_with(&entry.policy, used, &req, limits, st.config.attack_threads, cancel)
 }
 
