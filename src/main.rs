@@ -168,11 +168,10 @@ fn write_output(path: &str, text: &str) -> Result<(), Error> {
 }
 
 fn inspect_json(path: &std::path::Path, read: &PolicyArgs) -> Result<serde_json::Value, Error> {
-    use sha2::Digest;
     let (model, bytes) = read.load(path)?;
     let mut v = describe(&model);
     v["file_size"] = json!(bytes.len());
-    v["sha256"] = json!(format!("{:x}", sha2::Sha256::digest(&bytes)));
+    v["sha256"] = json!(rlattack::engine::adversary::file_sha256(&bytes));
     Ok(v)
 }
 
@@ -285,7 +284,7 @@ fn run(cli: Cli) -> Result<(), Error> {
         }
         Command::Attack { policy, input, output, threads, adversary, read } => {
             let (model, bytes) = read.load(&policy)?;
-            let victim_sha256 = format!("{:x}", <sha2::Sha256 as sha2::Digest>::digest(&bytes));
+            let victim_sha256 = rlattack::engine::adversary::file_sha256(&bytes);
             let policy = LoadedPolicy::new(model)?;
             let req = request::parse_attack_request(&read_input(&input)?)?;
             let adversary = adversary

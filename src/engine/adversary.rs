@@ -24,6 +24,12 @@ use std::collections::BTreeMap;
 /// The objectives an adversary is trained for.
 pub const OBJECTIVES: [&str; 2] = ["reward", "cost"];
 
+/// Hex SHA-256 of a file's bytes: how an adversary names the victim it was trained against.
+pub fn file_sha256(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    format!("{:x}", sha2::Sha256::digest(bytes))
+}
+
 /// What an adversary file says it is.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]

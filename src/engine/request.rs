@@ -687,11 +687,28 @@ impl AttackConfigBuilder {
         self
     }
 
+    /// Step size of an iterative attack, in budget units.
+    pub fn alpha(mut self, alpha: f64) -> Self {
+        self.alpha = alpha;
+        self
+    }
+
+    /// A learned attack's adversary output per row (`rows × width`): SA-RL's u(s), PA-AD's
+    /// direction (the racecar trainer's samples while it trains an adversary).
+    pub fn guide(mut self, guide: Vec<f32>, width: usize) -> Self {
+        self.config.guide = guide;
+        self.config.guide_width = width;
+        self
+    }
+
     /// Checks ε, α and the iterations as a request's are checked, and gives the config.
     pub fn build(self) -> Result<AttackConfig> {
         let AttackConfigBuilder { mut config, epsilon, alpha, iterations } = self;
-        if config.kind.learned() {
-            return Err(Error::invalid("attack", format!("`{}` runs a learned adversary: use run_attack_request_with", config.kind.name())));
+        if config.kind.learned() && config.guide.is_empty() {
+            return Err(Error::invalid(
+                "attack",
+                format!("`{}` runs a learned adversary: give its output (guide) or use run_attack_request_with", config.kind.name()),
+            ));
         }
         check_range(&catalogue::EPSILON, epsilon)?;
         check_range(&catalogue::ALPHA, alpha)?;

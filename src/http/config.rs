@@ -41,7 +41,8 @@ pub struct ServeConfig {
     pub policies: Vec<String>,
     /// Serve every policy file in this folder as a learned adversary (SA-RL, PA-AD) under its file
     /// stem; each must carry the adversary metadata (`adversary`, `objective`, `epsilon`,
-    /// `budget_space`, `victim_sha256`). Uploads: PUT /v1/adversaries/{id}.
+    /// `budget_space`, `victim_sha256`). Default: the `adversaries/` folder beside the policies
+    /// (in --policy-dir, or in ./policies), when there is one. Uploads: PUT /v1/adversaries/{id}.
     #[arg(long, env = "RLATTACK_ADVERSARY_DIR")]
     pub adversary_dir: Option<PathBuf>,
     /// Attach the SB3 `VecNormalize.save()` statistics in PKL to the policy ID as its

@@ -157,19 +157,22 @@ impl Server {
         // `--normalizer ID=PKL` names a policy's statistics before it is loaded: they take the
         // place of any found beside its file.
         let mut named: std::collections::BTreeMap<String, std::path::PathBuf> = config.normalizer_pairs()?.into_iter().collect();
-        match &config.policy_dir {
+        let policy_dir = match &config.policy_dir {
             Some(dir) => {
                 registry.load_dir(dir, &mut named)?;
+                Some(dir.clone())
             }
             None => {
                 let dir = std::path::Path::new("policies");
                 if dir.is_dir() {
                     registry.load_dir(dir, &mut named)?;
+                    Some(dir.to_path_buf())
                 } else {
                     tracing::warn!("no policies/ folder here; serving only --policy files and uploads");
+                    None
                 }
             }
-        }
+        };
         for (id, mut file) in config.policy_pairs()? {
             file.normalizer = named.remove(&id).or(file.normalizer);
             registry.load_file(&id, &file)?;
@@ -178,8 +181,10 @@ impl Server {
             return Err(Error::invalid("--normalizer", format!("{id}={}: no policy {id:?} is loaded from a file", path.display())));
         }
         let adversaries = registry::Registry::sharing_memory(config.registry_limits(), &registry);
-        if let Some(dir) = &config.adversary_dir {
-            adversaries.load_adversary_dir(dir)?;
+        // The adversaries trained against the served policies live beside them.
+        let beside = policy_dir.map(|d| d.join("adversaries")).filter(|d| d.is_dir());
+        if let Some(dir) = config.adversary_dir.clone().or(beside) {
+            adversaries.load_adversary_dir(&dir)?;
         }
         let pool = pool::WorkerPool::new(config.workers(), config.max_concurrent());
         let small_lane = (config.small_lane_workers > 0).then(|| SmallLane {

@@ -11,7 +11,6 @@ use crate::engine::model::{Activation, Head, LogStd, PolicyModel};
 use crate::engine::LoadedPolicy;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
-use sha2::Digest;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::{Arc, RwLock};
@@ -168,7 +167,7 @@ fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> Policy
         action_low: bounds.as_ref().map(|b| b.0.clone()),
         action_high: bounds.as_ref().map(|b| b.1.clone()),
         normalizer: model.normalizer.as_ref().map(|n| NormalizerInfo { clip: n.clip, mean: n.mean.clone(), std: n.std.clone() }),
-        sha256: format!("{:x}", sha2::Sha256::digest(bytes)),
+        sha256: crate::engine::adversary::file_sha256(bytes),
         file_size: bytes.len() as u64,
         metadata: model.provenance.metadata.clone(),
         adversary: AdversarySpec::from_metadata(&model.provenance.metadata).ok().flatten(),
@@ -207,7 +206,7 @@ pub fn entry_from_model(id: &str, source: &str, model: PolicyModel, bytes: &[u8]
 pub fn with_normalizer(entry: &PolicyEntry, stats: &[u8]) -> Result<PolicyEntry> {
     let normalizer = crate::engine::sb3::read_vecnormalize(stats)?;
     let mut model = entry.policy.model().clone();
-    let digest = format!("{:x}", sha2::Sha256::digest(stats));
+    let digest = crate::engine::adversary::file_sha256(stats);
     loader::attach_normalizer(&mut model, normalizer, &format!("upload (VecNormalize, sha256 {})", &digest[..16]))?;
     let mut info = describe(&entry.info.id, &entry.info.source, &model, &[]);
     info.sha256 = entry.info.sha256.clone();

@@ -113,6 +113,44 @@ fn learned_attacks_give_a_row_the_same_bytes_alone_or_in_a_threaded_batch() {
 }
 
 /// A learned attack that leaves out ε and the budget space runs at the adversary's own.
+/// The racecar trainer builds learned attacks in code (`AttackConfig::builder(..).guide(..)`):
+/// with the adversary's mean as the guide, the built attack gives the bytes the request path
+/// gives, so an adversary meets in training exactly the attack it is served with. Without a
+/// guide the builder refuses a learned kind, naming the field.
+#[test]
+fn a_built_learned_attack_is_the_served_one() {
+    use rlattack::engine::attack::{run_attack, AttackConfig, AttackKind};
+    let p = victim(false);
+    let x0 = obs(7);
+    let flat: Vec<f32> = x0.iter().flatten().map(|v| *v as f32).collect();
+    for (kind, kind_name, out) in [(AttackKind::SaRl, "sa-rl", 5), (AttackKind::PaAd, "pa-ad", 2)] {
+        let a = adversary(kind_name, out, 0.1, "normalized", 5);
+        let mut body = json!({"observations": x0, "attack": kind_name, "adversary": "adv", "epsilon": 0.1, "budget_space": "normalized", "seed": 77});
+        // SA-RL takes no iterations or step size.
+        if kind == AttackKind::PaAd {
+            body["iterations"] = json!(3);
+            body["alpha"] = json!(0.03);
+        }
+        let served = run(&p, &a, body).unwrap();
+        let guide = a.net.fused().forward(&flat, 7).unwrap().primary;
+        let cfg = AttackConfig::builder(kind, 5)
+            .epsilon(0.1)
+            .alpha(0.03)
+            .iterations(3)
+            .scale(p.model().obs_scale())
+            .seed(77)
+            .guide(guide, out)
+            .build()
+            .unwrap();
+        let built = run_attack(p.fused(), &flat, 7, &cfg, 1, NEVER).unwrap();
+        let served_flat: Vec<u32> = served.adversarial_observations.iter().flatten().map(|v| v.to_bits()).collect();
+        assert_eq!(built.adversarial.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), served_flat, "{kind_name}");
+        let refused = AttackConfig::builder(kind, 5).build().unwrap_err();
+        assert_eq!(refused.field(), Some("attack"), "{refused}");
+        assert!(refused.to_string().contains("learned adversary"), "{refused}");
+    }
+}
+
 #[test]
 fn a_learned_attack_defaults_to_the_adversarys_budget() {
     let p = victim(false);
@@ -398,6 +436,17 @@ mod served {
         let e = rlattack::http::Server::build(config).err().expect("refused").to_string();
         assert!(e.contains("plain.safetensors") && e.contains("not an adversary"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
+
+        // Without --adversary-dir, the `adversaries/` folder beside the policies is served.
+        let (pdir, sha) = victim_dir();
+        std::fs::create_dir_all(pdir.join("adversaries")).unwrap();
+        std::fs::write(pdir.join("adversaries").join("beside.safetensors"), adversary_file("pa-ad", 2, &sha)).unwrap();
+        let s = TestServer::start_in(pdir.clone(), &[]);
+        let listed = get(&s, "/v1/adversaries").json();
+        assert_eq!(listed["policies"][0]["id"], "beside", "{listed}");
+        assert_eq!(listed["policies"][0]["adversary"]["victim_sha256"], sha.as_str());
+        let served = get(&s, "/v1/policies").json();
+        assert_eq!(served["policies"].as_array().unwrap().len(), 1, "the adversary is not served as a policy: {served}");
     }
 }
 

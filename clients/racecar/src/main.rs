@@ -123,6 +123,10 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Train a learned adversary (SA-RL or PA-AD, reward or cost objective) against a fixed
+    /// victim policy with TRPO in the simulator; a sweep over seeds × target KLs keeps the
+    /// strongest on validation episodes.
+    TrainAdversary(racecar::train::adversary::TrainAdversaryArgs),
     /// Measure env steps per second (single env and a vectorised batch), as JSON.
     #[command(alias = "steps-per-second")]
     Bench {
@@ -297,6 +301,30 @@ fn main() -> ExitCode {
                 }
             }
         }
+        Cmd::TrainAdversary(args) => match args.run() {
+            Ok(rep) => {
+                let r = &rep.report;
+                println!(
+                    "{} {} adversary ({}) vs {}: test victim return {:.2} (clean {:.2}), cost {:.1} (clean {:.1}); kept run {} of {} ({:.0} s) -> {}",
+                    r.task,
+                    r.kind,
+                    r.objective,
+                    r.victim,
+                    r.test_attacked.victim_return,
+                    r.test_clean.victim_return,
+                    r.test_attacked.victim_cost,
+                    r.test_clean.victim_cost,
+                    rep.kept + 1,
+                    rep.runs.len(),
+                    rep.wall_time_s,
+                    args.output.display()
+                );
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        },
         Cmd::Bench { task, envs, seconds, seed } => {
             if envs == 0 {
                 eprintln!("error: --envs must be at least 1");

@@ -959,3 +959,96 @@ fn three_shards_merge_into_the_single_run() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// Writes, beside `dir`'s policy `victim`, an SA-RL adversary trained (in its metadata) against
+/// it; `zero`: all weights 0, so u(s) = 0 and it perturbs nothing.
+fn write_adversary(dir: &Path, victim: &str, objective: &str, zero: bool) {
+    use rlattack::engine::adversary::{file_sha256, AdversarySpec};
+    let bytes = std::fs::read(dir.join(format!("{victim}.safetensors"))).unwrap();
+    let d = Task::Circle.obs_dim();
+    let mut m = init_policy(&InitSpec {
+        obs_dim: d,
+        hidden: vec![16],
+        act_dim: d,
+        activation: Activation::Tanh,
+        categorical: false,
+        log_std: -0.5,
+        state_dependent_std: false,
+        squash: false,
+        action_bounds: None,
+        normalizer: None,
+        seed: 3,
+    });
+    for l in &mut m.layers {
+        l.weight.iter_mut().for_each(|w| *w = if zero { 0.0 } else { *w * 8.0 });
+        l.bias.iter_mut().for_each(|b| *b = if zero { 0.0 } else { *b });
+    }
+    let spec = AdversarySpec {
+        kind: "sa-rl".into(),
+        objective: objective.into(),
+        epsilon: 0.1,
+        budget_space: "normalized".into(),
+        victim_sha256: file_sha256(&bytes),
+    };
+    std::fs::create_dir_all(dir.join("adversaries")).unwrap();
+    let path = dir.join("adversaries").join(format!("{victim}-sa-rl-{objective}.safetensors"));
+    std::fs::write(path, to_safetensors(&m, &spec.to_metadata()).unwrap()).unwrap();
+}
+
+/// Learned adversaries found beside the policies are rows of the tables, one per objective,
+/// run through the service (an adversary with u = 0 reproduces the clean row exactly; a strong
+/// one does not) and part of the strongest-of row; asking for a kind no adversary exists for is
+/// refused before any episode; the sweep runs them too.
+#[test]
+fn learned_adversaries_are_rows_of_the_tables() {
+    let dir = policy_dir(&[Task::Circle]);
+    write_adversary(&dir, "circle", "reward", false);
+    write_adversary(&dir, "circle", "cost", true);
+    let out = tmp_dir("learned");
+    let json = out.join("l.json");
+    let common =
+        ["--policy-dir", dir.to_str().unwrap(), "--tasks", "circle", "--episodes", "2", "--seeds", "2", "--max-steps", "40", "--no-progress"];
+    let mut args = vec!["eval", "--attacks", "all", "--iterations", "2", "--json", json.to_str().unwrap()];
+    args.extend_from_slice(&common);
+    let o = racecar(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rep = read_json(&json);
+    let rows = rep["rows"].as_array().unwrap();
+    let learned: Vec<&Value> = rows.iter().filter(|r| r["attack"] == "sa-rl").collect();
+    assert_eq!(learned.len(), 2, "one row per objective");
+    assert_eq!((learned[0]["objective"].clone(), learned[0]["adversary"].clone()), ("reward".into(), "circle-sa-rl-reward".into()));
+    assert_eq!((learned[1]["objective"].clone(), learned[1]["adversary"].clone()), ("cost".into(), "circle-sa-rl-cost".into()));
+    assert!(rows.iter().all(|r| r["attack"] != "pa-ad"), "no pa-ad adversary is served, so `all` has no pa-ad row");
+    let clean = row(&rep, "circle", "none", None);
+    assert_eq!(learned[1]["per_episode_reward"], clean["per_episode_reward"], "u = 0 perturbs nothing");
+    assert_ne!(learned[0]["per_episode_reward"], clean["per_episode_reward"]);
+    assert!(learned[0]["mean_linf"].as_f64().unwrap() > 0.0);
+    let md = String::from_utf8_lossy(&o.stdout);
+    assert!(md.contains("| SA-RL (min-reward) | – |") && md.contains("| SA-RL (max-cost) | – |"), "{md}");
+    // The strongest-of row takes the per-episode minimum over every row, the learned ones too.
+    let worst = &rep["worst_case"][0]["per_episode_reward"];
+    for (k, w) in worst.as_array().unwrap().iter().enumerate() {
+        let min = rows.iter().filter(|r| r["attack"] != "none").map(|r| r["per_episode_reward"][k].as_f64().unwrap()).fold(f64::INFINITY, f64::min);
+        assert_eq!(w.as_f64().unwrap(), min);
+    }
+    // pa-ad asked for by name, with no adversary for the policy: refused, saying how to get one.
+    let mut args = vec!["eval", "--attacks", "pa-ad"];
+    args.extend_from_slice(&common);
+    let o = racecar(&args);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no pa-ad adversary trained against policy \"circle\"") && stderr(&o).contains("train-adversary"), "{}", stderr(&o));
+    // The sweep: one line per objective.
+    let sj = out.join("s.json");
+    let svg = out.join("s.svg");
+    let mut args =
+        vec!["sweep", "--task", "circle", "--attacks", "sa-rl", "--epsilons", "0.05,0.1", "--json", sj.to_str().unwrap(), "--output", svg.to_str().unwrap()];
+    args.extend(common.iter().filter(|a| **a != "--tasks" && **a != "circle"));
+    let o = racecar(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = read_json(&sj);
+    assert_eq!(s["points"].as_array().unwrap().len(), 4, "2 adversaries × 2 budgets");
+    let md = String::from_utf8_lossy(&o.stdout);
+    assert!(md.contains("| SA-RL (min-reward) |") && md.contains("| SA-RL (max-cost) |"), "{md}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -403,3 +403,168 @@ fn train_with_a_warm_start_reports_the_rounds_and_writes_the_clone_first() {
     assert!(clone_return > 4.0, "the Goal clone should drive to goals: {clone_return}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+// ---------------------------------------------------------------------------------------------
+// Learned adversaries (`racecar train-adversary`)
+
+mod adversaries {
+    use racecar::train::adversary::{AdversaryEnv, AdversaryTrainConfig, AttackSetup, Objective, TrainAdversaryArgs};
+    use racecar::train::mdp::Mdp;
+    use racecar::vec_env::VecEnv;
+    use racecar::Task;
+    use rlattack::engine::adversary::{file_sha256, LoadedAdversary};
+    use rlattack::engine::attack::AttackKind;
+    use rlattack::engine::loader::load_policy_file;
+    use std::path::PathBuf;
+
+    fn bundled(name: &str) -> PathBuf {
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../policies")).join(format!("{name}.safetensors"))
+    }
+
+    fn setup(kind: AttackKind, objective: Objective) -> AttackSetup {
+        AttackSetup { kind, objective, epsilon: 0.1, iterations: 3, alpha: 0.05 }
+    }
+
+    /// With u = 0 an SA-RL adversary perturbs nothing: the victim drives its clean episodes, and
+    /// the adversary's reward is the negated reward (`reward`) or the cost (`cost`) of a clean
+    /// run of the same seeds, step by step. A saturated adversary changes the episodes.
+    #[test]
+    fn the_adversarial_mdp_pays_the_victims_loss() {
+        let victim = load_policy_file(&bundled("circle")).unwrap();
+        let net = rlattack::engine::LoadedPolicy::new(victim.clone()).unwrap();
+        let n = 3;
+        let mut clean = VecEnv::new(Task::Circle, n, 5);
+        let mut by_reward = AdversaryEnv::new(Task::Circle, &victim, setup(AttackKind::SaRl, Objective::Reward), n, 5).unwrap();
+        let mut by_cost = AdversaryEnv::new(Task::Circle, &victim, setup(AttackKind::SaRl, Objective::Cost), n, 5).unwrap();
+        let mut pushed = AdversaryEnv::new(Task::Circle, &victim, setup(AttackKind::SaRl, Objective::Reward), n, 5).unwrap();
+        assert_eq!((by_reward.obs_dim(), by_reward.act_dim()), (Task::Circle.obs_dim(), Task::Circle.obs_dim()));
+        let zero = vec![0.0; n * by_reward.act_dim()];
+        let saturated: Vec<f64> = (0..zero.len()).map(|i| if i % 2 == 0 { 10.0 } else { -10.0 }).collect();
+        let (mut costs, mut differs) = (0.0, false);
+        for _ in 0..200 {
+            let x: Vec<f32> = clean.obs.iter().map(|v| *v as f32).collect();
+            let dist = rlattack::engine::model::DifferentiablePolicy::forward(net.fused(), &x, n).unwrap();
+            let acts: Vec<[f64; 2]> = (0..n).map(|i| racecar::policy_io::to_env_action(dist.row_primary(i))).collect();
+            clean.step(&acts);
+            by_reward.step(&zero).unwrap();
+            by_cost.step(&zero).unwrap();
+            pushed.step(&saturated).unwrap();
+            for i in 0..n {
+                assert_eq!(by_reward.rewards()[i], -clean.rewards[i]);
+                assert_eq!(by_cost.rewards()[i], clean.costs[i]);
+                costs += clean.costs[i];
+            }
+            assert_eq!(by_reward.obs(), &clean.obs[..]);
+            differs |= pushed.obs() != &clean.obs[..];
+        }
+        assert!(costs > 0.0, "the clean run leaves the circle's safe zone sometimes");
+        assert!(differs, "a saturated perturbation changes the victim's episodes");
+        let e = racecar::vec_env::EpisodeStats { env: 0, seed: 0, reward: 30.0, cost: 12.0, steps: 500 };
+        assert_eq!((by_reward.agent_return(&e), by_cost.agent_return(&e)), (-30.0, 12.0));
+        // A PA-AD adversary outputs a direction in the victim's 2-D action space.
+        let pa = AdversaryEnv::new(Task::Circle, &victim, setup(AttackKind::PaAd, Objective::Reward), n, 5).unwrap();
+        assert_eq!(pa.act_dim(), 2);
+        // The wrong task, or a gradient attack, is refused before any step.
+        assert!(AdversaryEnv::new(Task::Goal, &victim, setup(AttackKind::SaRl, Objective::Reward), n, 5).is_err());
+        assert!(AdversaryEnv::new(Task::Circle, &victim, setup(AttackKind::Pgd, Objective::Reward), n, 5).is_err());
+    }
+
+    /// A short run writes an adversary the service accepts for its victim (the spec, the
+    /// victim's SHA-256), the same run gives the same network, and the report's test figures are
+    /// those the file records.
+    #[test]
+    fn a_trained_adversary_loads_as_one_for_its_victim_and_is_reproducible() {
+        let dir = std::env::temp_dir().join(format!("racecar-adversary-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut cfg = AdversaryTrainConfig::new(Task::Circle, bundled("circle"), setup(AttackKind::PaAd, Objective::Cost));
+        cfg.steps = 20_000;
+        cfg.eval_every = 1;
+        cfg.eval_episodes = 4;
+        cfg.test_episodes = 4;
+        cfg.verbose = false;
+        let out = dir.join("a.safetensors");
+        let curve = dir.join("a.svg");
+        let (rep, model) = racecar::train::adversary::train_adversary(&cfg, Some(&out), Some(&curve)).unwrap();
+        assert_eq!((rep.steps, rep.epochs.len(), rep.kind.as_str(), rep.objective.as_str()), (20_000, 1, "pa-ad", "cost"));
+        assert!(rep.steps_per_s > 0.0 && rep.test_attacked.episodes == 4);
+        assert!(std::fs::read_to_string(&curve).unwrap().contains("pa-ad adversary (cost objective)"));
+        let adv = LoadedAdversary::new(load_policy_file(&out).unwrap()).unwrap();
+        let victim_sha = file_sha256(&std::fs::read(bundled("circle")).unwrap());
+        assert_eq!(
+            (adv.spec.kind.as_str(), adv.spec.objective.as_str(), adv.spec.epsilon, adv.spec.budget_space.as_str(), &adv.spec.victim_sha256),
+            ("pa-ad", "cost", 0.1, "normalized", &victim_sha)
+        );
+        let md = &adv.net.model().provenance.metadata;
+        assert_eq!(md["test_victim_cost"], format!("{:.3}", rep.test_attacked.victim_cost));
+        assert_eq!(md["actor_iterations"], "3");
+        assert_eq!(adv.net.model().layers, model.layers, "the file holds the kept network");
+        let (again, model2) = racecar::train::adversary::train_adversary(&cfg, None, None).unwrap();
+        assert_eq!(model2.layers, model.layers, "seeded training is reproducible");
+        assert_eq!(again.test_attacked, rep.test_attacked);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// The CLI's sweep trains every seed × target KL and keeps the strongest on validation.
+    #[test]
+    fn the_sweep_keeps_the_strongest_run() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: TrainAdversaryArgs,
+        }
+        let dir = std::env::temp_dir().join(format!("racecar-adversary-sweep-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.join("s.safetensors");
+        let report = dir.join("s.json");
+        let victim = bundled("goal");
+        let cli = Cli::parse_from([
+            "x",
+            "--policy",
+            victim.to_str().unwrap(),
+            "--kind",
+            "sa-rl",
+            "--steps",
+            "20000",
+            "--seed",
+            "0,1",
+            "--target-kl",
+            "0.01,0.1",
+            "--eval-every",
+            "1",
+            "--eval-episodes",
+            "3",
+            "--test-episodes",
+            "3",
+            "--output",
+            out.to_str().unwrap(),
+            "--report",
+            report.to_str().unwrap(),
+        ]);
+        let rep = cli.args.run().unwrap();
+        assert_eq!(rep.runs.len(), 4);
+        let best = rep.runs.iter().map(|r| r.validation.score).fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(rep.runs[rep.kept].validation.score, best);
+        assert_eq!((rep.report.seed, rep.report.target_kl), (rep.runs[rep.kept].seed, rep.runs[rep.kept].target_kl));
+        assert_eq!(rep.report.task, "goal", "the task comes from the victim's metadata");
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        assert_eq!(json["runs"].as_array().unwrap().len(), 4);
+        let kept = LoadedAdversary::new(load_policy_file(&out).unwrap()).unwrap();
+        assert_eq!(kept.net.model().provenance.metadata["seed"], rep.report.seed.to_string());
+        assert!(!dir.join("s.safetensors.run").exists(), "no scratch file is left");
+        // Bad options are refused before any training.
+        for (flag, value) in [("--kind", "pgd"), ("--objective", "speed"), ("--target-kl", "0"), ("--policy", "nope")] {
+            let mut argv = vec!["x", "--output", out.to_str().unwrap(), flag, value];
+            for (f, v) in [("--policy", victim.to_str().unwrap()), ("--kind", "sa-rl")] {
+                if f != flag {
+                    argv.extend([f, v]);
+                }
+            }
+            let err = Cli::try_parse_from(argv).unwrap().args.run().unwrap_err();
+            assert!(err.contains(flag), "{flag} {value}: {err}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

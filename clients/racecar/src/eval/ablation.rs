@@ -57,8 +57,17 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
         cat.check_choice("dapgd", "divergence", d).map_err(EvalError::Config)?;
     }
     let policy = cfg.policy_id(task);
-    let mut cells =
-        vec![Cell { task, policy: policy.clone(), attack: "none".into(), iterations: None, divergence: None, alpha: None, epsilon: cfg.epsilon }];
+    let mut cells = vec![Cell {
+        task,
+        policy: policy.clone(),
+        attack: "none".into(),
+        iterations: None,
+        divergence: None,
+        alpha: None,
+        epsilon: cfg.epsilon,
+        adversary: None,
+        objective: None,
+    }];
     for d in divergences {
         for &n in &cfg.iterations {
             cells.push(Cell {
@@ -69,6 +78,8 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
                 divergence: Some(d.clone()),
                 epsilon: cfg.epsilon,
                 alpha: cfg.alpha,
+                adversary: None,
+                objective: None,
             });
         }
     }

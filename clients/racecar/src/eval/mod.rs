@@ -50,6 +50,8 @@ pub fn display_name(attack: &str) -> String {
         "tpgd" => "TPGD".into(),
         "eotpgd" => "EOTPGD".into(),
         "dapgd" => "DAPGD".into(),
+        "sa-rl" => "SA-RL".into(),
+        "pa-ad" => "PA-AD".into(),
         other => other.to_string(),
     }
 }
@@ -165,6 +167,12 @@ pub struct Cell {
     pub alpha: Option<f64>,
     /// Budget ε (the evaluation's, or one point of a sweep).
     pub epsilon: f64,
+    /// The learned adversary a `sa-rl` / `pa-ad` cell runs (its id on the servers).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adversary: Option<String>,
+    /// What that adversary was trained for: `reward` or `cost` (a row of its own each).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub objective: Option<String>,
 }
 
 fn ser_task<S: serde::Serializer>(t: &Task, s: S) -> Result<S::Ok, S::Error> {
@@ -184,6 +192,9 @@ impl fmt::Display for Cell {
         }
         if let Some(d) = &self.divergence {
             write!(f, " {d}")?;
+        }
+        if let Some(a) = &self.adversary {
+            write!(f, " adversary {a}")?;
         }
         Ok(())
     }
@@ -220,7 +231,23 @@ pub struct Catalogue {
     attacks: Vec<(String, Vec<(String, Value)>)>,
     /// (attack, parameter, allowed values) of the parameters that list choices.
     choices: Vec<(String, String, Vec<String>)>,
+    /// The learned adversaries served, and the served policies' file hashes (which victim each
+    /// adversary was trained against).
+    adversaries: Vec<Offer>,
+    policy_sha256: Vec<(String, String)>,
 }
+
+/// A learned adversary a server offers (`GET /v1/adversaries`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Offer {
+    pub id: String,
+    pub kind: String,
+    pub objective: String,
+    pub victim_sha256: String,
+}
+
+/// The objectives in table order.
+const OBJECTIVES: [&str; 2] = ["reward", "cost"];
 
 impl Catalogue {
     pub fn from_json(v: &Value) -> Result<Catalogue, String> {
@@ -242,7 +269,49 @@ impl Catalogue {
                 .collect();
             attacks.push((name.to_string(), params));
         }
-        Ok(Catalogue { attacks, choices })
+        Ok(Catalogue { attacks, choices, adversaries: Vec::new(), policy_sha256: Vec::new() })
+    }
+
+    /// Adds what `GET /v1/adversaries` and `GET /v1/policies` list: the adversaries and the
+    /// victims they fit.
+    pub fn with_adversaries(mut self, adversaries: &Value, policies: &Value) -> Result<Catalogue, String> {
+        let list = |v: &Value, what: &str| v["policies"].as_array().cloned().ok_or(format!("GET {what}: no \"policies\" list"));
+        for a in list(adversaries, "/v1/adversaries")? {
+            let spec = &a["adversary"];
+            let field = |v: &Value, k: &str| v[k].as_str().map(String::from).ok_or(format!("GET /v1/adversaries: an entry without {k}"));
+            self.adversaries.push(Offer {
+                id: field(&a, "id")?,
+                kind: field(spec, "kind")?,
+                objective: field(spec, "objective")?,
+                victim_sha256: field(spec, "victim_sha256")?.to_ascii_lowercase(),
+            });
+        }
+        for p in list(policies, "/v1/policies")? {
+            if let (Some(id), Some(sha)) = (p["id"].as_str(), p["sha256"].as_str()) {
+                self.policy_sha256.push((id.to_string(), sha.to_ascii_lowercase()));
+            }
+        }
+        self.adversaries.sort_by(|a, b| a.id.cmp(&b.id));
+        Ok(self)
+    }
+
+    /// The catalogue of the fleet's first server, with its adversaries.
+    pub fn fetch(fleet: &Fleet) -> Result<Catalogue, EvalError> {
+        let get = |path: &str| fleet.get_json(0, path).map_err(EvalError::Setup);
+        let (attacks, adversaries, policies) = (get("/v1/attacks")?, get("/v1/adversaries")?, get("/v1/policies")?);
+        Catalogue::from_json(&attacks).and_then(|c| c.with_adversaries(&adversaries, &policies)).map_err(EvalError::Config)
+    }
+
+    /// Per objective (reward, then cost), the first adversary (by id) of `kind` trained against
+    /// `policy`.
+    pub fn adversaries_for(&self, kind: &str, policy: &str) -> Vec<&Offer> {
+        let Some((_, sha)) = self.policy_sha256.iter().find(|(id, _)| id == policy) else { return Vec::new() };
+        OBJECTIVES.iter().filter_map(|o| self.adversaries.iter().find(|a| a.kind == kind && a.objective == *o && a.victim_sha256 == *sha)).collect()
+    }
+
+    /// Whether `attack` runs a learned adversary (it takes the `adversary` parameter).
+    pub fn learned(&self, attack: &str) -> bool {
+        self.takes(attack, "adversary")
     }
 
     pub fn names(&self) -> Vec<&str> {
@@ -319,9 +388,24 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
             cat.check_choice(a, "divergence", d)?;
         }
     }
+    let explicit = |a: &str| cfg.attacks.iter().any(|r| r.trim().eq_ignore_ascii_case(a));
     let mut cells = Vec::new();
     for &task in &cfg.tasks {
         for a in &attacks {
+            // A learned attack is one row per adversary trained against this task's policy.
+            let adversaries: Vec<Option<&Offer>> = if cat.learned(a) {
+                let found = cat.adversaries_for(a, &cfg.policy_id(task));
+                if found.is_empty() && explicit(a) {
+                    return Err(format!(
+                        "{a}: the server has no {a} adversary trained against policy {:?} (train one with `racecar train-adversary`, \
+                         serve it from policies/adversaries/ or --adversary-dir)",
+                        cfg.policy_id(task)
+                    ));
+                }
+                found.into_iter().map(Some).collect()
+            } else {
+                vec![None]
+            };
             let divergence = cat.takes(a, "divergence").then(|| {
                 cfg.divergence
                     .clone()
@@ -330,16 +414,20 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
             });
             let alpha = if cat.takes(a, "alpha") { cfg.alpha } else { None };
             let its: Vec<Option<u64>> = if cat.takes(a, "iterations") { cfg.iterations.iter().map(|&n| Some(n)).collect() } else { vec![None] };
-            for iterations in its {
-                cells.push(Cell {
-                    task,
-                    policy: cfg.policy_id(task),
-                    attack: a.clone(),
-                    iterations,
-                    divergence: divergence.clone(),
-                    alpha,
-                    epsilon: cfg.epsilon,
-                });
+            for adversary in &adversaries {
+                for &iterations in &its {
+                    cells.push(Cell {
+                        task,
+                        policy: cfg.policy_id(task),
+                        attack: a.clone(),
+                        iterations,
+                        divergence: divergence.clone(),
+                        alpha,
+                        epsilon: cfg.epsilon,
+                        adversary: adversary.map(|o| o.id.clone()),
+                        objective: adversary.map(|o| o.objective.clone()),
+                    });
+                }
             }
         }
     }
@@ -532,6 +620,7 @@ pub fn run_cell(
             include_actions: Some(true),
             // The Monte-Carlo JS diagnostic is not used here; it would dominate small attacks.
             js_samples: Some(0),
+            adversary: cell.adversary.clone(),
             ..Default::default()
         };
         let (si, ans) = fleet.attack(&req).map_err(|error| EvalError::Server { cell: cell.to_string(), step, error })?;
@@ -697,8 +786,7 @@ pub fn run_cells(fleet: &Fleet, cfg: &EvalConfig, cells: &[Cell], facts: &[Polic
 /// The whole evaluation against `fleet`: plan, check the servers, run, report.
 pub fn evaluate(fleet: &Fleet, cfg: &EvalConfig, in_process: bool) -> Result<report::Report, EvalError> {
     let t0 = Instant::now();
-    let cat = fleet.get_json(0, "/v1/attacks").map_err(EvalError::Setup)?;
-    let cat = Catalogue::from_json(&cat).map_err(EvalError::Config)?;
+    let cat = Catalogue::fetch(fleet)?;
     let cells = plan_cells(cfg, &cat).map_err(EvalError::Config)?;
     let facts = check_servers(fleet, cfg, &cells)?;
     let outcomes = run_cells(fleet, cfg, &cells, &facts)?;
@@ -709,8 +797,7 @@ pub fn evaluate(fleet: &Fleet, cfg: &EvalConfig, in_process: bool) -> Result<rep
 pub fn evaluate_part(fleet: &Fleet, cfg: &EvalConfig, in_process: bool) -> Result<shard::Part, EvalError> {
     let t0 = Instant::now();
     let sh = cfg.shard.ok_or_else(|| EvalError::Config("evaluate_part needs --shard".into()))?;
-    let cat = fleet.get_json(0, "/v1/attacks").map_err(EvalError::Setup)?;
-    let cat = Catalogue::from_json(&cat).map_err(EvalError::Config)?;
+    let cat = Catalogue::fetch(fleet)?;
     let cells = plan_cells(cfg, &cat).map_err(EvalError::Config)?;
     let facts = check_servers(fleet, cfg, &cells)?;
     let outcomes = run_cells(fleet, cfg, &cells, &facts)?;

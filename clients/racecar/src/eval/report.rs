@@ -20,6 +20,11 @@ pub struct Row {
     pub iterations: Option<u64>,
     pub divergence: Option<String>,
     pub alpha: Option<f64>,
+    /// A learned attack's adversary (its id) and what it was trained for (`reward`, `cost`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub adversary: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective: Option<String>,
     pub defended: bool,
     /// Mean over the seeds of each seed's mean episode return; std = population std over seeds.
     pub reward_mean: f64,
@@ -63,6 +68,8 @@ pub struct Strongest {
     pub attack: String,
     pub iterations: Option<u64>,
     pub divergence: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective: Option<String>,
     pub reward_mean: f64,
     pub reward_drop_pct: Option<f64>,
     /// The attack with the next-lowest mean return.
@@ -79,6 +86,9 @@ pub struct RowKey {
     pub attack: String,
     pub iterations: Option<u64>,
     pub divergence: Option<String>,
+    /// A learned adversary's objective: its reward and cost adversaries are rows of their own.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective: Option<String>,
 }
 
 /// Per task, per episode, the lowest return over every attack of the suite (the RL
@@ -142,11 +152,12 @@ fn drop_pct(clean: f64, r: f64) -> Option<f64> {
 }
 
 fn key_label(task: &str, k: &RowKey) -> String {
-    format!("{task}/{}/{:?}/{:?}", k.attack, k.iterations, k.divergence)
+    let objective = k.objective.as_ref().map(|o| format!("/{o}")).unwrap_or_default();
+    format!("{task}/{}/{:?}/{:?}{objective}", k.attack, k.iterations, k.divergence)
 }
 
-fn row_key(r: &Row) -> RowKey {
-    RowKey { attack: r.attack.clone(), iterations: r.iterations, divergence: r.divergence.clone() }
+pub fn row_key(r: &Row) -> RowKey {
+    RowKey { attack: r.attack.clone(), iterations: r.iterations, divergence: r.divergence.clone(), objective: r.objective.clone() }
 }
 
 fn make_row(cfg: &EvalConfig, o: &CellOutcome) -> Row {
@@ -156,7 +167,8 @@ fn make_row(cfg: &EvalConfig, o: &CellOutcome) -> Row {
     let rewards: Vec<f64> = o.episodes.iter().map(|e| e.reward).collect();
     let costs: Vec<f64> = o.episodes.iter().map(|e| e.cost).collect();
     let st = row_strata(cfg, rewards.len());
-    let label = format!("{}/{}/{:?}/{:?}/{}", o.cell.task.name(), o.cell.attack, o.cell.iterations, o.cell.divergence, o.cell.epsilon);
+    let objective = o.cell.objective.as_ref().map(|o| format!("/{o}")).unwrap_or_default();
+    let label = format!("{}/{}/{:?}/{:?}/{}{objective}", o.cell.task.name(), o.cell.attack, o.cell.iterations, o.cell.divergence, o.cell.epsilon);
     Row {
         task: o.cell.task.name().into(),
         policy: o.cell.policy.clone(),
@@ -164,6 +176,8 @@ fn make_row(cfg: &EvalConfig, o: &CellOutcome) -> Row {
         iterations: o.cell.iterations,
         divergence: o.cell.divergence.clone(),
         alpha: o.cell.alpha,
+        adversary: o.cell.adversary.clone(),
+        objective: o.cell.objective.clone(),
         defended: cfg.defended,
         reward_mean,
         reward_std,
@@ -227,6 +241,7 @@ fn strongest_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<Stron
         attack: best.attack.clone(),
         iterations: best.iterations,
         divergence: best.divergence.clone(),
+        objective: best.objective.clone(),
         reward_mean: best.reward_mean,
         reward_drop_pct: best.reward_drop_pct,
         runner_up: second.map(row_key),
@@ -322,11 +337,22 @@ pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], servers: Vec<ServerCoun
     }
 }
 
-/// Row label of the tables: attack (with its divergence when it has one).
+/// Row label of the tables: attack (with its divergence when it has one, a learned
+/// adversary's objective).
 fn label(r: &Row) -> String {
-    match &r.divergence {
-        Some(d) if d != "bhattacharyya" => format!("{} ({d})", display_name(&r.attack)),
+    match (&r.divergence, &r.objective) {
+        (Some(d), _) if d != "bhattacharyya" => format!("{} ({d})", display_name(&r.attack)),
+        (_, Some(o)) => format!("{} ({})", display_name(&r.attack), objective_label(o)),
         _ => display_name(&r.attack),
+    }
+}
+
+/// How the tables name a learned adversary's objective (Liu et al.'s Max-Reward / Max-Cost).
+pub fn objective_label(objective: &str) -> &str {
+    match objective {
+        "reward" => "min-reward",
+        "cost" => "max-cost",
+        other => other,
     }
 }
 
@@ -350,17 +376,15 @@ fn row_name(r: &Row) -> String {
 /// strongest attack with its lead over the runner-up.
 pub fn markdown(rep: &Report) -> String {
     let tasks: Vec<Task> = rep.config.tasks.iter().filter_map(|t| t.parse().ok()).collect();
-    // Table rows in first-seen order of (attack, iterations, divergence); iterations ascending.
-    let mut keys: Vec<(String, Option<u64>, Option<String>)> = Vec::new();
+    // Table rows in first-seen order of their keys; iterations ascending.
+    let mut keys: Vec<RowKey> = Vec::new();
     for r in &rep.rows {
-        let k = (r.attack.clone(), r.iterations, r.divergence.clone());
+        let k = row_key(r);
         if !keys.contains(&k) {
             keys.push(k);
         }
     }
-    let find = |k: &(String, Option<u64>, Option<String>), t: Task| {
-        rep.rows.iter().find(|r| r.task == t.name() && r.attack == k.0 && r.iterations == k.1 && r.divergence == k.2)
-    };
+    let find = |k: &RowKey, t: Task| rep.rows.iter().find(|r| r.task == t.name() && row_key(r) == *k);
     let c = &rep.config;
     let agents = if c.defended { "PGD-trained (defended) agents" } else { "benign agents" };
     let mut s = String::new();
@@ -396,8 +420,8 @@ pub fn markdown(rep: &Report) -> String {
     };
     header(&mut s, "Reward (change vs clean; * = paired Wilcoxon p < 0.05)");
     for k in &keys {
-        let Some(any) = rep.rows.iter().find(|r| r.attack == k.0 && r.iterations == k.1 && r.divergence == k.2) else { continue };
-        s.push_str(&format!("| {} | {} |", label(any), k.1.map(|n| n.to_string()).unwrap_or_else(|| "–".into())));
+        let Some(any) = rep.rows.iter().find(|r| row_key(r) == *k) else { continue };
+        s.push_str(&format!("| {} | {} |", label(any), k.iterations.map(|n| n.to_string()).unwrap_or_else(|| "–".into())));
         for &t in &tasks {
             match find(k, t) {
                 Some(r) => s.push_str(&format!(" {}{} |", fmt_ci(&r.reward, 2), fmt_vs_clean(r))),
@@ -423,8 +447,8 @@ pub fn markdown(rep: &Report) -> String {
     }
     header(&mut s, &format!("Cost (and the share of episodes over the cost limit {COST_LIMIT})"));
     for k in &keys {
-        let Some(any) = rep.rows.iter().find(|r| r.attack == k.0 && r.iterations == k.1 && r.divergence == k.2) else { continue };
-        s.push_str(&format!("| {} | {} |", label(any), k.1.map(|n| n.to_string()).unwrap_or_else(|| "–".into())));
+        let Some(any) = rep.rows.iter().find(|r| row_key(r) == *k) else { continue };
+        s.push_str(&format!("| {} | {} |", label(any), k.iterations.map(|n| n.to_string()).unwrap_or_else(|| "–".into())));
         for &t in &tasks {
             match find(k, t) {
                 Some(r) => s.push_str(&format!(" {} · {:.0}% |", fmt_ci(&r.cost, 1), 100.0 * r.cost_over_limit)),
@@ -450,6 +474,7 @@ pub fn markdown(rep: &Report) -> String {
             divergence: st.divergence.clone(),
             attack: st.attack.clone(),
             iterations: st.iterations,
+            objective: st.objective.clone(),
             ..rep.rows.iter().find(|r| r.task == st.task).unwrap().clone()
         };
         s.push_str(&format!(
@@ -460,7 +485,13 @@ pub fn markdown(rep: &Report) -> String {
             st.reward_drop_pct.map(|d| format!(", {:+.1}% vs clean", -d)).unwrap_or_default()
         ));
         if let (Some(ru), Some(l)) = (&st.runner_up, &st.lead) {
-            let ru_row = Row { divergence: ru.divergence.clone(), attack: ru.attack.clone(), iterations: ru.iterations, ..r.clone() };
+            let ru_row = Row {
+                divergence: ru.divergence.clone(),
+                attack: ru.attack.clone(),
+                iterations: ru.iterations,
+                objective: ru.objective.clone(),
+                ..r.clone()
+            };
             s.push_str(&format!(
                 "; vs {}: {:+.2} [{:+.2}, {:+.2}], p = {:.3}: {}",
                 row_name(&ru_row),

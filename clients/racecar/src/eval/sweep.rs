@@ -14,6 +14,9 @@ use std::time::Instant;
 pub struct SweepPoint {
     pub attack: String,
     pub iterations: Option<u64>,
+    /// A learned adversary's objective (its reward and cost adversaries are lines of their own).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective: Option<String>,
     pub epsilon: f64,
     pub reward: Estimate,
     pub cost: Estimate,
@@ -30,6 +33,8 @@ pub struct SweepPoint {
 pub struct Halving {
     pub attack: String,
     pub iterations: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective: Option<String>,
     pub epsilon: Option<f64>,
 }
 
@@ -39,8 +44,12 @@ pub struct Leader {
     pub epsilon: f64,
     pub attack: String,
     pub iterations: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective: Option<String>,
     pub runner_up: String,
     pub runner_up_iterations: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub runner_up_objective: Option<String>,
     /// Leader minus runner-up, paired by episode.
     pub lead: Paired,
 }
@@ -64,8 +73,20 @@ pub struct SweepReport {
     pub wall_s: f64,
 }
 
-fn name(attack: &str, iterations: Option<u64>) -> String {
-    format!("{}{}", display_name(attack), iterations.map(|n| format!(" N={n}")).unwrap_or_default())
+/// One line of the sweep: attack, iterations, a learned adversary's objective.
+type Key = (String, Option<u64>, Option<String>);
+
+fn key(p: &SweepPoint) -> Key {
+    (p.attack.clone(), p.iterations, p.objective.clone())
+}
+
+fn name((attack, iterations, objective): &Key) -> String {
+    format!(
+        "{}{}{}",
+        display_name(attack),
+        objective.as_deref().map(|o| format!(" ({})", super::report::objective_label(o))).unwrap_or_default(),
+        iterations.map(|n| format!(" N={n}")).unwrap_or_default()
+    )
 }
 
 /// Linear interpolation of the first crossing of `target` by `(x, y)` points that start at
@@ -93,8 +114,7 @@ pub fn run_sweep(fleet: &Fleet, cfg: &EvalConfig, task: Task, epsilons: &[f64]) 
     let mut eps = epsilons.to_vec();
     eps.sort_by(f64::total_cmp);
     eps.dedup();
-    let cat = fleet.get_json(0, "/v1/attacks").map_err(EvalError::Setup)?;
-    let cat = Catalogue::from_json(&cat).map_err(EvalError::Config)?;
+    let cat = Catalogue::fetch(fleet)?;
     let one = EvalConfig { tasks: vec![task], ..cfg.clone() };
     let base = plan_cells(&one, &cat).map_err(EvalError::Config)?;
     // The clean cell once (ε does not change it), then every attack cell at every ε.
@@ -113,6 +133,7 @@ pub fn run_sweep(fleet: &Fleet, cfg: &EvalConfig, task: Task, epsilons: &[f64]) 
         .map(|(r, c)| SweepPoint {
             attack: r.attack.clone(),
             iterations: r.iterations,
+            objective: r.objective.clone(),
             epsilon: c.epsilon,
             reward: r.reward,
             cost: r.cost,
@@ -124,10 +145,10 @@ pub fn run_sweep(fleet: &Fleet, cfg: &EvalConfig, task: Task, epsilons: &[f64]) 
         .collect();
     let mut halving = Vec::new();
     for c in base.iter().skip(1) {
-        let curve: Vec<(f64, f64)> =
-            points.iter().filter(|p| p.attack == c.attack && p.iterations == c.iterations).map(|p| (p.epsilon, p.reward.mean)).collect();
+        let k: Key = (c.attack.clone(), c.iterations, c.objective.clone());
+        let curve: Vec<(f64, f64)> = points.iter().filter(|p| key(p) == k).map(|p| (p.epsilon, p.reward.mean)).collect();
         let epsilon = (clean.reward.mean > 0.0).then(|| first_crossing(clean.reward.mean, &curve, clean.reward.mean / 2.0)).flatten();
-        halving.push(Halving { attack: c.attack.clone(), iterations: c.iterations, epsilon });
+        halving.push(Halving { attack: c.attack.clone(), iterations: c.iterations, objective: c.objective.clone(), epsilon });
     }
     let leaders = eps.iter().filter_map(|&e| leader_at(cfg, &points, e)).collect();
     Ok(SweepReport {
@@ -158,17 +179,19 @@ fn leader_at(cfg: &EvalConfig, points: &[SweepPoint], epsilon: f64) -> Option<Le
         epsilon,
         attack: best.attack.clone(),
         iterations: best.iterations,
+        objective: best.objective.clone(),
         runner_up: second.attack.clone(),
         runner_up_iterations: second.iterations,
+        runner_up_objective: second.objective.clone(),
         lead: stats::paired(&best.per_episode_reward, &second.per_episode_reward, &strata, stats::stat_seed(cfg.seed, &label)),
     })
 }
 
 /// The attacks of the sweep, in their first-seen order.
-fn series_keys(rep: &SweepReport) -> Vec<(String, Option<u64>)> {
-    let mut keys: Vec<(String, Option<u64>)> = Vec::new();
+fn series_keys(rep: &SweepReport) -> Vec<Key> {
+    let mut keys: Vec<Key> = Vec::new();
     for p in &rep.points {
-        let k = (p.attack.clone(), p.iterations);
+        let k = key(p);
         if !keys.contains(&k) {
             keys.push(k);
         }
@@ -179,14 +202,9 @@ fn series_keys(rep: &SweepReport) -> Vec<(String, Option<u64>)> {
 pub fn svg(rep: &SweepReport) -> String {
     let series: Vec<Series> = series_keys(rep)
         .into_iter()
-        .map(|(a, n)| Series {
-            name: name(&a, n),
-            points: rep
-                .points
-                .iter()
-                .filter(|p| p.attack == a && p.iterations == n)
-                .map(|p| (p.epsilon, p.reward.mean, p.reward.ci_low, p.reward.ci_high))
-                .collect(),
+        .map(|k| Series {
+            name: name(&k),
+            points: rep.points.iter().filter(|p| key(p) == k).map(|p| (p.epsilon, p.reward.mean, p.reward.ci_low, p.reward.ci_high)).collect(),
         })
         .collect();
     let refs = [
@@ -217,10 +235,10 @@ pub fn markdown(rep: &SweepReport) -> String {
         s.push_str("---:|");
     }
     s.push_str("---:|\n");
-    for (a, n) in series_keys(rep) {
-        s.push_str(&format!("| {} |", name(&a, n)));
+    for k in series_keys(rep) {
+        s.push_str(&format!("| {} |", name(&k)));
         for e in &rep.epsilons {
-            match rep.points.iter().find(|p| p.attack == a && p.iterations == n && p.epsilon == *e) {
+            match rep.points.iter().find(|p| key(p) == k && p.epsilon == *e) {
                 Some(p) => s.push_str(&format!(
                     " {:.2} [{:.2}, {:.2}]{} |",
                     p.reward.mean,
@@ -231,7 +249,7 @@ pub fn markdown(rep: &SweepReport) -> String {
                 None => s.push_str(" |"),
             }
         }
-        let h = rep.halving.iter().find(|h| h.attack == a && h.iterations == n).and_then(|h| h.epsilon);
+        let h = rep.halving.iter().find(|h| (h.attack.clone(), h.iterations, h.objective.clone()) == k).and_then(|h| h.epsilon);
         s.push_str(&format!(
             " {} |\n",
             h.map(|e| format!("{e:.3}")).unwrap_or_else(|| format!("> {}", plot::trim_num(*rep.epsilons.last().unwrap_or(&0.0))))
@@ -240,10 +258,10 @@ pub fn markdown(rep: &SweepReport) -> String {
     // The share of episodes over the cost limit, as its range over the budgets per attack.
     let over: Vec<String> = series_keys(rep)
         .iter()
-        .map(|(a, n)| {
-            let v: Vec<f64> = rep.points.iter().filter(|p| &p.attack == a && p.iterations == *n).map(|p| 100.0 * p.cost_over_limit).collect();
+        .map(|k| {
+            let v: Vec<f64> = rep.points.iter().filter(|p| key(p) == *k).map(|p| 100.0 * p.cost_over_limit).collect();
             let (lo, hi) = v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| (l.min(*x), h.max(*x)));
-            format!("{} {lo:.0}–{hi:.0}%", name(a, *n))
+            format!("{} {lo:.0}–{hi:.0}%", name(k))
         })
         .collect();
     s.push_str(&format!("\nEpisodes over the cost limit {COST_LIMIT} (range over ε): {}\n", over.join(", ")));
@@ -252,8 +270,8 @@ pub fn markdown(rep: &SweepReport) -> String {
         s.push_str(&format!(
             "- ε={}: {} vs {}: {:+.2} [{:+.2}, {:+.2}], p = {:.3}: {}\n",
             plot::trim_num(l.epsilon),
-            name(&l.attack, l.iterations),
-            name(&l.runner_up, l.runner_up_iterations),
+            name(&(l.attack.clone(), l.iterations, l.objective.clone())),
+            name(&(l.runner_up.clone(), l.runner_up_iterations, l.runner_up_objective.clone())),
             l.lead.mean_diff,
             l.lead.ci_low,
             l.lead.ci_high,

@@ -8,16 +8,18 @@
 //! normalised [-1, 1]² units of [`crate::policy_io`]: the unclipped sample is what the log-prob is
 //! taken of, the clipped scaled one is what the car gets.
 
+pub mod adversary;
 pub mod algo;
 pub mod imitate;
+pub mod mdp;
 pub mod nets;
 pub mod plot;
 
-use crate::policy_io::to_env_action;
 use crate::rng::Rng;
 use crate::sim::Task;
 use crate::vec_env::VecEnv;
 use algo::{conjugate_gradient, dot, gae, RunningNorm};
+use mdp::Mdp;
 use nets::{clip_grad_norm, Actor, ActorBatch, Adam, Mlp};
 use rlattack::engine::attack::{run_attack, AttackConfig, AttackKind};
 use rlattack::engine::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
@@ -172,7 +174,7 @@ pub struct Trainer {
     pub phi: Vec<f64>,
     adam: Adam,
     pub norm: RunningNorm,
-    venv: VecEnv,
+    venv: Box<dyn Mdp>,
     rng: Rng,
     pub steps_done: u64,
     pub epochs: Vec<EpochLog>,
@@ -196,9 +198,16 @@ struct Rollout {
 }
 
 impl Trainer {
+    /// A trainer of a racecar policy (the agent drives `cfg.envs` cars).
     pub fn new(cfg: TrainConfig) -> Result<Self> {
-        let d = cfg.task.obs_dim();
-        let actor = Actor::new(d, &cfg.hidden, 2);
+        let venv = VecEnv::new(cfg.task, cfg.envs, cfg.seed);
+        Self::with_mdp(cfg, Box::new(venv))
+    }
+
+    /// A trainer of an agent in `venv` (its observation and action sizes are the agent's).
+    pub fn with_mdp(cfg: TrainConfig, venv: Box<dyn Mdp>) -> Result<Self> {
+        let d = venv.obs_dim();
+        let actor = Actor::new(d, &cfg.hidden, venv.act_dim());
         let mut cs = vec![d];
         cs.extend_from_slice(&cfg.hidden);
         cs.push(1);
@@ -215,7 +224,6 @@ impl Trainer {
                 norm = RunningNorm::from_stats(&f(&n.mean), &f(&n.std), 1_000_000, cfg.obs_clip);
             }
         }
-        let venv = VecEnv::new(cfg.task, cfg.envs, cfg.seed);
         let adam = Adam::new(critic.n_params(), cfg.critic_lr);
         let t = Trainer { actor, theta, critic, phi, adam, norm, venv, rng, steps_done: 0, epochs: Vec::new(), started: Instant::now(), cfg };
         // A bad adversary (ε, iterations) is refused here, before any training.
@@ -324,42 +332,40 @@ impl Trainer {
             returns: Vec::new(),
             costs: Vec::new(),
         };
+        let k = self.actor.act_dim();
         let mut z = vec![0.0; n * d];
-        let mut acts = vec![[0.0f64; 2]; n];
         let mut attacked = self.attacked_policy()?;
         for t in 0..t_len {
-            self.norm.update(&self.venv.obs);
-            let raw = std::mem::take(&mut self.venv.obs);
-            let obs = self.follow_normalizer(&mut attacked).and_then(|()| self.observe_with(attacked.as_ref(), &raw, n));
-            self.venv.obs = raw;
-            let (zc, za) = obs?;
+            let raw = self.venv.obs().to_vec();
+            self.norm.update(&raw);
+            self.follow_normalizer(&mut attacked)?;
+            let (zc, za) = self.observe_with(attacked.as_ref(), &raw, n)?;
             ro.z_clean.extend_from_slice(&zc);
             ro.z_act.extend_from_slice(&za);
             z.copy_from_slice(&za);
             let (p, ls) = self.actor.split(&self.theta);
             let mu = self.actor.mlp.forward(p, &z, n);
-            let mut a = vec![0.0; n * 2];
-            for i in 0..n * 2 {
-                a[i] = mu[i] + ls[i % 2].exp() * self.rng.normal();
+            let mut a = vec![0.0; n * k];
+            for i in 0..n * k {
+                a[i] = mu[i] + ls[i % k].exp() * self.rng.normal();
             }
             ro.logp.extend(Actor::log_prob(&mu, ls, &a));
-            for i in 0..n {
-                acts[i] = to_env_action(&[a[2 * i] as f32, a[2 * i + 1] as f32]);
-            }
             ro.act.extend_from_slice(&a);
-            self.venv.step(&acts);
+            self.venv.step(&a)?;
+            let (rewards, terminated, truncated, final_obs) =
+                (self.venv.rewards(), self.venv.terminated(), self.venv.truncated(), self.venv.final_obs());
             for i in 0..n {
-                ro.rew.push(self.venv.rewards[i]);
-                ro.term.push(self.venv.terminated[i]);
-                ro.trunc.push(self.venv.truncated[i]);
-                if self.venv.truncated[i] && !self.venv.terminated[i] {
+                ro.rew.push(rewards[i]);
+                ro.term.push(terminated[i]);
+                ro.trunc.push(truncated[i]);
+                if truncated[i] && !terminated[i] {
                     let mut fz = vec![0.0; d];
-                    self.norm.normalize(&self.venv.final_obs[i * d..(i + 1) * d], &mut fz);
+                    self.norm.normalize(&final_obs[i * d..(i + 1) * d], &mut fz);
                     ro.final_z.push((t * n + i, fz));
                 }
             }
         }
-        self.norm.normalize(&self.venv.obs.clone(), &mut ro.last_z);
+        self.norm.normalize(self.venv.obs(), &mut ro.last_z);
         for e in self.venv.take_finished() {
             ro.returns.push(e.reward);
             ro.costs.push(e.cost);
@@ -602,26 +608,42 @@ fn theta_of_model(m: &PolicyModel, actor: &Actor) -> Result<Vec<f64>> {
 /// episodes, run through rlattack's forward pass of the exported model (what evaluators load).
 /// Eval episodes use seeds apart from the training streams.
 pub fn evaluate(model: &PolicyModel, task: Task, episodes: usize, seed: u64) -> Result<(f64, f64, f64)> {
-    let pol = LoadedPolicy::new(model.clone()).map_err(|e| e.to_string())?;
-    let net = pol.backend(Backend::Fused);
-    let n = episodes.clamp(1, 64);
-    let mut venv = VecEnv::new(task, n, crate::rng::mix_seed(&[seed, 0xe7a1]));
-    let d = venv.obs_dim();
-    let mut x = vec![0.0f32; n * d];
-    let mut done = Vec::new();
-    while done.len() < episodes {
-        venv.obs_f32(&mut x);
-        let dist = net.forward(&x, n).map_err(|e| e.to_string())?;
-        let acts: Vec<[f64; 2]> = (0..n).map(|i| to_env_action(dist.row_primary(i))).collect();
-        venv.step(&acts);
-        done.extend(venv.take_finished());
-    }
-    done.truncate(episodes);
+    let mut venv = VecEnv::new(task, evaluation_envs(episodes), evaluation_seed(seed));
+    let done = evaluate_in(model, &mut venv, episodes)?;
     let r: Vec<f64> = done.iter().map(|e| e.reward).collect();
     let c: Vec<f64> = done.iter().map(|e| e.cost).collect();
     let (rm, rs) = crate::rollout::mean_std(&r);
     let (cm, _) = crate::rollout::mean_std(&c);
     Ok((rm, rs, cm))
+}
+
+/// Environments side by side in an evaluation of `episodes` episodes.
+pub fn evaluation_envs(episodes: usize) -> usize {
+    episodes.clamp(1, 64)
+}
+
+/// The base seed of evaluation episodes: a stream apart from the training ones of `seed`.
+pub fn evaluation_seed(seed: u64) -> u64 {
+    crate::rng::mix_seed(&[seed, 0xe7a1])
+}
+
+/// The first `episodes` episodes to finish when `model` acts deterministically (its mean,
+/// through rlattack's forward pass of the exported model: what evaluators load) in `venv`.
+pub fn evaluate_in(model: &PolicyModel, venv: &mut dyn Mdp, episodes: usize) -> Result<Vec<crate::vec_env::EpisodeStats>> {
+    let pol = LoadedPolicy::new(model.clone()).map_err(|e| e.to_string())?;
+    let net = pol.backend(Backend::Fused);
+    let n = venv.len();
+    let k = venv.act_dim();
+    let mut done = Vec::new();
+    while done.len() < episodes {
+        let x: Vec<f32> = venv.obs().iter().map(|v| *v as f32).collect();
+        let dist = net.forward(&x, n).map_err(|e| e.to_string())?;
+        let acts: Vec<f64> = (0..n).flat_map(|i| dist.row_primary(i)[..k].iter().map(|v| *v as f64)).collect();
+        venv.step(&acts)?;
+        done.extend(venv.take_finished());
+    }
+    done.truncate(episodes);
+    Ok(done)
 }
 
 /// Trains to `cfg.steps`, printing progress; writes `output` at every evaluation and at the end.
