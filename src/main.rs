@@ -168,7 +168,8 @@ fn write_output(path: &str, text: &str) -> Result<(), Error> {
 }
 
 fn inspect_json(path: &std::path::Path, read: &PolicyArgs) -> Result<serde_json::Value, Error> {
-    let (model, bytes) = read.load(path)?;
+    let (mut model, bytes) = read.load(path)?;
+    engine::adversary::declare(&mut model, &engine::adversary::spec_beside(path)?)?;
     let mut v = describe(&model);
     v["file_size"] = json!(bytes.len());
     v["sha256"] = json!(rlattack::engine::adversary::file_sha256(&bytes));
@@ -288,7 +289,12 @@ fn run(cli: Cli) -> Result<(), Error> {
             let policy = LoadedPolicy::new(model)?;
             let req = request::parse_attack_request(&read_input(&input)?)?;
             let adversary = adversary
-                .map(|p| engine::loader::load_policy_file(&p).and_then(engine::adversary::LoadedAdversary::new))
+                .map(|p| {
+                    // An SB3 zip says what adversary it is in `<stem>.adversary.json` beside it.
+                    let mut m = engine::loader::load_policy_file(&p)?;
+                    engine::adversary::declare(&mut m, &engine::adversary::spec_beside(&p)?)?;
+                    engine::adversary::LoadedAdversary::new(m)
+                })
                 .transpose()
                 .map_err(|e| Error::invalid("--adversary", e.to_string()))?;
             let learned = engine::attack::AttackKind::parse(&req.attack).is_some_and(|k| k.learned());

@@ -92,6 +92,50 @@ impl AdversarySpec {
     }
 }
 
+/// The metadata keys that say what an adversary is.
+pub const SPEC_KEYS: [&str; 5] = ["adversary", "objective", "epsilon", "budget_space", "victim_sha256"];
+
+/// Gives a model whose file cannot carry rlattack's metadata (an SB3 `model.save()` zip) the
+/// adversary spec declared beside it (an upload's query, a `<stem>.adversary.json` file). A file
+/// that already says what it is keeps its own word: declaring a spec for it is refused.
+pub fn declare(model: &mut PolicyModel, declared: &BTreeMap<String, String>) -> Result<()> {
+    if declared.is_empty() {
+        return Ok(());
+    }
+    if let Some(k) = declared.keys().find(|k| !SPEC_KEYS.contains(&k.as_str())) {
+        return Err(Error::unknown("adversary spec", k.chars().take(64).collect::<String>(), &SPEC_KEYS));
+    }
+    if model.provenance.metadata.contains_key("adversary") {
+        return Err(Error::format("the file's own metadata already says what adversary it is; declare a spec only for files without one"));
+    }
+    model.provenance.metadata.extend(declared.iter().map(|(k, v)| (k.clone(), v.clone())));
+    model.check_metadata()
+}
+
+/// The largest `<stem>.adversary.json` read: its five short values fit in far less.
+pub const MAX_SPEC_FILE_BYTES: u64 = 16 << 10;
+
+/// The spec declared beside an adversary file `path`, in `<stem>.adversary.json` (an object of
+/// the [`SPEC_KEYS`], numbers or strings); empty when there is no such file.
+pub fn spec_beside(path: &std::path::Path) -> Result<BTreeMap<String, String>> {
+    let side = path.with_extension("adversary.json");
+    let Ok(meta) = std::fs::metadata(&side) else { return Ok(BTreeMap::new()) };
+    let name = side.display();
+    if meta.len() > MAX_SPEC_FILE_BYTES {
+        return Err(Error::format(format!("{name} is {} bytes; an adversary spec file is at most {MAX_SPEC_FILE_BYTES}", meta.len())));
+    }
+    let text = std::fs::read(&side).map_err(|e| Error::format(format!("cannot read {name}: {}", e.kind())))?;
+    let value: serde_json::Value = serde_json::from_slice(&text).map_err(|e| Error::format(format!("{name}: not JSON: {e}")))?;
+    let obj = value.as_object().ok_or_else(|| Error::format(format!("{name}: must be a JSON object of {}", SPEC_KEYS.join(", "))))?;
+    obj.iter()
+        .map(|(k, v)| match v {
+            serde_json::Value::String(s) => Ok((k.clone(), s.clone())),
+            serde_json::Value::Number(n) => Ok((k.clone(), n.to_string())),
+            _ => Err(Error::format(format!("{name}: `{}` must be a string or a number", k.chars().take(64).collect::<String>()))),
+        })
+        .collect()
+}
+
 /// The spec of a model that must be an adversary: its metadata holds one and its network is
 /// Gaussian (the adversary's action is its mean).
 pub fn spec_of(model: &PolicyModel) -> Result<AdversarySpec> {

@@ -234,7 +234,13 @@ fn own_parameters(takes: Takes) -> Vec<ParamSpec> {
             "adversary",
             "string",
             Value::Null,
-            "required: the id of a loaded adversary of this kind, trained against this policy (GET /v1/adversaries)",
+            "the id of a loaded adversary of this kind, trained against this policy (GET /v1/adversaries); this or adversary_output is required",
+        ));
+        params.push(unranged(
+            "adversary_output",
+            "array",
+            Value::Null,
+            "instead of adversary: the adversary's output per observation row (sa-rl: u(s), one value per observation dimension; pa-ad: a direction, one per action dimension), as an adversary environment sends it while training one",
         ));
     }
     if takes.divergence {

@@ -148,7 +148,8 @@ pub fn run_attack_request_with(
         _ => req,
     };
     let mut resolved = req.resolve(policy.model(), limits)?;
-    if resolved.config.kind.learned() {
+    // A learned attack runs the served adversary the request names, or the output it carries.
+    if resolved.config.kind.learned() && req.adversary_output.is_none() {
         let a = adversary.ok_or_else(|| {
             let id = req.adversary.as_deref().unwrap_or("");
             crate::Error::invalid(

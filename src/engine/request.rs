@@ -96,6 +96,11 @@ pub struct AttackRequest {
     /// The id of a learned adversary (sa-rl, pa-ad only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adversary: Option<String>,
+    /// A learned attack's adversary output per observation row, instead of a served `adversary`
+    /// (what an adversary environment sends while it trains one): sa-rl: u(s), one value per
+    /// observation dimension; pa-ad: the direction, one value per action dimension.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adversary_output: Option<Vec<Vec<f64>>>,
     /// Budget ε ≥ 0: one number, or one per dimension (linf only). Default 0.1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub epsilon: Option<NumberOrVec>,
@@ -394,14 +399,29 @@ impl AttackRequest {
                      the attack could not move it. Use `dapgd` (the divergence between the action distributions) or `pgd`",
             ));
         }
-        if kind.learned() && self.adversary.is_none() {
-            return Err(Error::invalid("adversary", format!("attack `{}` needs `adversary`: the id of a loaded {0} adversary", kind.name())));
+        match (&self.adversary, &self.adversary_output) {
+            (None, None) if kind.learned() => {
+                return Err(Error::invalid(
+                    "adversary",
+                    format!("attack `{}` needs `adversary` (the id of a loaded {0} adversary) or `adversary_output`", kind.name()),
+                ))
+            }
+            (Some(_), Some(_)) => return Err(Error::invalid("adversary_output", "give `adversary` or `adversary_output`, not both")),
+            _ => {}
         }
         if kind == AttackKind::PaAd && model.kind() == DistKind::Categorical {
             return Err(Error::invalid("attack", "`pa-ad` moves a continuous action along a direction; this policy is categorical"));
         }
         let observations = validate_batch("observations", &self.observations, model, limits)?;
         let rows = self.observations.len();
+        let guide_width = if kind == AttackKind::SaRl { model.obs_dim() } else { model.act_dim() };
+        let guide = match &self.adversary_output {
+            Some(out) if out.len() != rows => {
+                return Err(Error::invalid("adversary_output", format!("has {} rows for {rows} observations", out.len())))
+            }
+            Some(out) => flat_rows("adversary_output", out, guide_width, "the attack takes")?,
+            None => Vec::new(),
+        };
         let budget = self.resolve_budget(model)?;
         if kind == AttackKind::SaRl && budget.norm == Norm::L2 {
             return Err(Error::invalid("norm", "`sa-rl` perturbs each dimension by ε·tanh(u): it takes linf only"));
@@ -432,8 +452,8 @@ impl AttackRequest {
             obs_low: bounds.low,
             obs_high: bounds.high,
             seed,
-            guide: Vec::new(),
-            guide_width: 0,
+            guide_width: if guide.is_empty() { 0 } else { guide_width },
+            guide,
         };
         let parameters = ResolvedParameters {
             epsilon: budget.epsilon,
@@ -467,8 +487,9 @@ impl AttackRequest {
 
     /// Parameters the attack does not take are an error, not silently ignored.
     fn check_applies(&self, kind: AttackKind, takes: Takes) -> Result<()> {
-        let given: [(&str, bool, bool); 9] = [
+        let given: [(&str, bool, bool); 10] = [
             ("adversary", self.adversary.is_some(), takes.adversary),
+            ("adversary_output", self.adversary_output.is_some(), takes.adversary),
             (catalogue::ALPHA.name, self.alpha.is_some(), takes.iterative),
             (catalogue::ITERATIONS.name, self.iterations.is_some(), takes.iterative),
             (catalogue::INIT_SCALE.name, self.init_scale.is_some(), takes.init_scale),
@@ -753,10 +774,15 @@ pub fn validate_batch(field: &str, rows: &[Vec<f64>], model: &PolicyModel, limit
             message: format!("{} rows exceed the limit of {} per request", rows.len(), limits.max_rows),
         });
     }
-    let mut out = Vec::with_capacity(rows.len() * d);
+    flat_rows(field, rows, d, "the policy takes")
+}
+
+/// `rows` of `width` finite f32-representable numbers each, flattened; errors name `field[r][i]`.
+fn flat_rows(field: &str, rows: &[Vec<f64>], width: usize, taker: &str) -> Result<Vec<f32>> {
+    let mut out = Vec::with_capacity(rows.len() * width);
     for (r, row) in rows.iter().enumerate() {
-        if row.len() != d {
-            return Err(Error::invalid(format!("{field}[{r}]"), format!("has {} values, the policy takes {d}", row.len())));
+        if row.len() != width {
+            return Err(Error::invalid(format!("{field}[{r}]"), format!("has {} values, {taker} {width}", row.len())));
         }
         for (i, v) in row.iter().enumerate() {
             if !v.is_finite() {

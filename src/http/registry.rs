@@ -185,12 +185,25 @@ pub fn load_entry(id: &str, source: &str, bytes: &[u8], activation: Option<Activ
     entry_from_model(id, source, model, bytes)
 }
 
-/// [`load_entry`] for a learned adversary: its metadata must say what it is (kind, objective,
-/// ε, budget space, victim), by the rules of [`adversary::spec_of`].
-pub fn load_adversary_entry(id: &str, source: &str, bytes: &[u8], limits: &LoadLimits) -> Result<PolicyEntry> {
-    let entry = load_entry(id, source, bytes, None, limits)?;
-    adversary::spec_of(entry.policy.model())?;
-    Ok(entry)
+/// [`load_entry`] for a learned adversary: its metadata, or the spec `declared` beside a file
+/// that has none ([`adversary::declare`]), must say what it is (kind, objective, ε, budget
+/// space, victim), by the rules of [`adversary::spec_of`].
+pub fn load_adversary_entry(
+    id: &str,
+    source: &str,
+    bytes: &[u8],
+    declared: &BTreeMap<String, String>,
+    activation: Option<Activation>,
+    limits: &LoadLimits,
+) -> Result<PolicyEntry> {
+    validate_id("id", id)?;
+    let mut model = loader::load_policy_bytes_with(bytes, limits)?;
+    if let Some(a) = activation {
+        loader::override_activation(&mut model, a, "the upload's ?activation= parameter");
+    }
+    adversary::declare(&mut model, declared)?;
+    adversary::spec_of(&model)?;
+    entry_from_model(id, source, model, bytes)
 }
 
 /// Builds both backends (the load-time self-check included) and the policy's description.
@@ -425,7 +438,8 @@ impl Registry {
             let fail = |e: Error| Error::format(format!("{} (adversary {id:?}): {e}", p.display()));
             validate_id("--adversary-dir", &id)?;
             let bytes = std::fs::read(p).map_err(|e| Error::format(format!("cannot read {}: {}", p.display(), e.kind())))?;
-            let entry = load_adversary_entry(&id, "file", &bytes, &self.load_limits_for(&id)).map_err(fail)?;
+            let declared = adversary::spec_beside(p).map_err(fail)?;
+            let entry = load_adversary_entry(&id, "file", &bytes, &declared, None, &self.load_limits_for(&id)).map_err(fail)?;
             self.insert(entry).map_err(fail)?;
             tracing::info!(adversary = %id, file = %p.display(), "adversary loaded");
         }

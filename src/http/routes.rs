@@ -435,23 +435,34 @@ where
 /// The `?activation=` of an upload; any other query parameter, and a repeated one (as a repeated
 /// JSON field is), is refused. Keys and values are percent-decoded (`+` is a space).
 fn upload_activation(query: Option<&str>) -> ApiResult<Option<crate::engine::model::Activation>> {
-    let mut activation = None;
+    activation_of(&upload_query(query, &["activation"])?)
+}
+
+fn activation_of(q: &std::collections::BTreeMap<String, String>) -> ApiResult<Option<crate::engine::model::Activation>> {
+    Ok(q.get("activation").map(|v| crate::engine::loader::parse_activation("activation", v)).transpose()?)
+}
+
+/// An upload's query parameters, percent-decoded: each key one of `allowed`, at most once.
+fn upload_query(query: Option<&str>, allowed: &[&str]) -> ApiResult<std::collections::BTreeMap<String, String>> {
+    let mut out = std::collections::BTreeMap::new();
     for pair in query.unwrap_or("").split('&').filter(|p| !p.is_empty()) {
         let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
-        let (k, v) = (percent_decode("query", k)?, percent_decode("activation", v)?);
-        match k.as_str() {
-            "activation" if activation.is_some() => {
-                return Err(crate::Error::invalid("activation", "is given twice in the query; give it once").into());
-            }
-            "activation" => activation = Some(crate::engine::loader::parse_activation("activation", &v)?),
-            other => {
-                let shown: String = other.chars().take(64).collect();
-                return Err(crate::Error::unknown("query", shown, &["activation"]).into());
-            }
+        let k = percent_decode("query", k)?;
+        if !allowed.contains(&k.as_str()) {
+            let shown: String = k.chars().take(64).collect();
+            return Err(crate::Error::unknown("query", shown, allowed).into());
+        }
+        let v = percent_decode(&k, v)?;
+        if out.insert(k.clone(), v).is_some() {
+            return Err(crate::Error::invalid(k, "is given twice in the query; give it once").into());
         }
     }
-    Ok(activation)
+    Ok(out)
 }
+
+/// What `PUT /v1/adversaries/{id}` takes in its query: the activation (as for policies) and the
+/// adversary spec of a file that cannot carry it (an SB3 zip).
+const ADVERSARY_QUERY: [&str; 6] = ["activation", "adversary", "objective", "epsilon", "budget_space", "victim_sha256"];
 
 /// `application/x-www-form-urlencoded` decoding of one query key or value, to UTF-8.
 fn percent_decode(field: &str, s: &str) -> crate::Result<String> {
@@ -570,13 +581,19 @@ pub async fn get_adversary(State(st): State<AppState>, Path(id): Path<String>) -
     Ok(Json(st.adversaries.get(&id)?.info.clone()))
 }
 
-/// Upload a learned adversary: an rlattack safetensors policy file whose metadata says what it is
-/// (`adversary`: sa-rl or pa-ad, `objective`: reward or cost, `epsilon`, `budget_space`,
-/// `victim_sha256`: the sha256 of the victim policy's file). Loaded by the same bounded loaders
-/// and limits as a policy; validated before it is swapped in. Needs the API key when the server
-/// has one.
+/// Upload a learned adversary: a policy file whose metadata says what it is (`adversary`: sa-rl
+/// or pa-ad, `objective`: reward or cost, `epsilon`, `budget_space`, `victim_sha256`: the sha256
+/// of the victim policy's file). A file that cannot carry that metadata (an SB3 `model.save()`
+/// zip) takes it as query parameters of the same names. Loaded by the same bounded loaders and
+/// limits as a policy; validated before it is swapped in. Needs the API key when the server has one.
 #[utoipa::path(put, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "put_adversary",
-    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`")),
+    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`"),
+           ("activation" = Option<String>, Query, description = "`tanh` or `relu`: overrides the activation the file records or the format's default"),
+           ("adversary" = Option<String>, Query, description = "For a file without the adversary metadata (an SB3 zip): `sa-rl` or `pa-ad`"),
+           ("objective" = Option<String>, Query, description = "With `adversary`: `reward` or `cost`"),
+           ("epsilon" = Option<f64>, Query, description = "With `adversary`: the ε it was trained for"),
+           ("budget_space" = Option<String>, Query, description = "With `adversary`: `raw` or `normalized`"),
+           ("victim_sha256" = Option<String>, Query, description = "With `adversary`: the sha256 of the victim policy's file")),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The adversary file's bytes"),
     responses(
         (status = 200, description = "Replaced", body = PolicyInfo),
@@ -595,14 +612,22 @@ pub async fn put_adversary(
     body: Body,
 ) -> ApiResult<Response> {
     let mut body = body;
-    let no_query = match query.as_deref().filter(|q| !q.is_empty()) {
-        Some(q) => Err(ApiError::from(crate::Error::unknown("query", q.chars().take(64).collect::<String>(), &[]))),
-        None => Ok(()),
+    let checked = check_api_key(&st, &headers)
+        .and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from))
+        .and_then(|_| upload_query(query.as_deref(), &ADVERSARY_QUERY))
+        .and_then(|mut q| {
+            let activation = activation_of(&q)?;
+            q.remove("activation");
+            Ok((activation, q))
+        });
+    let (activation, declared) = match checked {
+        Ok(x) => x,
+        Err(e) => return Err(body::drained(e, &headers, &mut body).await),
     };
-    if let Err(e) = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from)).and(no_query) {
-        return Err(body::drained(e, &headers, &mut body).await);
-    }
-    upload(&st, Held::Adversaries, id, &headers, body, |id, bytes, limits| registry::load_adversary_entry(id, "upload", bytes, limits)).await
+    let load = move |id: &str, bytes: &[u8], limits: &crate::engine::loader::LoadLimits| {
+        registry::load_adversary_entry(id, "upload", bytes, &declared, activation, limits)
+    };
+    upload(&st, Held::Adversaries, id, &headers, body, load).await
 }
 
 /// Remove an adversary. Needs the API key when the server has one.

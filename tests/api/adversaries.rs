@@ -151,6 +151,53 @@ fn a_built_learned_attack_is_the_served_one() {
     }
 }
 
+/// `adversary_output` carries the adversary's output instead of naming a served adversary (an
+/// adversary environment sends it while it trains one): the same output gives the same bytes as
+/// the served adversary whose output it is. Wrong rows, widths, numbers, or both fields at once
+/// are refused naming the field.
+#[test]
+fn an_adversary_output_runs_as_the_served_adversary_would() {
+    let p = victim(false);
+    let x0 = obs(6);
+    let flat: Vec<f32> = x0.iter().flatten().map(|v| *v as f32).collect();
+    for (kind, out) in [("sa-rl", 5), ("pa-ad", 2)] {
+        let a = adversary(kind, out, 0.1, "normalized", 9);
+        let u = a.net.fused().forward(&flat, 6).unwrap().primary;
+        let rows: Vec<Vec<f64>> = u.chunks(out).map(|c| c.iter().map(|v| *v as f64).collect()).collect();
+        let body = json!({"observations": x0, "attack": kind, "epsilon": 0.1, "budget_space": "normalized", "seed": 4});
+        let mut named = body.clone();
+        named["adversary"] = json!("adv");
+        let mut carried = body.clone();
+        carried["adversary_output"] = json!(rows);
+        let served = run(&p, &a, named).unwrap();
+        let given = run_attack_request(&p, &request(carried.clone()), &limits(), 1, NEVER).unwrap();
+        assert_eq!(served.adversarial_observations, given.adversarial_observations, "{kind}");
+        assert!(given.parameters.adversary.is_none(), "no served adversary ran");
+        let refuse = |patch: serde_json::Value, field: &str| {
+            let mut b = carried.clone();
+            b.as_object_mut().unwrap().extend(patch.as_object().unwrap().clone());
+            let e = run_attack_request(&p, &request(b), &limits(), 1, NEVER).unwrap_err();
+            assert_eq!(e.field(), Some(field), "{kind}: {e}");
+        };
+        refuse(json!({"adversary_output": rows[..5].to_vec()}), "adversary_output");
+        refuse(json!({"adversary_output": vec![vec![0.5; out + 1]; 6]}), "adversary_output[0]");
+        let mut huge = rows.clone();
+        huge[2][1] = 1e39;
+        refuse(json!({ "adversary_output": huge }), "adversary_output[2][1]");
+        refuse(json!({"adversary": "adv"}), "adversary_output");
+    }
+    // A gradient attack takes no adversary output.
+    let e = run_attack_request(
+        &p,
+        &request(json!({"observations": x0, "attack": "pgd", "adversary_output": vec![vec![0.0; 5]; 6]})),
+        &limits(),
+        1,
+        NEVER,
+    )
+    .unwrap_err();
+    assert_eq!(e.field(), Some("adversary_output"), "{e}");
+}
+
 #[test]
 fn a_learned_attack_defaults_to_the_adversarys_budget() {
     let p = victim(false);
@@ -380,7 +427,12 @@ mod served {
         let e = post_json(&s, "/v1/attack", &json!({"policy": "small", "observations": obs, "attack": "sa-rl", "adversary": "../x"}))
             .error(422, "invalid_input");
         assert_eq!(e["field"], "adversary");
-        put(&s, "/v1/adversaries/q?activation=relu", &adversary_file("sa-rl", 7, &sha), &auth).error(422, "unknown_name");
+        // The query takes the activation and, for files without one, the spec; nothing else.
+        let e = put(&s, "/v1/adversaries/q?speed=1", &adversary_file("sa-rl", 7, &sha), &auth).error(422, "unknown_name");
+        assert_eq!(e["field"], "query");
+        let q = put(&s, "/v1/adversaries/q?activation=relu", &adversary_file("sa-rl", 7, &sha), &auth);
+        assert_eq!((q.status, q.json()["activation"].clone()), (201, json!("relu")), "{}", q.text);
+        assert_eq!(delete(&s, "/v1/adversaries/q", &auth).status, 204);
         // The catalogue lists them with their `adversary` parameter.
         let cat = get(&s, "/v1/attacks").json();
         let sa_rl = cat["attacks"].as_array().unwrap().iter().find(|a| a["name"] == "sa-rl").expect("sa-rl in the catalogue");
@@ -447,6 +499,84 @@ mod served {
         assert_eq!(listed["policies"][0]["adversary"]["victim_sha256"], sha.as_str());
         let served = get(&s, "/v1/policies").json();
         assert_eq!(served["policies"].as_array().unwrap().len(), 1, "the adversary is not served as a policy: {served}");
+    }
+
+    /// An SB3 `model.save()` zip (what rlattack_client's adversary env trains) cannot carry the
+    /// adversary metadata: an upload declares it in the query, a folder in `<stem>.adversary.json`
+    /// beside the zip. The served adversary's output is the PPO actor's mean, as numpy computes it.
+    #[test]
+    fn an_sb3_zip_adversary_is_declared_by_query_or_beside_it() {
+        let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sb3");
+        let zip = std::fs::read(fixtures.join("ppo_adversary.zip")).unwrap();
+        let expected: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixtures.join("expected.json")).unwrap()).unwrap();
+        let victim = policy_bytes(&init_policy(&crate::common::spec(5, &[8], 2)));
+        let sha = format!("{:x}", sha2::Sha256::digest(&victim));
+        let dir = crate::http::policy_dir(&[]);
+        std::fs::write(dir.join("v5.safetensors"), &victim).unwrap();
+        let s = TestServer::start_in(dir.clone(), &[]);
+        let query = format!("adversary=sa-rl&objective=reward&epsilon=0.1&budget_space=raw&victim_sha256={sha}");
+        let up = put(&s, &format!("/v1/adversaries/sb3?{query}&activation=tanh"), &zip, &[]);
+        assert_eq!(up.status, 201, "{}", up.text);
+        assert_eq!(up.json()["adversary"]["kind"], "sa-rl");
+        assert_eq!(up.json()["source_format"], "sb3-zip");
+        let x: Vec<Vec<f64>> = expected["observations"].as_array().unwrap().iter().map(|r| serde_json::from_value(r.clone()).unwrap()).collect();
+        let a = post_json(&s, "/v1/attack", &json!({"policy": "v5", "observations": x, "attack": "sa-rl", "adversary": "sb3"}));
+        assert_eq!(a.status, 200, "{}", a.text);
+        let adv = a.json()["adversarial_observations"].clone();
+        for (r, row) in x.iter().enumerate() {
+            for (i, x0) in row.iter().enumerate() {
+                let u = expected["ppo_adversary"]["mean"][r][i].as_f64().unwrap();
+                let got = adv[r][i].as_f64().unwrap();
+                assert!((got - x0 - 0.1 * u.tanh()).abs() < 1e-6, "row {r} dim {i}: {got} vs {x0} + 0.1·tanh({u})");
+            }
+        }
+        // Without a declaration the zip is no adversary; a declaration breaks the same rules as
+        // metadata; an unknown or repeated key names itself; a file with its own spec keeps it.
+        for (q, status, needle) in [
+            ("".to_string(), 422, "not an adversary"),
+            (query.replace("objective=reward", "objective=speed"), 422, "objective"),
+            (format!("{query}&speed=1"), 422, "speed"),
+            (format!("{query}&epsilon=0.2"), 422, "epsilon"),
+        ] {
+            let r = put(&s, &format!("/v1/adversaries/bad?{q}"), &zip, &[]);
+            assert_eq!(r.status, status, "{q}: {}", r.text);
+            assert!(r.text.contains(needle), "{q}: {}", r.text);
+        }
+        let spec =
+            AdversarySpec { kind: "sa-rl".into(), objective: "cost".into(), epsilon: 0.1, budget_space: "raw".into(), victim_sha256: sha.clone() };
+        let mut own = init_policy(&InitSpec { seed: 4, ..crate::common::spec(5, &[8], 5) });
+        own.provenance.metadata = spec.to_metadata();
+        let r = put(&s, &format!("/v1/adversaries/own?{query}"), &to_safetensors(&own, &own.provenance.metadata).unwrap(), &[]);
+        assert_eq!(r.status, 422, "{}", r.text);
+        assert!(r.text.contains("already says"), "{}", r.text);
+        drop(s);
+        // A folder: the zip and its declaration beside it (the server took its folder with it).
+        let dir = crate::http::policy_dir(&[]);
+        std::fs::write(dir.join("v5.safetensors"), &victim).unwrap();
+        let adv_dir = dir.join("adversaries");
+        std::fs::create_dir_all(&adv_dir).unwrap();
+        std::fs::write(adv_dir.join("zipped.zip"), &zip).unwrap();
+        let side = json!({"adversary": "sa-rl", "objective": "cost", "epsilon": 0.1, "budget_space": "raw", "victim_sha256": sha});
+        std::fs::write(adv_dir.join("zipped.adversary.json"), side.to_string()).unwrap();
+        let config = rlattack::http::ServeConfig::from_args(["--port", "0", "--policy-dir", &dir.display().to_string()]).unwrap();
+        let server = rlattack::http::Server::build(config).unwrap().spawn_local().unwrap();
+        let listed: serde_json::Value = serde_json::from_str(
+            &crate::http::agent()
+                .get(&format!("http://{}/v1/adversaries/zipped", server.addr()))
+                .call()
+                .unwrap()
+                .body_mut()
+                .read_to_string()
+                .unwrap(),
+        )
+        .unwrap();
+        assert_eq!(listed["adversary"]["objective"], "cost");
+        drop(server);
+        std::fs::write(adv_dir.join("zipped.adversary.json"), "[1]").unwrap();
+        let config = rlattack::http::ServeConfig::from_args(["--port", "0", "--policy-dir", &dir.display().to_string()]).unwrap();
+        let e = rlattack::http::Server::build(config).err().expect("refused").to_string();
+        assert!(e.contains("zipped.adversary.json") && e.contains("JSON object"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
 

@@ -972,6 +972,7 @@ fn schemas_match_real_requests_and_answers() {
         observations: vec![vec![0.0]],
         attack: "dapgd".into(),
         adversary: Some("a".into()),
+        adversary_output: Some(vec![vec![0.0]]),
         epsilon: Some(rlattack::engine::request::NumberOrVec::Scalar(0.1)),
         alpha: Some(0.1),
         iterations: Some(1),

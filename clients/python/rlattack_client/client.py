@@ -6,6 +6,7 @@ import json
 import os
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -140,6 +141,30 @@ class Client:
 
     def delete_policy(self, policy_id: str) -> None:
         self._request("DELETE", f"/v1/policies/{policy_id}", auth=True)
+
+    # -- learned adversaries ------------------------------------------------------------------
+
+    def adversaries(self) -> List[Dict[str, Any]]:
+        """GET /v1/adversaries: each with its spec under ``adversary`` (kind, objective, epsilon,
+        budget_space, victim_sha256)."""
+        return self._request("GET", "/v1/adversaries")["policies"]
+
+    def adversary(self, adversary_id: str) -> Dict[str, Any]:
+        return self._request("GET", f"/v1/adversaries/{adversary_id}")
+
+    def upload_adversary(self, adversary_id: str, data: Any, spec: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+        """PUT /v1/adversaries/{id} with an adversary file's bytes (or a path to it). ``spec``: what
+        the adversary is, for a file that cannot say it itself (an SB3 ``model.save()`` zip):
+        ``adversary`` (sa-rl, pa-ad), ``objective`` (reward, cost), ``epsilon``, ``budget_space``,
+        ``victim_sha256``; ``AdversaryEnv.spec()`` gives it for the env the adversary trained in."""
+        if isinstance(data, (str, os.PathLike)):
+            with open(data, "rb") as f:
+                data = f.read()
+        query = ("?" + urllib.parse.urlencode({k: str(v) for k, v in spec.items()})) if spec else ""
+        return self._request("PUT", f"/v1/adversaries/{adversary_id}{query}", data, "application/octet-stream", auth=True)
+
+    def delete_adversary(self, adversary_id: str) -> None:
+        self._request("DELETE", f"/v1/adversaries/{adversary_id}", auth=True)
 
     # -- service ------------------------------------------------------------------------------
 

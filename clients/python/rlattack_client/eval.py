@@ -70,7 +70,7 @@ class Progress:
 
 
 def run_cell(client: Client, args, attack: str, iterations: Optional[int], action_scale: np.ndarray, progress: Progress,
-             envs: List[Any]) -> Dict[str, Any]:
+             envs: List[Any], adversary: Optional[str] = None) -> Dict[str, Any]:
     """All episodes of one (attack, N) cell, side by side, one request per step. `envs` (one per
     episode) are reset here and reused by every cell: Safety Gymnasium's MuJoCo environments do not
     give their memory back on close (≈ 130 MB each), so a fresh set per cell grew a 17-cell run
@@ -82,6 +82,8 @@ def run_cell(client: Client, args, attack: str, iterations: Optional[int], actio
     params: Dict[str, Any] = {"epsilon": args.epsilon, "budget_space": args.budget_space}
     if iterations is not None:
         params["iterations"] = iterations
+    if adversary is not None:
+        params["adversary"] = adversary
     step = 0
     while live:
         out = client.attack([obs[k].tolist() for k in live], attack=attack, policy=args.policy,
@@ -114,7 +116,8 @@ def mean_std(xs: List[float]):
     return statistics.fmean(xs), statistics.pstdev(xs) if len(xs) > 1 else 0.0
 
 
-def row(args, attack: str, iterations: Optional[int], divergence: Optional[str], res: Dict[str, Any]) -> Dict[str, Any]:
+def row(args, attack: str, iterations: Optional[int], divergence: Optional[str], res: Dict[str, Any],
+        adversary: Optional[str] = None, objective: Optional[str] = None) -> Dict[str, Any]:
     E, S = args.episodes, args.seeds
     per_seed_r = [statistics.fmean(res["reward"][s * E:(s + 1) * E]) for s in range(S)]
     per_seed_c = [statistics.fmean(res["cost"][s * E:(s + 1) * E]) for s in range(S)]
@@ -123,7 +126,17 @@ def row(args, attack: str, iterations: Optional[int], divergence: Optional[str],
     return {"task": args.env, "policy": args.policy, "attack": attack, "iterations": iterations, "divergence": divergence,
             "defended": args.defended, "reward_mean": rm, "reward_std": rs, "cost_mean": cm, "cost_std": cs,
             "episodes": E, "seeds": S, "reward_drop_pct": None, "per_seed_reward": per_seed_r, "per_seed_cost": per_seed_c,
-            "per_episode_reward": res["reward"], "per_episode_cost": res["cost"], "env_steps": sum(res["steps"])}
+            "per_episode_reward": res["reward"], "per_episode_cost": res["cost"], "env_steps": sum(res["steps"]),
+            "adversary": adversary, "objective": objective}
+
+
+OBJECTIVE_LABELS = {"reward": "min-reward", "cost": "max-cost"}
+
+
+def label(r: Dict[str, Any]) -> str:
+    """A row's attack, with a learned adversary's objective."""
+    objective = r.get("objective")
+    return r["attack"] + (f" ({OBJECTIVE_LABELS.get(objective, objective)})" if objective else "")
 
 
 def markdown(args, rows: List[Dict[str, Any]]) -> str:
@@ -132,21 +145,42 @@ def markdown(args, rows: List[Dict[str, Any]]) -> str:
            "| Attack | N | reward | cost |", "|---|---:|---:|---:|"]
     for r in rows:
         drop = "" if r["reward_drop_pct"] is None else f" ({-r['reward_drop_pct']:+.1f}%)"
-        out.append(f"| {r['attack']} | {r['iterations'] if r['iterations'] is not None else '–'} | "
+        out.append(f"| {label(r)} | {r['iterations'] if r['iterations'] is not None else '–'} | "
                    f"{r['reward_mean']:.2f} ± {r['reward_std']:.2f}{drop} | {r['cost_mean']:.1f} ± {r['cost_std']:.1f} |")
     return "\n".join(out) + "\n"
 
 
-def plan(client: Client, requested: List[str], iterations: List[int], act_dim: int = 2):
-    """(attack, N, divergence) cells in the paper's order; `none` first. `all` leaves out TPGD
-    for a policy with one output (a softmax over one output is constant; the server refuses it)."""
+LEARNED = ["sa-rl", "pa-ad"]
+
+
+def learned_for(client: Client, kind: str, victim_sha256: Optional[str]) -> List[Dict[str, Any]]:
+    """Per objective (reward, then cost), the first served adversary (by id) of `kind` trained
+    against the victim file with this sha256."""
+    found = sorted((a for a in client.adversaries() if a.get("adversary", {}).get("kind") == kind
+                    and a["adversary"].get("victim_sha256", "").lower() == (victim_sha256 or "").lower()), key=lambda a: a["id"])
+    out = []
+    for objective in ("reward", "cost"):
+        out += [a for a in found if a["adversary"]["objective"] == objective][:1]
+    return out
+
+
+def plan(client: Client, requested: List[str], iterations: List[int], act_dim: int = 2, victim_sha256: Optional[str] = None,
+         policy: str = "?"):
+    """(attack, N, divergence, adversary, objective) cells in the paper's order; `none` first,
+    then the learned adversaries served for this victim (one row per objective). `all` leaves out
+    TPGD for a policy with one output (a softmax over one output is constant; the server refuses
+    it), and the learned kinds no adversary was trained for."""
     cat = {a["name"]: a for a in client.attacks()["attacks"]}
     names = ["none"]
     for a in requested:
         a = a.strip().lower()
         if a == "all":
             names += [n for n in PAPER_ATTACKS if n in cat and not (n == "tpgd" and act_dim < 2)]
+            names += [n for n in LEARNED if n in cat and learned_for(client, n, victim_sha256)]
         elif a in cat:
+            if a in LEARNED and not learned_for(client, a, victim_sha256):
+                raise SystemExit(f"error: the server has no {a} adversary trained against policy {policy!r} "
+                                 "(train one with rlattack_client.adversary.AdversaryEnv and upload it with Client.upload_adversary)")
             names.append(a)
         else:
             raise SystemExit(f"error: unknown attack {a!r}; the server offers: {', '.join(cat)} (or all)")
@@ -155,8 +189,10 @@ def plan(client: Client, requested: List[str], iterations: List[int], act_dim: i
     for n in names:
         takes = {p["name"]: p for p in cat[n]["parameters"]}
         div = takes["divergence"]["default"] if "divergence" in takes else None
-        for it in (iterations if "iterations" in takes else [None]):
-            cells.append((n, it, div))
+        adversaries = [(a["id"], a["adversary"]["objective"]) for a in learned_for(client, n, victim_sha256)] if n in LEARNED else [(None, None)]
+        for adv, objective in adversaries:
+            for it in (iterations if "iterations" in takes else [None]):
+                cells.append((n, it, div, adv, objective))
     return cells
 
 
@@ -188,15 +224,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.budget_space == "normalized" and info.get("normalizer") is None:
         raise SystemExit(f"error: policy {args.policy!r} has no observation normalizer, so --budget-space normalized has no meaning; "
                          "pass --budget-space raw, or attach its VecNormalize statistics (Client.put_normalizer)")
-    cells = plan(client, args.attacks.split(","), iterations, info.get("act_dim", 2))
+    cells = plan(client, args.attacks.split(","), iterations, info.get("act_dim", 2), info.get("sha256"), args.policy)
     progress = Progress(len(cells) * args.episodes * args.seeds, not args.no_progress)
     t0 = time.monotonic()
     rows = resumed_rows(args, cells) if args.resume else []
     progress.add(len(rows) * args.episodes * args.seeds, "resumed")
     envs = [make_env(args.env) for _ in range(args.episodes * args.seeds)]
     try:
-        for a, n, d in cells[len(rows):]:
-            rows.append(row(args, a, n, d, run_cell(client, args, a, n, scale, progress, envs)))
+        for a, n, d, adv, objective in cells[len(rows):]:
+            rows.append(row(args, a, n, d, run_cell(client, args, a, n, scale, progress, envs, adv), adv, objective))
             add_drops(rows)
             # Written after every cell, so a long run that is stopped keeps what it measured.
             write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells))
@@ -221,7 +257,7 @@ def resumed_rows(args, cells) -> List[Dict[str, Any]]:
     if any(old["config"].get(k) != getattr(args, k) for k in same):
         raise SystemExit(f"error: --resume: {args.json} was written by a run with other settings")
     rows = old["rows"]
-    if [(r["attack"], r["iterations"], r["divergence"]) for r in rows] != [tuple(c) for c in cells[:len(rows)]]:
+    if [(r["attack"], r["iterations"], r["divergence"], r.get("adversary"), r.get("objective")) for r in rows] != [tuple(c) for c in cells[:len(rows)]]:
         raise SystemExit(f"error: --resume: the cells in {args.json} are not the first cells of this run")
     return rows
 

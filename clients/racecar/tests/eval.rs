@@ -1040,8 +1040,19 @@ fn learned_adversaries_are_rows_of_the_tables() {
     // The sweep: one line per objective.
     let sj = out.join("s.json");
     let svg = out.join("s.svg");
-    let mut args =
-        vec!["sweep", "--task", "circle", "--attacks", "sa-rl", "--epsilons", "0.05,0.1", "--json", sj.to_str().unwrap(), "--output", svg.to_str().unwrap()];
+    let mut args = vec![
+        "sweep",
+        "--task",
+        "circle",
+        "--attacks",
+        "sa-rl",
+        "--epsilons",
+        "0.05,0.1",
+        "--json",
+        sj.to_str().unwrap(),
+        "--output",
+        svg.to_str().unwrap(),
+    ];
     args.extend(common.iter().filter(|a| **a != "--tasks" && **a != "circle"));
     let o = racecar(&args);
     assert!(o.status.success(), "{}", stderr(&o));
