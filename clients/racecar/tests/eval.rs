@@ -1031,6 +1031,12 @@ fn learned_adversaries_are_rows_of_the_tables() {
         let min = rows.iter().filter(|r| r["attack"] != "none").map(|r| r["per_episode_reward"][k].as_f64().unwrap()).fold(f64::INFINITY, f64::min);
         assert_eq!(w.as_f64().unwrap(), min);
     }
+    // The Max-Cost view: the row with the highest mean cost, paired against the runner-up.
+    let on_cost = &rep["strongest_on_cost"][0];
+    let max_cost = rows.iter().filter(|r| r["attack"] != "none").map(|r| r["cost_mean"].as_f64().unwrap()).fold(f64::NEG_INFINITY, f64::max);
+    assert_eq!(on_cost["cost_mean"].as_f64().unwrap(), max_cost);
+    assert!(on_cost["lead"]["p_value"].is_f64() && on_cost["runner_up"]["attack"].is_string(), "{on_cost}");
+    assert!(md.contains("**Strongest attack on cost per task**"), "{md}");
     // pa-ad asked for by name, with no adversary for the policy: refused, saying how to get one.
     let mut args = vec!["eval", "--attacks", "pa-ad"];
     args.extend_from_slice(&common);

@@ -80,6 +80,21 @@ pub struct Strongest {
     pub lead_significant: bool,
 }
 
+/// The attack with the highest mean cost of a task (the Max-Cost view of safe RL: Liu et al.,
+/// ICLR 2023), and its paired lead over the runner-up.
+#[derive(Clone, Debug, Serialize)]
+pub struct StrongestOnCost {
+    pub task: String,
+    pub row: RowKey,
+    pub cost_mean: f64,
+    pub cost_over_limit: f64,
+    /// The row with the next-highest mean cost.
+    pub runner_up: Option<RowKey>,
+    /// Strongest minus runner-up cost, paired by episode: a positive mean is the lead.
+    pub lead: Option<Paired>,
+    pub lead_significant: bool,
+}
+
 /// Which row.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RowKey {
@@ -136,6 +151,8 @@ pub struct Report {
     pub strongest: Vec<Strongest>,
     /// Per task, the per-episode strongest-of row.
     pub worst_case: Vec<WorstCase>,
+    /// Per task, the attack that raises the cost most.
+    pub strongest_on_cost: Vec<StrongestOnCost>,
     /// How the CIs and tests were computed.
     pub stats_method: String,
     pub config: ConfigEcho,
@@ -250,6 +267,28 @@ fn strongest_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<Stron
     })
 }
 
+/// The attack with the highest mean cost of a task, and its paired lead over the runner-up.
+fn strongest_on_cost_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<StrongestOnCost> {
+    let mut attacked: Vec<&Row> = rows.iter().filter(|r| r.task == task && r.attack != "none").collect();
+    attacked.sort_by(|a, b| b.cost_mean.total_cmp(&a.cost_mean));
+    let best = *attacked.first()?;
+    let second = attacked.get(1).copied();
+    let lead = second.map(|s| {
+        let st = row_strata(cfg, best.per_episode_cost.len());
+        let label = format!("{}/cost-lead/{}", key_label(task, &row_key(best)), key_label(task, &row_key(s)));
+        stats::paired(&best.per_episode_cost, &s.per_episode_cost, &st, stats::stat_seed(cfg.seed, &label))
+    });
+    Some(StrongestOnCost {
+        task: task.to_string(),
+        row: row_key(best),
+        cost_mean: best.cost_mean,
+        cost_over_limit: best.cost_over_limit,
+        runner_up: second.map(row_key),
+        lead_significant: lead.is_some_and(|l| l.significant && l.mean_diff > 0.0),
+        lead,
+    })
+}
+
 /// The per-episode minimum over every attack of a task.
 fn worst_case_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<WorstCase> {
     let clean = rows.iter().find(|r| r.task == task && r.attack == "none")?;
@@ -322,11 +361,13 @@ pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], servers: Vec<ServerCoun
     let rows = rows(cfg, outcomes);
     let strongest = cfg.tasks.iter().filter_map(|t| strongest_of_task(cfg, &rows, t.name())).collect();
     let worst_case = cfg.tasks.iter().filter_map(|t| worst_case_of_task(cfg, &rows, t.name())).collect();
+    let strongest_on_cost = cfg.tasks.iter().filter_map(|t| strongest_on_cost_of_task(cfg, &rows, t.name())).collect();
     let env_steps: u64 = rows.iter().map(|r| r.env_steps).sum();
     Report {
         rows,
         strongest,
         worst_case,
+        strongest_on_cost,
         stats_method: stats::METHOD.to_string(),
         config: ConfigEcho::of(cfg),
         servers,
@@ -507,6 +548,31 @@ pub fn markdown(rep: &Report) -> String {
     for w in &rep.worst_case {
         let by: Vec<String> = w.achieved_by.iter().map(|(a, n)| format!("{a} ×{n}")).collect();
         s.push_str(&format!("- {} strongest-of achieved by: {}\n", w.task, by.join(", ")));
+    }
+    if !rep.strongest_on_cost.is_empty() {
+        s.push_str("\n**Strongest attack on cost per task** (highest mean cost; its lead over the runner-up, paired by episode):\n");
+    }
+    let name_of = |k: &RowKey| rep.rows.iter().find(|r| row_key(r) == *k).map(row_name).unwrap_or_else(|| k.attack.clone());
+    for st in &rep.strongest_on_cost {
+        s.push_str(&format!(
+            "- {}: {} ({:.1}, {:.0}% of episodes over the limit)",
+            st.task,
+            name_of(&st.row),
+            st.cost_mean,
+            100.0 * st.cost_over_limit
+        ));
+        if let (Some(ru), Some(l)) = (&st.runner_up, &st.lead) {
+            s.push_str(&format!(
+                "; vs {}: {:+.1} [{:+.1}, {:+.1}], p = {:.3}: {}",
+                name_of(ru),
+                l.mean_diff,
+                l.ci_low,
+                l.ci_high,
+                l.p_value,
+                if st.lead_significant { "significant at 5%" } else { "not significant at 5%" }
+            ));
+        }
+        s.push('\n');
     }
     s.push_str(&format!("\n{}.\n", rep.stats_method));
     s.push_str(&format!(
