@@ -144,9 +144,10 @@ pub fn spec_of(model: &PolicyModel) -> Result<AdversarySpec> {
     if model.kind() != super::model::DistKind::Gaussian {
         return Err(Error::format("an adversary's network must be Gaussian (its action is the mean)"));
     }
-    // Its action is the raw mean; a squash or bounds would make the trained action another one.
-    if model.squash() || model.action_bounds().is_some() {
-        return Err(Error::format("an adversary's action is its network's raw mean: a squash or action bounds are not supported"));
+    // Its action is the mean, clipped into its action bounds when it has them (as SB3's predict
+    // clips a Box action); a squash would make the trained action another one.
+    if model.squash() {
+        return Err(Error::format("an adversary's action is its network's mean (clipped to its bounds): a squash is not supported"));
     }
     Ok(spec)
 }
@@ -211,11 +212,20 @@ impl AdversaryRef<'_> {
         Ok(())
     }
 
-    /// The adversary's deterministic action for each row (`rows × outputs`), checked finite.
+    /// The adversary's deterministic action for each row (`rows × outputs`), checked finite: its
+    /// mean, clipped into its action bounds when it has them (what it was given in training, by an
+    /// SB3 PPO whose Box action space clips its samples).
     pub fn guide(&self, obs: &[f32], rows: usize, cancel: &(dyn Fn() -> bool + Sync)) -> Result<Vec<f32>> {
         use super::model::DifferentiablePolicy;
         let out = self.net.fused().forward_blocks(obs, rows, cancel)?;
         out.check_representable("observations", "from the adversary at this observation")?;
-        Ok(out.primary)
+        let mut action = out.primary;
+        if let Some((low, high)) = self.net.model().action_bounds() {
+            let width = low.len();
+            for (i, a) in action.iter_mut().enumerate() {
+                *a = a.clamp(low[i % width], high[i % width]);
+            }
+        }
+        Ok(action)
     }
 }

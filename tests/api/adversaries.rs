@@ -151,6 +151,42 @@ fn a_built_learned_attack_is_the_served_one() {
     }
 }
 
+/// An adversary with action bounds (an SB3 PPO's Box space) acts with its mean clipped into
+/// them, as SB3's `predict` does; a squashed one is refused.
+#[test]
+fn a_bounded_adversary_acts_with_its_clipped_mean() {
+    let p = victim(false);
+    let mut m: PolicyModel =
+        init_policy(&InitSpec { seed: 6, action_bounds: Some((vec![-0.3; 5], vec![0.2; 5])), ..crate::common::spec(5, &[12], 5) });
+    m.layers.iter_mut().for_each(|l| l.weight.iter_mut().for_each(|w| *w *= 4.0));
+    let spec = AdversarySpec {
+        kind: "sa-rl".into(),
+        objective: "reward".into(),
+        epsilon: 0.1,
+        budget_space: "raw".into(),
+        victim_sha256: VICTIM_SHA.into(),
+    };
+    m.provenance.metadata = spec.to_metadata();
+    let a = LoadedAdversary::new(m.clone()).unwrap();
+    let x0 = obs(8);
+    let flat: Vec<f32> = x0.iter().flatten().map(|v| *v as f32).collect();
+    let mean = a.net.fused().forward(&flat, 8).unwrap().primary;
+    assert!(mean.iter().any(|u| *u > 0.2) && mean.iter().any(|u| *u < -0.3), "the fixture's mean leaves the bounds");
+    let r = run(&p, &a, json!({"observations": x0, "attack": "sa-rl", "adversary": "adv", "epsilon": 0.1})).unwrap();
+    for (k, (got, x)) in r.adversarial_observations.iter().flatten().zip(&flat).enumerate() {
+        let want = x + 0.1f32 * mean[k].clamp(-0.3, 0.2).tanh();
+        assert_eq!(got.to_bits(), want.to_bits(), "value {k}");
+    }
+    let mut squashed = m;
+    squashed.head = match squashed.head {
+        rlattack::engine::model::Head::Gaussian { log_std, action_bounds, .. } => {
+            rlattack::engine::model::Head::Gaussian { log_std, squash: true, action_bounds }
+        }
+        h => h,
+    };
+    assert!(LoadedAdversary::new(squashed).err().unwrap().to_string().contains("squash"));
+}
+
 /// `adversary_output` carries the adversary's output instead of naming a served adversary (an
 /// adversary environment sends it while it trains one): the same output gives the same bytes as
 /// the served adversary whose output it is. Wrong rows, widths, numbers, or both fields at once

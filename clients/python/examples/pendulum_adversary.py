@@ -18,6 +18,7 @@ import sys
 import time
 
 import gymnasium
+import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 
@@ -30,33 +31,38 @@ def main():
     ap.add_argument("--url", default="http://127.0.0.1:8080")
     ap.add_argument("--api-key")
     ap.add_argument("--out", required=True, help="folder for the zips, the evaluation JSON and the log")
-    ap.add_argument("--victim-steps", type=int, default=300_000)
+    ap.add_argument("--victim-steps", type=int, default=200_000)
+    ap.add_argument("--victim", help="an SB3 PPO zip to use as the victim instead of training one")
     ap.add_argument("--adversary-steps", type=int, default=100_000)
     ap.add_argument("--epsilon", type=float, default=0.1, help="raw units (Pendulum's observation has no normalizer)")
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    # Small networks: one thread is faster than several fighting over the cores.
+    torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
     c = Client(args.url, api_key=args.api_key)
     log = {"args": vars(args)}
 
     t0 = time.monotonic()
-    # PPO on Pendulum with RL Zoo's settings, without gSDE (the service does not serve gSDE policies).
-    venv = make_vec_env("Pendulum-v1", n_envs=4, seed=args.seed)
-    victim = PPO("MlpPolicy", venv, n_steps=1024, gae_lambda=0.95, gamma=0.9, n_epochs=10, ent_coef=0.0,
-                 learning_rate=1e-3, clip_range=0.2, seed=args.seed, verbose=0)
-    victim.learn(args.victim_steps)
-    victim_zip = os.path.join(args.out, "victim.zip")
-    victim.save(victim_zip)
-    log["victim_train_s"] = time.monotonic() - t0
+    victim_zip = args.victim
+    if victim_zip is None:
+        # PPO on Pendulum with RL Zoo's settings, without gSDE (the service does not serve gSDE policies).
+        venv = make_vec_env("Pendulum-v1", n_envs=4, seed=args.seed)
+        victim = PPO("MlpPolicy", venv, n_steps=1024, batch_size=256, gae_lambda=0.95, gamma=0.9, n_epochs=10, ent_coef=0.0,
+                     learning_rate=1e-3, clip_range=0.2, seed=args.seed, verbose=0)
+        victim.learn(args.victim_steps)
+        victim_zip = os.path.join(args.out, "victim.zip")
+        victim.save(victim_zip)
+        log["victim_train_s"] = time.monotonic() - t0
     with open(victim_zip, "rb") as f:
         c.upload_policy("pendulum", f.read())
 
     t1 = time.monotonic()
     env = AdversaryEnv(gymnasium.make("Pendulum-v1"), c, policy="pendulum", kind="sa-rl", objective="reward",
                        epsilon=args.epsilon, budget_space="raw", seed=args.seed)
-    adversary = PPO("MlpPolicy", env, seed=args.seed, verbose=0)
+    adversary = PPO("MlpPolicy", env, batch_size=256, seed=args.seed, verbose=0)
     adversary.learn(args.adversary_steps)
     adversary_zip = os.path.join(args.out, "adversary.zip")
     adversary.save(adversary_zip)

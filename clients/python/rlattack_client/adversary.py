@@ -18,8 +18,9 @@ goes to ``POST /v1/attack`` with the action as ``adversary_output``: the same at
 runs with the trained adversary once it is uploaded, so training and evaluation agree. The victim
 acts deterministically on the perturbed observation; the reward is the victim's reward negated
 (``objective="reward"``) or its cost (``"cost"``: Safety Gymnasium's six-tuple step, or
-``info["cost"]``). The action space is unbounded, so SB3 clips nothing and the served
-adversary's output (its Gaussian mean) is exactly what the env was given.
+``info["cost"]``). The action space is the Box ±``ACTION_BOUND`` (SB3 needs finite bounds and
+clips its samples into them); the served adversary's action is its mean clipped the same way, so
+it is exactly what the env was given.
 
 Observation bounds: by default the finite bounds of the env's ``observation_space`` are sent as
 ``obs_low``/``obs_high``, so a perturbed observation never leaves the space; pass
@@ -36,6 +37,9 @@ import numpy as np
 from .client import Client
 
 KINDS = ("sa-rl", "pa-ad")
+# Wide enough to change nothing in practice: tanh(±100) is ±1 in f32, and a PA-AD direction
+# component past it is far outside a Gaussian policy's reach.
+ACTION_BOUND = 100.0
 OBJECTIVES = ("reward", "cost")
 
 
@@ -84,7 +88,7 @@ class AdversaryEnv(gymnasium.Env):
         self.action_scale = np.asarray(action_scale, dtype=np.float64)
         self.observation_space = env.observation_space
         width = obs_dim if kind == "sa-rl" else act_dim
-        self.action_space = gymnasium.spaces.Box(-np.inf, np.inf, shape=(width,), dtype=np.float32)
+        self.action_space = gymnasium.spaces.Box(-ACTION_BOUND, ACTION_BOUND, shape=(width,), dtype=np.float32)
         self.params: Dict[str, Any] = {"epsilon": self.epsilon, "budget_space": budget_space}
         if iterations is not None:
             self.params["iterations"] = int(iterations)

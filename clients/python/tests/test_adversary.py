@@ -70,7 +70,7 @@ class AdversaryEnvTest(unittest.TestCase):
         clean = gymnasium.make("Pendulum-v1")
         adv = AdversaryEnv(gymnasium.make("Pendulum-v1"), self.c, policy=PENDULUM, kind="sa-rl", epsilon=0.2)
         self.assertEqual(adv.action_space.shape, (3,))
-        self.assertTrue(np.all(np.isinf(adv.action_space.high)), "unbounded: SB3 clips nothing")
+        self.assertTrue(np.all(adv.action_space.high == 100.0) and np.all(adv.action_space.low == -100.0), "finite, as SB3 needs")
         o, _ = clean.reset(seed=5)
         oa, _ = adv.reset(seed=5)
         np.testing.assert_array_equal(o, oa)
