@@ -306,9 +306,11 @@ pub struct AdversaryReport {
     pub target_kl: f64,
     pub wall_time_s: f64,
     pub steps_per_s: f64,
-    /// The epoch of the kept checkpoint (0: the untrained network) and its validation.
+    /// The epoch of the kept checkpoint (0: the untrained network) and its validation, beside
+    /// the victim's clean run of the same validation episodes.
     pub kept_epoch: usize,
     pub validation: Strength,
+    pub validation_clean: Strength,
     /// The victim without attack and under the kept adversary, on the same test episodes.
     pub test_clean: Strength,
     pub test_attacked: Strength,
@@ -437,6 +439,7 @@ pub fn train_adversary(cfg: &AdversaryTrainConfig, output: Option<&Path>, curve:
         steps_per_s: tr.steps_done as f64 / wall,
         kept_epoch,
         validation: best,
+        validation_clean: clean_validation.clone(),
         test_clean,
         test_attacked,
         epochs,
