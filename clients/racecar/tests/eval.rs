@@ -1043,6 +1043,44 @@ fn learned_adversaries_are_rows_of_the_tables() {
     let o = racecar(&args);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("no pa-ad adversary trained against policy \"circle\"") && stderr(&o).contains("train-adversary"), "{}", stderr(&o));
+    // A PA-AD director runs with the actor its metadata records, not the table's N and α.
+    {
+        use rlattack::engine::adversary::{file_sha256, AdversarySpec};
+        let victim = std::fs::read(dir.join("circle.safetensors")).unwrap();
+        let m = init_policy(&InitSpec {
+            obs_dim: Task::Circle.obs_dim(),
+            hidden: vec![8],
+            act_dim: 2,
+            activation: Activation::Tanh,
+            categorical: false,
+            log_std: -0.5,
+            state_dependent_std: false,
+            squash: false,
+            action_bounds: None,
+            normalizer: None,
+            seed: 4,
+        });
+        let spec = AdversarySpec {
+            kind: "pa-ad".into(),
+            objective: "reward".into(),
+            epsilon: 0.1,
+            budget_space: "normalized".into(),
+            victim_sha256: file_sha256(&victim),
+        };
+        let mut md = spec.to_metadata();
+        md.insert("actor_iterations".into(), "3".into());
+        md.insert("actor_alpha".into(), "0.04".into());
+        std::fs::write(dir.join("adversaries").join("circle-pa-ad-reward.safetensors"), to_safetensors(&m, &md).unwrap()).unwrap();
+        let pj = out.join("p.json");
+        let mut args = vec!["eval", "--attacks", "pa-ad", "--iterations", "2,5", "--json", pj.to_str().unwrap()];
+        args.extend_from_slice(&common);
+        let o = racecar(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let p = read_json(&pj);
+        let pa: Vec<&Value> = p["rows"].as_array().unwrap().iter().filter(|r| r["attack"] == "pa-ad").collect();
+        assert_eq!(pa.len(), 1, "one row: the trained actor's, not one per --iterations");
+        assert_eq!((pa[0]["iterations"].as_u64(), pa[0]["alpha"].as_f64()), (Some(3), Some(0.04)));
+    }
     // The sweep: one line per objective.
     let sj = out.join("s.json");
     let svg = out.join("s.svg");

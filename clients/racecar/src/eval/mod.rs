@@ -244,6 +244,9 @@ pub struct Offer {
     pub kind: String,
     pub objective: String,
     pub victim_sha256: String,
+    /// PA-AD: the actor it was trained with (`actor_iterations`, `actor_alpha` in its
+    /// metadata), which its rows run instead of the table's iterations and step size.
+    pub actor: Option<(u64, f64)>,
 }
 
 /// The objectives in table order.
@@ -284,6 +287,7 @@ impl Catalogue {
                 kind: field(spec, "kind")?,
                 objective: field(spec, "objective")?,
                 victim_sha256: field(spec, "victim_sha256")?.to_ascii_lowercase(),
+                actor: None,
             });
         }
         for p in list(policies, "/v1/policies")? {
@@ -299,7 +303,13 @@ impl Catalogue {
     pub fn fetch(fleet: &Fleet) -> Result<Catalogue, EvalError> {
         let get = |path: &str| fleet.get_json(0, path).map_err(EvalError::Setup);
         let (attacks, adversaries, policies) = (get("/v1/attacks")?, get("/v1/adversaries")?, get("/v1/policies")?);
-        Catalogue::from_json(&attacks).and_then(|c| c.with_adversaries(&adversaries, &policies)).map_err(EvalError::Config)
+        let mut cat = Catalogue::from_json(&attacks).and_then(|c| c.with_adversaries(&adversaries, &policies)).map_err(EvalError::Config)?;
+        for offer in &mut cat.adversaries {
+            let md = get(&format!("/v1/adversaries/{}", offer.id))?["metadata"].clone();
+            let number = |k: &str| md[k].as_str().and_then(|v| v.trim().parse::<f64>().ok());
+            offer.actor = number("actor_iterations").zip(number("actor_alpha")).map(|(n, a)| (n as u64, a));
+        }
+        Ok(cat)
     }
 
     /// Per objective (reward, then cost), the first adversary (by id) of `kind` trained against
@@ -415,6 +425,11 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
             let alpha = if cat.takes(a, "alpha") { cfg.alpha } else { None };
             let its: Vec<Option<u64>> = if cat.takes(a, "iterations") { cfg.iterations.iter().map(|&n| Some(n)).collect() } else { vec![None] };
             for adversary in &adversaries {
+                // A PA-AD director runs with the actor it was trained with, when its file says.
+                let (its, alpha) = match adversary.and_then(|o| o.actor) {
+                    Some((n, a)) => (vec![Some(n)], Some(a)),
+                    None => (its.clone(), alpha),
+                };
                 for &iterations in &its {
                     cells.push(Cell {
                         task,
