@@ -84,6 +84,10 @@ def run_cell(client: Client, args, attack: str, iterations: Optional[int], actio
         params["iterations"] = iterations
     if adversary is not None:
         params["adversary"] = adversary
+        # A PA-AD director runs with the actor it was trained with, when its file says.
+        alpha = client.adversary(adversary).get("metadata", {}).get("actor_alpha")
+        if alpha is not None and "iterations" in params:
+            params["alpha"] = float(alpha)
     step = 0
     while live:
         out = client.attack([obs[k].tolist() for k in live], attack=attack, policy=args.policy,
@@ -191,7 +195,11 @@ def plan(client: Client, requested: List[str], iterations: List[int], act_dim: i
         div = takes["divergence"]["default"] if "divergence" in takes else None
         adversaries = [(a["id"], a["adversary"]["objective"]) for a in learned_for(client, n, victim_sha256)] if n in LEARNED else [(None, None)]
         for adv, objective in adversaries:
-            for it in (iterations if "iterations" in takes else [None]):
+            its = iterations if "iterations" in takes else [None]
+            actor = client.adversary(adv).get("metadata", {}).get("actor_iterations") if adv else None
+            if actor is not None and "iterations" in takes:
+                its = [int(actor)]
+            for it in its:
                 cells.append((n, it, div, adv, objective))
     return cells
 

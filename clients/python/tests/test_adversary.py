@@ -135,5 +135,35 @@ class AdversaryEnvTest(unittest.TestCase):
             self.c.delete_adversary("five-zip")
 
 
+def with_metadata(safetensors: bytes, extra: dict) -> bytes:
+    """A safetensors file with `extra` added to its `__metadata__` (offsets are data-relative)."""
+    import json
+    import struct
+    n = struct.unpack("<Q", safetensors[:8])[0]
+    header = json.loads(safetensors[8:8 + n])
+    header.setdefault("__metadata__", {}).update(extra)
+    raw = json.dumps(header).encode()
+    raw += b" " * (-len(raw) % 8)
+    return struct.pack("<Q", len(raw)) + raw + safetensors[8 + n:]
+
+
+class ActorTest(unittest.TestCase):
+    """A PA-AD director runs in the evaluator with the actor its file records."""
+
+    def test_the_evaluator_runs_the_trained_actor(self):
+        c = Client(test_client.URL, api_key=test_client.KEY)
+        sha = c.policy(FIVE)["sha256"]
+        with tempfile.TemporaryDirectory() as d:
+            base = init_policy(5, 2, 8, pathlib.Path(d) / "a.safetensors")
+        spec = {"adversary": "pa-ad", "objective": "reward", "epsilon": "0.1", "budget_space": "raw", "victim_sha256": sha,
+                "actor_iterations": "4", "actor_alpha": "0.03"}
+        c.upload_adversary("five-pa-ad", with_metadata(base, spec))
+        try:
+            cells = rl_eval.plan(c, ["pa-ad"], [2, 7], 2, sha, FIVE)
+            self.assertEqual([x for x in cells if x[0] == "pa-ad"], [("pa-ad", 4, None, "five-pa-ad", "reward")])
+        finally:
+            c.delete_adversary("five-pa-ad")
+
+
 if __name__ == "__main__":
     unittest.main()
