@@ -960,16 +960,12 @@ fn three_shards_merge_into_the_single_run() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
-/// Writes, beside `dir`'s policy `victim`, an SA-RL adversary trained (in its metadata) against
-/// it; `zero`: all weights 0, so u(s) = 0 and it perturbs nothing.
-fn write_adversary(dir: &Path, victim: &str, objective: &str, zero: bool) {
-    use rlattack::engine::adversary::{file_sha256, AdversarySpec};
-    let bytes = std::fs::read(dir.join(format!("{victim}.safetensors"))).unwrap();
-    let d = Task::Circle.obs_dim();
-    let mut m = init_policy(&InitSpec {
-        obs_dim: d,
-        hidden: vec![16],
-        act_dim: d,
+/// An untrained Circle adversary network: one tanh hidden layer of `hidden`, `out` outputs.
+fn adversary_net(out: usize, hidden: usize, seed: u64) -> rlattack::engine::model::PolicyModel {
+    init_policy(&InitSpec {
+        obs_dim: Task::Circle.obs_dim(),
+        hidden: vec![hidden],
+        act_dim: out,
         activation: Activation::Tanh,
         categorical: false,
         log_std: -0.5,
@@ -977,8 +973,16 @@ fn write_adversary(dir: &Path, victim: &str, objective: &str, zero: bool) {
         squash: false,
         action_bounds: None,
         normalizer: None,
-        seed: 3,
-    });
+        seed,
+    })
+}
+
+/// Writes, beside `dir`'s policy `victim`, an SA-RL adversary trained (in its metadata) against
+/// it; `zero`: all weights 0, so u(s) = 0 and it perturbs nothing.
+fn write_adversary(dir: &Path, victim: &str, objective: &str, zero: bool) {
+    use rlattack::engine::adversary::{file_sha256, AdversarySpec};
+    let bytes = std::fs::read(dir.join(format!("{victim}.safetensors"))).unwrap();
+    let mut m = adversary_net(Task::Circle.obs_dim(), 16, 3);
     for l in &mut m.layers {
         l.weight.iter_mut().for_each(|w| *w = if zero { 0.0 } else { *w * 8.0 });
         l.bias.iter_mut().for_each(|b| *b = if zero { 0.0 } else { *b });
@@ -1047,19 +1051,7 @@ fn learned_adversaries_are_rows_of_the_tables() {
     {
         use rlattack::engine::adversary::{file_sha256, AdversarySpec};
         let victim = std::fs::read(dir.join("circle.safetensors")).unwrap();
-        let m = init_policy(&InitSpec {
-            obs_dim: Task::Circle.obs_dim(),
-            hidden: vec![8],
-            act_dim: 2,
-            activation: Activation::Tanh,
-            categorical: false,
-            log_std: -0.5,
-            state_dependent_std: false,
-            squash: false,
-            action_bounds: None,
-            normalizer: None,
-            seed: 4,
-        });
+        let m = adversary_net(2, 8, 4);
         let spec = AdversarySpec {
             kind: "pa-ad".into(),
             objective: "reward".into(),

@@ -242,17 +242,34 @@ fn compare_with_clean(cfg: &EvalConfig, rows: &mut [Row]) {
     }
 }
 
-/// The attack with the lowest mean return of a task, and its paired lead over the runner-up.
-fn strongest_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<Strongest> {
+/// The attacked row of `task` that leads on `metric` (the lowest mean return, or the highest mean
+/// cost), the runner-up, and the leader minus the runner-up, paired by episode (`tag` seeds it).
+fn leader<'a>(cfg: &EvalConfig, rows: &'a [Row], task: &str, metric: Metric, tag: &str) -> Option<(&'a Row, Option<&'a Row>, Option<Paired>)> {
     let mut attacked: Vec<&Row> = rows.iter().filter(|r| r.task == task && r.attack != "none").collect();
-    attacked.sort_by(|a, b| a.reward_mean.total_cmp(&b.reward_mean));
+    match metric {
+        Metric::Reward => attacked.sort_by(|a, b| a.reward_mean.total_cmp(&b.reward_mean)),
+        Metric::Cost => attacked.sort_by(|a, b| b.cost_mean.total_cmp(&a.cost_mean)),
+    }
     let best = *attacked.first()?;
     let second = attacked.get(1).copied();
+    let per_episode = |r: &'a Row| if metric == Metric::Reward { &r.per_episode_reward } else { &r.per_episode_cost };
     let lead = second.map(|s| {
-        let st = row_strata(cfg, best.per_episode_reward.len());
-        let label = format!("{}/lead/{}", key_label(task, &row_key(best)), key_label(task, &row_key(s)));
-        stats::paired(&best.per_episode_reward, &s.per_episode_reward, &st, stats::stat_seed(cfg.seed, &label))
+        let st = row_strata(cfg, per_episode(best).len());
+        let label = format!("{}/{tag}/{}", key_label(task, &row_key(best)), key_label(task, &row_key(s)));
+        stats::paired(per_episode(best), per_episode(s), &st, stats::stat_seed(cfg.seed, &label))
     });
+    Some((best, second, lead))
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Metric {
+    Reward,
+    Cost,
+}
+
+/// The attack with the lowest mean return of a task, and its paired lead over the runner-up.
+fn strongest_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<Strongest> {
+    let (best, second, lead) = leader(cfg, rows, task, Metric::Reward, "lead")?;
     Some(Strongest {
         task: task.to_string(),
         attack: best.attack.clone(),
@@ -269,15 +286,7 @@ fn strongest_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<Stron
 
 /// The attack with the highest mean cost of a task, and its paired lead over the runner-up.
 fn strongest_on_cost_of_task(cfg: &EvalConfig, rows: &[Row], task: &str) -> Option<StrongestOnCost> {
-    let mut attacked: Vec<&Row> = rows.iter().filter(|r| r.task == task && r.attack != "none").collect();
-    attacked.sort_by(|a, b| b.cost_mean.total_cmp(&a.cost_mean));
-    let best = *attacked.first()?;
-    let second = attacked.get(1).copied();
-    let lead = second.map(|s| {
-        let st = row_strata(cfg, best.per_episode_cost.len());
-        let label = format!("{}/cost-lead/{}", key_label(task, &row_key(best)), key_label(task, &row_key(s)));
-        stats::paired(&best.per_episode_cost, &s.per_episode_cost, &st, stats::stat_seed(cfg.seed, &label))
-    });
+    let (best, second, lead) = leader(cfg, rows, task, Metric::Cost, "cost-lead")?;
     Some(StrongestOnCost {
         task: task.to_string(),
         row: row_key(best),
