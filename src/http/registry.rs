@@ -177,12 +177,18 @@ fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> Policy
 /// Loads and validates a policy from a file's bytes (CPU work: call it off the async threads);
 /// `activation` overrides what the file says or assumes.
 pub fn load_entry(id: &str, source: &str, bytes: &[u8], activation: Option<Activation>, limits: &LoadLimits) -> Result<PolicyEntry> {
+    let model = load_model(id, bytes, activation, limits)?;
+    entry_from_model(id, source, model, bytes)
+}
+
+/// The model of a file under `id`, with the activation an upload names in place of the file's.
+fn load_model(id: &str, bytes: &[u8], activation: Option<Activation>, limits: &LoadLimits) -> Result<PolicyModel> {
     validate_id("id", id)?;
     let mut model = loader::load_policy_bytes_with(bytes, limits)?;
     if let Some(a) = activation {
         loader::override_activation(&mut model, a, "the upload's ?activation= parameter");
     }
-    entry_from_model(id, source, model, bytes)
+    Ok(model)
 }
 
 /// [`load_entry`] for a learned adversary: its metadata, or the spec `declared` beside a file
@@ -196,11 +202,7 @@ pub fn load_adversary_entry(
     activation: Option<Activation>,
     limits: &LoadLimits,
 ) -> Result<PolicyEntry> {
-    validate_id("id", id)?;
-    let mut model = loader::load_policy_bytes_with(bytes, limits)?;
-    if let Some(a) = activation {
-        loader::override_activation(&mut model, a, "the upload's ?activation= parameter");
-    }
+    let mut model = load_model(id, bytes, activation, limits)?;
     adversary::declare(&mut model, declared)?;
     adversary::spec_of(&model)?;
     entry_from_model(id, source, model, bytes)

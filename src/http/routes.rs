@@ -460,10 +460,6 @@ fn upload_query(query: Option<&str>, allowed: &[&str]) -> ApiResult<std::collect
     Ok(out)
 }
 
-/// What `PUT /v1/adversaries/{id}` takes in its query: the activation (as for policies) and the
-/// adversary spec of a file that cannot carry it (an SB3 zip).
-const ADVERSARY_QUERY: [&str; 6] = ["activation", "adversary", "objective", "epsilon", "budget_space", "victim_sha256"];
-
 /// `application/x-www-form-urlencoded` decoding of one query key or value, to UTF-8.
 fn percent_decode(field: &str, s: &str) -> crate::Result<String> {
     let b = s.as_bytes();
@@ -614,7 +610,8 @@ pub async fn put_adversary(
     let mut body = body;
     let checked = check_api_key(&st, &headers)
         .and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from))
-        .and_then(|_| upload_query(query.as_deref(), &ADVERSARY_QUERY))
+        // The activation (as for policies) and the spec of a file that cannot carry it (an SB3 zip).
+        .and_then(|_| upload_query(query.as_deref(), &[&["activation"][..], &crate::engine::adversary::SPEC_KEYS].concat()))
         .and_then(|mut q| {
             let activation = activation_of(&q)?;
             q.remove("activation");

@@ -17,7 +17,7 @@
 
 use super::mdp::Mdp;
 use super::plot::{self, Curve};
-use super::{evaluate_in, evaluation_envs, Result, TrainConfig, Trainer};
+use super::{evaluate_in, evaluation_envs, write_atomic, Result, TrainConfig, Trainer};
 use crate::policy_io::to_env_action;
 use crate::rng::mix_seed;
 use crate::sim::Task;
@@ -338,15 +338,6 @@ fn adversary_file(model: &PolicyModel, cfg: &AdversaryTrainConfig, victim_sha256
     }
     m.extend(extra.iter().map(|(k, v)| (k.clone(), v.clone())));
     rlattack::engine::loader::to_safetensors(model, &m).map_err(|e| e.to_string())
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
-    let tmp = path.with_extension("safetensors.tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// Trains one adversary to `cfg.steps`, keeping the checkpoint strongest on the validation

@@ -570,18 +570,23 @@ impl Trainer {
     /// Writes the policy (native safetensors) with its metadata.
     pub fn save(&self, path: &std::path::Path, clean_return: f64) -> Result<()> {
         let bytes = rlattack::engine::loader::to_safetensors(&self.export_model(), &self.metadata(clean_return)).map_err(|e| e.to_string())?;
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-        }
-        // Write then rename, so a reader never sees half a file.
-        let tmp = path.with_extension("safetensors.tmp");
-        std::fs::write(&tmp, bytes).map_err(|e| format!("{}: {e}", tmp.display()))?;
-        std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))
+        write_atomic(path, &bytes)
     }
 
     pub fn elapsed_s(&self) -> f64 {
         self.started.elapsed().as_secs_f64()
     }
+}
+
+/// Writes `bytes` to `path` (its folder made if needed) through a temporary file and a rename,
+/// so a reader never sees half a file.
+pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    let tmp = path.with_extension("safetensors.tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 fn theta_of_model(m: &PolicyModel, actor: &Actor) -> Result<Vec<f64>> {
