@@ -9,8 +9,11 @@ row), and the agent acts on the policy's deterministic action at the adversarial
 with seed ``seed + k``; repetition ``r`` holds episodes ``r·E … r·E + E − 1``. Rows use the field
 names of ``racecar eval`` (``task, attack, iterations, divergence, defended, reward_mean,
 reward_std, cost_mean, cost_std, episodes, seeds, reward_drop_pct``) plus per-episode values;
-mean ± std are over the seeds' means, as there. Costs come from Safety Gymnasium's six-tuple
-``step`` or ``info["cost"]``.
+mean ± std there are over the seeds' means. The report (``rlattack_client.report``, the statistics of
+``racecar eval``) adds to every row its 95 % bootstrap CI, stratified by seed, and its paired
+Wilcoxon test against the clean row; it also names the strongest attack with its paired lead over
+the runner-up, and gives the per-episode strongest-of row. Costs come from Safety Gymnasium's
+six-tuple ``step`` or ``info["cost"]``, and are reported only where the env gives them.
 """
 
 from __future__ import annotations
@@ -21,10 +24,11 @@ import os
 import statistics
 import sys
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, NamedTuple, Optional
 
 import numpy as np
 
+from . import report
 from .client import Client
 
 PAPER_ATTACKS = ["none", "random", "fgsm", "difgsm", "mifgsm", "nifgsm", "pgd", "tpgd", "eotpgd", "dapgd"]
@@ -40,14 +44,16 @@ def make_env(env_id: str):
 
 
 def step_env(env, action):
-    """(obs, reward, cost, done) from a five- or six-tuple step."""
+    """(obs, reward, cost, done, cost_reported) from a five- or six-tuple step."""
     out = env.step(action)
     if len(out) == 6:
         obs, reward, cost, terminated, truncated, _ = out
+        reported = True
     else:
         obs, reward, terminated, truncated, info = out
-        cost = info.get("cost", 0.0) if isinstance(info, dict) else 0.0
-    return obs, float(reward), float(cost), bool(terminated or truncated)
+        reported = isinstance(info, dict) and "cost" in info
+        cost = info["cost"] if reported else 0.0
+    return obs, float(reward), float(cost), bool(terminated or truncated), reported
 
 
 class Progress:
@@ -69,25 +75,35 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def run_cell(client: Client, args, attack: str, iterations: Optional[int], action_scale: np.ndarray, progress: Progress,
-             envs: List[Any], adversary: Optional[str] = None) -> Dict[str, Any]:
-    """All episodes of one (attack, N) cell, side by side, one request per step. `envs` (one per
+class Cell(NamedTuple):
+    """One row of the report: an attack with its iteration count and divergence, and for a
+    learned attack the served adversary, its objective and its PA-AD actor's step size."""
+    attack: str
+    iterations: Optional[int]
+    divergence: Optional[str]
+    adversary: Optional[str] = None
+    objective: Optional[str] = None
+    alpha: Optional[float] = None
+
+
+def run_cell(client: Client, args, cell: Cell, action_scale: np.ndarray, progress: Progress, envs: List[Any]) -> Dict[str, Any]:
+    """All episodes of one cell, side by side, one request per step. `envs` (one per
     episode) are reset here and reused by every cell: Safety Gymnasium's MuJoCo environments do not
     give their memory back on close (≈ 130 MB each), so a fresh set per cell grew a 17-cell run
     past 11 GB."""
+    attack, iterations = cell.attack, cell.iterations
     n = args.episodes * args.seeds
     obs = [np.asarray(e.reset(seed=args.seed + k)[0], dtype=np.float64).ravel() for k, e in enumerate(envs)]
     reward, cost, steps = [0.0] * n, [0.0] * n, [0] * n
+    cost_reported = False
     live = list(range(n))
     params: Dict[str, Any] = {"epsilon": args.epsilon, "budget_space": args.budget_space}
     if iterations is not None:
         params["iterations"] = iterations
-    if adversary is not None:
-        params["adversary"] = adversary
-        # A PA-AD director runs with the actor it was trained with, when its file says.
-        alpha = client.adversary(adversary).get("metadata", {}).get("actor_alpha")
-        if alpha is not None and "iterations" in params:
-            params["alpha"] = float(alpha)
+    if cell.adversary is not None:
+        params["adversary"] = cell.adversary
+    if cell.alpha is not None:
+        params["alpha"] = cell.alpha
     step = 0
     while live:
         out = client.attack([obs[k].tolist() for k in live], attack=attack, policy=args.policy,
@@ -102,7 +118,8 @@ def run_cell(client: Client, args, attack: str, iterations: Optional[int], actio
                 a = np.clip(a, space.low, space.high)
             else:
                 a = int(a[0])
-            o, r, c, finished = step_env(env, a)
+            o, r, c, finished, reported = step_env(env, a)
+            cost_reported |= reported
             obs[k] = np.asarray(o, dtype=np.float64).ravel()
             reward[k] += r
             cost[k] += c
@@ -113,45 +130,24 @@ def run_cell(client: Client, args, attack: str, iterations: Optional[int], actio
             live.remove(k)
         progress.add(len(done), f"{attack}{'' if iterations is None else f' N={iterations}'}")
         step += 1
-    return {"reward": reward, "cost": cost, "steps": steps}
+    return {"reward": reward, "cost": cost, "steps": steps, "cost_reported": cost_reported}
 
 
 def mean_std(xs: List[float]):
     return statistics.fmean(xs), statistics.pstdev(xs) if len(xs) > 1 else 0.0
 
 
-def row(args, attack: str, iterations: Optional[int], divergence: Optional[str], res: Dict[str, Any],
-        adversary: Optional[str] = None, objective: Optional[str] = None) -> Dict[str, Any]:
+def row(args, cell: Cell, res: Dict[str, Any]) -> Dict[str, Any]:
     E, S = args.episodes, args.seeds
     per_seed_r = [statistics.fmean(res["reward"][s * E:(s + 1) * E]) for s in range(S)]
     per_seed_c = [statistics.fmean(res["cost"][s * E:(s + 1) * E]) for s in range(S)]
     rm, rs = mean_std(per_seed_r)
     cm, cs = mean_std(per_seed_c)
-    return {"task": args.env, "policy": args.policy, "attack": attack, "iterations": iterations, "divergence": divergence,
+    return {"task": args.env, "policy": args.policy, "attack": cell.attack, "iterations": cell.iterations, "divergence": cell.divergence,
             "defended": args.defended, "reward_mean": rm, "reward_std": rs, "cost_mean": cm, "cost_std": cs,
             "episodes": E, "seeds": S, "reward_drop_pct": None, "per_seed_reward": per_seed_r, "per_seed_cost": per_seed_c,
             "per_episode_reward": res["reward"], "per_episode_cost": res["cost"], "env_steps": sum(res["steps"]),
-            "adversary": adversary, "objective": objective}
-
-
-OBJECTIVE_LABELS = {"reward": "min-reward", "cost": "max-cost"}
-
-
-def label(r: Dict[str, Any]) -> str:
-    """A row's attack, with a learned adversary's objective."""
-    objective = r.get("objective")
-    return r["attack"] + (f" ({OBJECTIVE_LABELS.get(objective, objective)})" if objective else "")
-
-
-def markdown(args, rows: List[Dict[str, Any]]) -> str:
-    out = [f"**Reward (change vs clean)** — {args.env}, policy {args.policy}, ε = {args.epsilon} ({args.budget_space}), "
-           f"mean ± std over {args.seeds} seeds × {args.episodes} episodes, deterministic actions", "",
-           "| Attack | N | reward | cost |", "|---|---:|---:|---:|"]
-    for r in rows:
-        drop = "" if r["reward_drop_pct"] is None else f" ({-r['reward_drop_pct']:+.1f}%)"
-        out.append(f"| {label(r)} | {r['iterations'] if r['iterations'] is not None else '–'} | "
-                   f"{r['reward_mean']:.2f} ± {r['reward_std']:.2f}{drop} | {r['cost_mean']:.1f} ± {r['cost_std']:.1f} |")
-    return "\n".join(out) + "\n"
+            "adversary": cell.adversary, "objective": cell.objective, "alpha": cell.alpha, "cost_reported": res["cost_reported"]}
 
 
 LEARNED = ["sa-rl", "pa-ad"]
@@ -169,8 +165,8 @@ def learned_for(client: Client, kind: str, victim_sha256: Optional[str]) -> List
 
 
 def plan(client: Client, requested: List[str], iterations: List[int], act_dim: int = 2, victim_sha256: Optional[str] = None,
-         policy: str = "?"):
-    """(attack, N, divergence, adversary, objective) cells in the paper's order; `none` first,
+         policy: str = "?") -> List[Cell]:
+    """The cells in the paper's order; `none` first,
     then the learned adversaries served for this victim (one row per objective). `all` leaves out
     TPGD for a policy with one output (a softmax over one output is constant; the server refuses
     it), and the learned kinds no adversary was trained for."""
@@ -193,14 +189,17 @@ def plan(client: Client, requested: List[str], iterations: List[int], act_dim: i
     for n in names:
         takes = {p["name"]: p for p in cat[n]["parameters"]}
         div = takes["divergence"]["default"] if "divergence" in takes else None
-        adversaries = [(a["id"], a["adversary"]["objective"]) for a in learned_for(client, n, victim_sha256)] if n in LEARNED else [(None, None)]
-        for adv, objective in adversaries:
-            its = iterations if "iterations" in takes else [None]
-            actor = client.adversary(adv).get("metadata", {}).get("actor_iterations") if adv else None
-            if actor is not None and "iterations" in takes:
-                its = [int(actor)]
-            for it in its:
-                cells.append((n, it, div, adv, objective))
+        its = iterations if "iterations" in takes else [None]
+        if n not in LEARNED:
+            cells += [Cell(n, it, div) for it in its]
+            continue
+        for a in learned_for(client, n, victim_sha256):
+            # A PA-AD director runs with the actor it was trained with, when its file says.
+            md = client.adversary(a["id"]).get("metadata", {})
+            actor = md.get("actor_iterations") if "iterations" in takes else None
+            alpha = float(md["actor_alpha"]) if actor is not None and "actor_alpha" in md else None
+            for it in ([int(actor)] if actor is not None else its):
+                cells.append(Cell(n, it, div, a["id"], a["adversary"]["objective"], alpha))
     return cells
 
 
@@ -239,8 +238,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     progress.add(len(rows) * args.episodes * args.seeds, "resumed")
     envs = [make_env(args.env) for _ in range(args.episodes * args.seeds)]
     try:
-        for a, n, d, adv, objective in cells[len(rows):]:
-            rows.append(row(args, a, n, d, run_cell(client, args, a, n, scale, progress, envs, adv), adv, objective))
+        for cell in cells[len(rows):]:
+            rows.append(row(args, cell, run_cell(client, args, cell, scale, progress, envs)))
             add_drops(rows)
             # Written after every cell, so a long run that is stopped keeps what it measured.
             write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells))
@@ -249,7 +248,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             e.close()
     progress.finish()
     wall = time.monotonic() - t0
-    sys.stdout.write(markdown(args, rows))
+    rep = report.build({"rows": rows, "config": vars(args)})
+    write_json(args, rows, wall, complete=True, rep=rep)
+    sys.stdout.write(report.markdown(rep))
     sys.stdout.write(f"\n{sum(r['env_steps'] for r in rows)} env steps in {wall:.1f} s\n")
     return 0
 
@@ -265,7 +266,7 @@ def resumed_rows(args, cells) -> List[Dict[str, Any]]:
     if any(old["config"].get(k) != getattr(args, k) for k in same):
         raise SystemExit(f"error: --resume: {args.json} was written by a run with other settings")
     rows = old["rows"]
-    if [(r["attack"], r["iterations"], r["divergence"], r.get("adversary"), r.get("objective")) for r in rows] != [tuple(c) for c in cells[:len(rows)]]:
+    if [(r["attack"], r["iterations"], r["divergence"], r.get("adversary"), r.get("objective")) for r in rows] != [tuple(c)[:5] for c in cells[:len(rows)]]:
         raise SystemExit(f"error: --resume: the cells in {args.json} are not the first cells of this run")
     return rows
 
@@ -277,12 +278,17 @@ def add_drops(rows: List[Dict[str, Any]]) -> None:
         r["reward_drop_pct"] = 100.0 * (clean - r["reward_mean"]) / abs(clean) if abs(clean) > 1e-6 else None
 
 
-def write_json(args, rows: List[Dict[str, Any]], wall: float, complete: bool) -> None:
+def write_json(args, rows: List[Dict[str, Any]], wall: float, complete: bool, rep: Optional[Dict[str, Any]] = None) -> None:
+    """The run so far; once complete, with the report (`rlattack_client.report`): each row's
+    intervals and tests, the strongest attack, the strongest-of row."""
     if not args.json:
         return
+    out: Dict[str, Any] = {"rows": rows, "config": vars(args), "wall_s": wall, "complete": complete}
+    if rep is not None:
+        out.update({k: v for k, v in rep.items() if k not in ("rows", "config")}, rows=rep["rows"])
     tmp = args.json + ".tmp"
     with open(tmp, "w") as f:
-        json.dump({"rows": rows, "config": vars(args), "wall_s": wall, "complete": complete}, f, indent=1)
+        json.dump(out, f, indent=1)
     os.replace(tmp, args.json)
 
 

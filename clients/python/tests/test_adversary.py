@@ -124,7 +124,7 @@ class AdversaryEnvTest(unittest.TestCase):
                                                "victim_sha256": spec["victim_sha256"]})
             self.assertIn("five-zip", [a["id"] for a in self.c.adversaries()])
             cells = rl_eval.plan(self.c, ["all"], [2], 2, self.c.policy(FIVE)["sha256"], FIVE)
-            self.assertIn(("sa-rl", None, None, "five-zip", "cost"), cells)
+            self.assertIn(("sa-rl", None, None, "five-zip", "cost", None), cells)
             self.assertNotIn("pa-ad", [c[0] for c in cells], "no pa-ad adversary is served for this victim")
             with self.assertRaises(SystemExit) as e:
                 rl_eval.plan(self.c, ["pa-ad"], [2], 2, self.c.policy(FIVE)["sha256"], FIVE)
@@ -160,7 +160,7 @@ class ActorTest(unittest.TestCase):
         c.upload_adversary("five-pa-ad", with_metadata(base, spec))
         try:
             cells = rl_eval.plan(c, ["pa-ad"], [2, 7], 2, sha, FIVE)
-            self.assertEqual([x for x in cells if x[0] == "pa-ad"], [("pa-ad", 4, None, "five-pa-ad", "reward")])
+            self.assertEqual([x for x in cells if x[0] == "pa-ad"], [("pa-ad", 4, None, "five-pa-ad", "reward", 0.03)])
         finally:
             c.delete_adversary("five-pa-ad")
 

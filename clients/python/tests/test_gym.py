@@ -89,6 +89,13 @@ class GymTest(unittest.TestCase):
             self.assertEqual(len(r["per_episode_reward"]), 4)
         self.assertIsNone(rows[0]["reward_drop_pct"])
         self.assertIsInstance(rows[1]["reward_drop_pct"], float)
+        # The report: intervals, the paired test against the clean row, the strongest attack, and
+        # no cost for an env that reports none.
+        self.assertLessEqual(rows[1]["reward"]["ci_low"], rows[1]["reward"]["mean"])
+        self.assertAlmostEqual(rows[1]["reward_vs_clean"]["mean_diff"], rows[1]["reward_mean"] - rows[0]["reward_mean"], places=9)
+        self.assertEqual(rep["strongest"]["row"]["attack"], "dapgd")
+        self.assertFalse(rep["cost_reported"])
+        self.assertIsNone(rows[1]["cost"])
         # Episode k of the clean row, replayed here with /v1/act: the same return.
         for k in range(4):
             env = gymnasium.make("Pendulum-v1")
@@ -134,7 +141,8 @@ class GymTest(unittest.TestCase):
             done = json.load(open(out))
             self.assertTrue(done["complete"])
             self.assertEqual([r["attack"] for r in done["rows"]], ["none", "fgsm"])
-            self.assertEqual(done["rows"][0], rep["rows"][0] | {"reward_drop_pct": None})
+            first = done["rows"][0]
+            self.assertEqual({k: first[k] for k in rep["rows"][0]}, rep["rows"][0] | {"reward_drop_pct": None})
             # Another budget is another run: refused.
             with self.assertRaises(SystemExit):
                 rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",

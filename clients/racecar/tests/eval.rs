@@ -663,6 +663,66 @@ fn statistics_match_independent_computations() {
     assert!((first_crossing(10.0, &[(0.1, 0.0)], 5.0).unwrap() - 0.05).abs() < 1e-12);
 }
 
+/// The outputs of this crate's statistics and generator on the shared fixture's inputs, which the
+/// Python client (`rlattack_client.stats`) must reproduce bit for bit.
+fn stats_fixture_outputs(fx: &Value) -> Value {
+    use racecar::eval::stats::{estimate, paired, stat_seed, wilcoxon_p};
+    use racecar::rng::{mix_seed, Rng};
+    let floats = |v: &Value| -> Vec<f64> { v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect() };
+    let base = fx["base_seed"].as_u64().unwrap();
+    let mix: Vec<u64> = fx["mix_seed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| mix_seed(&p.as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect::<Vec<_>>()))
+        .collect();
+    let labels: Vec<u64> = fx["stat_seed"].as_array().unwrap().iter().map(|l| stat_seed(base, l.as_str().unwrap())).collect();
+    let rng: Vec<Value> = fx["rng_seeds"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            let mut r = Rng::new(s.as_u64().unwrap());
+            let words: Vec<u64> = (0..4).map(|_| r.next_u64()).collect();
+            let uniforms: Vec<f64> = (0..3).map(|_| r.uniform()).collect();
+            serde_json::json!({"next_u64": words, "uniform": uniforms})
+        })
+        .collect();
+    let cases: Vec<Value> = fx["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            let (a, b) = (floats(&c["a"]), floats(&c["b"]));
+            let e = c["episodes"].as_u64().unwrap() as usize;
+            let strata: Vec<usize> = (0..a.len()).map(|k| k / e).collect();
+            let label = c["label"].as_str().unwrap();
+            let d: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x - y).collect();
+            serde_json::json!({
+                "estimate_a": estimate(&a, &strata, stat_seed(base, &format!("{label}/a"))),
+                "paired": paired(&a, &b, &strata, stat_seed(base, &format!("{label}/a-b"))),
+                "wilcoxon_p": wilcoxon_p(&d),
+            })
+        })
+        .collect();
+    serde_json::json!({"mix_seed": mix, "stat_seed": labels, "rng": rng, "cases": cases})
+}
+
+/// The fixture `tests/fixtures/stats/cross-check.json` (repository root) holds this crate's
+/// outputs; `RACECAR_BLESS=1` rewrites them (only when the statistics change on purpose).
+#[test]
+fn stats_cross_check_fixture() {
+    let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/stats/cross-check.json"));
+    let mut fx: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let got = stats_fixture_outputs(&fx);
+    if std::env::var("RACECAR_BLESS").as_deref() == Ok("1") {
+        fx["expected"] = got;
+        std::fs::write(&path, serde_json::to_string_pretty(&fx).unwrap() + "\n").unwrap();
+        return;
+    }
+    assert_eq!(got, fx["expected"], "the statistics changed: the Python client must change with them (then RACECAR_BLESS=1)");
+}
+
 fn without_timings(mut v: Value) -> Value {
     for k in ["wall_s", "env_steps_per_s", "servers", "in_process_server"] {
         v.as_object_mut().unwrap().remove(k);
