@@ -35,24 +35,13 @@ import gymnasium
 import numpy as np
 
 from .client import Client
+from .spaces import DEFAULT_BUDGET_SPACE, bounds_parameters
 
 KINDS = ("sa-rl", "pa-ad")
 # Wide enough to change nothing in practice: tanh(±100) is ±1 in f32, and a PA-AD direction
 # component past it is far outside a Gaussian policy's reach.
 ACTION_BOUND = 100.0
 OBJECTIVES = ("reward", "cost")
-
-
-def space_bounds(space) -> Optional[Dict[str, Any]]:
-    """``obs_low``/``obs_high`` from a Box's finite bounds (infinite ones become ±f32 max)."""
-    if not hasattr(space, "low"):
-        return None
-    low = np.asarray(space.low, dtype=np.float64).ravel()
-    high = np.asarray(space.high, dtype=np.float64).ravel()
-    if not (np.isfinite(low).any() or np.isfinite(high).any()):
-        return None
-    big = float(np.finfo(np.float32).max)
-    return {"obs_low": np.nan_to_num(low, neginf=-big).tolist(), "obs_high": np.nan_to_num(high, posinf=big).tolist()}
 
 
 class AdversaryEnv(gymnasium.Env):
@@ -67,7 +56,7 @@ class AdversaryEnv(gymnasium.Env):
     metadata: Dict[str, Any] = {}
 
     def __init__(self, env, client: Client, policy: str, kind: str = "sa-rl", objective: str = "reward",
-                 epsilon: float = 0.1, budget_space: str = "raw", action_scale: Any = 1.0,
+                 epsilon: float = 0.1, budget_space: str = DEFAULT_BUDGET_SPACE, action_scale: Any = 1.0,
                  iterations: Optional[int] = None, alpha: Optional[float] = None, obs_bounds: Any = "space", seed: int = 0):
         if kind not in KINDS:
             raise ValueError(f"kind {kind!r}: one of {', '.join(KINDS)}")
@@ -94,10 +83,7 @@ class AdversaryEnv(gymnasium.Env):
             self.params["iterations"] = int(iterations)
         if alpha is not None:
             self.params["alpha"] = float(alpha)
-        if obs_bounds == "space":
-            self.params.update(space_bounds(env.observation_space) or {})
-        elif obs_bounds is not None:
-            self.params.update(obs_bounds)
+        self.params.update(bounds_parameters(obs_bounds, env.observation_space))
         self.seed_base, self.steps = int(seed), 0
         self.obs: Optional[np.ndarray] = None
         self.last_response: Optional[Dict[str, Any]] = None
@@ -114,12 +100,13 @@ class AdversaryEnv(gymnasium.Env):
 
     def victim_action(self, adversary_action) -> np.ndarray:
         """The victim's deterministic action at the observation the adversary's action perturbs."""
-        u = np.asarray(adversary_action, dtype=np.float64).ravel()
-        out = self.client.attack([self.obs.astype(np.float64).ravel().tolist()], attack=self.kind, policy=self.policy,
-                                 adversary_output=[u.tolist()], include_actions=True, js_samples=0,
+        u = np.asarray(adversary_action, dtype=np.float64).reshape(1, -1)
+        # numpy in, numpy out: the victim's action is the server's f32 value exactly, as in the evaluator.
+        out = self.client.attack(self.obs.astype(np.float64).reshape(1, -1), attack=self.kind, policy=self.policy,
+                                 adversary_output=u, include_actions=True, js_samples=0,
                                  seed=self.seed_base + self.steps, **self.params)
         self.last_response = out
-        a = np.asarray(out["actions"]["adversarial"][0]["action"], dtype=np.float64) * self.action_scale
+        a = np.asarray(out["actions"]["adversarial"]["action"][0], dtype=np.float64) * self.action_scale
         space = self.env.action_space
         return np.clip(a, space.low, space.high) if hasattr(space, "low") else a
 

@@ -12,6 +12,58 @@ from typing import Any, Dict, List, Optional, Sequence
 
 Rows = Sequence[Sequence[float]]
 
+#: From this many observation values on, numpy observations go over the binary encoding
+#: (safetensors both ways: no decimal text to write and parse). Below it JSON is as fast.
+BINARY_MIN_VALUES = 16384
+
+
+def _plain(v: Any) -> Any:
+    """JSON-ready: numpy arrays and scalars (any dtype) become lists and Python numbers."""
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):
+        return v.tolist()
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v
+
+
+def _is_numpy(v: Any) -> bool:
+    return type(v).__module__ == "numpy" and hasattr(v, "ndim")
+
+
+def _rows(observations: Any, field: str) -> List[List[float]]:
+    """The rows of a batch: a list of rows, one row (1-D), or a numpy array of any float dtype."""
+    rows = _plain(observations)
+    if isinstance(rows, (int, float)):
+        raise ValueError(f"{field}: expected rows of numbers (or one row), got a single number")
+    if rows and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in rows):
+        return [rows]
+    return rows
+
+
+def _array_answer(resp: Dict[str, Any], one_row: bool) -> Dict[str, Any]:
+    """A JSON attack answer in the shape of the binary one (numpy arrays): what numpy callers get
+    whichever encoding carried it; a 1-D observation gives 1-D adversarial observations."""
+    import numpy as np
+
+    out = dict(resp)
+    adv = out["adversarial_observations"]
+    if not hasattr(adv, "dtype"):
+        adv = np.asarray(adv, dtype=np.float32)
+        diag = dict(out["diagnostics"])
+        per = diag.get("per_observation", [])
+        if isinstance(per, list):
+            names = list(per[0]) if per else []
+            diag["per_observation"] = {n: np.asarray([p[n] for p in per], dtype=np.uint32 if n == "nan_gradients" else np.float64)
+                                       for n in names}
+        out["diagnostics"] = diag
+        if isinstance(out.get("actions"), dict):
+            out["actions"] = {side: {part: np.asarray([a[part] for a in rows], dtype=np.float32) for part in (rows[0] if rows else {})}
+                              for side, rows in out["actions"].items()}
+    out["adversarial_observations"] = adv[0] if one_row else adv
+    return out
+
 
 class ApiError(Exception):
     """A non-2xx answer: ``status``, ``error_type``, ``field`` and ``message`` from the body."""
@@ -82,11 +134,26 @@ class Client:
 
     # -- engine -------------------------------------------------------------------------------
 
-    def attack(self, observations: Rows, attack: str = "dapgd", policy: Optional[str] = None,
+    def attack(self, observations: Any, attack: str = "dapgd", policy: Optional[str] = None,
                **parameters: Any) -> Dict[str, Any]:
-        """POST /v1/attack. ``parameters``: epsilon, alpha, iterations, norm, seed, include_actions, ..."""
-        return self._post("/v1/attack", {"policy": policy, "observations": [list(r) for r in observations],
-                                         "attack": attack, **parameters})
+        """POST /v1/attack. ``parameters``: epsilon, alpha, iterations, norm, budget_space, obs_low,
+        obs_high, seed, include_actions, ... (numpy scalars and arrays are fine).
+
+        ``observations``: rows (a list of lists, or a 2-D array), or one observation (1-D). Lists
+        in, the JSON answer out. A numpy array in (any float dtype), numpy out: the answer in the
+        shape ``attack_array`` gives. ``adversarial_observations`` is then an array, 1-D for a
+        1-D observation. ``diagnostics["per_observation"]`` is a dict of [rows] arrays, and
+        ``actions`` is ``{"clean"|"adversarial": {"action"|"mean"|...: [rows, k]}}``. A numpy
+        batch of ``BINARY_MIN_VALUES`` values or more goes over the binary encoding."""
+        if _is_numpy(observations):
+            one = observations.ndim == 1
+            rows = observations.reshape(1, -1) if one else observations
+            if rows.size >= BINARY_MIN_VALUES:
+                return _array_answer(self.attack_array(rows, attack=attack, policy=policy, **parameters), one)
+            return _array_answer(self._post("/v1/attack", {"policy": policy, "observations": rows.tolist(), "attack": attack,
+                                                           **_plain(parameters)}), one)
+        return self._post("/v1/attack", {"policy": policy, "observations": _rows(observations, "observations"),
+                                         "attack": attack, **_plain(parameters)})
 
     def attack_array(self, observations: Any, attack: str = "dapgd", policy: Optional[str] = None,
                      **parameters: Any) -> Dict[str, Any]:
@@ -95,28 +162,49 @@ class Client:
         ``rlattack_client.binary.decode_response``). For large batches: no decimal text either way."""
         from . import binary
 
-        body = binary.encode_request(observations, {"policy": policy, "attack": attack, **parameters})
+        body = binary.encode_request(observations, {"policy": policy, "attack": attack, **_plain(parameters)})
         raw = self._request("POST", "/v1/attack", body, binary.MEDIA_TYPE, accept=binary.MEDIA_TYPE)
         if not isinstance(raw, bytes):
             raise ValueError("the server did not answer in the binary encoding (an rlattack older than the safetensors wire?)")
         return binary.decode_response(raw)
 
-    def act(self, observations: Rows, policy: Optional[str] = None, mode: Optional[str] = None,
+    def act(self, observations: Any, policy: Optional[str] = None, mode: Optional[str] = None,
             seed: Optional[int] = None) -> Dict[str, Any]:
-        """POST /v1/act: actions and distributions (mode ``deterministic`` or ``sample``)."""
-        return self._post("/v1/act", {"policy": policy, "observations": [list(r) for r in observations],
-                                      "mode": mode, "seed": seed})
+        """POST /v1/act: actions and distributions (mode ``deterministic`` or ``sample``).
+        ``observations`` as for ``attack``; a numpy array in gives ``actions`` as a float32 array
+        ([rows, k], or [k] for a 1-D observation)."""
+        out = self._post("/v1/act", {"policy": policy, "observations": _rows(observations, "observations"),
+                                     "mode": mode, "seed": _plain(seed)})
+        if _is_numpy(observations):
+            import numpy as np
+
+            actions = np.asarray(out["actions"], dtype=np.float32)
+            out["actions"] = actions[0] if observations.ndim == 1 else actions
+        return out
 
     def divergence(self, p_observations: Rows, q_observations: Rows, policy: Optional[str] = None,
                    js_samples: Optional[int] = None, seed: Optional[int] = None) -> Dict[str, Any]:
         """POST /v1/divergence: divergences from π(·|p) to π(·|q), row by row."""
-        return self._post("/v1/divergence", {"policy": policy, "p_observations": [list(r) for r in p_observations],
-                                             "q_observations": [list(r) for r in q_observations],
-                                             "js_samples": js_samples, "seed": seed})
+        return self._post("/v1/divergence", {"policy": policy, "p_observations": _rows(p_observations, "p_observations"),
+                                             "q_observations": _rows(q_observations, "q_observations"),
+                                             "js_samples": _plain(js_samples), "seed": _plain(seed)})
 
     def attacks(self) -> Dict[str, Any]:
         """GET /v1/attacks: the catalogue."""
         return self._request("GET", "/v1/attacks")
+
+    def applicable(self, attack: str, parameters: Dict[str, Any]):
+        """(kept, dropped): ``parameters`` split by whether ``attack`` takes them, as the catalogue
+        says (fetched once per client). Only parameters that some attack takes are dropped, so a
+        misspelt name still reaches the server and is refused there."""
+        if getattr(self, "_catalogue", None) is None:
+            self._catalogue = {a["name"]: {p["name"] for p in a["parameters"]} for a in self.attacks()["attacks"]}
+        takes = self._catalogue.get(attack)
+        if takes is None:
+            return dict(parameters), {}
+        known = set().union(*self._catalogue.values())
+        kept = {k: v for k, v in parameters.items() if k in takes or k not in known}
+        return kept, {k: v for k, v in parameters.items() if k not in kept}
 
     # -- policies -----------------------------------------------------------------------------
 

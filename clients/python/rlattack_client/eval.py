@@ -24,12 +24,13 @@ import os
 import statistics
 import sys
 import time
-from typing import Any, Dict, List, NamedTuple, Optional
+from typing import Any, Dict, List, NamedTuple, NoReturn, Optional
 
 import numpy as np
 
 from . import report
-from .client import Client
+from .client import ApiError, Client
+from .spaces import DEFAULT_BUDGET_SPACE, space_bounds
 
 PAPER_ATTACKS = ["none", "random", "fgsm", "difgsm", "mifgsm", "nifgsm", "pgd", "tpgd", "eotpgd", "dapgd"]
 
@@ -86,7 +87,8 @@ class Cell(NamedTuple):
     alpha: Optional[float] = None
 
 
-def run_cell(client: Client, args, cell: Cell, action_scale: np.ndarray, progress: Progress, envs: List[Any]) -> Dict[str, Any]:
+def run_cell(client: Client, args, cell: Cell, action_scale: np.ndarray, progress: Progress, envs: List[Any],
+             extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     """All episodes of one cell, side by side, one request per step. `envs` (one per
     episode) are reset here and reused by every cell: Safety Gymnasium's MuJoCo environments do not
     give their memory back on close (≈ 130 MB each), so a fresh set per cell grew a 17-cell run
@@ -97,22 +99,25 @@ def run_cell(client: Client, args, cell: Cell, action_scale: np.ndarray, progres
     reward, cost, steps = [0.0] * n, [0.0] * n, [0] * n
     cost_reported = False
     live = list(range(n))
-    params: Dict[str, Any] = {"epsilon": args.epsilon, "budget_space": args.budget_space}
+    params: Dict[str, Any] = {"epsilon": args.epsilon, "budget_space": args.budget_space, **(extra or {})}
     if iterations is not None:
         params["iterations"] = iterations
     if cell.adversary is not None:
         params["adversary"] = cell.adversary
     if cell.alpha is not None:
         params["alpha"] = cell.alpha
+    params, _ = client.applicable(attack, params)  # e.g. --alpha for the one-step attacks
     step = 0
     while live:
-        out = client.attack([obs[k].tolist() for k in live], attack=attack, policy=args.policy,
+        # numpy in: the answer's actions are the server's f32 values exactly, whichever wire
+        # carried them (large batches go binary).
+        out = client.attack(np.stack([obs[k] for k in live]), attack=attack, policy=args.policy,
                             seed=args.seed * 1_000_003 + step, include_actions=True, js_samples=0, **params)
-        actions = out["actions"]["adversarial"]
+        actions = out["actions"]["adversarial"]["action"]
         done = []
         for j, k in enumerate(live):
             env = envs[k]
-            a = np.asarray(actions[j]["action"], dtype=np.float64) * action_scale
+            a = np.asarray(actions[j], dtype=np.float64) * action_scale
             space = env.action_space
             if hasattr(space, "low"):
                 a = np.clip(a, space.low, space.high)
@@ -203,46 +208,126 @@ def plan(client: Client, requested: List[str], iterations: List[int], act_dim: i
     return cells
 
 
-def main(argv: Optional[List[str]] = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m rlattack_client.eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--url", default="http://127.0.0.1:8080")
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """The module doc as written, and every option's default (flags and options without one say
+    what happens instead)."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False) or action.default is argparse.SUPPRESS:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def die(message: str) -> NoReturn:
+    """One line on stderr and exit status 2: what is wrong and what to do."""
+    raise SystemExit(f"error: {message}")
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m rlattack_client.eval", description=__doc__, formatter_class=_Help)
+    ap.add_argument("--url", default="http://127.0.0.1:8080", help="the rlattack server")
     ap.add_argument("--env", required=True, help="a Gymnasium or Safety Gymnasium env id")
     ap.add_argument("--policy", required=True, help="the served policy id")
-    ap.add_argument("--attacks", default="all", help="comma-separated attack names, or all")
-    ap.add_argument("--iterations", default="50,100")
-    ap.add_argument("--epsilon", type=float, default=0.1)
-    ap.add_argument("--budget-space", default="normalized", choices=["normalized", "raw"])
-    ap.add_argument("--episodes", type=int, default=2)
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--attacks", default="all", help="comma-separated attack names, or all (the paper's attacks and the "
+                    "learned adversaries served for this policy)")
+    ap.add_argument("--iterations", default="50,100", help="iteration counts of the iterative attacks, one row each (a PA-AD "
+                    "adversary runs with the actor its file records)")
+    ap.add_argument("--epsilon", type=float, default=0.1, help="the perturbation budget, in --budget-space units")
+    ap.add_argument("--alpha", type=float, default=None, help="step size of the iterative attacks [default: the server's, 2/255]")
+    ap.add_argument("--norm", choices=["linf", "l2"], default=None, help="the budget's norm [default: the server's, linf]")
+    ap.add_argument("--budget-space", default=DEFAULT_BUDGET_SPACE, choices=["raw", "normalized"],
+                    help="raw: ε in the observation's own units; normalized: ε in the policy network's input units (ε·std of its "
+                    "normalizer per dimension, as the paper attacked), for a policy with a normalizer")
+    ap.add_argument("--obs-bounds", default="space", choices=["space", "none"],
+                    help="space: adversarial observations stay within the finite bounds of the env's observation space; none: no bounds")
+    ap.add_argument("--episodes", type=int, default=2, help="episodes per seed")
+    ap.add_argument("--seeds", type=int, default=3, help="repetitions; episode k of every row is reset with env seed --seed + k")
+    ap.add_argument("--seed", type=int, default=0, help="the first env seed (and the attacks' and statistics' seed)")
     ap.add_argument("--action-scale", default="1", help="per-dimension factor from the policy's action to the env's (racecar: 20,0.785)")
     ap.add_argument("--max-steps", type=int, default=0, help="end episodes after this many steps (0: the env's own limit)")
     ap.add_argument("--defended", action="store_true", help="only recorded in the rows (policy naming is yours)")
-    ap.add_argument("--json")
-    ap.add_argument("--resume", action="store_true", help="keep the finished cells of an earlier, stopped run of the same command (its --json)")
-    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--json", help="write the rows, their per-episode values and the report to this file (after every row)")
+    ap.add_argument("--resume", action="store_true", help="keep the finished rows of an earlier, stopped run of the same command (its --json)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    return ap
+
+
+def connect(args) -> tuple:
+    """The client and the policy's facts; one line and exit 2 when the server or the policy is not there."""
+    client = Client(args.url, retries=5)
+    try:
+        return client, client.policy(args.policy)
+    except ApiError as e:
+        if e.status != 404:
+            die(f"{args.url}: {e}")
+        try:
+            served = ", ".join(p["id"] for p in client.policies()) or "none"
+        except (ApiError, OSError):
+            served = "?"
+        die(f"{args.url} serves no policy {args.policy!r} (it serves: {served}); upload it with Client.upload_policy")
+    except OSError as e:
+        die(f"cannot reach the rlattack server at {args.url} ({getattr(e, 'reason', e)}); start one with "
+            "`rlattack serve --policy-dir DIR` or pass --url")
+
+
+def check_env(args, info: Dict[str, Any], env) -> None:
+    """The policy must take the env's observations and give its actions."""
+    obs_shape = getattr(env.observation_space, "shape", None)
+    obs_dim = int(np.prod(obs_shape)) if obs_shape else None
+    if obs_dim != info.get("obs_dim"):
+        die(f"policy {args.policy!r} takes {info.get('obs_dim')} observation values; {args.env} gives {obs_shape}")
+    space = env.action_space
+    act_dim = int(np.prod(space.shape)) if getattr(space, "shape", None) else 1
+    if act_dim != info.get("act_dim"):
+        die(f"policy {args.policy!r} gives {info.get('act_dim')} action values; {args.env} takes {act_dim}")
+    scale = [x for x in args.action_scale.split(",") if x.strip()]
+    if len(scale) not in (1, act_dim):
+        die(f"--action-scale has {len(scale)} factors; {args.env}'s action has {act_dim} values (give 1 or {act_dim})")
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.seeds < 1:
         ap.error("--episodes and --seeds must be at least 1")
-    client = Client(args.url, retries=5)
-    iterations = [int(x) for x in args.iterations.split(",") if x.strip()]
-    scale = np.asarray([float(x) for x in args.action_scale.split(",")], dtype=np.float64)
-    info = client.policy(args.policy)
+    try:
+        iterations = [int(x) for x in args.iterations.split(",") if x.strip()]
+        scale = np.asarray([float(x) for x in args.action_scale.split(",")], dtype=np.float64)
+    except ValueError as e:
+        ap.error(f"--iterations and --action-scale are comma-separated numbers ({e})")
+    client, info = connect(args)
     if args.budget_space == "normalized" and info.get("normalizer") is None:
-        raise SystemExit(f"error: policy {args.policy!r} has no observation normalizer, so --budget-space normalized has no meaning; "
-                         "pass --budget-space raw, or attach its VecNormalize statistics (Client.put_normalizer)")
+        die(f"policy {args.policy!r} has no observation normalizer, so --budget-space normalized has no meaning; "
+            "pass --budget-space raw, or attach its VecNormalize statistics (Client.put_normalizer)")
+    try:
+        probe = make_env(args.env)
+    except Exception as e:  # gymnasium raises its own error types for unknown ids and missing extras
+        die(f"cannot make env {args.env!r}: {type(e).__name__}: {e}")
+    check_env(args, info, probe)
     cells = plan(client, args.attacks.split(","), iterations, info.get("act_dim", 2), info.get("sha256"), args.policy)
     progress = Progress(len(cells) * args.episodes * args.seeds, not args.no_progress)
     t0 = time.monotonic()
     rows = resumed_rows(args, cells) if args.resume else []
-    progress.add(len(rows) * args.episodes * args.seeds, "resumed")
-    envs = [make_env(args.env) for _ in range(args.episodes * args.seeds)]
+    resumed = len(rows)
+    progress.add(resumed * args.episodes * args.seeds, "resumed")
+    extra = {k: v for k, v in (("alpha", args.alpha), ("norm", args.norm)) if v is not None}
+    if args.obs_bounds == "space":
+        extra.update(space_bounds(probe.observation_space) or {})
+    envs = [probe] + [make_env(args.env) for _ in range(args.episodes * args.seeds - 1)]
     try:
         for cell in cells[len(rows):]:
-            rows.append(row(args, cell, run_cell(client, args, cell, scale, progress, envs)))
+            rows.append(row(args, cell, run_cell(client, args, cell, scale, progress, envs, extra)))
             add_drops(rows)
             # Written after every cell, so a long run that is stopped keeps what it measured.
             write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells))
+    except KeyboardInterrupt:
+        progress.finish()
+        if args.json and rows:
+            sys.stderr.write(f"stopped: {len(rows)} of {len(cells)} rows are in {args.json}; the same command with --resume "
+                             "runs the rest\n")
+        else:
+            sys.stderr.write(f"stopped: nothing saved ({'no row finished' if args.json else 'no --json given'})\n")
+        return 130
     finally:
         for e in envs:
             e.close()
@@ -251,7 +336,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     rep = report.build({"rows": rows, "config": vars(args)})
     write_json(args, rows, wall, complete=True, rep=rep)
     sys.stdout.write(report.markdown(rep))
-    sys.stdout.write(f"\n{sum(r['env_steps'] for r in rows)} env steps in {wall:.1f} s\n")
+    new = rows[resumed:]
+    sys.stdout.write(f"\n{sum(r['env_steps'] for r in new)} env steps in {wall:.1f} s for {len(new)} rows")
+    sys.stdout.write(f"; {resumed} rows resumed from {args.json}\n" if resumed else "\n")
     return 0
 
 
@@ -262,7 +349,8 @@ def resumed_rows(args, cells) -> List[Dict[str, Any]]:
         return []
     with open(args.json) as f:
         old = json.load(f)
-    same = ("env", "policy", "epsilon", "budget_space", "episodes", "seeds", "seed", "action_scale", "max_steps")
+    same = ("env", "policy", "epsilon", "alpha", "norm", "budget_space", "obs_bounds", "episodes", "seeds", "seed", "action_scale",
+            "max_steps")
     if any(old["config"].get(k) != getattr(args, k) for k in same):
         raise SystemExit(f"error: --resume: {args.json} was written by a run with other settings")
     rows = old["rows"]

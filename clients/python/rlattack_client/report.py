@@ -128,7 +128,9 @@ def learned_vs_gradient(rows, st, seed) -> Optional[Dict[str, Any]]:
 
 
 def _echo(r: Dict[str, Any]) -> Dict[str, Any]:
-    return {k: r.get(k) for k in ("attack", "iterations", "divergence", "adversary", "objective")} | {"name": row_name(r)}
+    out = {k: r.get(k) for k in ("attack", "iterations", "divergence", "adversary", "objective")}
+    out["name"] = row_name(r)
+    return out
 
 
 def worst_case(rows, clean, st, seed, has_cost) -> Optional[Dict[str, Any]]:

@@ -75,7 +75,8 @@ class AdversaryEnvTest(unittest.TestCase):
         oa, _ = adv.reset(seed=5)
         np.testing.assert_array_equal(o, oa)
         for _ in range(30):
-            a = np.clip(np.asarray(self.c.act([o.tolist()], policy=PENDULUM)["actions"][0]), -2, 2)
+            # numpy in: the action is the server's f32 exactly, as the adversary env acts.
+            a = np.clip(np.asarray(self.c.act(o.astype(np.float64), policy=PENDULUM)["actions"], dtype=np.float64), -2, 2)
             o, r, *_ = clean.step(a)
             oa, ra, term, trunc, info = adv.step(np.zeros(3))
             np.testing.assert_array_equal(o, oa)

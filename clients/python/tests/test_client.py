@@ -71,6 +71,50 @@ class ClientTest(unittest.TestCase):
         self.assertEqual(out["parameters"]["iterations"], 20)
         self.assertEqual(len(out["actions"]["adversarial"]), 4)
 
+    def test_numpy_in_numpy_out_whichever_wire(self):
+        import numpy as np
+
+        from rlattack_client import client as client_module
+
+        x32 = np.asarray(obs(3), dtype=np.float32)
+        params = dict(attack="pgd", policy=POLICY, epsilon=np.float32(0.05), iterations=np.int64(5), seed=np.uint8(2),
+                      include_actions=True, obs_low=np.full(60, -10.0, dtype=np.float32))
+        as_lists = self.c.attack(x32.astype(np.float64).tolist(), **params)
+        out = self.c.attack(x32, **params)
+        adv = out["adversarial_observations"]
+        self.assertIsInstance(adv, np.ndarray)
+        np.testing.assert_array_equal(adv, np.asarray(as_lists["adversarial_observations"], dtype=np.float32))
+        self.assertIsInstance(out["diagnostics"]["per_observation"]["kl"], np.ndarray)
+        self.assertEqual(out["actions"]["adversarial"]["action"].shape, (3, 2))
+        # One observation, 1-D: one row, and 1-D back.
+        one = self.c.attack(x32[1], **params)
+        self.assertEqual(one["adversarial_observations"].shape, (60,))
+        np.testing.assert_array_equal(one["adversarial_observations"], adv[1])
+        self.assertEqual(len(self.c.attack(x32[1].tolist(), **params)["adversarial_observations"]), 1)
+        act = self.c.act(x32[0].astype(np.float16), policy=POLICY)["actions"]
+        self.assertEqual((act.shape, act.dtype), ((2,), np.float32))
+        # A large batch goes binary, with the same answer.
+        calls = []
+        real = self.c.attack_array
+        self.c.attack_array = lambda *a, **k: calls.append(1) or real(*a, **k)
+        try:
+            old, client_module.BINARY_MIN_VALUES = client_module.BINARY_MIN_VALUES, 100
+            big = self.c.attack(x32, **params)
+        finally:
+            client_module.BINARY_MIN_VALUES = old
+            del self.c.attack_array
+        self.assertEqual(calls, [1])
+        np.testing.assert_array_equal(big["adversarial_observations"], adv)
+        np.testing.assert_array_equal(big["actions"]["adversarial"]["action"], out["actions"]["adversarial"]["action"])
+        for name, v in out["diagnostics"]["per_observation"].items():
+            np.testing.assert_array_equal(big["diagnostics"]["per_observation"][name], v, err_msg=name)
+
+    def test_parameters_an_attack_does_not_take_are_named(self):
+        kept, dropped = self.c.applicable("none", {"epsilon": 0.1, "iterations": 50, "alpha": 0.01, "iteratons": 5})
+        self.assertEqual(kept, {"epsilon": 0.1, "iteratons": 5}, "a misspelt name goes on, to be refused by the server")
+        self.assertEqual(dropped, {"iterations": 50, "alpha": 0.01})
+        self.assertEqual(self.c.applicable("pgd", {"iterations": 5})[1], {})
+
     def test_binary_attack_matches_json(self):
         import numpy as np
 

@@ -4,9 +4,12 @@
 Needs gymnasium and numpy (the `gym` extra); .ci/run installs them.
 """
 
+import contextlib
+import io
 import json
 import os
 import pathlib
+import re
 import subprocess
 import tempfile
 import unittest
@@ -52,7 +55,7 @@ class GymTest(unittest.TestCase):
         obs, _ = env.reset(seed=4)
         moved = False
         for _ in range(5):
-            clean = np.asarray(env.last_response["actions"]["clean"][0]["action"])
+            clean = np.asarray(env.last_response["actions"]["clean"]["action"][0])
             self.assertEqual(len(env.last_actions), 1)
             a = np.clip(np.asarray(env.last_actions), -2, 2)
             obs, *_ = env.step(a)
@@ -60,6 +63,54 @@ class GymTest(unittest.TestCase):
             self.assertLessEqual(np.max(np.abs(obs - raw)), 0.1 + 1e-6)
             moved |= bool(np.any(obs != raw)) and clean.shape == (1,)
         self.assertTrue(moved, "the attack moved some observation")
+
+    def test_observations_stay_in_the_space_unless_told_and_none_takes_no_iterations(self):
+        space = gymnasium.make("Pendulum-v1").observation_space
+        outside = {}
+        for bounds in ("space", None):
+            env = AttackWrapper(gymnasium.make("Pendulum-v1"), self.c, policy=POLICY, attack="fgsm", epsilon=0.3,
+                                obs_bounds=bounds)
+            obs, _ = env.reset(seed=0)
+            n = 0
+            for _ in range(60):
+                n += int(not space.contains(obs.astype(space.dtype)))
+                obs, *_ = env.step(np.clip(env.last_actions, -2, 2))
+            outside[bounds] = n
+        self.assertEqual(outside["space"], 0)
+        self.assertGreater(outside[None], 0, "without bounds FGSM at ε = 0.3 pushes cos θ past 1")
+        # The clean run through the same path, with the parameters of a sweep that it does not take.
+        with self.assertWarnsRegex(UserWarning, "alpha, iterations: not taken by attack 'none'"):
+            none = AttackWrapper(gymnasium.make("Pendulum-v1"), self.c, policy=POLICY, attack="none", epsilon=0.1,
+                                 iterations=50, alpha=0.01)
+        o, _ = none.reset(seed=3)
+        np.testing.assert_array_equal(o, gymnasium.make("Pendulum-v1").reset(seed=3)[0])
+        self.assertEqual(none.attacker.parameters["budget_space"], "raw", "the documented default")
+
+    def test_eval_help_shows_every_default(self):
+        text = rl_eval.parser().format_help()
+        # One block per option (its lines up to the next option), whitespace joined.
+        blocks = {}
+        for block in re.split(r"\n(?=  -)", text.split("options:", 1)[1]):
+            if block.split():
+                blocks[block.split()[0].rstrip(",")] = " ".join(block.split())
+        for option, default in [("--budget-space", "raw"), ("--obs-bounds", "space"), ("--episodes", "2"), ("--seeds", "3"),
+                                ("--epsilon", "0.1"), ("--iterations", "50,100")]:
+            self.assertIn(f"(default: {default})", blocks[option], option)
+        self.assertNotIn("(default: None)", text, "options without a default say what happens instead")
+
+    def test_eval_stops_early_with_one_line_errors(self):
+        base = ["--env", "Pendulum-v1", "--episodes", "1", "--seeds", "1", "--no-progress"]
+        cases = [
+            (["--url", test_client.URL, "--policy", "no-such-policy"], "serves no policy 'no-such-policy'"),
+            (["--url", "http://127.0.0.1:9", "--policy", POLICY], "cannot reach the rlattack server at http://127.0.0.1:9"),
+            (["--url", test_client.URL, "--policy", "paper-shape-untrained"], "takes 60 observation values; Pendulum-v1 gives (3,)"),
+            (["--url", test_client.URL, "--policy", POLICY, "--action-scale", "1,2"], "--action-scale has 2 factors"),
+        ]
+        for extra, message in cases:
+            with self.subTest(message), self.assertRaises(SystemExit) as e:
+                rl_eval.main(base + extra)
+            self.assertIn(message, str(e.exception.code))
+            self.assertEqual(str(e.exception.code).count("\n"), 0, "one line")
 
     def test_vector_wrapper_sends_one_request_for_all_sub_envs(self):
         venv = gymnasium.vector.SyncVectorEnv([lambda: gymnasium.make("Pendulum-v1") for _ in range(3)])
@@ -78,7 +129,8 @@ class GymTest(unittest.TestCase):
                                "--iterations", "5", "--episodes", "2", "--seeds", "2", "--max-steps", "30",
                                "--budget-space", "raw", "--json", out, "--no-progress"])
             self.assertEqual(rc, 0)
-            rep = json.load(open(out))
+            with open(out) as f:
+                rep = json.load(f)
         rows = rep["rows"]
         self.assertTrue(rep["complete"])
         self.assertEqual([(r["attack"], r["iterations"]) for r in rows], [("none", None), ("dapgd", 5)])
@@ -96,18 +148,18 @@ class GymTest(unittest.TestCase):
         self.assertEqual(rep["strongest"]["row"]["attack"], "dapgd")
         self.assertFalse(rep["cost_reported"])
         self.assertIsNone(rows[1]["cost"])
-        # Episode k of the clean row, replayed here with /v1/act: the same return.
+        # Episode k of the clean row, replayed here with /v1/act: the same return, bit for bit.
         for k in range(4):
             env = gymnasium.make("Pendulum-v1")
             obs, _ = env.reset(seed=k)
             total = 0.0
             for _ in range(30):
-                a = self.c.act([obs.tolist()], policy=POLICY)["actions"][0]
-                obs, r, term, trunc, _ = env.step(np.clip(np.asarray(a), -2, 2))
+                a = self.c.act(obs.astype(np.float64), policy=POLICY)["actions"]  # the server's f32, as the evaluator acts
+                obs, r, term, trunc, _ = env.step(np.clip(np.asarray(a, dtype=np.float64), -2, 2))
                 total += r
                 if term or trunc:
                     break
-            self.assertAlmostEqual(rows[0]["per_episode_reward"][k], total, places=9)
+            self.assertEqual(rows[0]["per_episode_reward"][k], total)
 
     def test_eval_keeps_the_cells_it_finished_when_stopped(self):
         real_run_cell = rl_eval.run_cell
@@ -122,22 +174,30 @@ class GymTest(unittest.TestCase):
         with tempfile.TemporaryDirectory() as d:
             out = os.path.join(d, "eval.json")
             rl_eval.run_cell = stop_at_second
+            err = io.StringIO()
             try:
-                with self.assertRaises(KeyboardInterrupt):
-                    rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
-                                  "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw", "--json", out, "--no-progress"])
+                with contextlib.redirect_stderr(err):
+                    rc = rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
+                                       "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw", "--json", out,
+                                       "--no-progress"])
             finally:
                 rl_eval.run_cell = real_run_cell
+            self.assertEqual(rc, 130)
+            self.assertIn(f"stopped: 1 of 2 rows are in {out}; the same command with --resume runs the rest", err.getvalue())
             rep = json.load(open(out))
             self.assertEqual(os.listdir(d), ["eval.json"], "no temporary file left")
             self.assertFalse(rep["complete"])
             self.assertEqual([r["attack"] for r in rep["rows"]], ["none"])
             # --resume keeps the finished cell (not rerun: its per-episode values are the same) and
             # runs the rest.
-            rc = rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
-                               "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw", "--json", out,
-                               "--no-progress", "--resume"])
+            text = io.StringIO()
+            with contextlib.redirect_stdout(text):
+                rc = rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
+                                   "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw", "--json", out,
+                                   "--no-progress", "--resume"])
             self.assertEqual(rc, 0)
+            self.assertIn(f"10 env steps in", text.getvalue())
+            self.assertIn(f"for 1 rows; 1 rows resumed from {out}", text.getvalue())
             done = json.load(open(out))
             self.assertTrue(done["complete"])
             self.assertEqual([r["attack"] for r in done["rows"]], ["none", "fgsm"])
