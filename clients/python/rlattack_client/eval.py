@@ -88,14 +88,17 @@ class Cell(NamedTuple):
 
 
 def run_cell(client: Client, args, cell: Cell, action_scale: np.ndarray, progress: Progress, envs: List[Any],
-             extra: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
-    """All episodes of one cell, side by side, one request per step. `envs` (one per
-    episode) are reset here and reused by every cell: Safety Gymnasium's MuJoCo environments do not
-    give their memory back on close (≈ 130 MB each), so a fresh set per cell grew a 17-cell run
-    past 11 GB."""
+             extra: Optional[Dict[str, Any]] = None, ks: Optional[List[int]] = None) -> Dict[str, Any]:
+    """Episodes ``ks`` of one cell (all by default), side by side, one request per step; the
+    values come back in the order of ``ks``. `envs` (one per episode) are reset here and reused by
+    every cell: Safety Gymnasium's MuJoCo environments do not give their memory back on close
+    (≈ 130 MB each), so a fresh set per cell grew a 17-cell run past 11 GB. An episode depends
+    only on its env seed and on the step's request seed (the server gives a row the same bytes
+    alone or in any batch), so any split of the episodes gives the same values."""
     attack, iterations = cell.attack, cell.iterations
-    n = args.episodes * args.seeds
-    obs = [np.asarray(e.reset(seed=args.seed + k)[0], dtype=np.float64).ravel() for k, e in enumerate(envs)]
+    ks = list(range(args.episodes * args.seeds)) if ks is None else ks
+    n = len(ks)
+    obs = [np.asarray(e.reset(seed=args.seed + k)[0], dtype=np.float64).ravel() for k, e in zip(ks, envs)]
     reward, cost, steps = [0.0] * n, [0.0] * n, [0] * n
     cost_reported = False
     live = list(range(n))
@@ -135,7 +138,115 @@ def run_cell(client: Client, args, cell: Cell, action_scale: np.ndarray, progres
             live.remove(k)
         progress.add(len(done), f"{attack}{'' if iterations is None else f' N={iterations}'}")
         step += 1
-    return {"reward": reward, "cost": cost, "steps": steps, "cost_reported": cost_reported}
+    return {"ks": ks, "reward": reward, "cost": cost, "steps": steps, "cost_reported": cost_reported}
+
+
+class Shard(NamedTuple):
+    """Shard ``index`` of ``count``: episodes k with k mod count = index, in every cell."""
+    index: int
+    count: int
+
+    @staticmethod
+    def parse(text: str) -> "Shard":
+        try:
+            i, n = (int(x) for x in text.split("/"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected I/N, e.g. 0/4") from None
+        if not 0 <= i < n:
+            raise argparse.ArgumentTypeError(f"{text!r}: I must be within 0 … N−1")
+        return Shard(i, n)
+
+    def ks(self, n: int) -> List[int]:
+        return [k for k in range(n) if k % self.count == self.index]
+
+
+def combine(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
+    """Per-episode values of disjoint sets of episodes, in episode order."""
+    by_k = sorted((k, p["reward"][i], p["cost"][i], p["steps"][i]) for p in parts for i, k in enumerate(p["ks"]))
+    return {"ks": [x[0] for x in by_k], "reward": [x[1] for x in by_k], "cost": [x[2] for x in by_k], "steps": [x[3] for x in by_k],
+            "cost_reported": any(p["cost_reported"] for p in parts)}
+
+
+class _Counter:
+    """Progress inside a worker process: counts go to the parent over the pipe."""
+
+    def __init__(self, conn):
+        self.conn = conn
+
+    def add(self, n: int, label: str) -> None:
+        self.conn.send(("progress", n, label))
+
+
+def _worker(conn, args, ks: List[int], scale: np.ndarray, extra: Dict[str, Any]) -> None:
+    """A worker process: its own client and envs for episodes ``ks``; runs each cell it is sent."""
+    envs = []
+    try:
+        client = Client(args.url, retries=5)
+        envs = [make_env(args.env) for _ in ks]
+        while True:
+            cell = conn.recv()
+            if cell is None:
+                return
+            conn.send(("done", run_cell(client, args, Cell(*cell), scale, _Counter(conn), envs, extra, ks)))
+    except KeyboardInterrupt:
+        return
+    except Exception as e:  # reported to the parent, which stops the run with it
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+    finally:
+        for e in envs:
+            e.close()
+
+
+class Workers:
+    """Episodes ``ks`` spread over ``count`` processes (worker w takes every count-th of them),
+    each with its own envs; a cell runs in all of them at once."""
+
+    def __init__(self, args, ks: List[int], count: int, scale: np.ndarray, extra: Dict[str, Any]):
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")  # no inherited MuJoCo or socket state
+        self.conns, self.procs = [], []
+        for w in range(count):
+            mine = ks[w::count]
+            if not mine:
+                continue
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker, args=(child, args, mine, scale, extra), daemon=True)
+            p.start()
+            self.conns.append(parent)
+            self.procs.append(p)
+
+    def run(self, cell: Cell, progress: Progress) -> Dict[str, Any]:
+        from multiprocessing.connection import wait
+
+        for c in self.conns:
+            c.send(tuple(cell))
+        results, waiting = [], set(self.conns)
+        while waiting:
+            for c in wait(list(waiting)):
+                try:
+                    msg = c.recv()
+                except EOFError:
+                    raise RuntimeError("a worker process ended without an answer") from None
+                if msg[0] == "progress":
+                    progress.add(msg[1], msg[2])
+                elif msg[0] == "done":
+                    results.append(msg[1])
+                    waiting.discard(c)
+                else:
+                    raise RuntimeError(f"a worker failed: {msg[1]}")
+        return combine(results)
+
+    def close(self) -> None:
+        for c in self.conns:
+            try:
+                c.send(None)
+            except OSError:
+                pass
+        for p in self.procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
 
 
 def mean_std(xs: List[float]):
@@ -248,6 +359,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--defended", action="store_true", help="only recorded in the rows (policy naming is yours)")
     ap.add_argument("--json", help="write the rows, their per-episode values and the report to this file (after every row)")
     ap.add_argument("--resume", action="store_true", help="keep the finished rows of an earlier, stopped run of the same command (its --json)")
+    ap.add_argument("--workers", type=int, default=1, help="processes stepping the episodes, each with its own envs (the "
+                    "results are the same for any number)")
+    ap.add_argument("--shard", type=Shard.parse, metavar="I/N", help="run only shard I of N (episodes k with k mod N = I) "
+                    "and write a part to --json; python -m rlattack_client.merge combines the N parts into one run's report")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return ap
 
@@ -288,8 +403,10 @@ def check_env(args, info: Dict[str, Any], env) -> None:
 def main(argv: Optional[List[str]] = None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
-    if args.episodes < 1 or args.seeds < 1:
-        ap.error("--episodes and --seeds must be at least 1")
+    if args.episodes < 1 or args.seeds < 1 or args.workers < 1:
+        ap.error("--episodes, --seeds and --workers must be at least 1")
+    if args.shard and (args.resume or not args.json):
+        ap.error("--shard writes its part to --json and does not take --resume (rerun a stopped shard)")
     try:
         iterations = [int(x) for x in args.iterations.split(",") if x.strip()]
         scale = np.asarray([float(x) for x in args.action_scale.split(",")], dtype=np.float64)
@@ -305,34 +422,54 @@ def main(argv: Optional[List[str]] = None) -> int:
         die(f"cannot make env {args.env!r}: {type(e).__name__}: {e}")
     check_env(args, info, probe)
     cells = plan(client, args.attacks.split(","), iterations, info.get("act_dim", 2), info.get("sha256"), args.policy)
-    progress = Progress(len(cells) * args.episodes * args.seeds, not args.no_progress)
+    n = args.episodes * args.seeds
+    ks = args.shard.ks(n) if args.shard else list(range(n))
+    progress = Progress(len(cells) * len(ks), not args.no_progress)
     t0 = time.monotonic()
     rows = resumed_rows(args, cells) if args.resume else []
     resumed = len(rows)
-    progress.add(resumed * args.episodes * args.seeds, "resumed")
+    progress.add(resumed * n, "resumed")
     extra = {k: v for k, v in (("alpha", args.alpha), ("norm", args.norm)) if v is not None}
     if args.obs_bounds == "space":
         extra.update(space_bounds(probe.observation_space) or {})
-    envs = [probe] + [make_env(args.env) for _ in range(args.episodes * args.seeds - 1)]
+    if args.workers > 1:
+        probe.close()
+        workers, envs = Workers(args, ks, args.workers, scale, extra), []
+        run = lambda cell: workers.run(cell, progress)  # noqa: E731
+    else:
+        workers, envs = None, [probe] + [make_env(args.env) for _ in ks[1:]]
+        run = lambda cell: run_cell(client, args, cell, scale, progress, envs, extra, ks)  # noqa: E731
+    done: List[Dict[str, Any]] = []  # a shard's per-cell values
     try:
         for cell in cells[len(rows):]:
-            rows.append(row(args, cell, run_cell(client, args, cell, scale, progress, envs, extra)))
+            if args.shard:
+                done.append({"cell": list(cell), "values": run(cell)})
+                write_part(args, done, time.monotonic() - t0, complete=len(done) == len(cells))
+                continue
+            rows.append(row(args, cell, run(cell)))
             add_drops(rows)
             # Written after every cell, so a long run that is stopped keeps what it measured.
             write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells))
     except KeyboardInterrupt:
         progress.finish()
-        if args.json and rows:
-            sys.stderr.write(f"stopped: {len(rows)} of {len(cells)} rows are in {args.json}; the same command with --resume "
-                             "runs the rest\n")
+        saved = len(done) if args.shard else len(rows)
+        if args.json and saved:
+            again = "rerun the shard" if args.shard else "the same command with --resume runs the rest"
+            sys.stderr.write(f"stopped: {saved} of {len(cells)} rows are in {args.json}; {again}\n")
         else:
             sys.stderr.write(f"stopped: nothing saved ({'no row finished' if args.json else 'no --json given'})\n")
         return 130
     finally:
+        if workers is not None:
+            workers.close()
         for e in envs:
             e.close()
     progress.finish()
     wall = time.monotonic() - t0
+    if args.shard:
+        sys.stdout.write(f"shard {args.shard.index}/{args.shard.count}: {len(cells)} rows × {len(ks)} episodes in {wall:.1f} s, "
+                         f"written to {args.json}\n")
+        return 0
     rep = report.build({"rows": rows, "config": vars(args)})
     write_json(args, rows, wall, complete=True, rep=rep)
     sys.stdout.write(report.markdown(rep))
@@ -340,6 +477,26 @@ def main(argv: Optional[List[str]] = None) -> int:
     sys.stdout.write(f"\n{sum(r['env_steps'] for r in new)} env steps in {wall:.1f} s for {len(new)} rows")
     sys.stdout.write(f"; {resumed} rows resumed from {args.json}\n" if resumed else "\n")
     return 0
+
+
+PART_FORMAT = "rlattack-client-eval-part-v1"
+#: Options that change no result: parts and runs may differ in them.
+NOT_RESULTS = ("json", "resume", "no_progress", "workers", "shard", "url")
+
+
+def run_config(args) -> Dict[str, Any]:
+    """The options that make the results (what parts of one run must share)."""
+    return {k: v for k, v in vars(args).items() if k not in NOT_RESULTS}
+
+
+def write_part(args, done: List[Dict[str, Any]], wall: float, complete: bool) -> None:
+    """A shard's cells so far, with their per-episode values, for ``rlattack_client.merge``."""
+    out = {"format": PART_FORMAT, "shard": list(args.shard), "config": run_config(args), "cells": done, "complete": complete,
+           "wall_s": wall}
+    tmp = args.json + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(out, f, indent=1)
+    os.replace(tmp, args.json)
 
 
 def resumed_rows(args, cells) -> List[Dict[str, Any]]:

@@ -86,6 +86,52 @@ class GymTest(unittest.TestCase):
         np.testing.assert_array_equal(o, gymnasium.make("Pendulum-v1").reset(seed=3)[0])
         self.assertEqual(none.attacker.parameters["budget_space"], "raw", "the documented default")
 
+    def test_workers_and_shards_give_the_rows_of_one_run(self):
+        from rlattack_client import merge
+
+        base = ["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,random,fgsm,eotpgd",
+                "--iterations", "3", "--episodes", "3", "--seeds", "2", "--max-steps", "15", "--epsilon", "0.2", "--no-progress"]
+
+        def results(run):
+            rows = [{k: v for k, v in r.items() if k != "wall_s"} for r in run["rows"]]
+            return rows, {k: run[k] for k in ("strongest", "worst_case", "learned_vs_gradient", "strongest_on_cost")}
+
+        with tempfile.TemporaryDirectory() as d:
+            runs = {}
+            for name, extra in [("one", []), ("two", ["--workers", "2"])]:
+                with contextlib.redirect_stdout(io.StringIO()):
+                    self.assertEqual(rl_eval.main(base + extra + ["--json", os.path.join(d, name + ".json")]), 0)
+                with open(os.path.join(d, name + ".json")) as f:
+                    runs[name] = json.load(f)
+            self.assertEqual(results(runs["two"]), results(runs["one"]), "--workers 2 gives the same rows")
+            parts = []
+            for i in range(3):
+                parts.append(os.path.join(d, f"part-{i}.json"))
+                with contextlib.redirect_stdout(io.StringIO()):
+                    self.assertEqual(rl_eval.main(base + ["--shard", f"{i}/3", "--json", parts[-1]] + (["--workers", "2"] if i else [])), 0)
+            out = os.path.join(d, "merged.json")
+            with contextlib.redirect_stdout(io.StringIO()) as text:
+                self.assertEqual(merge.main(parts + ["--json", out]), 0)
+            self.assertIn("Strongest attack", text.getvalue())
+            with open(out) as f:
+                self.assertEqual(results(json.load(f)), results(runs["one"]), "the merged shards are the one run")
+            # Parts that do not make one run are refused, naming why.
+            loaded = []
+            for p in parts:
+                with open(p) as f:
+                    loaded.append(json.load(f))
+            with self.assertRaisesRegex(ValueError, "shard 2/3 is missing"):
+                merge.merge(loaded[:2])
+            with self.assertRaisesRegex(ValueError, "shard 1/3 is given twice"):
+                merge.merge(loaded + [loaded[1]])
+            other = json.loads(json.dumps(loaded[1]))
+            other["config"]["epsilon"] = 0.3
+            with self.assertRaisesRegex(ValueError, r"other options \(epsilon\)"):
+                merge.merge([loaded[0], other, loaded[2]])
+            with contextlib.redirect_stderr(io.StringIO()) as err:
+                self.assertEqual(merge.main(parts[:1]), 2)
+            self.assertIn("missing", err.getvalue())
+
     def test_eval_help_shows_every_default(self):
         text = rl_eval.parser().format_help()
         # One block per option (its lines up to the next option), whitespace joined.
