@@ -342,7 +342,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--attacks", default="all", help="comma-separated attack names, or all (the paper's attacks and the "
                     "learned adversaries served for this policy)")
     ap.add_argument("--iterations", default="50,100", help="iteration counts of the iterative attacks, one row each (a PA-AD "
-                    "adversary runs with the actor its file records)")
+                    "adversary runs with the actor its file records). With the default α = 2/255, sign steps cross ε = 0.1 in 13 "
+                    "steps, so N = 50 and 100 can give the same rows: give --alpha to tell them apart")
     ap.add_argument("--epsilon", type=float, default=0.1, help="the perturbation budget, in --budget-space units")
     ap.add_argument("--alpha", type=float, default=None, help="step size of the iterative attacks [default: the server's, 2/255]")
     ap.add_argument("--norm", choices=["linf", "l2"], default=None, help="the budget's norm [default: the server's, linf]")
