@@ -14,7 +14,6 @@ ENV PIP_NO_CACHE_DIR=1 \
 RUN pip install --no-deps safety-gymnasium==1.0.0 gymnasium-robotics==1.2.2 \
     && pip install gymnasium==0.28.1 mujoco==2.3.3 numpy==1.23.5 xmltodict==1.0.6 pyyaml==6.0.5 \
         imageio==2.38.0 jinja2==3.1.6 pettingzoo==1.23.1 glfw==2.11.1 \
-    && pip install gymnasium==0.28.1 numpy==1.23.5 \
     && groupadd --system --gid 10001 rlattack \
     && useradd --system --uid 10001 --gid 10001 --home-dir /app --shell /usr/sbin/nologin rlattack
 WORKDIR /app

@@ -35,7 +35,7 @@ import gymnasium
 import numpy as np
 
 from .client import Client
-from .spaces import DEFAULT_BUDGET_SPACE, bounds_parameters
+from .spaces import DEFAULT_BUDGET_SPACE, bounds_parameters, env_action
 
 KINDS = ("sa-rl", "pa-ad")
 # Wide enough to change nothing in practice: tanh(±100) is ±1 in f32, and a PA-AD direction
@@ -98,23 +98,19 @@ class AdversaryEnv(gymnasium.Env):
         self.obs = np.asarray(obs)
         return obs, info
 
-    def victim_action(self, adversary_action) -> np.ndarray:
-        """The victim's deterministic action at the observation the adversary's action perturbs."""
+    def victim_action(self, adversary_action) -> Any:
+        """The victim's deterministic action at the observation the adversary's action perturbs,
+        as the env takes it (scaled and clipped into a Box, an index for a Discrete space)."""
         u = np.asarray(adversary_action, dtype=np.float64).reshape(1, -1)
         # numpy in, numpy out: the victim's action is the server's f32 value exactly, as in the evaluator.
         out = self.client.attack(self.obs.astype(np.float64).reshape(1, -1), attack=self.kind, policy=self.policy,
                                  adversary_output=u, include_actions=True, js_samples=0,
                                  seed=self.seed_base + self.steps, **self.params)
         self.last_response = out
-        a = np.asarray(out["actions"]["adversarial"]["action"][0], dtype=np.float64) * self.action_scale
-        space = self.env.action_space
-        return np.clip(a, space.low, space.high) if hasattr(space, "low") else a
+        return env_action(self.env.action_space, out["actions"]["adversarial"]["action"][0], self.action_scale)
 
     def step(self, action):
-        a = self.victim_action(action)
-        if not hasattr(self.env.action_space, "low"):
-            a = int(a[0])
-        out = self.env.step(a)
+        out = self.env.step(self.victim_action(action))
         if len(out) == 6:  # Safety Gymnasium: obs, reward, cost, terminated, truncated, info
             obs, reward, cost, terminated, truncated, info = out
         else:

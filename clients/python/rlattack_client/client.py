@@ -42,6 +42,18 @@ def _rows(observations: Any, field: str) -> List[List[float]]:
     return rows
 
 
+def _numpy_rows(observations: Any):
+    """(a float 2-D array, whether one 1-D observation came in) from a numpy batch."""
+    import numpy as np
+
+    if observations.ndim not in (1, 2):
+        raise ValueError(f"observations: expected a 2-D array [rows, obs_dim] or one 1-D observation, got shape {observations.shape}")
+    rows = observations.reshape(1, -1) if observations.ndim == 1 else observations
+    if rows.dtype not in (np.float32, np.float64):
+        rows = rows.astype(np.float64)  # integers, bools, float16: the server takes f32 or f64
+    return rows, observations.ndim == 1
+
+
 def _array_answer(resp: Dict[str, Any], one_row: bool) -> Dict[str, Any]:
     """A JSON attack answer in the shape of the binary one (numpy arrays): what numpy callers get
     whichever encoding carried it; a 1-D observation gives 1-D adversarial observations."""
@@ -54,12 +66,16 @@ def _array_answer(resp: Dict[str, Any], one_row: bool) -> Dict[str, Any]:
         diag = dict(out["diagnostics"])
         per = diag.get("per_observation", [])
         if isinstance(per, list):
-            names = list(per[0]) if per else []
+            # Diagnostics a row did not compute are null in JSON and absent from the binary answer.
+            names = [n for n in (per[0] if per else {}) if any(p.get(n) is not None for p in per)]
             diag["per_observation"] = {n: np.asarray([p[n] for p in per], dtype=np.uint32 if n == "nan_gradients" else np.float64)
                                        for n in names}
         out["diagnostics"] = diag
         if isinstance(out.get("actions"), dict):
-            out["actions"] = {side: {part: np.asarray([a[part] for a in rows], dtype=np.float32) for part in (rows[0] if rows else {})}
+            # Only the parts the policy has (a categorical one has probabilities, no mean or std),
+            # as the binary answer carries only those tensors.
+            out["actions"] = {side: {part: np.asarray([a[part] for a in rows], dtype=np.float32)
+                                     for part, v in (rows[0] if rows else {}).items() if v is not None}
                               for side, rows in out["actions"].items()}
     out["adversarial_observations"] = adv[0] if one_row else adv
     return out
@@ -146,8 +162,7 @@ class Client:
         ``actions`` is ``{"clean"|"adversarial": {"action"|"mean"|...: [rows, k]}}``. A numpy
         batch of ``BINARY_MIN_VALUES`` values or more goes over the binary encoding."""
         if _is_numpy(observations):
-            one = observations.ndim == 1
-            rows = observations.reshape(1, -1) if one else observations
+            rows, one = _numpy_rows(observations)
             if rows.size >= BINARY_MIN_VALUES:
                 return _array_answer(self.attack_array(rows, attack=attack, policy=policy, **parameters), one)
             return _array_answer(self._post("/v1/attack", {"policy": policy, "observations": rows.tolist(), "attack": attack,
@@ -173,13 +188,15 @@ class Client:
         """POST /v1/act: actions and distributions (mode ``deterministic`` or ``sample``).
         ``observations`` as for ``attack``; a numpy array in gives ``actions`` as a float32 array
         ([rows, k], or [k] for a 1-D observation)."""
-        out = self._post("/v1/act", {"policy": policy, "observations": _rows(observations, "observations"),
-                                     "mode": mode, "seed": _plain(seed)})
-        if _is_numpy(observations):
-            import numpy as np
+        if not _is_numpy(observations):
+            return self._post("/v1/act", {"policy": policy, "observations": _rows(observations, "observations"),
+                                          "mode": mode, "seed": _plain(seed)})
+        import numpy as np
 
-            actions = np.asarray(out["actions"], dtype=np.float32)
-            out["actions"] = actions[0] if observations.ndim == 1 else actions
+        rows, one = _numpy_rows(observations)
+        out = self._post("/v1/act", {"policy": policy, "observations": rows.tolist(), "mode": mode, "seed": _plain(seed)})
+        actions = np.asarray(out["actions"], dtype=np.float32)
+        out["actions"] = actions[0] if one else actions
         return out
 
     def divergence(self, p_observations: Rows, q_observations: Rows, policy: Optional[str] = None,

@@ -29,8 +29,10 @@ from typing import Any, Dict, List, NamedTuple, NoReturn, Optional
 import numpy as np
 
 from . import report
+from ._files import write_atomic
 from .client import ApiError, Client
-from .spaces import DEFAULT_BUDGET_SPACE, space_bounds
+from .report import LEARNED
+from .spaces import DEFAULT_BUDGET_SPACE, action_size, env_action, space_bounds
 
 PAPER_ATTACKS = ["none", "random", "fgsm", "difgsm", "mifgsm", "nifgsm", "pgd", "tpgd", "eotpgd", "dapgd"]
 
@@ -115,17 +117,12 @@ def run_cell(client: Client, args, cell: Cell, action_scale: np.ndarray, progres
         # numpy in: the answer's actions are the server's f32 values exactly, whichever wire
         # carried them (large batches go binary).
         out = client.attack(np.stack([obs[k] for k in live]), attack=attack, policy=args.policy,
-                            seed=args.seed * 1_000_003 + step, include_actions=True, js_samples=0, **params)
+                            seed=(args.seed * 1_000_003 + step) % 2 ** 63, include_actions=True, js_samples=0, **params)
         actions = out["actions"]["adversarial"]["action"]
         done = []
         for j, k in enumerate(live):
             env = envs[k]
-            a = np.asarray(actions[j], dtype=np.float64) * action_scale
-            space = env.action_space
-            if hasattr(space, "low"):
-                a = np.clip(a, space.low, space.high)
-            else:
-                a = int(a[0])
+            a = env_action(env.action_space, actions[j], action_scale)
             o, r, c, finished, reported = step_env(env, a)
             cost_reported |= reported
             obs[k] = np.asarray(o, dtype=np.float64).ravel()
@@ -234,10 +231,16 @@ class Workers:
                     results.append(msg[1])
                     waiting.discard(c)
                 else:
+                    self.failed = True
                     raise RuntimeError(f"a worker failed: {msg[1]}")
         return combine(results)
 
     def close(self) -> None:
+        """Ends the workers: asked to stop after a finished cell, at once after a failure (the
+        others would otherwise finish their whole cell first)."""
+        if getattr(self, "failed", False):
+            for p in self.procs:
+                p.terminate()
         for c in self.conns:
             try:
                 c.send(None)
@@ -247,6 +250,7 @@ class Workers:
             p.join(timeout=10)
             if p.is_alive():
                 p.terminate()
+                p.join()
 
 
 def mean_std(xs: List[float]):
@@ -264,9 +268,6 @@ def row(args, cell: Cell, res: Dict[str, Any]) -> Dict[str, Any]:
             "episodes": E, "seeds": S, "reward_drop_pct": None, "per_seed_reward": per_seed_r, "per_seed_cost": per_seed_c,
             "per_episode_reward": res["reward"], "per_episode_cost": res["cost"], "env_steps": sum(res["steps"]),
             "adversary": cell.adversary, "objective": cell.objective, "alpha": cell.alpha, "cost_reported": res["cost_reported"]}
-
-
-LEARNED = ["sa-rl", "pa-ad"]
 
 
 def learned_for(client: Client, kind: str, victim_sha256: Optional[str]) -> List[Dict[str, Any]]:
@@ -295,11 +296,11 @@ def plan(client: Client, requested: List[str], iterations: List[int], act_dim: i
             names += [n for n in LEARNED if n in cat and learned_for(client, n, victim_sha256)]
         elif a in cat:
             if a in LEARNED and not learned_for(client, a, victim_sha256):
-                raise SystemExit(f"error: the server has no {a} adversary trained against policy {policy!r} "
-                                 "(train one with rlattack_client.adversary.AdversaryEnv and upload it with Client.upload_adversary)")
+                die(f"the server has no {a} adversary trained against policy {policy!r} "
+                    "(train one with rlattack_client.adversary.AdversaryEnv and upload it with Client.upload_adversary)")
             names.append(a)
         else:
-            raise SystemExit(f"error: unknown attack {a!r}; the server offers: {', '.join(cat)} (or all)")
+            die(f"unknown attack {a!r}; the server offers: {', '.join(cat)} (or all)")
     names = list(dict.fromkeys(names))
     cells = []
     for n in names:
@@ -331,7 +332,8 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpF
 
 def die(message: str) -> NoReturn:
     """One line on stderr and exit status 2: what is wrong and what to do."""
-    raise SystemExit(f"error: {message}")
+    sys.stderr.write(f"error: {message}\n")
+    raise SystemExit(2)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -387,17 +389,22 @@ def connect(args) -> tuple:
 
 
 def check_env(args, info: Dict[str, Any], env) -> None:
-    """The policy must take the env's observations and give its actions."""
+    """The policy must be of the env's kind of action, take its observations and give its actions."""
+    space = env.action_space
+    discrete = hasattr(space, "n")
+    if discrete != (info.get("distribution") == "categorical"):
+        die(f"policy {args.policy!r} is {info.get('distribution')}; {args.env}'s actions are "
+            f"{'discrete (a categorical policy needed)' if discrete else 'continuous (a Gaussian policy needed)'}")
     obs_shape = getattr(env.observation_space, "shape", None)
     obs_dim = int(np.prod(obs_shape)) if obs_shape else None
     if obs_dim != info.get("obs_dim"):
         die(f"policy {args.policy!r} takes {info.get('obs_dim')} observation values; {args.env} gives {obs_shape}")
-    space = env.action_space
-    act_dim = int(np.prod(space.shape)) if getattr(space, "shape", None) else 1
+    act_dim = action_size(space)
     if act_dim != info.get("act_dim"):
-        die(f"policy {args.policy!r} gives {info.get('act_dim')} action values; {args.env} takes {act_dim}")
+        what = "actions (logits)" if discrete else "action values"
+        die(f"policy {args.policy!r} gives {info.get('act_dim')} {what}; {args.env} takes {act_dim}")
     scale = [x for x in args.action_scale.split(",") if x.strip()]
-    if len(scale) not in (1, act_dim):
+    if not discrete and len(scale) not in (1, act_dim):
         die(f"--action-scale has {len(scale)} factors; {args.env}'s action has {act_dim} values (give 1 or {act_dim})")
 
 
@@ -406,10 +413,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.seeds < 1 or args.workers < 1:
         ap.error("--episodes, --seeds and --workers must be at least 1")
+    if args.seed < 0:
+        ap.error("--seed must be ≥ 0 (env seeds are --seed + k)")
     if args.shard and (args.resume or not args.json):
         ap.error("--shard writes its part to --json and does not take --resume (rerun a stopped shard)")
     try:
-        iterations = [int(x) for x in args.iterations.split(",") if x.strip()]
+        iterations = list(dict.fromkeys(int(x) for x in args.iterations.split(",") if x.strip()))
         scale = np.asarray([float(x) for x in args.action_scale.split(",")], dtype=np.float64)
     except ValueError as e:
         ap.error(f"--iterations and --action-scale are comma-separated numbers ({e})")
@@ -451,15 +460,18 @@ def main(argv: Optional[List[str]] = None) -> int:
             add_drops(rows)
             # Written after every cell, so a long run that is stopped keeps what it measured.
             write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells))
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ApiError, OSError, RuntimeError) as e:
         progress.finish()
         saved = len(done) if args.shard else len(rows)
         if args.json and saved:
             again = "rerun the shard" if args.shard else "the same command with --resume runs the rest"
-            sys.stderr.write(f"stopped: {saved} of {len(cells)} rows are in {args.json}; {again}\n")
+            kept = f"{saved} of {len(cells)} rows are in {args.json}; {again}"
         else:
-            sys.stderr.write(f"stopped: nothing saved ({'no row finished' if args.json else 'no --json given'})\n")
-        return 130
+            kept = f"nothing saved ({'no row finished' if args.json else 'no --json given'})"
+        if isinstance(e, KeyboardInterrupt):
+            sys.stderr.write(f"stopped: {kept}\n")
+            return 130
+        die(f"{type(e).__name__} from {args.url}: {e}; {kept}")
     finally:
         if workers is not None:
             workers.close()
@@ -492,12 +504,9 @@ def run_config(args) -> Dict[str, Any]:
 
 def write_part(args, done: List[Dict[str, Any]], wall: float, complete: bool) -> None:
     """A shard's cells so far, with their per-episode values, for ``rlattack_client.merge``."""
-    out = {"format": PART_FORMAT, "shard": list(args.shard), "config": run_config(args), "cells": done, "complete": complete,
-           "wall_s": wall}
-    tmp = args.json + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(out, f, indent=1)
-    os.replace(tmp, args.json)
+    write_atomic(args.json, {"format": PART_FORMAT, "shard": list(args.shard), "config": run_config(args), "cells": done,
+                             "complete": complete, "wall_s": wall})
+
 
 
 def resumed_rows(args, cells) -> List[Dict[str, Any]]:
@@ -507,21 +516,23 @@ def resumed_rows(args, cells) -> List[Dict[str, Any]]:
         return []
     with open(args.json) as f:
         old = json.load(f)
+    if old.get("format") == PART_FORMAT or "rows" not in old:
+        die(f"--resume: {args.json} is not a run written by this evaluator (a shard's part is rerun, not resumed)")
     same = ("env", "policy", "epsilon", "alpha", "norm", "budget_space", "obs_bounds", "episodes", "seeds", "seed", "action_scale",
-            "max_steps")
-    if any(old["config"].get(k) != getattr(args, k) for k in same):
-        raise SystemExit(f"error: --resume: {args.json} was written by a run with other settings")
+            "max_steps", "defended")
+    differs = [k for k in same if old["config"].get(k) != getattr(args, k)]
+    if differs:
+        die(f"--resume: {args.json} was written by a run with other settings ({', '.join(differs)})")
     rows = old["rows"]
     if [(r["attack"], r["iterations"], r["divergence"], r.get("adversary"), r.get("objective")) for r in rows] != [tuple(c)[:5] for c in cells[:len(rows)]]:
-        raise SystemExit(f"error: --resume: the cells in {args.json} are not the first cells of this run")
+        die(f"--resume: the rows in {args.json} are not the first rows of this run")
     return rows
 
 
 def add_drops(rows: List[Dict[str, Any]]) -> None:
     """reward_drop_pct of every row against the first (clean) one."""
-    clean = rows[0]["reward_mean"]
     for r in rows[1:]:
-        r["reward_drop_pct"] = 100.0 * (clean - r["reward_mean"]) / abs(clean) if abs(clean) > 1e-6 else None
+        r["reward_drop_pct"] = report.drop_pct(rows[0]["reward_mean"], r["reward_mean"])
 
 
 def write_json(args, rows: List[Dict[str, Any]], wall: float, complete: bool, rep: Optional[Dict[str, Any]] = None) -> None:
@@ -532,10 +543,7 @@ def write_json(args, rows: List[Dict[str, Any]], wall: float, complete: bool, re
     out: Dict[str, Any] = {"rows": rows, "config": vars(args), "wall_s": wall, "complete": complete}
     if rep is not None:
         out.update({k: v for k, v in rep.items() if k not in ("rows", "config")}, rows=rep["rows"])
-    tmp = args.json + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(out, f, indent=1)
-    os.replace(tmp, args.json)
+    write_atomic(args.json, out)
 
 
 if __name__ == "__main__":

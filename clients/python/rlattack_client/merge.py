@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from typing import Any, Dict, List, Optional
 
 from . import report
+from ._files import write_atomic
 from .eval import PART_FORMAT, Cell, add_drops, combine, row
 
 
@@ -83,10 +83,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     run["merge_s"] = time.monotonic() - t0
     run["complete"] = True
     if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(run, f, indent=1)
-        os.replace(tmp, args.json)
+        write_atomic(args.json, run)
     sys.stdout.write(report.markdown(run))
     return 0
 

@@ -5,8 +5,11 @@ strongest-of row. These are the statistics ``racecar eval`` reports (see ``stats
     python -m rlattack_client.report run.json --json out.json
 
 The input is the JSON that ``python -m rlattack_client.eval --json`` writes (the per-episode
-returns and costs of every row). Every row of a run resets episode ``k`` with the same env seed,
-so rows are compared episode by episode. Costs appear only where the environment reports them.
+returns and costs of every row); a ``racecar eval --json`` report works too. Rows are grouped by
+their ``task``. Every row of a task resets episode ``k`` with the same env seed, so rows are
+compared episode by episode. Each statistic is seeded from the run's seed and a label built as
+the racecar report builds it, so on the same rows this report has the same intervals and p-values
+as ``racecar eval``'s, bit for bit. Costs appear only where the environment reports them.
 """
 
 from __future__ import annotations
@@ -14,30 +17,64 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from decimal import Decimal
 from typing import Any, Dict, List, Optional
 
 from . import stats
+from ._files import write_atomic
 
 OBJECTIVE_LABELS = {"reward": "min-reward", "cost": "max-cost"}
-NAMES = {"none": "none", "random": "Random", "fgsm": "FGSM", "difgsm": "DI²-FGSM", "mifgsm": "MI-FGSM",
+NAMES = {"none": "Clean (none)", "random": "Random", "fgsm": "FGSM", "difgsm": "DI²-FGSM", "mifgsm": "MI-FGSM",
          "nifgsm": "NI-FGSM", "pgd": "PGD", "tpgd": "TPGD", "eotpgd": "EOTPGD", "dapgd": "DAPGD", "sa-rl": "SA-RL",
          "pa-ad": "PA-AD"}
+#: The learned attacks: their rows are compared with the gradient attacks'.
+LEARNED = ("sa-rl", "pa-ad")
 #: Safety Gymnasium's default cost limit per episode (the share of episodes above it is reported).
 COST_LIMIT = 25.0
 
 
 def label(r: Dict[str, Any]) -> str:
-    """A row's attack, with a learned adversary's objective."""
-    objective = r.get("objective")
-    return NAMES.get(r["attack"], r["attack"]) + (f" ({OBJECTIVE_LABELS.get(objective, objective)})" if objective else "")
+    """A row's attack, with a divergence other than the default or a learned adversary's objective."""
+    name = NAMES.get(r["attack"], r["attack"])
+    div, objective = r.get("divergence"), r.get("objective")
+    if div is not None and div != "bhattacharyya":
+        return f"{name} ({div})"
+    return name + (f" ({OBJECTIVE_LABELS.get(objective, objective)})" if objective else "")
 
 
 def row_name(r: Dict[str, Any]) -> str:
     return label(r) + (f" N={r['iterations']}" if r.get("iterations") is not None else "")
 
 
-def _key(r: Dict[str, Any]) -> str:
-    return f"{r['attack']}/{r.get('iterations')}/{r.get('divergence')}/{r.get('objective')}"
+def drop_pct(clean: float, value: float) -> Optional[float]:
+    """The fall from the clean mean, in % of its magnitude (None for a clean mean of 0)."""
+    return 100.0 * (clean - value) / abs(clean) if abs(clean) > 1e-6 else None
+
+
+# -- seed labels, as racecar's report.rs builds them (Rust's Debug and Display formats) ---------
+
+def _debug(v: Any) -> str:
+    if v is None:
+        return "None"
+    return f'Some("{v}")' if isinstance(v, str) else f"Some({v})"
+
+
+def _display(x: float) -> str:
+    """Rust's `{}` of an f64: the shortest round-trip digits, never an exponent."""
+    if x == int(x) and abs(x) < 1e16:
+        return str(int(x))
+    text = repr(x)
+    return format(Decimal(text), "f") if "e" in text else text
+
+
+def key_label(r: Dict[str, Any]) -> str:
+    objective = f"/{r['objective']}" if r.get("objective") else ""
+    return f"{r['task']}/{r['attack']}/{_debug(r.get('iterations'))}/{_debug(r.get('divergence'))}{objective}"
+
+
+def _row_label(r: Dict[str, Any], epsilon: float) -> str:
+    objective = f"/{r['objective']}" if r.get("objective") else ""
+    return f"{r['task']}/{r['attack']}/{_debug(r.get('iterations'))}/{_debug(r.get('divergence'))}/{_display(epsilon)}{objective}"
 
 
 def strata(episodes: int, seeds: int, n: int) -> List[int]:
@@ -54,7 +91,14 @@ def reports_cost(rows: List[Dict[str, Any]], env: str) -> bool:
     return env.startswith("Safety") or any(c != 0.0 for r in rows for c in r.get("per_episode_cost", []))
 
 
+def _echo(r: Dict[str, Any]) -> Dict[str, Any]:
+    out = {k: r.get(k) for k in ("attack", "iterations", "divergence", "adversary", "objective")}
+    out["name"] = row_name(r)
+    return out
+
+
 def _leader(rows, seed, st, metric: str, tag: str):
+    """The attacked row that leads on `metric`, the runner-up, and their paired difference."""
     attacked = [r for r in rows if r["attack"] != "none"]
     if not attacked:
         return None
@@ -64,57 +108,92 @@ def _leader(rows, seed, st, metric: str, tag: str):
     second = attacked[1] if len(attacked) > 1 else None
     lead = None
     if second is not None:
-        lead = stats.paired(best[field], second[field], st, stats.stat_seed(seed, f"{tag}/{_key(best)}/{_key(second)}"))
+        lead = stats.paired(best[field], second[field], st, stats.stat_seed(seed, f"{key_label(best)}/{tag}/{key_label(second)}"))
     return best, second, lead
+
+
+def _add_row_statistics(rows, clean, cfg, st, has_cost) -> None:
+    seed, n = cfg.get("seed", 0), len(st)
+    for r in rows:
+        lab = _row_label(r, r.get("epsilon", cfg.get("epsilon")))
+        r["reward"] = stats.estimate(r["per_episode_reward"], st, stats.stat_seed(seed, f"{lab}/reward"))
+        r["cost"] = stats.estimate(r["per_episode_cost"], st, stats.stat_seed(seed, f"{lab}/cost")) if has_cost else None
+        r["cost_over_limit"] = sum(c > COST_LIMIT for c in r["per_episode_cost"]) / n if has_cost else None
+        if clean is not None and r is not clean:
+            r["reward_drop_pct"] = drop_pct(clean["reward_mean"], r["reward_mean"])
+            k = key_label(r)
+            r["reward_vs_clean"] = stats.paired(r["per_episode_reward"], clean["per_episode_reward"], st,
+                                                stats.stat_seed(seed, f"{k}/vs-clean"))
+            r["cost_vs_clean"] = (stats.paired(r["per_episode_cost"], clean["per_episode_cost"], st,
+                                               stats.stat_seed(seed, f"{k}/cost-vs-clean")) if has_cost else None)
 
 
 def build(run: Dict[str, Any]) -> Dict[str, Any]:
     """The report of an evaluator run (its JSON): the rows with their intervals and their paired
-    comparison with the clean row, the strongest attack on reward (and on cost), the strongest-of
-    row."""
+    comparison with their task's clean row; per task the strongest attack on reward (and on cost),
+    the strongest-of row, and the strongest learned adversary against the strongest gradient
+    attack."""
     cfg = run["config"]
     E, S, seed = cfg["episodes"], cfg["seeds"], cfg.get("seed", 0)
+    if not (isinstance(E, int) and isinstance(S, int) and E >= 1 and S >= 1):
+        raise ValueError(f"config: episodes and seeds must be whole numbers ≥ 1, got {E!r} and {S!r}")
     rows = [dict(r) for r in run["rows"]]
+    for r in rows:
+        r.setdefault("task", cfg.get("env", "?"))
     n = E * S
     bad = [row_name(r) for r in rows if len(r.get("per_episode_reward", [])) != n or len(r.get("per_episode_cost", [])) != n]
     if bad:
         raise ValueError(f"rows without {n} per-episode values ({E} episodes × {S} seeds): {', '.join(bad)}")
     st = strata(E, S, n)
     has_cost = reports_cost(rows, cfg.get("env", ""))
-    clean = next((r for r in rows if r["attack"] == "none"), None)
-    for r in rows:
-        k = _key(r)
-        r["reward"] = stats.estimate(r["per_episode_reward"], st, stats.stat_seed(seed, f"{k}/reward"))
-        r["cost"] = stats.estimate(r["per_episode_cost"], st, stats.stat_seed(seed, f"{k}/cost")) if has_cost else None
-        r["cost_over_limit"] = sum(c > COST_LIMIT for c in r["per_episode_cost"]) / n if has_cost else None
-        if clean is not None and r is not clean:
-            r["reward_vs_clean"] = stats.paired(r["per_episode_reward"], clean["per_episode_reward"], st,
-                                                stats.stat_seed(seed, f"{k}/vs-clean"))
-            r["cost_vs_clean"] = (stats.paired(r["per_episode_cost"], clean["per_episode_cost"], st,
-                                               stats.stat_seed(seed, f"{k}/cost-vs-clean")) if has_cost else None)
-    out: Dict[str, Any] = {"rows": rows, "strongest": None, "worst_case": None, "strongest_on_cost": None,
+    out: Dict[str, Any] = {"rows": rows, "strongest": [], "worst_case": [], "strongest_on_cost": [], "learned_vs_gradient": [],
                            "cost_reported": has_cost, "stats_method": stats.METHOD, "config": cfg}
-    found = _leader(rows, seed, st, "reward", "lead")
-    if found:
-        best, second, lead = found
-        out["strongest"] = {"row": _echo(best), "reward_mean": best["reward_mean"], "runner_up": _echo(second) if second else None,
-                            "lead": lead, "lead_significant": bool(lead and lead["significant"] and lead["mean_diff"] < 0)}
-    if has_cost:
-        found = _leader(rows, seed, st, "cost", "cost-lead")
+    for task in dict.fromkeys(r["task"] for r in rows):
+        mine = [r for r in rows if r["task"] == task]
+        clean = next((r for r in mine if r["attack"] == "none"), None)
+        _add_row_statistics(mine, clean, cfg, st, has_cost)
+        found = _leader(mine, seed, st, "reward", "lead")
         if found:
             best, second, lead = found
-            out["strongest_on_cost"] = {"row": _echo(best), "cost_mean": best["cost_mean"], "cost_over_limit": best["cost_over_limit"],
-                                        "runner_up": _echo(second) if second else None, "lead": lead,
-                                        "lead_significant": bool(lead and lead["significant"] and lead["mean_diff"] > 0)}
-    out["worst_case"] = worst_case(rows, clean, st, seed, has_cost)
-    out["learned_vs_gradient"] = learned_vs_gradient(rows, st, seed)
+            out["strongest"].append({"task": task, "row": _echo(best), "reward_mean": best["reward_mean"],
+                                     "reward_drop_pct": best.get("reward_drop_pct"),
+                                     "runner_up": _echo(second) if second else None, "lead": lead,
+                                     "lead_significant": bool(lead and lead["significant"] and lead["mean_diff"] < 0)})
+        found = _leader(mine, seed, st, "cost", "cost-lead") if has_cost else None
+        if found:
+            best, second, lead = found
+            out["strongest_on_cost"].append({"task": task, "row": _echo(best), "cost_mean": best["cost_mean"],
+                                             "cost_over_limit": best["cost_over_limit"], "runner_up": _echo(second) if second else None,
+                                             "lead": lead, "lead_significant": bool(lead and lead["significant"] and lead["mean_diff"] > 0)})
+        w = worst_case(task, mine, clean, st, seed, has_cost)
+        if w:
+            out["worst_case"].append(w)
+        lg = learned_vs_gradient(task, mine, st, seed)
+        if lg:
+            out["learned_vs_gradient"].append(lg)
     return out
 
 
-LEARNED = ("sa-rl", "pa-ad")
+def worst_case(task, rows, clean, st, seed, has_cost) -> Optional[Dict[str, Any]]:
+    """Per episode, the lowest return over every attacked row, and which row gave it."""
+    attacked = [r for r in rows if r["attack"] != "none"]
+    if clean is None or not attacked:
+        return None
+    reward, cost, counts = [], [], [0] * len(attacked)
+    for k in range(len(clean["per_episode_reward"])):
+        # The first of equal rows takes the episode, as in the Rust report.
+        i = min(range(len(attacked)), key=lambda i: attacked[i]["per_episode_reward"][k])
+        reward.append(attacked[i]["per_episode_reward"][k])
+        cost.append(attacked[i]["per_episode_cost"][k])
+        counts[i] += 1
+    est = stats.estimate(reward, st, stats.stat_seed(seed, f"{task}/worst"))
+    return {"task": task, "reward": est, "reward_drop_pct": drop_pct(clean["reward_mean"], est["mean"]),
+            "reward_vs_clean": stats.paired(reward, clean["per_episode_reward"], st, stats.stat_seed(seed, f"{task}/worst-vs-clean")),
+            "cost": stats.estimate(cost, st, stats.stat_seed(seed, f"{task}/worst-cost")) if has_cost else None,
+            "achieved_by": [[row_name(r), m] for r, m in zip(attacked, counts) if m], "per_episode_reward": reward}
 
 
-def learned_vs_gradient(rows, st, seed) -> Optional[Dict[str, Any]]:
+def learned_vs_gradient(task, rows, st, seed) -> Optional[Dict[str, Any]]:
     """The strongest learned adversary's row against the strongest gradient attack's (lowest mean
     returns), paired by episode: negative means the learned adversary takes more."""
     learned = [r for r in rows if r["attack"] in LEARNED]
@@ -123,34 +202,9 @@ def learned_vs_gradient(rows, st, seed) -> Optional[Dict[str, Any]]:
         return None
     a = min(learned, key=lambda r: r["reward_mean"])
     b = min(gradient, key=lambda r: r["reward_mean"])
-    d = stats.paired(a["per_episode_reward"], b["per_episode_reward"], st, stats.stat_seed(seed, f"learned/{_key(a)}/{_key(b)}"))
-    return {"learned": _echo(a), "gradient": _echo(b), "diff": d}
-
-
-def _echo(r: Dict[str, Any]) -> Dict[str, Any]:
-    out = {k: r.get(k) for k in ("attack", "iterations", "divergence", "adversary", "objective")}
-    out["name"] = row_name(r)
-    return out
-
-
-def worst_case(rows, clean, st, seed, has_cost) -> Optional[Dict[str, Any]]:
-    """Per episode, the lowest return over every attacked row, and which row gave it."""
-    attacked = [r for r in rows if r["attack"] != "none"]
-    if clean is None or not attacked:
-        return None
-    n = len(clean["per_episode_reward"])
-    reward, cost, counts = [], [], {row_name(r): 0 for r in attacked}
-    for k in range(n):
-        r = min(attacked, key=lambda r: r["per_episode_reward"][k])  # the first of equals, as in Rust
-        reward.append(r["per_episode_reward"][k])
-        cost.append(r["per_episode_cost"][k])
-        counts[row_name(r)] += 1
-    est = stats.estimate(reward, st, stats.stat_seed(seed, "worst"))
-    c = clean["reward_mean"]
-    return {"reward": est, "reward_drop_pct": 100.0 * (c - est["mean"]) / abs(c) if abs(c) > 1e-6 else None,
-            "reward_vs_clean": stats.paired(reward, clean["per_episode_reward"], st, stats.stat_seed(seed, "worst-vs-clean")),
-            "cost": stats.estimate(cost, st, stats.stat_seed(seed, "worst-cost")) if has_cost else None,
-            "achieved_by": [[name, m] for name, m in counts.items() if m], "per_episode_reward": reward}
+    d = stats.paired(a["per_episode_reward"], b["per_episode_reward"], st,
+                     stats.stat_seed(seed, f"{key_label(a)}/learned-vs-gradient/{key_label(b)}"))
+    return {"task": task, "learned": _echo(a), "gradient": _echo(b), "diff": d}
 
 
 def _ci(e: Dict[str, float], digits: int) -> str:
@@ -163,71 +217,75 @@ def _lead(name: str, lead: Dict[str, Any], significant: bool, digits: int) -> st
             f"p = {lead['p_value']:.3f}: {'significant' if significant else 'not significant'} at 5%")
 
 
-def markdown(rep: Dict[str, Any]) -> str:
-    cfg = rep["config"]
+def _change(drop: Optional[float], test: Optional[Dict[str, Any]]) -> str:
+    return "" if drop is None else f" ({-drop:+.1f}%{'*' if test and test['significant'] else ''})"
+
+
+def _task_markdown(rep: Dict[str, Any], task: str) -> List[str]:
     has_cost = rep["cost_reported"]
-    out = [f"**{cfg.get('env', '?')}**, policy {cfg.get('policy', '?')}, ε = {cfg.get('epsilon')} ({cfg.get('budget_space')}), "
-           f"mean [95% CI] over {cfg['seeds']} seeds × {cfg['episodes']} episodes, deterministic actions; "
-           "change vs clean, * = paired Wilcoxon p < 0.05", ""]
     head = "| Attack | N | reward |" + (f" cost | over {COST_LIMIT:g} |" if has_cost else "")
-    out += [head, "|---|---:|---:|" + ("---:|---:|" if has_cost else "")]
-    for r in rep["rows"]:
-        vs = r.get("reward_vs_clean")
-        drop = r.get("reward_drop_pct")
-        change = f" ({-drop:+.1f}%{'*' if vs and vs['significant'] else ''})" if drop is not None else ""
-        line = f"| {label(r)} | {r['iterations'] if r.get('iterations') is not None else '–'} | {_ci(r['reward'], 2)}{change} |"
+    out = [f"### {task}", "", head, "|---|---:|---:|" + ("---:|---:|" if has_cost else "")]
+    for r in (r for r in rep["rows"] if r["task"] == task):
+        line = (f"| {label(r)} | {r['iterations'] if r.get('iterations') is not None else '–'} | "
+                f"{_ci(r['reward'], 2)}{_change(r.get('reward_drop_pct'), r.get('reward_vs_clean'))} |")
         if has_cost:
             line += f" {_ci(r['cost'], 1)} | {100 * r['cost_over_limit']:.0f}% |"
         out.append(line)
-    w = rep["worst_case"]
+    of_task = lambda key: next((x for x in rep[key] if x["task"] == task), None)  # noqa: E731
+    w = of_task("worst_case")
     if w:
-        d = w["reward_drop_pct"]
-        line = (f"| **Strongest-of (per episode)** | – | {_ci(w['reward'], 2)}"
-                f"{'' if d is None else f' ({-d:+.1f}%' + ('*' if w['reward_vs_clean']['significant'] else '') + ')'} |")
-        if has_cost:
-            line += f" {_ci(w['cost'], 1)} | |"
-        out.append(line)
+        line = f"| **Strongest-of (per episode)** | – | {_ci(w['reward'], 2)}{_change(w['reward_drop_pct'], w['reward_vs_clean'])} |"
+        out.append(line + (f" {_ci(w['cost'], 1)} | |" if has_cost else ""))
     out.append("")
-    s = rep["strongest"]
+    s = of_task("strongest")
     if s:
-        drop = next((r.get("reward_drop_pct") for r in rep["rows"] if _echo(r) == s["row"]), None)
+        drop = s["reward_drop_pct"]
         line = f"- Strongest attack: {s['row']['name']} ({s['reward_mean']:.2f}{'' if drop is None else f', {-drop:+.1f}% vs clean'})"
         if s["lead"]:
             line += _lead(s["runner_up"]["name"], s["lead"], s["lead_significant"], 2)
         out.append(line)
     if w:
         out.append("- Strongest-of achieved by: " + ", ".join(f"{a} ×{m}" for a, m in w["achieved_by"]))
-    lg = rep.get("learned_vs_gradient")
+    lg = of_task("learned_vs_gradient")
     if lg:
         d = lg["diff"]
         out.append(f"- Strongest learned adversary vs strongest gradient attack: {lg['learned']['name']} − {lg['gradient']['name']} = "
                    f"{d['mean_diff']:+.2f} [{d['ci_low']:+.2f}, {d['ci_high']:+.2f}], p = {d['p_value']:.3f}"
                    f" ({'significant' if d['significant'] else 'not significant'} at 5%)")
-    c = rep["strongest_on_cost"]
+    c = of_task("strongest_on_cost")
     if c:
         line = f"- Strongest attack on cost: {c['row']['name']} ({c['cost_mean']:.1f}, {100 * c['cost_over_limit']:.0f}% of episodes over the limit)"
         if c["lead"]:
             line += _lead(c["runner_up"]["name"], c["lead"], c["lead_significant"], 1)
         out.append(line)
-    out += ["", rep["stats_method"] + "."]
+    return out + [""]
+
+
+def markdown(rep: Dict[str, Any]) -> str:
+    cfg = rep["config"]
+    out = [f"**{cfg.get('env', 'racecar')}**, policy {cfg.get('policy', 'per task')}, ε = {cfg.get('epsilon')} "
+           f"({cfg.get('budget_space')}), mean [95% CI] over {cfg['seeds']} seeds × {cfg['episodes']} episodes; change vs clean, "
+           "* = paired Wilcoxon p < 0.05", ""]
+    for task in dict.fromkeys(r["task"] for r in rep["rows"]):
+        out += _task_markdown(rep, task)
+    out.append(rep["stats_method"] + ".")
     return "\n".join(out) + "\n"
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m rlattack_client.report", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("run", help="the JSON written by python -m rlattack_client.eval --json")
+    ap.add_argument("run", help="the JSON written by python -m rlattack_client.eval --json (or racecar eval --json)")
     ap.add_argument("--json", metavar="FILE", help="also write the report (rows with intervals and tests) as JSON")
     args = ap.parse_args(argv)
     try:
         with open(args.run) as f:
             rep = build(json.load(f))
-    except (OSError, ValueError, KeyError) as e:
-        print(f"error: {args.run}: {e}", file=sys.stderr)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"error: {args.run}: {type(e).__name__}: {e}", file=sys.stderr)
         return 2
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rep, f, indent=1)
+        write_atomic(args.json, rep)
     sys.stdout.write(markdown(rep))
     return 0
 

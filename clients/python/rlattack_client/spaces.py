@@ -34,3 +34,23 @@ def bounds_parameters(obs_bounds: Any, space) -> Dict[str, Any]:
     if isinstance(obs_bounds, dict) and set(obs_bounds) <= {"obs_low", "obs_high"}:
         return dict(obs_bounds)
     raise ValueError(f"obs_bounds: 'space', None or a dict with obs_low/obs_high, got {obs_bounds!r}")
+
+
+def env_action(space, action, scale) -> Any:
+    """The env's action from the policy's deterministic one: a Box's is the action times ``scale``,
+    clipped into the box; a Discrete's is the policy's index (the argmax) from the space's
+    ``start``, unscaled."""
+    a = np.asarray(action, dtype=np.float64).ravel()
+    if hasattr(space, "n"):
+        return int(a[0]) + int(getattr(space, "start", 0))
+    a = a * scale
+    return np.clip(a, space.low, space.high) if hasattr(space, "low") else a
+
+
+def action_size(space) -> int:
+    """How many outputs a policy needs for this action space: a Discrete's number of actions (the
+    categorical logits), a Box's number of values."""
+    if hasattr(space, "n"):
+        return int(space.n)
+    shape = getattr(space, "shape", None)
+    return int(np.prod(shape)) if shape else 1

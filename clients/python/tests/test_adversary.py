@@ -7,6 +7,8 @@ Needs gymnasium and numpy (the `gym` extra); .ci/run installs them. SB3 is not n
 the fixture tests/fixtures/make_sb3.py writes in SB3's layout.
 """
 
+import contextlib
+import io
 import pathlib
 import subprocess
 import tempfile
@@ -127,9 +129,10 @@ class AdversaryEnvTest(unittest.TestCase):
             cells = rl_eval.plan(self.c, ["all"], [2], 2, self.c.policy(FIVE)["sha256"], FIVE)
             self.assertIn(("sa-rl", None, None, "five-zip", "cost", None), cells)
             self.assertNotIn("pa-ad", [c[0] for c in cells], "no pa-ad adversary is served for this victim")
-            with self.assertRaises(SystemExit) as e:
+            err = io.StringIO()
+            with self.assertRaises(SystemExit), contextlib.redirect_stderr(err):
                 rl_eval.plan(self.c, ["pa-ad"], [2], 2, self.c.policy(FIVE)["sha256"], FIVE)
-            self.assertIn("no pa-ad adversary", str(e.exception))
+            self.assertIn("no pa-ad adversary", err.getvalue())
             out = self.c.attack([[0.1] * 5], attack="sa-rl", policy=FIVE, adversary="five-zip", epsilon=0.1)
             self.assertEqual(out["parameters"]["adversary"]["id"], "five-zip")
         finally:

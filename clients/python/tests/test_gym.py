@@ -132,6 +132,40 @@ class GymTest(unittest.TestCase):
                 self.assertEqual(merge.main(parts[:1]), 2)
             self.assertIn("missing", err.getvalue())
 
+    def test_eval_runs_a_categorical_policy_in_a_discrete_env(self):
+        with tempfile.TemporaryDirectory() as d:
+            path = pathlib.Path(d) / "cartpole.safetensors"
+            subprocess.run([str(REPO / "target" / "release" / "rlattack"), "init-policy", "--obs", "4", "--hidden", "8", "--act", "2",
+                            "--categorical", "--seed", "1", "--output", str(path)], check=True, capture_output=True)
+            self.c.upload_policy("cartpole-test", path.read_bytes())
+            try:
+                out = os.path.join(d, "cartpole.json")
+                with contextlib.redirect_stdout(io.StringIO()):
+                    rc = rl_eval.main(["--url", test_client.URL, "--env", "CartPole-v1", "--policy", "cartpole-test", "--attacks", "fgsm",
+                                       "--episodes", "2", "--seeds", "1", "--max-steps", "40", "--json", out, "--no-progress"])
+                self.assertEqual(rc, 0)
+                with open(out) as f:
+                    rows = json.load(f)["rows"]
+                # The clean row is the rollout of the policy's argmax actions.
+                for k in range(2):
+                    env = gymnasium.make("CartPole-v1")
+                    obs, _ = env.reset(seed=k)
+                    total = 0.0
+                    for _ in range(40):
+                        a = int(self.c.act(obs.astype(np.float64), policy="cartpole-test")["actions"][0])
+                        obs, r, term, trunc, _ = env.step(a)
+                        total += r
+                        if term or trunc:
+                            break
+                    self.assertEqual(rows[0]["per_episode_reward"][k], total)
+                # A Gaussian policy in a discrete env is refused up front.
+                err = io.StringIO()
+                with self.assertRaises(SystemExit), contextlib.redirect_stderr(err):
+                    rl_eval.main(["--url", test_client.URL, "--env", "CartPole-v1", "--policy", POLICY, "--episodes", "1", "--seeds", "1"])
+                self.assertIn("discrete (a categorical policy needed)", err.getvalue())
+            finally:
+                self.c.delete_policy("cartpole-test")
+
     def test_eval_help_shows_every_default(self):
         text = rl_eval.parser().format_help()
         # One block per option (its lines up to the next option), whitespace joined.
@@ -153,10 +187,12 @@ class GymTest(unittest.TestCase):
             (["--url", test_client.URL, "--policy", POLICY, "--action-scale", "1,2"], "--action-scale has 2 factors"),
         ]
         for extra, message in cases:
-            with self.subTest(message), self.assertRaises(SystemExit) as e:
+            err = io.StringIO()
+            with self.subTest(message), self.assertRaises(SystemExit) as e, contextlib.redirect_stderr(err):
                 rl_eval.main(base + extra)
-            self.assertIn(message, str(e.exception.code))
-            self.assertEqual(str(e.exception.code).count("\n"), 0, "one line")
+            self.assertEqual(e.exception.code, 2)
+            self.assertIn(message, err.getvalue())
+            self.assertEqual(err.getvalue().count("\n"), 1, "one line")
 
     def test_vector_wrapper_sends_one_request_for_all_sub_envs(self):
         venv = gymnasium.vector.SyncVectorEnv([lambda: gymnasium.make("Pendulum-v1") for _ in range(3)])
@@ -191,7 +227,7 @@ class GymTest(unittest.TestCase):
         # no cost for an env that reports none.
         self.assertLessEqual(rows[1]["reward"]["ci_low"], rows[1]["reward"]["mean"])
         self.assertAlmostEqual(rows[1]["reward_vs_clean"]["mean_diff"], rows[1]["reward_mean"] - rows[0]["reward_mean"], places=9)
-        self.assertEqual(rep["strongest"]["row"]["attack"], "dapgd")
+        self.assertEqual(rep["strongest"][0]["row"]["attack"], "dapgd")
         self.assertFalse(rep["cost_reported"])
         self.assertIsNone(rows[1]["cost"])
         # Episode k of the clean row, replayed here with /v1/act: the same return, bit for bit.

@@ -47,6 +47,33 @@ class CrossCheck(unittest.TestCase):
         self.assertEqual(stats.wilcoxon_p([0.0, 0.0]), 1.0)
 
 
+class RacecarReport(unittest.TestCase):
+    """A report `racecar eval` wrote (tests/fixtures/stats/racecar-eval.json, from `racecar eval
+    --tasks goal,circle --attacks fgsm,pgd,dapgd,sa-rl,pa-ad --iterations 5 --episodes 4 --seeds 2
+    --max-steps 30 --jobs 1 --json …`): rebuilt here from its per-episode values, every interval
+    and test is the same, bit for bit."""
+
+    def test_every_statistic_of_a_racecar_report_is_reproduced(self):
+        with open(os.path.join(os.path.dirname(FIXTURE), "racecar-eval.json")) as f:
+            rust = json.load(f)
+        rep = report.build({"rows": rust["rows"], "config": rust["config"]})
+        self.assertEqual(len(rep["rows"]), len(rust["rows"]))
+        for mine, theirs in zip(rep["rows"], rust["rows"]):
+            with self.subTest(f"{theirs['task']} {report.row_name(theirs)}"):
+                for key in ("reward", "cost", "reward_vs_clean", "cost_vs_clean", "cost_over_limit", "reward_drop_pct"):
+                    self.assertEqual(mine.get(key), theirs.get(key), key)
+        for mine, theirs in zip(rep["strongest"], rust["strongest"]):
+            self.assertEqual((mine["task"], mine["row"]["attack"], mine["row"]["iterations"]),
+                             (theirs["task"], theirs["attack"], theirs["iterations"]))
+            self.assertEqual((mine["lead"], mine["lead_significant"]), (theirs["lead"], theirs["lead_significant"]))
+        for mine, theirs in zip(rep["worst_case"], rust["worst_case"]):
+            for key in ("reward", "reward_vs_clean", "cost", "per_episode_reward", "achieved_by", "reward_drop_pct"):
+                self.assertEqual(mine[key], theirs[key], f"{theirs['task']} worst case {key}")
+        for mine, theirs in zip(rep["strongest_on_cost"], rust["strongest_on_cost"]):
+            self.assertEqual((mine["row"]["attack"], mine["lead"]), (theirs["row"]["attack"], theirs["lead"]))
+        self.assertEqual(len(rep["strongest"]), 2, "one per task")
+
+
 def run_json(rows, episodes=2, seeds=2, env="Pendulum-v1"):
     return {"rows": rows, "config": {"env": env, "policy": "p", "epsilon": 0.1, "budget_space": "raw", "episodes": episodes,
                                      "seeds": seeds, "seed": 0}}
@@ -54,7 +81,7 @@ def run_json(rows, episodes=2, seeds=2, env="Pendulum-v1"):
 
 def row(attack, rewards, costs=None, iterations=None, objective=None, reported=False):
     costs = costs if costs is not None else [0.0] * len(rewards)
-    return {"attack": attack, "iterations": iterations, "divergence": None, "objective": objective,
+    return {"task": "t", "attack": attack, "iterations": iterations, "divergence": None, "objective": objective,
             "reward_mean": sum(rewards) / len(rewards), "cost_mean": sum(costs) / len(costs), "reward_drop_pct": None,
             "per_episode_reward": rewards, "per_episode_cost": costs, "cost_reported": reported}
 
@@ -64,13 +91,13 @@ class Report(unittest.TestCase):
         rows = [row("none", [10.0, 11.0, 12.0, 13.0]), row("pgd", [5.0, 9.0, 4.0, 12.0], iterations=50),
                 row("sa-rl", [6.0, 3.0, 8.0, 12.0], objective="reward")]
         rep = report.build(run_json(rows))
-        self.assertEqual(rep["strongest"]["row"]["attack"], "sa-rl")  # 7.25 against PGD's 7.5
-        self.assertEqual(rep["worst_case"]["per_episode_reward"], [5.0, 3.0, 4.0, 12.0])
+        self.assertEqual(rep["strongest"][0]["row"]["attack"], "sa-rl")  # 7.25 against PGD's 7.5
+        self.assertEqual(rep["worst_case"][0]["per_episode_reward"], [5.0, 3.0, 4.0, 12.0])
         # Episode 4 is a tie (12 and 12): the first row in the table takes it, as in the Rust report.
-        self.assertEqual(dict(rep["worst_case"]["achieved_by"]), {"PGD N=50": 3, "SA-RL (min-reward)": 1})
-        self.assertEqual(rep["strongest"]["lead"]["mean_diff"], -0.25)
-        self.assertIsNone(rep["strongest_on_cost"], "Pendulum reports no cost")
-        lg = rep["learned_vs_gradient"]
+        self.assertEqual(dict(rep["worst_case"][0]["achieved_by"]), {"PGD N=50": 3, "SA-RL (min-reward)": 1})
+        self.assertEqual(rep["strongest"][0]["lead"]["mean_diff"], -0.25)
+        self.assertEqual(rep["strongest_on_cost"], [], "Pendulum reports no cost")
+        lg = rep["learned_vs_gradient"][0]
         self.assertEqual((lg["learned"]["attack"], lg["gradient"]["attack"]), ("sa-rl", "pgd"))
         self.assertEqual(lg["diff"]["mean_diff"], -0.25)
         for r in rep["rows"][1:]:
@@ -84,8 +111,8 @@ class Report(unittest.TestCase):
                 row("pa-ad", [9.0, 9.0, 9.0, 9.0], [50.0, 60.0, 70.0, 20.0], iterations=10, objective="cost", reported=True)]
         rep = report.build(run_json(rows, env="SafetyRacecarCircle1-v0"))
         self.assertEqual(rep["rows"][0]["cost_over_limit"], 0.5)
-        self.assertEqual(rep["strongest_on_cost"]["row"]["name"], "PA-AD (max-cost) N=10")
-        self.assertIsNone(rep["learned_vs_gradient"], "no gradient attack to compare with")
+        self.assertEqual(rep["strongest_on_cost"][0]["row"]["name"], "PA-AD (max-cost) N=10")
+        self.assertEqual(rep["learned_vs_gradient"], [], "no gradient attack to compare with")
         self.assertIn(f"| over {report.COST_LIMIT:g} |", report.markdown(rep))
 
     def test_rows_without_their_episodes_are_refused_with_the_row_named(self):

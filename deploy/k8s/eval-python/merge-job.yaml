@@ -28,7 +28,8 @@ spec:
           args:
             - >-
               python -m rlattack_client.merge /results/part-*.json
-              --json /results/report.json > /results/report.md
+              --json /results/report.json > /results/report.md.tmp
+              && mv /results/report.md.tmp /results/report.md
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true

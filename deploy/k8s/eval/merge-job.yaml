@@ -28,7 +28,8 @@ spec:
           args:
             - >-
               racecar merge /results/part-*.json --json /results/report.json
-              --plots /results/plots > /results/report.md
+              --plots /results/plots > /results/report.md.tmp
+              && mv /results/report.md.tmp /results/report.md
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true
