@@ -13,8 +13,10 @@
 
 The generator is the racecar crate's (SplitMix64 seeding xoshiro256++), seeded from the
 evaluation's seed and a label per statistic. Sums run left to right, as there. So a report is the
-same bytes on every run, and the same as the Rust implementation on the same values. The shared
-fixture ``tests/fixtures/stats/cross-check.json`` (repository root) holds that check.
+same bytes on every run, and the same numbers as the Rust implementation on the same values: the
+functions on the shared fixture ``tests/fixtures/stats/cross-check.json`` (repository root), and a
+whole ``racecar eval`` report rebuilt by ``rlattack_client.report`` from its per-episode values
+(``tests/fixtures/stats/racecar-eval.json``).
 """
 
 from __future__ import annotations
