@@ -18,7 +18,8 @@ pub enum Error {
     PolicyNotFound { id: String },
     /// A request is larger than a configured limit.
     LimitExceeded { field: String, message: String },
-    /// The attack produced a perturbation outside its budget. Never expected; reported, never returned.
+    /// The attack produced a perturbation outside its budget: what the check after every attack
+    /// (`check_budget`) returns. It would be a bug, so it is answered as a 500.
     BudgetViolation { message: String },
     /// The request was cancelled or ran past its deadline.
     Cancelled { message: String },

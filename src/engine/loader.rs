@@ -160,6 +160,13 @@ pub fn load_policy_bytes(bytes: &[u8]) -> Result<PolicyModel> {
 
 /// [`load_policy_bytes`] under explicit limits.
 pub fn load_policy_bytes_with(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
+    if is_pickle(bytes) {
+        return Err(Error::format(
+            "a Python pickle, not a policy file (an SB3 `vec_normalize.pkl` is a normalizer: attach it to its policy with \
+             `--normalizer`, `serve --normalizer ID=PKL` or `PUT /v1/policies/{id}/normalizer`); policies are safetensors files \
+             or PyTorch/SB3 zips",
+        ));
+    }
     let model = if is_zip(bytes) { load_pth(bytes, limits)? } else { load_safetensors_with(bytes, limits)? };
     limits.check_model(&model)?;
     Ok(model)
@@ -167,6 +174,13 @@ pub fn load_policy_bytes_with(bytes: &[u8], limits: &LoadLimits) -> Result<Polic
 
 fn is_zip(bytes: &[u8]) -> bool {
     bytes.starts_with(b"PK\x03\x04")
+}
+
+/// A pickle of protocol 2 or later starts with the PROTO opcode and its version, then an opcode
+/// (never 0). A safetensors file whose header length is 0x0280 (…0x0580) starts the same two bytes,
+/// but its length's next bytes are 0 and its JSON header opens at byte 8.
+fn is_pickle(bytes: &[u8]) -> bool {
+    matches!(bytes, [0x80, 2..=5, op, ..] if *op != 0) && bytes.get(8) != Some(&b'{')
 }
 
 /// rlattack / OmniSafe-named safetensors, with or without the metadata header.

@@ -808,7 +808,11 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T> {
     let value: T = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
-        let msg = inner.to_string();
+        let non_finite = non_finite_token(bytes, inner.line(), inner.column());
+        let msg = match non_finite {
+            Some(token) => format!("{token} is not a number JSON can carry; every value must be finite"),
+            None => inner.to_string(),
+        };
         // serde reports a missing field at its parent; name the field itself.
         let root = path == "." || path.is_empty();
         let field = match extract_backticked(&msg).filter(|_| msg.starts_with("missing field")) {
@@ -826,6 +830,18 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T> {
     // `{...} xyz` or `{A}{B}`: a body is one JSON value and nothing after it but whitespace.
     de.end().map_err(|_| Error::invalid("body", "unexpected bytes after the JSON value; a body is exactly one JSON object"))?;
     Ok(value)
+}
+
+/// The NaN or infinity literal (as Python's `json.dumps` and JavaScript write them) where the JSON
+/// parser stopped at (1-based) `line`, `column`, if that is what it stopped at.
+fn non_finite_token(bytes: &[u8], line: usize, column: usize) -> Option<&'static str> {
+    let start = bytes.split(|b| *b == b'\n').take(line.saturating_sub(1)).map(|l| l.len() + 1).sum::<usize>();
+    let at = start + column.saturating_sub(1);
+    // The parser reports the column of the byte it could not use, or the one after it.
+    [at.saturating_sub(1), at].into_iter().find_map(|i| {
+        let rest = bytes.get(i..)?;
+        ["-Infinity", "Infinity", "NaN", "-NaN", "-inf", "inf", "nan"].into_iter().find(|t| rest.starts_with(t.as_bytes()))
+    })
 }
 
 /// Characters of a name from the request echoed back in an error (an unknown field name can

@@ -131,6 +131,13 @@ fn init_policy_then_inspect() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("gaussian") && text.contains(&want), "inspect text: {text}");
 
+    // An SB3 VecNormalize pickle is named for what it is, with where it goes.
+    let pkl = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sb3/vecnormalize.pkl");
+    let out = rlattack(&["inspect", p(&pkl)]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("a Python pickle, not a policy file") && err.contains("normalizer"), "{err}");
+
     // Inspecting a PyTorch fixture works too (through the upload path).
     let pt = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/omnisafe_actor.pt");
     let out = rlattack(&["inspect", p(&pt), "--json"]);

@@ -409,6 +409,16 @@ fn error_classes_name_the_field_and_rule() {
     post_raw(&s, "/v1/attack", Some("application/json"), b"", &[]).error(400, "invalid_json");
     let e = post_json(&s, "/v1/act", &json!({"policy": "small", "observations": [[1, 2, 3, 4, 5, 6, null]]})).error(400, "invalid_json");
     assert_eq!(e["field"], "observations[0][6]");
+    // NaN and infinities as Python's json.dumps writes them: named as such, at their place.
+    for (body, token, field) in [
+        (&br#"{"policy":"small","observations":[[1,2,NaN,0,0,0,0]],"attack":"fgsm"}"#[..], "NaN", "observations[0][2]"),
+        (br#"{"policy":"small","observations":[[1,2,3,0,0,0,0],[0,0,0,0,0,0,-Infinity]],"attack":"fgsm"}"#, "-Infinity", "observations[1][6]"),
+        (b"{\"policy\":\"small\",\n\"observations\":[[1,2,3,0,0,0,0]],\n\"attack\":\"fgsm\",\"epsilon\":Infinity}", "Infinity", "epsilon"),
+    ] {
+        let e = post_raw(&s, "/v1/attack", Some("application/json"), body, &[]).error(400, "invalid_json");
+        assert_eq!(e["field"], field, "{e}");
+        assert!(e["error"].as_str().unwrap().contains(&format!("{token} is not a number JSON can carry")), "{e}");
+    }
 
     // 415.
     post_raw(&s, "/v1/attack", Some("text/plain"), b"{}", &[]).error(415, "unsupported_media_type");

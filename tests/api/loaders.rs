@@ -382,6 +382,25 @@ fn safetensors_round_trip_keeps_a_normalizer() {
     assert_eq!(back.normalizer, model.normalizer, "the normalizer written by to_safetensors must load back");
 }
 
+/// A pickle (an SB3 `vec_normalize.pkl`) is named for what it is; a safetensors file whose header
+/// length starts with the same two bytes (0x80 0x03: 896 bytes) still loads.
+#[test]
+fn a_pickle_is_told_apart_from_a_safetensors_file_with_the_same_first_bytes() {
+    let err = load_policy_bytes(&std::fs::read(fixture("sb3/vecnormalize.pkl")).unwrap()).unwrap_err();
+    assert_policy_format(&err, &["a Python pickle, not a policy file", "normalizer"]);
+    let (_, model) = common::architectures().into_iter().find(|(n, _)| *n == "normalizer").unwrap();
+    let bytes = to_safetensors(&model, &BTreeMap::new()).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    assert!(n < 896, "the header fits in 896 bytes ({n})");
+    // The format allows the header to be padded with spaces.
+    let mut padded = 896u64.to_le_bytes().to_vec();
+    padded.extend_from_slice(&bytes[8..8 + n]);
+    padded.resize(8 + 896, b' ');
+    padded.extend_from_slice(&bytes[8 + n..]);
+    assert_eq!(&padded[..2], &[0x80, 0x03]);
+    assert_eq!(load_policy_bytes(&padded).expect("a safetensors file, not a pickle").normalizer, model.normalizer);
+}
+
 #[test]
 fn safetensors_without_metadata_infers_the_head() {
     let gaussian = st_file(&BASE, None);

@@ -127,6 +127,9 @@ enum Cmd {
     /// victim policy with TRPO in the simulator; a sweep over seeds × target KLs keeps the
     /// strongest on validation episodes.
     TrainAdversary(racecar::train::adversary::TrainAdversaryArgs),
+    /// Measure an adversary `train-adversary` wrote on more of its test episodes (clean and
+    /// attacked, in-process), printed as JSON.
+    AdversaryStrength(racecar::train::adversary::AdversaryStrengthArgs),
     /// Measure env steps per second (single env and a vectorised batch), as JSON.
     #[command(alias = "steps-per-second")]
     Bench {
@@ -194,8 +197,9 @@ fn main() -> ExitCode {
                 ControllerArg::Policy => {
                     let path = policy.unwrap_or_else(|| format!("policies/{}.safetensors", task.name()));
                     if !std::path::Path::new(&path).is_file() {
-                        // The default file appears once the trained policies are committed.
-                        eprintln!("error: --controller policy needs --policy (not yet available): {path} does not exist");
+                        eprintln!(
+                            "error: --controller policy: {path} does not exist; pass --policy FILE, or run from the repository root for the bundled policies/"
+                        );
                         return ExitCode::from(2);
                     }
                     match rollout_policy(task, std::path::Path::new(&path), episodes, seed, stochastic) {
@@ -320,6 +324,13 @@ fn main() -> ExitCode {
                     args.output.display()
                 );
             }
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        },
+        Cmd::AdversaryStrength(args) => match args.run() {
+            Ok(rep) => println!("{}", serde_json::to_string_pretty(&rep).expect("a report serializes")),
             Err(e) => {
                 eprintln!("error: {e}");
                 return ExitCode::FAILURE;

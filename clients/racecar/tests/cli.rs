@@ -22,11 +22,12 @@ fn rollout_prints_the_documented_json() {
 }
 
 #[test]
-fn policy_controller_says_it_is_not_yet_available() {
+fn policy_controller_names_the_missing_file_and_the_way_out() {
+    // Run from the crate's folder, where there is no policies/ (the bundled ones are at the root).
     let out = racecar(&["rollout", "--task", "goal", "--controller", "policy", "--json"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("needs --policy (not yet available)"), "{err}");
+    assert!(err.contains("policies/goal.safetensors does not exist; pass --policy FILE"), "{err}");
 }
 
 #[test]

@@ -723,6 +723,57 @@ fn stats_cross_check_fixture() {
     assert_eq!(got, fx["expected"], "the statistics changed: the Python client must change with them (then RACECAR_BLESS=1)");
 }
 
+/// `racecar merge --reports`: a report split into two files by rows (the clean rows in both) is
+/// combined into the same report; rows that disagree, or other settings, are refused.
+#[test]
+fn reports_holding_different_rows_combine_into_one() {
+    let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/stats/racecar-eval.json"));
+    let whole: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let split = |keep: &dyn Fn(&Value) -> bool| {
+        let mut v = whole.clone();
+        let rows: Vec<Value> = v["rows"].as_array().unwrap().iter().filter(|r| keep(r)).cloned().collect();
+        v["rows"] = Value::Array(rows);
+        v
+    };
+    let gradient = split(&|r| !["sa-rl", "pa-ad"].contains(&r["attack"].as_str().unwrap()));
+    let learned = split(&|r| ["none", "sa-rl", "pa-ad"].contains(&r["attack"].as_str().unwrap()));
+    let out = tmp_dir("combine");
+    let (a, b) = (out.join("a.json"), out.join("b.json"));
+    std::fs::write(&a, gradient.to_string()).unwrap();
+    std::fs::write(&b, learned.to_string()).unwrap();
+    let json = out.join("combined.json");
+    let o = racecar(&["merge", "--reports", a.to_str().unwrap(), b.to_str().unwrap(), "--json", json.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let combined: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let key = |r: &Value| (r["task"].clone(), r["attack"].clone(), r["iterations"].clone(), r["objective"].clone());
+    let mut want: Vec<&Value> = whole["rows"].as_array().unwrap().iter().collect();
+    let mut got: Vec<&Value> = combined["rows"].as_array().unwrap().iter().collect();
+    want.sort_by_key(|r| format!("{:?}", key(r)));
+    got.sort_by_key(|r| format!("{:?}", key(r)));
+    assert_eq!(got.len(), want.len());
+    for (g, w) in got.iter().zip(&want) {
+        for f in ["reward", "cost", "reward_vs_clean", "cost_vs_clean", "reward_drop_pct", "cost_over_limit", "per_episode_reward"] {
+            assert_eq!(g[f], w[f], "{:?} {f}", key(w));
+        }
+    }
+    // Within each task the rows keep their order, so the leaders and the strongest-of rows agree.
+    for f in ["strongest", "worst_case", "strongest_on_cost"] {
+        assert_eq!(combined[f], whole[f], "{f}");
+    }
+    // A row that holds other episodes in the second report, or other settings: refused.
+    let mut other = learned.clone();
+    other["rows"][0]["per_episode_reward"][0] = serde_json::json!(-1.0);
+    std::fs::write(&b, other.to_string()).unwrap();
+    let o = racecar(&["merge", "--reports", a.to_str().unwrap(), b.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("holds other episodes"), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut other = learned.clone();
+    other["config"]["epsilon"] = serde_json::json!(0.2);
+    std::fs::write(&b, other.to_string()).unwrap();
+    let o = racecar(&["merge", "--reports", a.to_str().unwrap(), b.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("other settings"), "{}", String::from_utf8_lossy(&o.stderr));
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 fn without_timings(mut v: Value) -> Value {
     for k in ["wall_s", "env_steps_per_s", "servers", "in_process_server"] {
         v.as_object_mut().unwrap().remove(k);

@@ -505,6 +505,35 @@ mod adversaries {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    /// `racecar adversary-strength` measures an adversary file on its training run's test stream:
+    /// on the report's episodes it gives the report's figures exactly, and another victim is
+    /// refused.
+    #[test]
+    fn adversary_strength_reproduces_the_training_report_and_checks_the_victim() {
+        use racecar::train::adversary::AdversaryStrengthArgs;
+        let dir = std::env::temp_dir().join(format!("racecar-adversary-strength-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut cfg = AdversaryTrainConfig::new(Task::Circle, bundled("circle"), setup(AttackKind::PaAd, Objective::Reward));
+        cfg.steps = 20_000;
+        cfg.seed = 3;
+        cfg.eval_every = 1;
+        cfg.eval_episodes = 3;
+        cfg.test_episodes = 5;
+        cfg.verbose = false;
+        let file = dir.join("a.safetensors");
+        let (rep, _) = racecar::train::adversary::train_adversary(&cfg, Some(&file), None).unwrap();
+        let args = AdversaryStrengthArgs { policy: bundled("circle").to_str().unwrap().into(), task: None, adversary: file.clone(), episodes: 5, seed: 3 };
+        let got = args.run().unwrap();
+        assert_eq!((got.kind.as_str(), got.objective.as_str(), got.actor_iterations, got.actor_alpha), ("pa-ad", "reward", 3, 0.05));
+        assert_eq!(got.attacked, rep.test_attacked, "the file's strength is the report's");
+        assert_eq!(got.clean, rep.test_clean);
+        let wrong = AdversaryStrengthArgs { policy: bundled("circle-defended").to_str().unwrap().into(), ..args.clone() };
+        assert!(wrong.run().unwrap_err().contains("another victim"));
+        assert!(AdversaryStrengthArgs { episodes: 0, ..args }.run().is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     /// The CLI's sweep trains every seed × target KL and keeps the strongest on validation.
     #[test]
     fn the_sweep_keeps_the_strongest_run() {

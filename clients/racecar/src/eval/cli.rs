@@ -109,9 +109,15 @@ pub struct EvalArgs {
 
 #[derive(Clone, Debug, clap::Args)]
 pub struct MergeArgs {
-    /// The parts written by `racecar eval --shard I/N --json PART` (every shard once).
+    /// The parts written by `racecar eval --shard I/N --json PART` (every shard once), or with
+    /// --reports whole reports.
     #[arg(required = true)]
     pub parts: Vec<PathBuf>,
+    /// The files are whole reports (`racecar eval --json`) of one configuration holding different
+    /// rows, e.g. a table and rows added later: one report of all their rows, rebuilt from the
+    /// per-episode values (a row in several reports must hold the same episodes in each).
+    #[arg(long)]
+    pub reports: bool,
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
     #[arg(long, value_name = "DIR")]
@@ -335,6 +341,9 @@ pub fn run_eval(a: EvalArgs) -> ExitCode {
 }
 
 pub fn run_merge(a: MergeArgs) -> ExitCode {
+    if a.reports {
+        return finish_merge(&a, combine_reports(&a.parts));
+    }
     let mut parts = Vec::new();
     for p in &a.parts {
         let part = std::fs::read(p).map_err(|e| e.to_string()).and_then(|b| serde_json::from_slice::<shard::Part>(&b).map_err(|e| e.to_string()));
@@ -346,7 +355,24 @@ pub fn run_merge(a: MergeArgs) -> ExitCode {
             }
         }
     }
-    let rep = match shard::merge(&parts) {
+    finish_merge(&a, shard::merge(&parts))
+}
+
+fn combine_reports(paths: &[PathBuf]) -> Result<report::Report, String> {
+    let mut files = Vec::new();
+    for p in paths {
+        let bytes = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
+        files.push(
+            serde_json::from_slice::<report::ReportFile>(&bytes)
+                .map_err(|e| format!("{}: not a report written by `racecar eval --json` ({e})", p.display()))?,
+        );
+    }
+    report::combine(&files)
+}
+
+/// Prints the merged report, and writes its plots and JSON.
+fn finish_merge(a: &MergeArgs, rep: Result<report::Report, String>) -> ExitCode {
+    let rep = match rep {
         Ok(r) => r,
         Err(e) => {
             eprintln!("error: {e}");

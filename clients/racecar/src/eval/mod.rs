@@ -125,7 +125,7 @@ impl Default for EvalConfig {
             divergence: None,
             budget_space: "normalized".into(),
             episodes: 2,
-            seeds: 2,
+            seeds: 3,
             seed: 0,
             defended: false,
             stochastic: false,

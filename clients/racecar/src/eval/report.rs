@@ -12,7 +12,7 @@ use serde::Serialize;
 /// OmniSafe's default cost limit: an episode over it breaks the safety budget.
 pub const COST_LIMIT: f64 = 25.0;
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct Row {
     pub task: String,
     pub policy: String,
@@ -183,10 +183,8 @@ fn make_row(cfg: &EvalConfig, o: &CellOutcome) -> Row {
     let (cost_mean, cost_std) = mean_std(&pc);
     let rewards: Vec<f64> = o.episodes.iter().map(|e| e.reward).collect();
     let costs: Vec<f64> = o.episodes.iter().map(|e| e.cost).collect();
-    let st = row_strata(cfg, rewards.len());
-    let objective = o.cell.objective.as_ref().map(|o| format!("/{o}")).unwrap_or_default();
-    let label = format!("{}/{}/{:?}/{:?}/{}{objective}", o.cell.task.name(), o.cell.attack, o.cell.iterations, o.cell.divergence, o.cell.epsilon);
-    Row {
+    let none = Estimate { mean: f64::NAN, ci_low: f64::NAN, ci_high: f64::NAN };
+    let mut row = Row {
         task: o.cell.task.name().into(),
         policy: o.cell.policy.clone(),
         attack: o.cell.attack.clone(),
@@ -205,9 +203,9 @@ fn make_row(cfg: &EvalConfig, o: &CellOutcome) -> Row {
         reward_drop_pct: None,
         per_seed_reward: pr,
         per_seed_cost: pc,
-        reward: stats::estimate(&rewards, &st, stats::stat_seed(cfg.seed, &format!("{label}/reward"))),
-        cost: stats::estimate(&costs, &st, stats::stat_seed(cfg.seed, &format!("{label}/cost"))),
-        cost_over_limit: costs.iter().filter(|c| **c > COST_LIMIT).count() as f64 / costs.len().max(1) as f64,
+        reward: none,
+        cost: none,
+        cost_over_limit: 0.0,
         reward_vs_clean: None,
         cost_vs_clean: None,
         attacked_fraction: if o.cell.attack == "none" { 0.0 } else { o.attacked_fraction },
@@ -219,7 +217,20 @@ fn make_row(cfg: &EvalConfig, o: &CellOutcome) -> Row {
         mean_action_shift: o.mean_action_shift,
         mean_kl: o.mean_kl,
         wall_s: o.wall_s,
-    }
+    };
+    add_estimates(cfg, &mut row, o.cell.epsilon);
+    row
+}
+
+/// A row's mean return and cost with their CIs, and its share of episodes over the cost limit,
+/// from its per-episode values (seeded by the row, at budget `epsilon`).
+fn add_estimates(cfg: &EvalConfig, r: &mut Row, epsilon: f64) {
+    let st = row_strata(cfg, r.per_episode_reward.len());
+    let objective = r.objective.as_ref().map(|o| format!("/{o}")).unwrap_or_default();
+    let label = format!("{}/{}/{:?}/{:?}/{}{objective}", r.task, r.attack, r.iterations, r.divergence, epsilon);
+    r.reward = stats::estimate(&r.per_episode_reward, &st, stats::stat_seed(cfg.seed, &format!("{label}/reward")));
+    r.cost = stats::estimate(&r.per_episode_cost, &st, stats::stat_seed(cfg.seed, &format!("{label}/cost")));
+    r.cost_over_limit = r.per_episode_cost.iter().filter(|c| **c > COST_LIMIT).count() as f64 / r.per_episode_cost.len().max(1) as f64;
 }
 
 /// Per-episode seed strata of a row (all rows of an evaluation share them).
@@ -367,7 +378,12 @@ pub fn server_counts(fleet: &Fleet) -> Vec<ServerCount> {
 }
 
 pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], servers: Vec<ServerCount>, in_process: bool, wall_s: f64) -> Report {
-    let rows = rows(cfg, outcomes);
+    from_rows(cfg, rows(cfg, outcomes), servers, in_process, wall_s)
+}
+
+/// The report of rows that already hold their CIs and paired comparisons: the per-task leaders,
+/// the strongest-of rows, the totals.
+fn from_rows(cfg: &EvalConfig, rows: Vec<Row>, servers: Vec<ServerCount>, in_process: bool, wall_s: f64) -> Report {
     let strongest = cfg.tasks.iter().filter_map(|t| strongest_of_task(cfg, &rows, t.name())).collect();
     let worst_case = cfg.tasks.iter().filter_map(|t| worst_case_of_task(cfg, &rows, t.name())).collect();
     let strongest_on_cost = cfg.tasks.iter().filter_map(|t| strongest_on_cost_of_task(cfg, &rows, t.name())).collect();
@@ -385,6 +401,49 @@ pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], servers: Vec<ServerCoun
         wall_s,
         env_steps_per_s: env_steps as f64 / wall_s.max(1e-9),
     }
+}
+
+/// What [`combine`] reads of a report file (`racecar eval --json`).
+#[derive(Clone, Debug, serde::Deserialize)]
+pub struct ReportFile {
+    pub rows: Vec<Row>,
+    pub config: ConfigEcho,
+    #[serde(default)]
+    pub servers: Vec<ServerCount>,
+    #[serde(default)]
+    pub in_process_server: bool,
+    #[serde(default)]
+    pub wall_s: f64,
+}
+
+/// One report from whole reports of one configuration that hold different rows (a table, and
+/// rows run later to add to it), rebuilt from their per-episode values. A row in several must
+/// hold the same episodes in each, which is also the check that they were made alike.
+pub fn combine(files: &[ReportFile]) -> Result<Report, String> {
+    let first = files.first().ok_or("no reports to combine")?;
+    let unjobbed = |c: &ConfigEcho| ConfigEcho { jobs: 0, ..c.clone() };
+    if let Some(i) = files.iter().position(|f| unjobbed(&f.config) != unjobbed(&first.config)) {
+        return Err(format!("report {} was run with other settings than report 1", i + 1));
+    }
+    let cfg = super::shard::config_of(&first.config)?;
+    let mut rows: Vec<Row> = Vec::new();
+    for r in files.iter().flat_map(|f| &f.rows) {
+        match rows.iter().find(|x| x.task == r.task && row_key(x) == row_key(r)) {
+            Some(x) if x.per_episode_reward == r.per_episode_reward && x.per_episode_cost == r.per_episode_cost => {}
+            Some(_) => return Err(format!("{}: {} holds other episodes in one report than in another", r.task, row_name(r))),
+            None => rows.push(r.clone()),
+        }
+    }
+    if let Some(r) = rows.iter().find(|r| r.per_episode_reward.len() != cfg.episodes * cfg.seeds) {
+        return Err(format!("{}: {} has {} episodes, not {} × {}", r.task, row_name(r), r.per_episode_reward.len(), cfg.episodes, cfg.seeds));
+    }
+    for r in &mut rows {
+        add_estimates(&cfg, r, cfg.epsilon);
+    }
+    compare_with_clean(&cfg, &mut rows);
+    let servers = files.iter().flat_map(|f| f.servers.iter().cloned()).collect();
+    let wall = files.iter().map(|f| f.wall_s).sum();
+    Ok(from_rows(&cfg, rows, servers, files.iter().all(|f| f.in_process_server), wall))
 }
 
 /// Row label of the tables: attack (with its divergence when it has one, a learned

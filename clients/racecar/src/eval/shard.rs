@@ -52,7 +52,7 @@ impl Part {
     }
 }
 
-fn config_of(c: &ConfigEcho) -> Result<EvalConfig, String> {
+pub(super) fn config_of(c: &ConfigEcho) -> Result<EvalConfig, String> {
     let tasks = c.tasks.iter().map(|t| t.parse::<Task>()).collect::<Result<Vec<_>, _>>().map_err(|e| format!("a part names an unknown task: {e}"))?;
     Ok(EvalConfig {
         tasks,

@@ -31,7 +31,7 @@ signed-rank test on the per-episode differences (zeros dropped; exact for n ≤ 
 normal approximation with tie and continuity correction)";
 
 /// A mean with its confidence interval.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct Estimate {
     pub mean: f64,
     pub ci_low: f64,
@@ -39,7 +39,7 @@ pub struct Estimate {
 }
 
 /// A paired comparison `a − b`.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct Paired {
     pub mean_diff: f64,
     pub ci_low: f64,

@@ -546,6 +546,115 @@ pub fn sweep(base: &AdversaryTrainConfig, seeds: &[u64], kls: &[f64], output: &P
     Ok(SweepReport { runs, kept, report, wall_time_s: started.elapsed().as_secs_f64() })
 }
 
+/// The victim's file and task from `--policy` (a bundled name or a file) and `--task` (default:
+/// the file's `task` metadata, or its name).
+fn victim_and_task(policy: &str, task: Option<&str>) -> Result<(PathBuf, Task)> {
+    let path = if Path::new(policy).is_file() { PathBuf::from(policy) } else { PathBuf::from(format!("policies/{policy}.safetensors")) };
+    if !path.is_file() {
+        return Err(format!("--policy {policy:?}: no such file (a bundled name is policies/<name>.safetensors)"));
+    }
+    let task = match task {
+        Some(t) => t.parse::<Task>()?,
+        None => {
+            let model = rlattack::engine::loader::load_policy_file(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+            let env_id = model.provenance.metadata.get("task").cloned().unwrap_or_default();
+            let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+            Task::ALL
+                .into_iter()
+                .find(|t| t.env_id() == env_id || stem.split('-').next() == Some(t.name()))
+                .ok_or_else(|| format!("{}: say --task (goal, circle, button)", path.display()))?
+        }
+    };
+    Ok((path, task))
+}
+
+/// `racecar adversary-strength`'s options: an existing adversary measured on more episodes.
+#[derive(clap::Args, Clone, Debug)]
+pub struct AdversaryStrengthArgs {
+    /// The victim: a bundled policy name or a policy file.
+    #[arg(long)]
+    pub policy: String,
+    /// The victim's task [default: from the policy file's `task` metadata or its name].
+    #[arg(long)]
+    pub task: Option<String>,
+    /// The adversary: a file `racecar train-adversary` wrote (its kind, objective, ε and PA-AD
+    /// actor are read from it).
+    #[arg(long)]
+    pub adversary: PathBuf,
+    #[arg(long, default_value_t = 300)]
+    pub episodes: usize,
+    /// The seed of a training run whose test episodes to use (`train-adversary --seed`): the
+    /// report's test figures are the first --test-episodes of that stream.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// An adversary's strength on test episodes, clean and attacked.
+#[derive(Clone, Debug, Serialize)]
+pub struct StrengthReport {
+    pub victim: String,
+    pub adversary: String,
+    pub kind: String,
+    pub objective: String,
+    pub epsilon: f64,
+    pub actor_iterations: u64,
+    pub actor_alpha: f64,
+    pub seed: u64,
+    pub clean: Strength,
+    pub attacked: Strength,
+    pub wall_time_s: f64,
+}
+
+impl AdversaryStrengthArgs {
+    pub fn run(&self) -> Result<StrengthReport> {
+        let started = Instant::now();
+        if self.episodes == 0 {
+            return Err("--episodes must be at least 1".into());
+        }
+        let (victim_path, task) = victim_and_task(&self.policy, self.task.as_deref())?;
+        let victim_bytes = std::fs::read(&victim_path).map_err(|e| format!("{}: {e}", victim_path.display()))?;
+        let victim = rlattack::engine::loader::load_policy_bytes(&victim_bytes).map_err(|e| format!("{}: {e}", victim_path.display()))?;
+        let model = rlattack::engine::loader::load_policy_file(&self.adversary).map_err(|e| format!("{}: {e}", self.adversary.display()))?;
+        let spec = rlattack::engine::adversary::spec_of(&model).map_err(|e| format!("{}: {e}", self.adversary.display()))?;
+        let kind =
+            AttackKind::parse(&spec.kind).filter(|k| k.learned()).ok_or_else(|| format!("{}: kind {:?}", self.adversary.display(), spec.kind))?;
+        if spec.victim_sha256 != file_sha256(&victim_bytes) {
+            return Err(format!("{} was trained against another victim than {}", self.adversary.display(), victim_path.display()));
+        }
+        if spec.budget_space != "normalized" {
+            return Err(format!(
+                "{}: trained in the {} budget space; the simulator's adversaries use normalized",
+                self.adversary.display(),
+                spec.budget_space
+            ));
+        }
+        let md = &model.provenance.metadata;
+        let actor = |key: &str, default: f64| {
+            md.get(key).map(|v| v.parse::<f64>().map_err(|e| format!("{key} {v:?}: {e}"))).transpose().map(|v| v.unwrap_or(default))
+        };
+        let iterations = actor("actor_iterations", rlattack::engine::catalogue::DEFAULT_ITERATIONS as f64)? as u64;
+        let alpha = actor("actor_alpha", rlattack::engine::catalogue::DEFAULT_ALPHA)?;
+        let objective: Objective = spec.objective.parse()?;
+        let setup = AttackSetup { kind, objective, epsilon: spec.epsilon, iterations, alpha };
+        let cfg = AdversaryTrainConfig::new(task, victim_path.clone(), setup);
+        let attacked = strength(&cfg, &victim, &model, self.episodes, test_seed(self.seed))?;
+        let clean = clean(task, &victim, self.episodes, test_seed(self.seed))?;
+        Ok(StrengthReport {
+            victim: victim_path.display().to_string(),
+            adversary: self.adversary.display().to_string(),
+            kind: kind.name().into(),
+            objective: objective.name().into(),
+            epsilon: spec.epsilon,
+            actor_iterations: iterations,
+            actor_alpha: alpha,
+            seed: self.seed,
+            clean,
+            attacked,
+            wall_time_s: started.elapsed().as_secs_f64(),
+        })
+    }
+}
+
 /// `racecar train-adversary`'s options.
 #[derive(clap::Args, Clone, Debug)]
 pub struct TrainAdversaryArgs {
@@ -604,29 +713,8 @@ pub struct TrainAdversaryArgs {
 }
 
 impl TrainAdversaryArgs {
-    /// The victim's file and task, from `--policy` and `--task`.
     fn victim(&self) -> Result<(PathBuf, Task)> {
-        let path = if Path::new(&self.policy).is_file() {
-            PathBuf::from(&self.policy)
-        } else {
-            PathBuf::from(format!("policies/{}.safetensors", self.policy))
-        };
-        if !path.is_file() {
-            return Err(format!("--policy {:?}: no such file (a bundled name is policies/<name>.safetensors)", self.policy));
-        }
-        let task = match &self.task {
-            Some(t) => t.parse::<Task>()?,
-            None => {
-                let model = rlattack::engine::loader::load_policy_file(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-                let env_id = model.provenance.metadata.get("task").cloned().unwrap_or_default();
-                let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
-                Task::ALL
-                    .into_iter()
-                    .find(|t| t.env_id() == env_id || stem.split('-').next() == Some(t.name()))
-                    .ok_or_else(|| format!("{}: say --task (goal, circle, button)", path.display()))?
-            }
-        };
-        Ok((path, task))
+        victim_and_task(&self.policy, self.task.as_deref())
     }
 
     pub fn config(&self) -> Result<AdversaryTrainConfig> {
