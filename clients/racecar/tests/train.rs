@@ -523,7 +523,8 @@ mod adversaries {
         cfg.verbose = false;
         let file = dir.join("a.safetensors");
         let (rep, _) = racecar::train::adversary::train_adversary(&cfg, Some(&file), None).unwrap();
-        let args = AdversaryStrengthArgs { policy: bundled("circle").to_str().unwrap().into(), task: None, adversary: file.clone(), episodes: 5, seed: 3 };
+        let args =
+            AdversaryStrengthArgs { policy: bundled("circle").to_str().unwrap().into(), task: None, adversary: file.clone(), episodes: 5, seed: 3 };
         let got = args.run().unwrap();
         assert_eq!((got.kind.as_str(), got.objective.as_str(), got.actor_iterations, got.actor_alpha), ("pa-ad", "reward", 3, 0.05));
         assert_eq!(got.attacked, rep.test_attacked, "the file's strength is the report's");
