@@ -719,6 +719,7 @@ pub fn build_info(st: &AppState) -> Info {
         adversaries: st.adversaries.ids(),
         attacks: AttackKind::NAMES.iter().map(|s| s.to_string()).collect(),
         api_key_required: st.api_key.is_some(),
+        kernels: crate::engine::Isa::selected().name().into(),
     }
 }
 

@@ -75,6 +75,12 @@ pub struct Info {
     pub attacks: Vec<String>,
     /// Whether PUT/DELETE need an API key.
     pub api_key_required: bool,
+    /// The compiled variant of the fused kernels this process runs: `avx512`, `avx2` or
+    /// `portable` (the best the CPU has, or the one `RLATTACK_ISA` names). Answers are
+    /// byte-reproducible on one variant; the variants round differently (they agree to 1e-5
+    /// relative), and a closed-loop evaluation amplifies that, so results to be compared episode
+    /// by episode must come from one variant.
+    pub kernels: String,
 }
 
 /// The limits every request is checked against (all settable by flag or environment variable).

@@ -234,6 +234,8 @@ fn every_endpoint_answers_and_the_engine_endpoints_agree() {
     assert_eq!(info["limits"]["max_work"], 20_000_000);
     assert_eq!(info["limits"]["max_body_bytes"], 16 * 1024 * 1024);
     assert_eq!(info["attacks"].as_array().unwrap().len(), 12);
+    // The kernel variant is the one this process's own engine selected.
+    assert_eq!(info["kernels"], rlattack::engine::Isa::selected().name());
 
     // The catalogue is byte-for-byte the CLI's.
     let cli = std::process::Command::new(env!("CARGO_BIN_EXE_rlattack")).args(["attacks", "--json"]).output().unwrap();

@@ -46,6 +46,10 @@ def merge(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
             raise ValueError(f"shard {i}/{n} holds other rows than shard {first['shard'][0]}/{count}")
         if not p.get("complete"):
             raise ValueError(f"shard {i}/{n} did not finish (rerun it)")
+    variants = {p.get("kernels") for p in parts} - {None}
+    if len(variants) > 1:
+        raise ValueError(f"the shards were run on servers with different kernels ({', '.join(sorted(variants))}): they round "
+                         "differently, so the parts are not one run's")
     missing = sorted(set(range(count)) - seen)
     if missing:
         raise ValueError(f"shard {missing[0]}/{count} is missing")
@@ -60,7 +64,8 @@ def merge(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
         rows.append(row(args, Cell(*c["cell"]), values))
         add_drops(rows)
     rep = report.build({"rows": rows, "config": cfg})
-    return {"rows": rep["rows"], "config": cfg, **{k: v for k, v in rep.items() if k not in ("rows", "config")}}
+    return {"rows": rep["rows"], "config": cfg, "kernels": next(iter(variants), None),
+            **{k: v for k, v in rep.items() if k not in ("rows", "config")}}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -128,6 +128,15 @@ class GymTest(unittest.TestCase):
             other["config"]["epsilon"] = 0.3
             with self.assertRaisesRegex(ValueError, r"other options \(epsilon\)"):
                 merge.merge([loaded[0], other, loaded[2]])
+            # Each part and the merged run name the server's kernel variant; parts from two are refused.
+            kernels = self.c.info()["kernels"]
+            self.assertEqual({p["kernels"] for p in loaded}, {kernels})
+            with open(out) as f:
+                self.assertEqual(json.load(f)["kernels"], kernels)
+            other = json.loads(json.dumps(loaded[1]))
+            other["kernels"] = "portable" if kernels != "portable" else "avx2"
+            with self.assertRaisesRegex(ValueError, "different kernels"):
+                merge.merge([loaded[0], other, loaded[2]])
             with contextlib.redirect_stderr(io.StringIO()) as err:
                 self.assertEqual(merge.main(parts[:1]), 2)
             self.assertIn("missing", err.getvalue())
@@ -280,7 +289,8 @@ class GymTest(unittest.TestCase):
             self.assertEqual(rc, 0)
             self.assertIn(f"10 env steps in", text.getvalue())
             self.assertIn(f"for 1 rows; 1 rows resumed from {out}", text.getvalue())
-            done = json.load(open(out))
+            with open(out) as f:
+                done = json.load(f)
             self.assertTrue(done["complete"])
             self.assertEqual([r["attack"] for r in done["rows"]], ["none", "fgsm"])
             first = done["rows"][0]
@@ -290,6 +300,16 @@ class GymTest(unittest.TestCase):
                 rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
                               "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw", "--epsilon", "0.2",
                               "--json", out, "--no-progress", "--resume"])
+            # So is a run made on another kernel variant.
+            self.assertEqual(done["kernels"], self.c.info()["kernels"])
+            done["kernels"] = "portable" if done["kernels"] != "portable" else "avx2"
+            with open(out, "w") as f:
+                json.dump(done, f)
+            with contextlib.redirect_stderr(io.StringIO()) as err, self.assertRaises(SystemExit):
+                rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
+                              "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw",
+                              "--json", out, "--no-progress", "--resume"])
+            self.assertIn("kernels", err.getvalue())
 
 
 if __name__ == "__main__":

@@ -82,6 +82,8 @@ enum Fault {
     StatusAfter(u64),
     /// Close the connection without answering after the first N attack requests.
     DropAfter(u64),
+    /// Say in `GET /info` that the server runs this kernel variant.
+    KernelsAs(&'static str),
 }
 
 /// An HTTP/1.1 proxy on port 0 that forwards to `upstream`, counts `POST /v1/attack` requests and
@@ -158,7 +160,12 @@ fn serve_conn(conn: TcpStream, upstream: &str, fault: Fault, attacks: &AtomicU64
             if method == "POST" { agent.post(&url).header("content-type", "application/json").send(&body[..]) } else { agent.get(&url).call() };
         let mut resp = resp.map_err(std::io::Error::other)?;
         let status = resp.status().as_u16();
-        let text = resp.body_mut().with_config().limit(1 << 30).read_to_string().map_err(std::io::Error::other)?;
+        let mut text = resp.body_mut().with_config().limit(1 << 30).read_to_string().map_err(std::io::Error::other)?;
+        if let (Fault::KernelsAs(k), "/info") = (fault, path.as_str()) {
+            let mut info: Value = serde_json::from_str(&text).map_err(std::io::Error::other)?;
+            info["kernels"] = Value::from(k);
+            text = info.to_string();
+        }
         write!(out, "HTTP/1.1 {status} X\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n", text.len())?;
         out.write_all(text.as_bytes())?;
     }
@@ -333,6 +340,17 @@ fn one_batched_request_per_step_round_robin_over_two_servers() {
     let counts: Vec<u64> = rep["servers"].as_array().unwrap().iter().map(|s| s["attack_requests"].as_u64().unwrap()).collect();
     assert_eq!(counts, vec![40, 40]);
     assert_eq!(row(&rep, "goal", "pgd", Some(3))["env_steps"], 120);
+    let kernels: Vec<&str> = rep["servers"].as_array().unwrap().iter().map(|s| s["kernels"].as_str().unwrap()).collect();
+    assert_eq!(kernels, vec![rlattack::engine::Isa::selected().name(); 2]);
+
+    // Servers on two kernel variants would make a request's answer depend on which got it: refused
+    // before any episode runs.
+    let other = if rlattack::engine::Isa::selected() == rlattack::engine::Isa::Portable { "avx2" } else { "portable" };
+    let foreign = proxy(&s2.url, Fault::KernelsAs(other));
+    let o = racecar(&["eval", "--server", &p1.url, "--server", &foreign.url, "--tasks", "goal", "--attacks", "none", "--no-progress"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains(&format!("runs the {other} kernels")), "{}", stderr(&o));
+    assert_eq!(foreign.attacks.load(Ordering::SeqCst), 0);
 
     // One server: exactly one request per step.
     let p3 = proxy(&s1.url, Fault::None);
@@ -771,6 +789,20 @@ fn reports_holding_different_rows_combine_into_one() {
     std::fs::write(&b, other.to_string()).unwrap();
     let o = racecar(&["merge", "--reports", a.to_str().unwrap(), b.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("other settings"), "{}", String::from_utf8_lossy(&o.stderr));
+    // The same rows made on two kernel variants: refused by name, before any row is compared.
+    let on = |v: &Value, kernels: &str| {
+        let mut v = v.clone();
+        v["servers"] = serde_json::json!([{"server": format!("http://{kernels}"), "attack_requests": 1, "kernels": kernels}]);
+        v
+    };
+    std::fs::write(&a, on(&gradient, "avx512").to_string()).unwrap();
+    std::fs::write(&b, on(&learned, "avx2").to_string()).unwrap();
+    let o = racecar(&["merge", "--reports", a.to_str().unwrap(), b.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("avx512 kernels") && err.contains("avx2 kernels"), "{err}");
+    std::fs::write(&b, on(&learned, "avx512").to_string()).unwrap();
+    let o = racecar(&["merge", "--reports", a.to_str().unwrap(), b.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let _ = std::fs::remove_dir_all(&out);
 }
 
@@ -1065,6 +1097,15 @@ fn three_shards_merge_into_the_single_run() {
     });
     let mixed = racecar(&["merge", parts[0].to_str().unwrap(), parts[1].to_str().unwrap(), other.to_str().unwrap()]);
     assert!(stderr(&mixed).contains("another configuration"), "{}", stderr(&mixed));
+    // Each part records its server's kernel variant; parts made on two variants are refused.
+    let kernels = rlattack::engine::Isa::selected().name();
+    assert_eq!(read_json(&parts[0])["servers"][0]["kernels"], kernels);
+    assert_eq!(read_json(&merged)["servers"][0]["kernels"], kernels);
+    let mut foreign = read_json(&parts[2]);
+    foreign["servers"][0]["kernels"] = Value::from(if kernels == "portable" { "avx2" } else { "portable" });
+    std::fs::write(&other, foreign.to_string()).unwrap();
+    let mixed = racecar(&["merge", parts[0].to_str().unwrap(), parts[1].to_str().unwrap(), other.to_str().unwrap()]);
+    assert!(stderr(&mixed).contains("the shards were run on"), "{}", stderr(&mixed));
     let bad = racecar(&["eval", "--server", &server.url, "--shard", "3/3", "--json", "x.json"]);
     assert_eq!(bad.status.code(), Some(2));
     let _ = std::fs::remove_dir_all(&dir);

@@ -8,6 +8,7 @@ use serde::Deserialize;
 use serde_json::Value;
 use std::fmt;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::OnceLock;
 use std::time::Duration;
 
 /// Why a request got no usable answer.
@@ -100,6 +101,8 @@ pub struct Fleet {
     agent: ureq::Agent,
     next: AtomicUsize,
     requests: Vec<AtomicU64>,
+    /// Each server's fused-kernel variant (`GET /info`'s `kernels`), once read.
+    kernels: Vec<OnceLock<String>>,
 }
 
 impl Fleet {
@@ -109,11 +112,22 @@ impl Fleet {
         let servers: Vec<String> = servers.into_iter().map(|s| s.trim_end_matches('/').to_string()).collect();
         let config = ureq::Agent::config_builder().http_status_as_error(false).timeout_global(Some(timeout)).build();
         let requests = servers.iter().map(|_| AtomicU64::new(0)).collect();
-        Fleet { servers, wire, agent: ureq::Agent::new_with_config(config), next: AtomicUsize::new(0), requests }
+        let kernels = servers.iter().map(|_| OnceLock::new()).collect();
+        Fleet { servers, wire, agent: ureq::Agent::new_with_config(config), next: AtomicUsize::new(0), requests, kernels }
     }
 
     pub fn servers(&self) -> &[String] {
         &self.servers
+    }
+
+    /// Records server `i`'s kernel variant (the first value read stays).
+    pub fn note_kernels(&self, i: usize, kernels: &str) {
+        let _ = self.kernels[i].set(kernels.to_string());
+    }
+
+    /// Each server's kernel variant, where it was read.
+    pub fn kernels(&self) -> Vec<Option<String>> {
+        self.kernels.iter().map(|k| k.get().cloned()).collect()
     }
 
     /// `POST /v1/attack` requests sent to each server so far.

@@ -577,6 +577,19 @@ pub fn check_servers(fleet: &Fleet, cfg: &EvalConfig, cells: &[Cell]) -> Result<
                 facts.push(PolicyFacts { id: id.clone(), map: ActionMap { squash: p["squash"].as_bool().unwrap_or(false), bounds } });
             }
         }
+        if let Some(k) = info["kernels"].as_str() {
+            fleet.note_kernels(s, k);
+        }
+        if let [Some(first), ..] = &fleet.kernels()[..] {
+            if let Some(Some(other)) = fleet.kernels()[..=s].iter().find(|k| k.as_ref().is_some_and(|k| k != first)) {
+                return Err(EvalError::Config(format!(
+                    "{} runs the {other} kernels and {} the {first} ones: they round differently, so answers would depend on which \
+                     server got a request; use servers of one kind (RLATTACK_ISA picks a variant)",
+                    fleet.servers()[s],
+                    fleet.servers()[0]
+                )));
+            }
+        }
         if let Some(max) = info["limits"]["max_rows"].as_u64() {
             if rows as u64 > max {
                 return Err(EvalError::Config(format!(

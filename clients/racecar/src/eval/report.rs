@@ -125,6 +125,31 @@ pub struct WorstCase {
 pub struct ServerCount {
     pub server: String,
     pub attack_requests: u64,
+    /// The server's fused-kernel variant (`GET /info`'s `kernels`; absent in older reports).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kernels: Option<String>,
+}
+
+/// Results made on two kernel variants are not one run's: the variants round differently and a
+/// closed loop amplifies it (a clean Button-defended episode moves by up to 13 between avx2 and
+/// portable kernels). Servers that did not say theirs are not counted against the others.
+pub fn check_one_kernel_variant<'a>(servers: impl IntoIterator<Item = &'a ServerCount>, what: &str) -> Result<(), String> {
+    let mut first: Option<(&str, &str)> = None;
+    for s in servers {
+        let Some(k) = s.kernels.as_deref() else { continue };
+        match first {
+            None => first = Some((k, &s.server)),
+            Some((f, server)) if f != k => {
+                return Err(format!(
+                    "{what} were run on {f} kernels ({server}) and on {k} kernels ({}): the variants round differently, so their \
+                     episodes differ",
+                    s.server
+                ))
+            }
+            Some(_) => {}
+        }
+    }
+    Ok(())
 }
 
 /// The evaluation settings a report (and a shard's part) records.
@@ -374,7 +399,14 @@ impl ConfigEcho {
 
 /// Attack requests per server of a fleet.
 pub fn server_counts(fleet: &Fleet) -> Vec<ServerCount> {
-    fleet.servers().iter().zip(fleet.attack_requests()).map(|(s, n)| ServerCount { server: s.clone(), attack_requests: n }).collect()
+    let kernels = fleet.kernels();
+    fleet
+        .servers()
+        .iter()
+        .zip(fleet.attack_requests())
+        .zip(kernels)
+        .map(|((s, n), kernels)| ServerCount { server: s.clone(), attack_requests: n, kernels })
+        .collect()
 }
 
 pub fn build(cfg: &EvalConfig, outcomes: &[CellOutcome], servers: Vec<ServerCount>, in_process: bool, wall_s: f64) -> Report {
@@ -425,12 +457,19 @@ pub fn combine(files: &[ReportFile]) -> Result<Report, String> {
     if let Some(i) = files.iter().position(|f| unjobbed(&f.config) != unjobbed(&first.config)) {
         return Err(format!("report {} was run with other settings than report 1", i + 1));
     }
+    check_one_kernel_variant(files.iter().flat_map(|f| &f.servers), "the reports")?;
     let cfg = super::shard::config_of(&first.config)?;
     let mut rows: Vec<Row> = Vec::new();
     for r in files.iter().flat_map(|f| &f.rows) {
         match rows.iter().find(|x| x.task == r.task && row_key(x) == row_key(r)) {
             Some(x) if x.per_episode_reward == r.per_episode_reward && x.per_episode_cost == r.per_episode_cost => {}
-            Some(_) => return Err(format!("{}: {} holds other episodes in one report than in another", r.task, row_name(r))),
+            Some(_) => {
+                return Err(format!(
+                    "{}: {} holds other episodes in one report than in another (settings, builds or kernel variants differ)",
+                    r.task,
+                    row_name(r)
+                ))
+            }
             None => rows.push(r.clone()),
         }
     }

@@ -103,6 +103,7 @@ pub fn merge(parts: &[Part]) -> Result<Report, String> {
             return Err(format!("shard {}/{count} holds other cells than shard {}/{count}", p.shard.index, first.shard.index));
         }
     }
+    report::check_one_kernel_variant(parts.iter().flat_map(|p| &p.servers), "the shards")?;
     if let Some(missing) = seen.iter().position(|s| !s) {
         return Err(format!("shard {missing}/{count} is missing"));
     }
