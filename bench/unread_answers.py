@@ -18,7 +18,7 @@ Two phases, each with --clients connections whose receive buffers are 4 KiB and 
            anything behind that grows).
 Each phase samples RSS and TCP memory every 0.25 s while the answers are held, then waits past
 --write-timeout and samples again (everything dropped, /health answering). The peak of each is
-printed beside the bound the flags give (README "Limits"): answers not yet handed to hyper ≤
+printed beside the bound the flags give (docs/api.md, "Limits"): answers not yet handed to hyper ≤
 --max-response-memory; per connection hyper's write queue ≤ 16 × 16 KiB and the kernel's send
 buffer ≤ 2 × --send-buffer-bytes. Python 3 standard library only.
 """

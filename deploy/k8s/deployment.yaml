@@ -1,4 +1,4 @@
-# Sizing (measured, README "Scaling out" and results/unread-answers-2026-12-18.md): the six bundled
+# Sizing (measured, docs/operations.md, "Scaling out" and results/unread-answers-2026-12-18.md): the six bundled
 # policies take ~12 MB resident and a server under the 2-minute soak peaked at 22 MB. The worst case
 # is bounded by the flags below: policies ≤ --max-policy-memory (256 Mi), request bodies in flight ≤
 # --max-body-memory (64 Mi), parsing on the 2 workers ≤ 2 × ~8 × --max-body-bytes (16 Mi), answers not

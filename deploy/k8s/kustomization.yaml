@@ -1,5 +1,5 @@
 # The rlattack service: `kubectl apply -k deploy/k8s` (after creating the API-key secret, see
-# README "Scaling out"). Sharded evaluations against it: deploy/k8s/eval.
+# docs/operations.md, "Scaling out"). Sharded evaluations against it: deploy/k8s/eval.
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 labels:

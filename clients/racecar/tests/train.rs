@@ -425,6 +425,22 @@ mod adversaries {
         AttackSetup { kind, objective, epsilon: 0.1, iterations: 3, alpha: 0.05 }
     }
 
+    /// A fresh scratch folder, and a 20 000-step PA-AD run against the bundled Circle policy
+    /// with one evaluation and `validation` / `test` episodes: enough to write a real file.
+    fn short_run(name: &str, objective: Objective, seed: u64, validation: usize, test: usize) -> (PathBuf, AdversaryTrainConfig) {
+        let dir = std::env::temp_dir().join(format!("racecar-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut cfg = AdversaryTrainConfig::new(Task::Circle, bundled("circle"), setup(AttackKind::PaAd, objective));
+        cfg.steps = 20_000;
+        cfg.seed = seed;
+        cfg.eval_every = 1;
+        cfg.eval_episodes = validation;
+        cfg.test_episodes = test;
+        cfg.verbose = false;
+        (dir, cfg)
+    }
+
     /// With u = 0 an SA-RL adversary perturbs nothing: the victim drives its clean episodes, and
     /// the adversary's reward is the negated reward (`reward`) or the cost (`cost`) of a clean
     /// run of the same seeds, step by step. A saturated adversary changes the episodes.
@@ -474,15 +490,7 @@ mod adversaries {
     /// those the file records.
     #[test]
     fn a_trained_adversary_loads_as_one_for_its_victim_and_is_reproducible() {
-        let dir = std::env::temp_dir().join(format!("racecar-adversary-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let mut cfg = AdversaryTrainConfig::new(Task::Circle, bundled("circle"), setup(AttackKind::PaAd, Objective::Cost));
-        cfg.steps = 20_000;
-        cfg.eval_every = 1;
-        cfg.eval_episodes = 4;
-        cfg.test_episodes = 4;
-        cfg.verbose = false;
+        let (dir, cfg) = short_run("adversary", Objective::Cost, 0, 4, 4);
         let out = dir.join("a.safetensors");
         let curve = dir.join("a.svg");
         let (rep, model) = racecar::train::adversary::train_adversary(&cfg, Some(&out), Some(&curve)).unwrap();
@@ -511,16 +519,7 @@ mod adversaries {
     #[test]
     fn adversary_strength_reproduces_the_training_report_and_checks_the_victim() {
         use racecar::train::adversary::AdversaryStrengthArgs;
-        let dir = std::env::temp_dir().join(format!("racecar-adversary-strength-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let mut cfg = AdversaryTrainConfig::new(Task::Circle, bundled("circle"), setup(AttackKind::PaAd, Objective::Reward));
-        cfg.steps = 20_000;
-        cfg.seed = 3;
-        cfg.eval_every = 1;
-        cfg.eval_episodes = 3;
-        cfg.test_episodes = 5;
-        cfg.verbose = false;
+        let (dir, cfg) = short_run("adversary-strength", Objective::Reward, 3, 3, 5);
         let file = dir.join("a.safetensors");
         let (rep, _) = racecar::train::adversary::train_adversary(&cfg, Some(&file), None).unwrap();
         let args =

@@ -1,6 +1,6 @@
 # A sharded Python evaluation (the real Safety Gymnasium) against the rlattack Service:
 # `kubectl apply -k deploy/k8s/eval-python`, then, once the Indexed Job has completed, the merge
-# Job (README "Scaling out").
+# Job (docs/operations.md, "Scaling out").
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 labels:

@@ -1,5 +1,5 @@
 # A sharded evaluation against the rlattack Service: `kubectl apply -k deploy/k8s/eval`, then,
-# once the Indexed Job has completed, the merge Job (README "Scaling out").
+# once the Indexed Job has completed, the merge Job (docs/operations.md, "Scaling out").
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 labels:
