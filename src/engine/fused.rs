@@ -16,7 +16,7 @@ use std::cell::RefCell;
 const LANES: usize = 16;
 /// Rows per register tile.
 const ROWS: usize = 4;
-/// Rows per AVX-512 tile where that many are left (see [`tile_avx512`]).
+/// Rows per AVX-512 and AVX2 tile where that many are left (see [`tile_avx512`], [`tile_avx2`]).
 const WIDE_ROWS: usize = 6;
 
 fn pad(n: usize) -> usize {
@@ -354,13 +354,104 @@ unsafe fn tile_avx512<const R: usize, const NV: usize>(t: &Tile<'_>, y: &mut [f3
     }
 }
 
-/// One tile of width `W` = 16·`NV`: the AVX-512 intrinsics in `pass_avx512`, else the generic tile.
+/// The AVX2 tile: R rows × 16 columns (two 8-lane vectors) at a time, walked across the NV
+/// 16-column blocks of the width. With R = 6 the 12 accumulators, the 2 weight vectors and the
+/// broadcast fill 15 of the 16 ymm registers; the generic [`tile`] at 64 columns wants 32
+/// accumulators, and LLVM spilled them. One row takes the whole width at once instead. Every output still adds its k products in order, one
+/// FMA each, as the generic tile does, so this path changes no result.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA. Slice bounds are asserted inside.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::needless_range_loop)]
+unsafe fn tile_avx2<const R: usize, const NV: usize>(t: &Tile<'_>, y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let Tile { x, xs, k, m, n: ms, col, init } = *t;
+    let ys = ms;
+    let w = 16 * NV;
+    // SAFETY: the asserts bound every pointer offset below by the slices' lengths; the caller
+    // guarantees AVX2 and FMA.
+    unsafe {
+        assert!(R >= 1 && (1..=4).contains(&NV) && (k == 0 || ((R - 1) * xs + k <= x.len() && (k - 1) * ms + col + w <= m.len())));
+        assert!((R - 1) * ys + col + w <= y.len());
+        if let Init::Bias(b) = init {
+            assert!(col + w <= b.len());
+        }
+        let xp = x.as_ptr();
+        if R == 1 {
+            // One row: every column block at once, so 2·NV independent FMA chains hide the FMA
+            // latency (one block's two chains would wait on it).
+            let yp = y.as_mut_ptr().add(col);
+            let mut acc = [_mm256_setzero_ps(); 8];
+            for v in 0..2 * NV {
+                acc[v] = match init {
+                    Init::Accumulate => _mm256_loadu_ps(yp.add(8 * v)),
+                    Init::Bias(b) => _mm256_loadu_ps(b.as_ptr().add(col + 8 * v)),
+                    Init::Zero => _mm256_setzero_ps(),
+                };
+            }
+            let mp = m.as_ptr().wrapping_add(col);
+            for kk in 0..k {
+                let row = mp.add(kk * ms);
+                let b = _mm256_broadcast_ss(&*xp.add(kk));
+                for v in 0..2 * NV {
+                    acc[v] = _mm256_fmadd_ps(b, _mm256_loadu_ps(row.add(8 * v)), acc[v]);
+                }
+            }
+            for v in 0..2 * NV {
+                _mm256_storeu_ps(yp.add(8 * v), acc[v]);
+            }
+            return;
+        }
+        for j in 0..NV {
+            let c = col + 16 * j;
+            let yp = y.as_mut_ptr().add(c);
+            let mut acc = [[_mm256_setzero_ps(); 2]; R];
+            for r in 0..R {
+                for h in 0..2 {
+                    acc[r][h] = match init {
+                        Init::Accumulate => _mm256_loadu_ps(yp.add(r * ys + 8 * h)),
+                        Init::Bias(b) => _mm256_loadu_ps(b.as_ptr().add(c + 8 * h)),
+                        Init::Zero => _mm256_setzero_ps(),
+                    };
+                }
+            }
+            // wrapping: with k == 0 nothing is read, and `c` may lie past an empty `m`.
+            let mp = m.as_ptr().wrapping_add(c);
+            for kk in 0..k {
+                let row = mp.add(kk * ms);
+                let w0 = _mm256_loadu_ps(row);
+                let w1 = _mm256_loadu_ps(row.add(8));
+                for r in 0..R {
+                    let b = _mm256_broadcast_ss(&*xp.add(r * xs + kk));
+                    acc[r][0] = _mm256_fmadd_ps(b, w0, acc[r][0]);
+                    acc[r][1] = _mm256_fmadd_ps(b, w1, acc[r][1]);
+                }
+            }
+            for r in 0..R {
+                for h in 0..2 {
+                    _mm256_storeu_ps(yp.add(r * ys + 8 * h), acc[r][h]);
+                }
+            }
+        }
+    }
+}
+
+/// One tile of width `W` = 16·`NV`: the intrinsics of the pass's ISA, else the generic tile.
 #[inline(always)]
 fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8>(t: &Tile<'_>, y: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if V == AVX512 {
         // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
         unsafe { tile_avx512::<R, NV>(t, y) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX2 {
+        // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first);
+        // bounds are asserted inside.
+        unsafe { tile_avx2::<R, NV>(t, y) };
         return;
     }
     tile::<W, R, V>(t, y)
@@ -416,7 +507,7 @@ fn matmul<const V: u8>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n
     let mut r = 0;
     // Every row gets the same operations in the same order in each tile shape, so which tile a
     // row falls in changes no result.
-    if V == AVX512 {
+    if V != PORTABLE {
         while r + WIDE_ROWS <= rows {
             tile_cols::<WIDE_ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
             r += WIDE_ROWS;
@@ -723,6 +814,50 @@ mod tests {
             }
             let err = (*got as f64 - want).abs() / want.abs().max(1e-30);
             assert!(err < 5e-7 || (*got as f64 - want).abs() < 1e-37, "x index {i}: {got} vs {want}");
+        }
+    }
+
+    /// Each SIMD tile this CPU has gives the bytes of the plain loop that adds every output's k
+    /// products in order with one FMA each, for every row count (6-, 4- and 1-row tiles), width
+    /// (16 to 80 columns: every block size and a second block) and start (bias, zero, y).
+    #[test]
+    fn simd_tiles_add_in_the_generic_order() {
+        use super::*;
+        let mut rng = crate::engine::rng::Rng::new(11);
+        for isa in [Isa::Avx2, Isa::Avx512] {
+            if !isa.supported() {
+                continue;
+            }
+            for (rows, k, n) in [(1, 7, 16), (4, 23, 32), (6, 64, 48), (13, 60, 64), (11, 5, 80), (3, 0, 16)] {
+                let xs = k + 3; // a row stride wider than k, as the padded layers have
+                let x: Vec<f32> = (0..rows * xs).map(|_| rng.normal() as f32).collect();
+                let m: Vec<f32> = (0..k * n).map(|_| rng.normal() as f32).collect();
+                let b: Vec<f32> = (0..n).map(|_| rng.normal() as f32).collect();
+                let y0: Vec<f32> = (0..rows * n).map(|_| rng.normal() as f32).collect();
+                for init in [Init::Bias(&b), Init::Zero, Init::Accumulate] {
+                    let mut want = y0.clone();
+                    for r in 0..rows {
+                        for c in 0..n {
+                            let mut acc = match init {
+                                Init::Bias(b) => b[c],
+                                Init::Zero => 0.0,
+                                Init::Accumulate => y0[r * n + c],
+                            };
+                            for kk in 0..k {
+                                acc = x[r * xs + kk].mul_add(m[kk * n + c], acc);
+                            }
+                            want[r * n + c] = acc;
+                        }
+                    }
+                    let mut got = y0.clone();
+                    match isa {
+                        Isa::Avx2 => matmul::<AVX2>(&x, xs, k, rows, &m, n, &mut got, init),
+                        _ => matmul::<AVX512>(&x, xs, k, rows, &m, n, &mut got, init),
+                    }
+                    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&got), bits(&want), "{isa:?} rows {rows} k {k} n {n}");
+                }
+            }
         }
     }
 
