@@ -565,7 +565,60 @@ fn tanh_slice<const V: u8>(v: &mut [f32]) {
         unsafe { tanh_slice_avx512(v) };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX2 {
+        // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first).
+        unsafe { tanh_slice_avx2(v) };
+        return;
+    }
     v.iter_mut().for_each(|x| *x = tanh_f32(*x));
+}
+
+/// [`tanh_f32`] 8 lanes at a time with the same operations in the same order (no FMA, a true
+/// division), so the bits are the scalar function's. Written out because LLVM turned the
+/// auto-vectorized loop's NaN select (`*x = if nan { *x } else { y }`) into a masked store,
+/// microcoded on AMD, at ~8 % of a pass.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn tanh_slice_avx2(v: &mut [f32]) {
+    use std::arch::x86_64::*;
+    const MAGIC: f32 = 12_582_912.0;
+    let tail = v.len() / 8 * 8;
+    // SAFETY: loads and stores stay inside each 8-float chunk; the caller guarantees AVX2.
+    unsafe {
+        let sign_mask = _mm256_set1_epi32(i32::MIN);
+        let c = |x: f32| _mm256_set1_ps(x);
+        let coeffs = [1.0 / 5040.0f32, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
+        for chunk in v[..tail].chunks_exact_mut(8) {
+            let x = _mm256_loadu_ps(chunk.as_ptr());
+            let xi = _mm256_castps_si256(x);
+            let ax = _mm256_castsi256_ps(_mm256_andnot_si256(sign_mask, xi));
+            // min(NaN, 9) is 9 here as in f32::min (minps returns its second operand on NaN).
+            let t = _mm256_mul_ps(c(-2.0), _mm256_min_ps(ax, c(9.0)));
+            let shifted = _mm256_add_ps(_mm256_mul_ps(t, c(std::f32::consts::LOG2_E)), c(MAGIC));
+            let n = _mm256_sub_ps(shifted, c(MAGIC));
+            let r = _mm256_sub_ps(_mm256_sub_ps(t, _mm256_mul_ps(n, c(0.693_145_75))), _mm256_mul_ps(n, c(1.428_606_8e-6)));
+            let mut q = c(1.0 / 40320.0);
+            for k in coeffs {
+                q = _mm256_add_ps(_mm256_mul_ps(q, r), c(k));
+            }
+            q = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(q, r), r), r);
+            let e =
+                _mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(MAGIC.to_bits() as i32)), _mm256_set1_epi32(127));
+            let two_n = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e));
+            let em1 = _mm256_add_ps(_mm256_mul_ps(two_n, q), _mm256_sub_ps(two_n, c(1.0)));
+            let neg = _mm256_xor_ps(em1, _mm256_castsi256_ps(sign_mask));
+            let y = _mm256_div_ps(neg, _mm256_add_ps(c(2.0), em1));
+            // copysign(y, x)
+            let y = _mm256_or_ps(_mm256_andnot_ps(_mm256_castsi256_ps(sign_mask), y), _mm256_and_ps(_mm256_castsi256_ps(sign_mask), x));
+            let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x);
+            _mm256_storeu_ps(chunk.as_mut_ptr(), _mm256_blendv_ps(y, x, nan));
+        }
+    }
+    v[tail..].iter_mut().for_each(|x| *x = tanh_f32(*x));
 }
 
 /// [`tanh_f32`] 16 lanes at a time, with the division replaced by a refined reciprocal
@@ -633,15 +686,11 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
             // Zipped equal-length slices (no bounds checks) so the loop vectorizes.
             for ((((z, dz), &x), &mean), &inv) in z[..d].iter_mut().zip(&mut dz[..d]).zip(x).zip(&p.norm_mean).zip(&p.norm_inv_std) {
                 let v = (x - mean) * inv;
-                // Comparisons and selects (not f32::max/min, whose NaN rules keep this scalar).
+                // Comparisons and selects of values (not f32::max/min, whose NaN rules keep this
+                // scalar; an if-else chain into `*z` became masked stores, microcoded on AMD).
                 let inside = v >= -clip && v <= clip;
-                *z = if v < -clip {
-                    -clip
-                } else if v > clip {
-                    clip
-                } else {
-                    v
-                };
+                let above_low = if v < -clip { -clip } else { v };
+                *z = if above_low > clip { clip } else { above_low };
                 *dz = if inside { inv } else { 0.0 };
             }
         }
@@ -814,6 +863,24 @@ mod tests {
             }
             let err = (*got as f64 - want).abs() / want.abs().max(1e-30);
             assert!(err < 5e-7 || (*got as f64 - want).abs() < 1e-37, "x index {i}: {got} vs {want}");
+        }
+    }
+
+    /// The AVX2 tanh loop gives `tanh_f32`'s bits: over a fine grid, at ±0, ±inf, huge and
+    /// tiny values, NaNs (kept as they came), and a tail shorter than a vector.
+    #[test]
+    fn avx2_tanh_is_the_scalar_tanh_bit_for_bit() {
+        if !super::Isa::Avx2.supported() {
+            return;
+        }
+        let mut v: Vec<f32> = (0..8 * 9000).map(|i| (i as f32 - 36000.0) * 0.000_37).collect();
+        v.extend([0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN, 1e-38, -1e-45, f32::NAN, -f32::NAN, 8.99, 9.01, 3.0]);
+        v.push(f32::from_bits(0x7fc0_1234));
+        let want: Vec<u32> = v.iter().map(|x| tanh_f32(*x).to_bits()).collect();
+        super::tanh_slice::<{ super::AVX2 }>(&mut v);
+        let got: Vec<u32> = v.iter().map(|x| x.to_bits()).collect();
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert_eq!(g, w, "index {i}");
         }
     }
 
