@@ -1,17 +1,19 @@
 #!/usr/bin/env python3
-"""rlattack vs PyTorch (eager) vs JAX (the whole loop jit-compiled), interleaved in one run.
+"""rlattack vs PyTorch (eager) vs JAX (the whole loop jit-compiled), interleaved in one run, in
+two comparisons:
 
-For each round and each attack it runs `rlattack bench`, bench/pytorch_dapgd.py (at each of
---torch-threads) and bench/jax_attack.py (at each of --jax-threads) on the same policy file and
-batch sizes, and prints a Markdown table of the medians over rounds with the ratios; each peer's
-best thread count is its baseline.
+- per core: every side on one thread, pinned to the same core (rlattack `bench --threads 1`, one
+  single-threaded JAX or PyTorch process);
+- per machine: rlattack on every core (`bench --threads N`) against N single-threaded peer
+  processes, one pinned to each core and all started at once (what a user who runs one JAX
+  process per core gets); the peers' throughputs are summed.
 
-    python3 bench/compare.py --torch-python /tmp/venv-peers/bin/python \
+    python3 bench/compare.py --torch-python /tmp/venv-peers/bin/python \\
         --jax-python /tmp/venv-peers/bin/python --attacks dapgd,pgd --batch 1,64,1024,4096 --rounds 3
 
-Interleaving (rlattack, torch, jax, rlattack, ...) exposes every side to the same background load;
-medians over rounds damp the noise of a shared machine. Standard library only. A peer whose
-python is not given is left out.
+Each round runs every side of both comparisons in turn, so every side sees the same background
+load; the tables give the medians over rounds and their ratios. Standard library only. A peer
+whose python is not given is left out. Pinning uses sched_setaffinity (Linux).
 """
 
 import argparse
@@ -22,9 +24,36 @@ import subprocess
 import sys
 
 
-def run(cmd, env=None):
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
+def pinned(core):
+    return (lambda: os.sched_setaffinity(0, {core})) if core is not None and hasattr(os, "sched_setaffinity") else None
+
+
+def run(cmd, env=None, core=None):
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env, preexec_fn=pinned(core))
     return json.loads(out.stdout)
+
+
+def run_together(cmds, env=None):
+    """Starts every (cmd, core) at once and waits for all: their JSON answers."""
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, preexec_fn=pinned(core))
+             for cmd, core in cmds]
+    outs = []
+    for p in procs:
+        out, err = p.communicate()
+        if p.returncode != 0:
+            raise RuntimeError(f"{p.args}: {err}")
+        outs.append(json.loads(out))
+    return outs
+
+
+def fmt(v):
+    if v is None:
+        return "–"
+    return f"{v / 1e6:.2f} M" if v >= 1e6 else f"{v / 1e3:.1f} k"
+
+
+def ratio(a, b):
+    return f"**{a / b:.2f}×**" if a and b else "–"
 
 
 def main():
@@ -38,66 +67,60 @@ def main():
     ap.add_argument("--batch", default="1,64,1024,4096")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--min-seconds", type=float, default=2.0)
-    ap.add_argument("--torch-threads", default="1,2")
-    ap.add_argument("--jax-threads", default="1,2")
-    ap.add_argument("--threads", type=int, default=2, help="rlattack worker threads")
+    ap.add_argument("--cores", type=int, default=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+                    help="cores of the machine comparison [default: those this process may use]")
     ap.add_argument("--json", help="write every sample and the medians here")
     args = ap.parse_args()
 
     attacks = args.attacks.split(",")
     batches = [int(b) for b in args.batch.split(",")]
-    peers = []
-    if args.torch_python:
-        peers += [("torch", t, [args.torch_python, "bench/pytorch_dapgd.py", "--threads", t]) for t in args.torch_threads.split(",")]
-    if args.jax_python:
-        peers += [("jax", t, [args.jax_python, "bench/jax_attack.py", "--threads", t]) for t in args.jax_threads.split(",")]
-    samples = {}  # (side, threads, attack, batch) -> [obs-iter/s]
+    cores = sorted(os.sched_getaffinity(0))[: args.cores] if hasattr(os, "sched_getaffinity") else list(range(args.cores))
+    peers = [(name, [py, script, "--threads", "1"]) for name, py, script in
+             (("torch", args.torch_python, "bench/pytorch_dapgd.py"), ("jax", args.jax_python, "bench/jax_attack.py")) if py]
+    samples = {}  # (comparison, side, attack, batch) -> [obs-iter/s]
+
+    def add(comparison, side, attack, results_list):
+        for b in batches:
+            total = sum(next(r["obs_iters_per_s"] for r in res["results"] if r["batch"] == b) for res in results_list)
+            samples.setdefault((comparison, side, attack, b), []).append(total)
+
     env = dict(os.environ, RAYON_NUM_THREADS="1")
-    common = ["--policy", args.policy, "--iterations", str(args.iterations), "--batch", args.batch, "--min-seconds", str(args.min_seconds), "--json"]
+    common = ["--policy", args.policy, "--iterations", str(args.iterations), "--batch", args.batch,
+              "--min-seconds", str(args.min_seconds), "--json"]
     for r in range(args.rounds):
         for attack in attacks:
-            res = run([args.rlattack, "bench", "--attack", attack, "--threads", str(args.threads)] + common, env)
-            for row in res["results"]:
-                samples.setdefault(("rlattack", str(args.threads), attack, row["batch"]), []).append(row["obs_iters_per_s"])
-            for side, t, cmd in peers:
-                res = run(cmd + ["--attack", attack] + common)
-                for row in res["results"]:
-                    samples.setdefault((side, t, attack, row["batch"]), []).append(row["obs_iters_per_s"])
+            rl = [args.rlattack, "bench", "--attack", attack] + common
+            add("core", "rlattack", attack, [run(rl + ["--threads", "1"], env, cores[0])])
+            for side, cmd in peers:
+                add("core", side, attack, [run(cmd + ["--attack", attack] + common, env, cores[0])])
+            add("machine", "rlattack", attack, [run(rl + ["--threads", str(len(cores))], env)])
+            for side, cmd in peers:
+                add("machine", side, attack, run_together([(cmd + ["--attack", attack] + common, c) for c in cores], env))
         print(f"round {r + 1}/{args.rounds} done", file=sys.stderr)
 
-    def best(side, attack, b):
-        meds = [(t, statistics.median(v)) for (s, t, a, bb), v in samples.items() if s == side and a == attack and bb == b]
-        return max(meds, key=lambda x: x[1]) if meds else (None, None)
-
-    rows = []
-    for attack in attacks:
-        for b in batches:
-            row = {"attack": attack, "batch": b}
-            for side in ("rlattack", "torch", "jax"):
-                t, med = best(side, attack, b)
-                row[side] = med
-                row[f"{side}_threads"] = int(t) if t else None
-            row["vs_torch"] = row["rlattack"] / row["torch"] if row["torch"] else None
-            row["vs_jax"] = row["rlattack"] / row["jax"] if row["jax"] else None
-            rows.append(row)
+    med = {k: statistics.median(v) for k, v in samples.items()}
+    rows = [{"comparison": c, "attack": a, "batch": b, **{s: med.get((c, s, a, b)) for s in ("rlattack", "torch", "jax")}}
+            for c in ("core", "machine") for a in attacks for b in batches]
+    for row in rows:
+        row["vs_torch"] = row["rlattack"] / row["torch"] if row["torch"] else None
+        row["vs_jax"] = row["rlattack"] / row["jax"] if row["jax"] else None
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"rows": rows, "rounds": args.rounds, "iterations": args.iterations, "policy": args.policy,
-                       "samples": [{"side": s, "threads": int(t), "attack": a, "batch": b, "obs_iters_per_s": v} for (s, t, a, b), v in samples.items()]},
-                      f, indent=1)
+            json.dump({"rows": rows, "rounds": args.rounds, "iterations": args.iterations, "policy": args.policy, "cores": cores,
+                       "samples": [{"comparison": c, "side": s, "attack": a, "batch": b, "obs_iters_per_s": v}
+                                   for (c, s, a, b), v in samples.items()]}, f, indent=1)
 
-    def fmt(v, t=None):
-        if v is None:
-            return "–"
-        s = f"{v / 1e6:.2f} M" if v >= 1e6 else f"{v / 1e3:.1f} k"
-        return s + (f" ({t} thr)" if t else "")
-
-    print(f"| attack | batch | rlattack ({args.threads} thr) | PyTorch eager | JAX jit | vs PyTorch | vs JAX |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    for r in rows:
-        ratio = lambda x: f"**{x:.1f}×**" if x else "–"  # noqa: E731
-        print(f"| {r['attack']} | {r['batch']} | {fmt(r['rlattack'])} | {fmt(r['torch'], r['torch_threads'])} | "
-              f"{fmt(r['jax'], r['jax_threads'])} | {ratio(r['vs_torch'])} | {ratio(r['vs_jax'])} |")
+    n = len(cores)
+    for comparison, title, heads in (
+            ("core", "Per core (one thread each, pinned to one core)", ("rlattack 1 thr", "PyTorch 1 thr", "JAX 1 thr")),
+            ("machine", f"Per machine ({n} cores)", (f"rlattack {n} thr", f"PyTorch {n} × 1 thr", f"JAX {n} × 1 thr"))):
+        print(f"\n{title}, obs-iterations/s (median of {args.rounds} rounds)\n")
+        print(f"| attack | batch | {heads[0]} | {heads[1]} | {heads[2]} | vs PyTorch | vs JAX |")
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        for r in rows:
+            if r["comparison"] == comparison:
+                print(f"| {r['attack']} | {r['batch']} | {fmt(r['rlattack'])} | {fmt(r['torch'])} | {fmt(r['jax'])} | "
+                      f"{ratio(r['rlattack'], r['torch'])} | {ratio(r['rlattack'], r['jax'])} |")
 
 
 if __name__ == "__main__":
