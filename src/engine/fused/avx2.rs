@@ -1,0 +1,136 @@
+//! The AVX2 + FMA kernels: the register tile and tanh.
+
+#[cfg(target_arch = "x86_64")]
+use super::tanh::tanh_f32;
+use super::tile::{Init, Tile};
+
+/// The AVX2 tile: R rows × 16 columns (two 8-lane vectors) at a time, walked across the NV
+/// 16-column blocks of the width. With R = 6 the 12 accumulators, the 2 weight vectors and the
+/// broadcast fill 15 of the 16 ymm registers; the generic [`super::tile`] at 64 columns wants 32
+/// accumulators, and LLVM spilled them. One row takes the whole width at once instead. Every output still adds its k products in order, one
+/// FMA each, as the generic tile does, so this path changes no result.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA. Slice bounds are asserted inside.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::needless_range_loop)]
+pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize>(t: &Tile<'_>, y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let Tile { x, xs, k, m, n: ms, col, init } = *t;
+    let ys = ms;
+    let w = 16 * NV;
+    // SAFETY: the asserts bound every pointer offset below by the slices' lengths; the caller
+    // guarantees AVX2 and FMA.
+    unsafe {
+        assert!(R >= 1 && (1..=4).contains(&NV) && (k == 0 || ((R - 1) * xs + k <= x.len() && (k - 1) * ms + col + w <= m.len())));
+        assert!((R - 1) * ys + col + w <= y.len());
+        if let Init::Bias(b) = init {
+            assert!(col + w <= b.len());
+        }
+        let xp = x.as_ptr();
+        if R == 1 {
+            // One row: every column block at once, so 2·NV independent FMA chains hide the FMA
+            // latency (one block's two chains would wait on it).
+            let yp = y.as_mut_ptr().add(col);
+            let mut acc = [_mm256_setzero_ps(); 8];
+            for v in 0..2 * NV {
+                acc[v] = match init {
+                    Init::Accumulate => _mm256_loadu_ps(yp.add(8 * v)),
+                    Init::Bias(b) => _mm256_loadu_ps(b.as_ptr().add(col + 8 * v)),
+                    Init::Zero => _mm256_setzero_ps(),
+                };
+            }
+            let mp = m.as_ptr().wrapping_add(col);
+            for kk in 0..k {
+                let row = mp.add(kk * ms);
+                let b = _mm256_broadcast_ss(&*xp.add(kk));
+                for v in 0..2 * NV {
+                    acc[v] = _mm256_fmadd_ps(b, _mm256_loadu_ps(row.add(8 * v)), acc[v]);
+                }
+            }
+            for v in 0..2 * NV {
+                _mm256_storeu_ps(yp.add(8 * v), acc[v]);
+            }
+            return;
+        }
+        for j in 0..NV {
+            let c = col + 16 * j;
+            let yp = y.as_mut_ptr().add(c);
+            let mut acc = [[_mm256_setzero_ps(); 2]; R];
+            for r in 0..R {
+                for h in 0..2 {
+                    acc[r][h] = match init {
+                        Init::Accumulate => _mm256_loadu_ps(yp.add(r * ys + 8 * h)),
+                        Init::Bias(b) => _mm256_loadu_ps(b.as_ptr().add(c + 8 * h)),
+                        Init::Zero => _mm256_setzero_ps(),
+                    };
+                }
+            }
+            // wrapping: with k == 0 nothing is read, and `c` may lie past an empty `m`.
+            let mp = m.as_ptr().wrapping_add(c);
+            for kk in 0..k {
+                let row = mp.add(kk * ms);
+                let w0 = _mm256_loadu_ps(row);
+                let w1 = _mm256_loadu_ps(row.add(8));
+                for r in 0..R {
+                    let b = _mm256_broadcast_ss(&*xp.add(r * xs + kk));
+                    acc[r][0] = _mm256_fmadd_ps(b, w0, acc[r][0]);
+                    acc[r][1] = _mm256_fmadd_ps(b, w1, acc[r][1]);
+                }
+            }
+            for r in 0..R {
+                for h in 0..2 {
+                    _mm256_storeu_ps(yp.add(r * ys + 8 * h), acc[r][h]);
+                }
+            }
+        }
+    }
+}
+
+/// [`super::tanh_f32`] 8 lanes at a time with the same operations in the same order (no FMA, a true
+/// division), so the bits are the scalar function's. Written out because LLVM turned the
+/// auto-vectorized loop's NaN select (`*x = if nan { *x } else { y }`) into a masked store,
+/// microcoded on AMD, at ~8 % of a pass.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+pub(super) unsafe fn tanh_slice_avx2(v: &mut [f32]) {
+    use std::arch::x86_64::*;
+    const MAGIC: f32 = 12_582_912.0;
+    let tail = v.len() / 8 * 8;
+    // SAFETY: loads and stores stay inside each 8-float chunk; the caller guarantees AVX2.
+    unsafe {
+        let sign_mask = _mm256_set1_epi32(i32::MIN);
+        let c = |x: f32| _mm256_set1_ps(x);
+        let coeffs = [1.0 / 5040.0f32, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
+        for chunk in v[..tail].chunks_exact_mut(8) {
+            let x = _mm256_loadu_ps(chunk.as_ptr());
+            let xi = _mm256_castps_si256(x);
+            let ax = _mm256_castsi256_ps(_mm256_andnot_si256(sign_mask, xi));
+            // min(NaN, 9) is 9 here as in f32::min (minps returns its second operand on NaN).
+            let t = _mm256_mul_ps(c(-2.0), _mm256_min_ps(ax, c(9.0)));
+            let shifted = _mm256_add_ps(_mm256_mul_ps(t, c(std::f32::consts::LOG2_E)), c(MAGIC));
+            let n = _mm256_sub_ps(shifted, c(MAGIC));
+            let r = _mm256_sub_ps(_mm256_sub_ps(t, _mm256_mul_ps(n, c(0.693_145_75))), _mm256_mul_ps(n, c(1.428_606_8e-6)));
+            let mut q = c(1.0 / 40320.0);
+            for k in coeffs {
+                q = _mm256_add_ps(_mm256_mul_ps(q, r), c(k));
+            }
+            q = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(q, r), r), r);
+            let e =
+                _mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(MAGIC.to_bits() as i32)), _mm256_set1_epi32(127));
+            let two_n = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e));
+            let em1 = _mm256_add_ps(_mm256_mul_ps(two_n, q), _mm256_sub_ps(two_n, c(1.0)));
+            let neg = _mm256_xor_ps(em1, _mm256_castsi256_ps(sign_mask));
+            let y = _mm256_div_ps(neg, _mm256_add_ps(c(2.0), em1));
+            // copysign(y, x)
+            let y = _mm256_or_ps(_mm256_andnot_ps(_mm256_castsi256_ps(sign_mask), y), _mm256_and_ps(_mm256_castsi256_ps(sign_mask), x));
+            let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x);
+            _mm256_storeu_ps(chunk.as_mut_ptr(), _mm256_blendv_ps(y, x, nan));
+        }
+    }
+    v[tail..].iter_mut().for_each(|x| *x = tanh_f32(*x));
+}
