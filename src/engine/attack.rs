@@ -146,7 +146,7 @@ pub fn run_attack(
                 let chunk = &obs[start * d..end * d];
                 // The same stack as the engine's workers: candle's backward pass recurses per layer.
                 std::thread::Builder::new()
-                    .stack_size(super::loader::WORKER_STACK_BYTES)
+                    .stack_size(WORKER_STACK_BYTES)
                     .spawn_scoped(s, move || run_blocks(policy, chunk, start, end - start, cfg, cancel))
             })
             .collect();
@@ -171,6 +171,10 @@ pub fn run_attack(
 
 /// Rows per block: a block's activations and gradients stay in the core's caches for all iterations.
 const BLOCK_ROWS: usize = 64;
+
+/// Stack of the engine's threads (these row threads and the service's workers): room for
+/// candle's recursive backward pass at [`super::tensors::MAX_LAYERS_CEILING`] layers.
+pub const WORKER_STACK_BYTES: usize = 16 << 20;
 
 /// Runs the rows block by block (rows are independent, so this changes no result).
 /// `first`: the index of `obs`'s first row in the request (where its `cfg.guide` row is).

@@ -19,6 +19,7 @@
 //! parameters, timings) without those arrays.
 
 use super::diagnostics::{ActionInfo, ObservationDiagnostics};
+use super::le_bytes::{le_f32, le_f64};
 use super::request::{parse_json, AttackRequest, AttackResponse};
 use crate::error::{Error, Result};
 use safetensors::tensor::TensorView;
@@ -31,16 +32,6 @@ pub const MEDIA_TYPE: &str = "application/x-safetensors";
 pub const REQUEST_KEY: &str = "request";
 pub const RESPONSE_KEY: &str = "response";
 pub const OBSERVATIONS: &str = "observations";
-
-/// Little-endian f32 / f64 values of a tensor's bytes (whole values only; safetensors has checked
-/// the length against the shape).
-pub(crate) fn le_f32(data: &[u8]) -> impl Iterator<Item = f32> + '_ {
-    data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-}
-
-pub(crate) fn le_f64(data: &[u8]) -> impl Iterator<Item = f64> + '_ {
-    data.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-}
 
 /// Client-given names (tensor names, up to the header's size) are echoed shortened, as the JSON
 /// path does.

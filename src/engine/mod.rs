@@ -10,6 +10,7 @@ pub mod divergence;
 pub mod finite;
 pub(crate) mod fused;
 pub mod init;
+pub(crate) mod le_bytes;
 pub mod loader;
 pub(crate) mod math;
 pub mod model;
@@ -19,6 +20,7 @@ pub(crate) mod pickle;
 pub mod request;
 pub(crate) mod rng;
 pub(crate) mod sb3;
+pub mod tensors;
 pub(crate) mod torchfile;
 pub(crate) mod zipread;
 

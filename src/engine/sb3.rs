@@ -14,7 +14,7 @@
 //! Its pickles are read at protocols 2 to 5 (numpy arrays as `_reconstruct` + state, `_frombuffer`,
 //! protocol 2's `_codecs.encode` bytes).
 
-use super::loader::{self, LoadLimits, TensorMap};
+use super::tensors::{self, LoadLimits, TensorMap};
 use super::model::{Activation, Dense, Head, LogStd, LogStdClamp, Normalizer, PolicyModel, Provenance};
 use super::pickle::{self, Node, Pickle, V};
 use super::torchfile;
@@ -268,9 +268,9 @@ fn build(
         Family::ActorCritic => ("mlp_extractor.policy_net.", "action_net.", None),
         Family::Sac => ("actor.latent_pi.", "actor.mu.", Some("actor.log_std.")),
     };
-    let mut layers = loader::linear_chain(t, trunk, true)?;
+    let mut layers = tensors::linear_chain(t, trunk, true)?;
     let prev = layers.last().map(|l: &Dense| l.out_dim);
-    layers.push(loader::linear(t, out, prev)?);
+    layers.push(tensors::linear(t, out, prev)?);
     let act = layers.last().unwrap().out_dim;
     let last_hidden = layers.last().unwrap().in_dim;
     let head = match (family, actions) {
@@ -285,7 +285,7 @@ fn build(
         }
         (Family::ActorCritic, _) => match t.get("log_std") {
             Some((s, v)) => {
-                loader::expect_shape("log_std", s, &[act])?;
+                tensors::expect_shape("log_std", s, &[act])?;
                 let bounds = match actions {
                     Some(Actions::Box { dim, low, high }) => {
                         if *dim != act {
@@ -307,8 +307,8 @@ fn build(
         },
         (Family::Sac, actions) => {
             let prefix = log_std_prefix.unwrap();
-            let head = loader::linear(t, prefix, Some(last_hidden))?;
-            loader::expect_shape(&format!("{prefix}weight"), &[head.out_dim, head.in_dim], &[act, last_hidden])?;
+            let head = tensors::linear(t, prefix, Some(last_hidden))?;
+            tensors::expect_shape(&format!("{prefix}weight"), &[head.out_dim, head.in_dim], &[act, last_hidden])?;
             let bounds = match actions {
                 Some(Actions::Box { dim, low, high }) => {
                     if *dim != act {

@@ -73,7 +73,7 @@ impl WorkerPool {
                 let rx = rx.clone();
                 std::thread::Builder::new()
                     .name(format!("rlattack-worker-{i}"))
-                    .stack_size(crate::engine::loader::WORKER_STACK_BYTES)
+                    .stack_size(crate::engine::attack::WORKER_STACK_BYTES)
                     .spawn(move || loop {
                         // Hold the lock only to take the next job.
                         let job = match rx.lock() {

@@ -11,11 +11,13 @@
 
 use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel};
 use crate::error::{Error, Result};
+#[cfg(target_arch = "x86_64")]
+use avx2::{tanh_slice_avx2, tile_avx2};
+#[cfg(target_arch = "x86_64")]
+use avx512::{tanh_slice_avx512, tile_avx512};
 use std::cell::RefCell;
-#[cfg(test)]
 use tanh::tanh_f32;
-use tanh::tanh_slice;
-use tile::{matmul, Init};
+use tile::{tile, Init, Tile, AVX2, AVX512, LANES, PORTABLE, ROWS, WIDE_ROWS};
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -23,12 +25,6 @@ mod avx2;
 mod avx512;
 mod tanh;
 mod tile;
-
-const LANES: usize = 16;
-/// Rows per register tile.
-const ROWS: usize = 4;
-/// Rows per AVX-512 and AVX2 tile where that many are left (see `avx512::tile_avx512`, `avx2::tile_avx2`).
-const WIDE_ROWS: usize = 6;
 
 fn pad(n: usize) -> usize {
     n.div_ceil(LANES) * LANES
@@ -187,11 +183,6 @@ pub enum Isa {
     Portable,
 }
 
-// The variants as const-generic parameters of the kernels (enum const generics are unstable).
-const PORTABLE: u8 = 0;
-const AVX2: u8 = 1;
-const AVX512: u8 = 2;
-
 impl Isa {
     pub const ALL: [Isa; 3] = [Isa::Avx512, Isa::Avx2, Isa::Portable];
 
@@ -264,6 +255,84 @@ unsafe fn pass_avx512(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32
 #[target_feature(enable = "avx2,fma")]
 unsafe fn pass_avx2(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
     pass::<AVX2>(p, obs, rows, scratch, vjp)
+}
+
+/// One tile of width `W` = 16·`NV`: the intrinsics of the pass's ISA, else the generic tile.
+#[inline(always)]
+fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8>(t: &Tile<'_>, y: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX512 {
+        // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
+        unsafe { tile_avx512::<R, NV>(t, y) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX2 {
+        // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first);
+        // bounds are asserted inside.
+        unsafe { tile_avx2::<R, NV>(t, y) };
+        return;
+    }
+    tile::<W, R, V>(t, y)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
+    let tile_at = |col| Tile { x, xs, k, m, n, col, init };
+    let mut col = 0;
+    while col < n {
+        match (n - col).min(64) {
+            64 => tile_of_width::<64, 4, R, V>(&tile_at(col), y),
+            48 => tile_of_width::<48, 3, R, V>(&tile_at(col), y),
+            32 => tile_of_width::<32, 2, R, V>(&tile_at(col), y),
+            16 => tile_of_width::<16, 1, R, V>(&tile_at(col), y),
+            _ => unreachable!("padded widths are multiples of 16"),
+        }
+        col += 64;
+    }
+}
+
+/// `y[b] = init + x[b] · m` for every row; `m` is `k × n` with row stride `n` (a multiple of 16).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn matmul<const V: u8>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
+    debug_assert!(n.is_multiple_of(LANES), "padded widths are multiples of 16");
+    let mut r = 0;
+    // Every row gets the same operations in the same order in each tile shape, so which tile a
+    // row falls in changes no result.
+    if V != PORTABLE {
+        while r + WIDE_ROWS <= rows {
+            tile_cols::<WIDE_ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
+            r += WIDE_ROWS;
+        }
+    }
+    while r + ROWS <= rows {
+        tile_cols::<ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
+        r += ROWS;
+    }
+    while r < rows {
+        tile_cols::<1, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
+        r += 1;
+    }
+}
+
+/// tanh over a padded buffer (length a multiple of 16).
+#[inline(always)]
+fn tanh_slice<const V: u8>(v: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX512 {
+        // SAFETY: V is AVX512 only inside `pass_avx512`; the buffer length is a multiple of 16 (padded layers).
+        unsafe { tanh_slice_avx512(v) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX2 {
+        // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first).
+        unsafe { tanh_slice_avx2(v) };
+        return;
+    }
+    v.iter_mut().for_each(|x| *x = tanh_f32(*x));
 }
 
 #[inline(always)]

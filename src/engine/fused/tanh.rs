@@ -1,10 +1,4 @@
-//! tanh: the scalar function every variant's results are defined by, and the dispatch over a
-//! padded buffer.
-
-#[cfg(target_arch = "x86_64")]
-use super::{avx2::tanh_slice_avx2, avx512::tanh_slice_avx512};
-#[cfg(target_arch = "x86_64")]
-use super::{AVX2, AVX512};
+//! tanh: the scalar function whose bits the portable and AVX2 variants give.
 
 /// tanh to within a few f32 ulps, branch-free so the loops over it vectorize.
 ///
@@ -37,22 +31,4 @@ pub(super) fn tanh_f32(x: f32) -> f32 {
     } else {
         y
     }
-}
-
-/// tanh over a padded buffer (length a multiple of 16).
-#[inline(always)]
-pub(super) fn tanh_slice<const V: u8>(v: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if V == AVX512 {
-        // SAFETY: V is AVX512 only inside `pass_avx512`; the buffer length is a multiple of 16 (padded layers).
-        unsafe { tanh_slice_avx512(v) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if V == AVX2 {
-        // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first).
-        unsafe { tanh_slice_avx2(v) };
-        return;
-    }
-    v.iter_mut().for_each(|x| *x = tanh_f32(*x));
 }

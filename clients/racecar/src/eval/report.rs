@@ -379,6 +379,27 @@ pub fn rows(cfg: &EvalConfig, outcomes: &[CellOutcome]) -> Vec<Row> {
 }
 
 impl ConfigEcho {
+    /// The evaluation settings these echo (a part's or a report's), for rebuilding its report.
+    pub fn to_config(&self) -> Result<EvalConfig, String> {
+        let tasks =
+            self.tasks.iter().map(|t| t.parse::<Task>()).collect::<Result<Vec<_>, _>>().map_err(|e| format!("the settings name an unknown task: {e}"))?;
+        Ok(EvalConfig {
+            tasks,
+            epsilon: self.epsilon,
+            budget_space: self.budget_space.clone(),
+            episodes: self.episodes,
+            seeds: self.seeds,
+            seed: self.seed,
+            defended: self.defended,
+            stochastic: self.stochastic,
+            max_steps: self.max_steps,
+            jobs: self.jobs,
+            attack_ratio: self.attack_ratio,
+            attack_when: self.attack_when.clone(),
+            ..EvalConfig::default()
+        })
+    }
+
     pub fn of(cfg: &EvalConfig) -> ConfigEcho {
         ConfigEcho {
             tasks: cfg.tasks.iter().map(|t| t.name().to_string()).collect(),
@@ -458,7 +479,7 @@ pub fn combine(files: &[ReportFile]) -> Result<Report, String> {
         return Err(format!("report {} was run with other settings than report 1", i + 1));
     }
     check_one_kernel_variant(files.iter().flat_map(|f| &f.servers), "the reports")?;
-    let cfg = super::shard::config_of(&first.config)?;
+    let cfg = first.config.to_config()?;
     let mut rows: Vec<Row> = Vec::new();
     for r in files.iter().flat_map(|f| &f.rows) {
         match rows.iter().find(|x| x.task == r.task && row_key(x) == row_key(r)) {

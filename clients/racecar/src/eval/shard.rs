@@ -10,7 +10,6 @@
 
 use super::report::{self, ConfigEcho, Report, ServerCount};
 use super::{Cell, CellOutcome, EpisodeResult, EvalConfig, Shard};
-use crate::sim::Task;
 use serde::{Deserialize, Serialize};
 
 pub const PART_FORMAT: &str = "racecar-eval-part-v1";
@@ -52,25 +51,6 @@ impl Part {
     }
 }
 
-pub(super) fn config_of(c: &ConfigEcho) -> Result<EvalConfig, String> {
-    let tasks = c.tasks.iter().map(|t| t.parse::<Task>()).collect::<Result<Vec<_>, _>>().map_err(|e| format!("a part names an unknown task: {e}"))?;
-    Ok(EvalConfig {
-        tasks,
-        epsilon: c.epsilon,
-        budget_space: c.budget_space.clone(),
-        episodes: c.episodes,
-        seeds: c.seeds,
-        seed: c.seed,
-        defended: c.defended,
-        stochastic: c.stochastic,
-        max_steps: c.max_steps,
-        jobs: c.jobs,
-        attack_ratio: c.attack_ratio,
-        attack_when: c.attack_when.clone(),
-        ..EvalConfig::default()
-    })
-}
-
 /// Combines the parts of one sharded evaluation (every shard exactly once, the same configuration
 /// and cells) into its report.
 pub fn merge(parts: &[Part]) -> Result<Report, String> {
@@ -107,7 +87,7 @@ pub fn merge(parts: &[Part]) -> Result<Report, String> {
     if let Some(missing) = seen.iter().position(|s| !s) {
         return Err(format!("shard {missing}/{count} is missing"));
     }
-    let cfg = config_of(&first.config)?;
+    let cfg = first.config.to_config()?;
     let n = cfg.episodes * cfg.seeds;
     let mut outcomes = Vec::with_capacity(first.cells.len());
     for (i, c) in first.cells.iter().enumerate() {
