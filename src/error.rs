@@ -34,7 +34,7 @@ impl Error {
     pub fn unknown(field: impl Into<String>, given: impl Into<String>, valid: &[&str]) -> Self {
         Error::UnknownName { field: field.into(), given: given.into(), valid: valid.iter().map(|s| s.to_string()).collect() }
     }
-    pub fn format(message: impl Into<String>) -> Self {
+    pub fn policy_format(message: impl Into<String>) -> Self {
         Error::PolicyFormat { message: message.into() }
     }
     pub fn internal(message: impl Into<String>) -> Self {

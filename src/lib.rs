@@ -7,21 +7,27 @@
 //!
 //! ## Layout
 //!
-//! - [`engine`]: everything numerical, and nothing about HTTP.
+//! - [`engine`]: everything numerical, and no wire format or web crate.
 //!   - [`engine::model`]: the policy as plain data and the [`engine::model::DifferentiablePolicy`]
 //!     trait (forward + input vector-Jacobian product).
 //!   - [`engine::FusedMlp`]: hand-written MLP forward/backward (the fast path);
 //!     [`engine::CandleMlp`]: the same through candle autograd (the reference path).
-//!   - [`engine::loader`]: safetensors, OmniSafe `.pt`, SB3 `policy.pth`.
+//!   - [`engine::loader`]: safetensors, OmniSafe `.pt`, SB3 `policy.pth`; [`engine::tensors`]:
+//!     what every file reader shares (the tensors, their limits, the layers built from them).
 //!   - [`engine::divergence`]: closed forms, Monte-Carlo JS, and their gradients.
 //!   - [`engine::attack`]: the attack loops, projections and the budget check.
-//!   - [`engine::catalogue`]: attacks, parameters, defaults and ranges as data.
-//!   - [`engine::request`]: request/response types and validation.
-//!   - [`engine::diagnostics`]: per-observation divergences and perturbation sizes.
+//!   - [`engine::adversary`]: learned adversaries (SA-RL, PA-AD) and their checks.
 //!   - crate-private: `engine::math` (argmax, softmax), the file readers (`pickle`, `torchfile`,
-//!     `zipread`, `sb3`) and `rng`; the parts callers need are re-exported at [`engine`]'s root
-//!     ([`engine::Rng`], [`engine::read_vecnormalize`], [`engine::ZipArchive`], [`engine::Isa`]).
-//!   - [`engine::ops`]: actions (`/v1/act`) and divergences between two batches (`/v1/divergence`).
+//!     `zipread`, `sb3`, `le_bytes`) and `rng`; the parts callers need are re-exported at
+//!     [`engine`]'s root ([`engine::Rng`], [`engine::read_vecnormalize`], [`engine::ZipArchive`],
+//!     [`engine::Isa`]).
+//! - [`api`]: the wire layer between the engine and the service.
+//!   - [`api::request`]: request/response types and validation; [`api::run_attack_request`] runs
+//!     one on the engine.
+//!   - [`api::catalogue`]: attacks, parameters, defaults and ranges as data.
+//!   - [`api::diagnostics`]: per-observation divergences and perturbation sizes.
+//!   - [`api::ops`]: actions (`/v1/act`) and divergences between two batches (`/v1/divergence`).
+//!   - [`api::binary`]: the safetensors encoding of requests and answers.
 //! - [`http`]: the HTTP/JSON service (`rlattack serve`), and nothing numerical; it never touches
 //!   candle, and the engine never touches axum.
 //!   - [`http::config`]: the serve flags (clap, each also an `RLATTACK_*` environment variable).
@@ -30,20 +36,17 @@
 //!   - [`http::pool`]: the engine's dedicated worker threads, admission limit, cancellation.
 //!   - [`http::registry`]: the policies by id; [`http::error`]: the one JSON error body;
 //!     [`http::metrics`]: Prometheus.
-//! - [`openapi`]: the schema derive the engine's wire types carry, re-exported, so that the engine
-//!   names no web crate.
 //! - [`error`]: the one domain error enum every layer shares.
 //! - `src/main.rs`: the `rlattack` binary (offline commands, `serve`, `openapi`).
 //!
-//! The feature `openapi` (on by default) builds [`http`] and [`openapi`], and makes the engine's
-//! request and answer types derive their OpenAPI schemas; without it the crate is the engine and
-//! the offline commands, and compiles none of the web stack.
+//! The feature `openapi` (on by default) builds [`http`] and makes the wire types of [`api`]
+//! derive their OpenAPI schemas; without it the crate is the engine, the wire layer and the
+//! offline commands, and compiles none of the web stack.
 
+pub mod api;
 pub mod engine;
 pub mod error;
 #[cfg(feature = "openapi")]
 pub mod http;
-#[cfg(feature = "openapi")]
-pub mod openapi;
 
 pub use error::{Error, Result};

@@ -1,7 +1,8 @@
 //! The `rlattack` binary: offline commands over policy files.
 
 use clap::{Parser, Subcommand, ValueEnum};
-use rlattack::engine::{self, attack, catalogue, init, loader, model::Activation, request, LoadedPolicy};
+use rlattack::api::{self, catalogue, request};
+use rlattack::engine::{self, attack, init, loader, model::Activation, LoadedPolicy};
 use rlattack::Error;
 use serde_json::json;
 use std::io::{Read, Write};
@@ -214,7 +215,7 @@ fn bench(
     attack_name: &str,
     iterations: u64,
     batches: &[usize],
-    backend: request::Backend,
+    backend: engine::Backend,
     threads: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value, Error> {
@@ -256,7 +257,7 @@ fn bench(
     }
     Ok(json!({
         "attack": attack_name,
-        "backend": match backend { request::Backend::Fused => "fused", request::Backend::Candle => "candle" },
+        "backend": match backend { engine::Backend::Fused => "fused", engine::Backend::Candle => "candle" },
         "threads": threads,
         "rayon_num_threads": std::env::var("RAYON_NUM_THREADS").ok(),
         "obs_dim": d,
@@ -305,7 +306,7 @@ fn run(cli: Cli) -> Result<(), Error> {
             let used = adversary.as_ref().map(|a| a.as_ref(&id, &victim_sha256));
             let never = || false;
             let resp =
-                engine::run_attack_request_with(&policy, used, &req, &request::Limits::default(), threads.unwrap_or_else(threads_default), &never)?;
+                api::run_attack_request_with(&policy, used, &req, &request::Limits::default(), threads.unwrap_or_else(threads_default), &never)?;
             write_output(&output, &serde_json::to_string(&resp).map_err(|e| Error::internal(e.to_string()))?)
         }
         Command::Attacks { json } => {
@@ -360,8 +361,8 @@ fn run(cli: Cli) -> Result<(), Error> {
         Command::Bench { policy, attack, iterations, batch, backend, threads, min_seconds, json, read } => {
             let policy = LoadedPolicy::new(read.load(&policy)?.0)?;
             let backend = match backend {
-                BackendArg::Fused => request::Backend::Fused,
-                BackendArg::Candle => request::Backend::Candle,
+                BackendArg::Fused => engine::Backend::Fused,
+                BackendArg::Candle => engine::Backend::Candle,
             };
             let v = bench(&policy, &attack, iterations, &batch, backend, threads.unwrap_or_else(threads_default), min_seconds)?;
             if json {

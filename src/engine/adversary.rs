@@ -32,7 +32,6 @@ pub fn file_sha256(bytes: &[u8]) -> String {
 
 /// What an adversary file says it is.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
 pub struct AdversarySpec {
     /// `sa-rl` or `pa-ad`: the attack that runs it.
     pub kind: String,
@@ -47,7 +46,7 @@ pub struct AdversarySpec {
 }
 
 fn meta<'a>(m: &'a BTreeMap<String, String>, key: &str) -> Result<&'a str> {
-    m.get(key).map(String::as_str).ok_or_else(|| Error::format(format!("an adversary file needs metadata `{key}`")))
+    m.get(key).map(String::as_str).ok_or_else(|| Error::policy_format(format!("an adversary file needs metadata `{key}`")))
 }
 
 impl AdversarySpec {
@@ -56,23 +55,23 @@ impl AdversarySpec {
         let Some(kind) = m.get("adversary") else { return Ok(None) };
         // The kinds are the learned attacks, by the name of the attack that runs them.
         if !super::attack::AttackKind::parse(kind).is_some_and(|k| k.learned()) {
-            return Err(Error::format(format!("metadata `adversary` must be sa-rl or pa-ad, got {kind:?}")));
+            return Err(Error::policy_format(format!("metadata `adversary` must be sa-rl or pa-ad, got {kind:?}")));
         }
         let objective = meta(m, "objective")?;
         if !OBJECTIVES.contains(&objective) {
-            return Err(Error::format(format!("metadata `objective` must be reward or cost, got {objective:?}")));
+            return Err(Error::policy_format(format!("metadata `objective` must be reward or cost, got {objective:?}")));
         }
-        let epsilon: f64 = meta(m, "epsilon")?.trim().parse().map_err(|_| Error::format("metadata `epsilon` must be a number"))?;
+        let epsilon: f64 = meta(m, "epsilon")?.trim().parse().map_err(|_| Error::policy_format("metadata `epsilon` must be a number"))?;
         if !(epsilon.is_finite() && epsilon > 0.0) {
-            return Err(Error::format(format!("metadata `epsilon` must be finite and > 0, got {epsilon}")));
+            return Err(Error::policy_format(format!("metadata `epsilon` must be finite and > 0, got {epsilon}")));
         }
         let budget_space = meta(m, "budget_space")?;
-        if !super::catalogue::BUDGET_SPACE.choices.contains(&budget_space) {
-            return Err(Error::format(format!("metadata `budget_space` must be raw or normalized, got {budget_space:?}")));
+        if !super::attack::BUDGET_SPACES.contains(&budget_space) {
+            return Err(Error::policy_format(format!("metadata `budget_space` must be raw or normalized, got {budget_space:?}")));
         }
         let victim = meta(m, "victim_sha256")?.to_ascii_lowercase();
         if victim.len() != 64 || !victim.bytes().all(|b| b.is_ascii_hexdigit()) {
-            return Err(Error::format("metadata `victim_sha256` must be 64 hex digits (the victim file's SHA-256)"));
+            return Err(Error::policy_format("metadata `victim_sha256` must be 64 hex digits (the victim file's SHA-256)"));
         }
         Ok(Some(AdversarySpec { kind: kind.clone(), objective: objective.into(), epsilon, budget_space: budget_space.into(), victim_sha256: victim }))
     }
@@ -106,7 +105,7 @@ pub fn declare(model: &mut PolicyModel, declared: &BTreeMap<String, String>) -> 
         return Err(Error::unknown("adversary spec", k.chars().take(64).collect::<String>(), &SPEC_KEYS));
     }
     if model.provenance.metadata.contains_key("adversary") {
-        return Err(Error::format("the file's own metadata already says what adversary it is; declare a spec only for files without one"));
+        return Err(Error::policy_format("the file's own metadata already says what adversary it is; declare a spec only for files without one"));
     }
     model.provenance.metadata.extend(declared.iter().map(|(k, v)| (k.clone(), v.clone())));
     model.check_metadata()
@@ -122,16 +121,16 @@ pub fn spec_beside(path: &std::path::Path) -> Result<BTreeMap<String, String>> {
     let Ok(meta) = std::fs::metadata(&side) else { return Ok(BTreeMap::new()) };
     let name = side.display();
     if meta.len() > MAX_SPEC_FILE_BYTES {
-        return Err(Error::format(format!("{name} is {} bytes; an adversary spec file is at most {MAX_SPEC_FILE_BYTES}", meta.len())));
+        return Err(Error::policy_format(format!("{name} is {} bytes; an adversary spec file is at most {MAX_SPEC_FILE_BYTES}", meta.len())));
     }
-    let text = std::fs::read(&side).map_err(|e| Error::format(format!("cannot read {name}: {}", e.kind())))?;
-    let value: serde_json::Value = serde_json::from_slice(&text).map_err(|e| Error::format(format!("{name}: not JSON: {e}")))?;
-    let obj = value.as_object().ok_or_else(|| Error::format(format!("{name}: must be a JSON object of {}", SPEC_KEYS.join(", "))))?;
+    let text = std::fs::read(&side).map_err(|e| Error::policy_format(format!("cannot read {name}: {}", e.kind())))?;
+    let value: serde_json::Value = serde_json::from_slice(&text).map_err(|e| Error::policy_format(format!("{name}: not JSON: {e}")))?;
+    let obj = value.as_object().ok_or_else(|| Error::policy_format(format!("{name}: must be a JSON object of {}", SPEC_KEYS.join(", "))))?;
     obj.iter()
         .map(|(k, v)| match v {
             serde_json::Value::String(s) => Ok((k.clone(), s.clone())),
             serde_json::Value::Number(n) => Ok((k.clone(), n.to_string())),
-            _ => Err(Error::format(format!("{name}: `{}` must be a string or a number", k.chars().take(64).collect::<String>()))),
+            _ => Err(Error::policy_format(format!("{name}: `{}` must be a string or a number", k.chars().take(64).collect::<String>()))),
         })
         .collect()
 }
@@ -140,14 +139,14 @@ pub fn spec_beside(path: &std::path::Path) -> Result<BTreeMap<String, String>> {
 /// Gaussian (the adversary's action is its mean).
 pub fn spec_of(model: &PolicyModel) -> Result<AdversarySpec> {
     let spec = AdversarySpec::from_metadata(&model.provenance.metadata)?
-        .ok_or_else(|| Error::format("not an adversary: the file's metadata has no `adversary` key (sa-rl or pa-ad)"))?;
+        .ok_or_else(|| Error::policy_format("not an adversary: the file's metadata has no `adversary` key (sa-rl or pa-ad)"))?;
     if model.kind() != super::model::DistKind::Gaussian {
-        return Err(Error::format("an adversary's network must be Gaussian (its action is the mean)"));
+        return Err(Error::policy_format("an adversary's network must be Gaussian (its action is the mean)"));
     }
     // Its action is the mean, clipped into its action bounds when it has them (as SB3's predict
     // clips a Box action); a squash would make the trained action another one.
     if model.squash() {
-        return Err(Error::format("an adversary's action is its network's mean (clipped to its bounds): a squash is not supported"));
+        return Err(Error::policy_format("an adversary's action is its network's mean (clipped to its bounds): a squash is not supported"));
     }
     Ok(spec)
 }

@@ -172,6 +172,10 @@ pub fn run_attack(
 /// Rows per block: a block's activations and gradients stay in the core's caches for all iterations.
 const BLOCK_ROWS: usize = 64;
 
+/// The spaces a budget ε can be given in: `raw` observation units, or the policy's `normalized`
+/// input units (ε times its normalizer's std per dimension).
+pub const BUDGET_SPACES: &[&str] = &["raw", "normalized"];
+
 /// Stack of the engine's threads (these row threads and the service's workers): room for
 /// candle's recursive backward pass at [`super::tensors::MAX_LAYERS_CEILING`] layers.
 pub const WORKER_STACK_BYTES: usize = 16 << 20;

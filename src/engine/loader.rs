@@ -8,9 +8,9 @@
 
 use super::model::{Activation, Head, LogStd, LogStdClamp, Normalizer, PolicyModel, Provenance};
 use super::sb3;
-use super::torchfile;
-pub use super::tensors::{resident_bytes, LoadLimits, TensorMap, MAX_LAYERS_CEILING};
 use super::tensors::{expect_shape, get, linear, linear_chain};
+pub use super::tensors::{resident_bytes, LoadLimits, TensorMap, MAX_LAYERS_CEILING};
+use super::torchfile;
 use super::zipread::Archive;
 use crate::error::{Error, Result};
 use std::collections::{BTreeMap, HashMap};
@@ -23,7 +23,6 @@ pub const FORMAT_V1: &str = "rlattack-policy-v1";
 /// and bounded metadata (action bounds of a few thousand dimensions as JSON) fit with room.
 pub const MAX_HEADER_BYTES: u64 = 4 << 20;
 
-
 /// Loads a policy file of any supported format, detected from its content.
 pub fn load_policy_file(path: &Path) -> Result<PolicyModel> {
     load_policy_file_with(path, &LoadLimits::default())
@@ -31,7 +30,7 @@ pub fn load_policy_file(path: &Path) -> Result<PolicyModel> {
 
 /// [`load_policy_file`] under explicit limits.
 pub fn load_policy_file_with(path: &Path, limits: &LoadLimits) -> Result<PolicyModel> {
-    let bytes = std::fs::read(path).map_err(|e| Error::format(format!("cannot read {}: {}", path.display(), e.kind())))?;
+    let bytes = std::fs::read(path).map_err(|e| Error::policy_format(format!("cannot read {}: {}", path.display(), e.kind())))?;
     load_policy_bytes_with(&bytes, limits)
 }
 
@@ -43,7 +42,7 @@ pub fn load_policy_bytes(bytes: &[u8]) -> Result<PolicyModel> {
 /// [`load_policy_bytes`] under explicit limits.
 pub fn load_policy_bytes_with(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
     if is_pickle(bytes) {
-        return Err(Error::format(
+        return Err(Error::policy_format(
             "a Python pickle, not a policy file (an SB3 `vec_normalize.pkl` is a normalizer: attach it to its policy with \
              `--normalizer`, `serve --normalizer ID=PKL` or `PUT /v1/policies/{id}/normalizer`); policies are safetensors files \
              or PyTorch/SB3 zips",
@@ -83,19 +82,19 @@ pub fn load_safetensors_with(bytes: &[u8], limits: &LoadLimits) -> Result<Policy
         });
     }
     let (_, meta) =
-        SafeTensors::read_metadata(bytes).map_err(|e| Error::format(format!("not a safetensors file or a PyTorch zip checkpoint ({e})")))?;
+        SafeTensors::read_metadata(bytes).map_err(|e| Error::policy_format(format!("not a safetensors file or a PyTorch zip checkpoint ({e})")))?;
     let declared = meta.tensors();
     limits.check_declared(declared.iter().map(|(n, info)| (n.as_str(), info.shape.as_slice())))?;
     let metadata: BTreeMap<String, String> = meta.metadata().clone().unwrap_or_default().into_iter().collect();
     // deserialize checks that every tensor's bytes are in the buffer and match its shape.
-    let st = SafeTensors::deserialize(bytes).map_err(|e| Error::format(format!("invalid safetensors file ({e})")))?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| Error::policy_format(format!("invalid safetensors file ({e})")))?;
     let mut tensors = TensorMap::new();
     for (name, view) in st.tensors() {
         let data = view.data();
         let values: Vec<f32> = match view.dtype() {
             Dtype::F32 => super::le_bytes::le_f32(data).collect(),
             Dtype::F64 => super::le_bytes::le_f64(data).map(|v| v as f32).collect(),
-            other => return Err(Error::format(format!("tensor `{name}` has dtype {other:?}; only F32 and F64 are supported"))),
+            other => return Err(Error::policy_format(format!("tensor `{name}` has dtype {other:?}; only F32 and F64 are supported"))),
         };
         tensors.insert(name, (view.shape().to_vec(), values));
     }
@@ -124,7 +123,7 @@ fn load_pth(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
     if !archive.names().iter().any(|n| *n == "data.pkl" || n.ends_with("/data.pkl")) {
         let mut names = archive.names();
         names.truncate(30);
-        return Err(Error::format(format!(
+        return Err(Error::policy_format(format!(
             "the zip is neither a torch.save checkpoint (`<name>/data.pkl` + storages) nor a Stable-Baselines3 \
              model.save() archive (`data` + `policy.pth`); members: {}",
             if names.is_empty() { "none".to_string() } else { names.join(", ") }
@@ -163,19 +162,18 @@ fn load_pth(bytes: &[u8], limits: &LoadLimits) -> Result<PolicyModel> {
     let mut names = names;
     names.sort();
     names.truncate(50);
-    Err(Error::format(format!(
+    Err(Error::policy_format(format!(
         "the checkpoint holds neither an OmniSafe actor (`pi` with `mean.*`) nor an SB3 policy \
          (`mlp_extractor.policy_net.*`, `action_net.*`, or SAC's `actor.latent_pi.*`); tensors found: {}",
         if names.is_empty() { "none".to_string() } else { names.join(", ") }
     )))
 }
 
-
 fn parse_meta_bool(meta: &BTreeMap<String, String>, key: &str) -> Result<bool> {
     match meta.get(key).map(|s| s.as_str()) {
         None | Some("false") => Ok(false),
         Some("true") => Ok(true),
-        Some(other) => Err(Error::format(format!("metadata `{key}` must be true or false, got {other:?}"))),
+        Some(other) => Err(Error::policy_format(format!("metadata `{key}` must be true or false, got {other:?}"))),
     }
 }
 
@@ -184,7 +182,7 @@ fn parse_meta_vec(meta: &BTreeMap<String, String>, key: &str) -> Result<Option<V
         None => Ok(None),
         Some(s) => serde_json::from_str::<Vec<f32>>(s)
             .map(Some)
-            .map_err(|_| Error::format(format!("metadata `{key}` must be a JSON array of numbers, got {s:?}"))),
+            .map_err(|_| Error::policy_format(format!("metadata `{key}` must be a JSON array of numbers, got {s:?}"))),
     }
 }
 
@@ -199,13 +197,13 @@ fn from_named(
 ) -> Result<PolicyModel> {
     if let Some(f) = meta.get("format") {
         if f != FORMAT_V1 {
-            return Err(Error::format(format!("metadata `format` is {f:?}; this build reads {FORMAT_V1:?}")));
+            return Err(Error::policy_format(format!("metadata `format` is {f:?}; this build reads {FORMAT_V1:?}")));
         }
     }
     let activation = match meta.get("activation").map(|s| s.as_str()) {
         None | Some("tanh") => Activation::Tanh,
         Some("relu") => Activation::Relu,
-        Some(other) => return Err(Error::format(format!("metadata `activation` must be tanh or relu, got {other:?}"))),
+        Some(other) => return Err(Error::policy_format(format!("metadata `activation` must be tanh or relu, got {other:?}"))),
     };
     let activation_source = match (meta.contains_key("activation"), source) {
         (true, _) => "recorded: file metadata `activation`".to_string(),
@@ -222,7 +220,7 @@ fn from_named(
         Some("categorical") => "categorical",
         None if has_vec || has_head => "gaussian",
         None => "categorical",
-        Some(other) => return Err(Error::format(format!("metadata `distribution` must be gaussian or categorical, got {other:?}"))),
+        Some(other) => return Err(Error::policy_format(format!("metadata `distribution` must be gaussian or categorical, got {other:?}"))),
     };
     let head = if distribution == "gaussian" {
         let log_std = if has_head {
@@ -231,7 +229,7 @@ fn from_named(
             LogStd::StateDependent { head: d, clamp: log_std_clamp(meta, source)? }
         } else if has_vec {
             if meta.contains_key("log_std_clamp") {
-                return Err(Error::format(
+                return Err(Error::policy_format(
                     "metadata `log_std_clamp` applies to a state-dependent log_std head (`log_std.weight`), not a log_std vector",
                 ));
             }
@@ -239,7 +237,7 @@ fn from_named(
             expect_shape(log_std_name, s, &[act])?;
             LogStd::StateIndependent(v.clone())
         } else {
-            return Err(Error::format(format!(
+            return Err(Error::policy_format(format!(
                 "missing tensor `{log_std_name}` (or `{log_std_name}.weight` and `{log_std_name}.bias`) for a gaussian policy"
             )));
         };
@@ -248,20 +246,20 @@ fn from_named(
         let action_bounds = match (low, high) {
             (Some(l), Some(h)) => Some((l, h)),
             (None, None) => None,
-            _ => return Err(Error::format("metadata needs both `action_low` and `action_high`, or neither")),
+            _ => return Err(Error::policy_format("metadata needs both `action_low` and `action_high`, or neither")),
         };
         Head::Gaussian { log_std, squash: parse_meta_bool(meta, "squash")?, action_bounds }
     } else {
         if has_vec || has_head {
-            return Err(Error::format(format!("a categorical policy has no `{log_std_name}` tensor")));
+            return Err(Error::policy_format(format!("a categorical policy has no `{log_std_name}` tensor")));
         }
         Head::Categorical
     };
     let (mean_name, std_name) = (format!("{norm_prefix}mean"), format!("{norm_prefix}std"));
     let normalizer = match (t.get(&mean_name), t.get(&std_name)) {
         (None, None) => None,
-        (Some(_), None) => return Err(Error::format(format!("missing tensor `{std_name}` (normalizer has a mean but no std)"))),
-        (None, Some(_)) => return Err(Error::format(format!("missing tensor `{mean_name}` (normalizer has a std but no mean)"))),
+        (Some(_), None) => return Err(Error::policy_format(format!("missing tensor `{std_name}` (normalizer has a mean but no std)"))),
+        (None, Some(_)) => return Err(Error::policy_format(format!("missing tensor `{mean_name}` (normalizer has a std but no mean)"))),
         (Some((ms, mv)), Some((ss, sv))) => {
             let d = layers[0].in_dim;
             expect_shape(&mean_name, ms, &[d])?;
@@ -269,7 +267,7 @@ fn from_named(
             let clip = match meta.get("obs_clip") {
                 None => None,
                 Some(s) => super::model::clip_from(
-                    s.trim().parse::<f64>().map_err(|_| Error::format(format!("metadata `obs_clip` must be a number, got {s:?}")))?,
+                    s.trim().parse::<f64>().map_err(|_| Error::policy_format(format!("metadata `obs_clip` must be a number, got {s:?}")))?,
                 ),
             };
             Some(Normalizer { mean: mv.clone(), std: sv.clone(), clip })
@@ -298,7 +296,7 @@ fn from_named(
 fn log_std_clamp(meta: &BTreeMap<String, String>, source: &str) -> Result<Option<LogStdClamp>> {
     match parse_meta_vec(meta, "log_std_clamp")? {
         Some(v) if v.len() == 2 => Ok(Some(LogStdClamp { min: v[0], max: v[1] })),
-        Some(v) => Err(Error::format(format!("metadata `log_std_clamp` must be [min, max], got {} numbers", v.len()))),
+        Some(v) => Err(Error::policy_format(format!("metadata `log_std_clamp` must be [min, max], got {} numbers", v.len()))),
         None if source == "omnisafe-pt" => Ok(Some(LogStdClamp::SAC)),
         None => Ok(None),
     }
@@ -338,16 +336,16 @@ pub fn omnisafe_config_activation(json: &[u8]) -> Result<Option<Activation>> {
     let Some(a) = a else { return Ok(None) };
     parse_activation("config.json model_cfgs.actor.activation", a)
         .map(Some)
-        .map_err(|_| Error::format(format!("config.json names activation {a:?}; only tanh and relu are implemented")))
+        .map_err(|_| Error::policy_format(format!("config.json names activation {a:?}; only tanh and relu are implemented")))
 }
 
 /// Puts observation statistics into a policy that has none (`how` names their file).
 pub fn attach_normalizer(model: &mut PolicyModel, normalizer: Normalizer, how: &str) -> Result<()> {
     if model.normalizer.is_some() {
-        return Err(Error::format(format!("the policy already holds an observation normalizer; not adding the one from {how}")));
+        return Err(Error::policy_format(format!("the policy already holds an observation normalizer; not adding the one from {how}")));
     }
     if normalizer.mean.len() != model.obs_dim() {
-        return Err(Error::format(format!(
+        return Err(Error::policy_format(format!(
             "the statistics from {how} have {} dimensions but the policy takes {} inputs",
             normalizer.mean.len(),
             model.obs_dim()
@@ -459,7 +457,7 @@ impl PolicyFile {
     /// [`Self::load`], saying where the normalizer came from and which statistics files beside
     /// the policy were not attached (and why): nothing found beside a file is skipped silently.
     pub fn load_reporting(&self, limits: &LoadLimits) -> Result<LoadedFile> {
-        let bytes = std::fs::read(&self.path).map_err(|e| Error::format(format!("cannot read {}: {}", self.path.display(), e.kind())))?;
+        let bytes = std::fs::read(&self.path).map_err(|e| Error::policy_format(format!("cannot read {}: {}", self.path.display(), e.kind())))?;
         let mut model = load_policy_bytes_with(&bytes, limits)?;
         match self.activation {
             Some(a) => override_activation(&mut model, a, "the user (file spec)"),
@@ -501,7 +499,7 @@ impl PolicyFile {
 
 /// Reads VecNormalize statistics from `path` and attaches them to `model`.
 fn attach_from(model: &mut PolicyModel, path: &Path) -> Result<()> {
-    let raw = std::fs::read(path).map_err(|e| Error::format(format!("cannot read {}: {}", path.display(), e.kind())))?;
+    let raw = std::fs::read(path).map_err(|e| Error::policy_format(format!("cannot read {}: {}", path.display(), e.kind())))?;
     let n = sb3::read_vecnormalize(&raw)?;
     attach_normalizer(model, n, &format!("{}", path.display()))
 }

@@ -106,14 +106,14 @@ impl Normalizer {
     /// finite and > 0, the clip (if any) finite and > 0.
     pub fn check(&self) -> Result<()> {
         if let Some((i, x)) = self.mean.iter().enumerate().find(|(_, x)| !x.is_finite()) {
-            return Err(Error::format(format!("observation normalizer mean[{i}] is {x}; it must be finite in f32")));
+            return Err(Error::policy_format(format!("observation normalizer mean[{i}] is {x}; it must be finite in f32")));
         }
         if let Some((i, s)) = self.std.iter().enumerate().find(|(_, s)| !(s.is_finite() && **s > 0.0)) {
-            return Err(Error::format(format!("observation normalizer std[{i}] is {s}; it must be finite in f32 and > 0")));
+            return Err(Error::policy_format(format!("observation normalizer std[{i}] is {s}; it must be finite in f32 and > 0")));
         }
         if let Some(c) = self.clip {
             if !(c.is_finite() && c > 0.0) {
-                return Err(Error::format(format!("obs_clip is {c}; it must be finite and > 0 (no clip: leave it out, or +inf)")));
+                return Err(Error::policy_format(format!("obs_clip is {c}; it must be finite and > 0 (no clip: leave it out, or +inf)")));
             }
         }
         Ok(())
@@ -220,14 +220,14 @@ impl PolicyModel {
     /// Checks that the layer chain, heads and normalizer fit together; the message names the part.
     pub fn validate(&self) -> Result<()> {
         if self.layers.is_empty() {
-            return Err(Error::format("the mean network has no Linear layers"));
+            return Err(Error::policy_format("the mean network has no Linear layers"));
         }
         if let Some(i) = self.layers.iter().position(|l| l.in_dim == 0 || l.out_dim == 0) {
-            return Err(Error::format(format!("layer {i} has an empty dimension")));
+            return Err(Error::policy_format(format!("layer {i} has an empty dimension")));
         }
         for (i, pair) in self.layers.windows(2).enumerate() {
             if pair[0].out_dim != pair[1].in_dim {
-                return Err(Error::format(format!(
+                return Err(Error::policy_format(format!(
                     "layer {} has {} outputs but layer {} takes {} inputs",
                     i,
                     pair[0].out_dim,
@@ -241,10 +241,10 @@ impl PolicyModel {
         if let Head::Gaussian { log_std, action_bounds, .. } = &self.head {
             match log_std {
                 LogStd::StateIndependent(v) if v.len() != act => {
-                    return Err(Error::format(format!("log_std has {} entries, expected {act}", v.len())))
+                    return Err(Error::policy_format(format!("log_std has {} entries, expected {act}", v.len())))
                 }
                 LogStd::StateDependent { head: d, .. } if d.in_dim != last_hidden || d.out_dim != act => {
-                    return Err(Error::format(format!("log_std head is {}→{}, expected {last_hidden}→{act}", d.in_dim, d.out_dim)))
+                    return Err(Error::policy_format(format!("log_std head is {}→{}, expected {last_hidden}→{act}", d.in_dim, d.out_dim)))
                 }
                 LogStd::StateDependent { clamp: Some(c), .. }
                     if !(c.min.is_finite()
@@ -253,7 +253,7 @@ impl PolicyModel {
                         && LOG_STD_REPRESENTABLE.0 <= c.min
                         && c.max <= LOG_STD_REPRESENTABLE.1) =>
                 {
-                    return Err(Error::format(format!(
+                    return Err(Error::policy_format(format!(
                         "log_std_clamp is [{}, {}]; it must be finite with min < max, within [{}, {}]",
                         c.min, c.max, LOG_STD_REPRESENTABLE.0, LOG_STD_REPRESENTABLE.1
                     )))
@@ -262,16 +262,16 @@ impl PolicyModel {
             }
             if let Some((lo, hi)) = action_bounds {
                 if lo.len() != act || hi.len() != act {
-                    return Err(Error::format(format!("action bounds must have {act} entries")));
+                    return Err(Error::policy_format(format!("action bounds must have {act} entries")));
                 }
                 if lo.iter().zip(hi).any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h)) {
-                    return Err(Error::format("action bounds must be finite with low < high"));
+                    return Err(Error::policy_format("action bounds must be finite with low < high"));
                 }
                 // A squashed action is low + (tanh(u) + 1)·(high − low)/2 in f32: the width must be
                 // too. (Unsquashed bounds only clip; ±f32::MAX there stands for "no bound".)
                 let squash = matches!(self.head, Head::Gaussian { squash: true, .. });
                 if let Some(i) = lo.iter().zip(hi).position(|(l, h)| squash && !(h - l).is_finite()) {
-                    return Err(Error::format(format!(
+                    return Err(Error::policy_format(format!(
                         "action bounds of dimension {i}: high − low = {} − ({}) overflows f32; the width of every bound must be finite",
                         hi[i], lo[i]
                     )));
@@ -281,27 +281,31 @@ impl PolicyModel {
         if let Some(n) = &self.normalizer {
             let d = self.obs_dim();
             if n.mean.len() != d || n.std.len() != d {
-                return Err(Error::format(format!("observation normalizer has {} means and {} stds, expected {d}", n.mean.len(), n.std.len())));
+                return Err(Error::policy_format(format!(
+                    "observation normalizer has {} means and {} stds, expected {d}",
+                    n.mean.len(),
+                    n.std.len()
+                )));
             }
             n.check()?;
         }
         for (i, l) in self.layers.iter().enumerate() {
             if let Some(v) = l.weight.iter().chain(&l.bias).find(|v| !v.is_finite()) {
-                return Err(Error::format(format!("the mean network's layer {i} holds a non-finite parameter ({v})")));
+                return Err(Error::policy_format(format!("the mean network's layer {i} holds a non-finite parameter ({v})")));
             }
         }
         if let Head::Gaussian { log_std, .. } = &self.head {
             match log_std {
                 LogStd::StateIndependent(v) => {
                     if let Some(x) = v.iter().find(|x| !(LOG_STD_MIN..=LOG_STD_MAX).contains(*x)) {
-                        return Err(Error::format(format!(
+                        return Err(Error::policy_format(format!(
                             "log_std holds {x}; it must be finite and within [{LOG_STD_MIN}, {LOG_STD_MAX}] (std from 2e-9 to 7.4)"
                         )));
                     }
                 }
                 LogStd::StateDependent { head: d, .. } => {
                     if let Some(x) = d.weight.iter().chain(&d.bias).find(|x| !x.is_finite()) {
-                        return Err(Error::format(format!("the log_std head holds a non-finite parameter ({x})")));
+                        return Err(Error::policy_format(format!("the log_std head holds a non-finite parameter ({x})")));
                     }
                 }
             }
@@ -349,7 +353,7 @@ impl PolicyModel {
             }
             let out = output_bound(l, bound);
             if let Some(b) = out.filter(|b| *b > f32::MAX as f64) {
-                return Err(Error::format(format!(
+                return Err(Error::policy_format(format!(
                     "the mean network's layer {i} can reach {b:.3e} for inputs in range (its weights are too large for f32, whose limit is 3.4e38)"
                 )));
             }
@@ -364,7 +368,7 @@ impl PolicyModel {
         }
         if let Head::Gaussian { log_std: LogStd::StateDependent { head, .. }, .. } = &self.head {
             if let Some(b) = output_bound(head, hidden_last).filter(|b| *b > f32::MAX as f64) {
-                return Err(Error::format(format!("the log_std head can reach {b:.3e} for inputs in range, beyond f32's 3.4e38")));
+                return Err(Error::policy_format(format!("the log_std head can reach {b:.3e} for inputs in range, beyond f32's 3.4e38")));
             }
         }
         Ok(())
@@ -387,6 +391,16 @@ impl PolicyModel {
             Some((lo, hi)) => lo.iter().zip(hi).map(|(l, h)| 0.5 * (h - l)).collect(),
             None => vec![1.0; self.act_dim()],
         })
+    }
+
+    /// The deterministic action for row `r` of distribution parameters: the mean mapped into the
+    /// action space (squashed and scaled, or clipped), or the most probable discrete action's index.
+    pub fn deterministic_action(&self, dist: &DistBatch, r: usize) -> Vec<f32> {
+        let out = dist.row_primary(r);
+        match &self.head {
+            Head::Categorical => vec![super::math::argmax(out) as f32],
+            Head::Gaussian { .. } => (0..out.len()).map(|i| self.to_action(i, out[i])).collect(),
+        }
     }
 
     /// The action the environment receives for the pre-squash value `u` of dimension `dim`

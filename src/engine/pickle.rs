@@ -64,7 +64,7 @@ pub struct Pickle {
 }
 
 fn bad(what: impl std::fmt::Display) -> Error {
-    Error::format(format!("the pickle cannot be read ({what})"))
+    Error::policy_format(format!("the pickle cannot be read ({what})"))
 }
 
 fn over(what: &str, limit: usize) -> Error {

@@ -14,9 +14,9 @@
 //! Its pickles are read at protocols 2 to 5 (numpy arrays as `_reconstruct` + state, `_frombuffer`,
 //! protocol 2's `_codecs.encode` bytes).
 
-use super::tensors::{self, LoadLimits, TensorMap};
 use super::model::{Activation, Dense, Head, LogStd, LogStdClamp, Normalizer, PolicyModel, Provenance};
 use super::pickle::{self, Node, Pickle, V};
+use super::tensors::{self, LoadLimits, TensorMap};
 use super::torchfile;
 use super::zipread::Archive;
 use crate::error::{Error, Result};
@@ -43,7 +43,7 @@ enum Family {
 }
 
 fn unsupported(what: impl std::fmt::Display) -> Error {
-    Error::format(format!("this SB3 model is not supported: {what}"))
+    Error::policy_format(format!("this SB3 model is not supported: {what}"))
 }
 
 fn family_of(names: &[&str], data: Option<&Value>) -> Result<Family> {
@@ -70,7 +70,7 @@ fn family_of(names: &[&str], data: Option<&Value>) -> Result<Family> {
     let mut shown: Vec<&str> = names.to_vec();
     shown.sort();
     shown.truncate(30);
-    Err(Error::format(format!(
+    Err(Error::policy_format(format!(
         "the SB3 policy holds neither an ActorCriticPolicy (`mlp_extractor.policy_net.*`, `action_net.*`) nor a SAC actor \
          (`actor.latent_pi.*`, `actor.mu.*`, `actor.log_std.*`); tensors found: {}",
         if shown.is_empty() { "none".into() } else { shown.join(", ") }
@@ -144,10 +144,12 @@ fn actions_of(data: &Value) -> Result<Option<Actions>> {
     let t = space_type(space);
     if t.contains("Discrete") && !t.contains("Multi") {
         let n = space["n"].as_u64().or_else(|| space["n"].as_str().and_then(|s| s.trim().parse().ok()));
-        return n.map(|n| Some(Actions::Discrete(n as usize))).ok_or_else(|| Error::format("data action_space (Discrete) has no readable `n`"));
+        return n
+            .map(|n| Some(Actions::Discrete(n as usize)))
+            .ok_or_else(|| Error::policy_format("data action_space (Discrete) has no readable `n`"));
     }
     if t.contains("Box") {
-        let shape = shape_of(space).ok_or_else(|| Error::format("data action_space (Box) has no `_shape`"))?;
+        let shape = shape_of(space).ok_or_else(|| Error::policy_format("data action_space (Box) has no `_shape`"))?;
         if shape.len() != 1 {
             return Err(unsupported(format!("a Box action space of shape {shape:?} (only 1-D)")));
         }
@@ -160,7 +162,7 @@ fn actions_of(data: &Value) -> Result<Option<Actions>> {
         };
         let (low, high) = match (read("low", "low_repr"), read("high", "high_repr")) {
             (Some(l), Some(h)) => (l, h),
-            _ => return Err(Error::format("data action_space (Box): cannot read `low`/`high`")),
+            _ => return Err(Error::policy_format("data action_space (Box): cannot read `low`/`high`")),
         };
         return Ok(Some(Actions::Box { dim, low, high }));
     }
@@ -179,7 +181,7 @@ fn check_observation_space(data: &Value) -> Result<Option<usize>> {
     if t.contains("Discrete") || t.contains("MultiBinary") {
         return Err(unsupported(format!("observation space {t} (SB3 one-hot encodes it; only Box is read)")));
     }
-    let shape = shape_of(space).ok_or_else(|| Error::format("data observation_space has no `_shape`"))?;
+    let shape = shape_of(space).ok_or_else(|| Error::policy_format("data observation_space has no `_shape`"))?;
     if shape.len() != 1 {
         return Err(unsupported(format!("observations of shape {shape:?} (images or stacks); only 1-D Box observations")));
     }
@@ -190,9 +192,9 @@ fn check_observation_space(data: &Value) -> Result<Option<usize>> {
 pub fn load_zip(archive: &Archive<'_>, limits: &LoadLimits) -> Result<PolicyModel> {
     let data_bytes = archive.get("data").expect("checked by is_sb3_zip");
     if data_bytes.len() > MAX_DATA_BYTES {
-        return Err(Error::format(format!("the SB3 zip's `data` is {} bytes; at most {MAX_DATA_BYTES} are read", data_bytes.len())));
+        return Err(Error::policy_format(format!("the SB3 zip's `data` is {} bytes; at most {MAX_DATA_BYTES} are read", data_bytes.len())));
     }
-    let data: Value = serde_json::from_slice(data_bytes).map_err(|e| Error::format(format!("the SB3 zip's `data` is not JSON ({e})")))?;
+    let data: Value = serde_json::from_slice(data_bytes).map_err(|e| Error::policy_format(format!("the SB3 zip's `data` is not JSON ({e})")))?;
     if data["use_sde"].as_bool() == Some(true) {
         return Err(unsupported("gSDE exploration (use_sde=True): its noise depends on a learned feature matrix; train with use_sde=False"));
     }
@@ -210,7 +212,7 @@ pub fn load_zip(archive: &Archive<'_>, limits: &LoadLimits) -> Result<PolicyMode
     let mut model = build(&tensors, family, activation, &activation_source, actions.as_ref(), "sb3-zip")?;
     if let Some(d) = obs_dim {
         if model.obs_dim() != d {
-            return Err(Error::format(format!("the policy takes {} inputs but data observation_space has shape [{d}]", model.obs_dim())));
+            return Err(Error::policy_format(format!("the policy takes {} inputs but data observation_space has shape [{d}]", model.obs_dim())));
         }
     }
     if let Some(v) = data["policy_class"]["__module__"].as_str() {
@@ -276,10 +278,10 @@ fn build(
     let head = match (family, actions) {
         (Family::ActorCritic, Some(Actions::Discrete(n))) => {
             if t.contains_key("log_std") {
-                return Err(Error::format("a Discrete action space with a `log_std` tensor"));
+                return Err(Error::policy_format("a Discrete action space with a `log_std` tensor"));
             }
             if *n != act {
-                return Err(Error::format(format!("action_net has {act} outputs but the Discrete action space has {n} actions")));
+                return Err(Error::policy_format(format!("action_net has {act} outputs but the Discrete action space has {n} actions")));
             }
             Head::Categorical
         }
@@ -289,7 +291,7 @@ fn build(
                 let bounds = match actions {
                     Some(Actions::Box { dim, low, high }) => {
                         if *dim != act {
-                            return Err(Error::format(format!("action_net has {act} outputs but the action space has shape [{dim}]")));
+                            return Err(Error::policy_format(format!("action_net has {act} outputs but the action space has shape [{dim}]")));
                         }
                         // SB3 clips a Box action into the space, dimension by dimension; an
                         // infinite bound clips nothing, which ±f32::MAX does too while keeping the
@@ -303,7 +305,7 @@ fn build(
                 Head::Gaussian { log_std: LogStd::StateIndependent(v.clone()), squash: false, action_bounds: bounds }
             }
             None if actions.is_none() => Head::Categorical,
-            None => return Err(Error::format("missing tensor `log_std` for a Box action space")),
+            None => return Err(Error::policy_format("missing tensor `log_std` for a Box action space")),
         },
         (Family::Sac, actions) => {
             let prefix = log_std_prefix.unwrap();
@@ -312,7 +314,7 @@ fn build(
             let bounds = match actions {
                 Some(Actions::Box { dim, low, high }) => {
                     if *dim != act {
-                        return Err(Error::format(format!("actor.mu has {act} outputs but the action space has shape [{dim}]")));
+                        return Err(Error::policy_format(format!("actor.mu has {act} outputs but the action space has shape [{dim}]")));
                     }
                     if !low.iter().chain(high).all(|v| v.is_finite()) {
                         return Err(unsupported("SAC with an unbounded action space"));
@@ -351,7 +353,7 @@ fn build(
 // VecNormalize
 
 fn vn_err(what: impl std::fmt::Display) -> Error {
-    Error::format(format!("VecNormalize statistics: {what}"))
+    Error::policy_format(format!("VecNormalize statistics: {what}"))
 }
 
 /// The object a `NEWOBJ`/`REDUCE` + `BUILD` restores: its state dict.

@@ -48,7 +48,7 @@ impl LoadLimits {
             // An empty dimension would make every product below 0 and pass the limits, while the
             // other dimension could still be huge.
             if shape.contains(&0) {
-                return Err(Error::format(format!("tensor `{name}` has shape {shape:?}: a dimension of 0")));
+                return Err(Error::policy_format(format!("tensor `{name}` has shape {shape:?}: a dimension of 0")));
             }
             let n = shape.iter().fold(1u128, |a, &d| a.saturating_mul(d as u128));
             params = params.saturating_add(n);
@@ -126,12 +126,12 @@ pub fn resident_bytes(model: &PolicyModel) -> u64 {
 
 /// The tensor `name`, or an error naming it.
 pub fn get<'a>(t: &'a TensorMap, name: &str) -> Result<&'a (Vec<usize>, Vec<f32>)> {
-    t.get(name).ok_or_else(|| Error::format(format!("missing tensor `{name}`")))
+    t.get(name).ok_or_else(|| Error::policy_format(format!("missing tensor `{name}`")))
 }
 
 pub fn expect_shape(name: &str, got: &[usize], want: &[usize]) -> Result<()> {
     if got != want {
-        return Err(Error::format(format!("tensor `{name}` has shape {got:?}, expected {want:?}")));
+        return Err(Error::policy_format(format!("tensor `{name}` has shape {got:?}, expected {want:?}")));
     }
     Ok(())
 }
@@ -142,11 +142,11 @@ pub fn linear(t: &TensorMap, prefix: &str, in_dim: Option<usize>) -> Result<Dens
     let bn = format!("{prefix}bias");
     let (ws, wv) = get(t, &wn)?;
     if ws.len() != 2 {
-        return Err(Error::format(format!("tensor `{wn}` has shape {ws:?}, expected a 2-D [out, in] weight")));
+        return Err(Error::policy_format(format!("tensor `{wn}` has shape {ws:?}, expected a 2-D [out, in] weight")));
     }
     if let Some(i) = in_dim {
         if ws[1] != i {
-            return Err(Error::format(format!(
+            return Err(Error::policy_format(format!(
                 "tensor `{wn}` has shape {ws:?}, expected [{}, {i}] (its input must match the previous layer's {i} outputs)",
                 ws[0]
             )));
@@ -178,14 +178,14 @@ fn layer_indices(t: &TensorMap, prefix: &str) -> Result<Vec<usize>> {
             let n = rest.split('.').next().unwrap_or("");
             match n.parse::<usize>() {
                 Ok(i) => idx.push(i),
-                Err(_) => return Err(Error::format(format!("unexpected tensor `{k}` (expected `{prefix}<index>.weight`)"))),
+                Err(_) => return Err(Error::policy_format(format!("unexpected tensor `{k}` (expected `{prefix}<index>.weight`)"))),
             }
         }
     }
     idx.sort_unstable();
     idx.dedup();
     if idx.is_empty() {
-        return Err(Error::format(format!("missing tensor `{prefix}0.weight` (no mean-network layers found)")));
+        return Err(Error::policy_format(format!("missing tensor `{prefix}0.weight` (no mean-network layers found)")));
     }
     Ok(idx)
 }

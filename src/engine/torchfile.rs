@@ -105,14 +105,14 @@ pub struct TensorDecl<'a> {
 impl TensorDecl<'_> {
     /// Elements the shape declares (checked: overflow is an error).
     pub fn numel(&self) -> Result<usize> {
-        self.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).ok_or_else(|| Error::format("a tensor's shape overflows"))
+        self.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).ok_or_else(|| Error::policy_format("a tensor's shape overflows"))
     }
 
     /// Checks the declaration against the storage, then copies the elements out (row-major).
     pub fn values(&self, name: &str) -> Result<Vec<f32>> {
         let numel = self.numel()?;
         let elements = self.storage.len() / self.dtype.size();
-        let bad = |why: String| Error::format(format!("tensor `{name}` {why}"));
+        let bad = |why: String| Error::policy_format(format!("tensor `{name}` {why}"));
         if numel > 0 {
             let mut last = self.offset;
             for (&n, &s) in self.shape.iter().zip(&self.stride) {
@@ -155,7 +155,7 @@ pub struct Checkpoint<'a> {
 }
 
 fn fmt_err(what: impl std::fmt::Display) -> Error {
-    Error::format(format!("cannot read the PyTorch checkpoint ({what})"))
+    Error::policy_format(format!("cannot read the PyTorch checkpoint ({what})"))
 }
 
 /// The `<prefix>/` under which `data.pkl` lies.

@@ -27,7 +27,7 @@ pub struct Archive<'a> {
 }
 
 fn bad(what: impl std::fmt::Display) -> Error {
-    Error::format(format!("not a readable zip archive ({what})"))
+    Error::policy_format(format!("not a readable zip archive ({what})"))
 }
 
 fn u16_at(b: &[u8], at: usize) -> Result<u16> {
@@ -135,10 +135,10 @@ impl<'a> Archive<'a> {
             let (size, csize, offset) = zip64_fields(extra, size, csize, offset)?;
             at += 46 + name_len + extra_len + comment_len;
             if flags & 1 != 0 {
-                return Err(Error::format(format!("zip entry `{name}` is encrypted")));
+                return Err(Error::policy_format(format!("zip entry `{name}` is encrypted")));
             }
             if method != 0 {
-                return Err(Error::format(format!(
+                return Err(Error::policy_format(format!(
                     "zip entry `{name}` is compressed (method {method}); only stored entries are read, as torch.save writes them"
                 )));
             }

@@ -285,7 +285,7 @@ const RESERVE_STEP: u64 = 256 << 10;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BodyFormat {
     Json,
-    /// `application/x-safetensors` ([`crate::engine::binary`]), where an endpoint offers it.
+    /// `application/x-safetensors` ([`crate::api::binary`]), where an endpoint offers it.
     Safetensors,
 }
 
@@ -299,7 +299,7 @@ pub fn content_format(headers: &HeaderMap, binary: bool) -> ApiResult<BodyFormat
     let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
     match mime(ct).as_str() {
         "application/json" => Ok(BodyFormat::Json),
-        m if binary && m == crate::engine::binary::MEDIA_TYPE => Ok(BodyFormat::Safetensors),
+        m if binary && m == crate::api::binary::MEDIA_TYPE => Ok(BodyFormat::Safetensors),
         _ => {
             let shown: String = ct.chars().take(100).collect();
             let expected = if binary { "application/json or application/x-safetensors" } else { "application/json" };
@@ -328,7 +328,7 @@ pub fn accept_format(headers: &HeaderMap) -> BodyFormat {
                 .next()
                 .unwrap_or(1.0);
             let slot = match media.as_str() {
-                m if m == crate::engine::binary::MEDIA_TYPE => &mut binary,
+                m if m == crate::api::binary::MEDIA_TYPE => &mut binary,
                 "application/json" => &mut json,
                 "*/*" | "application/*" => &mut wildcard,
                 _ => continue,

@@ -2,8 +2,8 @@
 //! (`RLATTACK_*`), the doc comment of each field being its `--help` text.
 
 use super::registry::RegistryLimits;
+use crate::api::request::Limits;
 use crate::engine::loader::{LoadLimits, PolicyFile, MAX_LAYERS_CEILING};
-use crate::engine::request::Limits;
 use crate::error::{Error, Result};
 use std::path::PathBuf;
 use std::time::Duration;

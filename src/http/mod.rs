@@ -24,7 +24,7 @@ pub mod registry;
 pub mod routes;
 pub mod schema;
 
-use crate::engine::request::Limits;
+use crate::api::request::Limits;
 use crate::error::{Error, Result};
 pub use config::{LogFormat, ServeConfig};
 use std::future::Future;

@@ -5,6 +5,7 @@
 //! registry exactly as it was. Requests hold an `Arc` to the entry they resolved, so a policy
 //! deleted or replaced mid-request finishes on the version it started with.
 
+use crate::api::adversary::AdversaryInfo;
 use crate::engine::adversary::{self, AdversarySpec};
 use crate::engine::loader::{self, LoadLimits};
 use crate::engine::model::{Activation, Head, LogStd, PolicyModel};
@@ -72,7 +73,7 @@ pub struct PolicyInfo {
     /// What a learned adversary is (kind, objective, ε, budget space, victim's sha256); absent
     /// for a policy.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub adversary: Option<AdversarySpec>,
+    pub adversary: Option<AdversaryInfo>,
 }
 
 /// One entry of `GET /v1/policies`: a fixed handful of short fields, whatever the file held
@@ -92,7 +93,7 @@ pub struct PolicySummary {
     pub sha256: String,
     /// A learned adversary's spec (`GET /v1/adversaries`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub adversary: Option<AdversarySpec>,
+    pub adversary: Option<AdversaryInfo>,
 }
 
 impl From<&PolicyInfo> for PolicySummary {
@@ -116,6 +117,8 @@ pub struct PolicyEntry {
     pub policy: LoadedPolicy,
     /// Estimated resident bytes (counted against `--max-policy-memory`).
     pub resident_bytes: u64,
+    /// A learned adversary's spec, as its file declares it (None for a policy).
+    pub adversary: Option<AdversarySpec>,
     /// Milliseconds the load-time self-check (a forward pass of both backends) took; `/ready`
     /// reports it instead of running the policies again.
     pub check_ms: f64,
@@ -134,6 +137,12 @@ pub fn validate_id(field: &str, id: &str) -> Result<()> {
         return Err(Error::invalid(field, "must not start with `.`"));
     }
     Ok(())
+}
+
+/// The adversary spec a model's metadata holds (None for a policy; an adversary entry's spec was
+/// checked when it was loaded).
+fn spec_in(model: &PolicyModel) -> Option<AdversarySpec> {
+    AdversarySpec::from_metadata(&model.provenance.metadata).ok().flatten()
 }
 
 fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> PolicyInfo {
@@ -170,7 +179,7 @@ fn describe(id: &str, source: &str, model: &PolicyModel, bytes: &[u8]) -> Policy
         sha256: crate::engine::adversary::file_sha256(bytes),
         file_size: bytes.len() as u64,
         metadata: model.provenance.metadata.clone(),
-        adversary: AdversarySpec::from_metadata(&model.provenance.metadata).ok().flatten(),
+        adversary: spec_in(model).as_ref().map(AdversaryInfo::from),
     }
 }
 
@@ -211,10 +220,11 @@ pub fn load_adversary_entry(
 /// Builds both backends (the load-time self-check included) and the policy's description.
 pub fn entry_from_model(id: &str, source: &str, model: PolicyModel, bytes: &[u8]) -> Result<PolicyEntry> {
     let info = describe(id, source, &model, bytes);
+    let adversary = spec_in(&model);
     let resident_bytes = loader::resident_bytes(&model);
     let t = std::time::Instant::now();
     let policy = LoadedPolicy::new(model)?;
-    Ok(PolicyEntry { info, policy, resident_bytes, check_ms: t.elapsed().as_secs_f64() * 1e3 })
+    Ok(PolicyEntry { info, policy, resident_bytes, adversary, check_ms: t.elapsed().as_secs_f64() * 1e3 })
 }
 
 /// The entry with VecNormalize statistics attached (`PUT /v1/policies/{id}/normalizer`).
@@ -229,7 +239,7 @@ pub fn with_normalizer(entry: &PolicyEntry, stats: &[u8]) -> Result<PolicyEntry>
     let resident_bytes = loader::resident_bytes(&model);
     let t = std::time::Instant::now();
     let policy = LoadedPolicy::new(model)?;
-    Ok(PolicyEntry { info, policy, resident_bytes, check_ms: t.elapsed().as_secs_f64() * 1e3 })
+    Ok(PolicyEntry { info, policy, resident_bytes, adversary: entry.adversary.clone(), check_ms: t.elapsed().as_secs_f64() * 1e3 })
 }
 
 /// What the registry may hold in total (`--max-policies`, `--max-policy-memory`) and what one
@@ -437,9 +447,9 @@ impl Registry {
         paths.sort();
         for p in &paths {
             let id = p.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
-            let fail = |e: Error| Error::format(format!("{} (adversary {id:?}): {e}", p.display()));
+            let fail = |e: Error| Error::policy_format(format!("{} (adversary {id:?}): {e}", p.display()));
             validate_id("--adversary-dir", &id)?;
-            let bytes = std::fs::read(p).map_err(|e| Error::format(format!("cannot read {}: {}", p.display(), e.kind())))?;
+            let bytes = std::fs::read(p).map_err(|e| Error::policy_format(format!("cannot read {}: {}", p.display(), e.kind())))?;
             let declared = adversary::spec_beside(p).map_err(fail)?;
             let entry = load_adversary_entry(&id, "file", &bytes, &declared, None, &self.load_limits_for(&id)).map_err(fail)?;
             self.insert(entry).map_err(fail)?;
@@ -474,11 +484,12 @@ impl Registry {
     pub fn load_file(&self, id: &str, file: &loader::PolicyFile) -> Result<()> {
         validate_id("--policy", id)?;
         let path = &file.path;
-        let loaded = file.load_reporting(&self.load_limits_for(id)).map_err(|e| Error::format(format!("{} (id {id:?}): {e}", path.display())))?;
+        let loaded =
+            file.load_reporting(&self.load_limits_for(id)).map_err(|e| Error::policy_format(format!("{} (id {id:?}): {e}", path.display())))?;
         let (normalizer, not_attached) = (loaded.normalizer, loaded.not_attached);
         entry_from_model(id, "file", loaded.model, &loaded.bytes)
             .and_then(|entry| self.insert(entry))
-            .map_err(|e| Error::format(format!("{} (id {id:?}): {e}", path.display())))?;
+            .map_err(|e| Error::policy_format(format!("{} (id {id:?}): {e}", path.display())))?;
         tracing::info!(policy = id, file = %path.display(), normalizer = %normalizer, "policy loaded");
         for (p, why) in not_attached {
             tracing::warn!(policy = id, file = %p.display(), reason = %why, "VecNormalize statistics beside the policy not attached");

@@ -8,9 +8,10 @@ use super::error::{ApiError, ApiResult, ErrorBody};
 use super::registry::{self, PolicyInfo};
 use super::schema::{self, Info, LimitsInfo, PolicyList, Status};
 use super::AppState;
-use crate::engine::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
-use crate::engine::request::{parse_json, AttackRequest, AttackResponse, Limits};
-use crate::engine::{attack::AttackKind, binary, catalogue::Catalogue, model::DifferentiablePolicy};
+use crate::api::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
+use crate::api::request::{parse_json, AttackRequest, AttackResponse, Limits};
+use crate::api::{binary, catalogue::Catalogue};
+use crate::engine::{attack::AttackKind, model::DifferentiablePolicy};
 use axum::body::Body;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
@@ -179,11 +180,11 @@ pub async fn post_attack(State(st): State<AppState>, headers: HeaderMap, body: B
         let (submitted, started) = (received.at, std::time::Instant::now());
         let req: AttackRequest = match format {
             BodyFormat::Json => parse_body(&received.bytes)?,
-            BodyFormat::Safetensors => binary::parse_attack_request(&received.bytes).map_err(ApiError::from_binary)?,
+            BodyFormat::Safetensors => binary::decode_attack_request(&received.bytes).map_err(ApiError::from_binary)?,
         };
         drop(received);
         let parsed = std::time::Instant::now();
-        let resp = run_attack(&state, req, limits, cancel).map_err(ApiError::from)?;
+        let resp = answer_attack(&state, req, limits, cancel).map_err(ApiError::from)?;
         let engine_done = std::time::Instant::now();
         let (attack, attack_ms, diagnostics_ms) = (resp.attack.clone(), resp.timings.attack_ms, resp.timings.diagnostics_ms);
         // The answer is encoded on the worker too, off the I/O threads.
@@ -236,7 +237,7 @@ impl ServerTiming {
 }
 
 /// Validates and runs one attack request (on a worker); the engine validates it, once.
-fn run_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
+fn answer_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
     let entry = st.registry.resolve_named(&mut req.policy)?;
     // The adversary a learned attack names (an id given to another attack is refused by the
     // request's own check, which names the field).
@@ -254,10 +255,10 @@ fn run_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel: &(
     };
     // Its spec was read when it was loaded (an entry without one is not in this registry).
     let used = adversary.as_ref().and_then(|a| {
-        let spec = a.info.adversary.as_ref()?;
+        let spec = a.adversary.as_ref()?;
         Some(crate::engine::AdversaryRef { id: &a.info.id, spec, net: &a.policy, victim_sha256: &entry.info.sha256 })
     });
-    crate::engine::run_attack_request_with(&entry.policy, used, &req, limits, st.config.attack_threads, cancel)
+    crate::api::run_attack_request_with(&entry.policy, used, &req, limits, st.config.attack_threads, cancel)
 }
 
 /// The policy's action distribution and action for a batch: deterministic, or sampled with a seed.
@@ -414,7 +415,7 @@ where
     let body::Received { bytes, reservation, .. } = body::receive(&st.bodies, headers, body, st.config.max_upload_bytes, st.body_timeout).await?;
     let admission = st.pool.admit()?;
     if bytes.is_empty() {
-        return Err(ApiError::from(crate::Error::format("the upload is empty")));
+        return Err(ApiError::from(crate::Error::policy_format("the upload is empty")));
     }
     let (id2, state) = (id.clone(), st.clone());
     let entry = st
@@ -513,7 +514,7 @@ pub async fn put_normalizer(State(st): State<AppState>, Path(id): Path<String>, 
     let info = st
         .pool
         .submit_admitted(admission, st.timeout, move |_c| {
-            let result = attach_normalizer(&state, &id2, &bytes);
+            let result = swap_in_normalizer(&state, &id2, &bytes);
             drop((bytes, reservation));
             result
         })?
@@ -525,7 +526,7 @@ pub async fn put_normalizer(State(st): State<AppState>, Path(id): Path<String>, 
 /// Attaches statistics to the policy held under `id` *now*: built from the current entry and
 /// swapped in only if that entry is still the one there (a DELETE or a new upload meanwhile is
 /// not undone); a policy that keeps changing is answered 429.
-fn attach_normalizer(st: &AppState, id: &str, stats: &[u8]) -> ApiResult<PolicyInfo> {
+fn swap_in_normalizer(st: &AppState, id: &str, stats: &[u8]) -> ApiResult<PolicyInfo> {
     for _ in 0..3 {
         let current = st.registry.get(id)?;
         let entry = registry::with_normalizer(&current, stats)?;

@@ -1,8 +1,8 @@
 //! The HTTP-only answers (`/info`, `/v1/policies`, `/health`, `/ready`) and the examples of the
 //! OpenAPI document.
 //!
-//! The engine's request and answer types describe themselves (they derive `ToSchema` with the
-//! crate's `openapi` feature, see [`crate::openapi`]); the integration tests check every schema
+//! The wire layer's request and answer types describe themselves (they derive `ToSchema` with the
+//! crate's `openapi` feature, see [`crate::api`]); the integration tests check every schema
 //! against real requests and answers (same property names, every required property present).
 
 use serde_json::{json, Value};

@@ -4,12 +4,13 @@
 //! that does not fit the request (kind, victim, dimensions, budget space, norm) is refused
 //! naming the field, while one trained for another ε runs and the answer says so.
 
+use rlattack::api::request::{AttackRequest, AttackResponse, Limits};
+use rlattack::api::{run_attack_request, run_attack_request_with};
 use rlattack::engine::adversary::{AdversarySpec, LoadedAdversary};
 use rlattack::engine::attack::{action_direction_gradient, action_direction_objective};
 use rlattack::engine::init::{init_policy, InitSpec};
 use rlattack::engine::model::{DifferentiablePolicy, PolicyModel};
-use rlattack::engine::request::{AttackRequest, AttackResponse, Limits};
-use rlattack::engine::{run_attack_request, run_attack_request_with, LoadedPolicy};
+use rlattack::engine::LoadedPolicy;
 use serde_json::json;
 
 const NEVER: &(dyn Fn() -> bool + Sync) = &|| false;

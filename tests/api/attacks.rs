@@ -3,11 +3,13 @@
 
 use crate::common::{architectures, observations, spec};
 use proptest::prelude::*;
+use rlattack::api::request::{AttackRequest, Bound, Limits, NumberOrVec};
+use rlattack::api::run_attack_request;
 use rlattack::engine::attack::{run_attack, AttackConfig, AttackKind};
 use rlattack::engine::init::{init_policy, InitSpec};
 use rlattack::engine::model::{DifferentiablePolicy, DistBatch, Normalizer, PolicyModel};
-use rlattack::engine::request::{AttackRequest, Backend, Bound, Limits, NumberOrVec};
-use rlattack::engine::{run_attack_request, LoadedPolicy};
+use rlattack::engine::Backend;
+use rlattack::engine::LoadedPolicy;
 
 const NEVER: &(dyn Fn() -> bool + Sync) = &|| false;
 
@@ -23,7 +25,7 @@ fn request(attack: &str, obs: &[f32], d: usize) -> AttackRequest {
     AttackRequest { observations: rows_of(obs, d), attack: attack.into(), iterations: kind.iterative().then_some(12), ..Default::default() }
 }
 
-fn attack(p: &LoadedPolicy, req: &AttackRequest, threads: usize) -> rlattack::engine::request::AttackResponse {
+fn attack(p: &LoadedPolicy, req: &AttackRequest, threads: usize) -> rlattack::api::request::AttackResponse {
     run_attack_request(p, req, &Limits::default(), threads, NEVER).unwrap_or_else(|e| panic!("{}: {e}", req.attack))
 }
 
@@ -125,7 +127,7 @@ fn same_seed_same_bytes_and_seed_matters() {
         req.seed = Some(42);
         let a = attack(&p, &req, 1);
         let b = attack(&p, &req, 2);
-        let bytes = |r: &rlattack::engine::request::AttackResponse| serde_json::to_string(&(&r.adversarial_observations, &r.diagnostics)).unwrap();
+        let bytes = |r: &rlattack::api::request::AttackResponse| serde_json::to_string(&(&r.adversarial_observations, &r.diagnostics)).unwrap();
         assert_eq!(bytes(&a), bytes(&b), "{name}: same request, different bytes");
         if matches!(name, "random" | "pgd" | "eotpgd" | "tpgd" | "dapgd") {
             req.seed = Some(43);

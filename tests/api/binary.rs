@@ -3,7 +3,7 @@
 
 use crate::common;
 use crate::http::{categorical_policy, post_json, post_raw, rows, small_policy, TestServer};
-use rlattack::engine::binary::{decode_attack_response, encode_attack_request, encode_attack_response, parse_attack_request, MEDIA_TYPE};
+use rlattack::api::binary::{decode_attack_request, decode_attack_response, encode_attack_request, encode_attack_response, MEDIA_TYPE};
 use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 use serde_json::{json, Value};
@@ -234,16 +234,16 @@ fn encoder_layout_and_parser_round_trip() {
     let policy = rlattack::engine::LoadedPolicy::new(common::paper_policy()).unwrap();
     let obs: Vec<Vec<f64>> = rows(4, 60, 2).into_iter().map(|r| r.into_iter().map(|v| v as f32 as f64).collect()).collect();
     let body = request_file(&obs, Dtype::F64, &json!({"attack": "dapgd", "iterations": 3, "js_samples": 0, "include_actions": true}));
-    let req = parse_attack_request(&body).unwrap();
+    let req = decode_attack_request(&body).unwrap();
     assert_eq!(req.observations, obs);
     let never = || false;
-    let resp = rlattack::engine::run_attack_request(&policy, &req, &Default::default(), 1, &never).unwrap();
+    let resp = rlattack::api::run_attack_request(&policy, &req, &Default::default(), 1, &never).unwrap();
     let adv = resp.adversarial_observations.clone();
     let as_json = serde_json::to_value(&resp).unwrap();
     let bytes = encode_attack_response(resp).unwrap();
     // The client side: the answer decodes to what the JSON answer holds, the request re-encodes.
     assert_eq!(serde_json::to_value(decode_attack_response(&bytes).unwrap()).unwrap(), as_json);
-    let again = parse_attack_request(&encode_attack_request(&req).unwrap()).unwrap();
+    let again = decode_attack_request(&encode_attack_request(&req).unwrap()).unwrap();
     assert_eq!(serde_json::to_value(&again).unwrap(), serde_json::to_value(&req).unwrap());
     let st = SafeTensors::deserialize(&bytes).unwrap();
     let (shape, flat) = tensor_f32(&st, "adversarial_observations");

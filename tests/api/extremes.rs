@@ -8,12 +8,13 @@
 //! ε-ball (checked here in f64, independently of the engine's own check).
 
 use proptest::prelude::*;
+use rlattack::api::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
+use rlattack::api::request::{AttackRequest, AttackResponse, Limits};
+use rlattack::api::run_attack_request;
 use rlattack::engine::attack::AttackKind;
 use rlattack::engine::init::{init_policy, InitSpec};
 use rlattack::engine::model::{Activation, Head, LogStd, LogStdClamp, PolicyModel};
-use rlattack::engine::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
-use rlattack::engine::request::{AttackRequest, AttackResponse, Limits};
-use rlattack::engine::{run_attack_request, LoadedPolicy};
+use rlattack::engine::LoadedPolicy;
 use rlattack::Error;
 
 const NEVER: &(dyn Fn() -> bool + Sync) = &|| false;

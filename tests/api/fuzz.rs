@@ -16,8 +16,8 @@
 
 use crate::common;
 use crate::loaders::{binunicode, zip_stored};
+use rlattack::api::request::{parse_json, AttackRequest, Limits};
 use rlattack::engine::loader::{load_policy_bytes, to_safetensors};
-use rlattack::engine::request::{parse_json, AttackRequest, Limits};
 use rlattack::engine::LoadedPolicy;
 use rlattack::engine::Rng;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -266,7 +266,7 @@ fn fuzz_request_json() {
         let Ok(req) = parse_json::<AttackRequest>(input) else { return false };
         let never = || false;
         // Valid and small: it runs, and the engine's own ε-ball check holds (an error otherwise).
-        match rlattack::engine::run_attack_request(&policy, &req, &limits, 1, &never) {
+        match rlattack::api::run_attack_request(&policy, &req, &limits, 1, &never) {
             Ok(resp) => {
                 assert_eq!(resp.adversarial_observations.len(), req.observations.len());
                 true
@@ -303,7 +303,7 @@ fn fuzz_request_safetensors() {
         seeds.push(safetensors::serialize([("observations", view)], Some(meta)).unwrap());
     }
     let check = |input: &[u8]| {
-        let req = match rlattack::engine::binary::parse_attack_request(input) {
+        let req = match rlattack::api::binary::decode_attack_request(input) {
             Ok(req) => req,
             Err(e) => {
                 assert_not_a_bug(&e);
@@ -311,10 +311,10 @@ fn fuzz_request_safetensors() {
             }
         };
         let never = || false;
-        match rlattack::engine::run_attack_request(&policy, &req, &limits, 1, &never) {
+        match rlattack::api::run_attack_request(&policy, &req, &limits, 1, &never) {
             Ok(resp) => {
                 assert_eq!(resp.adversarial_observations.len(), req.observations.len());
-                rlattack::engine::binary::encode_attack_response(resp).expect("an answer encodes");
+                rlattack::api::binary::encode_attack_response(resp).expect("an answer encodes");
                 true
             }
             Err(e) => {

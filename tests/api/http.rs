@@ -979,13 +979,13 @@ fn check_against(spec: &Value, name: &str, value: &Value, all_optional_present: 
 fn schemas_match_real_requests_and_answers() {
     let spec: Value = serde_json::from_str(&rlattack::http::openapi_json()).unwrap();
     // A request with every field set, serialized by the engine's own type.
-    let full = rlattack::engine::request::AttackRequest {
+    let full = rlattack::api::request::AttackRequest {
         policy: Some("p".into()),
         observations: vec![vec![0.0]],
         attack: "dapgd".into(),
         adversary: Some("a".into()),
         adversary_output: Some(vec![vec![0.0]]),
-        epsilon: Some(rlattack::engine::request::NumberOrVec::Scalar(0.1)),
+        epsilon: Some(rlattack::api::request::NumberOrVec::Scalar(0.1)),
         alpha: Some(0.1),
         iterations: Some(1),
         norm: Some("linf".into()),
@@ -996,8 +996,8 @@ fn schemas_match_real_requests_and_answers() {
         resize_rate: Some(1.0),
         divergence: Some("kl".into()),
         budget_space: Some("raw".into()),
-        obs_low: Some(rlattack::engine::request::Bound::Scalar(-1.0)),
-        obs_high: Some(rlattack::engine::request::Bound::Scalar(1.0)),
+        obs_low: Some(rlattack::api::request::Bound::Scalar(-1.0)),
+        obs_high: Some(rlattack::api::request::Bound::Scalar(1.0)),
         seed: Some(0),
         js_samples: Some(0),
         backend: Some("fused".into()),
@@ -1009,9 +1009,9 @@ fn schemas_match_real_requests_and_answers() {
         let ex = &spec["paths"][path]["post"]["requestBody"]["content"]["application/json"]["example"];
         let bytes = ex.to_string();
         match ty {
-            "attack" => drop(rlattack::engine::request::parse_json::<rlattack::engine::request::AttackRequest>(bytes.as_bytes()).unwrap()),
-            "act" => drop(rlattack::engine::request::parse_json::<rlattack::engine::ops::ActRequest>(bytes.as_bytes()).unwrap()),
-            _ => drop(rlattack::engine::request::parse_json::<rlattack::engine::ops::DivergenceRequest>(bytes.as_bytes()).unwrap()),
+            "attack" => drop(rlattack::api::request::parse_json::<rlattack::api::request::AttackRequest>(bytes.as_bytes()).unwrap()),
+            "act" => drop(rlattack::api::request::parse_json::<rlattack::api::ops::ActRequest>(bytes.as_bytes()).unwrap()),
+            _ => drop(rlattack::api::request::parse_json::<rlattack::api::ops::DivergenceRequest>(bytes.as_bytes()).unwrap()),
         }
     }
 
@@ -1054,7 +1054,7 @@ fn schemas_match_real_requests_and_answers() {
     let up = put(&s, "/v1/adversaries/adv", &adversary_bytes(), &[]);
     assert_eq!(up.status, 201, "{}", up.text);
     check_against(&spec, "PolicyInfo", &up.json(), true);
-    check_against(&spec, "AdversarySpec", &up.json()["adversary"], true);
+    check_against(&spec, "AdversaryInfo", &up.json()["adversary"], true);
     check_against(&spec, "PolicySummary", &get(&s, "/v1/adversaries").json()["policies"][0], true);
     let cat = get(&s, "/v1/attacks").json();
     check_against(&spec, "Catalogue", &cat, true);

@@ -5,7 +5,7 @@
 //! statistics (pickle protocols 4 and 5), what is refused and how, and OmniSafe's `config.json`.
 
 use crate::http::{get, post_json, put, TestServer};
-use rlattack::engine::diagnostics::action_infos;
+use rlattack::api::diagnostics::action_infos;
 use rlattack::engine::loader::{load_policy_bytes, PolicyFile};
 use rlattack::engine::model::{Activation, DifferentiablePolicy, DistKind, Head, LogStd, PolicyModel};
 use rlattack::engine::read_vecnormalize;

@@ -6,7 +6,6 @@ use crate::policy_io::to_env_action;
 use crate::rng::Rng;
 use crate::sim::car::{MAX_STEER, MAX_WHEEL_SPEED, WHEELBASE};
 use crate::sim::{Env, Task, BUTTON_RADIUS, CIRCLE_RADIUS};
-use rlattack::engine::diagnostics::deterministic_action;
 use rlattack::engine::model::{map_action, DifferentiablePolicy, DistKind, Head, PolicyModel};
 use rlattack::engine::LoadedPolicy;
 use std::f64::consts::PI;
@@ -355,7 +354,7 @@ impl PolicyController {
             let std: Vec<f32> = dist.row_log_std(0).iter().map(|l| l.exp()).collect();
             self.map.sample(dist.row_primary(0), &std, &mut self.rng)
         } else {
-            deterministic_action(self.policy.model(), &dist, 0)
+            self.policy.model().deterministic_action(&dist, 0)
         }
     }
 }

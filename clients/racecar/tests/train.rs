@@ -270,7 +270,7 @@ fn saved_policy_loads_with_metadata_and_acts_the_same() {
     let mu = tr.actor.mlp.forward_loops(p, &zc, 1);
     let pol = rlattack::engine::LoadedPolicy::new(m).unwrap();
     let x: Vec<f32> = raw.iter().map(|v| *v as f32).collect();
-    let dist = pol.backend(rlattack::engine::request::Backend::Fused).forward(&x, 1).unwrap();
+    let dist = pol.backend(rlattack::engine::Backend::Fused).forward(&x, 1).unwrap();
     for k in 0..2 {
         assert!((dist.row_primary(0)[k] as f64 - mu[k]).abs() < 1e-3, "{:?} vs {:?}", dist.row_primary(0), mu);
     }

@@ -1,9 +1,9 @@
 //! A blocking HTTP client for a fleet of rlattack servers: requests go round-robin over the
 //! servers, every answer that is not 2xx becomes a [`ClientError`] carrying the status and body.
 
-use rlattack::engine::binary;
-use rlattack::engine::diagnostics::MeanDiagnostics;
-use rlattack::engine::request::{ActionsPair, AttackRequest, AttackResponse};
+use rlattack::api::binary;
+use rlattack::api::diagnostics::MeanDiagnostics;
+use rlattack::api::request::{ActionsPair, AttackRequest, AttackResponse};
 use serde::Deserialize;
 use serde_json::Value;
 use std::fmt;
@@ -79,7 +79,7 @@ pub struct RowDiagnostics {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Wire {
     Json,
-    /// `application/x-safetensors` both ways (`rlattack::engine::binary`).
+    /// `application/x-safetensors` both ways (`rlattack::api::binary`).
     Safetensors,
 }
 

@@ -26,7 +26,7 @@ use crate::controllers::{sampling_seed, ActionMap};
 use crate::policy_io::to_env_action;
 use crate::rng::{mix_seed, Rng};
 use crate::sim::{Env, Task};
-use rlattack::engine::request::{AttackRequest, NumberOrVec};
+use rlattack::api::request::{AttackRequest, NumberOrVec};
 use serde::Serialize;
 use serde_json::Value;
 use std::fmt;

@@ -381,8 +381,12 @@ pub fn rows(cfg: &EvalConfig, outcomes: &[CellOutcome]) -> Vec<Row> {
 impl ConfigEcho {
     /// The evaluation settings these echo (a part's or a report's), for rebuilding its report.
     pub fn to_config(&self) -> Result<EvalConfig, String> {
-        let tasks =
-            self.tasks.iter().map(|t| t.parse::<Task>()).collect::<Result<Vec<_>, _>>().map_err(|e| format!("the settings name an unknown task: {e}"))?;
+        let tasks = self
+            .tasks
+            .iter()
+            .map(|t| t.parse::<Task>())
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| format!("the settings name an unknown task: {e}"))?;
         Ok(EvalConfig {
             tasks,
             epsilon: self.epsilon,

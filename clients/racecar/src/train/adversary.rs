@@ -25,7 +25,7 @@ use crate::vec_env::{EpisodeStats, VecEnv};
 use rlattack::engine::adversary::{file_sha256, AdversarySpec};
 use rlattack::engine::attack::{run_attack, AttackConfig, AttackKind};
 use rlattack::engine::model::PolicyModel;
-use rlattack::engine::request::Backend;
+use rlattack::engine::Backend;
 use rlattack::engine::LoadedPolicy;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -632,8 +632,8 @@ impl AdversaryStrengthArgs {
         let actor = |key: &str, default: f64| {
             md.get(key).map(|v| v.parse::<f64>().map_err(|e| format!("{key} {v:?}: {e}"))).transpose().map(|v| v.unwrap_or(default))
         };
-        let iterations = actor("actor_iterations", rlattack::engine::catalogue::DEFAULT_ITERATIONS as f64)? as u64;
-        let alpha = actor("actor_alpha", rlattack::engine::catalogue::DEFAULT_ALPHA)?;
+        let iterations = actor("actor_iterations", rlattack::api::catalogue::DEFAULT_ITERATIONS as f64)? as u64;
+        let alpha = actor("actor_alpha", rlattack::api::catalogue::DEFAULT_ALPHA)?;
         let objective: Objective = spec.objective.parse()?;
         let setup = AttackSetup { kind, objective, epsilon: spec.epsilon, iterations, alpha };
         let cfg = AdversaryTrainConfig::new(task, victim_path.clone(), setup);
@@ -675,10 +675,10 @@ pub struct TrainAdversaryArgs {
     #[arg(long, default_value_t = 0.1)]
     pub epsilon: f64,
     /// pa-ad: iterations of the actor that follows the director's direction.
-    #[arg(long, default_value_t = rlattack::engine::catalogue::DEFAULT_ITERATIONS)]
+    #[arg(long, default_value_t = rlattack::api::catalogue::DEFAULT_ITERATIONS)]
     pub iterations: u64,
     /// pa-ad: the actor's step size, in budget units.
-    #[arg(long, default_value_t = rlattack::engine::catalogue::DEFAULT_ALPHA)]
+    #[arg(long, default_value_t = rlattack::api::catalogue::DEFAULT_ALPHA)]
     pub alpha: f64,
     /// Env steps per run.
     #[arg(long, default_value_t = 400_000)]

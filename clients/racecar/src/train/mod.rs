@@ -23,7 +23,7 @@ use mdp::Mdp;
 use nets::{clip_grad_norm, Actor, ActorBatch, Adam, Mlp};
 use rlattack::engine::attack::{run_attack, AttackConfig, AttackKind};
 use rlattack::engine::model::{Activation, Dense, Head, LogStd, Normalizer, PolicyModel, Provenance};
-use rlattack::engine::request::Backend;
+use rlattack::engine::Backend;
 use rlattack::engine::LoadedPolicy;
 use serde::Serialize;
 use std::collections::BTreeMap;

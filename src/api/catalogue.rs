@@ -1,8 +1,8 @@
 //! The attack catalogue: every attack, its parameters, defaults and allowed ranges, as data.
 //! Requests are validated against it, and `rlattack attacks` / `GET /v1/attacks` print it.
 
-use super::attack::AttackKind;
-use super::divergence::Divergence;
+use crate::engine::attack::AttackKind;
+use crate::engine::divergence::Divergence;
 use serde::Serialize;
 use serde_json::{json, Value};
 
@@ -26,7 +26,7 @@ pub const MAX_MAGNITUDE: f64 = 1e6;
 
 /// One attack parameter: type, default, range or choices.
 #[derive(Clone, Debug, Serialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ParamSpec {
     pub name: &'static str,
     /// `number`, `integer`, `number_or_array`, `bound`, `string`, `boolean`.
@@ -47,7 +47,7 @@ pub struct ParamSpec {
 }
 
 #[derive(Clone, Debug, Serialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct AttackSpec {
     pub name: &'static str,
     pub description: &'static str,
@@ -59,7 +59,7 @@ pub struct AttackSpec {
 
 /// `GET /v1/attacks`: the same content as `rlattack attacks --json`.
 #[derive(Clone, Debug, Serialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Catalogue {
     pub attacks: Vec<AttackSpec>,
     pub request_options: Vec<ParamSpec>,
@@ -109,7 +109,7 @@ pub const RESIZE_RATE: Range = Range::closed("resize_rate", 0.5, 1.0);
 pub const JS_SAMPLES: Range = Range::closed("js_samples", 0.0, MAX_JS_SAMPLES as f64);
 
 pub const NORM: Choice = Choice { name: "norm", default: "linf", choices: &["linf", "l2"] };
-pub const BUDGET_SPACE: Choice = Choice { name: "budget_space", default: "raw", choices: &["raw", "normalized"] };
+pub const BUDGET_SPACE: Choice = Choice { name: "budget_space", default: "raw", choices: crate::engine::attack::BUDGET_SPACES };
 pub const DIVERGENCE: Choice = Choice { name: "divergence", default: "bhattacharyya", choices: &Divergence::NAMES };
 pub const BACKEND: Choice = Choice { name: "backend", default: "fused", choices: &["fused", "candle"] };
 

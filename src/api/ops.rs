@@ -5,18 +5,18 @@
 //! the rule; nothing here knows about HTTP. With the `openapi` feature they also derive the
 //! schemas of their JSON for the OpenAPI document.
 
-use super::attack::CancelCheck;
 use super::catalogue;
 use super::diagnostics::{self, action_infos, ActionInfo, Divergences};
-use super::model::{DifferentiablePolicy, DistKind, PolicyModel};
 use super::request::Limits;
-use super::rng::Rng;
+use crate::engine::attack::CancelCheck;
+use crate::engine::model::{DifferentiablePolicy, DistKind, PolicyModel};
+use crate::engine::rng::Rng;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 
 /// `POST /v1/act`: the policy's action distribution and action at each observation.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct ActRequest {
     /// Policy id (see `GET /v1/policies`).
@@ -35,7 +35,7 @@ pub struct ActRequest {
 
 /// The answer to an [`ActRequest`].
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ActResponse {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub policy: Option<String>,
@@ -52,7 +52,7 @@ pub struct ActResponse {
 
 /// `POST /v1/divergence`: divergences from π(·|p) to π(·|q), row by row.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct DivergenceRequest {
     /// Policy id (see `GET /v1/policies`).
@@ -73,7 +73,7 @@ pub struct DivergenceRequest {
 
 /// The answer to a [`DivergenceRequest`].
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct DivergenceResponse {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub policy: Option<String>,

@@ -1,10 +1,10 @@
 //! Per-observation divergence diagnostics between the clean and the adversarial action
 //! distributions, plus the size of each perturbation.
 
-use super::divergence::{self, Gauss};
-use super::math::{argmax, softmax};
-use super::model::{DistBatch, DistKind, Head, PolicyModel};
-use super::rng::Rng;
+use crate::engine::divergence::{self, Gauss};
+use crate::engine::math::softmax;
+use crate::engine::model::{DistBatch, DistKind, PolicyModel};
+use crate::engine::rng::Rng;
 use crate::error::Result;
 use serde::{Deserialize, Serialize};
 
@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 /// their observations and their actions: of one observation (clean P, adversarial Q), of one row
 /// pair of `POST /v1/divergence`, or a batch's means (a null value is left out of its mean).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Divergences {
     pub bhattacharyya: f64,
     /// KL(P ‖ Q).
@@ -74,7 +74,7 @@ pub fn distances(p: &[f32], q: &[f32]) -> (f64, f64) {
 
 /// Diagnostics of one observation: its divergences, and the steps its attack skipped.
 // Flattened: the answer carries the ten values side by side. The OpenAPI schema is written by hand
-// in `crate::openapi` (a derive would publish the flattening as an `allOf`).
+// below (a derive would publish the flattening as an `allOf`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ObservationDiagnostics {
     #[serde(flatten)]
@@ -92,7 +92,7 @@ impl std::ops::Deref for ObservationDiagnostics {
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Diagnostics {
     pub per_observation: Vec<ObservationDiagnostics>,
     pub mean: Divergences,
@@ -107,7 +107,7 @@ pub struct Diagnostics {
 
 /// Action distribution and deterministic action of one observation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ActionInfo {
     /// Gaussian: the mean (pre-squash).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -124,15 +124,6 @@ pub struct ActionInfo {
     pub action: Vec<f32>,
 }
 
-/// The deterministic action for a row of distribution parameters.
-pub fn deterministic_action(model: &PolicyModel, dist: &DistBatch, r: usize) -> Vec<f32> {
-    let out = dist.row_primary(r);
-    match &model.head {
-        Head::Categorical => vec![argmax(out) as f32],
-        Head::Gaussian { .. } => (0..out.len()).map(|i| model.to_action(i, out[i])).collect(),
-    }
-}
-
 pub fn action_infos(model: &PolicyModel, dist: &DistBatch) -> Vec<ActionInfo> {
     (0..dist.rows)
         .map(|r| match model.kind() {
@@ -140,10 +131,10 @@ pub fn action_infos(model: &PolicyModel, dist: &DistBatch) -> Vec<ActionInfo> {
                 mean: Some(dist.row_primary(r).to_vec()),
                 std: Some(dist.row_log_std(r).iter().map(|l| l.exp()).collect()),
                 probabilities: None,
-                action: deterministic_action(model, dist, r),
+                action: model.deterministic_action(dist, r),
             },
             DistKind::Categorical => {
-                ActionInfo { mean: None, std: None, probabilities: Some(softmax(dist.row_primary(r))), action: deterministic_action(model, dist, r) }
+                ActionInfo { mean: None, std: None, probabilities: Some(softmax(dist.row_primary(r))), action: model.deterministic_action(dist, r) }
             }
         })
         .collect()
@@ -174,7 +165,7 @@ pub fn row_divergences(model: &PolicyModel, p: &DistBatch, q: &DistBatch, r: usi
     o.js_lower = lo;
     o.js_upper = hi;
     let (a, b) = match model.kind() {
-        DistKind::Gaussian => (deterministic_action(model, p, r), deterministic_action(model, q, r)),
+        DistKind::Gaussian => (model.deterministic_action(p, r), model.deterministic_action(q, r)),
         DistKind::Categorical => (softmax(p.row_primary(r)), softmax(q.row_primary(r))),
     };
     // In f64: two f32 actions near ±3.4e38 differ by more than f32 holds.
@@ -217,4 +208,35 @@ pub fn diagnose(
         js_method: if categorical { "exact".into() } else { "monte_carlo".into() },
         js_samples: if categorical { 0 } else { js_samples },
     })
+}
+
+/// An observation's diagnostics are its [`Divergences`] flattened beside `nan_gradients`. A derive
+/// publishes a flattened field as an `allOf`; the answer is one flat object, and so is this schema.
+#[cfg(feature = "openapi")]
+mod schema {
+    use super::{Divergences, ObservationDiagnostics};
+    use utoipa::openapi::{schema::Object, RefOr, Schema};
+    use utoipa::{PartialSchema, ToSchema};
+
+    impl PartialSchema for ObservationDiagnostics {
+        fn schema() -> RefOr<Schema> {
+            let mut object = inline_object(Divergences::schema());
+            let mut count = inline_object(u32::schema());
+            count.description = Some("Steps skipped because the gradient held a NaN or infinity.".into());
+            object.properties.insert("nan_gradients".into(), count.into());
+            object.required.push("nan_gradients".into());
+            object.description = Some("Diagnostics of one observation, in nats, clean P to adversarial Q.".into());
+            object.into()
+        }
+    }
+
+    impl ToSchema for ObservationDiagnostics {}
+
+    /// The object a derived struct or a primitive describes itself with (never a reference).
+    fn inline_object(schema: RefOr<Schema>) -> Object {
+        match schema {
+            RefOr::T(Schema::Object(object)) => object,
+            _ => unreachable!("a struct's or a primitive's own schema is an inline object"),
+        }
+    }
 }

@@ -19,8 +19,8 @@
 //! parameters, timings) without those arrays.
 
 use super::diagnostics::{ActionInfo, ObservationDiagnostics};
-use super::le_bytes::{le_f32, le_f64};
-use super::request::{parse_json, AttackRequest, AttackResponse};
+use super::request::{parse_json, shorten, AttackRequest, AttackResponse, MAX_ECHO_CHARS};
+use crate::engine::le_bytes::{le_f32, le_f64};
 use crate::error::{Error, Result};
 use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
@@ -36,14 +36,12 @@ pub const OBSERVATIONS: &str = "observations";
 /// Client-given names (tensor names, up to the header's size) are echoed shortened, as the JSON
 /// path does.
 fn bad(field: &str, message: impl Into<String>) -> Error {
-    const MAX: usize = 64;
-    let field = if field.chars().count() > MAX { format!("{}…", field.chars().take(MAX).collect::<String>()) } else { field.to_string() };
-    Error::invalid(field, message)
+    Error::invalid(shorten(field, MAX_ECHO_CHARS), message)
 }
 
 /// Reads a binary attack request. Every error names the part of the file at fault (`body`, the
 /// tensor, or the parameter inside `request` as the JSON path does).
-pub fn parse_attack_request(bytes: &[u8]) -> Result<AttackRequest> {
+pub fn decode_attack_request(bytes: &[u8]) -> Result<AttackRequest> {
     // deserialize checks the header, every offset and that each tensor's bytes match its shape.
     let st = SafeTensors::deserialize(bytes).map_err(|e| bad("body", format!("not a valid safetensors file ({e})")))?;
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| bad("body", format!("not a valid safetensors file ({e})")))?;
@@ -191,7 +189,7 @@ pub fn encode_attack_response(mut resp: AttackResponse) -> Result<Vec<u8>> {
     safetensors::serialize(views, Some(meta)).map_err(|e| Error::internal(format!("safetensors: {e}")))
 }
 
-/// A binary attack request (the client side of [`parse_attack_request`]): the observations as
+/// A binary attack request (the client side of [`decode_attack_request`]): the observations as
 /// F32 (what the engine computes in), every other field as the `request` metadata.
 pub fn encode_attack_request(req: &AttackRequest) -> Result<Vec<u8>> {
     let rows = req.observations.len();

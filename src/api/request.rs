@@ -3,19 +3,20 @@
 //!
 //! Validation runs before any work and every error names the field and the rule it broke.
 
-use super::attack::{AttackConfig, AttackKind, Norm};
 use super::catalogue::{self, Choice, Range, Takes};
 pub use super::diagnostics::ActionInfo;
 use super::diagnostics::Diagnostics;
-use super::divergence::Divergence;
-use super::model::{DistKind, PolicyModel};
+use crate::engine::attack::{AttackConfig, AttackKind, Norm};
+use crate::engine::divergence::Divergence;
+use crate::engine::model::{DistKind, PolicyModel};
+use crate::engine::Backend;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 
 /// A number, or one number per observation dimension.
 // A budget: ε, or one ε per dimension.
 #[derive(Clone, Debug, PartialEq, Serialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(untagged)]
 pub enum NumberOrVec {
     Scalar(f64),
@@ -25,7 +26,7 @@ pub enum NumberOrVec {
 /// One bound for every dimension, or one per dimension (null = unbounded).
 // An observation bound: obs_low or obs_high.
 #[derive(Clone, Debug, PartialEq, Serialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(untagged)]
 pub enum Bound {
     Scalar(f64),
@@ -82,7 +83,7 @@ impl<'de> Deserialize<'de> for Bound {
 /// defaults as `GET /v1/attacks` says, and a parameter the attack does not take is an error.
 // Also `rlattack attack --input`, where `policy` is not used (the CLI takes `--policy FILE`).
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct AttackRequest {
     /// Policy id; may be left out when the service holds exactly one policy.
@@ -155,7 +156,7 @@ pub struct AttackRequest {
 
 /// The values the attack ran with, defaults filled in.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ResolvedParameters {
     pub epsilon: NumberOrVec,
     pub norm: String,
@@ -190,7 +191,7 @@ pub struct ResolvedParameters {
 
 /// Which learned adversary an attack used, and what it was trained for.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct AdversaryUse {
     pub id: String,
     /// `reward` or `cost`.
@@ -203,14 +204,14 @@ pub struct AdversaryUse {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ActionsPair {
     pub clean: Vec<ActionInfo>,
     pub adversarial: Vec<ActionInfo>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Timings {
     pub attack_ms: f64,
     pub diagnostics_ms: f64,
@@ -220,7 +221,7 @@ pub struct Timings {
 /// The answer to `POST /v1/attack`.
 // Also what `rlattack attack` writes.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(crate::openapi::ToSchema))]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct AttackResponse {
     /// One row per input row, within the budget.
     pub adversarial_observations: Vec<Vec<f32>>,
@@ -248,13 +249,6 @@ impl Default for Limits {
     fn default() -> Self {
         Limits { max_rows: 65_536, max_iterations: catalogue::MAX_ITERATIONS, max_work: 2_000_000_000 }
     }
-}
-
-/// Which implementation of the policy the attack runs on.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Backend {
-    Fused,
-    Candle,
 }
 
 /// Everything needed to run and report one request.
@@ -846,9 +840,9 @@ fn non_finite_token(bytes: &[u8], line: usize, column: usize) -> Option<&'static
 
 /// Characters of a name from the request echoed back in an error (an unknown field name can
 /// be megabytes long).
-const MAX_ECHO_CHARS: usize = 64;
+pub(crate) const MAX_ECHO_CHARS: usize = 64;
 
-fn shorten(s: &str, max: usize) -> String {
+pub(crate) fn shorten(s: &str, max: usize) -> String {
     match s.char_indices().nth(max) {
         Some((i, _)) => format!("{}…", &s[..i]),
         None => s.to_string(),
