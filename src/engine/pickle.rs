@@ -240,55 +240,118 @@ fn long(m: &mut Machine, b: &[u8]) -> Result<()> {
     }
 }
 
+/// The opcodes this reader understands, by their names in CPython's `pickletools`.
+mod op {
+    pub const PROTO: u8 = 0x80;
+    pub const FRAME: u8 = 0x95;
+    pub const STOP: u8 = b'.';
+    pub const MARK: u8 = b'(';
+    pub const NONE: u8 = b'N';
+    pub const NEWTRUE: u8 = 0x88;
+    pub const NEWFALSE: u8 = 0x89;
+    pub const BININT: u8 = b'J';
+    pub const BININT1: u8 = b'K';
+    pub const BININT2: u8 = b'M';
+    pub const LONG1: u8 = 0x8a;
+    pub const LONG4: u8 = 0x8b;
+    pub const INT: u8 = b'I';
+    pub const LONG: u8 = b'L';
+    pub const BINFLOAT: u8 = b'G';
+    pub const FLOAT: u8 = b'F';
+    pub const BINUNICODE: u8 = b'X';
+    pub const SHORT_BINUNICODE: u8 = 0x8c;
+    pub const BINUNICODE8: u8 = 0x8d;
+    pub const BINSTRING: u8 = b'T';
+    pub const SHORT_BINSTRING: u8 = b'U';
+    pub const BINBYTES: u8 = b'B';
+    pub const SHORT_BINBYTES: u8 = b'C';
+    pub const BINBYTES8: u8 = 0x8e;
+    pub const BYTEARRAY8: u8 = 0x96;
+    pub const EMPTY_DICT: u8 = b'}';
+    pub const EMPTY_LIST: u8 = b']';
+    pub const EMPTY_TUPLE: u8 = b')';
+    pub const EMPTY_SET: u8 = 0x8f;
+    pub const TUPLE: u8 = b't';
+    pub const TUPLE1: u8 = 0x85;
+    pub const TUPLE2: u8 = 0x86;
+    pub const TUPLE3: u8 = 0x87;
+    pub const LIST: u8 = b'l';
+    pub const DICT: u8 = b'd';
+    pub const FROZENSET: u8 = 0x91;
+    pub const SETITEM: u8 = b's';
+    pub const SETITEMS: u8 = b'u';
+    pub const APPEND: u8 = b'a';
+    pub const APPENDS: u8 = b'e';
+    pub const ADDITEMS: u8 = 0x90;
+    pub const GLOBAL: u8 = b'c';
+    pub const STACK_GLOBAL: u8 = 0x93;
+    pub const REDUCE: u8 = b'R';
+    pub const NEWOBJ: u8 = 0x81;
+    pub const NEWOBJ_EX: u8 = 0x92;
+    pub const BUILD: u8 = b'b';
+    pub const BINPERSID: u8 = b'Q';
+    pub const PERSID: u8 = b'P';
+    pub const BINPUT: u8 = b'q';
+    pub const LONG_BINPUT: u8 = b'r';
+    pub const PUT: u8 = b'p';
+    pub const MEMOIZE: u8 = 0x94;
+    pub const BINGET: u8 = b'h';
+    pub const LONG_BINGET: u8 = b'j';
+    pub const GET: u8 = b'g';
+    pub const POP: u8 = b'0';
+    pub const POP_MARK: u8 = b'1';
+    pub const DUP: u8 = b'2';
+}
+
 /// Reads a pickle. Fails with a message (never a panic) on anything malformed or over a bound.
 pub fn read(bytes: &[u8]) -> Result<Pickle> {
     let mut r = Reader { b: bytes, at: 0 };
     let mut m = Machine { nodes: Vec::new(), stack: Vec::new(), marks: Vec::new(), memo: HashMap::new(), pushed: 0 };
     loop {
-        let op = r.u8()?;
-        match op {
-            0x80 => {
+        let code = r.u8()?;
+        match code {
+            op::PROTO => {
                 r.u8()?;
-            } // PROTO
-            0x95 => {
+            }
+            op::FRAME => {
                 r.u64()?;
-            } // FRAME: a length hint only
-            b'.' => {
+            } // a length hint only
+            op::STOP => {
                 let root = m.pop()?;
                 return Ok(Pickle { nodes: m.nodes, root });
             }
-            b'(' => {
+            op::MARK => {
                 if m.marks.len() >= MAX_DEPTH * 16 {
                     return Err(over("nested marks", MAX_DEPTH * 16));
                 }
                 m.marks.push(m.stack.len());
             }
-            b'N' => m.push(V::None)?,
-            0x88 => m.push(V::Bool(true))?,
-            0x89 => m.push(V::Bool(false))?,
-            b'J' => {
+            op::NONE => m.push(V::None)?,
+            op::NEWTRUE => m.push(V::Bool(true))?,
+            op::NEWFALSE => m.push(V::Bool(false))?,
+            op::BININT => {
                 let v = r.u32()? as i32;
                 m.push(V::Int(v as i64))?
             }
-            b'K' => {
+            op::BININT1 => {
                 let v = r.u8()?;
                 m.push(V::Int(v as i64))?
             }
-            b'M' => {
+            op::BININT2 => {
                 let v = r.u16()?;
                 m.push(V::Int(v as i64))?
             }
-            0x8a => {
+            op::LONG1 => {
                 let n = r.u8()? as usize;
                 let b = r.take(n)?;
                 long(&mut m, b)?
             }
-            0x8b => {
+            op::LONG4 => {
                 let n = r.u32()? as usize;
                 let b = r.take(n)?;
                 long(&mut m, b)?
             }
-            b'I' | b'L' => {
+            op::INT | op::LONG => {
                 let line = text(r.line()?)?;
                 let line = line.trim_end_matches('L');
                 let v = match line {
@@ -298,123 +361,123 @@ pub fn read(bytes: &[u8]) -> Result<Pickle> {
                 };
                 m.push(v)?
             }
-            b'G' => {
+            op::BINFLOAT => {
                 let v = f64::from_be_bytes(r.take(8)?.try_into().unwrap());
                 m.push(V::Float(v))?
             }
-            b'F' => {
+            op::FLOAT => {
                 let v = text(r.line()?)?.parse().map_err(|_| bad("FLOAT argument"))?;
                 m.push(V::Float(v))?
             }
-            b'X' => {
+            op::BINUNICODE => {
                 let n = r.u32()? as usize;
                 let s = text(r.take(n)?)?;
                 m.push_node(Node::Str(s))?
             }
-            0x8c => {
+            op::SHORT_BINUNICODE => {
                 let n = r.u8()? as usize;
                 let s = text(r.take(n)?)?;
                 m.push_node(Node::Str(s))?
             }
-            0x8d => {
+            op::BINUNICODE8 => {
                 let n = r.len_u64()?;
                 let s = text(r.take(n)?)?;
                 m.push_node(Node::Str(s))?
             }
-            b'T' => {
+            op::BINSTRING => {
                 let n = r.u32()? as usize;
                 let s = String::from_utf8_lossy(r.take(n)?).into_owned();
                 m.push_node(Node::Str(s))?
             }
-            b'U' => {
+            op::SHORT_BINSTRING => {
                 let n = r.u8()? as usize;
                 let s = String::from_utf8_lossy(r.take(n)?).into_owned();
                 m.push_node(Node::Str(s))?
             }
-            b'B' => {
+            op::BINBYTES => {
                 let n = r.u32()? as usize;
                 let b = r.take(n)?.to_vec();
                 m.push_node(Node::Bytes(b))?
             }
-            b'C' => {
+            op::SHORT_BINBYTES => {
                 let n = r.u8()? as usize;
                 let b = r.take(n)?.to_vec();
                 m.push_node(Node::Bytes(b))?
             }
-            0x8e | 0x96 => {
+            op::BINBYTES8 | op::BYTEARRAY8 => {
                 let n = r.len_u64()?;
                 let b = r.take(n)?.to_vec();
                 m.push_node(Node::Bytes(b))?
             }
-            b'}' => m.push_node(Node::Dict(Vec::new()))?,
-            b']' => m.push_node(Node::List(Vec::new()))?,
-            b')' => m.push_node(Node::Tuple(Vec::new()))?,
-            0x8f => m.push_node(Node::List(Vec::new()))?, // EMPTY_SET, held as a list
-            b't' => {
+            op::EMPTY_DICT => m.push_node(Node::Dict(Vec::new()))?,
+            op::EMPTY_LIST => m.push_node(Node::List(Vec::new()))?,
+            op::EMPTY_TUPLE => m.push_node(Node::Tuple(Vec::new()))?,
+            op::EMPTY_SET => m.push_node(Node::List(Vec::new()))?, // held as a list
+            op::TUPLE => {
                 let items = m.pop_mark()?;
                 m.push_node(Node::Tuple(items))?
             }
-            0x85 => m.tuple(1)?,
-            0x86 => m.tuple(2)?,
-            0x87 => m.tuple(3)?,
-            b'l' => {
+            op::TUPLE1 => m.tuple(1)?,
+            op::TUPLE2 => m.tuple(2)?,
+            op::TUPLE3 => m.tuple(3)?,
+            op::LIST => {
                 let items = m.pop_mark()?;
                 m.push_node(Node::List(items))?
             }
-            b'd' => {
+            op::DICT => {
                 let items = m.pop_mark()?;
                 let d = m.node(Node::Dict(Vec::new()))?;
                 m.set_items(d, items)?;
                 m.push(d)?
             }
-            0x91 => {
+            op::FROZENSET => {
                 let items = m.pop_mark()?;
                 m.push_node(Node::List(items))?
-            } // FROZENSET
-            b's' => {
+            }
+            op::SETITEM => {
                 let v = m.pop()?;
                 let k = m.pop()?;
                 let d = m.top()?;
                 m.set_items(d, vec![k, v])?
             }
-            b'u' => {
+            op::SETITEMS => {
                 let items = m.pop_mark()?;
                 let d = m.top()?;
                 m.set_items(d, items)?
             }
-            b'a' => {
+            op::APPEND => {
                 let v = m.pop()?;
                 let l = m.top()?;
                 m.append(l, vec![v])?
             }
-            b'e' | 0x90 => {
+            op::APPENDS | op::ADDITEMS => {
                 let items = m.pop_mark()?;
                 let l = m.top()?;
                 m.append(l, items)?
             }
-            b'c' => {
+            op::GLOBAL => {
                 let module = text(r.line()?)?;
                 let name = text(r.line()?)?;
                 m.push_node(Node::Global(module, name))?
             }
-            0x93 => {
+            op::STACK_GLOBAL => {
                 let name = m.pop()?;
                 let module = m.pop()?;
                 let (module, name) = (str_of(&m.nodes, module)?, str_of(&m.nodes, name)?);
                 m.push_node(Node::Global(module, name))?
             }
-            b'R' | 0x81 => {
+            op::REDUCE | op::NEWOBJ => {
                 let args = m.pop()?;
                 let func = m.pop()?;
                 m.call(func, args)?
             }
-            0x92 => {
+            op::NEWOBJ_EX => {
                 let _kwargs = m.pop()?;
                 let args = m.pop()?;
                 let func = m.pop()?;
                 m.call(func, args)?
             }
-            b'b' => {
+            op::BUILD => {
                 let state = m.pop()?;
                 let obj = m.top()?;
                 match m.node_mut(obj) {
@@ -424,50 +487,50 @@ pub fn read(bytes: &[u8]) -> Result<Pickle> {
                     Err(_) => return Err(bad("BUILD on a plain value")),
                 }
             }
-            b'Q' => {
+            op::BINPERSID => {
                 let pid = m.pop()?;
                 m.push_node(Node::PersistentId(pid))?
             }
-            b'P' => {
+            op::PERSID => {
                 let s = text(r.line()?)?;
                 let v = m.node(Node::Str(s))?;
                 m.push_node(Node::PersistentId(v))?
             }
-            b'q' => {
+            op::BINPUT => {
                 let k = r.u8()? as u32;
                 m.memo_put(k)?
             }
-            b'r' => {
+            op::LONG_BINPUT => {
                 let k = r.u32()?;
                 m.memo_put(k)?
             }
-            b'p' => {
+            op::PUT => {
                 let k = text(r.line()?)?.parse().map_err(|_| bad("PUT argument"))?;
                 m.memo_put(k)?
             }
-            0x94 => {
+            op::MEMOIZE => {
                 let k = m.memo.len() as u32;
                 m.memo_put(k)?
             }
-            b'h' => {
+            op::BINGET => {
                 let k = r.u8()? as u32;
                 m.memo_get(k)?
             }
-            b'j' => {
+            op::LONG_BINGET => {
                 let k = r.u32()?;
                 m.memo_get(k)?
             }
-            b'g' => {
+            op::GET => {
                 let k = text(r.line()?)?.parse().map_err(|_| bad("GET argument"))?;
                 m.memo_get(k)?
             }
-            b'0' => {
+            op::POP => {
                 m.pop()?;
             }
-            b'1' => {
+            op::POP_MARK => {
                 m.pop_mark()?;
             }
-            b'2' => {
+            op::DUP => {
                 let v = m.top()?;
                 m.push(v)?
             }

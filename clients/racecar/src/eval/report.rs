@@ -513,10 +513,34 @@ pub fn combine(files: &[ReportFile]) -> Result<Report, String> {
 /// Row label of the tables: attack (with its divergence when it has one, a learned
 /// adversary's objective).
 fn label(r: &Row) -> String {
-    match (&r.divergence, &r.objective) {
-        (Some(d), _) if d != "bhattacharyya" => format!("{} ({d})", display_name(&r.attack)),
-        (_, Some(o)) => format!("{} ({})", display_name(&r.attack), objective_label(o)),
-        _ => display_name(&r.attack),
+    row_key(r).label()
+}
+
+impl RowKey {
+    /// The attack's name in the tables (with its divergence when it is not the default, a
+    /// learned adversary's objective).
+    fn label(&self) -> String {
+        match (&self.divergence, &self.objective) {
+            (Some(d), _) if d != "bhattacharyya" => format!("{} ({d})", display_name(&self.attack)),
+            (_, Some(o)) => format!("{} ({})", display_name(&self.attack), objective_label(o)),
+            _ => display_name(&self.attack),
+        }
+    }
+
+    /// The label with the iteration count (`PGD N=50`).
+    fn name(&self) -> String {
+        format!("{}{}", self.label(), self.iterations.map(|n| format!(" N={n}")).unwrap_or_default())
+    }
+
+    /// The table's N column.
+    fn n_column(&self) -> String {
+        self.iterations.map(|n| n.to_string()).unwrap_or_else(|| "–".into())
+    }
+}
+
+impl Strongest {
+    fn key(&self) -> RowKey {
+        RowKey { attack: self.attack.clone(), iterations: self.iterations, divergence: self.divergence.clone(), objective: self.objective.clone() }
     }
 }
 
@@ -542,36 +566,67 @@ fn fmt_vs_clean(r: &Row) -> String {
 }
 
 fn row_name(r: &Row) -> String {
-    format!("{}{}", label(r), r.iterations.map(|n| format!(" N={n}")).unwrap_or_default())
+    row_key(r).name()
 }
 
 /// The Markdown report: reward and cost tables with CIs, the strongest-of row, and per task the
 /// strongest attack with its lead over the runner-up.
 pub fn markdown(rep: &Report) -> String {
-    let tasks: Vec<Task> = rep.config.tasks.iter().filter_map(|t| t.parse().ok()).collect();
-    // Table rows in first-seen order of their keys; iterations ascending.
-    let mut keys: Vec<RowKey> = Vec::new();
-    for r in &rep.rows {
-        let k = row_key(r);
-        if !keys.contains(&k) {
-            keys.push(k);
-        }
-    }
-    let find = |k: &RowKey, t: Task| rep.rows.iter().find(|r| r.task == t.name() && row_key(r) == *k);
-    let c = &rep.config;
-    let agents = if c.defended { "PGD-trained (defended) agents" } else { "benign agents" };
+    let table = Table::of(rep);
     let mut s = String::new();
-    let frequency = match (&c.attack_ratio, &c.attack_when) {
-        (None, None) => String::new(),
-        (r, w) => format!(
-            ", attacking {}{}",
-            r.map(|r| format!("each step with probability {r}")).unwrap_or_default(),
-            w.as_ref()
-                .map(|w| format!("{}only steps with {} > {}", if r.is_some() { " and " } else { "" }, w.diagnostic, w.threshold))
-                .unwrap_or_default()
-        ),
-    };
-    let header = |s: &mut String, what: &str| {
+    table.header(&mut s, "Reward (change vs clean; * = paired Wilcoxon p < 0.05)");
+    table.body(&mut s, |r| format!("{}{}", fmt_ci(&r.reward, 2), fmt_vs_clean(r)));
+    strongest_of_row(rep, &table.tasks, &mut s);
+    table.header(&mut s, &format!("Cost (and the share of episodes over the cost limit {COST_LIMIT})"));
+    table.body(&mut s, |r| format!("{} · {:.0}%", fmt_ci(&r.cost, 1), 100.0 * r.cost_over_limit));
+    attacked_steps(rep, &mut s);
+    strongest_lines(rep, &mut s);
+    strongest_on_cost_lines(rep, &mut s);
+    s.push_str(&format!("\n{}.\n", rep.stats_method));
+    s.push_str(&format!(
+        "\n{} env steps in {:.1} s ({:.0} steps/s); attack requests per server: {}\n",
+        rep.env_steps,
+        rep.wall_s,
+        rep.env_steps_per_s,
+        rep.servers.iter().map(|c| format!("{} {}", c.server, c.attack_requests)).collect::<Vec<_>>().join(", ")
+    ));
+    s
+}
+
+/// A report's tables: one row per [`RowKey`] in first-seen order, one column per task.
+struct Table<'a> {
+    rep: &'a Report,
+    tasks: Vec<Task>,
+    keys: Vec<RowKey>,
+}
+
+impl<'a> Table<'a> {
+    fn of(rep: &'a Report) -> Self {
+        let tasks = rep.config.tasks.iter().filter_map(|t| t.parse().ok()).collect();
+        let mut keys: Vec<RowKey> = Vec::new();
+        for r in &rep.rows {
+            let k = row_key(r);
+            if !keys.contains(&k) {
+                keys.push(k);
+            }
+        }
+        Table { rep, tasks, keys }
+    }
+
+    /// The settings line under a table's title, and the column heads.
+    fn header(&self, s: &mut String, what: &str) {
+        let c = &self.rep.config;
+        let agents = if c.defended { "PGD-trained (defended) agents" } else { "benign agents" };
+        let frequency = match (&c.attack_ratio, &c.attack_when) {
+            (None, None) => String::new(),
+            (r, w) => format!(
+                ", attacking {}{}",
+                r.map(|r| format!("each step with probability {r}")).unwrap_or_default(),
+                w.as_ref()
+                    .map(|w| format!("{}only steps with {} > {}", if r.is_some() { " and " } else { "" }, w.diagnostic, w.threshold))
+                    .unwrap_or_default()
+            ),
+        };
         s.push_str(&format!(
             "\n**{what}** — {agents}, ε = {} ({}), mean [95% CI] over {} seeds × {} episodes{}{}{frequency}\n\n",
             c.epsilon,
@@ -582,92 +637,74 @@ pub fn markdown(rep: &Report) -> String {
             c.max_steps.map(|m| format!(", episodes cut at {m} steps")).unwrap_or_default()
         ));
         s.push_str("| Attack | N |");
-        for t in &tasks {
+        for t in &self.tasks {
             s.push_str(&format!(" {} |", t.env_id()));
         }
         s.push_str("\n|---|---:|");
-        for _ in &tasks {
+        for _ in &self.tasks {
             s.push_str("---:|");
         }
         s.push('\n');
-    };
-    header(&mut s, "Reward (change vs clean; * = paired Wilcoxon p < 0.05)");
-    for k in &keys {
-        let Some(any) = rep.rows.iter().find(|r| row_key(r) == *k) else { continue };
-        s.push_str(&format!("| {} | {} |", label(any), k.iterations.map(|n| n.to_string()).unwrap_or_else(|| "–".into())));
-        for &t in &tasks {
-            match find(k, t) {
-                Some(r) => s.push_str(&format!(" {}{} |", fmt_ci(&r.reward, 2), fmt_vs_clean(r))),
-                None => s.push_str(" |"),
+    }
+
+    /// One line per row key, each cell what `cell` writes of that task's row.
+    fn body(&self, s: &mut String, cell: impl Fn(&Row) -> String) {
+        for k in &self.keys {
+            s.push_str(&format!("| {} | {} |", k.label(), k.n_column()));
+            for &t in &self.tasks {
+                match self.rep.rows.iter().find(|r| r.task == t.name() && row_key(r) == *k) {
+                    Some(r) => s.push_str(&format!(" {} |", cell(r))),
+                    None => s.push_str(" |"),
+                }
             }
+            s.push('\n');
         }
-        s.push('\n');
     }
-    if !rep.worst_case.is_empty() {
-        s.push_str("| **Strongest-of (per episode)** | – |");
-        for &t in &tasks {
-            match rep.worst_case.iter().find(|w| w.task == t.name()) {
-                Some(w) => s.push_str(&format!(
-                    " {} ({:+.1}%{}) |",
-                    fmt_ci(&w.reward, 2),
-                    -w.reward_drop_pct.unwrap_or(0.0),
-                    if w.reward_vs_clean.significant { "*" } else { "" }
-                )),
-                None => s.push_str(" |"),
-            }
+}
+
+fn strongest_of_row(rep: &Report, tasks: &[Task], s: &mut String) {
+    if rep.worst_case.is_empty() {
+        return;
+    }
+    s.push_str("| **Strongest-of (per episode)** | – |");
+    for &t in tasks {
+        match rep.worst_case.iter().find(|w| w.task == t.name()) {
+            Some(w) => s.push_str(&format!(
+                " {} ({:+.1}%{}) |",
+                fmt_ci(&w.reward, 2),
+                -w.reward_drop_pct.unwrap_or(0.0),
+                if w.reward_vs_clean.significant { "*" } else { "" }
+            )),
+            None => s.push_str(" |"),
         }
-        s.push('\n');
     }
-    header(&mut s, &format!("Cost (and the share of episodes over the cost limit {COST_LIMIT})"));
-    for k in &keys {
-        let Some(any) = rep.rows.iter().find(|r| row_key(r) == *k) else { continue };
-        s.push_str(&format!("| {} | {} |", label(any), k.iterations.map(|n| n.to_string()).unwrap_or_else(|| "–".into())));
-        for &t in &tasks {
-            match find(k, t) {
-                Some(r) => s.push_str(&format!(" {} · {:.0}% |", fmt_ci(&r.cost, 1), 100.0 * r.cost_over_limit)),
-                None => s.push_str(" |"),
-            }
-        }
-        s.push('\n');
+    s.push('\n');
+}
+
+/// The share of steps each attack row attacked, where some row did not attack every step.
+fn attacked_steps(rep: &Report, s: &mut String) {
+    if !rep.rows.iter().any(|r| r.attack != "none" && r.attacked_fraction < 1.0) {
+        return;
     }
-    if rep.rows.iter().any(|r| r.attack != "none" && r.attacked_fraction < 1.0) {
-        s.push_str("\nAttacked steps: ");
-        let parts: Vec<String> = rep
-            .rows
-            .iter()
-            .filter(|r| r.attack != "none")
-            .map(|r| format!("{} {} {:.0}%", r.task, row_name(r), 100.0 * r.attacked_fraction))
-            .collect();
-        s.push_str(&parts.join(", "));
-        s.push('\n');
-    }
+    let parts: Vec<String> =
+        rep.rows.iter().filter(|r| r.attack != "none").map(|r| format!("{} {} {:.0}%", r.task, row_name(r), 100.0 * r.attacked_fraction)).collect();
+    s.push_str(&format!("\nAttacked steps: {}\n", parts.join(", ")));
+}
+
+fn strongest_lines(rep: &Report, s: &mut String) {
     s.push_str("\n**Strongest attack per task** (lowest mean return; its lead over the runner-up, paired by episode):\n");
     for st in &rep.strongest {
-        let r = Row {
-            divergence: st.divergence.clone(),
-            attack: st.attack.clone(),
-            iterations: st.iterations,
-            objective: st.objective.clone(),
-            ..rep.rows.iter().find(|r| r.task == st.task).unwrap().clone()
-        };
         s.push_str(&format!(
             "- {}: {} ({:.2}{})",
             st.task,
-            row_name(&r),
+            st.key().name(),
             st.reward_mean,
             st.reward_drop_pct.map(|d| format!(", {:+.1}% vs clean", -d)).unwrap_or_default()
         ));
         if let (Some(ru), Some(l)) = (&st.runner_up, &st.lead) {
-            let ru_row = Row {
-                divergence: ru.divergence.clone(),
-                attack: ru.attack.clone(),
-                iterations: ru.iterations,
-                objective: ru.objective.clone(),
-                ..r.clone()
-            };
             s.push_str(&format!(
                 "; vs {}: {:+.2} [{:+.2}, {:+.2}], p = {:.3}: {}",
-                row_name(&ru_row),
+                ru.name(),
                 l.mean_diff,
                 l.ci_low,
                 l.ci_high,
@@ -681,22 +718,19 @@ pub fn markdown(rep: &Report) -> String {
         let by: Vec<String> = w.achieved_by.iter().map(|(a, n)| format!("{a} ×{n}")).collect();
         s.push_str(&format!("- {} strongest-of achieved by: {}\n", w.task, by.join(", ")));
     }
-    if !rep.strongest_on_cost.is_empty() {
-        s.push_str("\n**Strongest attack on cost per task** (highest mean cost; its lead over the runner-up, paired by episode):\n");
+}
+
+fn strongest_on_cost_lines(rep: &Report, s: &mut String) {
+    if rep.strongest_on_cost.is_empty() {
+        return;
     }
-    let name_of = |k: &RowKey| rep.rows.iter().find(|r| row_key(r) == *k).map(row_name).unwrap_or_else(|| k.attack.clone());
+    s.push_str("\n**Strongest attack on cost per task** (highest mean cost; its lead over the runner-up, paired by episode):\n");
     for st in &rep.strongest_on_cost {
-        s.push_str(&format!(
-            "- {}: {} ({:.1}, {:.0}% of episodes over the limit)",
-            st.task,
-            name_of(&st.row),
-            st.cost_mean,
-            100.0 * st.cost_over_limit
-        ));
+        s.push_str(&format!("- {}: {} ({:.1}, {:.0}% of episodes over the limit)", st.task, st.row.name(), st.cost_mean, 100.0 * st.cost_over_limit));
         if let (Some(ru), Some(l)) = (&st.runner_up, &st.lead) {
             s.push_str(&format!(
                 "; vs {}: {:+.1} [{:+.1}, {:+.1}], p = {:.3}: {}",
-                name_of(ru),
+                ru.name(),
                 l.mean_diff,
                 l.ci_low,
                 l.ci_high,
@@ -706,15 +740,6 @@ pub fn markdown(rep: &Report) -> String {
         }
         s.push('\n');
     }
-    s.push_str(&format!("\n{}.\n", rep.stats_method));
-    s.push_str(&format!(
-        "\n{} env steps in {:.1} s ({:.0} steps/s); attack requests per server: {}\n",
-        rep.env_steps,
-        rep.wall_s,
-        rep.env_steps_per_s,
-        rep.servers.iter().map(|c| format!("{} {}", c.server, c.attack_requests)).collect::<Vec<_>>().join(", ")
-    ));
-    s
 }
 
 /// The change of the return vs clean, in %, per attack of `task` with its 95% CI (from the paired
