@@ -24,6 +24,7 @@ use hyper::server::conn::http1;
 use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::service::TowerToHyperService;
 use std::future::Future;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::io::AsyncWriteExt;
@@ -43,6 +44,24 @@ pub struct ConnLimits {
     pub send_buffer_bytes: usize,
     /// `--eof-cancels`: a read EOF mid-request closes the connection (no half-close).
     pub eof_cancels: bool,
+    /// Counts the connections open now (those holding a slot).
+    pub open: Arc<AtomicUsize>,
+}
+
+/// A connection's place in the open count, given back when the connection ends.
+struct Counted(Arc<AtomicUsize>);
+
+impl Counted {
+    fn new(open: &Arc<AtomicUsize>) -> Self {
+        open.fetch_add(1, Ordering::SeqCst);
+        Counted(open.clone())
+    }
+}
+
+impl Drop for Counted {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 /// A connection's socket, shared with the task that watches it for a reset, with a write
@@ -209,8 +228,9 @@ pub async fn serve(
         let stream = Arc::new(stream);
         let io = Socket { stream: stream.clone(), timeout: limits.write_timeout, stalled_since: None };
         let mut stop = stop_rx.clone();
+        let counted = Counted::new(&limits.open);
         conns.spawn(async move {
-            let _slot = slot;
+            let _slot = (slot, counted);
             let mut builder = http1::Builder::new();
             builder.timer(TokioTimer::new()).header_read_timeout(header_timeout).keep_alive(true).half_close(!eof_cancels);
             let conn = builder.serve_connection(TokioIo::new(io), service);

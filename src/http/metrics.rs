@@ -6,7 +6,7 @@
 //! Names: `rlattack_http_requests_total{route,method,status}`,
 //! `rlattack_http_request_duration_seconds{route,method}`, `rlattack_attack_duration_seconds{attack}`,
 //! `rlattack_queue_depth`, `rlattack_in_flight`, `rlattack_rejected_total{reason}`,
-//! `rlattack_cancelled_total{reason}`, `rlattack_worker_panics_total`, `rlattack_policies_loaded`.
+//! `rlattack_cancelled_total{reason}`, `rlattack_worker_panics_total`, `rlattack_policies_loaded`, `rlattack_open_connections`.
 
 use axum::extract::{MatchedPath, Request};
 use axum::middleware::Next;

@@ -90,6 +90,8 @@ pub struct Inner {
     /// The small-request lane (`--small-lane-workers`), when there is one.
     pub small_lane: Option<SmallLane>,
     pub openapi_json: Arc<String>,
+    /// Connections open now (held against `--max-connections`), for `/metrics`.
+    pub open_connections: Arc<std::sync::atomic::AtomicUsize>,
 }
 
 /// Worker threads of their own for small requests, used when the main workers' admission is
@@ -206,6 +208,7 @@ impl Server {
             small_lane,
             openapi_json,
             config,
+            open_connections: Arc::default(),
         }));
         let _ = metrics::handle();
         let swagger: axum::Router<AppState> =
@@ -249,6 +252,7 @@ impl Server {
             write_timeout: Duration::from_secs_f64(state.config.write_timeout),
             send_buffer_bytes: state.config.send_buffer_bytes,
             eof_cancels: state.config.eof_cancels,
+            open: state.open_connections.clone(),
         };
         let result = conn::serve(listener, router, limits, shutdown).await;
         let pools: Vec<_> = std::iter::once(state.pool.clone()).chain(state.small_lane.as_ref().map(|l| l.pool.clone())).collect();

@@ -249,7 +249,7 @@ mod tests {
     /// Past the limit, submit fails at once with 429 and Retry-After; the permit returns after the job.
     #[test]
     fn admission_limit_answers_429_at_once() {
-        let pool = WorkerPool::new(1, 1);
+        let pool = std::sync::Arc::new(WorkerPool::new(1, 1));
         let rt = rt();
         let (go_tx, go_rx) = std::sync::mpsc::channel::<()>();
         let first = pool
@@ -258,10 +258,12 @@ mod tests {
                 Ok(1u32)
             })
             .unwrap();
-        let t = Instant::now();
-        let second = pool.submit(Duration::from_secs(5), |_c| Ok(2u32));
-        let err = second.err().expect("second job must be refused");
-        assert!(t.elapsed() < Duration::from_millis(50));
+        // The first job holds the only permit until `go` is sent, which happens only after the
+        // second submit has answered: a submit that waited for a permit would never answer.
+        let (answer_tx, answer_rx) = std::sync::mpsc::channel();
+        let p = pool.clone();
+        std::thread::spawn(move || answer_tx.send(p.submit(Duration::from_secs(5), |_c| Ok(2u32)).err()).unwrap());
+        let err = answer_rx.recv_timeout(Duration::from_secs(30)).expect("submit answers without waiting").expect("second job must be refused");
         assert_eq!(err.status, StatusCode::TOO_MANY_REQUESTS);
         assert_eq!(err.retry_after_s, Some(1));
         go_tx.send(()).unwrap();
@@ -274,21 +276,23 @@ mod tests {
     #[test]
     fn dropping_the_future_cancels_the_job() {
         let pool = WorkerPool::new(1, 2);
+        let (started_tx, started_rx) = std::sync::mpsc::channel::<()>();
         let (seen_tx, seen_rx) = std::sync::mpsc::channel::<bool>();
         let fut = pool
             .submit(Duration::from_secs(30), move |cancel| {
+                started_tx.send(()).unwrap();
                 let t = Instant::now();
-                while !cancel() && t.elapsed() < Duration::from_secs(10) {
+                while !cancel() && t.elapsed() < Duration::from_secs(30) {
                     std::thread::sleep(Duration::from_millis(1));
                 }
                 seen_tx.send(cancel()).unwrap();
                 Ok(())
             })
             .unwrap();
-        std::thread::sleep(Duration::from_millis(50));
+        started_rx.recv_timeout(Duration::from_secs(30)).expect("the job starts");
         drop(fut);
-        let seen = seen_rx.recv_timeout(Duration::from_secs(5)).expect("the job must stop");
-        assert!(seen);
+        let seen = seen_rx.recv_timeout(Duration::from_secs(60)).expect("the job must stop");
+        assert!(seen, "the job stopped because it was cancelled, not at its own time limit");
         pool.join();
     }
 
@@ -309,9 +313,8 @@ mod tests {
                 Ok(())
             })
             .unwrap();
-        let t = Instant::now();
+        // The job returns an error only when its cancel check turns true (else Ok after 10 s).
         let err = rt.block_on(fut).unwrap_err();
-        assert!(t.elapsed() < Duration::from_secs(2));
         assert_eq!(err.status, StatusCode::SERVICE_UNAVAILABLE);
         assert_eq!(err.body.error_type, "deadline_exceeded");
         pool.join();

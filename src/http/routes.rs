@@ -737,6 +737,7 @@ pub async fn get_metrics(State(st): State<AppState>) -> Response {
         ("rlattack_queue_depth", "engine requests admitted and waiting for a worker", st.pool.stats.queued.load(Ordering::SeqCst)),
         ("rlattack_in_flight", "engine requests running on a worker", st.pool.stats.running.load(Ordering::SeqCst)),
         ("rlattack_policies_loaded", "policies in the registry", st.registry.len()),
+        ("rlattack_open_connections", "connections open now (held against --max-connections)", st.open_connections.load(Ordering::SeqCst)),
         ("rlattack_response_memory_bytes", "bytes of answers built and not yet handed to the connection", st.answers.in_use() as usize),
         ("rlattack_body_memory_bytes", "bytes of request bodies being received or waiting to be parsed", st.bodies.in_use() as usize),
         (

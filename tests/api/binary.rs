@@ -128,7 +128,9 @@ fn binary_and_json_give_the_same_answer() {
                 let names: Vec<&str> = timing.iter().map(|(n, _)| n.as_str()).collect();
                 assert_eq!(names, ["queue", "parse", "engine", "attack", "diagnostics", "encode"]);
                 let get = |n: &str| timing.iter().find(|(m, _)| m == n).unwrap().1;
-                assert!(timing.iter().all(|(_, d)| *d >= 0.0) && get("engine") >= get("attack"), "{timing:?}");
+                // The engine's time holds the attack's and the diagnostics' (each rounded to 1 µs).
+                assert!(timing.iter().all(|(_, d)| d.is_finite()), "{timing:?}");
+                assert!(get("engine") + 0.002 >= get("attack") + get("diagnostics"), "{timing:?}");
                 assert_eq!(without_timings(reassemble(&a.bytes)), want, "{policy} {attack} {dtype:?}");
                 // A binary request with a JSON answer, and the reverse.
                 let a = post_raw(&s, "/v1/attack", Some(MEDIA_TYPE), &body, &[]);

@@ -14,18 +14,17 @@ use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Sends `head` (and `body`) raw and reads what comes back within `wait`.
-fn exchange(addr: std::net::SocketAddr, head: &str, body: &[u8], wait: Duration) -> (String, Duration) {
+fn exchange(addr: std::net::SocketAddr, head: &str, body: &[u8], wait: Duration) -> String {
     let mut s = TcpStream::connect(addr).unwrap();
     s.set_read_timeout(Some(wait)).unwrap();
-    let t = Instant::now();
     s.write_all(head.as_bytes()).unwrap();
     let _ = s.write_all(body);
     let mut buf = Vec::new();
     let _ = s.read_to_end(&mut buf);
-    (String::from_utf8_lossy(&buf).into_owned(), t.elapsed())
+    String::from_utf8_lossy(&buf).into_owned()
 }
 
 fn fixture(name: &str) -> Vec<u8> {
@@ -39,7 +38,7 @@ fn fixture(name: &str) -> Vec<u8> {
 /// route is answered at once, without `100 Continue` (the client never sends the body).
 #[test]
 fn expect_100_continue_is_answered_before_the_body_when_it_would_be_refused() {
-    let s = TestServer::start(&[("small", &small_policy(1))], &["--api-key", "k"]);
+    let s = TestServer::start(&[("small", &small_policy(1))], &["--api-key", "k", "--body-read-timeout", "600"]);
     for (head, status) in [
         (
             "POST /v1/attack HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\nContent-Length: 100000000000\r\nExpect: 100-continue\r\n\r\n",
@@ -48,11 +47,12 @@ fn expect_100_continue_is_answered_before_the_body_when_it_would_be_refused() {
         ("PUT /v1/policies/x HTTP/1.1\r\nHost: t\r\nContent-Length: 1000\r\nExpect: 100-continue\r\n\r\n", "401"),
         ("POST /v1/nothing-here HTTP/1.1\r\nHost: t\r\nContent-Length: 1000\r\nExpect: 100-continue\r\n\r\n", "404"),
     ] {
-        let (answer, took) = exchange(s.addr, head, b"", Duration::from_secs(10));
+        // The exchange waits up to 60 s, the server's body timeout is 600 s: an answer at all
+        // means it did not wait for the body.
+        let answer = exchange(s.addr, head, b"", Duration::from_secs(60));
         assert!(answer.starts_with(&format!("HTTP/1.1 {status}")), "{head:?} → {answer:?}");
         assert!(!answer.contains("100 Continue"), "no go-ahead for a refused body: {answer:?}");
         assert!(answer.contains("\"error_type\""), "the JSON error body: {answer:?}");
-        assert!(took < Duration::from_secs(3), "answered at once, not after a drain ({took:?})");
     }
     // A body within the limits gets its 100 Continue and its answer.
     let body = json!({"policy": "small", "observations": rows(1, 7, 1), "attack": "fgsm"}).to_string();
@@ -194,7 +194,7 @@ fn query_path_and_pre_handler_errors_are_the_one_body() {
     let e = put(&s, "/v1/policies/q?activation=%zz", &bytes, &[]).error(422, "invalid_input");
     assert_eq!(e["field"], "activation");
     // Invalid percent-encoding in a path segment: axum's rejection, as the JSON body.
-    let (answer, _) = exchange(s.addr, "GET /v1/policies/%FF%FE HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n", b"", Duration::from_secs(5));
+    let answer = exchange(s.addr, "GET /v1/policies/%FF%FE HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n", b"", Duration::from_secs(5));
     assert!(answer.starts_with("HTTP/1.1 400"), "{answer:?}");
     assert!(answer.to_ascii_lowercase().contains("content-type: application/json"), "{answer:?}");
     let body: Value = serde_json::from_str(answer.split("\r\n\r\n").nth(1).unwrap()).unwrap();

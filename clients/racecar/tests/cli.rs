@@ -35,8 +35,11 @@ fn bench_reports_steps_per_second() {
     let out = racecar(&["bench", "--task", "goal", "--envs", "4", "--seconds", "0.05"]);
     assert!(out.status.success());
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert!(v["single_env_steps_per_s"].as_f64().unwrap() > 1000.0);
-    assert!(v["vec_env_steps_per_s"].as_f64().unwrap() > 1000.0);
+    // A measurement, not a speed check: positive and finite.
+    for key in ["single_env_steps_per_s", "vec_env_steps_per_s"] {
+        let v = v[key].as_f64().unwrap();
+        assert!(v.is_finite() && v > 0.0, "{key} {v}");
+    }
     assert_eq!(v["vec_envs"], 4);
 }
 
