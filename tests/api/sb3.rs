@@ -240,11 +240,11 @@ fn with_data(zip: &[u8], edit: impl Fn(&mut Value)) -> Vec<u8> {
     crate::loaders::zip_stored(&refs)
 }
 
-/// Review findings: a huge action `_shape` is refused before anything is expanded, a Box with one
+/// A huge action `_shape` is refused before anything is expanded, a Box with one
 /// infinite bound still clips the other dimension (as SB3 does), statistics of the wrong dimension
 /// and a dtype of size 0 are 422s, and protocol 2 pickles (bytes as `_codecs.encode`) are read.
 #[test]
-fn sb3_edge_cases_from_review() {
+fn sb3_edge_cases_are_read_or_refused_by_name() {
     let zip = fixture("ppo_tanh.zip");
     let huge = with_data(&zip, |v| v["action_space"]["_shape"] = json!([100_000_000_000u64]));
     let err = load_policy_bytes(&huge).unwrap_err().to_string();

@@ -636,7 +636,7 @@ fn ablation_writes_svg_and_points() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Statistics (issue: evaluation that can rank attacks)
+// Statistics: intervals and paired tests that can rank attacks
 
 /// The CI and test code against independent computations: scipy 1.17.1's `wilcoxon`
 /// (`zero_method="wilcox"`, `correction=True`; exact for the small tie-free cases, `method="approx"`
