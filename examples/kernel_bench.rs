@@ -3,23 +3,11 @@
 use rlattack::engine::FusedMlp;
 use rlattack::engine::{
     init,
-    model::{Activation, DifferentiablePolicy, DistBatch},
+    model::{DifferentiablePolicy, DistBatch},
 };
 use std::time::Instant;
 fn main() {
-    let spec = init::InitSpec {
-        obs_dim: 60,
-        hidden: vec![64, 64],
-        act_dim: 2,
-        activation: Activation::Tanh,
-        categorical: false,
-        log_std: -0.5,
-        state_dependent_std: false,
-        squash: false,
-        action_bounds: None,
-        normalizer: None,
-        seed: 0,
-    };
+    let spec = init::InitSpec::mlp(60, &[64, 64], 2);
     let m = init::init_policy(&spec);
     let f = FusedMlp::new(m).unwrap();
     for rows in [1usize, 64, 1024] {

@@ -21,6 +21,27 @@ pub struct InitSpec {
     pub seed: u64,
 }
 
+impl InitSpec {
+    /// A tanh MLP with a Gaussian head and a state-independent log-std of −0.5 (OmniSafe's
+    /// actor), no squash, bounds or normalizer, seed 0: the usual starting point, changed by
+    /// struct update (`InitSpec { seed: 3, ..InitSpec::mlp(60, &[64, 64], 2) }`).
+    pub fn mlp(obs_dim: usize, hidden: &[usize], act_dim: usize) -> Self {
+        InitSpec {
+            obs_dim,
+            hidden: hidden.to_vec(),
+            act_dim,
+            activation: Activation::Tanh,
+            categorical: false,
+            log_std: -0.5,
+            state_dependent_std: false,
+            squash: false,
+            action_bounds: None,
+            normalizer: None,
+            seed: 0,
+        }
+    }
+}
+
 /// `U(−1/√in, 1/√in)` weights and biases, like `torch.nn.Linear`'s default.
 pub fn dense(rng: &mut Rng, in_dim: usize, out_dim: usize) -> Dense {
     let bound = 1.0 / (in_dim as f64).sqrt();

@@ -4,19 +4,7 @@ use rlattack::engine::init::{init_policy, InitSpec};
 use rlattack::engine::model::{Activation, PolicyModel};
 
 pub fn spec(obs: usize, hidden: &[usize], act: usize) -> InitSpec {
-    InitSpec {
-        obs_dim: obs,
-        hidden: hidden.to_vec(),
-        act_dim: act,
-        activation: Activation::Tanh,
-        categorical: false,
-        log_std: -0.5,
-        state_dependent_std: false,
-        squash: false,
-        action_bounds: None,
-        normalizer: None,
-        seed: 1,
-    }
+    InitSpec { seed: 1, ..InitSpec::mlp(obs, hidden, act) }
 }
 
 /// The paper's shape: 60→64→64→2 tanh, state-independent log-std −0.5.

@@ -1,15 +1,9 @@
-//! Small seeded PRNG (SplitMix64 seeding a xoshiro256++ stream). No global state:
+//! Small seeded PRNG (SplitMix64 seeding a xoshiro256++ stream; the engine's attacks draw from
+//! xoshiro256**, whose bytes are fixed separately). No global state:
 //! every environment and controller owns its generator, so runs are reproducible.
 
-/// One SplitMix64 step; also used as a hash to derive independent seeds.
-#[inline]
-pub fn splitmix64(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+/// The engine's SplitMix64 step: it seeds both generators and derives independent seeds.
+pub use rlattack::engine::splitmix64;
 
 /// Mix several words into one seed (order matters), e.g. (base seed, env index, episode).
 pub fn mix_seed(parts: &[u64]) -> u64 {

@@ -7,7 +7,6 @@ use racecar::rollout::rollout_policy;
 use racecar::Task;
 use rlattack::engine::init::{init_policy, InitSpec};
 use rlattack::engine::loader::to_safetensors;
-use rlattack::engine::model::Activation;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -36,18 +35,10 @@ fn policy_dir(tasks: &[Task]) -> PathBuf {
     let d = tmp_dir("policies");
     for (i, t) in tasks.iter().enumerate() {
         let m = init_policy(&InitSpec {
-            obs_dim: t.obs_dim(),
-            hidden: vec![64, 64],
-            act_dim: 2,
-            activation: Activation::Tanh,
-            categorical: false,
-            log_std: -0.5,
-            state_dependent_std: false,
-            squash: false,
-            action_bounds: None,
             // A unit normalizer: the evaluator's default normalized budget is then raw units.
             normalizer: Some((vec![1.0; t.obs_dim()], None)),
             seed: 11 + i as u64,
+            ..InitSpec::mlp(t.obs_dim(), &[64, 64], 2)
         });
         std::fs::write(d.join(format!("{}.safetensors", t.name())), to_safetensors(&m, &BTreeMap::new()).unwrap()).unwrap();
     }
@@ -1114,19 +1105,7 @@ fn three_shards_merge_into_the_single_run() {
 
 /// An untrained Circle adversary network: one tanh hidden layer of `hidden`, `out` outputs.
 fn adversary_net(out: usize, hidden: usize, seed: u64) -> rlattack::engine::model::PolicyModel {
-    init_policy(&InitSpec {
-        obs_dim: Task::Circle.obs_dim(),
-        hidden: vec![hidden],
-        act_dim: out,
-        activation: Activation::Tanh,
-        categorical: false,
-        log_std: -0.5,
-        state_dependent_std: false,
-        squash: false,
-        action_bounds: None,
-        normalizer: None,
-        seed,
-    })
+    init_policy(&InitSpec { seed, ..InitSpec::mlp(Task::Circle.obs_dim(), &[hidden], out) })
 }
 
 /// Writes, beside `dir`'s policy `victim`, an SA-RL adversary trained (in its metadata) against
