@@ -399,3 +399,16 @@ fn bench_reports_each_batch() {
     assert!(!stderr.contains("panicked"));
     assert_eq!(error_line(&stderr)["field"], json!("attack"));
 }
+
+/// Every `rlattack` command line the manuals show parses: its subcommand and flags exist and its
+/// values are accepted (run with `--help` appended, which stops before any work).
+#[test]
+fn the_manuals_rlattack_commands_parse() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let found = crate::doc_commands::commands(root, "rlattack");
+    assert!(found.len() >= 5, "the manuals show rlattack commands: {found:?}");
+    for c in found {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_rlattack")).args(&c.args).arg("--help").output().unwrap();
+        assert!(out.status.success(), "{}:{}: rlattack {}\n{}", c.file, c.line, c.args.join(" "), String::from_utf8_lossy(&out.stderr));
+    }
+}

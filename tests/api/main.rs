@@ -6,6 +6,7 @@ mod binary;
 mod cli;
 mod common;
 mod divergences;
+mod doc_commands;
 mod extremes;
 mod fuzz;
 mod gradients;
