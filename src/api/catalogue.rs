@@ -318,3 +318,24 @@ pub fn request_options() -> Vec<ParamSpec> {
         ),
     ]
 }
+
+/// The activations an upload's `?activation=` may name (as `engine::loader::parse_activation`
+/// reads them): the schema of that query parameter.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum ActivationName {
+    Tanh,
+    Relu,
+}
+
+impl ActivationName {
+    pub const ALL: [ActivationName; 2] = [ActivationName::Tanh, ActivationName::Relu];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ActivationName::Tanh => "tanh",
+            ActivationName::Relu => "relu",
+        }
+    }
+}

@@ -49,7 +49,7 @@ Every error answers `{\"error\", \"error_type\", \"field\"?}`. Limits are listed
         (name = "adversaries", description = "The learned adversaries (SA-RL, PA-AD) the service holds"),
         (name = "service", description = "Health, readiness, info, metrics, this document"),
     ),
-    components(schemas(error::ErrorBody)),
+    components(schemas(error::ErrorBody, crate::api::catalogue::ActivationName)),
     modifiers(&SecurityAddon),
 )]
 struct ApiDoc;

@@ -328,7 +328,7 @@ pub async fn list_policies(State(st): State<AppState>) -> Json<PolicyList> {
 
 /// One policy: dimensions, distribution, normalizer, source format, sha256, file size.
 #[utoipa::path(get, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "get_policy",
-    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`")),
+    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
     responses(
         (status = 200, description = "The policy", body = PolicyInfo),
         (status = 404, description = "No policy with that id (`policy_not_found`)", body = ErrorBody),
@@ -349,8 +349,8 @@ pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> A
 /// every declared shape is checked against the limits (`GET /info`) and the bytes in the file
 /// before anything is allocated. Needs the API key when the server has one.
 #[utoipa::path(put, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "put_policy",
-    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`"),
-           ("activation" = Option<String>, Query, description = "`tanh` or `relu`: overrides the activation the file records or the format's default")),
+    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128),
+           ("activation" = Option<crate::api::catalogue::ActivationName>, Query, description = "Overrides the activation the file records or the format's default")),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The policy file's bytes"),
     responses(
         (status = 200, description = "Replaced", body = PolicyInfo),
@@ -488,7 +488,7 @@ fn percent_decode(field: &str, s: &str) -> crate::Result<String> {
 /// `clip_obs`, `epsilon`, `norm_obs` are read). Budgets in `normalized` space then use these
 /// statistics. Refused when the policy already has a normalizer or the dimensions differ.
 #[utoipa::path(put, path = "/v1/policies/{id}/normalizer", tag = TAG_POLICIES, operation_id = "put_normalizer",
-    params(("id" = String, Path, description = "Policy id")),
+    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The vecnormalize.pkl file's bytes"),
     responses(
         (status = 200, description = "The policy with its normalizer", body = PolicyInfo),
@@ -542,7 +542,7 @@ fn swap_in_normalizer(st: &AppState, id: &str, stats: &[u8]) -> ApiResult<Policy
 
 /// Remove a policy. Requests already running on it finish. Needs the API key when the server has one.
 #[utoipa::path(delete, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "delete_policy",
-    params(("id" = String, Path, description = "Policy id")),
+    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
     responses(
         (status = 204, description = "Removed"),
         (status = 401, description = "The API key is missing or wrong", body = ErrorBody),
@@ -567,7 +567,7 @@ pub async fn list_adversaries(State(st): State<AppState>) -> Json<PolicyList> {
 
 /// One adversary: its network (as a policy's) and its spec (kind, objective, ε, budget space, victim).
 #[utoipa::path(get, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "get_adversary",
-    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`")),
+    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
     responses(
         (status = 200, description = "The adversary", body = PolicyInfo),
         (status = 404, description = "No adversary with that id (`policy_not_found`)", body = ErrorBody),
@@ -584,8 +584,8 @@ pub async fn get_adversary(State(st): State<AppState>, Path(id): Path<String>) -
 /// zip) takes it as query parameters of the same names. Loaded by the same bounded loaders and
 /// limits as a policy; validated before it is swapped in. Needs the API key when the server has one.
 #[utoipa::path(put, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "put_adversary",
-    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`"),
-           ("activation" = Option<String>, Query, description = "`tanh` or `relu`: overrides the activation the file records or the format's default"),
+    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128),
+           ("activation" = Option<crate::api::catalogue::ActivationName>, Query, description = "Overrides the activation the file records or the format's default"),
            ("adversary" = Option<String>, Query, description = "For a file without the adversary metadata (an SB3 zip): `sa-rl` or `pa-ad`"),
            ("objective" = Option<String>, Query, description = "With `adversary`: `reward` or `cost`"),
            ("epsilon" = Option<f64>, Query, description = "With `adversary`: the ε it was trained for"),
@@ -630,7 +630,7 @@ pub async fn put_adversary(
 
 /// Remove an adversary. Needs the API key when the server has one.
 #[utoipa::path(delete, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "delete_adversary",
-    params(("id" = String, Path, description = "Adversary id")),
+    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
     responses(
         (status = 204, description = "Removed"),
         (status = 401, description = "The API key is missing or wrong", body = ErrorBody),

@@ -450,3 +450,16 @@ mod generated {
         }
     }
 }
+
+/// The `?activation=` values the spec publishes are exactly those the loader reads.
+#[test]
+fn the_published_activations_are_the_ones_read() {
+    use rlattack::api::catalogue::ActivationName;
+    use rlattack::engine::loader::parse_activation;
+    for a in ActivationName::ALL {
+        assert!(parse_activation("activation", a.name()).is_ok(), "{}", a.name());
+    }
+    let e = parse_activation("activation", "sigmoid").unwrap_err().to_string();
+    let names: Vec<&str> = ActivationName::ALL.iter().map(|a| a.name()).collect();
+    assert!(e.contains(&names.join(", ")), "the loader's list is the published one: {e}");
+}

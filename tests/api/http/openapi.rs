@@ -216,3 +216,29 @@ fn the_kubernetes_deployment_runs_flags_the_server_accepts() {
     let n: usize = job.lines().find_map(|l| l.trim().strip_prefix("completions:")).unwrap().trim().parse().unwrap();
     assert!(job.contains(&format!("--shard \"$SHARD/{n}\"")), "the command's N must equal completions ({n})");
 }
+
+/// Every `$ref` in the document names a schema it holds (a type used only in a parameter must be
+/// registered by hand, or a generated client finds nothing there).
+#[test]
+fn every_reference_resolves() {
+    let spec: Value = serde_json::from_str(&rlattack::http::openapi_json()).unwrap();
+    fn refs(v: &Value, out: &mut Vec<String>) {
+        match v {
+            Value::Object(m) => {
+                if let Some(Value::String(r)) = m.get("$ref") {
+                    out.push(r.clone());
+                }
+                m.values().for_each(|x| refs(x, out));
+            }
+            Value::Array(a) => a.iter().for_each(|x| refs(x, out)),
+            _ => {}
+        }
+    }
+    let mut found = Vec::new();
+    refs(&spec, &mut found);
+    assert!(found.len() > 50, "{} references", found.len());
+    for r in found {
+        let name = r.strip_prefix("#/components/schemas/").unwrap_or_else(|| panic!("{r}: not a schema reference"));
+        assert!(spec["components"]["schemas"][name].is_object(), "{r} names no schema");
+    }
+}
