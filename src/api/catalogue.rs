@@ -111,7 +111,7 @@ pub const JS_SAMPLES: Range = Range::closed("js_samples", 0.0, MAX_JS_SAMPLES as
 pub const NORM: Choice = Choice { name: "norm", default: "linf", choices: &["linf", "l2"] };
 pub const BUDGET_SPACE: Choice = Choice { name: "budget_space", default: "raw", choices: crate::engine::attack::BUDGET_SPACES };
 pub const DIVERGENCE: Choice = Choice { name: "divergence", default: "bhattacharyya", choices: &Divergence::NAMES };
-pub const BACKEND: Choice = Choice { name: "backend", default: "fused", choices: &["fused", "candle"] };
+pub const BACKEND: Choice = Choice { name: "backend", default: "fused", choices: &crate::engine::Backend::NAMES };
 
 /// The parameters an attack takes beyond the common ones (each also in its catalogue entry).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

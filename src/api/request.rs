@@ -284,6 +284,12 @@ fn check_range(spec: &Range, v: f64) -> Result<()> {
     Ok(())
 }
 
+/// A choice read into its type once (`parse` knows every name of `spec.choices`).
+fn choice_of<T>(spec: &Choice, given: &Option<String>, parse: fn(&str) -> Option<T>) -> Result<T> {
+    let name = choice(spec, given)?;
+    parse(&name).ok_or_else(|| Error::internal(format!("`{}`: the catalogue's {name:?} has no meaning here", spec.name)))
+}
+
 fn choice(spec: &Choice, given: &Option<String>) -> Result<String> {
     match given {
         None => Ok(spec.default.to_string()),
@@ -350,7 +356,7 @@ struct Parameters {
     eot_samples: Option<u64>,
     diversity_prob: Option<f64>,
     resize_rate: Option<f64>,
-    divergence: Option<String>,
+    divergence: Option<Divergence>,
 }
 
 /// A parameter the attack takes gets its default when not given; one it does not take stays None.
@@ -425,7 +431,7 @@ impl AttackRequest {
         check_reach(&budget, &params, &observations, model.obs_dim())?;
         let js_samples = self.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
         check_range(&catalogue::JS_SAMPLES, js_samples as f64)?;
-        let backend_name = choice(&catalogue::BACKEND, &self.backend)?;
+        let backend = choice_of(&catalogue::BACKEND, &self.backend, Backend::parse)?;
         check_work(rows, &params, limits)?;
         check_js_work(model, rows, js_samples, limits)?;
 
@@ -441,7 +447,7 @@ impl AttackRequest {
             eot_samples: params.eot_samples.unwrap_or(1) as usize,
             diversity_prob: params.diversity_prob.unwrap_or(0.0) as f32,
             resize_rate: params.resize_rate.unwrap_or(1.0) as f32,
-            divergence: params.divergence.as_deref().and_then(Divergence::parse).unwrap_or(Divergence::Bhattacharyya),
+            divergence: params.divergence.unwrap_or(Divergence::Bhattacharyya),
             scale: budget.scale,
             obs_low: bounds.low,
             obs_high: bounds.high,
@@ -463,9 +469,9 @@ impl AttackRequest {
             eot_samples: params.eot_samples,
             diversity_prob: params.diversity_prob,
             resize_rate: params.resize_rate,
-            divergence: params.divergence,
+            divergence: params.divergence.map(|d| d.name().to_string()),
             js_samples,
-            backend: backend_name.clone(),
+            backend: backend.name().to_string(),
             adversary: None,
         };
         Ok(ResolvedRequest {
@@ -474,7 +480,7 @@ impl AttackRequest {
             observations,
             rows,
             js_samples: js_samples as usize,
-            backend: if backend_name == "candle" { Backend::Candle } else { Backend::Fused },
+            backend,
             include_actions: self.include_actions.unwrap_or(false),
         })
     }
@@ -575,8 +581,8 @@ impl AttackRequest {
         let eot_samples = integer(takes.eot_samples, &catalogue::EOT_SAMPLES, self.eot_samples, catalogue::DEFAULT_EOT_SAMPLES, None)?;
         let diversity_prob = number(takes.diversity, &catalogue::DIVERSITY_PROB, self.diversity_prob, catalogue::DEFAULT_DIVERSITY_PROB)?;
         let resize_rate = number(takes.diversity, &catalogue::RESIZE_RATE, self.resize_rate, catalogue::DEFAULT_RESIZE_RATE)?;
-        let divergence = if takes.divergence { Some(choice(&catalogue::DIVERGENCE, &self.divergence)?) } else { None };
-        if divergence.as_deref() == Some("wasserstein") && model.kind() == DistKind::Categorical {
+        let divergence = if takes.divergence { Some(choice_of(&catalogue::DIVERGENCE, &self.divergence, Divergence::parse)?) } else { None };
+        if divergence == Some(Divergence::Wasserstein) && model.kind() == DistKind::Categorical {
             return Err(Error::invalid("divergence", "wasserstein needs a metric on actions; for a categorical policy use bhattacharyya, kl or js"));
         }
         Ok(Parameters { alpha, iterations, init_scale, decay, eot_samples, diversity_prob, resize_rate, divergence })

@@ -38,6 +38,22 @@ pub enum Backend {
     Candle,
 }
 
+impl Backend {
+    pub const NAMES: [&'static str; 2] = ["fused", "candle"];
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "fused" => Some(Backend::Fused),
+            "candle" => Some(Backend::Candle),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        Backend::NAMES[self as usize]
+    }
+}
+
 /// A policy ready to attack, with both implementations built.
 pub struct LoadedPolicy {
     model: PolicyModel,
