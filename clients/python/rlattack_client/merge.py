@@ -68,12 +68,16 @@ def merge(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
             **{k: v for k, v in rep.items() if k not in ("rows", "config")}}
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m rlattack_client.merge", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("parts", nargs="+", help="the --json files of python -m rlattack_client.eval --shard I/N")
     ap.add_argument("--json", metavar="FILE", help="write the merged run (rows, per-episode values, report) to FILE")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = parser().parse_args(argv)
     t0 = time.monotonic()
     try:
         parts = []

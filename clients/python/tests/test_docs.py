@@ -1,6 +1,6 @@
-"""The manuals' `python -m rlattack_client.eval` command lines parse with the evaluator's own
-argument parser (every option exists, every value converts), so the docs cannot drift from
-`--help`. The Rust crates check their binaries' command lines the same way."""
+"""The manuals' `python -m rlattack_client.eval` and `python -m rlattack_client.merge` command
+lines parse with the commands' own argument parsers (every option exists, every value converts),
+so the docs cannot drift from `--help`. The Rust crates check their binaries' command lines the same way."""
 
 import os
 import re
@@ -8,6 +8,7 @@ import shlex
 import unittest
 
 from rlattack_client import eval as evaluator
+from rlattack_client import merge
 
 ROOT = os.path.join(os.path.dirname(__file__), "..", "..", "..")
 MANUALS = ["README.md", "docs/api.md", "docs/attacks.md", "docs/results.md", "docs/operations.md",
@@ -35,14 +36,14 @@ def shell_lines(text):
     return out
 
 
-def evaluator_commands():
-    """Each `python -m rlattack_client.eval ARGS` in the manuals: (file, line, ARGS)."""
+def evaluator_commands(module="rlattack_client.eval"):
+    """Each `python -m MODULE ARGS` in the manuals: (file, line, ARGS)."""
     found = []
     for name in MANUALS:
         with open(os.path.join(ROOT, name), encoding="utf-8") as f:
             text = f.read()
         for line, logical in shell_lines(text):
-            if "rlattack_client.eval" not in logical:
+            if module not in logical:
                 continue
             lexer = shlex.shlex(logical, posix=True, punctuation_chars="&|;<>")
             lexer.whitespace_split = True
@@ -51,7 +52,7 @@ def evaluator_commands():
             for w in words + [";"]:
                 if w in OPERATORS:
                     if segment:
-                        m = [i for i in range(len(segment) - 1) if segment[i] == "-m" and segment[i + 1] == "rlattack_client.eval"]
+                        m = [i for i in range(len(segment) - 1) if segment[i] == "-m" and segment[i + 1] == module]
                         if m and re.search(r"python[0-9.]*$", segment[m[0] - 1] if m[0] else ""):
                             found.append((name, line, segment[m[0] + 2:]))
                     segment, redirected = [], False
@@ -72,6 +73,16 @@ class ManualCommands(unittest.TestCase):
                     evaluator.parser().parse_args(args)
                 except SystemExit as e:
                     self.fail(f"{name}:{line}: python -m rlattack_client.eval {' '.join(args)} (exit {e.code})")
+
+    def test_the_manuals_merge_commands_parse(self):
+        found = evaluator_commands("rlattack_client.merge")
+        self.assertGreaterEqual(len(found), 1, found)
+        for name, line, args in found:
+            with self.subTest(f"{name}:{line}"):
+                try:
+                    merge.parser().parse_args(args)
+                except SystemExit as e:
+                    self.fail(f"{name}:{line}: python -m rlattack_client.merge {' '.join(args)} (exit {e.code})")
 
     def test_a_wrong_option_is_caught(self):
         with self.assertRaises(SystemExit):
