@@ -228,7 +228,7 @@ fn bench(
         let obs: Vec<Vec<f64>> = (0..b).map(|_| (0..d).map(|i| mean[i] as f64 + scale[i] as f64 * rng.normal()).collect()).collect();
         let kind = attack::AttackKind::parse(attack_name).ok_or_else(|| Error::unknown("attack", attack_name, &attack::AttackKind::NAMES))?;
         let req = request::AttackRequest {
-            observations: obs,
+            observations: rlattack::api::matrix::Batch::from_rows(&obs).expect("rows of one length"),
             attack: attack_name.to_string(),
             iterations: kind.iterative().then_some(iterations),
             ..Default::default()

@@ -19,7 +19,8 @@
 //! parameters, timings) without those arrays.
 
 use super::diagnostics::{ActionInfo, ObservationDiagnostics};
-use super::request::{parse_json, shorten, AttackRequest, AttackResponse, MAX_ECHO_CHARS};
+use super::matrix::{Batch, Matrix};
+use super::request::{from_json_value, parse_json, shorten, AttackRequest, AttackResponse, MAX_ECHO_CHARS};
 use crate::engine::le_bytes::{le_f32, le_f64};
 use crate::error::{Error, Result};
 use safetensors::tensor::TensorView;
@@ -61,9 +62,10 @@ pub fn decode_attack_request(bytes: &[u8]) -> Result<AttackRequest> {
         return Err(bad(OBSERVATIONS, format!("obs_dim must be ≥ 1, got shape [{rows}, 0]")));
     }
     let data = obs.data();
-    let values: Vec<f64> = match obs.dtype() {
-        Dtype::F32 => le_f32(data).map(f64::from).collect(),
-        Dtype::F64 => le_f64(data).collect(),
+    let shape_error = || bad(OBSERVATIONS, format!("shape [{rows}, {dim}] does not match its data"));
+    let observations = match obs.dtype() {
+        Dtype::F32 => Batch::F32(Matrix::new(rows, dim, le_f32(data).collect()).ok_or_else(shape_error)?),
+        Dtype::F64 => Batch::F64(Matrix::new(rows, dim, le_f64(data).collect()).ok_or_else(shape_error)?),
         other => return Err(bad(OBSERVATIONS, format!("dtype {other:?}; use F32 or F64"))),
     };
     let params = meta.metadata().as_ref().and_then(|m| m.get(REQUEST_KEY)).map(String::as_str).unwrap_or("{}");
@@ -71,10 +73,11 @@ pub fn decode_attack_request(bytes: &[u8]) -> Result<AttackRequest> {
     if object.contains_key(OBSERVATIONS) {
         return Err(bad("request.observations", "the observations go in the tensor `observations`, not in the metadata"));
     }
+    // The parameters are read from the parsed object as they are; `observations` is required
+    // of a JSON body, so an empty one stands in until the tensor takes its place.
     object.insert(OBSERVATIONS.into(), serde_json::Value::Array(vec![]));
-    let text = serde_json::to_vec(&object).map_err(|e| Error::internal(e.to_string()))?;
-    let mut req: AttackRequest = parse_json(&text).map_err(|e| prefixed(e, REQUEST_KEY))?;
-    req.observations = values.chunks_exact(dim).map(<[f64]>::to_vec).collect();
+    let mut req: AttackRequest = from_json_value(serde_json::Value::Object(object)).map_err(|e| prefixed(e, REQUEST_KEY))?;
+    req.observations = observations;
     Ok(req)
 }
 
@@ -152,13 +155,12 @@ fn diagnostics_tensors(per: &[ObservationDiagnostics], out: &mut Vec<(String, Ow
 
 /// Encodes an attack's answer (see the module docs).
 pub fn encode_attack_response(mut resp: AttackResponse) -> Result<Vec<u8>> {
-    let rows = resp.adversarial_observations.len();
+    let (rows, dim) = (resp.adversarial_observations.rows(), resp.adversarial_observations.width());
     let mut tensors: Vec<(String, Owned)> = Vec::new();
-    let dim = resp.adversarial_observations.first().map_or(0, Vec::len);
     let adv = Owned {
         dtype: Dtype::F32,
         shape: vec![rows, dim],
-        bytes: std::mem::take(&mut resp.adversarial_observations).into_iter().flatten().flat_map(f32::to_le_bytes).collect(),
+        bytes: std::mem::take(&mut resp.adversarial_observations).values().iter().flat_map(|v| v.to_le_bytes()).collect(),
     };
     tensors.push(("adversarial_observations".into(), adv));
     diagnostics_tensors(&resp.diagnostics.per_observation, &mut tensors)?;
@@ -192,12 +194,11 @@ pub fn encode_attack_response(mut resp: AttackResponse) -> Result<Vec<u8>> {
 /// A binary attack request (the client side of [`decode_attack_request`]): the observations as
 /// F32 (what the engine computes in), every other field as the `request` metadata.
 pub fn encode_attack_request(req: &AttackRequest) -> Result<Vec<u8>> {
-    let rows = req.observations.len();
-    let dim = req.observations.first().map_or(0, Vec::len);
-    if req.observations.iter().any(|r| r.len() != dim) {
-        return Err(bad(OBSERVATIONS, "rows of different lengths cannot form a [rows, obs_dim] tensor"));
-    }
-    let bytes: Vec<u8> = req.observations.iter().flatten().flat_map(|v| (*v as f32).to_le_bytes()).collect();
+    let (rows, dim) = (req.observations.rows(), req.observations.width());
+    let bytes: Vec<u8> = match &req.observations {
+        Batch::F32(m) => m.values().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        Batch::F64(m) => m.values().iter().flat_map(|v| (*v as f32).to_le_bytes()).collect(),
+    };
     let mut params = serde_json::to_value(req).map_err(|e| Error::internal(e.to_string()))?;
     if let Some(m) = params.as_object_mut() {
         m.remove(OBSERVATIONS);
@@ -242,7 +243,11 @@ pub fn decode_attack_response(bytes: &[u8]) -> Result<AttackResponse> {
     let mut resp: AttackResponse = parse_json(json.as_bytes()).map_err(|e| prefixed(e, RESPONSE_KEY))?;
     let (shape, adv) = read_f32(&st, "adversarial_observations")?;
     let rows = shape.first().copied().unwrap_or(0);
-    resp.adversarial_observations = split_rows(&shape, adv, rows, "adversarial_observations")?;
+    resp.adversarial_observations = match shape[..] {
+        [r, k] if k > 0 || r == 0 => Matrix::new(r, k, adv),
+        _ => None,
+    }
+    .ok_or_else(|| bad("adversarial_observations", format!("expected [rows, obs_dim], got {shape:?}")))?;
     let col = |name: &str| -> Result<Vec<f64>> {
         let name = format!("diagnostics.{name}");
         read_f64(&st, &name, rows)?.ok_or_else(|| bad(&name, "missing tensor"))

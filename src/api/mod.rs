@@ -1,6 +1,6 @@
 //! The API's wire layer: the request and answer types, their validation and the limits they are
 //! checked against (`request`, `ops`), the attack catalogue as data (`catalogue`), the answer's
-//! diagnostics (`diagnostics`), the safetensors encoding of both directions (`binary`) and the
+//! diagnostics (`diagnostics`), the flat row batches both wires carry (`matrix`), the safetensors encoding of both directions (`binary`) and the
 //! check that an answer holds only finite numbers (`finite`). It turns a request into calls of
 //! [`crate::engine`], which knows none of this; [`crate::http`] serves it. With the feature
 //! `openapi` these types derive their schemas.
@@ -10,6 +10,7 @@ pub mod binary;
 pub mod catalogue;
 pub mod diagnostics;
 pub mod finite;
+pub mod matrix;
 pub mod ops;
 pub mod request;
 
@@ -84,10 +85,13 @@ pub fn run_attack_request_with(
     let net = policy.backend(resolved.backend);
     let rows = resolved.rows;
     let d = policy.model().obs_dim();
-    let out = crate::engine::attack::run_attack(net, &resolved.observations, rows, &resolved.config, threads, cancel)?;
+    let mut out = crate::engine::attack::run_attack(net, &resolved.observations, rows, &resolved.config, threads, cancel)?;
     let attack_ms = started.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
-    let clean = net.forward_blocks(&resolved.observations, rows, cancel)?;
+    let clean = match out.clean.take() {
+        Some(clean) => clean,
+        None => net.forward_blocks(&resolved.observations, rows, cancel)?,
+    };
     clean.check_representable("observations", "at this observation")?;
     let adv = net.forward_blocks(&out.adversarial, rows, cancel)?;
     adv.check_representable("observations", "at this row's adversarial observation")?;
@@ -108,7 +112,8 @@ pub fn run_attack_request_with(
     });
     let diagnostics_ms = t1.elapsed().as_secs_f64() * 1e3;
     let response = AttackResponse {
-        adversarial_observations: out.adversarial.chunks(d).map(|c| c.to_vec()).collect(),
+        adversarial_observations: matrix::Matrix::new(rows, d, out.adversarial)
+            .ok_or_else(|| crate::Error::internal(format!("the attack gave an output that is not {rows} rows of {d}")))?,
         diagnostics,
         actions,
         policy: req.policy.clone(),

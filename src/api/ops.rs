@@ -7,6 +7,7 @@
 
 use super::catalogue;
 use super::diagnostics::{self, action_infos, ActionInfo, Divergences};
+use super::matrix::Batch;
 use super::request::Limits;
 use crate::engine::attack::CancelCheck;
 use crate::engine::model::{DifferentiablePolicy, DistKind, PolicyModel};
@@ -23,7 +24,8 @@ pub struct ActRequest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy: Option<String>,
     /// Observations, one row per observation, each of the policy's observation dimension.
-    pub observations: Vec<Vec<f64>>,
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Vec<f64>>))]
+    pub observations: Batch,
     /// `deterministic` (default): the mean mapped into the action space, or the most probable
     /// discrete action. `sample`: one draw from the distribution, seeded by `seed`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -59,9 +61,11 @@ pub struct DivergenceRequest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy: Option<String>,
     /// The first batch (P, e.g. the clean observations).
-    pub p_observations: Vec<Vec<f64>>,
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Vec<f64>>))]
+    pub p_observations: Batch,
     /// The second batch (Q, e.g. perturbed observations); as many rows as `p_observations`.
-    pub q_observations: Vec<Vec<f64>>,
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Vec<f64>>))]
+    pub q_observations: Batch,
     /// Monte-Carlo draws per distribution for `js` of Gaussian policies (default 1000; 0 gives
     /// only the closed-form bounds).
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -6,6 +6,7 @@
 use super::catalogue::{self, Choice, Range, Takes};
 pub use super::diagnostics::ActionInfo;
 use super::diagnostics::Diagnostics;
+use super::matrix::{Batch, Matrix};
 use crate::engine::attack::{AttackConfig, AttackKind, Norm};
 use crate::engine::divergence::Divergence;
 use crate::engine::model::{DistKind, PolicyModel};
@@ -91,7 +92,8 @@ pub struct AttackRequest {
     pub policy: Option<String>,
     /// Clean observations, one row per observation, each of the policy's observation dimension;
     /// finite numbers only.
-    pub observations: Vec<Vec<f64>>,
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Vec<f64>>))]
+    pub observations: Batch,
     /// Attack name: none, random, fgsm, pgd, tpgd, eotpgd, mifgsm, nifgsm, difgsm, dapgd, sa-rl, pa-ad.
     pub attack: String,
     /// The id of a learned adversary (sa-rl, pa-ad only).
@@ -101,7 +103,8 @@ pub struct AttackRequest {
     /// (what an adversary environment sends while it trains one): sa-rl: u(s), one value per
     /// observation dimension; pa-ad: the direction, one value per action dimension.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub adversary_output: Option<Vec<Vec<f64>>>,
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<Vec<Vec<f64>>>))]
+    pub adversary_output: Option<Batch>,
     /// Budget ε ≥ 0: one number, or one per dimension (linf only). Default 0.1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub epsilon: Option<NumberOrVec>,
@@ -224,7 +227,8 @@ pub struct Timings {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct AttackResponse {
     /// One row per input row, within the budget.
-    pub adversarial_observations: Vec<Vec<f32>>,
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Vec<f32>>))]
+    pub adversarial_observations: Matrix<f32>,
     pub diagnostics: Diagnostics,
     /// Present when the request set `include_actions`.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -413,11 +417,11 @@ impl AttackRequest {
             return Err(Error::invalid("attack", "`pa-ad` moves a continuous action along a direction; this policy is categorical"));
         }
         let observations = validate_batch("observations", &self.observations, model, limits)?;
-        let rows = self.observations.len();
+        let rows = self.observations.rows();
         let guide_width = if kind == AttackKind::SaRl { model.obs_dim() } else { model.act_dim() };
         let guide = match &self.adversary_output {
-            Some(out) if out.len() != rows => {
-                return Err(Error::invalid("adversary_output", format!("has {} rows for {rows} observations", out.len())))
+            Some(out) if out.rows() != rows => {
+                return Err(Error::invalid("adversary_output", format!("has {} rows for {rows} observations", out.rows())))
             }
             Some(out) => flat_rows("adversary_output", out, guide_width, "the attack takes")?,
             None => Vec::new(),
@@ -763,38 +767,26 @@ fn check_js_work(model: &PolicyModel, rows: usize, js_samples: u64, limits: &Lim
 }
 
 /// Validates a batch of observations against the policy and the row limit; errors name `field[r][i]`.
-pub fn validate_batch(field: &str, rows: &[Vec<f64>], model: &PolicyModel, limits: &Limits) -> Result<Vec<f32>> {
-    let d = model.obs_dim();
+pub fn validate_batch(field: &str, rows: &Batch, model: &PolicyModel, limits: &Limits) -> Result<Vec<f32>> {
     if rows.is_empty() {
         return Err(Error::invalid(field, "must hold at least one row"));
     }
-    if rows.len() > limits.max_rows {
+    if rows.rows() > limits.max_rows {
         return Err(Error::LimitExceeded {
             field: field.into(),
-            message: format!("{} rows exceed the limit of {} per request", rows.len(), limits.max_rows),
+            message: format!("{} rows exceed the limit of {} per request", rows.rows(), limits.max_rows),
         });
     }
-    flat_rows(field, rows, d, "the policy takes")
+    flat_rows(field, rows, model.obs_dim(), "the policy takes")
 }
 
-/// `rows` of `width` finite f32-representable numbers each, flattened; errors name `field[r][i]`.
-fn flat_rows(field: &str, rows: &[Vec<f64>], width: usize, taker: &str) -> Result<Vec<f32>> {
-    let mut out = Vec::with_capacity(rows.len() * width);
-    for (r, row) in rows.iter().enumerate() {
-        if row.len() != width {
-            return Err(Error::invalid(format!("{field}[{r}]"), format!("has {} values, {taker} {width}", row.len())));
-        }
-        for (i, v) in row.iter().enumerate() {
-            if !v.is_finite() {
-                return Err(Error::invalid(format!("{field}[{r}][{i}]"), "must be a finite number"));
-            }
-            if v.abs() > f32::MAX as f64 {
-                return Err(Error::invalid(format!("{field}[{r}][{i}]"), format!("{v} is outside the f32 range the policy computes in")));
-            }
-            out.push(*v as f32);
-        }
+/// `rows` of `width` finite f32-representable numbers each, in one buffer; errors name
+/// `field[r][i]`. (Every row of a batch has the first row's length: the parser checks that.)
+fn flat_rows(field: &str, rows: &Batch, width: usize, taker: &str) -> Result<Vec<f32>> {
+    if rows.rows() > 0 && rows.width() != width {
+        return Err(Error::invalid(format!("{field}[0]"), format!("has {} values, {taker} {width}", rows.width())));
     }
-    Ok(out)
+    rows.to_f32(field)
 }
 
 /// Parses a JSON attack request; errors name the offending field path.
@@ -808,28 +800,37 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T> {
     let value: T = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
-        let non_finite = non_finite_token(bytes, inner.line(), inner.column());
-        let msg = match non_finite {
+        let msg = match non_finite_token(bytes, inner.line(), inner.column()) {
             Some(token) => format!("{token} is not a number JSON can carry; every value must be finite"),
             None => inner.to_string(),
         };
-        // serde reports a missing field at its parent; name the field itself.
-        let root = path == "." || path.is_empty();
-        let field = match extract_backticked(&msg).filter(|_| msg.starts_with("missing field")) {
-            Some(f) if root => f,
-            Some(f) => format!("{path}.{f}"),
-            None if root => "body".into(),
-            None => path,
-        };
-        let msg = match msg.find(" at line ") {
-            Some(i) => msg[..i].to_string(),
-            None => msg,
-        };
-        Error::invalid(shorten(&field, MAX_ECHO_CHARS), shorten_quoted(&msg))
+        field_error(&path, msg)
     })?;
     // `{...} xyz` or `{A}{B}`: a body is one JSON value and nothing after it but whitespace.
     de.end().map_err(|_| Error::invalid("body", "unexpected bytes after the JSON value; a body is exactly one JSON object"))?;
     Ok(value)
+}
+
+/// [`parse_json`] of a value already parsed (the binary request's metadata).
+pub fn from_json_value<T: serde::de::DeserializeOwned>(value: serde_json::Value) -> Result<T> {
+    serde_path_to_error::deserialize(value).map_err(|e| field_error(&e.path().to_string(), e.into_inner().to_string()))
+}
+
+/// The error of a bad field at `path` (`.` for the root), named as a client reads it.
+fn field_error(path: &str, msg: String) -> Error {
+    // serde reports a missing field at its parent; name the field itself.
+    let root = path == "." || path.is_empty();
+    let field = match extract_backticked(&msg).filter(|_| msg.starts_with("missing field")) {
+        Some(f) if root => f,
+        Some(f) => format!("{path}.{f}"),
+        None if root => "body".into(),
+        None => path.to_string(),
+    };
+    let msg = match msg.find(" at line ") {
+        Some(i) => msg[..i].to_string(),
+        None => msg,
+    };
+    Error::invalid(shorten(&field, MAX_ECHO_CHARS), shorten_quoted(&msg))
 }
 
 /// The NaN or infinity literal (as Python's `json.dumps` and JavaScript write them) where the JSON

@@ -106,6 +106,36 @@ pub struct AttackOutput {
     pub adversarial: Vec<f32>,
     /// Per row: iterations whose input gradient held a NaN or infinity (that step was skipped).
     pub nan_gradients: Vec<u32>,
+    /// The policy's distributions at the clean observations, which every attack but `none`
+    /// computes first; whoever reports on the attack reuses them instead of a second pass.
+    pub clean: Option<DistBatch>,
+}
+
+impl AttackOutput {
+    /// An empty output to append row blocks to, in order.
+    fn collecting(policy: &dyn DifferentiablePolicy, rows: usize) -> Self {
+        let d = policy.model().obs_dim();
+        AttackOutput {
+            adversarial: Vec::with_capacity(rows * d),
+            nan_gradients: Vec::with_capacity(rows),
+            clean: Some(DistBatch { rows: 0, act_dim: policy.model().act_dim(), primary: vec![], log_std: vec![] }),
+        }
+    }
+
+    /// The rows of `next` after this output's; the clean distributions only when both have them.
+    fn append(&mut self, next: AttackOutput) {
+        self.adversarial.extend(next.adversarial);
+        self.nan_gradients.extend(next.nan_gradients);
+        self.clean = match (self.clean.take(), next.clean) {
+            (Some(mut a), Some(b)) => {
+                a.rows += b.rows;
+                a.primary.extend(b.primary);
+                a.log_std.extend(b.log_std);
+                Some(a)
+            }
+            _ => None,
+        };
+    }
 }
 
 /// Checked between iterations; returning true stops the attack with [`Error::Cancelled`].
@@ -160,11 +190,9 @@ pub fn run_attack(
             })
             .collect()
     });
-    let mut out = AttackOutput { adversarial: Vec::with_capacity(obs.len()), nan_gradients: Vec::with_capacity(rows) };
+    let mut out = AttackOutput::collecting(policy, rows);
     for r in results {
-        let r = r?;
-        out.adversarial.extend(r.adversarial);
-        out.nan_gradients.extend(r.nan_gradients);
+        out.append(r?);
     }
     Ok(out)
 }
@@ -194,12 +222,10 @@ fn run_blocks(
     if rows <= BLOCK_ROWS {
         return run_rows(policy, obs, first, rows, cfg, cancel);
     }
-    let mut out = AttackOutput { adversarial: Vec::with_capacity(obs.len()), nan_gradients: Vec::with_capacity(rows) };
+    let mut out = AttackOutput::collecting(policy, rows);
     for start in (0..rows).step_by(BLOCK_ROWS) {
         let end = (start + BLOCK_ROWS).min(rows);
-        let r = run_rows(policy, &obs[start * d..end * d], first + start, end - start, cfg, cancel)?;
-        out.adversarial.extend(r.adversarial);
-        out.nan_gradients.extend(r.nan_gradients);
+        out.append(run_rows(policy, &obs[start * d..end * d], first + start, end - start, cfg, cancel)?);
     }
     Ok(out)
 }
@@ -392,7 +418,7 @@ fn run_rows_impl(
     cfg: &AttackConfig,
     cancel: CancelCheck<'_>,
 ) -> Result<AttackOutput> {
-    let mut out = AttackOutput { adversarial: obs.to_vec(), nan_gradients: vec![0; rows] };
+    let mut out = AttackOutput { adversarial: obs.to_vec(), nan_gradients: vec![0; rows], clean: None };
     let Some(plan) = Plan::of(cfg) else { return Ok(out) };
     if rows == 0 {
         return Ok(out);
@@ -405,7 +431,9 @@ fn run_rows_impl(
         }
         block.iterate(&mut out)?;
     }
-    finish(out, obs, rows, block.d, cfg)
+    let mut out = finish(out, obs, rows, block.d, cfg)?;
+    out.clean = Some(block.clean);
+    Ok(out)
 }
 
 impl<'a> Rows<'a> {

@@ -314,13 +314,6 @@ impl Registry {
         Ok(others + entry.resident_bytes)
     }
 
-    /// The policy a request names (see [`Self::resolve`]), filling in the request's `policy`
-    /// field when it was left out.
-    pub fn resolve_named(&self, policy: &mut Option<String>) -> Result<Arc<PolicyEntry>> {
-        let entry = self.resolve(policy.as_deref())?;
-        policy.get_or_insert_with(|| entry.info.id.clone());
-        Ok(entry)
-    }
     pub fn ids(&self) -> Vec<String> {
         self.map.read().map(|m| m.keys().cloned().collect()).unwrap_or_default()
     }

@@ -237,8 +237,8 @@ impl ServerTiming {
 }
 
 /// Validates and runs one attack request (on a worker); the engine validates it, once.
-fn answer_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
-    let entry = st.registry.resolve_named(&mut req.policy)?;
+fn answer_attack(st: &AppState, req: AttackRequest, limits: &Limits, cancel: &(dyn Fn() -> bool + Sync)) -> crate::Result<AttackResponse> {
+    let entry = st.registry.resolve(req.policy.as_deref())?;
     // The adversary a learned attack names (an id given to another attack is refused by the
     // request's own check, which names the field).
     let adversary = match req.adversary.as_deref() {
@@ -258,7 +258,10 @@ fn answer_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel:
         let spec = a.adversary.as_ref()?;
         Some(crate::engine::AdversaryRef { id: &a.info.id, spec, net: &a.policy, victim_sha256: &entry.info.sha256 })
     });
-    crate::api::run_attack_request_with(&entry.policy, used, &req, limits, st.config.attack_threads, cancel)
+    let mut answer = crate::api::run_attack_request_with(&entry.policy, used, &req, limits, st.config.attack_threads, cancel)?;
+    // The answer names the policy that ran, also when the request left it to the server.
+    answer.policy = Some(entry.info.id.clone());
+    Ok(answer)
 }
 
 /// The policy's action distribution and action for a batch: deterministic, or sampled with a seed.
@@ -277,10 +280,12 @@ fn answer_attack(st: &AppState, mut req: AttackRequest, limits: &Limits, cancel:
 pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<ActResponse>> {
     let state = st.clone();
     let resp = engine_call(&st, &headers, body, false, move |received, _, limits, cancel| {
-        let mut req: ActRequest = parse_body(&received.bytes)?;
+        let req: ActRequest = parse_body(&received.bytes)?;
         drop(received);
-        let entry = state.registry.resolve_named(&mut req.policy)?;
-        Ok(ops::act(entry.policy.fused() as &dyn DifferentiablePolicy, &req, limits, cancel)?)
+        let entry = state.registry.resolve(req.policy.as_deref())?;
+        let mut answer = ops::act(entry.policy.fused() as &dyn DifferentiablePolicy, &req, limits, cancel)?;
+        answer.policy = Some(entry.info.id.clone());
+        Ok(answer)
     })
     .await?;
     Ok(Json(resp))
@@ -302,10 +307,12 @@ pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body
 pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<DivergenceResponse>> {
     let state = st.clone();
     let resp = engine_call(&st, &headers, body, false, move |received, _, limits, cancel| {
-        let mut req: DivergenceRequest = parse_body(&received.bytes)?;
+        let req: DivergenceRequest = parse_body(&received.bytes)?;
         drop(received);
-        let entry = state.registry.resolve_named(&mut req.policy)?;
-        Ok(ops::divergence(entry.policy.fused() as &dyn DifferentiablePolicy, &req, limits, cancel)?)
+        let entry = state.registry.resolve(req.policy.as_deref())?;
+        let mut answer = ops::divergence(entry.policy.fused() as &dyn DifferentiablePolicy, &req, limits, cancel)?;
+        answer.policy = Some(entry.info.id.clone());
+        Ok(answer)
     })
     .await?;
     Ok(Json(resp))

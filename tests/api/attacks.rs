@@ -3,6 +3,7 @@
 
 use crate::common::{architectures, observations, spec};
 use proptest::prelude::*;
+use rlattack::api::matrix::{Batch, Matrix};
 use rlattack::api::request::{AttackRequest, Bound, Limits, NumberOrVec};
 use rlattack::api::run_attack_request;
 use rlattack::engine::attack::{run_attack, AttackConfig, AttackKind};
@@ -13,8 +14,8 @@ use rlattack::engine::LoadedPolicy;
 
 const NEVER: &(dyn Fn() -> bool + Sync) = &|| false;
 
-fn rows_of(obs: &[f32], d: usize) -> Vec<Vec<f64>> {
-    obs.chunks(d).map(|r| r.iter().map(|v| *v as f64).collect()).collect()
+fn rows_of(obs: &[f32], d: usize) -> Batch {
+    Batch::from_rows(obs.chunks(d).map(|r| r.iter().map(|v| *v as f64).collect::<Vec<_>>())).unwrap()
 }
 
 /// The attacks that need no learned adversary (those are tested in `adversaries`).
@@ -30,7 +31,7 @@ fn attack(p: &LoadedPolicy, req: &AttackRequest, threads: usize) -> rlattack::ap
 }
 
 /// An independent check of the budget (the engine has its own; this one does not share code).
-fn assert_within_budget(req: &AttackRequest, model: &PolicyModel, adv: &[Vec<f32>]) {
+fn assert_within_budget(req: &AttackRequest, model: &PolicyModel, adv: &Matrix<f32>) {
     let d = model.obs_dim();
     let scale: Vec<f64> = if req.budget_space.as_deref() == Some("normalized") {
         model.normalizer.as_ref().map(|n| n.std.iter().map(|v| *v as f64).collect()).unwrap_or(vec![1.0; d])
@@ -47,7 +48,9 @@ fn assert_within_budget(req: &AttackRequest, model: &PolicyModel, adv: &[Vec<f32
         Some(Bound::Scalar(v)) => Some(*v),
         Some(Bound::PerDim(v)) => v[i],
     };
-    for (row, (x0, x)) in req.observations.iter().zip(adv).enumerate() {
+    assert_eq!(adv.rows(), req.observations.rows(), "{}: one row per input row", req.attack);
+    for (row, x) in adv.iter().enumerate() {
+        let x0: Vec<f64> = (0..d).map(|i| req.observations.value(row, i)).collect();
         let mut l2 = 0.0;
         for i in 0..d {
             let delta = x[i] as f64 - (x0[i] as f32) as f64;
@@ -371,18 +374,23 @@ fn validation_names_fields_and_rules() {
     check(AttackRequest { norm: Some("l1".into()), ..base.clone() }, "norm", "linf");
     check(AttackRequest { budget_space: Some("whitened".into()), ..base.clone() }, "budget_space", "normalized");
     check(AttackRequest { divergence: Some("kl".into()), ..base.clone() }, "divergence", "does not apply");
-    check(AttackRequest { observations: vec![], ..base.clone() }, "observations", "at least one");
-    let mut bad = base.clone();
-    bad.observations[1].pop();
-    check(bad, "observations[1]", "9");
-    let mut huge = base.clone();
-    huge.observations[0][3] = 1e39;
-    check(huge, "observations[0][3]", "f32");
+    check(AttackRequest { observations: Batch::default(), ..base.clone() }, "observations", "at least one");
+    let narrow = rows_of(&obs[..16], 8);
+    check(AttackRequest { observations: narrow, ..base.clone() }, "observations[0]", "9");
+    let mut huge: Vec<Vec<f64>> = (0..2).map(|r| (0..9).map(|i| base.observations.value(r, i)).collect()).collect();
+    huge[1][3] = 1e39;
+    check(AttackRequest { observations: Batch::from_rows(&huge).unwrap(), ..base.clone() }, "observations[1][3]", "f32");
+    // Rows of different lengths do not form a batch: the parser names the first that differs.
+    let err = rlattack::api::request::parse_attack_request(br#"{"attack": "pgd", "observations": [[1, 2], [3, 4], [5]]}"#).unwrap_err();
+    assert_eq!(err.field(), Some("observations[2]"), "{err}");
+    assert!(err.to_string().contains("has 1 values, the rows before it have 2"), "{err}");
+    let err = rlattack::api::request::parse_attack_request(br#"{"attack": "pgd", "observations": [[1, 2], [3, 1e39]]}"#);
+    assert!(err.is_ok(), "a JSON number beyond f32 is read, and refused by the validation that names it");
     check(AttackRequest { obs_high: Some(Bound::Scalar(-100.0)), ..base.clone() }, "observations[0][0]", "outside");
     let limits = Limits { max_rows: 1, max_iterations: 5, max_work: 1000 };
     let err = run_attack_request(&p, &base, &limits, 1, NEVER).unwrap_err();
     assert_eq!((err.error_type(), err.field()), ("limit_exceeded", Some("observations")));
-    let one = AttackRequest { observations: base.observations[..1].to_vec(), ..base.clone() };
+    let one = AttackRequest { observations: rows_of(&obs[..9], 9), ..base.clone() };
     let err = run_attack_request(&p, &AttackRequest { iterations: Some(6), ..one.clone() }, &limits, 1, NEVER).unwrap_err();
     assert_eq!((err.error_type(), err.field()), ("limit_exceeded", Some("iterations")));
     let limits = Limits { max_rows: 10, max_iterations: 100, max_work: 20 };
@@ -396,7 +404,7 @@ fn the_config_builder_starts_where_a_minimal_request_resolves() {
     let model = crate::common::paper_policy();
     let d = model.obs_dim();
     for kind in AttackKind::ALL.into_iter().filter(|k| !k.learned()) {
-        let req = AttackRequest { observations: vec![vec![0.0; d]], attack: kind.name().into(), ..Default::default() };
+        let req = AttackRequest { observations: Batch::from_rows([vec![0.0; d]]).unwrap(), attack: kind.name().into(), ..Default::default() };
         let resolved = req.resolve(&model, &Limits::default()).unwrap().config;
         let built = AttackConfig::builder(kind, d).build().unwrap();
         assert_eq!(format!("{built:?}"), format!("{resolved:?}"), "{}", kind.name());
@@ -449,4 +457,28 @@ fn a_swapped_normalizer_attacks_as_a_policy_built_with_it() {
 
 fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// The clean distributions an attack hands back (which the diagnostics use instead of a second
+/// forward pass) are those of a forward pass of their own, bit for bit, over blocks and threads.
+#[test]
+fn the_clean_distributions_an_attack_returns_are_the_policys() {
+    for (arch, model) in architectures() {
+        let p = LoadedPolicy::new(model).unwrap();
+        let d = p.model().obs_dim();
+        let rows = 70; // more than one 64-row block, split over two threads
+        let obs = observations(rows, d, 3);
+        let direct = p.fused().forward_blocks(&obs, rows, NEVER).unwrap();
+        for name in GRADIENT_ATTACKS {
+            let resolved = request(name, &obs, d).resolve(p.model(), &Limits::default()).unwrap();
+            for threads in [1, 2] {
+                let out = run_attack(p.fused(), &resolved.observations, rows, &resolved.config, threads, NEVER).unwrap();
+                match (name, out.clean) {
+                    ("none", clean) => assert!(clean.is_none(), "{arch}: none computes nothing"),
+                    (_, Some(clean)) => assert_eq!(clean, direct, "{arch} / {name} / {threads} threads"),
+                    (_, None) => panic!("{arch} / {name}: no clean distributions"),
+                }
+            }
+        }
+    }
 }

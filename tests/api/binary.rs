@@ -237,7 +237,7 @@ fn encoder_layout_and_parser_round_trip() {
     let obs: Vec<Vec<f64>> = rows(4, 60, 2).into_iter().map(|r| r.into_iter().map(|v| v as f32 as f64).collect()).collect();
     let body = request_file(&obs, Dtype::F64, &json!({"attack": "dapgd", "iterations": 3, "js_samples": 0, "include_actions": true}));
     let req = decode_attack_request(&body).unwrap();
-    assert_eq!(req.observations, obs);
+    assert_eq!(req.observations, rlattack::api::matrix::Batch::from_rows(&obs).unwrap());
     let never = || false;
     let resp = rlattack::api::run_attack_request(&policy, &req, &Default::default(), 1, &never).unwrap();
     let adv = resp.adversarial_observations.clone();
@@ -250,7 +250,7 @@ fn encoder_layout_and_parser_round_trip() {
     let st = SafeTensors::deserialize(&bytes).unwrap();
     let (shape, flat) = tensor_f32(&st, "adversarial_observations");
     assert_eq!(shape, vec![4, 60]);
-    assert_eq!(flat, adv.concat());
+    assert_eq!(flat, adv.values());
     let mut names: Vec<&str> = st.names();
     names.sort();
     // js_samples 0: no JS estimate, so no `diagnostics.js` tensor.

@@ -8,6 +8,7 @@
 //! ε-ball (checked here in f64, independently of the engine's own check).
 
 use proptest::prelude::*;
+use rlattack::api::matrix::Batch;
 use rlattack::api::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
 use rlattack::api::request::{AttackRequest, AttackResponse, Limits};
 use rlattack::api::run_attack_request;
@@ -151,13 +152,13 @@ fn run_case(c: &Case, tally: &mut Tally) -> Result<(), TestCaseError> {
         Ok(())
     };
     for mode in ["deterministic", "sample"] {
-        let req = ActRequest { policy: None, observations: rows.clone(), mode: Some(mode.into()), seed: None };
+        let req = ActRequest { policy: None, observations: Batch::from_rows(&rows).unwrap(), mode: Some(mode.into()), seed: None };
         outcome(ops::act(net, &req, &limits(), NEVER).map(|a| drop::<ActResponse>(round_trip(&a))), mode)?;
     }
     let req = DivergenceRequest {
         policy: None,
-        p_observations: rows.clone(),
-        q_observations: rows.iter().rev().cloned().collect(),
+        p_observations: Batch::from_rows(&rows).unwrap(),
+        q_observations: Batch::from_rows(rows.iter().rev()).unwrap(),
         js_samples: Some(16),
         seed: None,
     };
@@ -198,7 +199,7 @@ fn the_audits_extreme_policies_are_refused_with_a_reason() {
     big.layers[1].weight.iter_mut().for_each(|w| *w = 3.0e38);
     match LoadedPolicy::new(big) {
         Ok(p) => {
-            let req = ActRequest { policy: None, observations: vec![vec![1.0, 2.0, 3.0]], mode: None, seed: None };
+            let req = ActRequest { policy: None, observations: Batch::from_rows([[1.0, 2.0, 3.0]]).unwrap(), mode: None, seed: None };
             let e = ops::act(p.fused(), &req, &limits(), NEVER).unwrap_err();
             assert_eq!(e.field(), Some("observations[0]"), "{e}");
         }

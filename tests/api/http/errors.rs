@@ -82,8 +82,14 @@ fn error_classes_name_the_field_and_rule() {
     assert_eq!(e["field"], "norm");
     let e = attack(json!({"divergence": "hellinger"})).error(422, "unknown_name");
     assert!(e["error"].as_str().unwrap().contains("bhattacharyya"));
-    let e = attack(json!({"observations": [vec![0.0; 7], vec![0.0; 6]]})).error(422, "invalid_input");
+    // Rows of different lengths are no batch at all (400, at the first that differs); rows of
+    // one length that the policy does not take break a rule of this policy (422).
+    let e = attack(json!({"observations": [vec![0.0; 7], vec![0.0; 6]]})).error(400, "invalid_json");
     assert_eq!(e["field"], "observations[1]");
+    assert!(e["error"].as_str().unwrap().contains("has 6 values, the rows before it have 7"), "{e}");
+    let e = attack(json!({"observations": [vec![0.0; 6], vec![0.0; 6]]})).error(422, "invalid_input");
+    assert_eq!(e["field"], "observations[0]");
+    assert!(e["error"].as_str().unwrap().contains("has 6 values, the policy takes 7"), "{e}");
     let e = attack(json!({"observations": []})).error(422, "invalid_input");
     assert_eq!(e["field"], "observations");
     let e = attack(json!({"iterations": 0})).error(422, "invalid_input");
@@ -100,8 +106,11 @@ fn error_classes_name_the_field_and_rule() {
         .error(422, "invalid_input");
     assert_eq!(e["field"], "q_observations");
     let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": [vec![0.0; 7], vec![0.0; 8]]}))
-        .error(422, "invalid_input");
+        .error(400, "invalid_json");
     assert_eq!(e["field"], "q_observations[1]");
+    let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": [vec![0.0; 8]]}))
+        .error(422, "invalid_input");
+    assert_eq!(e["field"], "q_observations[0]");
     let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": ok_obs, "js_samples": 1_000_000}))
         .error(422, "invalid_input");
     assert_eq!(e["field"], "js_samples");

@@ -64,10 +64,10 @@ fn schemas_match_real_requests_and_answers() {
     // A request with every field set, serialized by the engine's own type.
     let full = rlattack::api::request::AttackRequest {
         policy: Some("p".into()),
-        observations: vec![vec![0.0]],
+        observations: rlattack::api::matrix::Batch::from_rows([[0.0]]).unwrap(),
         attack: "dapgd".into(),
         adversary: Some("a".into()),
-        adversary_output: Some(vec![vec![0.0]]),
+        adversary_output: rlattack::api::matrix::Batch::from_rows([[0.0]]),
         epsilon: Some(rlattack::api::request::NumberOrVec::Scalar(0.1)),
         alpha: Some(0.1),
         iterations: Some(1),

@@ -26,6 +26,7 @@ use crate::controllers::{sampling_seed, ActionMap};
 use crate::policy_io::to_env_action;
 use crate::rng::{mix_seed, Rng};
 use crate::sim::{Env, Task};
+use rlattack::api::matrix::Batch;
 use rlattack::api::request::{AttackRequest, NumberOrVec};
 use serde::Serialize;
 use serde_json::Value;
@@ -637,7 +638,8 @@ pub fn run_cell(
         }
         let req = AttackRequest {
             policy: Some(cell.policy.clone()),
-            observations: live.iter().map(|&k| obs[k].clone()).collect(),
+            // Every environment of a task has its observation size.
+            observations: Batch::from_rows(live.iter().map(|&k| &obs[k])).expect("observations of one length"),
             attack: cell.attack.clone(),
             epsilon: Some(NumberOrVec::Scalar(cell.epsilon)),
             budget_space: Some(cfg.budget_space.clone()),
