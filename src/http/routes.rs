@@ -159,7 +159,7 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
                 ("application/x-safetensors"),
             ),
             headers(("Server-Timing" = String, description = "Where the time went on the server, in ms: `queue` (arrival to a worker taking it), `parse`, `engine` (with its parts `attack` and `diagnostics`), `encode`"))),
-        (status = 400, description = "Malformed JSON, a wrong type or an unknown field (`invalid_json`); a binary body that is not a valid safetensors file, holds another tensor, or whose `request` metadata is malformed (`invalid_body`, naming the tensor or `request.<field>`)", body = ErrorBody,
+        (status = 400, description = "Malformed JSON, a wrong type, an unknown field or a batch whose rows differ in length (`invalid_json`); a binary body that is not a valid safetensors file, holds another tensor, or whose `request` metadata is malformed (`invalid_body`, naming the tensor or `request.<field>`)", body = ErrorBody,
             example = json!({"error": "`observations[0][1]`: invalid type: string \"x\", expected f64", "error_type": "invalid_json", "field": "observations[0][1]"})),
         (status = 408, description = "The body did not arrive within `body_read_timeout_s` (`body_timeout`)", body = ErrorBody),
         (status = 413, description = "Body over `max_body_bytes` (`body_too_large`), or rows, iterations, rows × iterations × eot_samples or rows × js_samples over a limit (`limit_exceeded`)", body = ErrorBody,
@@ -270,7 +270,7 @@ fn answer_attack(st: &AppState, req: AttackRequest, limits: &Limits, cancel: &(d
     request_body(content = ActRequest, content_type = "application/json", example = schema::act_example),
     responses(
         (status = 200, description = "One action and distribution per observation", body = ActResponse),
-        (status = 400, description = "Malformed JSON, a wrong type or an unknown field", body = ErrorBody),
+        (status = 400, description = "Malformed JSON, a wrong type, an unknown field, or a batch whose rows differ in length", body = ErrorBody),
         (status = 413, description = "Body or rows over a limit", body = ErrorBody),
         (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
         (status = 422, description = "A value breaks a rule or names an unknown mode or policy", body = ErrorBody),
@@ -297,7 +297,7 @@ pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body
     request_body(content = DivergenceRequest, content_type = "application/json", example = schema::divergence_example),
     responses(
         (status = 200, description = "Per-row divergences and their means", body = DivergenceResponse),
-        (status = 400, description = "Malformed JSON, a wrong type or an unknown field", body = ErrorBody),
+        (status = 400, description = "Malformed JSON, a wrong type, an unknown field, or a batch whose rows differ in length", body = ErrorBody),
         (status = 413, description = "Body, rows or rows × js_samples over a limit", body = ErrorBody),
         (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
         (status = 422, description = "A value breaks a rule (row counts differ, a dimension is wrong, ...) or names an unknown policy", body = ErrorBody),
