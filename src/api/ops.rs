@@ -32,6 +32,7 @@ pub struct ActRequest {
     pub mode: Option<String>,
     /// Seed of the draws in `sample` mode (default 0); the same request and seed give the same actions.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(format = "uint64"))]
     pub seed: Option<u64>,
 }
 
@@ -45,6 +46,7 @@ pub struct ActResponse {
     pub mode: String,
     /// The seed the draws used (sample mode only).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(format = "uint64"))]
     pub seed: Option<u64>,
     /// The action each observation gets in this mode (categorical: `[index]`).
     pub actions: Vec<Vec<f32>>,
@@ -69,9 +71,11 @@ pub struct DivergenceRequest {
     /// Monte-Carlo draws per distribution for `js` of Gaussian policies (default 1000; 0 gives
     /// only the closed-form bounds).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 100_000))]
     pub js_samples: Option<u64>,
     /// Seed of the Monte-Carlo draws (default 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(format = "uint64"))]
     pub seed: Option<u64>,
 }
 

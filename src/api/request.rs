@@ -110,27 +110,34 @@ pub struct AttackRequest {
     pub epsilon: Option<NumberOrVec>,
     /// Step size α > 0 (iterative attacks). Default 2/255.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0, maximum = 1e6))]
     pub alpha: Option<f64>,
     /// Iterations N ≥ 1 (iterative attacks), at most the server's `max_iterations`. Default 50.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 100_000))]
     pub iterations: Option<u64>,
     /// `linf` (default) or `l2`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub norm: Option<String>,
     /// Scale of the Gaussian random start (tpgd, dapgd). Default 0.001.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 1e6))]
     pub init_scale: Option<f64>,
     /// Momentum decay μ (mifgsm, nifgsm, difgsm).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 100))]
     pub decay: Option<f64>,
     /// Action samples per step (eotpgd). Default 2.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 1000))]
     pub eot_samples: Option<u64>,
     /// Probability of the input-diversity transform (difgsm). Default 0.5.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 1))]
     pub diversity_prob: Option<f64>,
     /// Shrink rate of the input-diversity transform (difgsm). Default 0.9.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.5, maximum = 1))]
     pub resize_rate: Option<f64>,
     /// Divergence DAPGD maximises: bhattacharyya (default), kl, js, wasserstein.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -144,9 +151,11 @@ pub struct AttackRequest {
     pub obs_high: Option<Bound>,
     /// Random seed (default 0): the same request and seed give the same bytes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(format = "uint64"))]
     pub seed: Option<u64>,
     /// Monte-Carlo draws for the js diagnostic of Gaussian policies (default 1000).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 100_000))]
     pub js_samples: Option<u64>,
     /// `fused` (default, hand-written gradients) or `candle` (autograd reference).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -168,6 +177,7 @@ pub struct ResolvedParameters {
     pub obs_low: Option<Vec<Option<f64>>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub obs_high: Option<Vec<Option<f64>>>,
+    #[cfg_attr(feature = "openapi", schema(format = "uint64"))]
     pub seed: u64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub alpha: Option<f64>,

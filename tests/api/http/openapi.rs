@@ -242,3 +242,25 @@ fn every_reference_resolves() {
         assert!(spec["components"]["schemas"][name].is_object(), "{r} names no schema");
     }
 }
+
+/// Every numeric parameter's range in the spec is the catalogue's, which validation enforces; the
+/// seeds are unsigned 64-bit integers (a generated client must not cap them at i64).
+#[test]
+fn the_spec_states_the_parameter_ranges_the_server_enforces() {
+    use rlattack::api::catalogue as c;
+    let spec: Value = serde_json::from_str(&rlattack::http::openapi_json()).unwrap();
+    let props = &spec["components"]["schemas"]["AttackRequest"]["properties"];
+    for range in [c::ALPHA, c::ITERATIONS, c::INIT_SCALE, c::DECAY, c::EOT_SAMPLES, c::DIVERSITY_PROB, c::RESIZE_RATE, c::JS_SAMPLES] {
+        let p = &props[range.name];
+        let (low, high) = (range.minimum.unwrap(), range.maximum.unwrap());
+        let key = if range.exclusive_minimum { "exclusiveMinimum" } else { "minimum" };
+        assert_eq!(p[key].as_f64(), Some(low), "{}: {key} in {p}", range.name);
+        assert_eq!(p["maximum"].as_f64(), Some(high), "{}: maximum in {p}", range.name);
+    }
+    for schema in ["AttackRequest", "ActRequest", "DivergenceRequest"] {
+        let seed = &spec["components"]["schemas"][schema]["properties"]["seed"];
+        assert_eq!(seed["format"], "uint64", "{schema}.seed: {seed}");
+    }
+    let js = &spec["components"]["schemas"]["DivergenceRequest"]["properties"]["js_samples"];
+    assert_eq!(js["maximum"].as_f64(), c::JS_SAMPLES.maximum, "DivergenceRequest.js_samples: {js}");
+}
