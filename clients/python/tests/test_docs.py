@@ -64,25 +64,22 @@ def evaluator_commands(module="rlattack_client.eval"):
 
 
 class ManualCommands(unittest.TestCase):
-    def test_the_manuals_evaluator_commands_parse(self):
-        found = evaluator_commands()
-        self.assertGreaterEqual(len(found), 2, found)
-        for name, line, args in found:
-            with self.subTest(f"{name}:{line}"):
-                try:
-                    evaluator.parser().parse_args(args)
-                except SystemExit as e:
-                    self.fail(f"{name}:{line}: python -m rlattack_client.eval {' '.join(args)} (exit {e.code})")
-
-    def test_the_manuals_merge_commands_parse(self):
-        found = evaluator_commands("rlattack_client.merge")
+    def check_commands(self, module, parser):
+        found = evaluator_commands(module)
         self.assertGreaterEqual(len(found), 1, found)
         for name, line, args in found:
             with self.subTest(f"{name}:{line}"):
                 try:
-                    merge.parser().parse_args(args)
+                    parser.parse_args(args)
                 except SystemExit as e:
-                    self.fail(f"{name}:{line}: python -m rlattack_client.merge {' '.join(args)} (exit {e.code})")
+                    self.fail(f"{name}:{line}: python -m {module} {' '.join(args)} (exit {e.code})")
+        return found
+
+    def test_the_manuals_evaluator_commands_parse(self):
+        self.assertGreaterEqual(len(self.check_commands("rlattack_client.eval", evaluator.parser())), 2)
+
+    def test_the_manuals_merge_commands_parse(self):
+        self.check_commands("rlattack_client.merge", merge.parser())
 
     def test_a_wrong_option_is_caught(self):
         with self.assertRaises(SystemExit):
