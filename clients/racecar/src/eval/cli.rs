@@ -124,10 +124,29 @@ pub struct MergeArgs {
     pub plots: Option<PathBuf>,
 }
 
+/// What a study of one task (a sweep, an ablation) writes.
 #[derive(Clone, Debug, clap::Args)]
-pub struct SweepArgs {
+pub struct StudyArgs {
     #[arg(long, default_value = "goal")]
     pub task: Task,
+    /// The plot (SVG) [default: <sweep|ablation>-<task>.svg].
+    #[arg(long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+    /// Also write the report as JSON to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+}
+
+impl StudyArgs {
+    fn svg_path(&self, study: &str) -> PathBuf {
+        self.output.clone().unwrap_or_else(|| PathBuf::from(format!("{study}-{}.svg", self.task.name())))
+    }
+}
+
+#[derive(Clone, Debug, clap::Args)]
+pub struct SweepArgs {
+    #[command(flatten)]
+    pub study: StudyArgs,
     /// Attack names, or all; the clean run is always included.
     #[arg(long, value_delimiter = ',', default_value = "random,fgsm,pgd,tpgd,dapgd")]
     pub attacks: Vec<String>,
@@ -137,29 +156,18 @@ pub struct SweepArgs {
     /// The budgets (in --budget-space units).
     #[arg(long, value_delimiter = ',', default_value = "0.02,0.05,0.1,0.2,0.5")]
     pub epsilons: Vec<f64>,
-    /// The plot (SVG) [default: sweep-<task>.svg].
-    #[arg(long, value_name = "FILE")]
-    pub output: Option<PathBuf>,
-    #[arg(long, value_name = "FILE")]
-    pub json: Option<PathBuf>,
     #[command(flatten)]
     pub service: ServiceArgs,
 }
 
 #[derive(Clone, Debug, clap::Args)]
 pub struct AblationArgs {
-    #[arg(long, default_value = "goal")]
-    pub task: Task,
+    #[command(flatten)]
+    pub study: StudyArgs,
     #[arg(long, value_delimiter = ',', default_value = "bhattacharyya,kl,js,wasserstein")]
     pub divergences: Vec<String>,
     #[arg(long, value_delimiter = ',', default_value = "10,25,50,100")]
     pub iterations: Vec<u64>,
-    /// The plot (SVG) [default: ablation-<task>.svg].
-    #[arg(long, value_name = "FILE")]
-    pub output: Option<PathBuf>,
-    /// Also write the points as JSON to FILE.
-    #[arg(long, value_name = "FILE")]
-    pub json: Option<PathBuf>,
     #[command(flatten)]
     pub service: ServiceArgs,
 }
@@ -289,12 +297,13 @@ fn run_command<R: serde::Serialize>(
 }
 
 pub fn run_sweep(a: SweepArgs) -> ExitCode {
-    let cfg = config(&a.service, vec![a.task], a.attacks.clone(), a.iterations.clone(), None);
-    let svg_path = a.output.clone().unwrap_or_else(|| PathBuf::from(format!("sweep-{}.svg", a.task.name())));
+    let task = a.study.task;
+    let cfg = config(&a.service, vec![task], a.attacks.clone(), a.iterations.clone(), None);
+    let svg_path = a.study.svg_path("sweep");
     run_command(
         &a.service,
-        a.json.as_ref(),
-        |fleet, _| sweep::run_sweep(fleet, &cfg, a.task, &a.epsilons),
+        a.study.json.as_ref(),
+        |fleet, _| sweep::run_sweep(fleet, &cfg, task, &a.epsilons),
         sweep::markdown,
         |rep| write_file(&svg_path, &sweep::svg(rep)),
     )
@@ -393,13 +402,14 @@ fn finish_merge(a: &MergeArgs, rep: Result<report::Report, String>) -> ExitCode 
 }
 
 pub fn run_ablation(a: AblationArgs) -> ExitCode {
-    let cfg = config(&a.service, vec![a.task], vec!["dapgd".into()], a.iterations.clone(), None);
+    let task = a.study.task;
+    let cfg = config(&a.service, vec![task], vec!["dapgd".into()], a.iterations.clone(), None);
     let divs: Vec<String> = a.divergences.iter().map(|d| d.trim().to_ascii_lowercase()).collect();
-    let svg_path = a.output.clone().unwrap_or_else(|| PathBuf::from(format!("ablation-{}.svg", a.task.name())));
+    let svg_path = a.study.svg_path("ablation");
     run_command(
         &a.service,
-        a.json.as_ref(),
-        |fleet, _| ablation::run_ablation(fleet, &cfg, a.task, &divs),
+        a.study.json.as_ref(),
+        |fleet, _| ablation::run_ablation(fleet, &cfg, task, &divs),
         ablation::markdown,
         |rep| write_file(&svg_path, &ablation::svg(rep)),
     )
