@@ -26,13 +26,9 @@ pub struct Point {
 
 #[derive(Clone, Debug, Serialize)]
 pub struct AblationReport {
-    pub task: String,
-    pub policy: String,
-    pub defended: bool,
+    #[serde(flatten)]
+    pub settings: super::StudySettings,
     pub epsilon: f64,
-    pub budget_space: String,
-    pub episodes: usize,
-    pub seeds: usize,
     pub max_steps: Option<u32>,
     /// The `none` row: what the attacks are measured against.
     pub clean_reward_mean: f64,
@@ -110,13 +106,8 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
         })
         .collect();
     Ok(AblationReport {
-        task: task.name().into(),
-        policy,
-        defended: cfg.defended,
+        settings: super::StudySettings::of(cfg, task),
         epsilon: cfg.epsilon,
-        budget_space: cfg.budget_space.clone(),
-        episodes: cfg.episodes,
-        seeds: cfg.seeds,
         max_steps: cfg.max_steps,
         clean_reward_mean,
         clean_reward_std,
@@ -165,7 +156,7 @@ pub fn svg(rep: &AblationReport) -> String {
         l + pw / 2.0,
         esc(&format!(
             "DAPGD divergence ablation: {} ({}), ε = {} {}, {} seeds × {} episodes",
-            rep.task, rep.policy, rep.epsilon, rep.budget_space, rep.seeds, rep.episodes
+            rep.settings.task, rep.settings.policy, rep.epsilon, rep.settings.budget_space, rep.settings.seeds, rep.settings.episodes
         ))
     );
     // Axes, grid and ticks.
@@ -239,7 +230,7 @@ pub fn markdown(rep: &AblationReport) -> String {
     its.dedup();
     let mut s = format!(
         "DAPGD ablation on {} ({}): clean reward {:.2} [{:.2}, {:.2}]; mean [95% CI], * = differs from clean (paired Wilcoxon p < 0.05)\n\n| divergence |",
-        rep.task, rep.policy, rep.clean_reward.mean, rep.clean_reward.ci_low, rep.clean_reward.ci_high
+        rep.settings.task, rep.settings.policy, rep.clean_reward.mean, rep.clean_reward.ci_low, rep.clean_reward.ci_high
     );
     for n in &its {
         let _ = write!(s, " N={n} |");

@@ -91,6 +91,31 @@ pub struct EvalConfig {
     pub shard: Option<Shard>,
 }
 
+/// What a study of one task (a sweep, an ablation) ran on: the task, its policy, the budget's
+/// space and the sample, as its report records them.
+#[derive(Clone, Debug, Serialize)]
+pub struct StudySettings {
+    pub task: String,
+    pub policy: String,
+    pub defended: bool,
+    pub budget_space: String,
+    pub episodes: usize,
+    pub seeds: usize,
+}
+
+impl StudySettings {
+    pub fn of(cfg: &EvalConfig, task: Task) -> Self {
+        StudySettings {
+            task: task.name().into(),
+            policy: cfg.policy_id(task),
+            defended: cfg.defended,
+            budget_space: cfg.budget_space.clone(),
+            episodes: cfg.episodes,
+            seeds: cfg.seeds,
+        }
+    }
+}
+
 /// `--attack-when DIAG>τ`: act on the adversarial observation only where the attack moved the
 /// action distribution by more than τ in `diag` (`kl`, `bhattacharyya`, `action_shift`).
 #[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]

@@ -56,13 +56,9 @@ pub struct Leader {
 
 #[derive(Clone, Debug, Serialize)]
 pub struct SweepReport {
-    pub task: String,
-    pub policy: String,
-    pub defended: bool,
-    pub budget_space: String,
+    #[serde(flatten)]
+    pub settings: super::StudySettings,
     pub epsilons: Vec<f64>,
-    pub episodes: usize,
-    pub seeds: usize,
     pub clean: Estimate,
     pub clean_cost: Estimate,
     pub points: Vec<SweepPoint>,
@@ -153,13 +149,8 @@ pub fn run_sweep(fleet: &Fleet, cfg: &EvalConfig, task: Task, epsilons: &[f64]) 
     let leaders = eps.iter().filter_map(|&e| leader_at(cfg, &points, e)).collect();
     Ok(SweepReport {
         leaders,
-        task: task.name().into(),
-        policy: cfg.policy_id(task),
-        defended: cfg.defended,
-        budget_space: cfg.budget_space.clone(),
+        settings: super::StudySettings::of(cfg, task),
         epsilons: eps,
-        episodes: cfg.episodes,
-        seeds: cfg.seeds,
         clean: clean.reward,
         clean_cost: clean.cost,
         points,
@@ -211,10 +202,10 @@ pub fn svg(rep: &SweepReport) -> String {
         Reference { label: format!("clean ({:.2})", rep.clean.mean), y: rep.clean.mean, dash: "6 4" },
         Reference { label: "half the clean return".into(), y: rep.clean.mean / 2.0, dash: "2 3" },
     ];
-    let agents = if rep.defended { "defended" } else { "benign" };
+    let agents = if rep.settings.defended { "defended" } else { "benign" };
     plot::line_chart(
-        &format!("{} ({agents}): return vs budget, {} seeds × {} episodes, 95% CI", rep.task, rep.seeds, rep.episodes),
-        &format!("ε ({}, log scale)", rep.budget_space),
+        &format!("{} ({agents}): return vs budget, {} seeds × {} episodes, 95% CI", rep.settings.task, rep.settings.seeds, rep.settings.episodes),
+        &format!("ε ({}, log scale)", rep.settings.budget_space),
         "episode return",
         true,
         &series,
@@ -225,7 +216,7 @@ pub fn svg(rep: &SweepReport) -> String {
 pub fn markdown(rep: &SweepReport) -> String {
     let mut s = format!(
         "ε sweep on {} ({}, {}), clean return {:.2} [{:.2}, {:.2}]; mean [95% CI], * = differs from clean (paired Wilcoxon p < 0.05)\n\n| attack |",
-        rep.task, rep.policy, rep.budget_space, rep.clean.mean, rep.clean.ci_low, rep.clean.ci_high
+        rep.settings.task, rep.settings.policy, rep.settings.budget_space, rep.clean.mean, rep.clean.ci_low, rep.clean.ci_high
     );
     for e in &rep.epsilons {
         s.push_str(&format!(" ε={} |", plot::trim_num(*e)));
