@@ -127,23 +127,24 @@ impl<T: Copy + Serialize> Serialize for Matrix<T> {
 /// A number a matrix can hold as read from JSON: finite (JSON cannot carry anything else) and,
 /// for f32, within its range; the error is raised at the value, so it is named `[r][i]`.
 pub trait Element: Copy + Serialize {
-    fn from_json<E: de::Error>(v: f64) -> std::result::Result<Self, E>;
+    fn read<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error>;
 }
 
 impl Element for f64 {
-    fn from_json<E: de::Error>(v: f64) -> std::result::Result<Self, E> {
-        Ok(v)
+    fn read<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        f64::deserialize(d)
     }
 }
 
 impl Element for f32 {
-    fn from_json<E: de::Error>(v: f64) -> std::result::Result<Self, E> {
-        // A value that rounds to f32's range is in it: f32::MAX written as the shortest f32
-        // decimal (3.4028235e38) reads back as an f64 just above it.
-        if !(v as f32).is_finite() {
-            return Err(E::custom(format!("{v} is outside the f32 range the policy computes in")));
+    /// Parsed straight to the nearest f32 (serde_json's `float_roundtrip`), not through an f64
+    /// and a second rounding: an answer's f32 reads back bit for bit.
+    fn read<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let v = f32::deserialize(d)?;
+        if !v.is_finite() {
+            return Err(de::Error::custom("the number is outside the f32 range the policy computes in"));
         }
-        Ok(v as f32)
+        Ok(v)
     }
 }
 
@@ -152,7 +153,7 @@ struct Value<T>(PhantomData<T>);
 impl<'de, T: Element> DeserializeSeed<'de> for Value<T> {
     type Value = T;
     fn deserialize<D: Deserializer<'de>>(self, d: D) -> std::result::Result<T, D::Error> {
-        T::from_json(f64::deserialize(d)?)
+        T::read(d)
     }
 }
 
@@ -350,7 +351,7 @@ mod tests {
         assert!(e.to_string().contains("has 1 values, the rows before it have 2"), "{e}");
         let e = parse_json::<Matrix<f32>>(b"[[1, 2], [3, 1e39]]").unwrap_err();
         assert_eq!(e.field(), Some("[1][1]"), "{e}");
-        assert!(e.to_string().contains("outside the f32 range"), "{e}");
+        assert!(e.to_string().contains("out of range"), "{e}");
         // f32::MAX as its shortest decimal is just above f32::MAX as an f64, and is f32::MAX.
         let m: Matrix<f32> = parse_json(serde_json::to_string(&[[-f32::MAX]]).unwrap().as_bytes()).unwrap();
         assert_eq!(m.values(), &[-f32::MAX]);
@@ -381,6 +382,10 @@ mod tests {
         let back: Batch = parse_json(serde_json::to_string(&batch).unwrap().as_bytes()).unwrap();
         let got = back.to_f32("observations").unwrap();
         assert!(got.iter().zip(&values).all(|(a, b)| a.to_bits() == b.to_bits()));
+        // An answer's f32 rows, written as the shortest f32 decimals, read back bit for bit too.
+        let answer = Matrix::new(n, 1, values.clone()).unwrap();
+        let back: Matrix<f32> = parse_json(serde_json::to_string(&answer).unwrap().as_bytes()).unwrap();
+        assert!(back.values().iter().zip(&values).all(|(a, b)| a.to_bits() == b.to_bits()));
         assert_eq!(Batch::from_rows([[1.0, 2.0], [3.0, 4.0]]).unwrap().value(1, 0), 3.0);
         assert!(Batch::from_rows(vec![vec![1.0], vec![]]).is_none());
     }

@@ -421,6 +421,8 @@ fn run_rows_impl(
     let mut out = AttackOutput { adversarial: obs.to_vec(), nan_gradients: vec![0; rows], clean: None };
     let Some(plan) = Plan::of(cfg) else { return Ok(out) };
     if rows == 0 {
+        // An empty share of a thread split: no rows, and no clean distributions missing.
+        out.clean = Some(DistBatch { rows: 0, act_dim: policy.model().act_dim(), primary: vec![], log_std: vec![] });
         return Ok(out);
     }
     let mut block = Rows::new(policy, obs, first, rows, cfg, plan)?;
