@@ -1,7 +1,8 @@
 //! The API's wire layer: the request and answer types, their validation and the limits they are
 //! checked against (`request`, `ops`), the attack catalogue as data (`catalogue`), the answer's
-//! diagnostics (`diagnostics`), the flat row batches both wires carry (`matrix`), the safetensors encoding of both directions (`binary`) and the
-//! check that an answer holds only finite numbers (`finite`). It turns a request into calls of
+//! diagnostics (`diagnostics`), the flat row batches both wires carry (`matrix`), the
+//! safetensors encoding of both directions (`binary`) and the check that an answer holds only
+//! finite numbers (`finite`). It turns a request into calls of
 //! [`crate::engine`], which knows none of this; [`crate::http`] serves it. With the feature
 //! `openapi` these types derive their schemas.
 

@@ -118,7 +118,7 @@ impl AttackOutput {
         AttackOutput {
             adversarial: Vec::with_capacity(rows * d),
             nan_gradients: Vec::with_capacity(rows),
-            clean: Some(DistBatch { rows: 0, act_dim: policy.model().act_dim(), primary: vec![], log_std: vec![] }),
+            clean: Some(DistBatch::empty(policy.model().act_dim())),
         }
     }
 
@@ -422,7 +422,7 @@ fn run_rows_impl(
     let Some(plan) = Plan::of(cfg) else { return Ok(out) };
     if rows == 0 {
         // An empty share of a thread split: no rows, and no clean distributions missing.
-        out.clean = Some(DistBatch { rows: 0, act_dim: policy.model().act_dim(), primary: vec![], log_std: vec![] });
+        out.clean = Some(DistBatch::empty(policy.model().act_dim()));
         return Ok(out);
     }
     let mut block = Rows::new(policy, obs, first, rows, cfg, plan)?;

@@ -453,6 +453,10 @@ pub struct DistBatch {
 }
 
 impl DistBatch {
+    /// No rows yet, of a policy with `act_dim` outputs (to append blocks of rows to).
+    pub fn empty(act_dim: usize) -> DistBatch {
+        DistBatch { rows: 0, act_dim, primary: Vec::new(), log_std: Vec::new() }
+    }
     pub fn zeros_like(other: &DistBatch) -> DistBatch {
         DistBatch { rows: other.rows, act_dim: other.act_dim, primary: vec![0.0; other.primary.len()], log_std: vec![0.0; other.log_std.len()] }
     }
