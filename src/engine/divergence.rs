@@ -227,7 +227,9 @@ pub fn gauss_grad_wrt_q(div: Divergence, p: Gauss, q: Gauss, squash: Option<&[f3
         Divergence::Bhattacharyya => {
             for i in 0..a {
                 let (l1, l2) = (ls(p.log_std[i]), ls(q.log_std[i]));
-                let (s1sq, s2sq) = ((2.0 * l1).exp(), (2.0 * l2).exp());
+                let s1sq = (2.0 * l1).exp();
+                // A state-independent std makes the two equal: one exp (of the same input) is enough.
+                let s2sq = if l2 == l1 { s1sq } else { (2.0 * l2).exp() };
                 let v = 0.5 * (s1sq + s2sq);
                 let d = p.mean[i] as f64 - q.mean[i] as f64;
                 g_mean[i] = (-d / (4.0 * v)) as f32;

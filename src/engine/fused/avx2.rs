@@ -10,12 +10,16 @@ use super::tile::{Init, Tile};
 /// accumulators, and LLVM spilled them. One row takes the whole width at once instead. Every output still adds its k products in order, one
 /// FMA each, as the generic tile does, so this path changes no result.
 ///
+/// With `TANH` the finished sums go through [`tanh8`] before they are stored: a hidden layer's
+/// activation in registers, not a second pass over memory, and its long dependency chains
+/// overlap the next block's FMAs. The bits are those of the tile followed by `tanh_f32`.
+///
 /// # Safety
 /// The CPU must support AVX2 and FMA. Slice bounds are asserted inside.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::needless_range_loop)]
-pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize>(t: &Tile<'_>, y: &mut [f32]) {
+pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool>(t: &Tile<'_>, y: &mut [f32]) {
     use std::arch::x86_64::*;
     let Tile { x, xs, k, m, n: ms, col, init } = *t;
     let ys = ms;
@@ -50,7 +54,8 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize>(t: &Tile<'_>, y:
                 }
             }
             for v in 0..2 * NV {
-                _mm256_storeu_ps(yp.add(8 * v), acc[v]);
+                let out = if TANH { tanh8(acc[v]) } else { acc[v] };
+                _mm256_storeu_ps(yp.add(8 * v), out);
             }
             return;
         }
@@ -81,17 +86,59 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize>(t: &Tile<'_>, y:
             }
             for r in 0..R {
                 for h in 0..2 {
-                    _mm256_storeu_ps(yp.add(r * ys + 8 * h), acc[r][h]);
+                    let out = if TANH { tanh8(acc[r][h]) } else { acc[r][h] };
+                    _mm256_storeu_ps(yp.add(r * ys + 8 * h), out);
                 }
             }
         }
     }
 }
 
-/// [`super::tanh_f32`] 8 lanes at a time with the same operations in the same order (no FMA, a true
-/// division), so the bits are the scalar function's. Written out because LLVM turned the
-/// auto-vectorized loop's NaN select (`*x = if nan { *x } else { y }`) into a masked store,
-/// microcoded on AMD, at ~8 % of a pass.
+/// [`super::tanh_f32`] of 8 lanes with the same operations in the same order (no FMA, a true
+/// division), so the bits are the scalar function's; a NaN lane is returned as it came.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn tanh8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    const MAGIC: f32 = 12_582_912.0;
+    let sign_mask = _mm256_set1_epi32(i32::MIN);
+    let c = |x: f32| _mm256_set1_ps(x);
+    let coeffs = [1.0 / 5040.0f32, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
+    let xi = _mm256_castps_si256(x);
+    let ax = _mm256_castsi256_ps(_mm256_andnot_si256(sign_mask, xi));
+    // min(NaN, 9) is 9 here as in f32::min (minps returns its second operand on NaN).
+    let t = _mm256_mul_ps(c(-2.0), _mm256_min_ps(ax, c(9.0)));
+    let shifted = _mm256_add_ps(_mm256_mul_ps(t, c(std::f32::consts::LOG2_E)), c(MAGIC));
+    let n = _mm256_sub_ps(shifted, c(MAGIC));
+    let r = _mm256_sub_ps(_mm256_sub_ps(t, _mm256_mul_ps(n, c(0.693_145_75))), _mm256_mul_ps(n, c(1.428_606_8e-6)));
+    let mut q = c(1.0 / 40320.0);
+    for k in coeffs {
+        q = _mm256_add_ps(_mm256_mul_ps(q, r), c(k));
+    }
+    q = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(q, r), r), r);
+    let e = _mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(MAGIC.to_bits() as i32)), _mm256_set1_epi32(127));
+    let two_n = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e));
+    let em1 = _mm256_add_ps(_mm256_mul_ps(two_n, q), _mm256_sub_ps(two_n, c(1.0)));
+    let neg = _mm256_xor_ps(em1, _mm256_castsi256_ps(sign_mask));
+    let y = _mm256_div_ps(neg, _mm256_add_ps(c(2.0), em1));
+    // copysign(y, x)
+    let y = _mm256_or_ps(_mm256_andnot_ps(_mm256_castsi256_ps(sign_mask), y), _mm256_and_ps(_mm256_castsi256_ps(sign_mask), x));
+    let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x);
+    // An empty asm block hides that `kept` is `x`: where `x` was just loaded from the address the
+    // result goes to, LLVM made the blend and the store one masked store (microcoded on AMD,
+    // ~15 % of a pass).
+    let mut kept = x;
+    // SAFETY: the block is empty: it reads and writes only the register it is given.
+    unsafe { std::arch::asm!("/* {0} */", inout(ymm_reg) kept, options(pure, nomem, nostack, preserves_flags)) };
+    _mm256_blendv_ps(y, kept, nan)
+}
+
+/// [`tanh8`] over a slice, the tail by [`super::tanh_f32`]: the activation of the layers whose
+/// product did not apply it (see [`tile_avx2`]).
 ///
 /// # Safety
 /// The CPU must support AVX2.
@@ -99,37 +146,11 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize>(t: &Tile<'_>, y:
 #[target_feature(enable = "avx2")]
 pub(super) unsafe fn tanh_slice_avx2(v: &mut [f32]) {
     use std::arch::x86_64::*;
-    const MAGIC: f32 = 12_582_912.0;
     let tail = v.len() / 8 * 8;
     // SAFETY: loads and stores stay inside each 8-float chunk; the caller guarantees AVX2.
     unsafe {
-        let sign_mask = _mm256_set1_epi32(i32::MIN);
-        let c = |x: f32| _mm256_set1_ps(x);
-        let coeffs = [1.0 / 5040.0f32, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
         for chunk in v[..tail].chunks_exact_mut(8) {
-            let x = _mm256_loadu_ps(chunk.as_ptr());
-            let xi = _mm256_castps_si256(x);
-            let ax = _mm256_castsi256_ps(_mm256_andnot_si256(sign_mask, xi));
-            // min(NaN, 9) is 9 here as in f32::min (minps returns its second operand on NaN).
-            let t = _mm256_mul_ps(c(-2.0), _mm256_min_ps(ax, c(9.0)));
-            let shifted = _mm256_add_ps(_mm256_mul_ps(t, c(std::f32::consts::LOG2_E)), c(MAGIC));
-            let n = _mm256_sub_ps(shifted, c(MAGIC));
-            let r = _mm256_sub_ps(_mm256_sub_ps(t, _mm256_mul_ps(n, c(0.693_145_75))), _mm256_mul_ps(n, c(1.428_606_8e-6)));
-            let mut q = c(1.0 / 40320.0);
-            for k in coeffs {
-                q = _mm256_add_ps(_mm256_mul_ps(q, r), c(k));
-            }
-            q = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(q, r), r), r);
-            let e =
-                _mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(MAGIC.to_bits() as i32)), _mm256_set1_epi32(127));
-            let two_n = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e));
-            let em1 = _mm256_add_ps(_mm256_mul_ps(two_n, q), _mm256_sub_ps(two_n, c(1.0)));
-            let neg = _mm256_xor_ps(em1, _mm256_castsi256_ps(sign_mask));
-            let y = _mm256_div_ps(neg, _mm256_add_ps(c(2.0), em1));
-            // copysign(y, x)
-            let y = _mm256_or_ps(_mm256_andnot_ps(_mm256_castsi256_ps(sign_mask), y), _mm256_and_ps(_mm256_castsi256_ps(sign_mask), x));
-            let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x);
-            _mm256_storeu_ps(chunk.as_mut_ptr(), _mm256_blendv_ps(y, x, nan));
+            _mm256_storeu_ps(chunk.as_mut_ptr(), tanh8(_mm256_loadu_ps(chunk.as_ptr())));
         }
     }
     v[tail..].iter_mut().for_each(|x| *x = tanh_f32(*x));

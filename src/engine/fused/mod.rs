@@ -257,62 +257,71 @@ unsafe fn pass_avx2(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32],
     pass::<AVX2>(p, obs, rows, scratch, vjp)
 }
 
-/// One tile of width `W` = 16·`NV`: the intrinsics of the pass's ISA, else the generic tile.
+/// One tile of width `W` = 16·`NV`: the intrinsics of the pass's ISA, else the generic tile;
+/// with `TANH` the tile's outputs then go through tanh (in registers on AVX2).
 #[inline(always)]
-fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8>(t: &Tile<'_>, y: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if V == AVX512 {
-        // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
-        unsafe { tile_avx512::<R, NV>(t, y) };
-        return;
-    }
+fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8, const TANH: bool>(t: &Tile<'_>, y: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if V == AVX2 {
         // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first);
         // bounds are asserted inside.
-        unsafe { tile_avx2::<R, NV>(t, y) };
+        unsafe { tile_avx2::<R, NV, TANH>(t, y) };
         return;
     }
-    tile::<W, R, V>(t, y)
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX512 {
+        // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
+        unsafe { tile_avx512::<R, NV>(t, y) };
+    } else {
+        tile::<W, R, V>(t, y);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    tile::<W, R, V>(t, y);
+    if TANH {
+        for r in 0..R {
+            tanh_slice::<V>(&mut y[r * t.n + t.col..r * t.n + t.col + W]);
+        }
+    }
 }
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn tile_cols<const R: usize, const V: u8>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
+fn tile_cols<const R: usize, const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
     let tile_at = |col| Tile { x, xs, k, m, n, col, init };
     let mut col = 0;
     while col < n {
         match (n - col).min(64) {
-            64 => tile_of_width::<64, 4, R, V>(&tile_at(col), y),
-            48 => tile_of_width::<48, 3, R, V>(&tile_at(col), y),
-            32 => tile_of_width::<32, 2, R, V>(&tile_at(col), y),
-            16 => tile_of_width::<16, 1, R, V>(&tile_at(col), y),
+            64 => tile_of_width::<64, 4, R, V, TANH>(&tile_at(col), y),
+            48 => tile_of_width::<48, 3, R, V, TANH>(&tile_at(col), y),
+            32 => tile_of_width::<32, 2, R, V, TANH>(&tile_at(col), y),
+            16 => tile_of_width::<16, 1, R, V, TANH>(&tile_at(col), y),
             _ => unreachable!("padded widths are multiples of 16"),
         }
         col += 64;
     }
 }
 
-/// `y[b] = init + x[b] · m` for every row; `m` is `k × n` with row stride `n` (a multiple of 16).
+/// `y[b] = init + x[b] · m` for every row, then tanh of it with `TANH`; `m` is `k × n` with row
+/// stride `n` (a multiple of 16).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn matmul<const V: u8>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
+fn matmul<const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
     debug_assert!(n.is_multiple_of(LANES), "padded widths are multiples of 16");
     let mut r = 0;
     // Every row gets the same operations in the same order in each tile shape, so which tile a
     // row falls in changes no result.
     if V != PORTABLE {
         while r + WIDE_ROWS <= rows {
-            tile_cols::<WIDE_ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
+            tile_cols::<WIDE_ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
             r += WIDE_ROWS;
         }
     }
     while r + ROWS <= rows {
-        tile_cols::<ROWS, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
+        tile_cols::<ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
         r += ROWS;
     }
     while r < rows {
-        tile_cols::<1, V>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
+        tile_cols::<1, V, TANH>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
         r += 1;
     }
 }
@@ -386,18 +395,19 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
         let (before, after) = acts.split_at_mut(li);
         let out = &mut *after[0];
         let input: &[f32] = if li == 0 { z0 } else { before[li - 1] };
-        matmul::<V>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
-        if li + 1 < n_layers {
-            if p.relu {
+        let hidden = li + 1 < n_layers;
+        if hidden && !p.relu {
+            matmul::<V, true>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
+        } else {
+            matmul::<V, false>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
+            if hidden {
                 out.iter_mut().for_each(|v| *v = v.max(0.0));
-            } else {
-                tanh_slice::<V>(out);
             }
         }
     }
     let hidden_last: &[f32] = if n_layers >= 2 { &*acts[n_layers - 2] } else { &*z0 };
     if let Some(h) = &p.std_head {
-        matmul::<V>(hidden_last, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, ls_buf, Init::Bias(&h.bias));
+        matmul::<V, false>(hidden_last, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, ls_buf, Init::Bias(&h.bias));
     }
 
     let gaussian = matches!(p.model.head, Head::Gaussian { .. });
@@ -467,10 +477,10 @@ fn backward<const V: u8>(
         let (gb, ga) = grads.split_at_mut(li);
         let gout = &*ga[0];
         let target: &mut [f32] = if li == 0 { &mut *z0 } else { &mut *gb[li - 1] };
-        matmul::<V>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, target, Init::Zero);
+        matmul::<V, false>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, target, Init::Zero);
         if li == n_layers - 1 {
             if let Some(h) = &p.std_head {
-                matmul::<V>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, target, Init::Accumulate);
+                matmul::<V, false>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, target, Init::Accumulate);
             }
         }
         if li > 0 {
@@ -556,7 +566,8 @@ mod tests {
 
     /// Each SIMD tile this CPU has gives the bytes of the plain loop that adds every output's k
     /// products in order with one FMA each, for every row count (6-, 4- and 1-row tiles), width
-    /// (16 to 80 columns: every block size and a second block) and start (bias, zero, y).
+    /// (16 to 80 columns: every block size and a second block) and start (bias, zero, y), and
+    /// with the activation applied in the product, those sums' `tanh_f32`.
     #[test]
     fn simd_tiles_add_in_the_generic_order() {
         use super::*;
@@ -588,11 +599,19 @@ mod tests {
                     }
                     let mut got = y0.clone();
                     match isa {
-                        Isa::Avx2 => matmul::<AVX2>(&x, xs, k, rows, &m, n, &mut got, init),
-                        _ => matmul::<AVX512>(&x, xs, k, rows, &m, n, &mut got, init),
+                        Isa::Avx2 => matmul::<AVX2, false>(&x, xs, k, rows, &m, n, &mut got, init),
+                        _ => matmul::<AVX512, false>(&x, xs, k, rows, &m, n, &mut got, init),
                     }
                     let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
                     assert_eq!(bits(&got), bits(&want), "{isa:?} rows {rows} k {k} n {n}");
+                    // With the activation applied by the product: the sums' scalar tanh, bit for bit.
+                    let mut got = y0.clone();
+                    match isa {
+                        Isa::Avx2 => matmul::<AVX2, true>(&x, xs, k, rows, &m, n, &mut got, init),
+                        _ => matmul::<AVX512, true>(&x, xs, k, rows, &m, n, &mut got, init),
+                    }
+                    let want: Vec<f32> = want.iter().map(|v| tanh_f32(*v)).collect();
+                    assert_eq!(bits(&got), bits(&want), "{isa:?} with tanh, rows {rows} k {k} n {n}");
                 }
             }
         }
