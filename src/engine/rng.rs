@@ -19,6 +19,19 @@ pub fn splitmix64(state: &mut u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The state transition of the xoshiro256 family (Blackman and Vigna, 2018), shared by this
+/// generator (the `**` output) and the racecar simulator's (`++`).
+#[inline]
+pub fn xoshiro256_advance(s: &mut [u64; 4]) {
+    let t = s[1] << 17;
+    s[2] ^= s[0];
+    s[3] ^= s[1];
+    s[1] ^= s[2];
+    s[0] ^= s[3];
+    s[2] ^= t;
+    s[3] = s[3].rotate_left(45);
+}
+
 impl Rng {
     pub fn new(seed: u64) -> Self {
         let mut st = seed;
@@ -43,13 +56,7 @@ impl Rng {
 
     pub fn next_u64(&mut self) -> u64 {
         let result = self.s[1].wrapping_mul(5).rotate_left(7).wrapping_mul(9);
-        let t = self.s[1] << 17;
-        self.s[2] ^= self.s[0];
-        self.s[3] ^= self.s[1];
-        self.s[1] ^= self.s[2];
-        self.s[0] ^= self.s[3];
-        self.s[2] ^= t;
-        self.s[3] = self.s[3].rotate_left(45);
+        xoshiro256_advance(&mut self.s);
         result
     }
 
@@ -87,6 +94,14 @@ impl Rng {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// xoshiro256** from the state {1, 2, 3, 4}: the reference implementation's first outputs.
+    #[test]
+    fn the_stream_is_xoshiro256_star_star() {
+        let mut r = Rng { s: [1, 2, 3, 4], spare_normal: None };
+        let got: Vec<u64> = (0..6).map(|_| r.next_u64()).collect();
+        assert_eq!(got, [11520, 0, 1509978240, 1215971899390074240, 1216172134540287360, 607988272756665600]);
+    }
 
     #[test]
     fn normal_moments_are_standard() {

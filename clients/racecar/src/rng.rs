@@ -4,6 +4,8 @@
 
 /// The engine's SplitMix64 step: it seeds both generators and derives independent seeds.
 pub use rlattack::engine::splitmix64;
+/// The engine's xoshiro256 state transition: the two generators differ only in their output.
+use rlattack::engine::xoshiro256_advance;
 
 /// Mix several words into one seed (order matters), e.g. (base seed, env index, episode).
 pub fn mix_seed(parts: &[u64]) -> u64 {
@@ -32,13 +34,7 @@ impl Rng {
     #[inline]
     pub fn next_u64(&mut self) -> u64 {
         let result = (self.s[0].wrapping_add(self.s[3])).rotate_left(23).wrapping_add(self.s[0]);
-        let t = self.s[1] << 17;
-        self.s[2] ^= self.s[0];
-        self.s[3] ^= self.s[1];
-        self.s[1] ^= self.s[2];
-        self.s[0] ^= self.s[3];
-        self.s[2] ^= t;
-        self.s[3] = self.s[3].rotate_left(45);
+        xoshiro256_advance(&mut self.s);
         result
     }
 
@@ -79,6 +75,14 @@ impl Rng {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// xoshiro256++ from the state {1, 2, 3, 4}: the reference implementation's first outputs.
+    #[test]
+    fn the_stream_is_xoshiro256_plus_plus() {
+        let mut r = Rng { s: [1, 2, 3, 4] };
+        let got: Vec<u64> = (0..6).map(|_| r.next_u64()).collect();
+        assert_eq!(got, [41943041, 58720359, 3588806011781223, 3591011842654386, 9228616714210784205, 9973669472204895162]);
+    }
 
     #[test]
     fn same_seed_same_stream_different_seed_different() {

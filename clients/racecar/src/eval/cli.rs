@@ -317,7 +317,7 @@ fn write_plots(dir: Option<&PathBuf>, rep: &report::Report) -> Result<(), ExitCo
         ExitCode::from(1)
     })?;
     for t in &rep.config.tasks {
-        write_file(&dir.join(format!("eval-{t}.svg")), &report::drop_svg(rep, t))?;
+        write_file(&dir.join(format!("eval-{t}.svg")), &report::drop_svg(rep, t.name()))?;
     }
     Ok(())
 }

@@ -57,16 +57,23 @@ pub fn display_name(attack: &str) -> String {
     }
 }
 
-#[derive(Clone, Debug)]
+/// The settings of an evaluation. A report (and a shard's part) records the ones that make its
+/// episodes (`config` in the JSON) and is rebuilt from them; the others choose its rows, or how it
+/// runs, and are not serialized.
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct EvalConfig {
     pub tasks: Vec<Task>,
     /// Attack names, or `all`; `none` (the clean row the drops refer to) is always added.
+    #[serde(skip, default = "default_attacks")]
     pub attacks: Vec<String>,
+    #[serde(skip, default = "default_iterations")]
     pub iterations: Vec<u64>,
     pub epsilon: f64,
     /// Sent only to attacks that take it; None = the server's default.
+    #[serde(skip)]
     pub alpha: Option<f64>,
     /// Sent only to attacks that take it (dapgd); None = the server's default.
+    #[serde(skip)]
     pub divergence: Option<String>,
     /// `normalized` or `raw`.
     pub budget_space: String,
@@ -79,8 +86,9 @@ pub struct EvalConfig {
     pub stochastic: bool,
     /// Test-only: end episodes after this many steps.
     pub max_steps: Option<u32>,
-    /// Cells evaluated at once.
+    /// Cells evaluated at once (changes no result: reports and parts may differ in it).
     pub jobs: usize,
+    #[serde(skip)]
     pub progress: bool,
     /// Attack each step of each episode with this probability (seeded per episode and step);
     /// the other steps act on the clean observation. None: every step.
@@ -88,7 +96,16 @@ pub struct EvalConfig {
     /// Attack only the steps whose own diagnostic exceeds a threshold (strategically timed).
     pub attack_when: Option<AttackWhen>,
     /// Run only this shard's share of the episodes (`racecar merge` combines the parts).
+    #[serde(skip)]
     pub shard: Option<Shard>,
+}
+
+fn default_attacks() -> Vec<String> {
+    vec!["all".into()]
+}
+
+fn default_iterations() -> Vec<u64> {
+    vec![50, 100]
 }
 
 /// What a study of one task (a sweep, an ablation) ran on: the task, its policy, the budget's
@@ -144,8 +161,8 @@ impl Default for EvalConfig {
     fn default() -> Self {
         EvalConfig {
             tasks: Task::ALL.to_vec(),
-            attacks: vec!["all".into()],
-            iterations: vec![50, 100],
+            attacks: default_attacks(),
+            iterations: default_iterations(),
             epsilon: 0.1,
             alpha: None,
             divergence: None,
@@ -166,6 +183,12 @@ impl Default for EvalConfig {
 }
 
 impl EvalConfig {
+    /// Whether two recorded settings made the same episodes: every serialized setting but `jobs`.
+    pub fn same_episodes(&self, other: &EvalConfig) -> bool {
+        let unjobbed = |c: &EvalConfig| serde_json::to_value(EvalConfig { jobs: 0, ..c.clone() }).ok();
+        unjobbed(self) == unjobbed(other)
+    }
+
     pub fn policy_id(&self, task: Task) -> String {
         if self.defended {
             format!("{}-defended", task.name())

@@ -152,23 +152,6 @@ pub fn check_one_kernel_variant<'a>(servers: impl IntoIterator<Item = &'a Server
     Ok(())
 }
 
-/// The evaluation settings a report (and a shard's part) records.
-#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
-pub struct ConfigEcho {
-    pub tasks: Vec<String>,
-    pub epsilon: f64,
-    pub budget_space: String,
-    pub episodes: usize,
-    pub seeds: usize,
-    pub seed: u64,
-    pub defended: bool,
-    pub stochastic: bool,
-    pub max_steps: Option<u32>,
-    pub jobs: usize,
-    pub attack_ratio: Option<f64>,
-    pub attack_when: Option<super::AttackWhen>,
-}
-
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
     pub rows: Vec<Row>,
@@ -180,7 +163,7 @@ pub struct Report {
     pub strongest_on_cost: Vec<StrongestOnCost>,
     /// How the CIs and tests were computed.
     pub stats_method: String,
-    pub config: ConfigEcho,
+    pub config: EvalConfig,
     pub servers: Vec<ServerCount>,
     /// Whether the service ran in-process (no --server).
     pub in_process_server: bool,
@@ -378,50 +361,6 @@ pub fn rows(cfg: &EvalConfig, outcomes: &[CellOutcome]) -> Vec<Row> {
     rows
 }
 
-impl ConfigEcho {
-    /// The evaluation settings these echo (a part's or a report's), for rebuilding its report.
-    pub fn to_config(&self) -> Result<EvalConfig, String> {
-        let tasks = self
-            .tasks
-            .iter()
-            .map(|t| t.parse::<Task>())
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| format!("the settings name an unknown task: {e}"))?;
-        Ok(EvalConfig {
-            tasks,
-            epsilon: self.epsilon,
-            budget_space: self.budget_space.clone(),
-            episodes: self.episodes,
-            seeds: self.seeds,
-            seed: self.seed,
-            defended: self.defended,
-            stochastic: self.stochastic,
-            max_steps: self.max_steps,
-            jobs: self.jobs,
-            attack_ratio: self.attack_ratio,
-            attack_when: self.attack_when.clone(),
-            ..EvalConfig::default()
-        })
-    }
-
-    pub fn of(cfg: &EvalConfig) -> ConfigEcho {
-        ConfigEcho {
-            tasks: cfg.tasks.iter().map(|t| t.name().to_string()).collect(),
-            epsilon: cfg.epsilon,
-            budget_space: cfg.budget_space.clone(),
-            episodes: cfg.episodes,
-            seeds: cfg.seeds,
-            seed: cfg.seed,
-            defended: cfg.defended,
-            stochastic: cfg.stochastic,
-            max_steps: cfg.max_steps,
-            jobs: cfg.jobs,
-            attack_ratio: cfg.attack_ratio,
-            attack_when: cfg.attack_when.clone(),
-        }
-    }
-}
-
 /// Attack requests per server of a fleet.
 pub fn server_counts(fleet: &Fleet) -> Vec<ServerCount> {
     let kernels = fleet.kernels();
@@ -451,7 +390,7 @@ fn from_rows(cfg: &EvalConfig, rows: Vec<Row>, servers: Vec<ServerCount>, in_pro
         worst_case,
         strongest_on_cost,
         stats_method: stats::METHOD.to_string(),
-        config: ConfigEcho::of(cfg),
+        config: cfg.clone(),
         servers,
         in_process_server: in_process,
         env_steps,
@@ -464,7 +403,7 @@ fn from_rows(cfg: &EvalConfig, rows: Vec<Row>, servers: Vec<ServerCount>, in_pro
 #[derive(Clone, Debug, serde::Deserialize)]
 pub struct ReportFile {
     pub rows: Vec<Row>,
-    pub config: ConfigEcho,
+    pub config: EvalConfig,
     #[serde(default)]
     pub servers: Vec<ServerCount>,
     #[serde(default)]
@@ -478,12 +417,11 @@ pub struct ReportFile {
 /// hold the same episodes in each, which is also the check that they were made alike.
 pub fn combine(files: &[ReportFile]) -> Result<Report, String> {
     let first = files.first().ok_or("no reports to combine")?;
-    let unjobbed = |c: &ConfigEcho| ConfigEcho { jobs: 0, ..c.clone() };
-    if let Some(i) = files.iter().position(|f| unjobbed(&f.config) != unjobbed(&first.config)) {
+    if let Some(i) = files.iter().position(|f| !f.config.same_episodes(&first.config)) {
         return Err(format!("report {} was run with other settings than report 1", i + 1));
     }
     check_one_kernel_variant(files.iter().flat_map(|f| &f.servers), "the reports")?;
-    let cfg = first.config.to_config()?;
+    let cfg = first.config.clone();
     let mut rows: Vec<Row> = Vec::new();
     for r in files.iter().flat_map(|f| &f.rows) {
         match rows.iter().find(|x| x.task == r.task && row_key(x) == row_key(r)) {
@@ -602,7 +540,7 @@ struct Table<'a> {
 
 impl<'a> Table<'a> {
     fn of(rep: &'a Report) -> Self {
-        let tasks = rep.config.tasks.iter().filter_map(|t| t.parse().ok()).collect();
+        let tasks = rep.config.tasks.clone();
         let mut keys: Vec<RowKey> = Vec::new();
         for r in &rep.rows {
             let k = row_key(r);

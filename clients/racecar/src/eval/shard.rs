@@ -8,7 +8,7 @@
 //! apart from the wall times, the server counts and `requests` (a part's requests are the steps of
 //! its own longest episode; the merge keeps the largest, which is the single run's).
 
-use super::report::{self, ConfigEcho, Report, ServerCount};
+use super::report::{self, Report, ServerCount};
 use super::{Cell, CellOutcome, EpisodeResult, EvalConfig, Shard};
 use serde::{Deserialize, Serialize};
 
@@ -27,7 +27,7 @@ pub struct Part {
     pub format: String,
     pub shard: Shard,
     /// What must agree between parts (`jobs` aside), and makes the report.
-    pub config: ConfigEcho,
+    pub config: EvalConfig,
     pub in_process_server: bool,
     pub cells: Vec<PartCell>,
     pub servers: Vec<ServerCount>,
@@ -39,7 +39,7 @@ impl Part {
         Part {
             format: PART_FORMAT.into(),
             shard,
-            config: ConfigEcho::of(cfg),
+            config: cfg.clone(),
             in_process_server: in_process,
             cells: outcomes
                 .iter()
@@ -63,7 +63,6 @@ pub fn merge(parts: &[Part]) -> Result<Report, String> {
         return Err("a part says it is one of 0 shards".into());
     }
     // `jobs` (cells in flight) changes no result: parts may differ in it.
-    let same = |a: &ConfigEcho, b: &ConfigEcho| ConfigEcho { jobs: 0, ..a.clone() } == ConfigEcho { jobs: 0, ..b.clone() };
     let mut seen = vec![false; count];
     for p in parts {
         if p.shard.count != count {
@@ -72,7 +71,7 @@ pub fn merge(parts: &[Part]) -> Result<Report, String> {
         if p.shard.index >= count {
             return Err(format!("a part says it is shard {}/{count}", p.shard.index));
         }
-        if !same(&p.config, &first.config) {
+        if !p.config.same_episodes(&first.config) {
             return Err(format!("shard {}/{} was run with another configuration than shard {}/{}", p.shard.index, count, first.shard.index, count));
         }
         if std::mem::replace(&mut seen[p.shard.index], true) {
@@ -87,7 +86,7 @@ pub fn merge(parts: &[Part]) -> Result<Report, String> {
     if let Some(missing) = seen.iter().position(|s| !s) {
         return Err(format!("shard {missing}/{count} is missing"));
     }
-    let cfg = first.config.to_config()?;
+    let cfg = first.config.clone();
     let n = cfg.episodes * cfg.seeds;
     let mut outcomes = Vec::with_capacity(first.cells.len());
     for (i, c) in first.cells.iter().enumerate() {
