@@ -5,10 +5,9 @@
 //! the rule; nothing here knows about HTTP. With the `openapi` feature they also derive the
 //! schemas of their JSON for the OpenAPI document.
 
-use super::catalogue;
 use super::diagnostics::{self, action_infos, ActionInfo, Divergences};
 use super::matrix::Batch;
-use super::request::Limits;
+use super::request::{self, Limits};
 use crate::engine::attack::CancelCheck;
 use crate::engine::model::{DifferentiablePolicy, DistKind, PolicyModel};
 use crate::engine::rng::Rng;
@@ -200,10 +199,6 @@ pub fn divergence(net: &dyn DifferentiablePolicy, req: &DivergenceRequest, limit
 /// Checks a divergence request before any work: both batches, their row counts, `js_samples` and
 /// the work it makes. Gives both batches as f32 rows and the Monte-Carlo draws per row.
 fn validate_divergence(req: &DivergenceRequest, model: &PolicyModel, limits: &Limits) -> Result<(Vec<f32>, Vec<f32>, u64)> {
-    let js_samples = req.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
-    if js_samples > catalogue::MAX_JS_SAMPLES {
-        return Err(Error::invalid("js_samples", format!("must be ≤ {}, got {js_samples}", catalogue::MAX_JS_SAMPLES)));
-    }
     let p = validate_batch("p_observations", &req.p_observations, model, limits)?;
     let q = validate_batch("q_observations", &req.q_observations, model, limits)?;
     let rows = req.p_observations.len();
@@ -213,13 +208,7 @@ fn validate_divergence(req: &DivergenceRequest, model: &PolicyModel, limits: &Li
             format!("has {} rows, p_observations has {rows}; they are compared row by row", req.q_observations.len()),
         ));
     }
-    let work = rows as u64 * js_samples.max(1);
-    if work > limits.max_work {
-        return Err(Error::LimitExceeded {
-            field: "js_samples".into(),
-            message: format!("rows × js_samples = {work} exceeds the limit of {} per request", limits.max_work),
-        });
-    }
+    let js_samples = request::js_samples(req.js_samples, model, rows, limits)?;
     Ok((p, q, js_samples))
 }
 

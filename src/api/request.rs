@@ -14,14 +14,42 @@ use crate::engine::Backend;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 
-/// A number, or one number per observation dimension.
-// A budget: ε, or one ε per dimension.
+/// A budget: ε, or one ε per observation dimension (its schema is written out below).
 #[derive(Clone, Debug, PartialEq, Serialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(untagged)]
 pub enum NumberOrVec {
     Scalar(f64),
     PerDim(Vec<f64>),
+}
+
+/// ε's schema: a number, or an array of numbers, each in [`catalogue::EPSILON`]'s range (a derive
+/// cannot put the range on both branches).
+#[cfg(feature = "openapi")]
+mod epsilon_schema {
+    use super::{catalogue, NumberOrVec};
+    use utoipa::openapi::schema::{ArrayBuilder, KnownFormat, ObjectBuilder, OneOfBuilder, SchemaFormat, Type};
+    use utoipa::openapi::{RefOr, Schema};
+    use utoipa::{PartialSchema, ToSchema};
+
+    impl PartialSchema for NumberOrVec {
+        fn schema() -> RefOr<Schema> {
+            let range = catalogue::EPSILON;
+            let number = || {
+                ObjectBuilder::new()
+                    .schema_type(Type::Number)
+                    .format(Some(SchemaFormat::KnownFormat(KnownFormat::Double)))
+                    .minimum(range.minimum)
+                    .maximum(range.maximum)
+            };
+            OneOfBuilder::new()
+                .item(number())
+                .item(ArrayBuilder::new().items(number()))
+                .description(Some("A number, or one number per observation dimension."))
+                .into()
+        }
+    }
+
+    impl ToSchema for NumberOrVec {}
 }
 
 /// One bound for every dimension, or one per dimension (null = unbounded).
@@ -443,11 +471,9 @@ impl AttackRequest {
         let bounds = self.resolve_bounds(model.obs_dim(), &observations)?;
         let params = self.resolve_parameters(takes, model, limits)?;
         check_reach(&budget, &params, &observations, model.obs_dim())?;
-        let js_samples = self.js_samples.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
-        check_range(&catalogue::JS_SAMPLES, js_samples as f64)?;
         let backend = choice_of(&catalogue::BACKEND, &self.backend, Backend::parse)?;
         check_work(rows, &params, limits)?;
-        check_js_work(model, rows, js_samples, limits)?;
+        let js_samples = js_samples(self.js_samples, model, rows, limits)?;
 
         let seed = self.seed.unwrap_or(0);
         let config = AttackConfig {
@@ -757,11 +783,15 @@ impl AttackConfigBuilder {
     }
 }
 
-/// The Monte-Carlo JS diagnostic of a Gaussian policy is work too: rows × js_samples is capped by
-/// the same limit as the attack's own work, here so that the CLI and HTTP refuse the same requests.
-fn check_js_work(model: &PolicyModel, rows: usize, js_samples: u64, limits: &Limits) -> Result<()> {
+/// A request's `js_samples` (the Monte-Carlo draws of the JS diagnostic per row), defaulted and
+/// checked against its range. For a Gaussian policy the draws are work too: rows × js_samples is
+/// capped by the same limit as an attack's own work, here so that the CLI and HTTP, the attack
+/// and the divergence endpoint refuse the same requests.
+pub(super) fn js_samples(given: Option<u64>, model: &PolicyModel, rows: usize, limits: &Limits) -> Result<u64> {
+    let js_samples = given.unwrap_or(catalogue::DEFAULT_JS_SAMPLES);
+    check_range(&catalogue::JS_SAMPLES, js_samples as f64)?;
     if model.kind() != DistKind::Gaussian {
-        return Ok(());
+        return Ok(js_samples);
     }
     let work = rows as u64 * js_samples;
     if work > limits.max_work {
@@ -773,7 +803,7 @@ fn check_js_work(model: &PolicyModel, rows: usize, js_samples: u64, limits: &Lim
             ),
         });
     }
-    Ok(())
+    Ok(js_samples)
 }
 
 /// Validates a batch of observations against the policy and the row limit; errors name `field[r][i]`.

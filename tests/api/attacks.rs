@@ -398,6 +398,28 @@ fn validation_names_fields_and_rules() {
     assert!(err.to_string().contains("rows × iterations"), "{err}");
 }
 
+/// `js_samples` is one rule for the attack and the divergence endpoint: its range, and rows ×
+/// js_samples under the work limit for a Gaussian policy, refused by both with the same error.
+#[test]
+fn the_attack_and_the_divergence_endpoint_judge_js_samples_alike() {
+    use rlattack::api::ops::{self, DivergenceRequest};
+    let p = LoadedPolicy::new(init_policy(&spec(9, &[16], 2))).unwrap();
+    let obs = observations(4, 9, 5);
+    let rows = rows_of(&obs, 9);
+    let limits = Limits { max_rows: 10, max_iterations: 100, max_work: 1000 };
+    for (js, error_type) in [(Some(100_001), "invalid_input"), (Some(251), "limit_exceeded")] {
+        let attack = AttackRequest { js_samples: js, ..request("none", &obs, 9) };
+        let a = run_attack_request(&p, &attack, &limits, 1, NEVER).unwrap_err();
+        let div = DivergenceRequest { policy: None, p_observations: rows.clone(), q_observations: rows.clone(), js_samples: js, seed: None };
+        let d = ops::divergence(p.fused() as &dyn DifferentiablePolicy, &div, &limits, NEVER).unwrap_err();
+        assert_eq!((a.error_type(), a.field()), (error_type, Some("js_samples")), "{a}");
+        assert_eq!(a.to_string(), d.to_string());
+    }
+    // 4 rows × 250 draws is the limit itself: allowed.
+    let div = DivergenceRequest { policy: None, p_observations: rows.clone(), q_observations: rows, js_samples: Some(250), seed: None };
+    assert!(ops::divergence(p.fused() as &dyn DifferentiablePolicy, &div, &limits, NEVER).is_ok());
+}
+
 /// A config from the builder is the one a request naming only the attack resolves to.
 #[test]
 fn the_config_builder_starts_where_a_minimal_request_resolves() {

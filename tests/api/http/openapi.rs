@@ -263,4 +263,10 @@ fn the_spec_states_the_parameter_ranges_the_server_enforces() {
     }
     let js = &spec["components"]["schemas"]["DivergenceRequest"]["properties"]["js_samples"];
     assert_eq!(js["maximum"].as_f64(), c::JS_SAMPLES.maximum, "DivergenceRequest.js_samples: {js}");
+    // ε, one number or one per dimension: the range on both branches.
+    let epsilon = &spec["components"]["schemas"]["NumberOrVec"]["oneOf"];
+    for branch in [&epsilon[0], &epsilon[1]["items"]] {
+        assert_eq!(branch["minimum"].as_f64(), c::EPSILON.minimum, "epsilon: {branch}");
+        assert_eq!(branch["maximum"].as_f64(), c::EPSILON.maximum, "epsilon: {branch}");
+    }
 }
