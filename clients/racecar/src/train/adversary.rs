@@ -12,8 +12,9 @@
 //! guide), so the adversary meets in training exactly the attack the service runs with it. The
 //! victim acts deterministically (its mean action, as in the tables); the adversary's reward is
 //! the victim's reward negated (`reward` objective) or its cost (`cost` objective: Max-Cost, Liu
-//! et al., ICLR 2023). Checkpoints are selected on validation episodes and the chosen one is
-//! reported on test episodes; both are seed streams apart from training and from the tables'.
+//! et al., ICLR 2023). Checkpoints are selected on validation episodes, a sweep's runs are
+//! compared on selection episodes common to all, and the kept one is reported on test episodes;
+//! all are seed streams apart from training and from the tables'.
 
 use super::mdp::Mdp;
 use super::plot::{self, Curve};
@@ -202,6 +203,8 @@ pub struct AdversaryTrainConfig {
     pub eval_episodes: usize,
     /// Episodes of the final report on the test seeds.
     pub test_episodes: usize,
+    /// Episodes on which a sweep compares its runs (the same for every run).
+    pub select_episodes: usize,
     pub verbose: bool,
 }
 
@@ -219,6 +222,7 @@ impl AdversaryTrainConfig {
             eval_every: 5,
             eval_episodes: 20,
             test_episodes: 50,
+            select_episodes: 200,
             verbose: true,
         }
     }
@@ -277,6 +281,11 @@ fn validation_seed(seed: u64) -> u64 {
 }
 fn test_seed(seed: u64) -> u64 {
     mix_seed(&[seed, 0x7e57])
+}
+/// The stream a sweep compares its runs on: one for all runs, whatever their seeds (each run's
+/// validation stream depends on its seed, so validation scores of two seeds are not paired).
+pub fn selection_seed() -> u64 {
+    mix_seed(&[0x5e1ec7])
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -497,17 +506,20 @@ fn curve_svg(cfg: &AdversaryTrainConfig, epochs: &[AdversaryEpoch], clean: &Stre
     plot::svg(&curve, epochs.last().map(|e| e.steps as f64).unwrap_or(1.0))
 }
 
-/// One run of a sweep and what it reached.
+/// One run of a sweep and what it reached: on its own validation episodes (where its checkpoint
+/// was chosen) and on the selection episodes every run of the sweep is measured on.
 #[derive(Clone, Debug, Serialize)]
 pub struct SweepRun {
     pub seed: u64,
     pub target_kl: f64,
     pub validation: Strength,
+    pub selection: Strength,
     pub wall_time_s: f64,
 }
 
-/// `--seed`/`--target-kl` lists: every combination is trained and the one strongest on the
-/// validation episodes is kept (SA-RL's authors keep the strongest of a sweep).
+/// `--seed`/`--target-kl` lists: every combination is trained, each run's chosen checkpoint is
+/// measured on the same selection episodes, and the strongest there is kept (SA-RL's authors keep
+/// the strongest of a sweep).
 #[derive(Clone, Debug, Serialize)]
 pub struct SweepReport {
     pub runs: Vec<SweepRun>,
@@ -520,21 +532,32 @@ pub struct SweepReport {
 pub fn sweep(base: &AdversaryTrainConfig, seeds: &[u64], kls: &[f64], output: &Path, curve: Option<&Path>) -> Result<SweepReport> {
     let started = Instant::now();
     let mut runs = Vec::new();
-    let mut best: Option<(usize, AdversaryReport)> = None;
+    let mut best: Option<(usize, AdversaryReport, f64)> = None;
+    let victim = rlattack::engine::loader::load_policy_file(&base.victim).map_err(|e| format!("{}: {e}", base.victim.display()))?;
     // Scratch names no loader reads as a policy or adversary file while a run is written.
     let scratch = output.with_extension("safetensors.run");
     let scratch_curve = curve.map(|c| c.with_extension("svg.run"));
     for &seed in seeds {
         for &kl in kls {
             let cfg = AdversaryTrainConfig { seed, target_kl: kl, ..base.clone() };
-            let (rep, _) = train_adversary(&cfg, Some(&scratch), scratch_curve.as_deref())?;
-            runs.push(SweepRun { seed, target_kl: kl, validation: rep.validation.clone(), wall_time_s: rep.wall_time_s });
-            if best.as_ref().is_none_or(|(_, b)| rep.validation.score > b.validation.score) {
+            let (rep, model) = train_adversary(&cfg, Some(&scratch), scratch_curve.as_deref())?;
+            let selection = strength(&cfg, &victim, &model, cfg.select_episodes, selection_seed())?;
+            let score = selection.score;
+            if cfg.verbose {
+                eprintln!(
+                    "run {} of the sweep: {:.2} victim return on the {} selection episodes",
+                    runs.len() + 1,
+                    selection.victim_return,
+                    selection.episodes
+                );
+            }
+            runs.push(SweepRun { seed, target_kl: kl, validation: rep.validation.clone(), selection, wall_time_s: rep.wall_time_s });
+            if best.as_ref().is_none_or(|(_, _, b)| score > *b) {
                 std::fs::rename(&scratch, output).map_err(|e| format!("{}: {e}", output.display()))?;
                 if let (Some(sc), Some(c)) = (&scratch_curve, curve) {
                     std::fs::rename(sc, c).map_err(|e| format!("{}: {e}", c.display()))?;
                 }
-                best = Some((runs.len() - 1, rep));
+                best = Some((runs.len() - 1, rep, score));
             }
         }
     }
@@ -542,7 +565,7 @@ pub fn sweep(base: &AdversaryTrainConfig, seeds: &[u64], kls: &[f64], output: &P
     if let Some(sc) = &scratch_curve {
         let _ = std::fs::remove_file(sc);
     }
-    let (kept, report) = best.ok_or("the sweep needs at least one seed and one target KL")?;
+    let (kept, report, _) = best.ok_or("the sweep needs at least one seed and one target KL")?;
     Ok(SweepReport { runs, kept, report, wall_time_s: started.elapsed().as_secs_f64() })
 }
 
@@ -684,7 +707,7 @@ pub struct TrainAdversaryArgs {
     #[arg(long, default_value_t = 400_000)]
     pub steps: u64,
     /// Seeds of the sweep (comma-separated): each seed × target KL is one run; the strongest on
-    /// the validation episodes is kept.
+    /// the selection episodes is kept.
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub seed: Vec<u64>,
     /// TRPO's KL step sizes of the sweep (comma-separated).
@@ -702,6 +725,10 @@ pub struct TrainAdversaryArgs {
     /// Episodes of the final report (test seeds), clean and attacked.
     #[arg(long, default_value_t = 50)]
     pub test_episodes: usize,
+    /// Episodes on which the sweep's runs are compared, the same for all (apart from every run's
+    /// validation and test episodes).
+    #[arg(long, default_value_t = 200)]
+    pub select_episodes: usize,
     #[arg(long)]
     pub output: PathBuf,
     /// Learning-curve SVG of the kept run.
@@ -728,6 +755,7 @@ impl TrainAdversaryArgs {
         cfg.eval_every = self.eval_every;
         cfg.eval_episodes = self.eval_episodes.max(1);
         cfg.test_episodes = self.test_episodes.max(1);
+        cfg.select_episodes = self.select_episodes.max(1);
         Ok(cfg)
     }
 

@@ -567,6 +567,8 @@ mod adversaries {
             "3",
             "--test-episodes",
             "3",
+            "--select-episodes",
+            "5",
             "--output",
             out.to_str().unwrap(),
             "--report",
@@ -574,8 +576,20 @@ mod adversaries {
         ]);
         let rep = cli.args.run().unwrap();
         assert_eq!(rep.runs.len(), 4);
-        let best = rep.runs.iter().map(|r| r.validation.score).fold(f64::NEG_INFINITY, f64::max);
-        assert_eq!(rep.runs[rep.kept].validation.score, best);
+        // Kept: the strongest on the selection episodes, which are the same for every run.
+        let best = rep.runs.iter().map(|r| r.selection.score).fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(rep.runs[rep.kept].selection.score, best);
+        assert!(rep.runs.iter().all(|r| r.selection.episodes == 5), "--select-episodes 5");
+        let kept_file = load_policy_file(&out).unwrap();
+        let remeasured = racecar::train::adversary::strength(
+            &cli.args.config().unwrap(),
+            &load_policy_file(&victim).unwrap(),
+            &kept_file,
+            5,
+            racecar::train::adversary::selection_seed(),
+        )
+        .unwrap();
+        assert_eq!(remeasured, rep.runs[rep.kept].selection, "the kept file is the run measured");
         assert_eq!((rep.report.seed, rep.report.target_kl), (rep.runs[rep.kept].seed, rep.runs[rep.kept].target_kl));
         assert_eq!(rep.report.task, "goal", "the task comes from the victim's metadata");
         let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
