@@ -118,6 +118,10 @@ pub struct MergeArgs {
     /// per-episode values (a row in several reports must hold the same episodes in each).
     #[arg(long)]
     pub reports: bool,
+    /// With --reports: an attack's row in a later report replaces the same row of an earlier one
+    /// (e.g. a retrained adversary's); the clean rows must still hold the same episodes.
+    #[arg(long, requires = "reports")]
+    pub replace: bool,
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
     #[arg(long, value_name = "DIR")]
@@ -351,7 +355,7 @@ pub fn run_eval(a: EvalArgs) -> ExitCode {
 
 pub fn run_merge(a: MergeArgs) -> ExitCode {
     if a.reports {
-        return finish_merge(&a, combine_reports(&a.parts));
+        return finish_merge(&a, combine_reports(&a.parts, a.replace));
     }
     let mut parts = Vec::new();
     for p in &a.parts {
@@ -367,7 +371,7 @@ pub fn run_merge(a: MergeArgs) -> ExitCode {
     finish_merge(&a, shard::merge(&parts))
 }
 
-fn combine_reports(paths: &[PathBuf]) -> Result<report::Report, String> {
+fn combine_reports(paths: &[PathBuf], replace: bool) -> Result<report::Report, String> {
     let mut files = Vec::new();
     for p in paths {
         let bytes = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
@@ -376,7 +380,7 @@ fn combine_reports(paths: &[PathBuf]) -> Result<report::Report, String> {
                 .map_err(|e| format!("{}: not a report written by `racecar eval --json` ({e})", p.display()))?,
         );
     }
-    report::combine(&files)
+    report::combine(&files, replace)
 }
 
 /// Prints the merged report, and writes its plots and JSON.

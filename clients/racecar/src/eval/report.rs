@@ -414,23 +414,34 @@ pub struct ReportFile {
 
 /// One report from whole reports of one configuration that hold different rows (a table, and
 /// rows run later to add to it), rebuilt from their per-episode values. A row in several must
-/// hold the same episodes in each, which is also the check that they were made alike.
-pub fn combine(files: &[ReportFile]) -> Result<Report, String> {
+/// hold the same episodes in each, which is also the check that they were made alike (their
+/// settings must agree but for the tasks, which add up); with `replace`, an attack's row from a later report takes the place of an earlier one that differs
+/// (a retrained adversary's), while the clean rows must still agree.
+pub fn combine(files: &[ReportFile], replace: bool) -> Result<Report, String> {
     let first = files.first().ok_or("no reports to combine")?;
-    if let Some(i) = files.iter().position(|f| !f.config.same_episodes(&first.config)) {
+    // The task list aside: a report of one task's rows adds to a table of three.
+    let taskless = |c: &EvalConfig| EvalConfig { tasks: Vec::new(), ..c.clone() };
+    if let Some(i) = files.iter().position(|f| !taskless(&f.config).same_episodes(&taskless(&first.config))) {
         return Err(format!("report {} was run with other settings than report 1", i + 1));
     }
     check_one_kernel_variant(files.iter().flat_map(|f| &f.servers), "the reports")?;
-    let cfg = first.config.clone();
+    let mut cfg = first.config.clone();
+    for t in files.iter().flat_map(|f| &f.config.tasks) {
+        if !cfg.tasks.contains(t) {
+            cfg.tasks.push(*t);
+        }
+    }
     let mut rows: Vec<Row> = Vec::new();
     for r in files.iter().flat_map(|f| &f.rows) {
-        match rows.iter().find(|x| x.task == r.task && row_key(x) == row_key(r)) {
+        match rows.iter_mut().find(|x| x.task == r.task && row_key(x) == row_key(r)) {
             Some(x) if x.per_episode_reward == r.per_episode_reward && x.per_episode_cost == r.per_episode_cost => {}
+            Some(x) if replace && r.attack != "none" => *x = r.clone(),
             Some(_) => {
                 return Err(format!(
-                    "{}: {} holds other episodes in one report than in another (settings, builds or kernel variants differ)",
+                    "{}: {} holds other episodes in one report than in another (settings, builds or kernel variants differ{})",
                     r.task,
-                    row_name(r)
+                    row_name(r),
+                    if r.attack == "none" { "" } else { "; --replace keeps the later report's row" }
                 ))
             }
             None => rows.push(r.clone()),
