@@ -99,6 +99,43 @@ pub const ACT_MODES: [&str; 2] = ["deterministic", "sample"];
 
 pub use super::request::validate_batch;
 
+/// A request answered on the one policy it names (`POST /v1/act`, `POST /v1/divergence`): the
+/// HTTP layer resolves the policy, runs the request on it and names the policy in the answer.
+pub trait PolicyOp: serde::de::DeserializeOwned + Send + 'static {
+    type Answer: Send + 'static;
+    /// The policy the request names (`None`: the only one loaded).
+    fn policy(&self) -> Option<&str>;
+    fn run(&self, net: &dyn DifferentiablePolicy, limits: &Limits, cancel: CancelCheck<'_>) -> Result<Self::Answer>;
+    /// Records the id of the policy that answered.
+    fn answered_by(answer: &mut Self::Answer, id: &str);
+}
+
+impl PolicyOp for ActRequest {
+    type Answer = ActResponse;
+    fn policy(&self) -> Option<&str> {
+        self.policy.as_deref()
+    }
+    fn run(&self, net: &dyn DifferentiablePolicy, limits: &Limits, cancel: CancelCheck<'_>) -> Result<ActResponse> {
+        act(net, self, limits, cancel)
+    }
+    fn answered_by(answer: &mut ActResponse, id: &str) {
+        answer.policy = Some(id.into());
+    }
+}
+
+impl PolicyOp for DivergenceRequest {
+    type Answer = DivergenceResponse;
+    fn policy(&self) -> Option<&str> {
+        self.policy.as_deref()
+    }
+    fn run(&self, net: &dyn DifferentiablePolicy, limits: &Limits, cancel: CancelCheck<'_>) -> Result<DivergenceResponse> {
+        divergence(net, self, limits, cancel)
+    }
+    fn answered_by(answer: &mut DivergenceResponse, id: &str) {
+        answer.policy = Some(id.into());
+    }
+}
+
 /// Runs `POST /v1/act` on `net` (any implementation of the policy).
 /// `cancel` is polled between blocks of rows (a deadline or a client that left stops the work).
 pub fn act(net: &dyn DifferentiablePolicy, req: &ActRequest, limits: &Limits, cancel: CancelCheck<'_>) -> Result<ActResponse> {

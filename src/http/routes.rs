@@ -8,7 +8,7 @@ use super::error::{ApiError, ApiResult, ErrorBody};
 use super::registry::{self, PolicyInfo};
 use super::schema::{self, Info, LimitsInfo, PolicyList, Status};
 use super::AppState;
-use crate::api::ops::{self, ActRequest, ActResponse, DivergenceRequest, DivergenceResponse};
+use crate::api::ops::{ActRequest, ActResponse, DivergenceRequest, DivergenceResponse, PolicyOp};
 use crate::api::request::{parse_json, AttackRequest, AttackResponse, Limits};
 use crate::api::{binary, catalogue::Catalogue};
 use crate::engine::{attack::AttackKind, model::DifferentiablePolicy};
@@ -278,13 +278,18 @@ fn answer_attack(st: &AppState, req: AttackRequest, limits: &Limits, cancel: &(d
     )
 )]
 pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<ActResponse>> {
+    policy_op::<ActRequest>(st, headers, body).await
+}
+
+/// A JSON request on the policy it names ([`PolicyOp`]), parsed and run on a worker.
+async fn policy_op<R: PolicyOp>(st: AppState, headers: HeaderMap, body: Body) -> ApiResult<Json<R::Answer>> {
     let state = st.clone();
     let resp = engine_call(&st, &headers, body, false, move |received, _, limits, cancel| {
-        let req: ActRequest = parse_body(&received.bytes)?;
+        let req: R = parse_body(&received.bytes)?;
         drop(received);
-        let entry = state.registry.resolve(req.policy.as_deref())?;
-        let mut answer = ops::act(entry.policy.fused() as &dyn DifferentiablePolicy, &req, limits, cancel)?;
-        answer.policy = Some(entry.info.id.clone());
+        let entry = state.registry.resolve(req.policy())?;
+        let mut answer = req.run(entry.policy.fused() as &dyn DifferentiablePolicy, limits, cancel)?;
+        R::answered_by(&mut answer, &entry.info.id);
         Ok(answer)
     })
     .await?;
@@ -305,17 +310,7 @@ pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body
     )
 )]
 pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<DivergenceResponse>> {
-    let state = st.clone();
-    let resp = engine_call(&st, &headers, body, false, move |received, _, limits, cancel| {
-        let req: DivergenceRequest = parse_body(&received.bytes)?;
-        drop(received);
-        let entry = state.registry.resolve(req.policy.as_deref())?;
-        let mut answer = ops::divergence(entry.policy.fused() as &dyn DifferentiablePolicy, &req, limits, cancel)?;
-        answer.policy = Some(entry.info.id.clone());
-        Ok(answer)
-    })
-    .await?;
-    Ok(Json(resp))
+    policy_op::<DivergenceRequest>(st, headers, body).await
 }
 
 /// The attack catalogue: every attack, its parameters, defaults and ranges (same content as `rlattack attacks --json`).
