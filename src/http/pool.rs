@@ -179,7 +179,13 @@ impl WorkerPool {
             };
             if let Err(e) = &result {
                 if e.status == StatusCode::SERVICE_UNAVAILABLE {
-                    let reason = if reply_tx.is_closed() { "client_gone" } else { e.body.error_type.as_str() };
+                    // Past the deadline the waiting side has given up too (its receiver is
+                    // gone): that is the deadline's doing, not the client's.
+                    let reason = match e.body.error_type.as_str() {
+                        "deadline_exceeded" => "deadline_exceeded",
+                        _ if reply_tx.is_closed() => "client_gone",
+                        other => other,
+                    };
                     metrics::counter!("rlattack_cancelled_total", "reason" => reason.to_string()).increment(1);
                 }
             }
@@ -200,10 +206,9 @@ impl WorkerPool {
             match tokio::time::timeout_at(tokio_deadline, reply_rx).await {
                 Ok(Ok(result)) => result,
                 Ok(Err(_)) => Err(ApiError::internal("the worker dropped the request without an answer")),
-                Err(_) => {
-                    metrics::counter!("rlattack_cancelled_total", "reason" => "deadline_exceeded").increment(1);
-                    Err(cancelled_error(deadline, timeout))
-                }
+                // The worker counts the work it stops (`rlattack_cancelled_total`); this answer
+                // is counted with the other 503s.
+                Err(_) => Err(cancelled_error(deadline, timeout)),
             }
         })
     }

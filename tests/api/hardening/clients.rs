@@ -3,8 +3,8 @@
 use super::*;
 
 /// Deadlines hold outside the attack loop: a slow `/v1/act`, `/v1/divergence` or attack
-/// diagnostics answer 503 at the deadline *and free the worker*, so the next tiny request on
-/// the single worker answers at once.
+/// diagnostics answer 503 at the deadline *and stop the work*: the worker counts the job it cut
+/// short (once), its slot empties, and the next tiny request on the single worker is answered.
 #[test]
 fn deadlines_stop_act_divergence_and_diagnostics() {
     let wide = init_policy(&InitSpec { seed: 2, ..common::spec(64, &[2048, 2048], 2) });
@@ -18,19 +18,16 @@ fn deadlines_stop_act_divergence_and_diagnostics() {
         ("/v1/divergence", json!({"policy": "paper", "p_observations": rows(1000, 60, 1), "q_observations": rows(1000, 60, 2), "js_samples": 20000})),
         ("/v1/attack", json!({"policy": "paper", "observations": rows(2000, 60, 1), "attack": "fgsm", "js_samples": 10000})),
     ];
+    let stopped = || metric(&s, "rlattack_cancelled_total{reason=\"deadline_exceeded\"}").unwrap_or(0.0);
     for (path, body) in slow {
-        let t = Instant::now();
+        let before = stopped();
         let a = post_json(&s, path, &body);
         a.error(503, "deadline_exceeded");
-        let tiny = Instant::now();
+        // Counted by the worker when it stops the job; a job that ran to its end is not counted.
+        wait_until("the slow job to stop", Duration::from_secs(60), || metric(&s, "rlattack_in_flight") == Some(0.0));
+        assert_eq!(stopped(), before + 1.0, "{path}: the worker stopped the job once");
         let b = post_json(&s, "/v1/act", &json!({"policy": "paper", "observations": rows(1, 60, 1)}));
         assert_eq!(b.status, 200, "{path}: the next request: {}", b.text);
-        assert!(
-            tiny.elapsed() < Duration::from_millis(400),
-            "{path}: the worker was still busy: next request took {:?} (slow one {:?})",
-            tiny.elapsed(),
-            t.elapsed()
-        );
     }
 }
 

@@ -8,7 +8,7 @@
 //! running in this process cannot disturb the numbers.
 
 use crate::common;
-use crate::http::{agent, get, policy_bytes, policy_dir, post_json, post_raw, put, rows, to_answer, wait_until, Answer, TestServer};
+use crate::http::{agent, get, metric, policy_bytes, policy_dir, post_json, post_raw, put, rows, to_answer, wait_until, Answer, TestServer};
 use crate::loaders::{binunicode, zip_stored};
 use rlattack::engine::init::{init_policy, InitSpec};
 use rlattack::engine::model::PolicyModel;
