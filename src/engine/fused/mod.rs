@@ -567,7 +567,7 @@ mod tests {
     /// Each SIMD tile this CPU has gives the bytes of the plain loop that adds every output's k
     /// products in order with one FMA each, for every row count (6-, 4- and 1-row tiles), width
     /// (16 to 80 columns: every block size and a second block) and start (bias, zero, y), and
-    /// with the activation applied in the product, those sums' `tanh_f32`.
+    /// with the activation applied in the product, those sums' tanh (the variant's own).
     #[test]
     fn simd_tiles_add_in_the_generic_order() {
         use super::*;
@@ -610,7 +610,13 @@ mod tests {
                         Isa::Avx2 => matmul::<AVX2, true>(&x, xs, k, rows, &m, n, &mut got, init),
                         _ => matmul::<AVX512, true>(&x, xs, k, rows, &m, n, &mut got, init),
                     }
-                    let want: Vec<f32> = want.iter().map(|v| tanh_f32(*v)).collect();
+                    // The AVX2 tanh is `tanh_f32` bit for bit; the AVX-512 one is its own (FMAs
+                    // and a refined reciprocal), applied to the same sums.
+                    let mut want = want;
+                    match isa {
+                        Isa::Avx2 => want.iter_mut().for_each(|v| *v = tanh_f32(*v)),
+                        _ => tanh_slice::<AVX512>(&mut want),
+                    }
                     assert_eq!(bits(&got), bits(&want), "{isa:?} with tanh, rows {rows} k {k} n {n}");
                 }
             }

@@ -775,18 +775,21 @@ fn reports_holding_different_rows_combine_into_one() {
     std::fs::write(&b, other.to_string()).unwrap();
     let o = racecar(&["merge", "--reports", a.to_str().unwrap(), b.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("holds other episodes"), "{}", String::from_utf8_lossy(&o.stderr));
-    // With --replace the later report's row of an attack wins (a retrained adversary's); a clean
-    // row that differs is still refused: it is what makes the episodes the same.
-    let mut retrained = learned.clone();
+    // With --replace the later report's row of an attack both hold wins (a retrained
+    // adversary's); a clean row that differs is still refused: it is what makes the episodes the same.
+    let mut retrained = gradient.clone();
     let i = retrained["rows"].as_array().unwrap().iter().position(|r| r["attack"] != "none").unwrap();
     retrained["rows"][i]["per_episode_reward"][0] = serde_json::json!(-1.0);
+    assert_ne!(retrained["rows"][i]["per_episode_reward"], gradient["rows"][i]["per_episode_reward"]);
     std::fs::write(&b, retrained.to_string()).unwrap();
+    let o = racecar(&["merge", "--reports", a.to_str().unwrap(), b.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--replace keeps the later"), "{}", String::from_utf8_lossy(&o.stderr));
     let o = racecar(&["merge", "--reports", "--replace", a.to_str().unwrap(), b.to_str().unwrap(), "--json", json.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let replaced: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let row = replaced["rows"].as_array().unwrap().iter().find(|r| key(r) == key(&retrained["rows"][i])).unwrap();
     assert_eq!(row["per_episode_reward"], retrained["rows"][i]["per_episode_reward"]);
-    assert_eq!(replaced["rows"].as_array().unwrap().len(), want.len());
+    assert_eq!(replaced["rows"].as_array().unwrap().len(), gradient["rows"].as_array().unwrap().len());
     let clean = retrained["rows"].as_array().unwrap().iter().position(|r| r["attack"] == "none").unwrap();
     retrained["rows"][clean]["per_episode_reward"][0] = serde_json::json!(-1.0);
     std::fs::write(&b, retrained.to_string()).unwrap();
