@@ -612,7 +612,6 @@ mod tests {
                     }
                     // The AVX2 tanh is `tanh_f32` bit for bit; the AVX-512 one is its own (FMAs
                     // and a refined reciprocal), applied to the same sums.
-                    let mut want = want;
                     match isa {
                         Isa::Avx2 => want.iter_mut().for_each(|v| *v = tanh_f32(*v)),
                         _ => tanh_slice::<AVX512>(&mut want),
