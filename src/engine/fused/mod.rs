@@ -261,22 +261,19 @@ unsafe fn pass_avx2(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32],
 /// with `TANH` the tile's outputs then go through tanh (in registers on AVX2).
 #[inline(always)]
 fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8, const TANH: bool>(t: &Tile<'_>, y: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if V == AVX2 {
-        // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first);
-        // bounds are asserted inside.
-        unsafe { tile_avx2::<R, NV, TANH>(t, y) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if V == AVX512 {
+    match V {
+        #[cfg(target_arch = "x86_64")]
+        AVX2 => {
+            // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first);
+            // bounds are asserted inside.
+            unsafe { tile_avx2::<R, NV, TANH>(t, y) };
+            return;
+        }
         // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
-        unsafe { tile_avx512::<R, NV>(t, y) };
-    } else {
-        tile::<W, R, V>(t, y);
+        #[cfg(target_arch = "x86_64")]
+        AVX512 => unsafe { tile_avx512::<R, NV>(t, y) },
+        _ => tile::<W, R, V>(t, y),
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    tile::<W, R, V>(t, y);
     if TANH {
         for r in 0..R {
             tanh_slice::<V>(&mut y[r * t.n + t.col..r * t.n + t.col + W]);

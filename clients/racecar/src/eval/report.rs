@@ -415,8 +415,9 @@ pub struct ReportFile {
 /// One report from whole reports of one configuration that hold different rows (a table, and
 /// rows run later to add to it), rebuilt from their per-episode values. A row in several must
 /// hold the same episodes in each, which is also the check that they were made alike (their
-/// settings must agree but for the tasks, which add up); with `replace`, an attack's row from a later report takes the place of an earlier one that differs
-/// (a retrained adversary's), while the clean rows must still agree.
+/// settings must agree but for the tasks, which add up); with `replace`, an attack's row from a
+/// later report takes the place of an earlier one that differs (a retrained adversary's), while
+/// the clean rows must still agree.
 pub fn combine(files: &[ReportFile], replace: bool) -> Result<Report, String> {
     let first = files.first().ok_or("no reports to combine")?;
     // The task list aside: a report of one task's rows adds to a table of three.

@@ -531,8 +531,8 @@ pub struct SweepReport {
 
 pub fn sweep(base: &AdversaryTrainConfig, seeds: &[u64], kls: &[f64], output: &Path, curve: Option<&Path>) -> Result<SweepReport> {
     let started = Instant::now();
-    let mut runs = Vec::new();
-    let mut best: Option<(usize, AdversaryReport, f64)> = None;
+    let mut runs: Vec<SweepRun> = Vec::new();
+    let mut best: Option<(usize, AdversaryReport)> = None;
     let victim = rlattack::engine::loader::load_policy_file(&base.victim).map_err(|e| format!("{}: {e}", base.victim.display()))?;
     // Scratch names no loader reads as a policy or adversary file while a run is written.
     let scratch = output.with_extension("safetensors.run");
@@ -542,7 +542,6 @@ pub fn sweep(base: &AdversaryTrainConfig, seeds: &[u64], kls: &[f64], output: &P
             let cfg = AdversaryTrainConfig { seed, target_kl: kl, ..base.clone() };
             let (rep, model) = train_adversary(&cfg, Some(&scratch), scratch_curve.as_deref())?;
             let selection = strength(&cfg, &victim, &model, cfg.select_episodes, selection_seed())?;
-            let score = selection.score;
             if cfg.verbose {
                 eprintln!(
                     "run {} of the sweep: {:.2} victim return on the {} selection episodes",
@@ -551,13 +550,14 @@ pub fn sweep(base: &AdversaryTrainConfig, seeds: &[u64], kls: &[f64], output: &P
                     selection.episodes
                 );
             }
+            let stronger = best.as_ref().is_none_or(|(b, _)| selection.score > runs[*b].selection.score);
             runs.push(SweepRun { seed, target_kl: kl, validation: rep.validation.clone(), selection, wall_time_s: rep.wall_time_s });
-            if best.as_ref().is_none_or(|(_, _, b)| score > *b) {
+            if stronger {
                 std::fs::rename(&scratch, output).map_err(|e| format!("{}: {e}", output.display()))?;
                 if let (Some(sc), Some(c)) = (&scratch_curve, curve) {
                     std::fs::rename(sc, c).map_err(|e| format!("{}: {e}", c.display()))?;
                 }
-                best = Some((runs.len() - 1, rep, score));
+                best = Some((runs.len() - 1, rep));
             }
         }
     }
@@ -565,7 +565,7 @@ pub fn sweep(base: &AdversaryTrainConfig, seeds: &[u64], kls: &[f64], output: &P
     if let Some(sc) = &scratch_curve {
         let _ = std::fs::remove_file(sc);
     }
-    let (kept, report, _) = best.ok_or("the sweep needs at least one seed and one target KL")?;
+    let (kept, report) = best.ok_or("the sweep needs at least one seed and one target KL")?;
     Ok(SweepReport { runs, kept, report, wall_time_s: started.elapsed().as_secs_f64() })
 }
 
