@@ -63,6 +63,7 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
         epsilon: cfg.epsilon,
         adversary: None,
         objective: None,
+        adversary_sha256: None,
     }];
     for d in divergences {
         for &n in &cfg.iterations {
@@ -76,6 +77,7 @@ pub fn run_ablation(fleet: &Fleet, cfg: &EvalConfig, task: Task, divergences: &[
                 alpha: cfg.alpha,
                 adversary: None,
                 objective: None,
+                adversary_sha256: None,
             });
         }
     }

@@ -89,6 +89,10 @@ pub struct EvalArgs {
     /// Iteration counts of the iterative attacks (one table row each).
     #[arg(long, value_delimiter = ',', default_value = "50,100")]
     pub iterations: Vec<u64>,
+    /// The actors of the PA-AD rows (one row each): `trained` (the actor its file records) and/or
+    /// iteration counts of a stronger actor at the table's step size, e.g. trained,100.
+    #[arg(long, value_delimiter = ',', default_value = "trained")]
+    pub pa_ad_actors: Vec<super::PaAdActor>,
     /// DAPGD's divergence [default: the server's, bhattacharyya].
     #[arg(long)]
     pub divergence: Option<String>,
@@ -185,6 +189,7 @@ fn config(s: &ServiceArgs, tasks: Vec<Task>, attacks: Vec<String>, iterations: V
         tasks,
         attacks,
         iterations,
+        pa_ad_actors: vec![super::PaAdActor::Trained],
         epsilon: s.epsilon,
         alpha: s.alpha,
         divergence,
@@ -328,6 +333,7 @@ fn write_plots(dir: Option<&PathBuf>, rep: &report::Report) -> Result<(), ExitCo
 
 pub fn run_eval(a: EvalArgs) -> ExitCode {
     let mut cfg = config(&a.service, a.tasks.clone(), a.attacks.clone(), a.iterations.clone(), a.divergence.clone());
+    cfg.pa_ad_actors = a.pa_ad_actors.clone();
     if cfg.tasks.is_empty() {
         eprintln!("error: --tasks needs at least one task");
         return ExitCode::from(2);

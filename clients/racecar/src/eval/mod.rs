@@ -68,6 +68,9 @@ pub struct EvalConfig {
     pub attacks: Vec<String>,
     #[serde(skip, default = "default_iterations")]
     pub iterations: Vec<u64>,
+    /// The actors a PA-AD director's rows run with (one row each).
+    #[serde(skip, default = "default_pa_ad_actors")]
+    pub pa_ad_actors: Vec<PaAdActor>,
     pub epsilon: f64,
     /// Sent only to attacks that take it; None = the server's default.
     #[serde(skip)]
@@ -106,6 +109,36 @@ fn default_attacks() -> Vec<String> {
 
 fn default_iterations() -> Vec<u64> {
     vec![50, 100]
+}
+
+fn default_pa_ad_actors() -> Vec<PaAdActor> {
+    vec![PaAdActor::Trained]
+}
+
+/// How a PA-AD row turns its director's direction into a perturbation: the actor the director
+/// was trained with, or a stronger one of more sign-gradient steps (Sun et al.: more actor
+/// iterations, a stronger attack) at the table's step size, for a comparison at the gradient
+/// attacks' N.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PaAdActor {
+    /// The actor its file records (`actor_iterations`, `actor_alpha`); the table's iterations
+    /// and step size where it records none.
+    Trained,
+    /// This many steps of the table's step size (`--alpha` or the server's).
+    Iterations(u64),
+}
+
+impl std::str::FromStr for PaAdActor {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "trained" => Ok(PaAdActor::Trained),
+            n => match n.parse::<u64>() {
+                Ok(k) if k > 0 => Ok(PaAdActor::Iterations(k)),
+                _ => Err(format!("{n:?} is neither `trained` nor a positive iteration count")),
+            },
+        }
+    }
 }
 
 /// What a study of one task (a sweep, an ablation) ran on: the task, its policy, the budget's
@@ -163,6 +196,7 @@ impl Default for EvalConfig {
             tasks: Task::ALL.to_vec(),
             attacks: default_attacks(),
             iterations: default_iterations(),
+            pa_ad_actors: default_pa_ad_actors(),
             epsilon: 0.1,
             alpha: None,
             divergence: None,
@@ -222,6 +256,10 @@ pub struct Cell {
     /// What that adversary was trained for: `reward` or `cost` (a row of its own each).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub objective: Option<String>,
+    /// The sha256 of that adversary's file as the server listed it: parts and reports say which
+    /// file made a row, and parts that served different files do not merge.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adversary_sha256: Option<String>,
 }
 
 fn ser_task<S: serde::Serializer>(t: &Task, s: S) -> Result<S::Ok, S::Error> {
@@ -293,6 +331,8 @@ pub struct Offer {
     pub kind: String,
     pub objective: String,
     pub victim_sha256: String,
+    /// Its own file's sha256.
+    pub sha256: String,
     /// PA-AD: the actor it was trained with (`actor_iterations`, `actor_alpha` in its
     /// metadata), which its rows run instead of the table's iterations and step size.
     pub actor: Option<(u64, f64)>,
@@ -336,6 +376,7 @@ impl Catalogue {
                 kind: field(spec, "kind")?,
                 objective: field(spec, "objective")?,
                 victim_sha256: field(spec, "victim_sha256")?.to_ascii_lowercase(),
+                sha256: field(&a, "sha256")?.to_ascii_lowercase(),
                 actor: None,
             });
         }
@@ -436,6 +477,12 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
     if cfg.alpha.is_some() && !attacks.iter().any(|a| cat.takes(a, "alpha")) {
         return Err("--alpha applies to none of the selected attacks".into());
     }
+    if cfg.pa_ad_actors != default_pa_ad_actors() && !attacks.iter().any(|a| cat.learned(a) && cat.takes(a, "iterations")) {
+        return Err("--pa-ad-actors applies only to pa-ad, which is not selected".into());
+    }
+    if cfg.pa_ad_actors.is_empty() {
+        return Err("--pa-ad-actors needs at least one actor".into());
+    }
     if cfg.divergence.is_some() && !attacks.iter().any(|a| cat.takes(a, "divergence")) {
         return Err("--divergence applies only to dapgd, which is not selected".into());
     }
@@ -474,12 +521,11 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
             let alpha = if cat.takes(a, "alpha") { cfg.alpha } else { None };
             let its: Vec<Option<u64>> = if cat.takes(a, "iterations") { cfg.iterations.iter().map(|&n| Some(n)).collect() } else { vec![None] };
             for adversary in &adversaries {
-                // A PA-AD director runs with the actor it was trained with, when its file says.
-                let (its, alpha) = match adversary.and_then(|o| o.actor) {
-                    Some((n, a)) => (vec![Some(n)], Some(a)),
-                    None => (its.clone(), alpha),
+                let runs = match adversary {
+                    Some(o) if cat.takes(a, "iterations") => actor_runs(o, &cfg.pa_ad_actors, &cfg.iterations, alpha)?,
+                    _ => its.iter().map(|&n| (n, alpha)).collect(),
                 };
-                for &iterations in &its {
+                for (iterations, alpha) in runs {
                     cells.push(Cell {
                         task,
                         policy: cfg.policy_id(task),
@@ -490,12 +536,47 @@ pub fn plan_cells(cfg: &EvalConfig, cat: &Catalogue) -> Result<Vec<Cell>, String
                         epsilon: cfg.epsilon,
                         adversary: adversary.map(|o| o.id.clone()),
                         objective: adversary.map(|o| o.objective.clone()),
+                        adversary_sha256: adversary.map(|o| o.sha256.clone()),
                     });
                 }
             }
         }
     }
     Ok(cells)
+}
+
+/// A row's iteration count and step size (None: the attack takes none, or the server's default).
+type Run = (Option<u64>, Option<f64>);
+
+/// The (iterations, step size) of each row a PA-AD director runs: one per requested actor, in
+/// the order asked, each once. Two actors of one iteration count and different step sizes would
+/// be two rows of one name, and are refused.
+fn actor_runs(o: &Offer, actors: &[PaAdActor], table_iterations: &[u64], table_alpha: Option<f64>) -> Result<Vec<Run>, String> {
+    let mut runs: Vec<Run> = Vec::new();
+    for actor in actors {
+        let asked: Vec<Run> = match (actor, o.actor) {
+            (PaAdActor::Trained, Some((n, alpha))) => vec![(Some(n), Some(alpha))],
+            (PaAdActor::Trained, None) => table_iterations.iter().map(|&n| (Some(n), table_alpha)).collect(),
+            (PaAdActor::Iterations(n), _) => vec![(Some(*n), table_alpha)],
+        };
+        for run in asked {
+            match runs.iter().find(|r| r.0 == run.0) {
+                Some(r) if r.1 != run.1 => {
+                    return Err(format!(
+                        "--pa-ad-actors: {} runs {} iterations with the step size it was trained with ({}) and with the table's ({}); \
+                         ask for one of them",
+                        o.id,
+                        run.0.unwrap_or(0),
+                        r.1.map_or("the server's".into(), |a| a.to_string()),
+                        run.1.map_or("the server's".into(), |a| a.to_string()),
+                    ))
+                }
+                Some(_) => {}
+                None => runs.push(run),
+            }
+        }
+    }
+    Ok(runs)
 }
 
 /// One finished episode of a cell.

@@ -25,6 +25,9 @@ pub struct Row {
     pub adversary: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub objective: Option<String>,
+    /// The sha256 of the adversary's file (absent in older reports).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adversary_sha256: Option<String>,
     pub defended: bool,
     /// Mean over the seeds of each seed's mean episode return; std = population std over seeds.
     pub reward_mean: f64,
@@ -201,6 +204,7 @@ fn make_row(cfg: &EvalConfig, o: &CellOutcome) -> Row {
         alpha: o.cell.alpha,
         adversary: o.cell.adversary.clone(),
         objective: o.cell.objective.clone(),
+        adversary_sha256: o.cell.adversary_sha256.clone(),
         defended: cfg.defended,
         reward_mean,
         reward_std,

@@ -51,6 +51,28 @@ impl Part {
     }
 }
 
+/// A learned row's episodes must all come from one adversary file: a file replaced between the
+/// shards' starts would otherwise make one row of two adversaries.
+fn check_same_adversary_files(p: &Part, first: &Part) -> Result<(), String> {
+    let count = first.shard.count;
+    for (c, f) in p.cells.iter().zip(&first.cells) {
+        let (c, f) = (&c.cell, &f.cell);
+        if c.adversary.is_some() && c.adversary == f.adversary && c.adversary_sha256 != f.adversary_sha256 {
+            let short = |s: &Option<String>| s.as_deref().map_or("unrecorded".to_string(), |h| h.chars().take(16).collect());
+            return Err(format!(
+                "{}: shard {}/{count} served adversary file sha256 {}…, shard {}/{count} {}… (the file changed between the shards' starts; \
+                 run the shards again against one file)",
+                f,
+                p.shard.index,
+                short(&c.adversary_sha256),
+                first.shard.index,
+                short(&f.adversary_sha256),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Combines the parts of one sharded evaluation (every shard exactly once, the same configuration
 /// and cells) into its report.
 pub fn merge(parts: &[Part]) -> Result<Report, String> {
@@ -77,6 +99,7 @@ pub fn merge(parts: &[Part]) -> Result<Report, String> {
         if std::mem::replace(&mut seen[p.shard.index], true) {
             return Err(format!("shard {}/{count} is given twice", p.shard.index));
         }
+        check_same_adversary_files(p, first)?;
         let cells: Vec<&Cell> = p.cells.iter().map(|c| &c.cell).collect();
         if cells != first.cells.iter().map(|c| &c.cell).collect::<Vec<_>>() {
             return Err(format!("shard {}/{count} holds other cells than shard {}/{count}", p.shard.index, first.shard.index));

@@ -1223,6 +1223,55 @@ fn learned_adversaries_are_rows_of_the_tables() {
         let pa: Vec<&Value> = p["rows"].as_array().unwrap().iter().filter(|r| r["attack"] == "pa-ad").collect();
         assert_eq!(pa.len(), 1, "one row: the trained actor's, not one per --iterations");
         assert_eq!((pa[0]["iterations"].as_u64(), pa[0]["alpha"].as_f64()), (Some(3), Some(0.04)));
+        let file = std::fs::read(dir.join("adversaries").join("circle-pa-ad-reward.safetensors")).unwrap();
+        assert_eq!(pa[0]["adversary_sha256"].as_str(), Some(file_sha256(&file).as_str()), "the row names the file that made it");
+        // A stronger actor beside the trained one: a row each, the stronger at the table's α.
+        let mut args = vec!["eval", "--attacks", "pa-ad", "--pa-ad-actors", "trained,6", "--alpha", "0.01", "--json", pj.to_str().unwrap()];
+        args.extend_from_slice(&common);
+        let o = racecar(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let p = read_json(&pj);
+        let pa: Vec<(Option<u64>, Option<f64>)> = p["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|r| r["attack"] == "pa-ad")
+            .map(|r| (r["iterations"].as_u64(), r["alpha"].as_f64()))
+            .collect();
+        assert_eq!(pa, [(Some(3), Some(0.04)), (Some(6), Some(0.01))]);
+        assert!(String::from_utf8_lossy(&o.stdout).contains("| PA-AD (min-reward) | 6 |"));
+        // Refused before any episode: two actors of one N (two rows of one name), an actor
+        // option with no PA-AD row, a count of 0.
+        for (extra, says) in [
+            (vec!["--attacks", "pa-ad", "--pa-ad-actors", "trained,3"], "runs 3 iterations with the step size it was trained with"),
+            (vec!["--attacks", "fgsm", "--pa-ad-actors", "10"], "applies only to pa-ad"),
+            (vec!["--attacks", "pa-ad", "--pa-ad-actors", "0"], "neither `trained` nor a positive iteration count"),
+        ] {
+            let mut args = vec!["eval"];
+            args.extend(extra);
+            args.extend_from_slice(&common);
+            let o = racecar(&args);
+            assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+            assert!(stderr(&o).contains(says), "{}", stderr(&o));
+        }
+        // The adversary file replaced between two shards' starts: their parts do not merge.
+        let part = |i: usize| out.join(format!("pa-part{i}.json"));
+        for i in 0..2 {
+            if i == 1 {
+                md.insert("actor_alpha".into(), "0.05".into());
+                std::fs::write(dir.join("adversaries").join("circle-pa-ad-reward.safetensors"), to_safetensors(&m, &md).unwrap()).unwrap();
+            }
+            let shard = format!("{i}/2");
+            let mut args = vec!["eval", "--attacks", "pa-ad", "--pa-ad-actors", "6", "--shard", &shard];
+            let path = part(i);
+            args.extend(["--json", path.to_str().unwrap()]);
+            args.extend_from_slice(&common);
+            let o = racecar(&args);
+            assert!(o.status.success(), "{}", stderr(&o));
+        }
+        let o = racecar(&["merge", part(0).to_str().unwrap(), part(1).to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains("the file changed between the shards' starts"), "{}", stderr(&o));
     }
     // The sweep: one line per objective.
     let sj = out.join("s.json");
