@@ -195,6 +195,8 @@ pub struct AdversaryTrainConfig {
     pub seed: u64,
     /// TRPO's KL step size (the sweep's learning-rate axis).
     pub target_kl: f64,
+    /// The adversary's log-std at the start (0: std 1, as for the victims).
+    pub init_log_std: f64,
     /// Env steps per TRPO update (one episode per environment).
     pub epoch_steps: usize,
     pub hidden: Vec<usize>,
@@ -217,6 +219,7 @@ impl AdversaryTrainConfig {
             steps: 400_000,
             seed: 0,
             target_kl: 0.01,
+            init_log_std: 0.0,
             epoch_steps: 20_000,
             hidden: vec![64, 64],
             eval_every: 5,
@@ -232,6 +235,7 @@ impl AdversaryTrainConfig {
         t.steps = self.steps;
         t.seed = self.seed;
         t.target_kl = self.target_kl;
+        t.init_log_std = self.init_log_std;
         t.epoch_steps = self.epoch_steps;
         t.envs = (self.epoch_steps / self.task.max_episode_steps() as usize).max(1);
         t.hidden = self.hidden.clone();
@@ -341,6 +345,9 @@ fn adversary_file(model: &PolicyModel, cfg: &AdversaryTrainConfig, victim_sha256
     m.insert("trainer".into(), "racecar train-adversary (rlattack workspace)".into());
     m.insert("seed".into(), cfg.seed.to_string());
     m.insert("target_kl".into(), cfg.target_kl.to_string());
+    if cfg.init_log_std != 0.0 {
+        m.insert("init_log_std".into(), cfg.init_log_std.to_string());
+    }
     if cfg.setup.kind == AttackKind::PaAd {
         m.insert("actor_iterations".into(), cfg.setup.iterations.to_string());
         m.insert("actor_alpha".into(), cfg.setup.alpha.to_string());
@@ -713,6 +720,10 @@ pub struct TrainAdversaryArgs {
     /// TRPO's KL step sizes of the sweep (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "0.01")]
     pub target_kl: Vec<f64>,
+    /// The adversary's log-std at the start: below 0 it explores less widely around its mean
+    /// (SA-RL's perturbation of tens of dimensions is nearly noise at std 1).
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub init_log_std: f64,
     /// Env steps per TRPO update (one episode per environment, so a multiple of the task's
     /// episode length).
     #[arg(long, default_value_t = 20_000)]
@@ -750,7 +761,11 @@ impl TrainAdversaryArgs {
         let (victim, task) = self.victim()?;
         let setup = AttackSetup { kind, objective, epsilon: self.epsilon, iterations: self.iterations, alpha: self.alpha };
         let mut cfg = AdversaryTrainConfig::new(task, victim, setup);
+        if !(self.init_log_std.is_finite() && (-5.0..=2.0).contains(&self.init_log_std)) {
+            return Err(format!("--init-log-std {}: must be within [-5, 2]", self.init_log_std));
+        }
         cfg.steps = self.steps;
+        cfg.init_log_std = self.init_log_std;
         cfg.epoch_steps = self.epoch_steps.max(1);
         cfg.eval_every = self.eval_every;
         cfg.eval_episodes = self.eval_episodes.max(1);

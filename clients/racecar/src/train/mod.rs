@@ -72,6 +72,8 @@ pub struct TrainConfig {
     pub max_grad_norm: f64,
     pub critic_l2: f64,
     pub obs_clip: f64,
+    /// The actor's log-std at the start of a fresh run (OmniSafe's 0: std 1).
+    pub init_log_std: f64,
     /// Continue from this policy (actor and normalizer; the critic starts fresh).
     pub init: Option<PolicyModel>,
     pub init_name: Option<String>,
@@ -113,6 +115,7 @@ impl TrainConfig {
             max_grad_norm: 50.0,
             critic_l2: 0.001,
             obs_clip: 5.0,
+            init_log_std: 0.0,
             init: None,
             init_name: None,
             critic_warmup_epochs: 2,
@@ -215,6 +218,9 @@ impl Trainer {
         let mut rng = Rng::new(crate::rng::mix_seed(&[cfg.seed, 0x0072_706f]));
         let mut theta = actor.init(&mut rng);
         let phi = critic.init(&mut rng);
+        let k = actor.act_dim();
+        let n = theta.len();
+        theta[n - k..].fill(cfg.init_log_std);
         let mut norm = RunningNorm::new(d, cfg.obs_clip);
         if let Some(m) = &cfg.init {
             theta = theta_of_model(m, &actor)?;

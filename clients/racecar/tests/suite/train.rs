@@ -513,6 +513,30 @@ mod adversaries {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    /// `init_log_std` starts the adversary's exploration narrower: the first epoch samples around
+    /// its mean with std e^-1.5, the file records the setting, and the default run is unchanged.
+    #[test]
+    fn an_adversary_can_start_with_a_narrower_exploration() {
+        use rlattack::engine::model::{Head, LogStd};
+        let (dir, mut cfg) = short_run("adversary-log-std", Objective::Reward, 1, 2, 2);
+        cfg.setup = setup(AttackKind::SaRl, Objective::Reward);
+        cfg.init_log_std = -1.5;
+        let out = dir.join("a.safetensors");
+        let (_, model) = racecar::train::adversary::train_adversary(&cfg, Some(&out), None).unwrap();
+        let Head::Gaussian { log_std: LogStd::StateIndependent(ls), .. } = &model.head else { panic!("a Gaussian adversary") };
+        assert_eq!(ls.len(), Task::Circle.obs_dim());
+        // One TRPO step (KL 0.01) moves each log-std by far less than the 1.5 it starts below 0.
+        assert!(ls.iter().all(|v| (-2.0..-1.0).contains(v)), "{ls:?}");
+        let md = load_policy_file(&out).unwrap().provenance.metadata;
+        assert_eq!(md.get("init_log_std").map(String::as_str), Some("-1.5"));
+        cfg.init_log_std = 0.0;
+        let (_, default) = racecar::train::adversary::train_adversary(&cfg, Some(&out), None).unwrap();
+        let Head::Gaussian { log_std: LogStd::StateIndependent(ls), .. } = &default.head else { panic!("a Gaussian adversary") };
+        assert!(ls.iter().all(|v| v.abs() < 0.5), "{ls:?}");
+        assert!(!load_policy_file(&out).unwrap().provenance.metadata.contains_key("init_log_std"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     /// `racecar adversary-strength` measures an adversary file on its training run's test stream:
     /// on the report's episodes it gives the report's figures exactly, and another victim is
     /// refused.
