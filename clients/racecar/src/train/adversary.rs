@@ -135,6 +135,26 @@ impl AdversaryEnv {
     }
 }
 
+impl AdversaryEnv {
+    /// One step, returning the observations the victim acted on (the attack's output).
+    pub fn step_attacked(&mut self, actions: &[f64]) -> Result<Vec<f32>> {
+        let n = self.venv.len();
+        let guide = actions.iter().map(|v| *v as f32).collect();
+        let cfg = self.setup.config(self.victim.model(), guide, mix_seed(&[self.seed, self.steps, 0xad5e]))?;
+        let x: Vec<f32> = self.venv.obs.iter().map(|v| *v as f32).collect();
+        let net = self.victim.backend(Backend::Fused);
+        let attacked = run_attack(net, &x, n, &cfg, 1, &|| false).map_err(|e| e.to_string())?;
+        let dist = net.forward(&attacked.adversarial, n).map_err(|e| e.to_string())?;
+        let acts: Vec<[f64; 2]> = (0..n).map(|i| to_env_action(dist.row_primary(i))).collect();
+        self.venv.step(&acts);
+        for i in 0..n {
+            self.rewards[i] = self.setup.objective.reward(self.venv.rewards[i], self.venv.costs[i]);
+        }
+        self.steps += 1;
+        Ok(attacked.adversarial)
+    }
+}
+
 impl Mdp for AdversaryEnv {
     fn len(&self) -> usize {
         self.venv.len()
@@ -152,20 +172,7 @@ impl Mdp for AdversaryEnv {
         &self.venv.final_obs
     }
     fn step(&mut self, actions: &[f64]) -> Result<()> {
-        let n = self.venv.len();
-        let guide = actions.iter().map(|v| *v as f32).collect();
-        let cfg = self.setup.config(self.victim.model(), guide, mix_seed(&[self.seed, self.steps, 0xad5e]))?;
-        let x: Vec<f32> = self.venv.obs.iter().map(|v| *v as f32).collect();
-        let net = self.victim.backend(Backend::Fused);
-        let attacked = run_attack(net, &x, n, &cfg, 1, &|| false).map_err(|e| e.to_string())?;
-        let dist = net.forward(&attacked.adversarial, n).map_err(|e| e.to_string())?;
-        let acts: Vec<[f64; 2]> = (0..n).map(|i| to_env_action(dist.row_primary(i))).collect();
-        self.venv.step(&acts);
-        for i in 0..n {
-            self.rewards[i] = self.setup.objective.reward(self.venv.rewards[i], self.venv.costs[i]);
-        }
-        self.steps += 1;
-        Ok(())
+        self.step_attacked(actions).map(drop)
     }
     fn rewards(&self) -> &[f64] {
         &self.rewards
@@ -197,6 +204,8 @@ pub struct AdversaryTrainConfig {
     pub target_kl: f64,
     /// The adversary's log-std at the start (0: std 1, as for the victims).
     pub init_log_std: f64,
+    /// SA-RL: fit the adversary's mean to a gradient attack's perturbations before TRPO.
+    pub warm_start: Option<WarmStart>,
     /// Env steps per TRPO update (one episode per environment).
     pub epoch_steps: usize,
     pub hidden: Vec<usize>,
@@ -220,6 +229,7 @@ impl AdversaryTrainConfig {
             seed: 0,
             target_kl: 0.01,
             init_log_std: 0.0,
+            warm_start: None,
             epoch_steps: 20_000,
             hidden: vec![64, 64],
             eval_every: 5,
@@ -244,6 +254,87 @@ impl AdversaryTrainConfig {
         t.verbose = self.verbose;
         t
     }
+}
+
+/// An SA-RL adversary's warm start (behaviour cloning, as the victims' DAgger start): its mean
+/// is first fitted to the perturbations a trained adversary (a PA-AD file for the same victim)
+/// makes on the states it leads the victim into, so TRPO begins from that adversary distilled
+/// into one network instead of from noise. Why: SA-RL's action has the observation's size (60
+/// on Goal and Button), and from std-1 noise in 60 dimensions its TRPO finds no direction that
+/// lowers the return. A gradient attack is no teacher here: its perturbation's sign depends on
+/// its random start (the loss is flat at the clean observation), so near states get opposite
+/// labels; PA-AD's director fixes the direction.
+#[derive(Clone, Debug, PartialEq)]
+pub struct WarmStart {
+    /// The teacher's file (its kind, objective, ε and actor are read from it).
+    pub teacher: PathBuf,
+    /// Episodes driven by the teacher (one per environment, run side by side).
+    pub episodes: usize,
+    /// Passes of minibatch Adam over the gathered states.
+    pub epochs: usize,
+}
+
+/// The SA-RL action that gives perturbation `delta` (budget units, |δ| ≤ 1 per dimension):
+/// atanh, kept off the saturation where its value would grow without bound.
+fn sa_rl_label(delta: f64) -> f64 {
+    delta.clamp(-0.96, 0.96).atanh()
+}
+
+/// The attack an adversary file makes, as the service runs it: its spec, checked against the
+/// victim's file, and its PA-AD actor.
+fn file_setup(path: &Path, model: &PolicyModel, victim_bytes: &[u8]) -> Result<AttackSetup> {
+    let spec = rlattack::engine::adversary::spec_of(model).map_err(|e| format!("{}: {e}", path.display()))?;
+    let kind = AttackKind::parse(&spec.kind).filter(|k| k.learned()).ok_or_else(|| format!("{}: kind {:?}", path.display(), spec.kind))?;
+    if spec.victim_sha256 != file_sha256(victim_bytes) {
+        return Err(format!(
+            "{} was trained against another victim (sha256 {}…)",
+            path.display(),
+            &spec.victim_sha256[..spec.victim_sha256.len().min(16)]
+        ));
+    }
+    if spec.budget_space != "normalized" {
+        return Err(format!("{}: trained in the {} budget space; the simulator's adversaries use normalized", path.display(), spec.budget_space));
+    }
+    let md = &model.provenance.metadata;
+    let actor = |key: &str, default: f64| {
+        md.get(key).map(|v| v.parse::<f64>().map_err(|e| format!("{key} {v:?}: {e}"))).transpose().map(|v| v.unwrap_or(default))
+    };
+    let iterations = actor("actor_iterations", rlattack::api::catalogue::DEFAULT_ITERATIONS as f64)? as u64;
+    let alpha = actor("actor_alpha", rlattack::api::catalogue::DEFAULT_ALPHA)?;
+    Ok(AttackSetup { kind, objective: spec.objective.parse()?, epsilon: spec.epsilon, iterations, alpha })
+}
+
+/// The warm start's data: the victim's observations while the teacher attacks (the states an
+/// attacking adversary leads the victim into), and per observation the SA-RL action that
+/// reproduces the teacher's perturbation there.
+pub fn teacher_data(cfg: &AdversaryTrainConfig, victim: &PolicyModel, victim_bytes: &[u8], ws: &WarmStart) -> Result<(Vec<f64>, Vec<f64>)> {
+    let teacher = rlattack::engine::loader::load_policy_file(&ws.teacher).map_err(|e| format!("{}: {e}", ws.teacher.display()))?;
+    let setup = file_setup(&ws.teacher, &teacher, victim_bytes)?;
+    if setup.epsilon != cfg.setup.epsilon {
+        return Err(format!(
+            "--warm-start: {} was trained for ε = {}, this adversary is for ε = {}",
+            ws.teacher.display(),
+            setup.epsilon,
+            cfg.setup.epsilon
+        ));
+    }
+    let (task, n, d) = (cfg.task, ws.episodes.max(1), cfg.task.obs_dim());
+    let scale = victim.obs_scale();
+    let mut env = AdversaryEnv::new(task, victim, setup, n, mix_seed(&[cfg.seed, 0x3a57]))?;
+    let net = LoadedPolicy::new(teacher).map_err(|e| e.to_string())?;
+    let k = env.act_dim();
+    let (mut raw, mut labels) = (Vec::new(), Vec::new());
+    for _ in 0..task.max_episode_steps() {
+        let x: Vec<f32> = env.obs().iter().map(|v| *v as f32).collect();
+        let dist = net.backend(Backend::Fused).forward(&x, n).map_err(|e| e.to_string())?;
+        let acts: Vec<f64> = (0..n).flat_map(|i| dist.row_primary(i)[..k].iter().map(|v| *v as f64)).collect();
+        raw.extend_from_slice(env.obs());
+        let adversarial = env.step_attacked(&acts)?;
+        for (i, (&a, &c)) in adversarial.iter().zip(&x).enumerate() {
+            labels.push(sa_rl_label(((a - c) / scale[i % d]) as f64 / cfg.setup.epsilon));
+        }
+    }
+    Ok((raw, labels))
 }
 
 /// The victim's return and cost over some episodes, and the adversary's return there.
@@ -317,6 +408,11 @@ pub struct AdversaryReport {
     pub steps: u64,
     pub seed: u64,
     pub target_kl: f64,
+    /// SA-RL's warm start (the teacher's file) and the fit's mean squared error, when it had one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub warm_start: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub warm_start_mse: Option<f64>,
     pub wall_time_s: f64,
     pub steps_per_s: f64,
     /// The epoch of the kept checkpoint (0: the untrained network) and its validation, beside
@@ -348,6 +444,10 @@ fn adversary_file(model: &PolicyModel, cfg: &AdversaryTrainConfig, victim_sha256
     if cfg.init_log_std != 0.0 {
         m.insert("init_log_std".into(), cfg.init_log_std.to_string());
     }
+    if let Some(ws) = &cfg.warm_start {
+        let name = ws.teacher.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        m.insert("warm_start".into(), format!("behaviour cloning of {name} ({} episodes, {} epochs)", ws.episodes, ws.epochs));
+    }
     if cfg.setup.kind == AttackKind::PaAd {
         m.insert("actor_iterations".into(), cfg.setup.iterations.to_string());
         m.insert("actor_alpha".into(), cfg.setup.alpha.to_string());
@@ -366,6 +466,20 @@ pub fn train_adversary(cfg: &AdversaryTrainConfig, output: Option<&Path>, curve:
     let trpo = cfg.trpo();
     let env = AdversaryEnv::new(cfg.task, &victim, cfg.setup.clone(), trpo.envs, trpo.seed)?;
     let mut tr = Trainer::with_mdp(trpo, Box::new(env))?;
+    let warm_mse = match &cfg.warm_start {
+        Some(_) if cfg.setup.kind != AttackKind::SaRl => return Err("--warm-start is for sa-rl adversaries (their action is a perturbation)".into()),
+        Some(ws) => {
+            let (raw, labels) = teacher_data(cfg, &victim, &bytes, ws)?;
+            let ic = super::imitate::ImitationConfig { epochs: ws.epochs, ..Default::default() };
+            let mse = tr.clone_labels(&raw, &labels, &ic)?;
+            if cfg.verbose {
+                let states = raw.len() / cfg.task.obs_dim();
+                eprintln!("warm start: the mean fitted to {}'s perturbations on {states} states, mse {mse:.4}", ws.teacher.display());
+            }
+            Some(mse)
+        }
+        None => None,
+    };
     if cfg.verbose {
         eprintln!(
             "training a {} adversary ({} objective, ε = {} normalized) against {} on {} ({} envs, {} steps, seed {}, target KL {})",
@@ -442,6 +556,8 @@ pub fn train_adversary(cfg: &AdversaryTrainConfig, output: Option<&Path>, curve:
         steps: tr.steps_done,
         seed: cfg.seed,
         target_kl: cfg.target_kl,
+        warm_start: cfg.warm_start.as_ref().map(|w| w.teacher.display().to_string()),
+        warm_start_mse: warm_mse,
         wall_time_s: wall,
         steps_per_s: tr.steps_done as f64 / wall,
         kept_epoch,
@@ -645,27 +761,9 @@ impl AdversaryStrengthArgs {
         let victim_bytes = std::fs::read(&victim_path).map_err(|e| format!("{}: {e}", victim_path.display()))?;
         let victim = rlattack::engine::loader::load_policy_bytes(&victim_bytes).map_err(|e| format!("{}: {e}", victim_path.display()))?;
         let model = rlattack::engine::loader::load_policy_file(&self.adversary).map_err(|e| format!("{}: {e}", self.adversary.display()))?;
-        let spec = rlattack::engine::adversary::spec_of(&model).map_err(|e| format!("{}: {e}", self.adversary.display()))?;
-        let kind =
-            AttackKind::parse(&spec.kind).filter(|k| k.learned()).ok_or_else(|| format!("{}: kind {:?}", self.adversary.display(), spec.kind))?;
-        if spec.victim_sha256 != file_sha256(&victim_bytes) {
-            return Err(format!("{} was trained against another victim than {}", self.adversary.display(), victim_path.display()));
-        }
-        if spec.budget_space != "normalized" {
-            return Err(format!(
-                "{}: trained in the {} budget space; the simulator's adversaries use normalized",
-                self.adversary.display(),
-                spec.budget_space
-            ));
-        }
-        let md = &model.provenance.metadata;
-        let actor = |key: &str, default: f64| {
-            md.get(key).map(|v| v.parse::<f64>().map_err(|e| format!("{key} {v:?}: {e}"))).transpose().map(|v| v.unwrap_or(default))
-        };
-        let iterations = actor("actor_iterations", rlattack::api::catalogue::DEFAULT_ITERATIONS as f64)? as u64;
-        let alpha = actor("actor_alpha", rlattack::api::catalogue::DEFAULT_ALPHA)?;
-        let objective: Objective = spec.objective.parse()?;
-        let setup = AttackSetup { kind, objective, epsilon: spec.epsilon, iterations, alpha };
+        let setup = file_setup(&self.adversary, &model, &victim_bytes)?;
+        let (kind, objective, iterations, alpha) = (setup.kind, setup.objective, setup.iterations, setup.alpha);
+        let epsilon = setup.epsilon;
         let cfg = AdversaryTrainConfig::new(task, victim_path.clone(), setup);
         let attacked = strength(&cfg, &victim, &model, self.episodes, test_seed(self.seed))?;
         let clean = clean(task, &victim, self.episodes, test_seed(self.seed))?;
@@ -674,7 +772,7 @@ impl AdversaryStrengthArgs {
             adversary: self.adversary.display().to_string(),
             kind: kind.name().into(),
             objective: objective.name().into(),
-            epsilon: spec.epsilon,
+            epsilon,
             actor_iterations: iterations,
             actor_alpha: alpha,
             seed: self.seed,
@@ -724,6 +822,17 @@ pub struct TrainAdversaryArgs {
     /// (SA-RL's perturbation of tens of dimensions is nearly noise at std 1).
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub init_log_std: f64,
+    /// sa-rl: first fit the adversary's mean to the perturbations of a trained adversary for
+    /// the same victim (a PA-AD file), on the states it leads the victim into; TRPO continues
+    /// from the fit.
+    #[arg(long, value_name = "FILE")]
+    pub warm_start: Option<PathBuf>,
+    /// Episodes the --warm-start teacher drives (one per environment).
+    #[arg(long, default_value_t = 20)]
+    pub warm_start_episodes: usize,
+    /// Passes of minibatch Adam over the teacher's states.
+    #[arg(long, default_value_t = 50)]
+    pub warm_start_epochs: usize,
     /// Env steps per TRPO update (one episode per environment, so a multiple of the task's
     /// episode length).
     #[arg(long, default_value_t = 20_000)]
@@ -766,6 +875,11 @@ impl TrainAdversaryArgs {
         }
         cfg.steps = self.steps;
         cfg.init_log_std = self.init_log_std;
+        cfg.warm_start = self.warm_start.clone().map(|teacher| WarmStart {
+            teacher,
+            episodes: self.warm_start_episodes.max(1),
+            epochs: self.warm_start_epochs.max(1),
+        });
         cfg.epoch_steps = self.epoch_steps.max(1);
         cfg.eval_every = self.eval_every;
         cfg.eval_episodes = self.eval_episodes.max(1);

@@ -115,11 +115,33 @@ impl Trainer {
         Ok(log)
     }
 
+    /// Fits the actor's mean to `labels` (one row of the action's size per observation of `raw`),
+    /// the normalizer updated on those observations first; the log-std is left as it is. A warm
+    /// start from another teacher than the task's controller (an attack's perturbations, for an
+    /// adversary); the critic then warms up first, as after `imitate`. Returns the mean squared
+    /// error after the fit.
+    pub fn clone_labels(&mut self, raw: &[f64], labels: &[f64], ic: &ImitationConfig) -> Result<f64> {
+        let d = self.actor.mlp.in_dim();
+        let a = self.actor.act_dim();
+        if !raw.len().is_multiple_of(d) || labels.len() * d != raw.len() * a {
+            return Err(format!("clone_labels: {} observation values and {} labels do not make rows of {d} and {a}", raw.len(), labels.len()));
+        }
+        for obs in raw.chunks_exact(d) {
+            self.norm.update(obs);
+        }
+        let mut rng = Rng::new(mix_seed(&[self.cfg.seed, 0xc10e]));
+        let mut adam = Adam::new(self.actor.mlp.n_params(), ic.lr);
+        let mse = self.fit_mean(raw, labels, ic, &mut adam, &mut rng)?;
+        self.cloned = true;
+        Ok(mse)
+    }
+
     /// `ic.epochs` passes of minibatch Adam on the actor mean's squared error to `labels`
     /// (normalised with the normalizer as it is now); returns the mean squared error after.
     fn fit_mean(&mut self, raw: &[f64], labels: &[f64], ic: &ImitationConfig, adam: &mut Adam, rng: &mut Rng) -> Result<f64> {
-        let d = self.cfg.task.obs_dim();
-        let n = labels.len() / 2;
+        let d = self.actor.mlp.in_dim();
+        let a = self.actor.act_dim();
+        let n = labels.len() / a;
         let mut z = vec![0.0; raw.len()];
         self.norm.normalize(raw, &mut z);
         let mean_len = self.actor.mlp.n_params();
@@ -132,11 +154,11 @@ impl Trainer {
                 yb.clear();
                 for &r in chunk {
                     xb.extend_from_slice(&z[r * d..(r + 1) * d]);
-                    yb.extend_from_slice(&labels[2 * r..2 * r + 2]);
+                    yb.extend_from_slice(&labels[a * r..a * (r + 1)]);
                 }
                 let p = &mut self.theta[..mean_len];
                 let mu = self.actor.mlp.forward(p, &xb, chunk.len());
-                // d/dμ of mean(r²) over rows and both action dimensions (r: `clipped_residual`).
+                // d/dμ of mean(r²) over rows and action dimensions (r: `clipped_residual`).
                 let scale = 2.0 / yb.len() as f64;
                 let w: Vec<f64> = mu.iter().zip(&yb).map(|(&m, &y)| scale * clipped_residual(m, y)).collect();
                 let g = self.actor.mlp.vjp(p, &xb, chunk.len(), &w).map_err(ce)?;
@@ -148,8 +170,9 @@ impl Trainer {
     }
 }
 
-/// `μ − y`, except 0 where the label sits at a bound of the action range (±1) and μ lies beyond
-/// it: the environment clips both to the same action. The teacher's throttle is always ±1, so
+/// `μ − y`, except 0 where the label sits at or past a bound of the action range (±1) and μ lies
+/// beyond it: the environment clips both to the same action (and an SA-RL adversary's tanh
+/// saturates both to the same perturbation). The teacher's throttle is always ±1, so
 /// this lets the network push its mean past the bounds and switch between forward and reverse
 /// sharply instead of averaging the two near the switch (which would stop the car).
 pub fn clipped_residual(mu: f64, label: f64) -> f64 {

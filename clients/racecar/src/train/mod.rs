@@ -182,6 +182,8 @@ pub struct Trainer {
     pub steps_done: u64,
     pub epochs: Vec<EpochLog>,
     started: Instant,
+    /// The actor's mean was fitted by [`Trainer::clone_labels`] (the critic then warms up first).
+    cloned: bool,
 }
 
 /// Per-epoch data, row `t·n + env`.
@@ -231,7 +233,21 @@ impl Trainer {
             }
         }
         let adam = Adam::new(critic.n_params(), cfg.critic_lr);
-        let t = Trainer { actor, theta, critic, phi, adam, norm, venv, rng, steps_done: 0, epochs: Vec::new(), started: Instant::now(), cfg };
+        let t = Trainer {
+            actor,
+            theta,
+            critic,
+            phi,
+            adam,
+            norm,
+            venv,
+            rng,
+            steps_done: 0,
+            epochs: Vec::new(),
+            started: Instant::now(),
+            cfg,
+            cloned: false,
+        };
         // A bad adversary (ε, iterations) is refused here, before any training.
         if let Some(adv) = &t.cfg.adversary {
             t.attack_config(adv, &t.export_model())?;
@@ -426,7 +442,7 @@ impl Trainer {
 
         let t1 = Instant::now();
         // A continued run starts with a fresh critic: let it fit before it steers the actor.
-        let fresh_critic = self.cfg.init.is_some() || self.cfg.imitation.is_some();
+        let fresh_critic = self.cfg.init.is_some() || self.cfg.imitation.is_some() || self.cloned;
         let warmup = fresh_critic && self.epochs.len() < self.cfg.critic_warmup_epochs;
         let (kl, step_frac) = if warmup { (0.0, 0.0) } else { self.update_actor(&ro.z_act, &ro.act, &adv_n, &ro.logp, rows)? };
         let t_actor = t1.elapsed().as_secs_f64();

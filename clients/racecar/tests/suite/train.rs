@@ -537,6 +537,50 @@ mod adversaries {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    /// An SA-RL adversary warm-started from a PA-AD file: the fit brings its mean well below the
+    /// error of the untrained one on the teacher's labels, the run records the warm start, and a
+    /// teacher for another victim or a PA-AD student is refused.
+    #[test]
+    fn an_sa_rl_adversary_can_start_from_a_pa_ad_teacher() {
+        use racecar::train::adversary::{teacher_data, WarmStart};
+        use racecar::train::imitate::{clipped_residual, ImitationConfig};
+        let (dir, cfg) = short_run("adversary-warm", Objective::Reward, 2, 2, 2);
+        let teacher = dir.join("teacher.safetensors");
+        racecar::train::adversary::train_adversary(&cfg, Some(&teacher), None).unwrap();
+        let mut student = cfg.clone();
+        student.setup = setup(AttackKind::SaRl, Objective::Reward);
+        student.init_log_std = -1.5;
+        let ws = WarmStart { teacher: teacher.clone(), episodes: 4, epochs: 30 };
+        let victim_bytes = std::fs::read(bundled("circle")).unwrap();
+        let victim = load_policy_file(&bundled("circle")).unwrap();
+        let (raw, labels) = teacher_data(&student, &victim, &victim_bytes, &ws).unwrap();
+        assert_eq!((raw.len(), labels.len()), (4 * 500 * Task::Circle.obs_dim(), 4 * 500 * Task::Circle.obs_dim()));
+        assert!(labels.iter().all(|l| l.is_finite() && l.abs() <= 0.96f64.atanh() + 1e-9));
+        let untrained = labels.iter().map(|&y| clipped_residual(0.0, y).powi(2)).sum::<f64>() / labels.len() as f64;
+        let mut trpo = racecar::train::TrainConfig::new(Task::Circle);
+        trpo.envs = 2;
+        let env = AdversaryEnv::new(Task::Circle, &victim, student.setup.clone(), 2, 0).unwrap();
+        let mut tr = racecar::train::Trainer::with_mdp(trpo, Box::new(env)).unwrap();
+        let ic = ImitationConfig { epochs: ws.epochs, ..Default::default() };
+        let mse = tr.clone_labels(&raw, &labels, &ic).unwrap();
+        // The labels hold noise (the actor's random start sets the sign where the gradient is weak),
+        // so the fit cannot reach 0; an Adam fit that learned nothing stays at the untrained error.
+        assert!(mse < 0.9 * untrained, "fit {mse} vs untrained {untrained}");
+        // End to end: the run fits, then trains; file and report say so.
+        student.warm_start = Some(ws.clone());
+        let out = dir.join("student.safetensors");
+        let (rep, _) = racecar::train::adversary::train_adversary(&student, Some(&out), None).unwrap();
+        assert!(rep.warm_start_mse.is_some_and(|m| m < untrained), "{:?}", rep.warm_start_mse);
+        let md = load_policy_file(&out).unwrap().provenance.metadata;
+        assert!(md["warm_start"].starts_with("behaviour cloning of teacher.safetensors"), "{}", md["warm_start"]);
+        // Refused: a PA-AD student, a teacher trained against another victim.
+        let pa = AdversaryTrainConfig { warm_start: Some(ws.clone()), ..cfg.clone() };
+        assert!(racecar::train::adversary::train_adversary(&pa, None, None).unwrap_err().contains("for sa-rl adversaries"));
+        let other = AdversaryTrainConfig { victim: bundled("circle-defended"), ..student.clone() };
+        assert!(racecar::train::adversary::train_adversary(&other, None, None).unwrap_err().contains("another victim"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     /// `racecar adversary-strength` measures an adversary file on its training run's test stream:
     /// on the report's episodes it gives the report's figures exactly, and another victim is
     /// refused.
