@@ -337,8 +337,7 @@ pub async fn list_policies(State(st): State<AppState>) -> Json<PolicyList> {
         (status = 422, description = "The id breaks the id rule", body = ErrorBody),
     ))]
 pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<PolicyInfo>> {
-    registry::validate_id("id", &id)?;
-    Ok(Json(st.registry.get(&id)?.info.clone()))
+    get_held(&st, Held::Policies, &id)
 }
 
 /// Upload a policy file (rlattack safetensors, OmniSafe `.pt`, an SB3 `model.save()` zip or a bare
@@ -405,6 +404,21 @@ impl Held {
             Held::Adversaries => "adversary",
         }
     }
+}
+
+/// `GET /v1/{policies,adversaries}/{id}`: one entry's summary.
+fn get_held(st: &AppState, held: Held, id: &str) -> ApiResult<Json<PolicyInfo>> {
+    registry::validate_id("id", id)?;
+    Ok(Json(held.registry(st).get(id)?.info.clone()))
+}
+
+/// `DELETE /v1/{policies,adversaries}/{id}`: requests already running on it finish.
+fn delete_held(st: &AppState, held: Held, id: &str, headers: &HeaderMap) -> ApiResult<StatusCode> {
+    check_api_key(st, headers)?;
+    registry::validate_id("id", id)?;
+    held.registry(st).remove(id)?;
+    tracing::info!(id = %id, kind = held.noun(), "deleted");
+    Ok(StatusCode::NO_CONTENT)
 }
 
 /// An upload whose header has been checked: the body received under the upload limit, then
@@ -553,11 +567,7 @@ fn swap_in_normalizer(st: &AppState, id: &str, stats: &[u8]) -> ApiResult<Policy
     ),
     security((), ("api_key" = [])))]
 pub async fn delete_policy(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap) -> ApiResult<StatusCode> {
-    check_api_key(&st, &headers)?;
-    registry::validate_id("id", &id)?;
-    st.registry.remove(&id)?;
-    tracing::info!(policy = %id, "policy deleted");
-    Ok(StatusCode::NO_CONTENT)
+    delete_held(&st, Held::Policies, &id, &headers)
 }
 
 /// The learned adversaries (SA-RL, PA-AD): a short summary each, with what it is.
@@ -576,8 +586,7 @@ pub async fn list_adversaries(State(st): State<AppState>) -> Json<PolicyList> {
         (status = 422, description = "The id breaks the id rule", body = ErrorBody),
     ))]
 pub async fn get_adversary(State(st): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<PolicyInfo>> {
-    registry::validate_id("id", &id)?;
-    Ok(Json(st.adversaries.get(&id)?.info.clone()))
+    get_held(&st, Held::Adversaries, &id)
 }
 
 /// Upload a learned adversary: a policy file whose metadata says what it is (`adversary`: sa-rl
@@ -641,11 +650,7 @@ pub async fn put_adversary(
     ),
     security((), ("api_key" = [])))]
 pub async fn delete_adversary(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap) -> ApiResult<StatusCode> {
-    check_api_key(&st, &headers)?;
-    registry::validate_id("id", &id)?;
-    st.adversaries.remove(&id)?;
-    tracing::info!(adversary = %id, "adversary deleted");
-    Ok(StatusCode::NO_CONTENT)
+    delete_held(&st, Held::Adversaries, &id, &headers)
 }
 
 /// Liveness: the process answers.
