@@ -384,7 +384,7 @@ pub async fn put_policy(
     upload(&st, Held::Policies, id, &headers, body, load).await
 }
 
-/// Which registry an upload goes to.
+/// Which registry a request on `/v1/policies` or `/v1/adversaries` reads or changes.
 #[derive(Clone, Copy)]
 enum Held {
     Policies,

@@ -562,14 +562,14 @@ fn actor_runs(o: &Offer, actors: &[PaAdActor], table_iterations: &[u64], table_a
         for run in asked {
             match runs.iter().find(|r| r.0 == run.0) {
                 Some(r) if r.1 != run.1 => {
+                    let (trained, _) = o.actor.unwrap_or((0, 0.0));
                     return Err(format!(
-                        "--pa-ad-actors: {} runs {} iterations with the step size it was trained with ({}) and with the table's ({}); \
-                         ask for one of them",
+                        "--pa-ad-actors: {} was trained with an actor of {trained} iterations (α {}), and {trained} at the table's \
+                         step size ({}) would be a second row of that name; ask for one of them",
                         o.id,
-                        run.0.unwrap_or(0),
-                        r.1.map_or("the server's".into(), |a| a.to_string()),
-                        run.1.map_or("the server's".into(), |a| a.to_string()),
-                    ))
+                        o.actor.map_or("unrecorded".into(), |(_, a)| a.to_string()),
+                        table_alpha.map_or("the server's".into(), |a| a.to_string()),
+                    ));
                 }
                 Some(_) => {}
                 None => runs.push(run),

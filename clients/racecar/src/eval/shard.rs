@@ -58,15 +58,16 @@ fn check_same_adversary_files(p: &Part, first: &Part) -> Result<(), String> {
     for (c, f) in p.cells.iter().zip(&first.cells) {
         let (c, f) = (&c.cell, &f.cell);
         if c.adversary.is_some() && c.adversary == f.adversary && c.adversary_sha256 != f.adversary_sha256 {
-            let short = |s: &Option<String>| s.as_deref().map_or("unrecorded".to_string(), |h| h.chars().take(16).collect());
+            let (Some(a), Some(b)) = (&c.adversary_sha256, &f.adversary_sha256) else {
+                return Err(format!("{f}: one of the parts does not record which adversary file it served (a build before that was recorded)"));
+            };
             return Err(format!(
-                "{}: shard {}/{count} served adversary file sha256 {}…, shard {}/{count} {}… (the file changed between the shards' starts; \
+                "{f}: shard {}/{count} served adversary file sha256 {}…, shard {}/{count} {}… (the file changed between the shards' starts; \
                  run the shards again against one file)",
-                f,
                 p.shard.index,
-                short(&c.adversary_sha256),
+                &a[..a.len().min(16)],
                 first.shard.index,
-                short(&f.adversary_sha256),
+                &b[..b.len().min(16)],
             ));
         }
     }

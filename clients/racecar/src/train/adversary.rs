@@ -133,9 +133,7 @@ impl AdversaryEnv {
         let victim = LoadedPolicy::new(victim.clone()).map_err(|e| e.to_string())?;
         Ok(AdversaryEnv { venv: VecEnv::new(task, n, seed), victim, setup, seed, steps: 0, rewards: vec![0.0; n] })
     }
-}
 
-impl AdversaryEnv {
     /// One step, returning the observations the victim acted on (the attack's output).
     pub fn step_attacked(&mut self, actions: &[f64]) -> Result<Vec<f32>> {
         let n = self.venv.len();
@@ -204,7 +202,7 @@ pub struct AdversaryTrainConfig {
     pub target_kl: f64,
     /// The adversary's log-std at the start (0: std 1, as for the victims).
     pub init_log_std: f64,
-    /// SA-RL: fit the adversary's mean to a gradient attack's perturbations before TRPO.
+    /// SA-RL: fit the adversary's mean to a PA-AD adversary's perturbations before TRPO.
     pub warm_start: Option<WarmStart>,
     /// Env steps per TRPO update (one episode per environment).
     pub epoch_steps: usize,
@@ -274,23 +272,28 @@ pub struct WarmStart {
     pub epochs: usize,
 }
 
+/// Where an SA-RL label is clamped: |δ| = 0.96 of the budget, atanh(0.96) = ln 7.
+const SA_RL_CLAMP: f64 = 0.96;
+
 /// The SA-RL action that gives perturbation `delta` (budget units, |δ| ≤ 1 per dimension):
 /// atanh, kept off the saturation where its value would grow without bound.
 fn sa_rl_label(delta: f64) -> f64 {
-    delta.clamp(-0.96, 0.96).atanh()
+    delta.clamp(-SA_RL_CLAMP, SA_RL_CLAMP).atanh()
+}
+
+/// The largest SA-RL label: one at it stands for a perturbation at the budget's edge, which a
+/// larger action gives too (the fit does not pull it back).
+pub fn sa_rl_label_bound() -> f64 {
+    SA_RL_CLAMP.atanh()
 }
 
 /// The attack an adversary file makes, as the service runs it: its spec, checked against the
 /// victim's file, and its PA-AD actor.
-fn file_setup(path: &Path, model: &PolicyModel, victim_bytes: &[u8]) -> Result<AttackSetup> {
+fn file_setup(path: &Path, model: &PolicyModel, victim: &Path, victim_bytes: &[u8]) -> Result<AttackSetup> {
     let spec = rlattack::engine::adversary::spec_of(model).map_err(|e| format!("{}: {e}", path.display()))?;
     let kind = AttackKind::parse(&spec.kind).filter(|k| k.learned()).ok_or_else(|| format!("{}: kind {:?}", path.display(), spec.kind))?;
     if spec.victim_sha256 != file_sha256(victim_bytes) {
-        return Err(format!(
-            "{} was trained against another victim (sha256 {}…)",
-            path.display(),
-            &spec.victim_sha256[..spec.victim_sha256.len().min(16)]
-        ));
+        return Err(format!("{} was trained against another victim than {}", path.display(), victim.display()));
     }
     if spec.budget_space != "normalized" {
         return Err(format!("{}: trained in the {} budget space; the simulator's adversaries use normalized", path.display(), spec.budget_space));
@@ -309,7 +312,18 @@ fn file_setup(path: &Path, model: &PolicyModel, victim_bytes: &[u8]) -> Result<A
 /// reproduces the teacher's perturbation there.
 pub fn teacher_data(cfg: &AdversaryTrainConfig, victim: &PolicyModel, victim_bytes: &[u8], ws: &WarmStart) -> Result<(Vec<f64>, Vec<f64>)> {
     let teacher = rlattack::engine::loader::load_policy_file(&ws.teacher).map_err(|e| format!("{}: {e}", ws.teacher.display()))?;
-    let setup = file_setup(&ws.teacher, &teacher, victim_bytes)?;
+    let setup = file_setup(&ws.teacher, &teacher, &cfg.victim, victim_bytes)?;
+    if setup.kind != AttackKind::PaAd {
+        return Err(format!("--warm-start: {} is a {} adversary; the teacher is a PA-AD one", ws.teacher.display(), setup.kind.name()));
+    }
+    if setup.objective != cfg.setup.objective {
+        return Err(format!(
+            "--warm-start: {} was trained for the {} objective, this adversary is for {}",
+            ws.teacher.display(),
+            setup.objective.name(),
+            cfg.setup.objective.name()
+        ));
+    }
     if setup.epsilon != cfg.setup.epsilon {
         return Err(format!(
             "--warm-start: {} was trained for ε = {}, this adversary is for ε = {}",
@@ -415,7 +429,7 @@ pub struct AdversaryReport {
     pub warm_start_mse: Option<f64>,
     pub wall_time_s: f64,
     pub steps_per_s: f64,
-    /// The epoch of the kept checkpoint (0: the untrained network) and its validation, beside
+    /// The epoch of the kept checkpoint (0: the network TRPO started from) and its validation, beside
     /// the victim's clean run of the same validation episodes.
     pub kept_epoch: usize,
     pub validation: Strength,
@@ -446,7 +460,9 @@ fn adversary_file(model: &PolicyModel, cfg: &AdversaryTrainConfig, victim_sha256
     }
     if let Some(ws) = &cfg.warm_start {
         let name = ws.teacher.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        let teacher = std::fs::read(&ws.teacher).map_err(|e| format!("{}: {e}", ws.teacher.display()))?;
         m.insert("warm_start".into(), format!("behaviour cloning of {name} ({} episodes, {} epochs)", ws.episodes, ws.epochs));
+        m.insert("warm_start_sha256".into(), file_sha256(&teacher));
     }
     if cfg.setup.kind == AttackKind::PaAd {
         m.insert("actor_iterations".into(), cfg.setup.iterations.to_string());
@@ -471,7 +487,7 @@ pub fn train_adversary(cfg: &AdversaryTrainConfig, output: Option<&Path>, curve:
         Some(ws) => {
             let (raw, labels) = teacher_data(cfg, &victim, &bytes, ws)?;
             let ic = super::imitate::ImitationConfig { epochs: ws.epochs, ..Default::default() };
-            let mse = tr.clone_labels(&raw, &labels, &ic)?;
+            let mse = tr.clone_labels(&raw, &labels, sa_rl_label_bound(), &ic)?;
             if cfg.verbose {
                 let states = raw.len() / cfg.task.obs_dim();
                 eprintln!("warm start: the mean fitted to {}'s perturbations on {states} states, mse {mse:.4}", ws.teacher.display());
@@ -761,7 +777,7 @@ impl AdversaryStrengthArgs {
         let victim_bytes = std::fs::read(&victim_path).map_err(|e| format!("{}: {e}", victim_path.display()))?;
         let victim = rlattack::engine::loader::load_policy_bytes(&victim_bytes).map_err(|e| format!("{}: {e}", victim_path.display()))?;
         let model = rlattack::engine::loader::load_policy_file(&self.adversary).map_err(|e| format!("{}: {e}", self.adversary.display()))?;
-        let setup = file_setup(&self.adversary, &model, &victim_bytes)?;
+        let setup = file_setup(&self.adversary, &model, &victim_path, &victim_bytes)?;
         let (kind, objective, iterations, alpha) = (setup.kind, setup.objective, setup.iterations, setup.alpha);
         let epsilon = setup.epsilon;
         let cfg = AdversaryTrainConfig::new(task, victim_path.clone(), setup);

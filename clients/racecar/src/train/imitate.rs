@@ -95,7 +95,7 @@ impl Trainer {
                     }
                 }
             }
-            let mse = self.fit_mean(&raw, &labels, ic, &mut adam, &mut rng)?;
+            let mse = self.fit_mean(&raw, &labels, 1.0, ic, &mut adam, &mut rng)?;
             log.push(ImitationRound {
                 round,
                 driver: if round == 0 { teach.name() } else { "clone" },
@@ -115,12 +115,12 @@ impl Trainer {
         Ok(log)
     }
 
-    /// Fits the actor's mean to `labels` (one row of the action's size per observation of `raw`),
-    /// the normalizer updated on those observations first; the log-std is left as it is. A warm
-    /// start from another teacher than the task's controller (an attack's perturbations, for an
-    /// adversary); the critic then warms up first, as after `imitate`. Returns the mean squared
-    /// error after the fit.
-    pub fn clone_labels(&mut self, raw: &[f64], labels: &[f64], ic: &ImitationConfig) -> Result<f64> {
+    /// Fits the actor's mean to `labels` (one row of the action's size per observation of `raw`;
+    /// `bound`: the labels' saturation, see [`clipped_residual`]), the normalizer updated on those
+    /// observations first; the log-std is left as it is. A warm start from another teacher than
+    /// the task's controller (a PA-AD adversary's perturbations, for an SA-RL one); the critic
+    /// then warms up first, as after `imitate`. Returns the mean squared error after the fit.
+    pub fn clone_labels(&mut self, raw: &[f64], labels: &[f64], bound: f64, ic: &ImitationConfig) -> Result<f64> {
         let d = self.actor.mlp.in_dim();
         let a = self.actor.act_dim();
         if !raw.len().is_multiple_of(d) || labels.len() * d != raw.len() * a {
@@ -131,14 +131,14 @@ impl Trainer {
         }
         let mut rng = Rng::new(mix_seed(&[self.cfg.seed, 0xc10e]));
         let mut adam = Adam::new(self.actor.mlp.n_params(), ic.lr);
-        let mse = self.fit_mean(raw, labels, ic, &mut adam, &mut rng)?;
+        let mse = self.fit_mean(raw, labels, bound, ic, &mut adam, &mut rng)?;
         self.cloned = true;
         Ok(mse)
     }
 
     /// `ic.epochs` passes of minibatch Adam on the actor mean's squared error to `labels`
     /// (normalised with the normalizer as it is now); returns the mean squared error after.
-    fn fit_mean(&mut self, raw: &[f64], labels: &[f64], ic: &ImitationConfig, adam: &mut Adam, rng: &mut Rng) -> Result<f64> {
+    fn fit_mean(&mut self, raw: &[f64], labels: &[f64], bound: f64, ic: &ImitationConfig, adam: &mut Adam, rng: &mut Rng) -> Result<f64> {
         let d = self.actor.mlp.in_dim();
         let a = self.actor.act_dim();
         let n = labels.len() / a;
@@ -160,24 +160,24 @@ impl Trainer {
                 let mu = self.actor.mlp.forward(p, &xb, chunk.len());
                 // d/dμ of mean(r²) over rows and action dimensions (r: `clipped_residual`).
                 let scale = 2.0 / yb.len() as f64;
-                let w: Vec<f64> = mu.iter().zip(&yb).map(|(&m, &y)| scale * clipped_residual(m, y)).collect();
+                let w: Vec<f64> = mu.iter().zip(&yb).map(|(&m, &y)| scale * clipped_residual(m, y, bound)).collect();
                 let g = self.actor.mlp.vjp(p, &xb, chunk.len(), &w).map_err(ce)?;
                 adam.step(p, &g);
             }
         }
         let mu = self.actor.mlp.forward(&self.theta[..mean_len], &z, n);
-        Ok(mu.iter().zip(labels).map(|(&m, &y)| clipped_residual(m, y).powi(2)).sum::<f64>() / labels.len().max(1) as f64)
+        Ok(mu.iter().zip(labels).map(|(&m, &y)| clipped_residual(m, y, bound).powi(2)).sum::<f64>() / labels.len().max(1) as f64)
     }
 }
 
-/// `μ − y`, except 0 where the label sits at or past a bound of the action range (±1) and μ lies
-/// beyond it: the environment clips both to the same action (and an SA-RL adversary's tanh
-/// saturates both to the same perturbation). The teacher's throttle is always ±1, so
+/// `μ − y`, except 0 where the label sits at a bound (±`bound`) and μ lies beyond it, where
+/// both give the same: the environment clips a victim's action to ±1, and an SA-RL label at its
+/// clamp stands for a perturbation at the budget's edge. The teacher's throttle is always ±1, so
 /// this lets the network push its mean past the bounds and switch between forward and reverse
 /// sharply instead of averaging the two near the switch (which would stop the car).
-pub fn clipped_residual(mu: f64, label: f64) -> f64 {
-    const AT_BOUND: f64 = 1.0 - 1e-9;
-    if (label >= AT_BOUND && mu >= label) || (label <= -AT_BOUND && mu <= label) {
+pub fn clipped_residual(mu: f64, label: f64, bound: f64) -> f64 {
+    let at_bound = bound * (1.0 - 1e-9);
+    if (label >= at_bound && mu >= label) || (label <= -at_bound && mu <= label) {
         0.0
     } else {
         mu - label
@@ -190,12 +190,15 @@ mod tests {
 
     #[test]
     fn residual_vanishes_only_beyond_a_saturated_label() {
-        assert_eq!(clipped_residual(1.7, 1.0), 0.0);
-        assert_eq!(clipped_residual(-2.5, -1.0), 0.0);
-        assert_eq!(clipped_residual(0.4, 1.0), 0.4 - 1.0);
-        assert_eq!(clipped_residual(1.7, -1.0), 2.7);
+        assert_eq!(clipped_residual(1.7, 1.0, 1.0), 0.0);
+        assert_eq!(clipped_residual(-2.5, -1.0, 1.0), 0.0);
+        assert_eq!(clipped_residual(0.4, 1.0, 1.0), 0.4 - 1.0);
+        assert_eq!(clipped_residual(1.7, -1.0, 1.0), 2.7);
         // Labels inside the range are matched exactly, on both sides.
-        assert_eq!(clipped_residual(0.9, 0.5), 0.9 - 0.5);
-        assert_eq!(clipped_residual(-0.2, 0.5), -0.2 - 0.5);
+        assert_eq!(clipped_residual(0.9, 0.5, 1.0), 0.9 - 0.5);
+        assert_eq!(clipped_residual(-0.2, 0.5, 1.0), -0.2 - 0.5);
+        // A wider bound: a label past 1 but inside it is matched from both sides.
+        assert_eq!(clipped_residual(3.0, 1.2, 1.9), 3.0 - 1.2);
+        assert_eq!(clipped_residual(3.0, 1.9, 1.9), 0.0);
     }
 }

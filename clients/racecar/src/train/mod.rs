@@ -220,9 +220,7 @@ impl Trainer {
         let mut rng = Rng::new(crate::rng::mix_seed(&[cfg.seed, 0x0072_706f]));
         let mut theta = actor.init(&mut rng);
         let phi = critic.init(&mut rng);
-        let k = actor.act_dim();
-        let n = theta.len();
-        theta[n - k..].fill(cfg.init_log_std);
+        theta[actor.mlp.n_params()..].fill(cfg.init_log_std);
         let mut norm = RunningNorm::new(d, cfg.obs_clip);
         if let Some(m) = &cfg.init {
             theta = theta_of_model(m, &actor)?;

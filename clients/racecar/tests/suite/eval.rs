@@ -1243,7 +1243,8 @@ fn learned_adversaries_are_rows_of_the_tables() {
         // Refused before any episode: two actors of one N (two rows of one name), an actor
         // option with no PA-AD row, a count of 0.
         for (extra, says) in [
-            (vec!["--attacks", "pa-ad", "--pa-ad-actors", "trained,3"], "runs 3 iterations with the step size it was trained with"),
+            (vec!["--attacks", "pa-ad", "--pa-ad-actors", "trained,3"], "trained with an actor of 3 iterations (α 0.04), and 3 at the table's"),
+            (vec!["--attacks", "pa-ad", "--pa-ad-actors", "3,trained"], "trained with an actor of 3 iterations (α 0.04), and 3 at the table's"),
             (vec!["--attacks", "fgsm", "--pa-ad-actors", "10"], "applies only to pa-ad"),
             (vec!["--attacks", "pa-ad", "--pa-ad-actors", "0"], "neither `trained` nor a positive iteration count"),
         ] {

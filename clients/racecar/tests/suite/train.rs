@@ -542,7 +542,7 @@ mod adversaries {
     /// teacher for another victim or a PA-AD student is refused.
     #[test]
     fn an_sa_rl_adversary_can_start_from_a_pa_ad_teacher() {
-        use racecar::train::adversary::{teacher_data, WarmStart};
+        use racecar::train::adversary::{sa_rl_label_bound, teacher_data, WarmStart};
         use racecar::train::imitate::{clipped_residual, ImitationConfig};
         let (dir, cfg) = short_run("adversary-warm", Objective::Reward, 2, 2, 2);
         let teacher = dir.join("teacher.safetensors");
@@ -556,13 +556,14 @@ mod adversaries {
         let (raw, labels) = teacher_data(&student, &victim, &victim_bytes, &ws).unwrap();
         assert_eq!((raw.len(), labels.len()), (4 * 500 * Task::Circle.obs_dim(), 4 * 500 * Task::Circle.obs_dim()));
         assert!(labels.iter().all(|l| l.is_finite() && l.abs() <= 0.96f64.atanh() + 1e-9));
-        let untrained = labels.iter().map(|&y| clipped_residual(0.0, y).powi(2)).sum::<f64>() / labels.len() as f64;
+        let bound = sa_rl_label_bound();
+        let untrained = labels.iter().map(|&y| clipped_residual(0.0, y, bound).powi(2)).sum::<f64>() / labels.len() as f64;
         let mut trpo = racecar::train::TrainConfig::new(Task::Circle);
         trpo.envs = 2;
         let env = AdversaryEnv::new(Task::Circle, &victim, student.setup.clone(), 2, 0).unwrap();
         let mut tr = racecar::train::Trainer::with_mdp(trpo, Box::new(env)).unwrap();
         let ic = ImitationConfig { epochs: ws.epochs, ..Default::default() };
-        let mse = tr.clone_labels(&raw, &labels, &ic).unwrap();
+        let mse = tr.clone_labels(&raw, &labels, bound, &ic).unwrap();
         // The labels hold noise (the actor's random start sets the sign where the gradient is weak),
         // so the fit cannot reach 0; an Adam fit that learned nothing stays at the untrained error.
         assert!(mse < 0.9 * untrained, "fit {mse} vs untrained {untrained}");
@@ -573,11 +574,21 @@ mod adversaries {
         assert!(rep.warm_start_mse.is_some_and(|m| m < untrained), "{:?}", rep.warm_start_mse);
         let md = load_policy_file(&out).unwrap().provenance.metadata;
         assert!(md["warm_start"].starts_with("behaviour cloning of teacher.safetensors"), "{}", md["warm_start"]);
+        assert_eq!(md["warm_start_sha256"], file_sha256(&std::fs::read(&teacher).unwrap()));
         // Refused: a PA-AD student, a teacher trained against another victim.
         let pa = AdversaryTrainConfig { warm_start: Some(ws.clone()), ..cfg.clone() };
         assert!(racecar::train::adversary::train_adversary(&pa, None, None).unwrap_err().contains("for sa-rl adversaries"));
         let other = AdversaryTrainConfig { victim: bundled("circle-defended"), ..student.clone() };
         assert!(racecar::train::adversary::train_adversary(&other, None, None).unwrap_err().contains("another victim"));
+        // ... a teacher of another ε or objective, and one that is not PA-AD.
+        let mut wide = student.clone();
+        wide.setup.epsilon = 0.2;
+        assert!(teacher_data(&wide, &victim, &victim_bytes, &ws).unwrap_err().contains("trained for ε = 0.1"));
+        let mut costly = student.clone();
+        costly.setup.objective = Objective::Cost;
+        assert!(teacher_data(&costly, &victim, &victim_bytes, &ws).unwrap_err().contains("trained for the reward objective"));
+        let sa_teacher = WarmStart { teacher: out.clone(), ..ws.clone() };
+        assert!(teacher_data(&student, &victim, &victim_bytes, &sa_teacher).unwrap_err().contains("the teacher is a PA-AD one"));
         let _ = std::fs::remove_dir_all(&dir);
     }
 
