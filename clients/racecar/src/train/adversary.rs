@@ -340,8 +340,7 @@ pub fn teacher_data(cfg: &AdversaryTrainConfig, victim: &PolicyModel, victim_byt
     let (mut raw, mut labels) = (Vec::new(), Vec::new());
     for _ in 0..task.max_episode_steps() {
         let x: Vec<f32> = env.obs().iter().map(|v| *v as f32).collect();
-        let dist = net.backend(Backend::Fused).forward(&x, n).map_err(|e| e.to_string())?;
-        let acts: Vec<f64> = (0..n).flat_map(|i| dist.row_primary(i)[..k].iter().map(|v| *v as f64)).collect();
+        let acts = super::mean_actions(net.backend(Backend::Fused), env.obs(), n, k)?;
         raw.extend_from_slice(env.obs());
         let adversarial = env.step_attacked(&acts)?;
         for (i, (&a, &c)) in adversarial.iter().zip(&x).enumerate() {

@@ -661,14 +661,20 @@ pub fn evaluate_in(model: &PolicyModel, venv: &mut dyn Mdp, episodes: usize) -> 
     let k = venv.act_dim();
     let mut done = Vec::new();
     while done.len() < episodes {
-        let x: Vec<f32> = venv.obs().iter().map(|v| *v as f32).collect();
-        let dist = net.forward(&x, n).map_err(|e| e.to_string())?;
-        let acts: Vec<f64> = (0..n).flat_map(|i| dist.row_primary(i)[..k].iter().map(|v| *v as f64)).collect();
+        let acts = mean_actions(net, venv.obs(), n, k)?;
         venv.step(&acts)?;
         done.extend(venv.take_finished());
     }
     done.truncate(episodes);
     Ok(done)
+}
+
+/// The first `k` outputs of `net`'s mean action for each of the `n` observation rows of `obs`
+/// (deterministic acting, as the tables act).
+pub fn mean_actions(net: &dyn rlattack::engine::model::DifferentiablePolicy, obs: &[f64], n: usize, k: usize) -> Result<Vec<f64>> {
+    let x: Vec<f32> = obs.iter().map(|v| *v as f32).collect();
+    let dist = net.forward(&x, n).map_err(|e| e.to_string())?;
+    Ok((0..n).flat_map(|i| dist.row_primary(i)[..k].iter().map(|v| *v as f64)).collect())
 }
 
 /// Trains to `cfg.steps`, printing progress; writes `output` at every evaluation and at the end.
