@@ -21,9 +21,9 @@ for objective in reward cost; do
       # PA-AD's actor: 10 signed steps of ε/4 from a random start (the service runs it the same way).
       extra=()
       [ "$kind" = pa-ad ] && extra=(--iterations 10 --alpha 0.025)
-      # SA-RL on the 60-D observations (all but the Circles) learns nothing from noise; the
-      # min-reward one starts from the PA-AD adversary's perturbations (docs/attacks.md).
-      if [ "$kind" = sa-rl ] && [ "$objective" = reward ] && [[ $policy != circle* ]]; then
+      # SA-RL on the 60-D observations (all but the Circles) learns nothing from noise; it starts
+      # from the PA-AD adversary's perturbations of the same objective (docs/attacks.md).
+      if [ "$kind" = sa-rl ] && [[ $policy != circle* ]]; then
         extra=(--init-log-std=-1.5 --warm-start "$out/$policy-pa-ad-$objective.safetensors" --warm-start-episodes 40
           --eval-episodes 64 --test-episodes 200)
       fi
