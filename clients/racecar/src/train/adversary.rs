@@ -308,10 +308,19 @@ fn file_setup(path: &Path, model: &PolicyModel, victim: &Path, victim_bytes: &[u
 }
 
 /// The warm start's data: the victim's observations while the teacher attacks (the states an
-/// attacking adversary leads the victim into), and per observation the SA-RL action that
-/// reproduces the teacher's perturbation there.
-pub fn teacher_data(cfg: &AdversaryTrainConfig, victim: &PolicyModel, victim_bytes: &[u8], ws: &WarmStart) -> Result<(Vec<f64>, Vec<f64>)> {
-    let teacher = rlattack::engine::loader::load_policy_file(&ws.teacher).map_err(|e| format!("{}: {e}", ws.teacher.display()))?;
+/// attacking adversary leads the victim into), per observation the SA-RL action that reproduces
+/// the teacher's perturbation there, and the teacher file's sha256.
+#[derive(Debug)]
+pub struct TeacherData {
+    pub raw: Vec<f64>,
+    pub labels: Vec<f64>,
+    pub teacher_sha256: String,
+}
+
+/// Drives the victim under `ws`'s teacher for its episodes and gathers [`TeacherData`].
+pub fn teacher_data(cfg: &AdversaryTrainConfig, victim: &PolicyModel, victim_bytes: &[u8], ws: &WarmStart) -> Result<TeacherData> {
+    let bytes = std::fs::read(&ws.teacher).map_err(|e| format!("{}: {e}", ws.teacher.display()))?;
+    let teacher = rlattack::engine::loader::load_policy_bytes(&bytes).map_err(|e| format!("{}: {e}", ws.teacher.display()))?;
     let setup = file_setup(&ws.teacher, &teacher, &cfg.victim, victim_bytes)?;
     if setup.kind != AttackKind::PaAd {
         return Err(format!("--warm-start: {} is a {} adversary; the teacher is a PA-AD one", ws.teacher.display(), setup.kind.name()));
@@ -347,7 +356,7 @@ pub fn teacher_data(cfg: &AdversaryTrainConfig, victim: &PolicyModel, victim_byt
             labels.push(sa_rl_label(((a - c) / scale[i % d]) as f64 / cfg.setup.epsilon));
         }
     }
-    Ok((raw, labels))
+    Ok(TeacherData { raw, labels, teacher_sha256: file_sha256(&bytes) })
 }
 
 /// The victim's return and cost over some episodes, and the adversary's return there.
@@ -457,12 +466,6 @@ fn adversary_file(model: &PolicyModel, cfg: &AdversaryTrainConfig, victim_sha256
     if cfg.init_log_std != 0.0 {
         m.insert("init_log_std".into(), cfg.init_log_std.to_string());
     }
-    if let Some(ws) = &cfg.warm_start {
-        let name = ws.teacher.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-        let teacher = std::fs::read(&ws.teacher).map_err(|e| format!("{}: {e}", ws.teacher.display()))?;
-        m.insert("warm_start".into(), format!("behaviour cloning of {name} ({} episodes, {} epochs)", ws.episodes, ws.epochs));
-        m.insert("warm_start_sha256".into(), file_sha256(&teacher));
-    }
     if cfg.setup.kind == AttackKind::PaAd {
         m.insert("actor_iterations".into(), cfg.setup.iterations.to_string());
         m.insert("actor_alpha".into(), cfg.setup.alpha.to_string());
@@ -481,16 +484,21 @@ pub fn train_adversary(cfg: &AdversaryTrainConfig, output: Option<&Path>, curve:
     let trpo = cfg.trpo();
     let env = AdversaryEnv::new(cfg.task, &victim, cfg.setup.clone(), trpo.envs, trpo.seed)?;
     let mut tr = Trainer::with_mdp(trpo, Box::new(env))?;
+    // What every written file records beside its spec: the warm start's teacher, when one.
+    let mut provenance = BTreeMap::new();
     let warm_mse = match &cfg.warm_start {
         Some(_) if cfg.setup.kind != AttackKind::SaRl => return Err("--warm-start is for sa-rl adversaries (their action is a perturbation)".into()),
         Some(ws) => {
-            let (raw, labels) = teacher_data(cfg, &victim, &bytes, ws)?;
+            let data = teacher_data(cfg, &victim, &bytes, ws)?;
             let ic = super::imitate::ImitationConfig { epochs: ws.epochs, ..Default::default() };
-            let mse = tr.clone_labels(&raw, &labels, sa_rl_label_bound(), &ic)?;
+            let mse = tr.clone_labels(&data.raw, &data.labels, sa_rl_label_bound(), &ic)?;
             if cfg.verbose {
-                let states = raw.len() / cfg.task.obs_dim();
+                let states = data.raw.len() / cfg.task.obs_dim();
                 eprintln!("warm start: the mean fitted to {}'s perturbations on {states} states, mse {mse:.4}", ws.teacher.display());
             }
+            let name = ws.teacher.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+            provenance.insert("warm_start".to_string(), format!("behaviour cloning of {name} ({} episodes, {} epochs)", ws.episodes, ws.epochs));
+            provenance.insert("warm_start_sha256".to_string(), data.teacher_sha256);
             Some(mse)
         }
         None => None,
@@ -526,7 +534,7 @@ pub fn train_adversary(cfg: &AdversaryTrainConfig, output: Option<&Path>, curve:
                 best_model = tr.export_model();
                 kept_epoch = log.epoch;
                 if let Some(out) = output {
-                    write_atomic(out, &adversary_file(&best_model, cfg, &victim_sha256, &BTreeMap::new())?)?;
+                    write_atomic(out, &adversary_file(&best_model, cfg, &victim_sha256, &provenance)?)?;
                 }
             }
         }
@@ -583,7 +591,9 @@ pub fn train_adversary(cfg: &AdversaryTrainConfig, output: Option<&Path>, curve:
         epochs,
     };
     if let Some(out) = output {
-        write_atomic(out, &adversary_file(&best_model, cfg, &victim_sha256, &report_metadata(&report))?)?;
+        let mut extra = report_metadata(&report);
+        extra.extend(provenance);
+        write_atomic(out, &adversary_file(&best_model, cfg, &victim_sha256, &extra)?)?;
     }
     if cfg.verbose {
         eprintln!(

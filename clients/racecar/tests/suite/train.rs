@@ -553,7 +553,8 @@ mod adversaries {
         let ws = WarmStart { teacher: teacher.clone(), episodes: 4, epochs: 30 };
         let victim_bytes = std::fs::read(bundled("circle")).unwrap();
         let victim = load_policy_file(&bundled("circle")).unwrap();
-        let (raw, labels) = teacher_data(&student, &victim, &victim_bytes, &ws).unwrap();
+        let racecar::train::adversary::TeacherData { raw, labels, teacher_sha256 } = teacher_data(&student, &victim, &victim_bytes, &ws).unwrap();
+        assert_eq!(teacher_sha256, file_sha256(&std::fs::read(&teacher).unwrap()));
         assert_eq!((raw.len(), labels.len()), (4 * 500 * Task::Circle.obs_dim(), 4 * 500 * Task::Circle.obs_dim()));
         assert!(labels.iter().all(|l| l.is_finite() && l.abs() <= 0.96f64.atanh() + 1e-9));
         let bound = sa_rl_label_bound();
