@@ -4,9 +4,11 @@ two comparisons:
 
 - per core: every side on one thread, pinned to the same core (rlattack `bench --threads 1`, one
   single-threaded JAX or PyTorch process);
-- per machine: rlattack on every core (`bench --threads N`) against N single-threaded peer
-  processes, one pinned to each core and all started at once (what a user who runs one JAX
-  process per core gets); the peers' throughputs are summed.
+- per machine: N single-threaded peer processes, one pinned to each core and all started at
+  once (what a user who runs one JAX process per core gets), against rlattack two ways: one
+  batch split over every core (`bench --threads N`), and N single-threaded `bench` processes
+  pinned and started like the peers (independent batches on every core: what the service's N
+  workers do with N concurrent requests). Concurrent processes' throughputs are summed.
 
     python3 bench/compare.py --torch-python /tmp/venv-peers/bin/python \\
         --jax-python /tmp/venv-peers/bin/python --attacks dapgd,pgd --batch 1,64,1024,4096 --rounds 3
@@ -94,16 +96,20 @@ def main():
             for side, cmd in peers:
                 add("core", side, attack, [run(cmd + ["--attack", attack] + common, env, cores[0])])
             add("machine", "rlattack", attack, [run(rl + ["--threads", str(len(cores))], env)])
+            add("machine", "rlattack_procs", attack, run_together([(rl + ["--threads", "1"], c) for c in cores], env))
             for side, cmd in peers:
                 add("machine", side, attack, run_together([(cmd + ["--attack", attack] + common, c) for c in cores], env))
         print(f"round {r + 1}/{args.rounds} done", file=sys.stderr)
 
     med = {k: statistics.median(v) for k, v in samples.items()}
-    rows = [{"comparison": c, "attack": a, "batch": b, **{s: med.get((c, s, a, b)) for s in ("rlattack", "torch", "jax")}}
+    rows = [{"comparison": c, "attack": a, "batch": b, **{s: med.get((c, s, a, b)) for s in ("rlattack", "rlattack_procs", "torch", "jax")}}
             for c in ("core", "machine") for a in attacks for b in batches]
     for row in rows:
         row["vs_torch"] = row["rlattack"] / row["torch"] if row["torch"] else None
         row["vs_jax"] = row["rlattack"] / row["jax"] if row["jax"] else None
+        if row["rlattack_procs"] is not None:
+            row["procs_vs_torch"] = row["rlattack_procs"] / row["torch"] if row["torch"] else None
+            row["procs_vs_jax"] = row["rlattack_procs"] / row["jax"] if row["jax"] else None
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"rows": rows, "rounds": args.rounds, "iterations": args.iterations, "policy": args.policy, "cores": cores,
@@ -111,17 +117,22 @@ def main():
                                    for (c, s, a, b), v in samples.items()]}, f, indent=1)
 
     n = len(cores)
-    for comparison, title, heads in (
-            ("core", "Per core (one thread each, pinned to one core)", ("rlattack 1 thr", "PyTorch 1 thr", "JAX 1 thr")),
-            ("machine", f"Per machine ({n} cores)", (f"rlattack {n} thr", f"PyTorch {n} × 1 thr", f"JAX {n} × 1 thr"))):
-        print(f"\n{title}, obs-iterations/s (median of {args.rounds} rounds)\n")
-        print(f"| attack | batch | {heads[0]} | {heads[1]} | {heads[2]} | vs PyTorch | vs JAX |")
-        print("|---|---:|---:|---:|---:|---:|---:|")
-        for r in rows:
-            if r["comparison"] == comparison:
-                print(f"| {r['attack']} | {r['batch']} | {fmt(r['rlattack'])} | {fmt(r['torch'])} | {fmt(r['jax'])} | "
-                      f"{ratio(r['rlattack'], r['torch'])} | {ratio(r['rlattack'], r['jax'])} |")
-
+    print(f"\nPer core (one thread each, pinned to one core), obs-iterations/s (median of {args.rounds} rounds)\n")
+    print("| attack | batch | rlattack 1 thr | PyTorch 1 thr | JAX 1 thr | vs PyTorch | vs JAX |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        if r["comparison"] == "core":
+            print(f"| {r['attack']} | {r['batch']} | {fmt(r['rlattack'])} | {fmt(r['torch'])} | {fmt(r['jax'])} | "
+                  f"{ratio(r['rlattack'], r['torch'])} | {ratio(r['rlattack'], r['jax'])} |")
+    print(f"\nPer machine ({n} cores), obs-iterations/s (median of {args.rounds} rounds)\n")
+    print(f"| attack | batch | rlattack {n} thr | rlattack {n} × 1 thr | PyTorch {n} × 1 thr | JAX {n} × 1 thr | "
+          f"vs JAX ({n} thr) | vs JAX ({n} × 1) | vs PyTorch ({n} × 1) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        if r["comparison"] == "machine":
+            print(f"| {r['attack']} | {r['batch']} | {fmt(r['rlattack'])} | {fmt(r['rlattack_procs'])} | {fmt(r['torch'])} | "
+                  f"{fmt(r['jax'])} | {ratio(r['rlattack'], r['jax'])} | {ratio(r['rlattack_procs'], r['jax'])} | "
+                  f"{ratio(r['rlattack_procs'], r['torch'])} |")
 
 if __name__ == "__main__":
     main()

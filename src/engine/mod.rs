@@ -22,7 +22,7 @@ pub(crate) mod zipread;
 pub use autograd::CandleMlp;
 pub use fused::{FusedMlp, Isa};
 // The internals' few parts that callers need, by name.
-pub use rng::{splitmix64, xoshiro256_advance, Rng};
+pub use rng::{splitmix64, PlusPlus, Rng, Scrambler, StarStar, Xoshiro256};
 pub use sb3::read_vecnormalize;
 pub use zipread::Archive as ZipArchive;
 

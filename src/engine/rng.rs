@@ -1,15 +1,14 @@
 //! A small, version-stable PRNG, so a seed gives the same bytes across releases of any crate.
 //!
-//! xoshiro256** seeded through SplitMix64; normals by Box-Muller in f64.
+//! The xoshiro256 family (Blackman and Vigna, 2018) seeded through SplitMix64: one state
+//! transition, its output function a type parameter. The attacks draw from xoshiro256**
+//! ([`Rng`], normals by Box-Muller in f64); the racecar simulator builds its generator on
+//! xoshiro256++. Both byte streams are fixed: committed results depend on them.
 
-#[derive(Clone, Debug)]
-pub struct Rng {
-    s: [u64; 4],
-    spare_normal: Option<f64>,
-}
+use std::marker::PhantomData;
 
-/// One SplitMix64 step (Steele, Lea and Flood, 2014): the seeding of [`Rng`], and a hash that
-/// derives independent seeds.
+/// One SplitMix64 step (Steele, Lea and Flood, 2014): the seeding of [`Xoshiro256`], and a hash
+/// that derives independent seeds.
 #[inline]
 pub fn splitmix64(state: &mut u64) -> u64 {
     *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -19,24 +18,81 @@ pub fn splitmix64(state: &mut u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The state transition of the xoshiro256 family (Blackman and Vigna, 2018), shared by this
-/// generator (the `**` output) and the racecar simulator's (`++`).
-#[inline]
-pub fn xoshiro256_advance(s: &mut [u64; 4]) {
-    let t = s[1] << 17;
-    s[2] ^= s[0];
-    s[3] ^= s[1];
-    s[1] ^= s[2];
-    s[0] ^= s[3];
-    s[2] ^= t;
-    s[3] = s[3].rotate_left(45);
+/// How a xoshiro256 generator turns its state into an output word.
+pub trait Scrambler {
+    fn output(s: &[u64; 4]) -> u64;
+}
+
+/// xoshiro256**: the attacks' generator.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StarStar;
+
+impl Scrambler for StarStar {
+    #[inline]
+    fn output(s: &[u64; 4]) -> u64 {
+        s[1].wrapping_mul(5).rotate_left(7).wrapping_mul(9)
+    }
+}
+
+/// xoshiro256++: the racecar simulator's generator.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PlusPlus;
+
+impl Scrambler for PlusPlus {
+    #[inline]
+    fn output(s: &[u64; 4]) -> u64 {
+        (s[0].wrapping_add(s[3])).rotate_left(23).wrapping_add(s[0])
+    }
+}
+
+/// A xoshiro256 generator with output function `O`, seeded through four SplitMix64 steps.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Xoshiro256<O> {
+    s: [u64; 4],
+    output: PhantomData<O>,
+}
+
+impl<O: Scrambler> Xoshiro256<O> {
+    pub fn new(seed: u64) -> Self {
+        let mut st = seed;
+        Self::from_state([splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st)])
+    }
+
+    /// The generator at a given state (the reference implementations' test vectors start at one).
+    pub fn from_state(s: [u64; 4]) -> Self {
+        Xoshiro256 { s, output: PhantomData }
+    }
+
+    #[inline]
+    pub fn next_u64(&mut self) -> u64 {
+        let result = O::output(&self.s);
+        let t = self.s[1] << 17;
+        self.s[2] ^= self.s[0];
+        self.s[3] ^= self.s[1];
+        self.s[1] ^= self.s[2];
+        self.s[0] ^= self.s[3];
+        self.s[2] ^= t;
+        self.s[3] = self.s[3].rotate_left(45);
+        result
+    }
+
+    /// Uniform in [0, 1) with 53 random bits.
+    #[inline]
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+}
+
+/// The attacks' generator: xoshiro256** with a spare Box-Muller normal.
+#[derive(Clone, Debug)]
+pub struct Rng {
+    bits: Xoshiro256<StarStar>,
+    spare_normal: Option<f64>,
 }
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        let mut st = seed;
-        let s = [splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st)];
-        Rng { s, spare_normal: None }
+        Rng { bits: Xoshiro256::new(seed), spare_normal: None }
     }
 
     /// A stream that depends only on the seed and the given values (e.g. one observation row), so a
@@ -55,14 +111,12 @@ impl Rng {
     }
 
     pub fn next_u64(&mut self) -> u64 {
-        let result = self.s[1].wrapping_mul(5).rotate_left(7).wrapping_mul(9);
-        xoshiro256_advance(&mut self.s);
-        result
+        self.bits.next_u64()
     }
 
     /// Uniform in [0, 1).
     pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+        self.bits.uniform()
     }
 
     /// Uniform integer in [lo, hi) (hi > lo); `lo` for an empty range (one draw is still
@@ -98,9 +152,31 @@ mod tests {
     /// xoshiro256** from the state {1, 2, 3, 4}: the reference implementation's first outputs.
     #[test]
     fn the_stream_is_xoshiro256_star_star() {
-        let mut r = Rng { s: [1, 2, 3, 4], spare_normal: None };
+        let mut r = Xoshiro256::<StarStar>::from_state([1, 2, 3, 4]);
         let got: Vec<u64> = (0..6).map(|_| r.next_u64()).collect();
         assert_eq!(got, [11520, 0, 1509978240, 1215971899390074240, 1216172134540287360, 607988272756665600]);
+    }
+
+    /// xoshiro256++ from the state {1, 2, 3, 4}: the reference implementation's first outputs.
+    #[test]
+    fn the_plus_plus_stream_is_xoshiro256_plus_plus() {
+        let mut r = Xoshiro256::<PlusPlus>::from_state([1, 2, 3, 4]);
+        let got: Vec<u64> = (0..6).map(|_| r.next_u64()).collect();
+        assert_eq!(got, [41943041, 58720359, 3588806011781223, 3591011842654386, 9228616714210784205, 9973669472204895162]);
+    }
+
+    /// `Rng::new` is the seeding of the generator it wraps (and so every seeded attack's bytes).
+    #[test]
+    fn rng_draws_the_seeded_star_star_stream() {
+        let mut a = Rng::new(42);
+        let mut b = Xoshiro256::<StarStar>::new(42);
+        for _ in 0..16 {
+            assert_eq!(a.next_u64(), b.next_u64());
+        }
+        // SplitMix64 from 42, four words: the state the reference seeding gives.
+        let mut st = 42u64;
+        let s = [splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st)];
+        assert_eq!(Xoshiro256::<StarStar>::new(42), Xoshiro256::from_state(s));
     }
 
     #[test]

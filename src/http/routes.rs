@@ -6,7 +6,7 @@
 use super::body::{self, accept_format, content_format, BodyFormat};
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::registry::{self, PolicyInfo};
-use super::schema::{self, Info, LimitsInfo, PolicyList, Status};
+use super::schema::{self, BadId, IdPath, Info, LimitsInfo, Overloaded, PolicyList, Status, Unauthorized};
 use super::AppState;
 use crate::api::ops::{ActRequest, ActResponse, DivergenceRequest, DivergenceResponse, PolicyOp};
 use crate::api::request::{parse_json, AttackRequest, AttackResponse, Limits};
@@ -167,8 +167,7 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
         (status = 415, description = "Content-Type is neither application/json nor application/x-safetensors", body = ErrorBody),
         (status = 422, description = "A value breaks a rule (`invalid_input`) or names an unknown attack, norm, divergence or policy (`unknown_name`, the message lists the valid ones)", body = ErrorBody,
             example = json!({"error": "`attack`: unknown value \"dapgdd\"; valid values: none, random, fgsm, pgd, tpgd, eotpgd, mifgsm, nifgsm, difgsm, dapgd", "error_type": "unknown_name", "field": "attack"})),
-        (status = 429, description = "At the concurrency limit (`overloaded`); retry after `Retry-After` seconds", body = ErrorBody,
-            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
+        Overloaded,
         (status = 500, description = "The engine failed on this request (`internal`); the service goes on", body = ErrorBody),
         (status = 503, description = "The request ran past the deadline (`deadline_exceeded`)", body = ErrorBody),
     )
@@ -274,7 +273,7 @@ fn answer_attack(st: &AppState, req: AttackRequest, limits: &Limits, cancel: &(d
         (status = 413, description = "Body or rows over a limit", body = ErrorBody),
         (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
         (status = 422, description = "A value breaks a rule or names an unknown mode or policy", body = ErrorBody),
-        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+        Overloaded,
     )
 )]
 pub async fn post_act(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<ActResponse>> {
@@ -306,7 +305,7 @@ async fn policy_op<R: PolicyOp>(st: AppState, headers: HeaderMap, body: Body) ->
         (status = 413, description = "Body, rows or rows × js_samples over a limit", body = ErrorBody),
         (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
         (status = 422, description = "A value breaks a rule (row counts differ, a dimension is wrong, ...) or names an unknown policy", body = ErrorBody),
-        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+        Overloaded,
     )
 )]
 pub async fn post_divergence(State(st): State<AppState>, headers: HeaderMap, body: Body) -> ApiResult<Json<DivergenceResponse>> {
@@ -330,13 +329,13 @@ pub async fn list_policies(State(st): State<AppState>) -> Json<PolicyList> {
 
 /// One policy: dimensions, distribution, normalizer, source format, sha256, file size.
 #[utoipa::path(get, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "get_policy",
-    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
+    params(IdPath),
     responses(
         (status = 200, description = "The policy", body = PolicyInfo),
         (status = 404, description = "No policy with that id (`policy_not_found`)", body = ErrorBody),
-        (status = 422, description = "The id breaks the id rule", body = ErrorBody),
+        BadId,
     ))]
-pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<PolicyInfo>> {
+pub async fn get_policy(State(st): State<AppState>, Path(IdPath { id }): Path<IdPath>) -> ApiResult<Json<PolicyInfo>> {
     get_held(&st, Held::Policies, &id)
 }
 
@@ -350,23 +349,23 @@ pub async fn get_policy(State(st): State<AppState>, Path(id): Path<String>) -> A
 /// every declared shape is checked against the limits (`GET /info`) and the bytes in the file
 /// before anything is allocated. Needs the API key when the server has one.
 #[utoipa::path(put, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "put_policy",
-    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128),
+    params(IdPath,
            ("activation" = Option<crate::api::catalogue::ActivationName>, Query, description = "Overrides the activation the file records or the format's default")),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The policy file's bytes"),
     responses(
         (status = 200, description = "Replaced", body = PolicyInfo),
         (status = 201, description = "Added", body = PolicyInfo),
-        (status = 401, description = "The API key is missing or wrong (`unauthorized`)", body = ErrorBody),
+        Unauthorized,
         (status = 408, description = "The upload did not arrive within `body_read_timeout_s` (`body_timeout`)", body = ErrorBody),
         (status = 413, description = "Upload over `max_upload_bytes` (`body_too_large`), or the file over a policy limit (`limit_exceeded`, `field` names it: `max_layers`, `max_policy_params`, `max_policy_memory`, `max_policies`)", body = ErrorBody,
             example = json!({"error": "`max_policy_params`: the policy file declares 10000000000 parameters; this server loads at most 8388608 (--max-policy-params)", "error_type": "limit_exceeded", "field": "max_policy_params"})),
         (status = 422, description = "The file does not load (`policy_format`: a missing or misshapen tensor, a declared shape its storage does not hold, a non-finite parameter, log_std outside [-20, 2], a malformed pickle or zip) or the id breaks the id rule", body = ErrorBody),
-        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+        Overloaded,
     ),
     security((), ("api_key" = [])))]
 pub async fn put_policy(
     State(st): State<AppState>,
-    Path(id): Path<String>,
+    Path(IdPath { id }): Path<IdPath>,
     RawQuery(query): RawQuery,
     headers: HeaderMap,
     body: Body,
@@ -504,18 +503,23 @@ fn percent_decode(field: &str, s: &str) -> crate::Result<String> {
 /// `clip_obs`, `epsilon`, `norm_obs` are read). Budgets in `normalized` space then use these
 /// statistics. Refused when the policy already has a normalizer or the dimensions differ.
 #[utoipa::path(put, path = "/v1/policies/{id}/normalizer", tag = TAG_POLICIES, operation_id = "put_normalizer",
-    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
+    params(IdPath),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The vecnormalize.pkl file's bytes"),
     responses(
         (status = 200, description = "The policy with its normalizer", body = PolicyInfo),
-        (status = 401, description = "The API key is missing or wrong (`unauthorized`)", body = ErrorBody),
+        Unauthorized,
         (status = 404, description = "No policy with that id", body = ErrorBody),
         (status = 413, description = "Upload over `max_upload_bytes`", body = ErrorBody),
         (status = 422, description = "Not VecNormalize statistics, dimensions that differ, or a policy that already has a normalizer (`policy_format`)", body = ErrorBody),
-        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+        Overloaded,
     ),
     security((), ("api_key" = [])))]
-pub async fn put_normalizer(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<Json<PolicyInfo>> {
+pub async fn put_normalizer(
+    State(st): State<AppState>,
+    Path(IdPath { id }): Path<IdPath>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Json<PolicyInfo>> {
     let mut body = body;
     let checked = check_api_key(&st, &headers).and_then(|_| registry::validate_id("id", &id).map_err(ApiError::from));
     if let Err(e) = checked {
@@ -558,15 +562,15 @@ fn swap_in_normalizer(st: &AppState, id: &str, stats: &[u8]) -> ApiResult<Policy
 
 /// Remove a policy. Requests already running on it finish. Needs the API key when the server has one.
 #[utoipa::path(delete, path = "/v1/policies/{id}", tag = TAG_POLICIES, operation_id = "delete_policy",
-    params(("id" = String, Path, description = "Policy id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
+    params(IdPath),
     responses(
         (status = 204, description = "Removed"),
-        (status = 401, description = "The API key is missing or wrong", body = ErrorBody),
+        Unauthorized,
         (status = 404, description = "No policy with that id", body = ErrorBody),
-        (status = 422, description = "The id breaks the id rule", body = ErrorBody),
+        BadId,
     ),
     security((), ("api_key" = [])))]
-pub async fn delete_policy(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap) -> ApiResult<StatusCode> {
+pub async fn delete_policy(State(st): State<AppState>, Path(IdPath { id }): Path<IdPath>, headers: HeaderMap) -> ApiResult<StatusCode> {
     delete_held(&st, Held::Policies, &id, &headers)
 }
 
@@ -579,13 +583,13 @@ pub async fn list_adversaries(State(st): State<AppState>) -> Json<PolicyList> {
 
 /// One adversary: its network (as a policy's) and its spec (kind, objective, ε, budget space, victim).
 #[utoipa::path(get, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "get_adversary",
-    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
+    params(IdPath),
     responses(
         (status = 200, description = "The adversary", body = PolicyInfo),
         (status = 404, description = "No adversary with that id (`policy_not_found`)", body = ErrorBody),
-        (status = 422, description = "The id breaks the id rule", body = ErrorBody),
+        BadId,
     ))]
-pub async fn get_adversary(State(st): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<PolicyInfo>> {
+pub async fn get_adversary(State(st): State<AppState>, Path(IdPath { id }): Path<IdPath>) -> ApiResult<Json<PolicyInfo>> {
     get_held(&st, Held::Adversaries, &id)
 }
 
@@ -595,7 +599,7 @@ pub async fn get_adversary(State(st): State<AppState>, Path(id): Path<String>) -
 /// zip) takes it as query parameters of the same names. Loaded by the same bounded loaders and
 /// limits as a policy; validated before it is swapped in. Needs the API key when the server has one.
 #[utoipa::path(put, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "put_adversary",
-    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128),
+    params(IdPath,
            ("activation" = Option<crate::api::catalogue::ActivationName>, Query, description = "Overrides the activation the file records or the format's default"),
            ("adversary" = Option<String>, Query, description = "For a file without the adversary metadata (an SB3 zip): `sa-rl` or `pa-ad`"),
            ("objective" = Option<String>, Query, description = "With `adversary`: `reward` or `cost`"),
@@ -606,15 +610,15 @@ pub async fn get_adversary(State(st): State<AppState>, Path(id): Path<String>) -
     responses(
         (status = 200, description = "Replaced", body = PolicyInfo),
         (status = 201, description = "Added", body = PolicyInfo),
-        (status = 401, description = "The API key is missing or wrong (`unauthorized`)", body = ErrorBody),
+        Unauthorized,
         (status = 413, description = "Upload over `max_upload_bytes`, or over a policy limit", body = ErrorBody),
         (status = 422, description = "The file does not load, or its metadata does not make it an adversary (`policy_format`)", body = ErrorBody),
-        (status = 429, description = "At the concurrency limit", body = ErrorBody, headers(("Retry-After" = u64, description = "Seconds to wait"))),
+        Overloaded,
     ),
     security((), ("api_key" = [])))]
 pub async fn put_adversary(
     State(st): State<AppState>,
-    Path(id): Path<String>,
+    Path(IdPath { id }): Path<IdPath>,
     RawQuery(query): RawQuery,
     headers: HeaderMap,
     body: Body,
@@ -641,15 +645,15 @@ pub async fn put_adversary(
 
 /// Remove an adversary. Needs the API key when the server has one.
 #[utoipa::path(delete, path = "/v1/adversaries/{id}", tag = TAG_ADVERSARIES, operation_id = "delete_adversary",
-    params(("id" = String, Path, description = "Adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`", pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)),
+    params(IdPath),
     responses(
         (status = 204, description = "Removed"),
-        (status = 401, description = "The API key is missing or wrong", body = ErrorBody),
+        Unauthorized,
         (status = 404, description = "No adversary with that id", body = ErrorBody),
-        (status = 422, description = "The id breaks the id rule", body = ErrorBody),
+        BadId,
     ),
     security((), ("api_key" = [])))]
-pub async fn delete_adversary(State(st): State<AppState>, Path(id): Path<String>, headers: HeaderMap) -> ApiResult<StatusCode> {
+pub async fn delete_adversary(State(st): State<AppState>, Path(IdPath { id }): Path<IdPath>, headers: HeaderMap) -> ApiResult<StatusCode> {
     delete_held(&st, Held::Adversaries, &id, &headers)
 }
 

@@ -5,9 +5,40 @@
 //! crate's `openapi` feature, see [`crate::api`]); the integration tests check every schema
 //! against real requests and answers (same property names, every required property present).
 
+use super::error::ErrorBody;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use utoipa::ToSchema;
+
+// The pieces several routes' OpenAPI entries share, written once.
+
+/// The `{id}` of every `/v1/policies/{id}` and `/v1/adversaries/{id}` route (the rule itself is
+/// checked by `registry::validate_id`, which answers 422).
+#[derive(serde::Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Path)]
+pub struct IdPath {
+    /// Policy or adversary id: 1–128 of [A-Za-z0-9_.-], not starting with `.`
+    #[param(pattern = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$", min_length = 1, max_length = 128)]
+    pub id: String,
+}
+
+// The shared error answers describe the document only: handlers answer with `ApiError`.
+
+/// 401 of every route that changes what the server holds, when it has an API key.
+#[derive(utoipa::IntoResponses)]
+#[response(status = 401, description = "The API key is missing or wrong (`unauthorized`)")]
+pub struct Unauthorized(pub ErrorBody);
+
+/// 422 of a route whose `{id}` breaks the id rule.
+#[derive(utoipa::IntoResponses)]
+#[response(status = 422, description = "The id breaks the id rule (`invalid_input`)")]
+pub struct BadId(pub ErrorBody);
+
+/// 429 of every route that takes an admission permit.
+#[derive(utoipa::IntoResponses)]
+#[response(status = 429, description = "At the concurrency limit (`overloaded`); retry after `Retry-After` seconds",
+    headers(("Retry-After" = u64, description = "Seconds to wait before retrying")))]
+pub struct Overloaded(pub ErrorBody);
 
 /// The example observation used in the spec: a 60-dimensional row (the bundled policy's size).
 fn example_row(v: f64) -> Vec<f64> {

@@ -1,11 +1,11 @@
-//! Small seeded PRNG (SplitMix64 seeding a xoshiro256++ stream; the engine's attacks draw from
-//! xoshiro256**, whose bytes are fixed separately). No global state:
-//! every environment and controller owns its generator, so runs are reproducible.
+//! The simulator's seeded PRNG: the engine's xoshiro256 seeded through SplitMix64, with the `++`
+//! output (the attacks draw from `**`; both byte streams are fixed by committed results), and
+//! the draws the simulator needs. No global state: every environment and controller owns its
+//! generator, so runs are reproducible.
 
 /// The engine's SplitMix64 step: it seeds both generators and derives independent seeds.
 pub use rlattack::engine::splitmix64;
-/// The engine's xoshiro256 state transition: the two generators differ only in their output.
-use rlattack::engine::xoshiro256_advance;
+use rlattack::engine::{PlusPlus, Xoshiro256};
 
 /// Mix several words into one seed (order matters), e.g. (base seed, env index, episode).
 pub fn mix_seed(parts: &[u64]) -> u64 {
@@ -18,30 +18,24 @@ pub fn mix_seed(parts: &[u64]) -> u64 {
     s
 }
 
-/// xoshiro256++ generator.
+/// The simulator's generator: xoshiro256++.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Rng {
-    s: [u64; 4],
-}
+pub struct Rng(Xoshiro256<PlusPlus>);
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        let mut sm = seed;
-        let s = [splitmix64(&mut sm), splitmix64(&mut sm), splitmix64(&mut sm), splitmix64(&mut sm)];
-        Rng { s }
+        Rng(Xoshiro256::new(seed))
     }
 
     #[inline]
     pub fn next_u64(&mut self) -> u64 {
-        let result = (self.s[0].wrapping_add(self.s[3])).rotate_left(23).wrapping_add(self.s[0]);
-        xoshiro256_advance(&mut self.s);
-        result
+        self.0.next_u64()
     }
 
     /// Uniform in [0, 1) with 53 random bits.
     #[inline]
     pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+        self.0.uniform()
     }
 
     /// Uniform in [lo, hi).
@@ -79,9 +73,19 @@ mod tests {
     /// xoshiro256++ from the state {1, 2, 3, 4}: the reference implementation's first outputs.
     #[test]
     fn the_stream_is_xoshiro256_plus_plus() {
-        let mut r = Rng { s: [1, 2, 3, 4] };
+        let mut r = Rng(Xoshiro256::from_state([1, 2, 3, 4]));
         let got: Vec<u64> = (0..6).map(|_| r.next_u64()).collect();
         assert_eq!(got, [41943041, 58720359, 3588806011781223, 3591011842654386, 9228616714210784205, 9973669472204895162]);
+    }
+
+    /// Seeded through SplitMix64 as the reference recommends: seed 7's first words, from an
+    /// independent implementation of both (Python, 64-bit masks). The simulator's committed
+    /// results were drawn from this stream.
+    #[test]
+    fn seeded_stream_is_splitmix_then_plus_plus() {
+        let mut r = Rng::new(7);
+        let got: Vec<u64> = (0..3).map(|_| r.next_u64()).collect();
+        assert_eq!(got, [1021219803524665661, 3174977118032272916, 13236943193235544178]);
     }
 
     #[test]
