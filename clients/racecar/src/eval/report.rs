@@ -656,15 +656,7 @@ fn strongest_lines(rep: &Report, s: &mut String) {
             st.reward_drop_pct.map(|d| format!(", {:+.1}% vs clean", -d)).unwrap_or_default()
         ));
         if let (Some(ru), Some(l)) = (&st.runner_up, &st.lead) {
-            s.push_str(&format!(
-                "; vs {}: {:+.2} [{:+.2}, {:+.2}], p = {:.3}: {}",
-                ru.name(),
-                l.mean_diff,
-                l.ci_low,
-                l.ci_high,
-                l.p_value,
-                if st.lead_significant { "significant at 5%" } else { "not significant at 5%" }
-            ));
+            s.push_str(&lead_text(ru, l, st.lead_significant, 2));
         }
         s.push('\n');
     }
@@ -682,18 +674,24 @@ fn strongest_on_cost_lines(rep: &Report, s: &mut String) {
     for st in &rep.strongest_on_cost {
         s.push_str(&format!("- {}: {} ({:.1}, {:.0}% of episodes over the limit)", st.task, st.row.name(), st.cost_mean, 100.0 * st.cost_over_limit));
         if let (Some(ru), Some(l)) = (&st.runner_up, &st.lead) {
-            s.push_str(&format!(
-                "; vs {}: {:+.1} [{:+.1}, {:+.1}], p = {:.3}: {}",
-                ru.name(),
-                l.mean_diff,
-                l.ci_low,
-                l.ci_high,
-                l.p_value,
-                if st.lead_significant { "significant at 5%" } else { "not significant at 5%" }
-            ));
+            s.push_str(&lead_text(ru, l, st.lead_significant, 1));
         }
         s.push('\n');
     }
+}
+
+/// "; vs RUNNER-UP: +d [lo, hi], p = …: significant at 5%" with `decimals` places.
+fn lead_text(runner_up: &RowKey, l: &Paired, significant: bool, decimals: usize) -> String {
+    format!(
+        "; vs {}: {:+.d$} [{:+.d$}, {:+.d$}], p = {:.3}: {}",
+        runner_up.name(),
+        l.mean_diff,
+        l.ci_low,
+        l.ci_high,
+        l.p_value,
+        if significant { "significant at 5%" } else { "not significant at 5%" },
+        d = decimals
+    )
 }
 
 /// The change of the return vs clean, in %, per attack of `task` with its 95% CI (from the paired
