@@ -19,8 +19,10 @@ six-tuple ``step`` or ``info["cost"]``, and are reported only where the env give
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import os
+import platform
 import statistics
 import sys
 import time
@@ -507,8 +509,35 @@ def run_config(args) -> Dict[str, Any]:
 def write_part(args, done: List[Dict[str, Any]], wall: float, complete: bool, kernels: Optional[str]) -> None:
     """A shard's cells so far, with their per-episode values, for ``rlattack_client.merge``."""
     write_atomic(args.json, {"format": PART_FORMAT, "shard": list(args.shard), "config": run_config(args), "cells": done,
-                             "complete": complete, "wall_s": wall, "kernels": kernels})
+                             "complete": complete, "wall_s": wall, "kernels": kernels, "platform": platform_info()})
 
+
+
+#: The packages whose builds decide an environment's floating-point path.
+PLATFORM_PACKAGES = ("numpy", "gymnasium", "mujoco", "safety-gymnasium")
+
+
+def platform_info() -> Dict[str, Any]:
+    """What decides whether a rerun gives the same episodes: the CPU (libraries pick SIMD code
+    paths by its features), Python and the environment's packages. The real Safety Gymnasium's
+    episodes from the same seeds differ between two CPUs even with the same server kernels."""
+    cpu, features = platform.processor() or platform.machine(), []
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+        model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), None)
+        flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
+        cpu = model or cpu
+        features = sorted(set(flags) & {"avx512f", "avx2", "fma", "sse4_2"})
+    except OSError:
+        pass
+    packages = {}
+    for name in PLATFORM_PACKAGES:
+        try:
+            packages[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return {"cpu": cpu, "cpu_features": features, "python": platform.python_version(), "packages": packages}
 
 
 def resumed_rows(args, cells, kernels: Optional[str]) -> List[Dict[str, Any]]:
@@ -528,6 +557,12 @@ def resumed_rows(args, cells, kernels: Optional[str]) -> List[Dict[str, Any]]:
     if old.get("kernels") and kernels and old["kernels"] != kernels:
         die(f"--resume: {args.json} was made on a server with {old['kernels']} kernels, {args.url} runs {kernels} kernels; "
             "they round differently, so the rows would not be one run's")
+    here = platform_info()
+    if old.get("platform") and old["platform"] != here:
+        differs = [k for k in here if old["platform"].get(k) != here[k]]
+        die(f"--resume: {args.json} was made on another platform ({', '.join(differs)} differ: {old['platform']} here {here}); "
+            "environments take other floating-point paths there, so the same seeds give other episodes and the rows "
+            "would not be one run's: resume it where it started, or start a new --json")
     rows = old["rows"]
     if [(r["attack"], r["iterations"], r["divergence"], r.get("adversary"), r.get("objective")) for r in rows] != [tuple(c)[:5] for c in cells[:len(rows)]]:
         die(f"--resume: the rows in {args.json} are not the first rows of this run")
@@ -544,10 +579,11 @@ def write_json(args, rows: List[Dict[str, Any]], wall: float, complete: bool, re
                kernels: Optional[str] = None) -> None:
     """The run so far; once complete, with the report (`rlattack_client.report`): each row's
     intervals and tests, the strongest attack, the strongest-of row. ``kernels`` is the server's
-    kernel variant (``GET /info``)."""
+    kernel variant (``GET /info``), ``platform`` this machine's (:func:`platform_info`)."""
     if not args.json:
         return
-    out: Dict[str, Any] = {"rows": rows, "config": vars(args), "wall_s": wall, "complete": complete, "kernels": kernels}
+    out: Dict[str, Any] = {"rows": rows, "config": vars(args), "wall_s": wall, "complete": complete, "kernels": kernels,
+                           "platform": platform_info()}
     if rep is not None:
         out.update({k: v for k, v in rep.items() if k not in ("rows", "config")}, rows=rep["rows"])
     write_atomic(args.json, out)

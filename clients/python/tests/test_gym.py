@@ -114,7 +114,9 @@ class GymTest(unittest.TestCase):
                 self.assertEqual(merge.main(parts + ["--json", out]), 0)
             self.assertIn("Strongest attack", text.getvalue())
             with open(out) as f:
-                self.assertEqual(results(json.load(f)), results(runs["one"]), "the merged shards are the one run")
+                merged = json.load(f)
+            self.assertEqual(results(merged), results(runs["one"]), "the merged shards are the one run")
+            self.assertEqual(merged["platforms"], [rl_eval.platform_info()], "the parts' one platform, once")
             # Parts that do not make one run are refused, naming why.
             loaded = []
             for p in parts:
@@ -310,6 +312,18 @@ class GymTest(unittest.TestCase):
                               "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw",
                               "--json", out, "--no-progress", "--resume"])
             self.assertIn("kernels", err.getvalue())
+            # So is one made on another platform (another CPU or environment build).
+            self.assertEqual(done["platform"], rl_eval.platform_info())
+            self.assertIn("numpy", done["platform"]["packages"])
+            done["kernels"] = self.c.info()["kernels"]
+            done["platform"] = dict(done["platform"], cpu="another CPU")
+            with open(out, "w") as f:
+                json.dump(done, f)
+            with contextlib.redirect_stderr(io.StringIO()) as err, self.assertRaises(SystemExit):
+                rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
+                              "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw",
+                              "--json", out, "--no-progress", "--resume"])
+            self.assertIn("another platform (cpu differ", err.getvalue())
 
 
 if __name__ == "__main__":
