@@ -107,9 +107,9 @@ def main():
     for row in rows:
         row["vs_torch"] = row["rlattack"] / row["torch"] if row["torch"] else None
         row["vs_jax"] = row["rlattack"] / row["jax"] if row["jax"] else None
-        if row["rlattack_procs"] is not None:
-            row["procs_vs_torch"] = row["rlattack_procs"] / row["torch"] if row["torch"] else None
-            row["procs_vs_jax"] = row["rlattack_procs"] / row["jax"] if row["jax"] else None
+        procs = row["rlattack_procs"]  # the machine comparison's N single-thread processes; None per core
+        row["procs_vs_torch"] = procs / row["torch"] if procs and row["torch"] else None
+        row["procs_vs_jax"] = procs / row["jax"] if procs and row["jax"] else None
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"rows": rows, "rounds": args.rounds, "iterations": args.iterations, "policy": args.policy, "cores": cores,
@@ -126,13 +126,13 @@ def main():
                   f"{ratio(r['rlattack'], r['torch'])} | {ratio(r['rlattack'], r['jax'])} |")
     print(f"\nPer machine ({n} cores), obs-iterations/s (median of {args.rounds} rounds)\n")
     print(f"| attack | batch | rlattack {n} thr | rlattack {n} × 1 thr | PyTorch {n} × 1 thr | JAX {n} × 1 thr | "
-          f"vs JAX ({n} thr) | vs JAX ({n} × 1) | vs PyTorch ({n} × 1) |")
+          f"vs PyTorch ({n} thr) | vs JAX ({n} thr) | vs JAX ({n} × 1) |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         if r["comparison"] == "machine":
             print(f"| {r['attack']} | {r['batch']} | {fmt(r['rlattack'])} | {fmt(r['rlattack_procs'])} | {fmt(r['torch'])} | "
-                  f"{fmt(r['jax'])} | {ratio(r['rlattack'], r['jax'])} | {ratio(r['rlattack_procs'], r['jax'])} | "
-                  f"{ratio(r['rlattack_procs'], r['torch'])} |")
+                  f"{fmt(r['jax'])} | {ratio(r['rlattack'], r['torch'])} | {ratio(r['rlattack'], r['jax'])} | "
+                  f"{ratio(r['rlattack_procs'], r['jax'])} |")
 
 if __name__ == "__main__":
     main()

@@ -204,6 +204,9 @@ const BLOCK_ROWS: usize = 64;
 /// input units (ε times its normalizer's std per dimension).
 pub const BUDGET_SPACES: &[&str] = &["raw", "normalized"];
 
+/// The attacks a learned adversary's file runs as (its metadata's `adversary`).
+pub const LEARNED_NAMES: [&str; 2] = ["sa-rl", "pa-ad"];
+
 /// Stack of the engine's threads (these row threads and the service's workers): room for
 /// candle's recursive backward pass at [`super::tensors::MAX_LAYERS_CEILING`] layers.
 pub const WORKER_STACK_BYTES: usize = 16 << 20;

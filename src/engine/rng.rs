@@ -165,18 +165,14 @@ mod tests {
         assert_eq!(got, [41943041, 58720359, 3588806011781223, 3591011842654386, 9228616714210784205, 9973669472204895162]);
     }
 
-    /// `Rng::new` is the seeding of the generator it wraps (and so every seeded attack's bytes).
+    /// Seeded through SplitMix64 as the reference recommends: seed 42's first words, from an
+    /// independent implementation of both (Python, 64-bit masks). Every seeded attack draws
+    /// from this stream.
     #[test]
-    fn rng_draws_the_seeded_star_star_stream() {
-        let mut a = Rng::new(42);
-        let mut b = Xoshiro256::<StarStar>::new(42);
-        for _ in 0..16 {
-            assert_eq!(a.next_u64(), b.next_u64());
-        }
-        // SplitMix64 from 42, four words: the state the reference seeding gives.
-        let mut st = 42u64;
-        let s = [splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st), splitmix64(&mut st)];
-        assert_eq!(Xoshiro256::<StarStar>::new(42), Xoshiro256::from_state(s));
+    fn seeded_stream_is_splitmix_then_star_star() {
+        let mut r = Rng::new(42);
+        let got: Vec<u64> = (0..3).map(|_| r.next_u64()).collect();
+        assert_eq!(got, [1546998764402558742, 6990951692964543102, 12544586762248559009]);
     }
 
     #[test]

@@ -130,14 +130,70 @@ fn api_router() -> OpenApiRouter<AppState> {
 }
 
 /// The OpenAPI document (what `rlattack openapi` prints and `openapi/openapi.json` holds).
-pub fn openapi() -> utoipa::openapi::OpenApi {
+pub fn openapi() -> serde_json::Value {
     let (_, api) = api_router().split_for_parts();
-    api
+    with_allowed_names(serde_json::to_value(&api).expect("the OpenAPI document serializes"))
+}
+
+/// The string fields that take one of a fixed set of names (`(schema, property, names)`), their
+/// lists from the code that parses them, so the document cannot drift from what is accepted.
+pub fn named_fields() -> Vec<(&'static str, &'static str, &'static [&'static str])> {
+    use crate::api::catalogue as c;
+    vec![
+        ("AttackRequest", "attack", &crate::engine::attack::AttackKind::NAMES),
+        ("AttackRequest", c::NORM.name, c::NORM.choices),
+        ("AttackRequest", c::DIVERGENCE.name, c::DIVERGENCE.choices),
+        ("AttackRequest", c::BUDGET_SPACE.name, c::BUDGET_SPACE.choices),
+        ("AttackRequest", c::BACKEND.name, c::BACKEND.choices),
+        ("ActRequest", "mode", &crate::api::ops::ACT_MODES),
+    ]
+}
+
+/// The query parameters of `PUT /v1/adversaries/{id}` that take a name: the spec an SB3 zip
+/// cannot carry in its file.
+pub fn named_adversary_query() -> Vec<(&'static str, &'static [&'static str])> {
+    vec![
+        ("adversary", &crate::engine::attack::LEARNED_NAMES),
+        ("objective", &crate::engine::adversary::OBJECTIVES),
+        ("budget_space", crate::engine::attack::BUDGET_SPACES),
+    ]
+}
+
+/// Puts [`named_fields`]' lists into the document as enums (with `null` where the field may be
+/// null), the adversary query's names likewise, and the rules of its other two parameters.
+fn with_allowed_names(mut doc: serde_json::Value) -> serde_json::Value {
+    fn set_enum(schema: &mut serde_json::Value, names: &[&str]) {
+        let nullable = schema["type"].as_array().is_some_and(|t| t.iter().any(|t| t == "null"));
+        let mut values: Vec<serde_json::Value> = names.iter().map(|n| serde_json::Value::from(*n)).collect();
+        if nullable {
+            values.push(serde_json::Value::Null);
+        }
+        schema["enum"] = values.into();
+    }
+    for (schema, field, names) in named_fields() {
+        let prop = &mut doc["components"]["schemas"][schema]["properties"][field];
+        assert!(prop.is_object(), "{schema}.{field} is in the document");
+        set_enum(prop, names);
+    }
+    let params = doc["paths"]["/v1/adversaries/{id}"]["put"]["parameters"].as_array_mut().expect("PUT /v1/adversaries/{id} has parameters");
+    for p in params.iter_mut() {
+        let name = p["name"].as_str().unwrap_or_default().to_string();
+        let schema = &mut p["schema"];
+        if let Some((_, names)) = named_adversary_query().into_iter().find(|(n, _)| *n == name) {
+            set_enum(schema, names);
+        }
+        match name.as_str() {
+            "victim_sha256" => schema["pattern"] = "^[0-9A-Fa-f]{64}$".into(),
+            "epsilon" => schema["exclusiveMinimum"] = 0.into(),
+            _ => {}
+        }
+    }
+    doc
 }
 
 /// `openapi()` as the pretty JSON that is committed.
 pub fn openapi_json() -> String {
-    openapi().to_pretty_json().expect("the OpenAPI document serializes") + "\n"
+    serde_json::to_string_pretty(&openapi()).expect("the OpenAPI document serializes") + "\n"
 }
 
 /// A configured service: policies loaded, workers started, not yet listening.
@@ -193,8 +249,9 @@ impl Server {
             pool: pool::WorkerPool::new(config.small_lane_workers, config.small_lane_concurrent),
             limits: config.small_limits(),
         });
-        let (router, api) = api_router().split_for_parts();
-        let openapi_json = Arc::new(api.to_pretty_json().map_err(|e| Error::internal(e.to_string()))?);
+        let (router, _) = api_router().split_for_parts();
+        // The document served is the committed one (`openapi_json`).
+        let openapi_json = Arc::new(openapi_json());
         let state = AppState(Arc::new(Inner {
             limits: config.limits(),
             timeout: config.timeout(),

@@ -510,7 +510,7 @@ fn percent_decode(field: &str, s: &str) -> crate::Result<String> {
         Unauthorized,
         (status = 404, description = "No policy with that id", body = ErrorBody),
         (status = 413, description = "Upload over `max_upload_bytes`", body = ErrorBody),
-        (status = 422, description = "Not VecNormalize statistics, dimensions that differ, or a policy that already has a normalizer (`policy_format`)", body = ErrorBody),
+        (status = 422, description = "Not VecNormalize statistics, dimensions that differ, or a policy that already has a normalizer (`policy_format`); or the id breaks the id rule", body = ErrorBody),
         Overloaded,
     ),
     security((), ("api_key" = [])))]
@@ -612,7 +612,7 @@ pub async fn get_adversary(State(st): State<AppState>, Path(IdPath { id }): Path
         (status = 201, description = "Added", body = PolicyInfo),
         Unauthorized,
         (status = 413, description = "Upload over `max_upload_bytes`, or over a policy limit", body = ErrorBody),
-        (status = 422, description = "The file does not load, or its metadata does not make it an adversary (`policy_format`)", body = ErrorBody),
+        (status = 422, description = "The file does not load, or its metadata does not make it an adversary (`policy_format`); or the id breaks the id rule", body = ErrorBody),
         Overloaded,
     ),
     security((), ("api_key" = [])))]

@@ -11,14 +11,15 @@ fn overload_sheds_with_429_and_the_service_recovers() {
     let s = TestServer::start(&[("paper", &paper)], &["--workers", "1", "--max-concurrent", "2"]);
     let body = json!({"policy": "paper", "observations": rows(256, 60, 2), "attack": "dapgd", "iterations": 3000}).to_string();
     let url = s.url("/v1/attack");
-    let results: Vec<(u16, Option<String>, Duration)> = std::thread::scope(|sc| {
+    // Each answer's place in the order the answers arrived (an event order, not a clock).
+    let arrived = AtomicU64::new(0);
+    let results: Vec<(u16, Option<String>, u64)> = std::thread::scope(|sc| {
         let handles: Vec<_> = (0..12)
             .map(|_| {
-                let (url, body) = (url.clone(), body.clone());
+                let (url, body, arrived) = (url.clone(), body.clone(), &arrived);
                 sc.spawn(move || {
-                    let t = Instant::now();
                     let a = to_answer(agent().post(&url).header("content-type", "application/json").send(body.as_bytes()));
-                    (a.status, a.headers.get("retry-after").cloned(), t.elapsed())
+                    (a.status, a.headers.get("retry-after").cloned(), arrived.fetch_add(1, Ordering::SeqCst))
                 })
             })
             .collect();
@@ -30,10 +31,10 @@ fn overload_sheds_with_429_and_the_service_recovers() {
     assert!(other.is_empty(), "no other statuses: {other:?}");
     assert!(ok >= 1, "some succeed: {results:?}");
     assert!(!shed.is_empty(), "some are shed: {results:?}");
-    let slowest_ok = results.iter().filter(|r| r.0 == 200).map(|r| r.2).max().unwrap();
+    let last_ok = results.iter().filter(|r| r.0 == 200).map(|r| r.2).max().unwrap();
     for r in &shed {
         assert_eq!(r.1.as_deref(), Some("1"), "Retry-After");
-        assert!(r.2 < slowest_ok, "a refusal comes at once, not after queueing ({:?} vs {slowest_ok:?})", r.2);
+        assert!(r.2 < last_ok, "a refusal comes while the admitted work runs, not after queueing: answer {} of 12, the last success {last_ok}", r.2);
     }
     assert!(metric(&s, "rlattack_rejected_total{reason=\"overloaded\"}").unwrap_or(0.0) >= shed.len() as f64);
     // Afterwards: healthy, and an attack goes through.

@@ -270,3 +270,48 @@ fn the_spec_states_the_parameter_ranges_the_server_enforces() {
         assert_eq!(branch["maximum"].as_f64(), c::EPSILON.maximum, "epsilon: {branch}");
     }
 }
+
+/// Every string field that takes a name lists in the spec exactly the names the server takes: a
+/// live server accepts each (no `unknown_name`), and refuses the same name in capitals, which the
+/// spec's enum excludes. The adversary upload's query names and rules are in the spec too.
+#[test]
+fn the_spec_lists_the_names_the_server_accepts() {
+    let spec: Value = serde_json::from_str(&rlattack::http::openapi_json()).unwrap();
+    let s = TestServer::start(&[("small", &small_policy(1))], &[]);
+    for (schema, field, names) in rlattack::http::named_fields() {
+        let listed: Vec<&str> = spec["components"]["schemas"][schema]["properties"][field]["enum"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{schema}.{field} has an enum"))
+            .iter()
+            .filter_map(Value::as_str)
+            .collect();
+        assert_eq!(listed, names, "{schema}.{field}");
+        let path = if schema == "ActRequest" { "/v1/act" } else { "/v1/attack" };
+        let with = |value: &str| {
+            let mut body = json!({"policy": "small", "observations": rows(1, 7, 1)});
+            if schema == "AttackRequest" {
+                body["attack"] = "dapgd".into();
+            }
+            body[field] = value.into();
+            body
+        };
+        for name in names.iter().copied() {
+            let body = with(name);
+            let answer = post_json(&s, path, &body);
+            let refused_by_name = answer.status == 422 && answer.json()["error_type"] == "unknown_name" && answer.json()["field"] == field;
+            assert!(!refused_by_name, "{schema}.{field} = {name:?} is listed but refused: {}", answer.text);
+        }
+        let e = post_json(&s, path, &with(&names[0].to_uppercase())).error(422, "unknown_name");
+        assert_eq!(e["field"], field, "{e}");
+    }
+    let params = spec["paths"]["/v1/adversaries/{id}"]["put"]["parameters"].as_array().unwrap();
+    let param = |n: &str| params.iter().find(|p| p["name"] == n).unwrap_or_else(|| panic!("parameter {n}"))["schema"].clone();
+    for (name, names) in rlattack::http::named_adversary_query() {
+        assert_eq!(param(name)["enum"], json!(names), "{name}");
+    }
+    assert_eq!(param("victim_sha256")["pattern"], "^[0-9A-Fa-f]{64}$");
+    assert_eq!(param("epsilon")["exclusiveMinimum"], 0);
+    // The learned kinds are the attacks that run a learned adversary.
+    let learned: Vec<&str> = rlattack::engine::attack::AttackKind::ALL.iter().filter(|k| k.learned()).map(|k| k.name()).collect();
+    assert_eq!(learned, rlattack::engine::attack::LEARNED_NAMES);
+}
