@@ -39,13 +39,26 @@ from .spaces import DEFAULT_BUDGET_SPACE, action_size, env_action, space_bounds
 PAPER_ATTACKS = ["none", "random", "fgsm", "difgsm", "mifgsm", "nifgsm", "pgd", "tpgd", "eotpgd", "dapgd"]
 
 
+#: The seed of the reset every env gets before its first episode (see `make_env`).
+WARM_UP_SEED = 0
+
+
 def make_env(env_id: str):
-    """A Gymnasium env, or a Safety Gymnasium one when the id is one of theirs."""
+    """A Gymnasium env, or a Safety Gymnasium one when the id is one of theirs, reset once.
+
+    A new Safety Gymnasium env's first episode rounds differently from every later one with the
+    same seed (SafetyRacecarGoal1-v0, seed 200: the reset observation differs by 3e-14, and over
+    an attacked episode the trajectories part); the second and later agree with each other. Without
+    this reset the first cell an evaluator ran (the clean row) had other episodes than it gets in
+    any later position."""
     if env_id.startswith("Safety"):
         import safety_gymnasium
-        return safety_gymnasium.make(env_id)
-    import gymnasium
-    return gymnasium.make(env_id)
+        env = safety_gymnasium.make(env_id)
+    else:
+        import gymnasium
+        env = gymnasium.make(env_id)
+    env.reset(seed=WARM_UP_SEED)
+    return env
 
 
 def step_env(env, action):

@@ -15,6 +15,7 @@ import tempfile
 import unittest
 
 import gymnasium
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
 import numpy as np
 
 from rlattack_client import Client
@@ -24,6 +25,22 @@ from tests import test_client
 
 REPO = pathlib.Path(__file__).resolve().parents[3]
 POLICY = "pendulum-gym-test"
+
+
+class FirstEpisodeOff(PendulumEnv):
+    """Pendulum whose first episode after construction starts a hair off (as a new Safety
+    Gymnasium env's first episode rounds differently from its later ones)."""
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        if not getattr(self, "_was_reset", False):
+            self._was_reset = True
+            self.state = self.state + np.array([1e-6, 0.0])
+            obs = self._get_obs()
+        return obs, info
+
+
+gymnasium.register("rlattack-test/FirstEpisodeOff-v0", entry_point=FirstEpisodeOff, max_episode_steps=200)
 
 
 def setUpModule():
@@ -253,6 +270,26 @@ class GymTest(unittest.TestCase):
                 if term or trunc:
                     break
             self.assertEqual(rows[0]["per_episode_reward"][k], total)
+
+    def test_a_cell_gets_the_same_episodes_in_any_position(self):
+        # Random at ε = 0 feeds the clean observations, so its row is the clean row's episodes
+        # exactly, though it runs second, on envs the clean row has used.
+        with tempfile.TemporaryDirectory() as d:
+            out = os.path.join(d, "eval.json")
+            with contextlib.redirect_stdout(io.StringIO()):
+                rc = rl_eval.main(["--url", test_client.URL, "--env", "rlattack-test/FirstEpisodeOff-v0", "--policy", POLICY,
+                                   "--attacks", "none,random", "--epsilon", "0", "--episodes", "2", "--seeds", "1",
+                                   "--max-steps", "20", "--budget-space", "raw", "--json", out, "--no-progress"])
+            self.assertEqual(rc, 0)
+            with open(out) as f:
+                clean, random = json.load(f)["rows"]
+            self.assertEqual(random["attack"], "random")
+            self.assertEqual(random["per_episode_reward"], clean["per_episode_reward"])
+        # What the warm-up reset of make_env is for: this env's first episode is another.
+        fresh = FirstEpisodeOff()
+        first, used = fresh.reset(seed=5)[0], fresh.reset(seed=5)[0]
+        self.assertFalse(np.array_equal(first, used))
+        self.assertTrue(np.array_equal(rl_eval.make_env("rlattack-test/FirstEpisodeOff-v0").reset(seed=5)[0], used))
 
     def test_eval_keeps_the_cells_it_finished_when_stopped(self):
         real_run_cell = rl_eval.run_cell
