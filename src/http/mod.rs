@@ -132,7 +132,17 @@ fn api_router() -> OpenApiRouter<AppState> {
 /// The OpenAPI document (what `rlattack openapi` prints and `openapi/openapi.json` holds).
 pub fn openapi() -> serde_json::Value {
     let (_, api) = api_router().split_for_parts();
-    with_allowed_names(serde_json::to_value(&api).expect("the OpenAPI document serializes"))
+    document(&api)
+}
+
+/// The router's OpenAPI part as the document: its name-taking fields' enums added.
+fn document(api: &utoipa::openapi::OpenApi) -> serde_json::Value {
+    with_allowed_names(serde_json::to_value(api).expect("the OpenAPI document serializes"))
+}
+
+/// A document as the pretty JSON that is committed and served.
+fn pretty(doc: &serde_json::Value) -> String {
+    serde_json::to_string_pretty(doc).expect("the OpenAPI document serializes") + "\n"
 }
 
 /// The string fields that take one of a fixed set of names (`(schema, property, names)`), their
@@ -155,7 +165,7 @@ pub fn named_adversary_query() -> Vec<(&'static str, &'static [&'static str])> {
     vec![
         ("adversary", &crate::engine::attack::LEARNED_NAMES),
         ("objective", &crate::engine::adversary::OBJECTIVES),
-        ("budget_space", crate::engine::attack::BUDGET_SPACES),
+        ("budget_space", crate::api::catalogue::BUDGET_SPACE.choices),
     ]
 }
 
@@ -193,7 +203,7 @@ fn with_allowed_names(mut doc: serde_json::Value) -> serde_json::Value {
 
 /// `openapi()` as the pretty JSON that is committed.
 pub fn openapi_json() -> String {
-    serde_json::to_string_pretty(&openapi()).expect("the OpenAPI document serializes") + "\n"
+    pretty(&openapi())
 }
 
 /// A configured service: policies loaded, workers started, not yet listening.
@@ -249,9 +259,9 @@ impl Server {
             pool: pool::WorkerPool::new(config.small_lane_workers, config.small_lane_concurrent),
             limits: config.small_limits(),
         });
-        let (router, _) = api_router().split_for_parts();
+        let (router, api) = api_router().split_for_parts();
         // The document served is the committed one (`openapi_json`).
-        let openapi_json = Arc::new(openapi_json());
+        let openapi_json = Arc::new(pretty(&document(&api)));
         let state = AppState(Arc::new(Inner {
             limits: config.limits(),
             timeout: config.timeout(),

@@ -440,6 +440,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     client, info = connect(args)
     # Answers are byte-reproducible on one kernel variant only; the run records which it was.
     kernels = client.info().get("kernels")
+    # And on one platform only (see `platform_info`), read once here.
+    here = platform_info()
     if args.budget_space == "normalized" and info.get("normalizer") is None:
         die(f"policy {args.policy!r} has no observation normalizer, so --budget-space normalized has no meaning; "
             "pass --budget-space raw, or attach its VecNormalize statistics (Client.put_normalizer)")
@@ -453,7 +455,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     ks = args.shard.ks(n) if args.shard else list(range(n))
     progress = Progress(len(cells) * len(ks), not args.no_progress)
     t0 = time.monotonic()
-    rows = resumed_rows(args, cells, kernels) if args.resume else []
+    rows = resumed_rows(args, cells, kernels, here) if args.resume else []
     resumed = len(rows)
     progress.add(resumed * n, "resumed")
     extra = {k: v for k, v in (("alpha", args.alpha), ("norm", args.norm)) if v is not None}
@@ -471,12 +473,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         for cell in cells[len(rows):]:
             if args.shard:
                 done.append({"cell": list(cell), "values": run(cell)})
-                write_part(args, done, time.monotonic() - t0, complete=len(done) == len(cells), kernels=kernels)
+                write_part(args, done, time.monotonic() - t0, complete=len(done) == len(cells), kernels=kernels, platform=here)
                 continue
             rows.append(row(args, cell, run(cell)))
             add_drops(rows)
             # Written after every cell, so a long run that is stopped keeps what it measured.
-            write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells), kernels=kernels)
+            write_json(args, rows, time.monotonic() - t0, complete=len(rows) == len(cells), kernels=kernels, platform=here)
     except (KeyboardInterrupt, ApiError, OSError, RuntimeError) as e:
         progress.finish()
         saved = len(done) if args.shard else len(rows)
@@ -501,7 +503,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                          f"written to {args.json}\n")
         return 0
     rep = report.build({"rows": rows, "config": vars(args)})
-    write_json(args, rows, wall, complete=True, rep=rep, kernels=kernels)
+    write_json(args, rows, wall, complete=True, rep=rep, kernels=kernels, platform=here)
     sys.stdout.write(report.markdown(rep))
     new = rows[resumed:]
     sys.stdout.write(f"\n{sum(r['env_steps'] for r in new)} env steps in {wall:.1f} s for {len(new)} rows")
@@ -519,10 +521,11 @@ def run_config(args) -> Dict[str, Any]:
     return {k: v for k, v in vars(args).items() if k not in NOT_RESULTS}
 
 
-def write_part(args, done: List[Dict[str, Any]], wall: float, complete: bool, kernels: Optional[str]) -> None:
+def write_part(args, done: List[Dict[str, Any]], wall: float, complete: bool, kernels: Optional[str],
+               platform: Dict[str, Any]) -> None:
     """A shard's cells so far, with their per-episode values, for ``rlattack_client.merge``."""
     write_atomic(args.json, {"format": PART_FORMAT, "shard": list(args.shard), "config": run_config(args), "cells": done,
-                             "complete": complete, "wall_s": wall, "kernels": kernels, "platform": platform_info()})
+                             "complete": complete, "wall_s": wall, "kernels": kernels, "platform": platform})
 
 
 
@@ -553,7 +556,7 @@ def platform_info() -> Dict[str, Any]:
     return {"cpu": cpu, "cpu_features": features, "python": platform.python_version(), "packages": packages}
 
 
-def resumed_rows(args, cells, kernels: Optional[str]) -> List[Dict[str, Any]]:
+def resumed_rows(args, cells, kernels: Optional[str], here: Dict[str, Any]) -> List[Dict[str, Any]]:
     """The finished cells of an earlier run of the same command (`--resume`): its `--json` rows, when
     they are the first cells of this plan with the same environment, policy, budget and sizes."""
     if not args.json or not os.path.exists(args.json):
@@ -570,7 +573,6 @@ def resumed_rows(args, cells, kernels: Optional[str]) -> List[Dict[str, Any]]:
     if old.get("kernels") and kernels and old["kernels"] != kernels:
         die(f"--resume: {args.json} was made on a server with {old['kernels']} kernels, {args.url} runs {kernels} kernels; "
             "they round differently, so the rows would not be one run's")
-    here = platform_info()
     if old.get("platform") and old["platform"] != here:
         differs = [k for k in here if old["platform"].get(k) != here[k]]
         die(f"--resume: {args.json} was made on another platform ({', '.join(differs)} differ: {old['platform']} here {here}); "
@@ -589,14 +591,14 @@ def add_drops(rows: List[Dict[str, Any]]) -> None:
 
 
 def write_json(args, rows: List[Dict[str, Any]], wall: float, complete: bool, rep: Optional[Dict[str, Any]] = None,
-               kernels: Optional[str] = None) -> None:
+               kernels: Optional[str] = None, platform: Optional[Dict[str, Any]] = None) -> None:
     """The run so far; once complete, with the report (`rlattack_client.report`): each row's
     intervals and tests, the strongest attack, the strongest-of row. ``kernels`` is the server's
     kernel variant (``GET /info``), ``platform`` this machine's (:func:`platform_info`)."""
     if not args.json:
         return
     out: Dict[str, Any] = {"rows": rows, "config": vars(args), "wall_s": wall, "complete": complete, "kernels": kernels,
-                           "platform": platform_info()}
+                           "platform": platform}
     if rep is not None:
         out.update({k: v for k, v in rep.items() if k not in ("rows", "config")}, rows=rep["rows"])
     write_atomic(args.json, out)

@@ -66,7 +66,10 @@ def merge(parts: List[Dict[str, Any]]) -> Dict[str, Any]:
     rep = report.build({"rows": rows, "config": cfg})
     # Each episode's cells all ran in one shard, so its pairs are one machine's even when the shards
     # ran on several; the distinct platforms are recorded.
-    platforms = [pl for i, pl in enumerate(p.get("platform") for p in parts) if pl is not None and pl not in [q.get("platform") for q in parts[:i]]]
+    platforms: List[Dict[str, Any]] = []
+    for p in parts:
+        if p.get("platform") is not None and p["platform"] not in platforms:
+            platforms.append(p["platform"])
     return {"rows": rep["rows"], "config": cfg, "kernels": next(iter(variants), None), "platforms": platforms,
             **{k: v for k, v in rep.items() if k not in ("rows", "config")}}
 

@@ -339,15 +339,18 @@ class GymTest(unittest.TestCase):
                 rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
                               "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw", "--epsilon", "0.2",
                               "--json", out, "--no-progress", "--resume"])
+            def resume_refused():
+                rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
+                              "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw",
+                              "--json", out, "--no-progress", "--resume"])
+
             # So is a run made on another kernel variant.
             self.assertEqual(done["kernels"], self.c.info()["kernels"])
             done["kernels"] = "portable" if done["kernels"] != "portable" else "avx2"
             with open(out, "w") as f:
                 json.dump(done, f)
             with contextlib.redirect_stderr(io.StringIO()) as err, self.assertRaises(SystemExit):
-                rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
-                              "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw",
-                              "--json", out, "--no-progress", "--resume"])
+                resume_refused()
             self.assertIn("kernels", err.getvalue())
             # So is one made on another platform (another CPU or environment build).
             self.assertEqual(done["platform"], rl_eval.platform_info())
@@ -357,9 +360,7 @@ class GymTest(unittest.TestCase):
             with open(out, "w") as f:
                 json.dump(done, f)
             with contextlib.redirect_stderr(io.StringIO()) as err, self.assertRaises(SystemExit):
-                rl_eval.main(["--url", test_client.URL, "--env", "Pendulum-v1", "--policy", POLICY, "--attacks", "none,fgsm",
-                              "--episodes", "1", "--seeds", "1", "--max-steps", "10", "--budget-space", "raw",
-                              "--json", out, "--no-progress", "--resume"])
+                resume_refused()
             self.assertIn("another platform (cpu differ", err.getvalue())
 
 
