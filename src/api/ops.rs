@@ -6,7 +6,7 @@
 //! schemas of their JSON for the OpenAPI document.
 
 use super::diagnostics::{self, action_infos, ActionInfo, Divergences};
-use super::matrix::Batch;
+use super::matrix::{Batch, Matrix};
 use super::request::{self, Limits};
 use crate::engine::attack::CancelCheck;
 use crate::engine::model::{DifferentiablePolicy, DistKind, PolicyModel};
@@ -48,7 +48,8 @@ pub struct ActResponse {
     #[cfg_attr(feature = "openapi", schema(format = "uint64"))]
     pub seed: Option<u64>,
     /// The action each observation gets in this mode (categorical: `[index]`).
-    pub actions: Vec<Vec<f32>>,
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Vec<f32>>))]
+    pub actions: Matrix<f32>,
     /// The distribution behind each action, and its deterministic action.
     pub distributions: Vec<ActionInfo>,
 }
@@ -153,20 +154,24 @@ pub fn act(net: &dyn DifferentiablePolicy, req: &ActRequest, limits: &Limits, ca
     let dist = net.forward_blocks(&obs, rows, cancel)?;
     dist.check_representable("observations", "at this observation")?;
     let infos = action_infos(model, &dist);
-    let (actions, seed) = if mode == "deterministic" {
-        (infos.iter().map(|i| i.action.clone()).collect(), None)
-    } else {
-        let seed = req.seed.unwrap_or(0);
-        let mut rng = Rng::new(seed);
-        let actions: Vec<Vec<f32>> = infos.iter().map(|info| sample_action(model, info, &mut rng)).collect();
-        if let Some(r) = actions.iter().position(|a| a.iter().any(|v| !v.is_finite())) {
-            return Err(Error::invalid(
-                format!("observations[{r}]"),
-                "the action sampled here lies beyond f32's range (the policy's σ at this observation is too large for an unbounded action)",
-            ));
+    let seed = (mode == "sample").then(|| req.seed.unwrap_or(0));
+    let mut rng = Rng::new(seed.unwrap_or(0));
+    // One buffer, row after row; every row's action has the policy's width (categorical: 1).
+    let width = infos.first().map_or(0, |i| i.action.len());
+    let mut values = Vec::with_capacity(rows * width);
+    for info in &infos {
+        match seed {
+            Some(_) => values.extend(sample_action(model, info, &mut rng)),
+            None => values.extend_from_slice(&info.action),
         }
-        (actions, Some(seed))
-    };
+    }
+    if let Some(i) = values.iter().position(|v| !v.is_finite()).filter(|_| seed.is_some()) {
+        return Err(Error::invalid(
+            format!("observations[{}]", i / width.max(1)),
+            "the action sampled here lies beyond f32's range (the policy's σ at this observation is too large for an unbounded action)",
+        ));
+    }
+    let actions = Matrix::new(rows, width, values).ok_or_else(|| Error::internal("the rows' actions differ in length"))?;
     let response = ActResponse { policy: req.policy.clone(), mode: mode.into(), seed, actions, distributions: infos };
     super::finite::check(&response)?;
     Ok(response)
