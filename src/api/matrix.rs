@@ -9,6 +9,16 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::fmt;
 use std::marker::PhantomData;
 
+/// The words of the error a batch whose rows differ in length gets while it is parsed ("has 6
+/// values, the rows before it have 7"): it parses as JSON and fits the schema, but breaks the
+/// rule that a batch's rows are of one length, so the service answers it 422, not 400.
+pub const RAGGED: &str = "the rows before it have ";
+
+/// Whether `e` is a parse error for rows that differ in length ([`RAGGED`]).
+pub fn is_ragged(e: &Error) -> bool {
+    matches!(e, Error::InvalidInput { message, .. } if message.contains(RAGGED))
+}
+
 /// `rows` rows of `width` values each, row-major in one buffer.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Matrix<T> {
@@ -183,7 +193,7 @@ impl<'de, T: Element> Visitor<'de> for Row<'_, T> {
             n += 1;
         }
         match self.width {
-            Some(w) if w != n => Err(de::Error::custom(format!("has {n} values, the rows before it have {w}"))),
+            Some(w) if w != n => Err(de::Error::custom(format!("has {n} values, {RAGGED}{w}"))),
             _ => Ok(n),
         }
     }

@@ -30,7 +30,7 @@ pub struct ActRequest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mode: Option<String>,
     /// Seed of the draws in `sample` mode (default 0); the same request and seed give the same actions.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "request::whole_number")]
     #[cfg_attr(feature = "openapi", schema(format = "uint64"))]
     pub seed: Option<u64>,
 }
@@ -70,11 +70,11 @@ pub struct DivergenceRequest {
     pub q_observations: Batch,
     /// Monte-Carlo draws per distribution for `js` of Gaussian policies (default 1000; 0 gives
     /// only the closed-form bounds).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "request::whole_number")]
     #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 100_000))]
     pub js_samples: Option<u64>,
     /// Seed of the Monte-Carlo draws (default 0).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "request::whole_number")]
     #[cfg_attr(feature = "openapi", schema(format = "uint64"))]
     pub seed: Option<u64>,
 }

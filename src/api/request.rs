@@ -14,6 +14,49 @@ use crate::engine::Backend;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 
+/// An optional whole number ≥ 0 as JSON Schema's `integer` allows it: `5` or `5.0` (what Python
+/// writes for a numpy float); a fraction, a negative number or one past u64 is refused, by name.
+pub(crate) fn whole_number<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Option<u64>, D::Error> {
+    struct Whole;
+    impl serde::de::Visitor<'_> for Whole {
+        type Value = u64;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a whole number ≥ 0")
+        }
+        fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<u64, E> {
+            Ok(v)
+        }
+        fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<u64, E> {
+            u64::try_from(v).map_err(|_| E::custom(format!("{v} is negative; expected a whole number ≥ 0")))
+        }
+        fn visit_f64<E: serde::de::Error>(self, v: f64) -> std::result::Result<u64, E> {
+            // 2⁶⁴ is the first f64 past u64; every integral f64 below it converts exactly.
+            if v.fract() == 0.0 && (0.0..18_446_744_073_709_551_616.0).contains(&v) {
+                Ok(v as u64)
+            } else {
+                Err(E::custom(format!("{v} is not a whole number ≥ 0 (at most 2^64 - 1)")))
+            }
+        }
+    }
+    struct Maybe;
+    impl<'de> serde::de::Visitor<'de> for Maybe {
+        type Value = Option<u64>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a whole number ≥ 0 or null")
+        }
+        fn visit_none<E: serde::de::Error>(self) -> std::result::Result<Option<u64>, E> {
+            Ok(None)
+        }
+        fn visit_unit<E: serde::de::Error>(self) -> std::result::Result<Option<u64>, E> {
+            Ok(None)
+        }
+        fn visit_some<D: serde::Deserializer<'de>>(self, d: D) -> std::result::Result<Option<u64>, D::Error> {
+            d.deserialize_any(Whole).map(Some)
+        }
+    }
+    d.deserialize_option(Maybe)
+}
+
 /// A budget: ε, or one ε per observation dimension (its schema is written out below).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 #[serde(untagged)]
@@ -141,7 +184,7 @@ pub struct AttackRequest {
     #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0, maximum = 1e6))]
     pub alpha: Option<f64>,
     /// Iterations N ≥ 1 (iterative attacks), at most the server's `max_iterations`. Default 50.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "whole_number")]
     #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 100_000))]
     pub iterations: Option<u64>,
     /// `linf` (default) or `l2`.
@@ -156,7 +199,7 @@ pub struct AttackRequest {
     #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 100))]
     pub decay: Option<f64>,
     /// Action samples per step (eotpgd). Default 2.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "whole_number")]
     #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 1000))]
     pub eot_samples: Option<u64>,
     /// Probability of the input-diversity transform (difgsm). Default 0.5.
@@ -178,11 +221,11 @@ pub struct AttackRequest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub obs_high: Option<Bound>,
     /// Random seed (default 0): the same request and seed give the same bytes.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "whole_number")]
     #[cfg_attr(feature = "openapi", schema(format = "uint64"))]
     pub seed: Option<u64>,
     /// Monte-Carlo draws for the js diagnostic of Gaussian policies (default 1000).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "whole_number")]
     #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 100_000))]
     pub js_samples: Option<u64>,
     /// `fused` (default, hand-written gradients) or `candle` (autograd reference).

@@ -7,7 +7,7 @@
 //! the policy's normalized units (per-dimension `ε · std`). After every attack the result is
 //! checked against the budget; a violation is an error, never a returned observation.
 
-use super::divergence::{self, Divergence, Gauss, JS_LOSS_SAMPLES};
+use super::divergence::{self, Divergence, ExpMemo, Gauss, JS_LOSS_SAMPLES};
 use super::math::{argmax, softmax};
 use super::model::{DifferentiablePolicy, DistBatch, DistKind};
 use super::rng::Rng;
@@ -276,8 +276,8 @@ enum Loss {
     ActionDirection,
 }
 
-/// The attack loop, compiled with AVX2 where the CPU has it (the per-row loops are plain +, ×,
-/// comparisons: the same results either way, only wider).
+/// The attack loop, compiled with AVX-512 or AVX2 where the CPU has it (the per-row loops are
+/// plain +, ×, comparisons: the same results either way, only wider).
 fn run_rows(
     policy: &dyn DifferentiablePolicy,
     obs: &[f32],
@@ -286,6 +286,11 @@ fn run_rows(
     cfg: &AttackConfig,
     cancel: CancelCheck<'_>,
 ) -> Result<AttackOutput> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
+        // SAFETY: AVX-512F/VL were detected on this CPU.
+        return unsafe { run_rows_avx512(policy, obs, first, rows, cfg, cancel) };
+    }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: AVX2 was detected on this CPU.
@@ -299,6 +304,21 @@ fn run_rows(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn run_rows_avx2(
+    policy: &dyn DifferentiablePolicy,
+    obs: &[f32],
+    first: usize,
+    rows: usize,
+    cfg: &AttackConfig,
+    cancel: CancelCheck<'_>,
+) -> Result<AttackOutput> {
+    run_rows_impl(policy, obs, first, rows, cfg, cancel)
+}
+
+/// # Safety
+/// The CPU must support AVX-512F/VL (the caller checks `is_x86_feature_detected!`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2")]
+unsafe fn run_rows_avx512(
     policy: &dyn DifferentiablePolicy,
     obs: &[f32],
     first: usize,
@@ -410,6 +430,8 @@ struct Rows<'a> {
     back: Vec<f32>,
     /// DI²-FGSM's interpolation taps per shrunk length, built on first use.
     taps: TapsCache,
+    /// The divergence gradient's exponentials of log-stds, which repeat across rows and steps.
+    exp_memo: ExpMemo,
 }
 
 #[inline(always)]
@@ -486,6 +508,7 @@ impl<'a> Rows<'a> {
             probe: vec![0.0; n],
             back: vec![0.0; d],
             taps: TapsCache::default(),
+            exp_memo: ExpMemo::default(),
         })
     }
 
@@ -569,9 +592,9 @@ impl<'a> Rows<'a> {
         let model = self.policy.model();
         let kind = model.kind();
         let d = self.d;
-        let (loss, clean, state, squash_half) = (self.plan.loss, &self.clean, &mut self.state, self.squash_half.as_deref());
+        let (loss, clean, state, squash_half, memo) = (self.plan.loss, &self.clean, &mut self.state, self.squash_half.as_deref(), &mut self.exp_memo);
         let mut upstream = |dist: &DistBatch, g: &mut DistBatch| {
-            loss_gradient(loss, model, kind, clean, dist, g, state, squash_half);
+            loss_gradient(loss, model, kind, clean, dist, g, state, squash_half, memo);
         };
         let at: &[f32] = if self.plan.probe == Probe::Current { x } else { &self.probe };
         self.policy.forward_vjp(at, self.rows, &mut upstream, &mut self.grad)?;
@@ -676,6 +699,7 @@ fn loss_gradient(
     g: &mut DistBatch,
     state: &mut [RowState],
     squash_half: Option<&[f32]>,
+    memo: &mut ExpMemo,
 ) {
     let act = dist.act_dim;
     for (r, st) in state.iter_mut().enumerate() {
@@ -724,7 +748,7 @@ fn loss_gradient(
             (Loss::Distribution(div), DistKind::Gaussian) => {
                 let p = Gauss { mean: clean.row_primary(r), log_std: clean.row_log_std(r) };
                 let q = Gauss { mean: out, log_std: dist.row_log_std(r) };
-                divergence::gauss_grad_wrt_q(div, p, q, squash_half, &st.js_noise, gp, gl);
+                divergence::gauss_grad_wrt_q(div, p, q, squash_half, &st.js_noise, memo, gp, gl);
             }
             (Loss::Distribution(div), DistKind::Categorical) => {
                 divergence::categorical_grad_wrt_q(div, clean.row_primary(r), out, gp);

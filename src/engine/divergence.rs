@@ -92,11 +92,17 @@ pub fn gauss_w2_sq(p: Gauss, q: Gauss, squash: Option<&[f32]>) -> f64 {
     total
 }
 
-fn gauss_log_density(x: &[f64], mean: &[f32], log_std: &[f32]) -> f64 {
+/// Each dimension's 1/std, `exp(−log_std)`, for [`log_density_with`].
+fn inv_stds(log_std: &[f32]) -> Vec<f64> {
+    log_std.iter().map(|l| (-ls(*l)).exp()).collect()
+}
+
+/// The log-density of the diagonal Gaussian at `x`, its 1/stds given (computed once for many `x`).
+fn log_density_with(x: &[f64], mean: &[f32], log_std: &[f32], inv_std: &[f64]) -> f64 {
     let mut lp = 0.0;
     for i in 0..x.len() {
         let l = ls(log_std[i]);
-        let z = (x[i] - mean[i] as f64) * (-l).exp();
+        let z = (x[i] - mean[i] as f64) * inv_std[i];
         lp += -0.5 * z * z - l - 0.5 * (2.0 * std::f64::consts::PI).ln();
     }
     lp
@@ -221,15 +227,24 @@ pub const JS_LOSS_SAMPLES: usize = 64;
 /// mean and log-std, written into `g_mean`, `g_log_std` (f32, one row). `noise` holds the JS
 /// Monte-Carlo draws: `2 × JS_LOSS_SAMPLES × act` standard normals.
 #[allow(clippy::too_many_arguments)]
-pub fn gauss_grad_wrt_q(div: Divergence, p: Gauss, q: Gauss, squash: Option<&[f32]>, noise: &[f32], g_mean: &mut [f32], g_log_std: &mut [f32]) {
+pub fn gauss_grad_wrt_q(
+    div: Divergence,
+    p: Gauss,
+    q: Gauss,
+    squash: Option<&[f32]>,
+    noise: &[f32],
+    memo: &mut ExpMemo,
+    g_mean: &mut [f32],
+    g_log_std: &mut [f32],
+) {
     let a = p.mean.len();
     match div {
         Divergence::Bhattacharyya => {
             for i in 0..a {
                 let (l1, l2) = (ls(p.log_std[i]), ls(q.log_std[i]));
-                let s1sq = (2.0 * l1).exp();
+                let s1sq = memo.exp(2 * i, 2.0 * l1);
                 // A state-independent std makes the two equal: one exp (of the same input) is enough.
-                let s2sq = if l2 == l1 { s1sq } else { (2.0 * l2).exp() };
+                let s2sq = if l2 == l1 { s1sq } else { memo.exp(2 * i + 1, 2.0 * l2) };
                 let v = 0.5 * (s1sq + s2sq);
                 let d = p.mean[i] as f64 - q.mean[i] as f64;
                 g_mean[i] = (-d / (4.0 * v)) as f32;
@@ -241,15 +256,15 @@ pub fn gauss_grad_wrt_q(div: Divergence, p: Gauss, q: Gauss, squash: Option<&[f3
             for i in 0..a {
                 let (l1, l2) = (ls(p.log_std[i]), ls(q.log_std[i]));
                 let d = p.mean[i] as f64 - q.mean[i] as f64;
-                let inv_v2 = (-2.0 * l2).exp();
+                let inv_v2 = memo.exp(2 * i, -2.0 * l2);
                 g_mean[i] = (-d * inv_v2) as f32;
-                g_log_std[i] = (1.0 - (2.0 * (l1 - l2)).exp() - d * d * inv_v2) as f32;
+                g_log_std[i] = (1.0 - memo.exp(2 * i + 1, 2.0 * (l1 - l2)) - d * d * inv_v2) as f32;
             }
         }
         Divergence::Wasserstein => {
             for i in 0..a {
                 let (m1, m2) = (p.mean[i] as f64, q.mean[i] as f64);
-                let (s1, s2) = (ls(p.log_std[i]).exp(), ls(q.log_std[i]).exp());
+                let (s1, s2) = (memo.exp(2 * i, ls(p.log_std[i])), memo.exp(2 * i + 1, ls(q.log_std[i])));
                 match squash {
                     None => {
                         g_mean[i] = (2.0 * (m2 - m1)) as f32;
@@ -277,18 +292,28 @@ pub fn gauss_grad_wrt_q(div: Divergence, p: Gauss, q: Gauss, squash: Option<&[f3
             let mut gm = vec![0.0f64; a];
             let mut gl = vec![0.0f64; a];
             let mut x = vec![0.0f64; a];
+            // Each dimension's std, 1/std and variance, once for all the draws (the same exps
+            // the formulas name, computed once).
+            let (mut s1, mut s2, mut inv1, mut inv2, mut s1sq) = (vec![0.0; a], vec![0.0; a], vec![0.0; a], vec![0.0; a], vec![0.0; a]);
+            for i in 0..a {
+                let (l1, l2) = (ls(p.log_std[i]), ls(q.log_std[i]));
+                s1[i] = memo.exp(5 * i, l1);
+                s2[i] = memo.exp(5 * i + 1, l2);
+                inv1[i] = memo.exp(5 * i + 2, -l1);
+                inv2[i] = memo.exp(5 * i + 3, -l2);
+                s1sq[i] = memo.exp(5 * i + 4, 2.0 * l1);
+            }
             // Draws from P (fixed points): d/dθ of −½ E_P[ln(p + q)].
             for s in 0..k {
                 for i in 0..a {
-                    x[i] = p.mean[i] as f64 + ls(p.log_std[i]).exp() * noise[s * a + i] as f64;
+                    x[i] = p.mean[i] as f64 + s1[i] * noise[s * a + i] as f64;
                 }
-                let lp = gauss_log_density(&x, p.mean, p.log_std);
-                let lq = gauss_log_density(&x, q.mean, q.log_std);
+                let lp = log_density_with(&x, p.mean, p.log_std, &inv1);
+                let lq = log_density_with(&x, q.mean, q.log_std, &inv2);
                 let wq = sigmoid(lq - lp);
                 for i in 0..a {
-                    let s2 = ls(q.log_std[i]).exp();
-                    let u = (x[i] - q.mean[i] as f64) / s2;
-                    gm[i] -= 0.5 * wq * u / s2;
+                    let u = (x[i] - q.mean[i] as f64) / s2[i];
+                    gm[i] -= 0.5 * wq * u / s2[i];
                     gl[i] -= 0.5 * wq * (u * u - 1.0);
                 }
             }
@@ -296,22 +321,46 @@ pub fn gauss_grad_wrt_q(div: Divergence, p: Gauss, q: Gauss, squash: Option<&[f3
             for s in 0..k {
                 let eta = &noise[(k + s) * a..(k + s + 1) * a];
                 for i in 0..a {
-                    x[i] = q.mean[i] as f64 + ls(q.log_std[i]).exp() * eta[i] as f64;
+                    x[i] = q.mean[i] as f64 + s2[i] * eta[i] as f64;
                 }
-                let lp = gauss_log_density(&x, p.mean, p.log_std);
-                let lq = gauss_log_density(&x, q.mean, q.log_std);
+                let lp = log_density_with(&x, p.mean, p.log_std, &inv1);
+                let lq = log_density_with(&x, q.mean, q.log_std, &inv2);
                 let wp = sigmoid(lp - lq);
                 for i in 0..a {
-                    let s1sq = (2.0 * ls(p.log_std[i])).exp();
-                    let s2 = ls(q.log_std[i]).exp();
-                    let r = (x[i] - p.mean[i] as f64) / s1sq;
+                    let r = (x[i] - p.mean[i] as f64) / s1sq[i];
                     gm[i] += 0.5 * wp * r;
-                    gl[i] += 0.5 * wp * (-1.0 + s2 * eta[i] as f64 * r);
+                    gl[i] += 0.5 * wp * (-1.0 + s2[i] * eta[i] as f64 * r);
                 }
             }
             for i in 0..a {
                 g_mean[i] = (gm[i] / k as f64) as f32;
                 g_log_std[i] = (gl[i] / k as f64) as f32;
+            }
+        }
+    }
+}
+
+/// The exponentials a divergence gradient takes of log-stds, remembered per slot (a slot per
+/// use and action dimension): a state-independent std gives every row of an attack, at every
+/// iteration, the same log-std, so the same `exp` came back thousands of times per call (6 % of a
+/// DAPGD attack). The same input bits give the stored output, so no result changes.
+#[derive(Clone, Debug, Default)]
+pub struct ExpMemo {
+    slots: Vec<Option<(u64, f64)>>,
+}
+
+impl ExpMemo {
+    /// `x.exp()`, from `slot` when `slot` last held this `x`.
+    pub fn exp(&mut self, slot: usize, x: f64) -> f64 {
+        if slot >= self.slots.len() {
+            self.slots.resize(slot + 1, None);
+        }
+        match self.slots[slot] {
+            Some((bits, value)) if bits == x.to_bits() => value,
+            _ => {
+                let value = x.exp();
+                self.slots[slot] = Some((x.to_bits(), value));
+                value
             }
         }
     }
@@ -323,13 +372,14 @@ pub fn gauss_js_fixed(p: Gauss, q: Gauss, noise: &[f32]) -> f64 {
     let k = JS_LOSS_SAMPLES;
     let mut x = vec![0.0; a];
     let mut total = 0.0;
+    let (inv_p, inv_q) = (inv_stds(p.log_std), inv_stds(q.log_std));
     for s in 0..2 * k {
         let (g, eta) = if s < k { (p, &noise[s * a..(s + 1) * a]) } else { (q, &noise[s * a..(s + 1) * a]) };
         for i in 0..a {
             x[i] = g.mean[i] as f64 + ls(g.log_std[i]).exp() * eta[i] as f64;
         }
-        let lp = gauss_log_density(&x, p.mean, p.log_std);
-        let lq = gauss_log_density(&x, q.mean, q.log_std);
+        let lp = log_density_with(&x, p.mean, p.log_std, &inv_p);
+        let lq = log_density_with(&x, q.mean, q.log_std, &inv_q);
         let own = if s < k { lp } else { lq };
         total += 0.5 * (LN_2 + own - logaddexp(lp, lq)) / k as f64;
     }

@@ -45,8 +45,12 @@ impl ApiError {
         }
     }
 
-    /// A body that is not valid JSON for the endpoint's schema (400); keeps the field path.
+    /// A body that is not valid JSON for the endpoint's schema (400); keeps the field path. A
+    /// batch whose rows differ in length fits the schema but breaks a rule: 422, as other rules.
     pub fn from_parse(e: crate::Error) -> Self {
+        if crate::api::matrix::is_ragged(&e) {
+            return Self::from(e);
+        }
         let field = e.field().map(str::to_string);
         let message = match &e {
             crate::Error::InvalidInput { message, .. } => message.clone(),

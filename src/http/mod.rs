@@ -159,6 +159,18 @@ pub fn named_fields() -> Vec<(&'static str, &'static str, &'static [&'static str
     ]
 }
 
+/// The batches of rows a request carries (`(schema, property)`): at least one row, and each row
+/// at least one value (the width the policy takes is the server's to check, per policy).
+pub fn batch_fields() -> Vec<(&'static str, &'static str)> {
+    vec![
+        ("AttackRequest", "observations"),
+        ("AttackRequest", "adversary_output"),
+        ("ActRequest", "observations"),
+        ("DivergenceRequest", "p_observations"),
+        ("DivergenceRequest", "q_observations"),
+    ]
+}
+
 /// The query parameters of `PUT /v1/adversaries/{id}` that take a name: the spec an SB3 zip
 /// cannot carry in its file.
 pub fn named_adversary_query() -> Vec<(&'static str, &'static [&'static str])> {
@@ -170,7 +182,8 @@ pub fn named_adversary_query() -> Vec<(&'static str, &'static [&'static str])> {
 }
 
 /// Puts [`named_fields`]' lists into the document as enums (with `null` where the field may be
-/// null), the adversary query's names likewise, and the rules of its other two parameters.
+/// null), [`batch_fields`]' least sizes, the adversary query's names likewise, and the rules of
+/// its other two parameters.
 fn with_allowed_names(mut doc: serde_json::Value) -> serde_json::Value {
     fn set_enum(schema: &mut serde_json::Value, names: &[&str]) {
         let nullable = schema["type"].as_array().is_some_and(|t| t.iter().any(|t| t == "null"));
@@ -184,6 +197,12 @@ fn with_allowed_names(mut doc: serde_json::Value) -> serde_json::Value {
         let prop = &mut doc["components"]["schemas"][schema]["properties"][field];
         assert!(prop.is_object(), "{schema}.{field} is in the document");
         set_enum(prop, names);
+    }
+    for (schema, field) in batch_fields() {
+        let prop = &mut doc["components"]["schemas"][schema]["properties"][field];
+        assert!(prop["items"]["items"].is_object(), "{schema}.{field} is an array of rows in the document");
+        prop["minItems"] = 1.into();
+        prop["items"]["minItems"] = 1.into();
     }
     let params = doc["paths"]["/v1/adversaries/{id}"]["put"]["parameters"].as_array_mut().expect("PUT /v1/adversaries/{id} has parameters");
     for p in params.iter_mut() {

@@ -26,7 +26,8 @@ pub const TAG_ADVERSARIES: &str = "adversaries";
 pub const TAG_SERVICE: &str = "service";
 
 /// Parses a JSON body (400 with the field path on malformed JSON, wrong types, unknown fields or
-/// bytes after the value). Runs on a worker, after admission.
+/// bytes after the value; 422 for a batch whose rows differ in length, which no schema states).
+/// Runs on a worker, after admission.
 pub fn parse_body<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
     if bytes.is_empty() {
         return Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", "the request body is empty; expected a JSON object", Some("body")));
@@ -159,13 +160,13 @@ fn wants_test_panic(st: &AppState, headers: &HeaderMap) -> bool {
                 ("application/x-safetensors"),
             ),
             headers(("Server-Timing" = String, description = "Where the time went on the server, in ms: `queue` (arrival to a worker taking it), `parse`, `engine` (with its parts `attack` and `diagnostics`), `encode`"))),
-        (status = 400, description = "Malformed JSON, a wrong type, an unknown field or a batch whose rows differ in length (`invalid_json`); a binary body that is not a valid safetensors file, holds another tensor, or whose `request` metadata is malformed (`invalid_body`, naming the tensor or `request.<field>`)", body = ErrorBody,
+        (status = 400, description = "Malformed JSON, a wrong type or an unknown field (`invalid_json`); a binary body that is not a valid safetensors file, holds another tensor, or whose `request` metadata is malformed (`invalid_body`, naming the tensor or `request.<field>`)", body = ErrorBody,
             example = json!({"error": "`observations[0][1]`: invalid type: string \"x\", expected f64", "error_type": "invalid_json", "field": "observations[0][1]"})),
         (status = 408, description = "The body did not arrive within `body_read_timeout_s` (`body_timeout`)", body = ErrorBody),
         (status = 413, description = "Body over `max_body_bytes` (`body_too_large`), or rows, iterations, rows × iterations × eot_samples or rows × js_samples over a limit (`limit_exceeded`)", body = ErrorBody,
             example = json!({"error": "`iterations`: 20000 exceeds the limit of 10000", "error_type": "limit_exceeded", "field": "iterations"})),
         (status = 415, description = "Content-Type is neither application/json nor application/x-safetensors", body = ErrorBody),
-        (status = 422, description = "A value breaks a rule (`invalid_input`) or names an unknown attack, norm, divergence or policy (`unknown_name`, the message lists the valid ones)", body = ErrorBody,
+        (status = 422, description = "A value breaks a rule (`invalid_input`: a batch whose rows differ in length, a row of another width than the policy's, ...) or names an unknown attack, norm, divergence or policy (`unknown_name`, the message lists the valid ones)", body = ErrorBody,
             example = json!({"error": "`attack`: unknown value \"dapgdd\"; valid values: none, random, fgsm, pgd, tpgd, eotpgd, mifgsm, nifgsm, difgsm, dapgd", "error_type": "unknown_name", "field": "attack"})),
         Overloaded,
         (status = 500, description = "The engine failed on this request (`internal`); the service goes on", body = ErrorBody),
@@ -269,10 +270,10 @@ fn answer_attack(st: &AppState, req: AttackRequest, limits: &Limits, cancel: &(d
     request_body(content = ActRequest, content_type = "application/json", example = schema::act_example),
     responses(
         (status = 200, description = "One action and distribution per observation", body = ActResponse),
-        (status = 400, description = "Malformed JSON, a wrong type, an unknown field, or a batch whose rows differ in length", body = ErrorBody),
+        (status = 400, description = "Malformed JSON, a wrong type or an unknown field", body = ErrorBody),
         (status = 413, description = "Body or rows over a limit", body = ErrorBody),
         (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
-        (status = 422, description = "A value breaks a rule or names an unknown mode or policy", body = ErrorBody),
+        (status = 422, description = "A value breaks a rule (rows that differ in length, a row of another width than the policy's, ...) or names an unknown mode or policy", body = ErrorBody),
         Overloaded,
     )
 )]
@@ -301,10 +302,10 @@ async fn policy_op<R: PolicyOp>(st: AppState, headers: HeaderMap, body: Body) ->
     request_body(content = DivergenceRequest, content_type = "application/json", example = schema::divergence_example),
     responses(
         (status = 200, description = "Per-row divergences and their means", body = DivergenceResponse),
-        (status = 400, description = "Malformed JSON, a wrong type, an unknown field, or a batch whose rows differ in length", body = ErrorBody),
+        (status = 400, description = "Malformed JSON, a wrong type or an unknown field", body = ErrorBody),
         (status = 413, description = "Body, rows or rows × js_samples over a limit", body = ErrorBody),
         (status = 415, description = "Content-Type is not application/json", body = ErrorBody),
-        (status = 422, description = "A value breaks a rule (row counts differ, a dimension is wrong, ...) or names an unknown policy", body = ErrorBody),
+        (status = 422, description = "A value breaks a rule (row counts differ, rows differ in length, a dimension is wrong, ...) or names an unknown policy", body = ErrorBody),
         Overloaded,
     )
 )]

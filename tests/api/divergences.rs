@@ -163,7 +163,7 @@ fn gaussian_divergence_gradients_match_finite_differences() {
             }
         };
         let (mut gm, mut gl) = (vec![0.0f32; 3], vec![0.0f32; 3]);
-        gauss_grad_wrt_q(div, p, g(&m2, &l2), squash.as_deref(), &noise_for(div, noise), &mut gm, &mut gl);
+        gauss_grad_wrt_q(div, p, g(&m2, &l2), squash.as_deref(), &noise_for(div, noise), &mut ExpMemo::default(), &mut gm, &mut gl);
         let (fm, fl) = fd_gauss(&value, &m2, &l2);
         assert_grad(&gm, &fm, &format!("{div:?} d/dmean"));
         assert_grad(&gl, &fl, &format!("{div:?} d/dlog_std"));

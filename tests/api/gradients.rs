@@ -1,7 +1,7 @@
 //! Input gradients: fused path vs candle autograd vs finite differences, for every architecture.
 
 use crate::common::{architectures, observations};
-use rlattack::engine::divergence::{gauss_bhattacharyya, gauss_grad_wrt_q, Gauss};
+use rlattack::engine::divergence::{gauss_bhattacharyya, gauss_grad_wrt_q, ExpMemo, Gauss};
 use rlattack::engine::model::{DifferentiablePolicy, DistBatch, DistKind};
 use rlattack::engine::LoadedPolicy;
 
@@ -104,6 +104,7 @@ fn dapgd_objective_gradient_matches_finite_differences() {
                 Gauss { mean: &q.primary, log_std: &q.log_std },
                 None,
                 &[],
+                &mut ExpMemo::default(),
                 gm,
                 gl,
             );

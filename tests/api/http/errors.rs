@@ -28,6 +28,18 @@ fn error_classes_name_the_field_and_rule() {
     assert_eq!(e["field"], "body");
     let e = attack(json!({"alpha": "big"})).error(400, "invalid_json");
     assert_eq!(e["field"], "alpha");
+    // Whole numbers as JSON Schema's integer allows them (`3.0`, as Python writes a numpy
+    // float): the same answer as `3`; a fraction or a negative number is no whole number.
+    let as_floats = attack(json!({"seed": 5.0, "iterations": 3.0})).json();
+    let as_ints = attack(json!({"seed": 5, "iterations": 3})).json();
+    assert_eq!(as_floats["adversarial_observations"], as_ints["adversarial_observations"]);
+    assert_eq!(as_floats["parameters"]["iterations"], 3);
+    for (field, bad) in [("seed", json!(5.5)), ("seed", json!(-1)), ("iterations", json!(1e30))] {
+        let e = attack(json!({field: bad})).error(400, "invalid_json");
+        assert_eq!(e["field"], field, "{e}");
+    }
+    let e = post_json(&s, "/v1/act", &json!({"policy": "small", "observations": ok_obs, "mode": "sample", "seed": 2.5})).error(400, "invalid_json");
+    assert_eq!(e["field"], "seed");
     let e = attack(json!({"epsilonn": 0.1})).error(400, "invalid_json");
     assert!(e["error"].as_str().unwrap().contains("epsilonn"));
     let e = post_json(&s, "/v1/attack", &json!({"policy": "small", "observations": ok_obs})).error(400, "invalid_json");
@@ -82,9 +94,10 @@ fn error_classes_name_the_field_and_rule() {
     assert_eq!(e["field"], "norm");
     let e = attack(json!({"divergence": "hellinger"})).error(422, "unknown_name");
     assert!(e["error"].as_str().unwrap().contains("bhattacharyya"));
-    // Rows of different lengths are no batch at all (400, at the first that differs); rows of
-    // one length that the policy does not take break a rule of this policy (422).
-    let e = attack(json!({"observations": [vec![0.0; 7], vec![0.0; 6]]})).error(400, "invalid_json");
+    // Rows of different lengths break the rule that a batch's rows are of one length (422, at
+    // the first that differs: JSON and the schema allow them); rows of one length that the policy
+    // does not take break a rule of this policy (422).
+    let e = attack(json!({"observations": [vec![0.0; 7], vec![0.0; 6]]})).error(422, "invalid_input");
     assert_eq!(e["field"], "observations[1]");
     assert!(e["error"].as_str().unwrap().contains("has 6 values, the rows before it have 7"), "{e}");
     let e = attack(json!({"observations": [vec![0.0; 6], vec![0.0; 6]]})).error(422, "invalid_input");
@@ -106,7 +119,7 @@ fn error_classes_name_the_field_and_rule() {
         .error(422, "invalid_input");
     assert_eq!(e["field"], "q_observations");
     let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": [vec![0.0; 7], vec![0.0; 8]]}))
-        .error(400, "invalid_json");
+        .error(422, "invalid_input");
     assert_eq!(e["field"], "q_observations[1]");
     let e = post_json(&s, "/v1/divergence", &json!({"policy": "small", "p_observations": ok_obs, "q_observations": [vec![0.0; 8]]}))
         .error(422, "invalid_input");

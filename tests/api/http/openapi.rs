@@ -304,6 +304,23 @@ fn the_spec_lists_the_names_the_server_accepts() {
         let e = post_json(&s, path, &with(&names[0].to_uppercase())).error(422, "unknown_name");
         assert_eq!(e["field"], field, "{e}");
     }
+    // Every batch: no rows, or a row of no values, is refused where the spec says so, by name.
+    for (schema, field) in rlattack::http::batch_fields() {
+        let prop = &spec["components"]["schemas"][schema]["properties"][field];
+        assert_eq!((&prop["minItems"], &prop["items"]["minItems"]), (&json!(1), &json!(1)), "{schema}.{field}");
+        let (path, mut body) = match schema {
+            "AttackRequest" if field == "observations" => ("/v1/attack", json!({"policy": "small", "observations": rows(1, 7, 1), "attack": "dapgd"})),
+            "AttackRequest" => ("/v1/attack", json!({"policy": "small", "observations": rows(1, 7, 1), "attack": "sa-rl", field: rows(1, 7, 3)})),
+            "ActRequest" => ("/v1/act", json!({"policy": "small", "observations": rows(1, 7, 1)})),
+            _ => ("/v1/divergence", json!({"policy": "small", "p_observations": rows(1, 7, 1), "q_observations": rows(1, 7, 2)})),
+        };
+        for (bad, named) in [(json!([]), field.to_string()), (json!([[]]), format!("{field}[0]"))] {
+            body[field] = bad.clone();
+            let answer = post_json(&s, path, &body);
+            assert_eq!(answer.status, 422, "{schema}.{field} = {bad}: {}", answer.text);
+            assert!(answer.json()["field"].as_str().unwrap().starts_with(&named), "{schema}.{field} = {bad}: {}", answer.text);
+        }
+    }
     let params = spec["paths"]["/v1/adversaries/{id}"]["put"]["parameters"].as_array().unwrap();
     let param = |n: &str| params.iter().find(|p| p["name"] == n).unwrap_or_else(|| panic!("parameter {n}"))["schema"].clone();
     for (name, names) in rlattack::http::named_adversary_query() {
