@@ -276,8 +276,8 @@ enum Loss {
     ActionDirection,
 }
 
-/// The attack loop, compiled with AVX-512 or AVX2 where the CPU has it (the per-row loops are
-/// plain +, ×, comparisons: the same results either way, only wider).
+/// The attack loop, compiled with AVX2 where the CPU has it (the per-row loops are plain +, ×,
+/// comparisons: the same results either way, only wider).
 fn run_rows(
     policy: &dyn DifferentiablePolicy,
     obs: &[f32],
@@ -286,11 +286,6 @@ fn run_rows(
     cfg: &AttackConfig,
     cancel: CancelCheck<'_>,
 ) -> Result<AttackOutput> {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
-        // SAFETY: AVX-512F/VL were detected on this CPU.
-        return unsafe { run_rows_avx512(policy, obs, first, rows, cfg, cancel) };
-    }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: AVX2 was detected on this CPU.
@@ -304,21 +299,6 @@ fn run_rows(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn run_rows_avx2(
-    policy: &dyn DifferentiablePolicy,
-    obs: &[f32],
-    first: usize,
-    rows: usize,
-    cfg: &AttackConfig,
-    cancel: CancelCheck<'_>,
-) -> Result<AttackOutput> {
-    run_rows_impl(policy, obs, first, rows, cfg, cancel)
-}
-
-/// # Safety
-/// The CPU must support AVX-512F/VL (the caller checks `is_x86_feature_detected!`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx2")]
-unsafe fn run_rows_avx512(
     policy: &dyn DifferentiablePolicy,
     obs: &[f32],
     first: usize,

@@ -309,7 +309,9 @@ fn the_spec_lists_the_names_the_server_accepts() {
         let prop = &spec["components"]["schemas"][schema]["properties"][field];
         assert_eq!((&prop["minItems"], &prop["items"]["minItems"]), (&json!(1), &json!(1)), "{schema}.{field}");
         let (path, mut body) = match schema {
-            "AttackRequest" if field == "observations" => ("/v1/attack", json!({"policy": "small", "observations": rows(1, 7, 1), "attack": "dapgd"})),
+            "AttackRequest" if field == "observations" => {
+                ("/v1/attack", json!({"policy": "small", "observations": rows(1, 7, 1), "attack": "dapgd"}))
+            }
             "AttackRequest" => ("/v1/attack", json!({"policy": "small", "observations": rows(1, 7, 1), "attack": "sa-rl", field: rows(1, 7, 3)})),
             "ActRequest" => ("/v1/act", json!({"policy": "small", "observations": rows(1, 7, 1)})),
             _ => ("/v1/divergence", json!({"policy": "small", "p_observations": rows(1, 7, 1), "q_observations": rows(1, 7, 2)})),
