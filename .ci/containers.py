@@ -8,6 +8,9 @@
 - deploy/k8s/eval: every shard of the Job's shell command, then the merge Job's, against the
   Deployment's server, with the work shrunk (--episodes 1, --seeds 1: the command as written is
   hours) so it takes seconds; the merged report must name every task of the run.
+- deploy/k8s/eval-python likewise (also --max-steps 50), where RLATTACK_SG_PYTHON names a Python
+  with Safety Gymnasium (the image's; .ci/run's Python 3.10 venv): `python` is that one, and
+  the client package is clients/python.
 
 The containers' paths are mapped to temporary folders (/app/policies to the repository's
 policies/), `rlattack` the Service to 127.0.0.1, and `rlattack` / `racecar` are the binaries
@@ -108,6 +111,32 @@ def dockerfile_env(path):
     return {k: v.strip('"') for k, v in env.items()}, entry
 
 
+def run_jobs(folder, names, extra_env=None, extra_flags=""):
+    """The folder's Indexed Job, every shard (work shrunk), then its merge Job as written; the
+    merged report must name each of `names`. Results go to a fresh /results."""
+    shutil.rmtree(MAPPED["/results"])
+    os.makedirs(MAPPED["/results"])
+    extra_env = extra_env or {}
+    job = yaml.safe_load(open(os.path.join(REPO, folder, "eval-job.yaml")))
+    shards = job["spec"]["completions"]
+    shard = job["spec"]["template"]["spec"]["containers"][0]
+    assert f'"$SHARD/{shards}"' in " ".join(shard["args"]), f"{folder}: the Job's completions and the N of its --shard differ"
+    script = re.sub(r"--seeds \d+", "--seeds 1", re.sub(r"--episodes \d+", extra_flags + "--episodes 1", mapped(" ".join(shard["args"]))))
+    for i in range(shards):
+        r = subprocess.run([*shard["command"], script], env={**env_of({"SHARD": str(i)}), **extra_env}, capture_output=True, text=True, timeout=900)
+        if r.returncode != 0:
+            sys.exit(f"{folder}/eval-job.yaml shard {i}: status {r.returncode}\n{r.stderr[-3000:]}")
+    merge = yaml.safe_load(open(os.path.join(REPO, folder, "merge-job.yaml")))["spec"]["template"]["spec"]["containers"][0]
+    r = subprocess.run([*merge["command"], mapped(" ".join(merge["args"]))], env={**env_of({}), **extra_env}, capture_output=True, text=True, timeout=600)
+    if r.returncode != 0:
+        sys.exit(f"{folder}/merge-job.yaml: status {r.returncode}\n{r.stderr[-3000:]}")
+    report = open(os.path.join(MAPPED["/results"], "report.md")).read().lower()
+    json.load(open(os.path.join(MAPPED["/results"], "report.json")))
+    for name in names:
+        assert name in report, f"{folder}: the merged report names no {name}"
+    print(f"{folder}: {shards} shards and the merge ran (report.md, report.json)")
+
+
 def main():
     for d in ("policies", "secret", "results"):
         os.makedirs(os.path.join(WORK, d))
@@ -129,25 +158,16 @@ def main():
     env = env_of({**image_env, **{e["name"]: e["value"] for e in server.get("env", []) if "value" in e}})
     proc, log = serve("deploy/k8s/deployment.yaml", [mapped(a) for a in server["args"]], env)
 
-    # The eval Job's shards, then its merge, against that server.
-    job = yaml.safe_load(open(os.path.join(REPO, "deploy", "k8s", "eval", "eval-job.yaml")))
-    shards = job["spec"]["completions"]
-    shard = job["spec"]["template"]["spec"]["containers"][0]
-    assert f'"$SHARD/{shards}"' in " ".join(shard["args"]), "the Job's completions and the N of its --shard differ"
-    script = re.sub(r"--seeds \d+", "--seeds 1", re.sub(r"--episodes \d+", "--episodes 1", mapped(" ".join(shard["args"]))))
-    for i in range(shards):
-        r = subprocess.run([*shard["command"], script], env=env_of({"SHARD": str(i)}), capture_output=True, text=True, timeout=600)
-        if r.returncode != 0:
-            sys.exit(f"deploy/k8s/eval/eval-job.yaml shard {i}: status {r.returncode}\n{r.stderr[-3000:]}")
-    merge = yaml.safe_load(open(os.path.join(REPO, "deploy", "k8s", "eval", "merge-job.yaml")))["spec"]["template"]["spec"]["containers"][0]
-    r = subprocess.run([*merge["command"], mapped(" ".join(merge["args"]))], env=env_of({}), capture_output=True, text=True, timeout=600)
-    if r.returncode != 0:
-        sys.exit(f"deploy/k8s/eval/merge-job.yaml: status {r.returncode}\n{r.stderr[-3000:]}")
-    report = open(os.path.join(MAPPED["/results"], "report.md")).read()
-    tasks = json.load(open(os.path.join(MAPPED["/results"], "report.json")))
-    for task in ("goal", "circle", "button"):
-        assert task in report.lower(), f"the merged report names no {task}"
-    print(f"deploy/k8s/eval: {shards} shards and the merge ran ({len(json.dumps(tasks))} bytes of report.json)")
+    run_jobs("deploy/k8s/eval", {"goal", "circle", "button"})
+    sg_python = os.environ.get("RLATTACK_SG_PYTHON")
+    if sg_python:
+        # `python` in the Jobs' commands is the image's: its venv's bin first on PATH.
+        bindir = os.path.dirname(sg_python)
+        assert os.path.basename(shutil.which("python", path=bindir) or "") == "python", f"{bindir} has no `python`"
+        extra = {"PATH": bindir + os.pathsep + BIN + os.pathsep + os.environ.get("PATH", ""), "PYTHONPATH": os.path.join(REPO, "clients", "python")}
+        run_jobs("deploy/k8s/eval-python", {"safetyracecarcircle1-v0"}, extra, "--max-steps 50 ")
+    else:
+        print("deploy/k8s/eval-python: no RLATTACK_SG_PYTHON (a Python with Safety Gymnasium), not run")
     stop("deploy/k8s/deployment.yaml (init copy, args, env)", proc, log)
     shutil.rmtree(WORK)
 
