@@ -102,7 +102,7 @@ def dockerfile_env(path):
     """The ENV of the Dockerfile's last stage, and its ENTRYPOINT."""
     text = open(path).read().replace("\\\n", " ")
     last = text[text.rindex("\nFROM "):]
-    env = {}
+    env, entry = {}, None
     for line in last.splitlines():
         if line.startswith("ENV "):
             env.update(dict(re.findall(r'(\w+)=("[^"]*"|\S+)', line[4:])))

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
 # ab.py ROUNDS BATCHES ATTACK label=BIN[:ENV=V,...] ...  -> median and max obs-iter/s per label and batch
+# Run from the repository root (the policy is read from policies/); MINS sets --min-seconds.
 import json, subprocess, sys, os, statistics
 rounds, batches, attack = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 cfgs = []
@@ -11,7 +12,7 @@ for a in sys.argv[4:]:
 res = {c[0]: {} for c in cfgs}
 for i in range(rounds):
     for label, binp, env in cfgs:
-        out = subprocess.run(['taskset', '-c', '1', binp, 'bench', '--policy', '/work/main/policies/paper-shape-untrained.safetensors', '--attack', attack,
+        out = subprocess.run(['taskset', '-c', '1', binp, 'bench', '--policy', 'policies/paper-shape-untrained.safetensors', '--attack', attack,
                               '--iterations', '100', '--batch', batches, '--threads', '1', '--min-seconds', os.environ.get('MINS', '0.7'), '--json'],
                              env=env, capture_output=True, text=True).stdout
         for r in json.loads(out)['results']:

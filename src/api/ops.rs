@@ -155,17 +155,18 @@ pub fn act(net: &dyn DifferentiablePolicy, req: &ActRequest, limits: &Limits, ca
     dist.check_representable("observations", "at this observation")?;
     let infos = action_infos(model, &dist);
     let seed = (mode == "sample").then(|| req.seed.unwrap_or(0));
-    let mut rng = Rng::new(seed.unwrap_or(0));
+    // The sample mode's draws; none in deterministic mode.
+    let mut rng = seed.map(Rng::new);
     // One buffer, row after row; every row's action has the policy's width (categorical: 1).
     let width = infos.first().map_or(0, |i| i.action.len());
     let mut values = Vec::with_capacity(rows * width);
     for info in &infos {
-        match seed {
-            Some(_) => values.extend(sample_action(model, info, &mut rng)),
+        match rng.as_mut() {
+            Some(rng) => values.extend(sample_action(model, info, rng)),
             None => values.extend_from_slice(&info.action),
         }
     }
-    if let Some(i) = values.iter().position(|v| !v.is_finite()).filter(|_| seed.is_some()) {
+    if let Some(i) = values.iter().position(|v| !v.is_finite()).filter(|_| rng.is_some()) {
         return Err(Error::invalid(
             format!("observations[{}]", i / width.max(1)),
             "the action sampled here lies beyond f32's range (the policy's σ at this observation is too large for an unbounded action)",

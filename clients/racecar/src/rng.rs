@@ -70,17 +70,10 @@ impl Rng {
 mod tests {
     use super::*;
 
-    /// xoshiro256++ from the state {1, 2, 3, 4}: the reference implementation's first outputs.
-    #[test]
-    fn the_stream_is_xoshiro256_plus_plus() {
-        let mut r = Rng(Xoshiro256::from_state([1, 2, 3, 4]));
-        let got: Vec<u64> = (0..6).map(|_| r.next_u64()).collect();
-        assert_eq!(got, [41943041, 58720359, 3588806011781223, 3591011842654386, 9228616714210784205, 9973669472204895162]);
-    }
-
     /// Seeded through SplitMix64 as the reference recommends: seed 7's first words, from an
     /// independent implementation of both (Python, 64-bit masks). The simulator's committed
-    /// results were drawn from this stream.
+    /// results were drawn from this stream. (The `++` output itself against the reference
+    /// vector is the engine's test of the same `Xoshiro256<PlusPlus>`.)
     #[test]
     fn seeded_stream_is_splitmix_then_plus_plus() {
         let mut r = Rng::new(7);
