@@ -9,7 +9,7 @@
 
 use super::divergence::{self, Divergence, ExpMemo, Gauss, JS_LOSS_SAMPLES};
 use super::math::{argmax, softmax};
-use super::model::{DifferentiablePolicy, DistBatch, DistKind};
+use super::model::{DifferentiablePolicy, DistBatch, DistKind, VjpBuffers};
 use super::rng::Rng;
 use crate::error::{Error, Result};
 
@@ -351,6 +351,8 @@ struct Plan {
     steps: usize,
     /// Per-dimension step in raw units: α·scale (FGSM: its one step is ε; L2 uses entry 0 of ε).
     step_raw: Vec<f32>,
+    /// The step when every dimension's is the same (bit for bit).
+    uniform_step: Option<f32>,
 }
 
 impl Plan {
@@ -375,7 +377,7 @@ impl Plan {
             K::Fgsm => 1,
             _ => cfg.iterations,
         };
-        let step_raw = (0..cfg.scale.len())
+        let step_raw: Vec<f32> = (0..cfg.scale.len())
             .map(|i| {
                 let size = match (cfg.kind, cfg.norm) {
                     (K::Fgsm, Norm::Linf) => cfg.epsilon[i],
@@ -385,7 +387,8 @@ impl Plan {
                 size * cfg.scale[i]
             })
             .collect();
-        Some(Plan { start, loss, probe, direction, steps, step_raw })
+        let uniform_step = step_raw.first().copied().filter(|s| step_raw.iter().all(|v| v.to_bits() == s.to_bits()));
+        Some(Plan { start, loss, probe, direction, steps, step_raw, uniform_step })
     }
 }
 
@@ -412,6 +415,8 @@ struct Rows<'a> {
     taps: TapsCache,
     /// The divergence gradient's exponentials of log-stds, which repeat across rows and steps.
     exp_memo: ExpMemo,
+    /// The pass's outputs and upstream gradient, kept across iterations.
+    vjp_bufs: VjpBuffers,
 }
 
 #[inline(always)]
@@ -489,6 +494,7 @@ impl<'a> Rows<'a> {
             back: vec![0.0; d],
             taps: TapsCache::default(),
             exp_memo: ExpMemo::default(),
+            vjp_bufs: VjpBuffers::default(),
         })
     }
 
@@ -577,8 +583,12 @@ impl<'a> Rows<'a> {
             loss_gradient(loss, model, kind, clean, dist, g, state, squash_half, memo);
         };
         let at: &[f32] = if self.plan.probe == Probe::Current { x } else { &self.probe };
-        self.policy.forward_vjp(at, self.rows, &mut upstream, &mut self.grad)?;
+        self.policy.forward_vjp_reusing(at, self.rows, &mut upstream, &mut self.grad, &mut self.vjp_bufs)?;
         let raw_units = self.cfg.scale.iter().all(|s| *s == 1.0);
+        // Most blocks have nothing to map back or zero: one check over the whole block then.
+        if transforms.is_empty() && raw_units && all_finite(&self.grad) {
+            return Ok(());
+        }
         let back = &mut self.back;
         for (r, (gr, nans)) in self.grad.chunks_exact_mut(d).zip(nan_gradients.iter_mut()).enumerate() {
             if let Some(Some(t)) = transforms.get(r) {
@@ -616,6 +626,15 @@ impl<'a> Rows<'a> {
         let d = self.d;
         let step_raw = &self.plan.step_raw;
         let dir = if self.plan.direction == Direction::Momentum { &self.momentum } else { &self.grad };
+        if self.cfg.norm == Norm::Linf {
+            if let Some(step) = self.plan.uniform_step {
+                // One step size for every dimension: the whole block in one flat loop (no row tails).
+                for (((x, &g), &lo), &hi) in x.iter_mut().zip(dir).zip(&self.lo).zip(&self.hi) {
+                    *x = clamp_to(*x + signed_step(step, g), lo, hi);
+                }
+                return;
+            }
+        }
         for r in 0..self.rows {
             let dr = &dir[r * d..(r + 1) * d];
             let xr = &mut x[r * d..(r + 1) * d];
@@ -625,14 +644,7 @@ impl<'a> Rows<'a> {
                     // bounds checks, branch-free selects: it vectorizes).
                     let (lr, hr) = (&self.lo[r * d..(r + 1) * d], &self.hi[r * d..(r + 1) * d]);
                     for ((((x, &g), &lo), &hi), &step) in xr.iter_mut().zip(dr).zip(lr).zip(hr).zip(step_raw) {
-                        let v = *x + signed_step(step, g);
-                        *x = if v < lo {
-                            lo
-                        } else if v > hi {
-                            hi
-                        } else {
-                            v
-                        };
+                        *x = clamp_to(*x + signed_step(step, g), lo, hi);
                     }
                 }
                 Norm::L2 => {
@@ -646,6 +658,18 @@ impl<'a> Rows<'a> {
         if self.cfg.norm == Norm::L2 {
             project(x, self.x0, &self.lo, &self.hi, self.rows, d, self.cfg);
         }
+    }
+}
+
+/// `v` put into `[lo, hi]` by selects (a NaN `v` stays NaN), which vectorize.
+#[inline(always)]
+fn clamp_to(v: f32, lo: f32, hi: f32) -> f32 {
+    if v < lo {
+        lo
+    } else if v > hi {
+        hi
+    } else {
+        v
     }
 }
 

@@ -460,6 +460,15 @@ impl DistBatch {
     pub fn zeros_like(other: &DistBatch) -> DistBatch {
         DistBatch { rows: other.rows, act_dim: other.act_dim, primary: vec![0.0; other.primary.len()], log_std: vec![0.0; other.log_std.len()] }
     }
+    /// Zeros of `rows × act_dim` (and as many log-stds when `with_log_std`), in the buffers this
+    /// one already has: no allocation once they are large enough.
+    pub fn reset_zeros(&mut self, rows: usize, act_dim: usize, with_log_std: bool) {
+        (self.rows, self.act_dim) = (rows, act_dim);
+        self.primary.clear();
+        self.primary.resize(rows * act_dim, 0.0);
+        self.log_std.clear();
+        self.log_std.resize(if with_log_std { rows * act_dim } else { 0 }, 0.0);
+    }
     pub fn row_primary(&self, r: usize) -> &[f32] {
         &self.primary[r * self.act_dim..(r + 1) * self.act_dim]
     }
@@ -506,6 +515,20 @@ pub trait DifferentiablePolicy: Send + Sync {
     /// writes dLoss/d(obs) into `grad_obs`. Returns the forward outputs.
     fn forward_vjp(&self, obs: &[f32], rows: usize, upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch), grad_obs: &mut [f32]) -> Result<DistBatch>;
 
+    /// [`Self::forward_vjp`] with the forward outputs and the upstream gradient in `bufs`, which
+    /// the caller keeps across calls (an attack's iterations), so that a pass need not allocate.
+    fn forward_vjp_reusing(
+        &self,
+        obs: &[f32],
+        rows: usize,
+        upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch),
+        grad_obs: &mut [f32],
+        bufs: &mut VjpBuffers,
+    ) -> Result<()> {
+        bufs.outputs = self.forward_vjp(obs, rows, upstream, grad_obs)?;
+        Ok(())
+    }
+
     /// [`Self::forward`] over blocks of [`FORWARD_BLOCK_ROWS`] rows, checking `cancel` before each:
     /// a large batch then needs one block's scratch memory, and a deadline or a client that
     /// left stops it within one block. Rows are independent, so the answer is the same bytes.
@@ -523,6 +546,14 @@ pub trait DifferentiablePolicy: Send + Sync {
         }
         Ok(out)
     }
+}
+
+/// What [`DifferentiablePolicy::forward_vjp_reusing`] writes: the forward outputs, and the
+/// upstream gradient `upstream` filled in.
+#[derive(Debug, Default)]
+pub struct VjpBuffers {
+    pub outputs: DistBatch,
+    pub upstream: DistBatch,
 }
 
 /// Rows per block of [`DifferentiablePolicy::forward_blocks`].

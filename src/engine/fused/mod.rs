@@ -9,13 +9,14 @@
 //! bytes as that row attacked alone. Tests compare this path with candle autograd and with
 //! finite differences.
 
-use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel};
+use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel, VjpBuffers};
 use crate::error::{Error, Result};
 #[cfg(target_arch = "x86_64")]
 use avx2::{tanh_slice_avx2, tile_avx2};
 #[cfg(target_arch = "x86_64")]
 use avx512::{tanh_slice_avx512, tile_avx512};
 use std::cell::RefCell;
+use std::ops::Range;
 use tanh::tanh_f32;
 use tile::{tile, Init, Tile, AVX2, AVX512, LANES, PORTABLE, ROWS, WIDE_ROWS};
 
@@ -73,6 +74,7 @@ pub struct FusedMlp {
     norm_clip: f32,
     relu: bool,
     isa: Isa,
+    layout: Layout,
 }
 
 /// The normalizer as `(mean, 1/std, clip)`; identity when absent.
@@ -112,7 +114,8 @@ impl FusedMlp {
         };
         let (norm_mean, norm_inv_std, norm_clip) = normalizer_parts(&model);
         let relu = model.activation == Activation::Relu;
-        Ok(FusedMlp { model, layers, std_head, fixed_log_std, norm_mean, norm_inv_std, norm_clip, relu, isa })
+        let layout = Layout::new(&layers);
+        Ok(FusedMlp { model, layers, std_head, fixed_log_std, norm_mean, norm_inv_std, norm_clip, relu, isa, layout })
     }
 
     pub fn isa(&self) -> Isa {
@@ -125,18 +128,12 @@ impl FusedMlp {
         (self.norm_mean, self.norm_inv_std, self.norm_clip) = normalizer_parts(&self.model);
     }
 
-    /// Floats of scratch one call needs for `rows` rows.
+    /// Floats of scratch one call needs for `rows` rows (see [`Layout`]).
     fn scratch_len(&self, rows: usize) -> usize {
-        let mut n = self.layers[0].in_pad * 2; // z0 and its derivative factor
-        for l in &self.layers {
-            n += l.out_pad * 2; // activation and its gradient
-        }
-        n += self.layers.last().unwrap().out_pad; // log-std head output / gradient
-        n += 64;
-        n * rows
+        (self.layout.per_row + 64) * rows
     }
 
-    fn run(&self, obs: &[f32], rows: usize, vjp: Vjp<'_>) -> Result<DistBatch> {
+    fn run(&self, obs: &[f32], rows: usize, vjp: Vjp<'_>, bufs: &mut VjpBuffers) -> Result<()> {
         let d = self.model.obs_dim();
         if obs.len() != rows * d {
             return Err(Error::internal(format!("fused forward: {} values for {rows} rows of {d}", obs.len())));
@@ -145,15 +142,55 @@ impl FusedMlp {
         if need > SCRATCH_KEEP_FLOATS {
             // Too large to keep per thread: this call's own buffer, freed when it returns.
             let mut buf = vec![0.0f32; need];
-            return dispatch(self, obs, rows, &mut buf, vjp);
+            dispatch(self, obs, rows, &mut buf, vjp, bufs);
+            return Ok(());
         }
         SCRATCH.with(|cell| {
             let mut buf = cell.borrow_mut();
             if buf.len() < need {
                 buf.resize(need, 0.0);
             }
-            dispatch(self, obs, rows, &mut buf[..need], vjp)
-        })
+            dispatch(self, obs, rows, &mut buf[..need], vjp, bufs)
+        });
+        Ok(())
+    }
+}
+
+/// Where each buffer of a pass lies in its scratch, in floats per row (a buffer of `w` floats per
+/// row at `o` is `scratch[rows·o .. rows·(o + w)]`): the normalized input and its derivative
+/// factor, then each layer's output and its gradient, then the log-std head's output/gradient.
+struct Layout {
+    /// Per layer: where its output lies; its gradient follows at `+ out_pad`.
+    act: Vec<usize>,
+    log_std: usize,
+    per_row: usize,
+}
+
+impl Layout {
+    fn new(layers: &[PaddedLayer]) -> Layout {
+        let mut at = 2 * layers[0].in_pad; // z0 and dz0
+        let act = layers
+            .iter()
+            .map(|l| {
+                let o = at;
+                at += 2 * l.out_pad;
+                o
+            })
+            .collect();
+        let last = layers.last().map_or(0, |l| l.out_pad);
+        Layout { act, log_std: at, per_row: at + last }
+    }
+}
+
+/// `buf[read]` to read and `buf[write]` to write: two ranges that must not overlap.
+fn read_write(buf: &mut [f32], read: Range<usize>, write: Range<usize>) -> (&[f32], &mut [f32]) {
+    if read.end <= write.start {
+        let (lo, hi) = buf.split_at_mut(write.start);
+        (&lo[read], &mut hi[..write.end - write.start])
+    } else {
+        assert!(write.end <= read.start, "overlapping scratch ranges");
+        let (lo, hi) = buf.split_at_mut(read.start);
+        (&hi[..read.end - read.start], &mut lo[write])
     }
 }
 
@@ -163,14 +200,29 @@ impl DifferentiablePolicy for FusedMlp {
     }
 
     fn forward(&self, obs: &[f32], rows: usize) -> Result<DistBatch> {
-        self.run(obs, rows, None)
+        let mut bufs = VjpBuffers::default();
+        self.run(obs, rows, None, &mut bufs)?;
+        Ok(bufs.outputs)
     }
 
     fn forward_vjp(&self, obs: &[f32], rows: usize, upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch), grad_obs: &mut [f32]) -> Result<DistBatch> {
+        let mut bufs = VjpBuffers::default();
+        self.forward_vjp_reusing(obs, rows, upstream, grad_obs, &mut bufs)?;
+        Ok(bufs.outputs)
+    }
+
+    fn forward_vjp_reusing(
+        &self,
+        obs: &[f32],
+        rows: usize,
+        upstream: &mut dyn FnMut(&DistBatch, &mut DistBatch),
+        grad_obs: &mut [f32],
+        bufs: &mut VjpBuffers,
+    ) -> Result<()> {
         if grad_obs.len() != obs.len() {
             return Err(Error::internal("fused vjp: gradient buffer has the wrong size"));
         }
-        self.run(obs, rows, Some((upstream, grad_obs)))
+        self.run(obs, rows, Some((upstream, grad_obs)), bufs)
     }
 }
 
@@ -229,32 +281,32 @@ impl Isa {
 
 type Vjp<'a> = Option<(&'a mut (dyn FnMut(&DistBatch, &mut DistBatch) + 'a), &'a mut [f32])>;
 
-fn dispatch(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> Result<DistBatch> {
-    Ok(match p.isa {
+fn dispatch(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>, bufs: &mut VjpBuffers) {
+    match p.isa {
         // SAFETY: `FusedMlp::with_isa` only keeps a variant whose features this CPU has.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { pass_avx512(p, obs, rows, scratch, vjp) },
+        Isa::Avx512 => unsafe { pass_avx512(p, obs, rows, scratch, vjp, bufs) },
         // SAFETY: as above.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { pass_avx2(p, obs, rows, scratch, vjp) },
-        _ => pass::<PORTABLE>(p, obs, rows, scratch, vjp),
-    })
+        Isa::Avx2 => unsafe { pass_avx2(p, obs, rows, scratch, vjp, bufs) },
+        _ => pass::<PORTABLE>(p, obs, rows, scratch, vjp, bufs),
+    }
 }
 
 /// # Safety
 /// The CPU must support AVX-512F/VL, AVX2 and FMA ([`Isa::supported`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-unsafe fn pass_avx512(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
-    pass::<AVX512>(p, obs, rows, scratch, vjp)
+unsafe fn pass_avx512(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>, bufs: &mut VjpBuffers) {
+    pass::<AVX512>(p, obs, rows, scratch, vjp, bufs)
 }
 
 /// # Safety
 /// The CPU must support AVX2 and FMA ([`Isa::supported`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn pass_avx2(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
-    pass::<AVX2>(p, obs, rows, scratch, vjp)
+unsafe fn pass_avx2(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>, bufs: &mut VjpBuffers) {
+    pass::<AVX2>(p, obs, rows, scratch, vjp, bufs)
 }
 
 /// One tile of width `W` = 16·`NV`: the intrinsics of the pass's ISA, else the generic tile;
@@ -342,56 +394,50 @@ fn tanh_slice<const V: u8>(v: &mut [f32]) {
 }
 
 #[inline(always)]
-fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>) -> DistBatch {
+fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32], vjp: Vjp<'_>, bufs: &mut VjpBuffers) {
     let d = p.model.obs_dim();
     let act = p.model.act_dim();
     let p0 = p.layers[0].in_pad;
-    let (z0, rest) = scratch.split_at_mut(rows * p0);
-    let (dz0, mut rest) = rest.split_at_mut(rows * p0);
-
-    // Normalize; dz0 keeps dz/dx (1/std where not clipped, else 0).
-    let clip = p.norm_clip;
-    for r in 0..rows {
-        let x = &obs[r * d..(r + 1) * d];
-        let z = &mut z0[r * p0..(r + 1) * p0];
-        let dz = &mut dz0[r * p0..(r + 1) * p0];
-        if p.model.normalizer.is_none() {
-            z[..d].copy_from_slice(x);
-            dz[..d].fill(1.0);
-        } else {
-            // Zipped equal-length slices (no bounds checks) so the loop vectorizes.
-            for ((((z, dz), &x), &mean), &inv) in z[..d].iter_mut().zip(&mut dz[..d]).zip(x).zip(&p.norm_mean).zip(&p.norm_inv_std) {
-                let v = (x - mean) * inv;
-                // Comparisons and selects of values (not f32::max/min, whose NaN rules keep this
-                // scalar; an if-else chain into `*z` became masked stores, microcoded on AMD).
-                let inside = v >= -clip && v <= clip;
-                let above_low = if v < -clip { -clip } else { v };
-                *z = if above_low > clip { clip } else { above_low };
-                *dz = if inside { inv } else { 0.0 };
+    let normalized = p.model.normalizer.is_some();
+    {
+        let (z0, rest) = scratch.split_at_mut(rows * p0);
+        let dz0 = &mut rest[..rows * p0];
+        // Normalize; dz0 keeps dz/dx (1/std where not clipped, else 0); without a normalizer z = x
+        // and dz0 is not used.
+        let clip = p.norm_clip;
+        for r in 0..rows {
+            let x = &obs[r * d..(r + 1) * d];
+            let z = &mut z0[r * p0..(r + 1) * p0];
+            if !normalized {
+                z[..d].copy_from_slice(x);
+            } else {
+                let dz = &mut dz0[r * p0..(r + 1) * p0];
+                // Zipped equal-length slices (no bounds checks) so the loop vectorizes.
+                for ((((z, dz), &x), &mean), &inv) in z[..d].iter_mut().zip(&mut dz[..d]).zip(x).zip(&p.norm_mean).zip(&p.norm_inv_std) {
+                    let v = (x - mean) * inv;
+                    // Comparisons and selects of values (not f32::max/min, whose NaN rules keep this
+                    // scalar; an if-else chain into `*z` became masked stores, microcoded on AMD).
+                    let inside = v >= -clip && v <= clip;
+                    let above_low = if v < -clip { -clip } else { v };
+                    *z = if above_low > clip { clip } else { above_low };
+                    *dz = if inside { inv } else { 0.0 };
+                }
+                dz[d..].fill(0.0);
             }
+            z[d..].fill(0.0);
         }
-        z[d..].fill(0.0);
-        dz[d..].fill(0.0);
     }
 
-    // Forward; acts[l] is the output of layer l (post-activation for hidden layers).
+    // Forward; layer l's output is post-activation for hidden layers.
+    let lay = &p.layout;
     let n_layers = p.layers.len();
-    let mut acts: Vec<&mut [f32]> = Vec::with_capacity(n_layers);
-    let mut grads: Vec<&mut [f32]> = Vec::with_capacity(n_layers);
-    for l in &p.layers {
-        let (a, r2) = rest.split_at_mut(rows * l.out_pad);
-        let (g, r3) = r2.split_at_mut(rows * l.out_pad);
-        acts.push(a);
-        grads.push(g);
-        rest = r3;
-    }
+    let act_range = |li: usize| rows * lay.act[li]..rows * (lay.act[li] + p.layers[li].out_pad);
+    let grad_range = |li: usize| rows * (lay.act[li] + p.layers[li].out_pad)..rows * (lay.act[li] + 2 * p.layers[li].out_pad);
+    let z0_range = 0..rows * p0;
     let last = &p.layers[n_layers - 1];
-    let (ls_buf, _) = rest.split_at_mut(rows * last.out_pad);
-
+    let ls_range = rows * lay.log_std..rows * (lay.log_std + last.out_pad);
     for (li, l) in p.layers.iter().enumerate() {
-        let (before, after) = acts.split_at_mut(li);
-        let out = &mut *after[0];
-        let input: &[f32] = if li == 0 { z0 } else { before[li - 1] };
+        let (input, out) = read_write(scratch, if li == 0 { z0_range.clone() } else { act_range(li - 1) }, act_range(li));
         let hidden = li + 1 < n_layers;
         if hidden && !p.relu {
             matmul::<V, true>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
@@ -402,14 +448,17 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
             }
         }
     }
-    let hidden_last: &[f32] = if n_layers >= 2 { &*acts[n_layers - 2] } else { &*z0 };
+    let hidden_last = if n_layers >= 2 { act_range(n_layers - 2) } else { z0_range.clone() };
     if let Some(h) = &p.std_head {
-        matmul::<V, false>(hidden_last, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, ls_buf, Init::Bias(&h.bias));
+        let (input, out) = read_write(scratch, hidden_last, ls_range.clone());
+        matmul::<V, false>(input, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, out, Init::Bias(&h.bias));
     }
 
     let gaussian = matches!(p.model.head, Head::Gaussian { .. });
-    let mut dist = DistBatch { rows, act_dim: act, primary: vec![0.0; rows * act], log_std: if gaussian { vec![0.0; rows * act] } else { vec![] } };
-    let out = &*acts[n_layers - 1];
+    let dist = &mut bufs.outputs;
+    dist.reset_zeros(rows, act, gaussian);
+    let out = &scratch[act_range(n_layers - 1)];
+    let ls_buf = &scratch[ls_range.clone()];
     for r in 0..rows {
         dist.primary[r * act..(r + 1) * act].copy_from_slice(&out[r * last.out_pad..r * last.out_pad + act]);
         if gaussian {
@@ -427,21 +476,24 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
         }
     }
 
-    let Some((upstream, grad_obs)) = vjp else { return dist };
-    let mut g = DistBatch::zeros_like(&dist);
-    upstream(&dist, &mut g);
+    let Some((upstream, grad_obs)) = vjp else { return };
+    let g = &mut bufs.upstream;
+    g.reset_zeros(rows, act, gaussian);
+    upstream(&bufs.outputs, g);
 
-    // Backward. grads[l] holds dL/d(pre-activation output of layer l).
+    // Backward. Layer l's gradient buffer holds dL/d(pre-activation output of layer l).
+    let gl_all = &mut scratch[grad_range(n_layers - 1)];
     for r in 0..rows {
-        let gl = &mut grads[n_layers - 1][r * last.out_pad..(r + 1) * last.out_pad];
+        let gl = &mut gl_all[r * last.out_pad..(r + 1) * last.out_pad];
         gl.fill(0.0);
         gl[..act].copy_from_slice(&g.primary[r * act..(r + 1) * act]);
     }
     if let Some(h) = &p.std_head {
+        let ls_all = &mut scratch[ls_range.clone()];
+        // The clamp passes the gradient only where the head's output lies inside it.
+        let clamp = p.model.log_std_clamp();
         for r in 0..rows {
-            let gl = &mut ls_buf[r * h.out_pad..(r + 1) * h.out_pad];
-            // The clamp passes the gradient only where the head's output lies inside it.
-            let clamp = p.model.log_std_clamp();
+            let gl = &mut ls_all[r * h.out_pad..(r + 1) * h.out_pad];
             for (k, x) in gl[..act].iter_mut().enumerate() {
                 let inside = clamp.is_none_or(|c| c.passes(*x));
                 *x = if inside { g.log_std[r * act + k] } else { 0.0 };
@@ -449,52 +501,40 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
             gl[act..].fill(0.0);
         }
     }
-    backward::<V>(p, rows, z0, dz0, &mut acts, &mut grads, ls_buf, grad_obs);
-    dist
-}
-
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn backward<const V: u8>(
-    p: &FusedMlp,
-    rows: usize,
-    z0: &mut [f32],
-    dz0: &[f32],
-    acts: &mut [&mut [f32]],
-    grads: &mut [&mut [f32]],
-    ls_grad: &[f32],
-    grad_obs: &mut [f32],
-) {
-    let d = p.model.obs_dim();
-    let p0 = p.layers[0].in_pad;
-    let n_layers = p.layers.len();
-    // z0 is no longer needed as an input; reuse it for dL/dz0.
+    // z0 is no longer needed as an input; it takes dL/dz0.
     for li in (0..n_layers).rev() {
         let l = &p.layers[li];
-        let (gb, ga) = grads.split_at_mut(li);
-        let gout = &*ga[0];
-        let target: &mut [f32] = if li == 0 { &mut *z0 } else { &mut *gb[li - 1] };
-        matmul::<V, false>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, target, Init::Zero);
+        let target = if li == 0 { z0_range.clone() } else { grad_range(li - 1) };
+        let (gout, t) = read_write(scratch, grad_range(li), target.clone());
+        matmul::<V, false>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, t, Init::Zero);
         if li == n_layers - 1 {
             if let Some(h) = &p.std_head {
-                matmul::<V, false>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, target, Init::Accumulate);
+                let (ls_grad, t) = read_write(scratch, ls_range.clone(), target.clone());
+                matmul::<V, false>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, t, Init::Accumulate);
             }
         }
         if li > 0 {
             // Through the activation of layer li-1.
-            let a = &*acts[li - 1];
-            let t = &mut target[..rows * l.in_pad];
+            let (a, t) = read_write(scratch, act_range(li - 1), target);
             if p.relu {
-                t.iter_mut().zip(a.iter()).for_each(|(g, a)| *g = if *a > 0.0 { *g } else { 0.0 });
+                t.iter_mut().zip(a).for_each(|(g, a)| *g = if *a > 0.0 { *g } else { 0.0 });
             } else {
-                t.iter_mut().zip(a.iter()).for_each(|(g, a)| *g *= 1.0 - a * a);
+                t.iter_mut().zip(a).for_each(|(g, a)| *g *= 1.0 - a * a);
             }
         }
     }
     assert_eq!(grad_obs.len(), rows * d, "the gradient buffer holds every row");
-    for ((g, z), dz) in grad_obs.chunks_exact_mut(d).zip(z0.chunks_exact(p0)).zip(dz0.chunks_exact(p0)).take(rows) {
-        for ((g, z), dz) in g.iter_mut().zip(&z[..d]).zip(&dz[..d]) {
-            *g = z * dz;
+    let (z0, rest) = scratch.split_at(rows * p0);
+    if normalized {
+        let dz0 = &rest[..rows * p0];
+        for ((g, z), dz) in grad_obs.chunks_exact_mut(d).zip(z0.chunks_exact(p0)).zip(dz0.chunks_exact(p0)).take(rows) {
+            for ((g, z), dz) in g.iter_mut().zip(&z[..d]).zip(&dz[..d]) {
+                *g = z * dz;
+            }
+        }
+    } else {
+        for (g, z) in grad_obs.chunks_exact_mut(d).zip(z0.chunks_exact(p0)).take(rows) {
+            g.copy_from_slice(&z[..d]);
         }
     }
 }
