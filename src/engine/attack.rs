@@ -752,6 +752,9 @@ fn loss_gradient(
             (Loss::Distribution(div), DistKind::Gaussian) => {
                 let p = Gauss { mean: clean.row_primary(r), log_std: clean.row_log_std(r) };
                 let q = Gauss { mean: out, log_std: dist.row_log_std(r) };
+                // A state-independent std gets no gradient from any input: only the mean's is needed.
+                gl.fill(0.0);
+                let gl: &mut [f32] = if model.state_dependent_std() { gl } else { &mut [] };
                 divergence::gauss_grad_wrt_q(div, p, q, squash_half, &st.js_noise, memo, gp, gl);
             }
             (Loss::Distribution(div), DistKind::Categorical) => {

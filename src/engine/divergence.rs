@@ -224,8 +224,10 @@ impl Divergence {
 pub const JS_LOSS_SAMPLES: usize = 64;
 
 /// Gradient of the divergence between `p` (clean, fixed) and `q` (adversarial) with respect to q's
-/// mean and log-std, written into `g_mean`, `g_log_std` (f32, one row). `noise` holds the JS
-/// Monte-Carlo draws: `2 × JS_LOSS_SAMPLES × act` standard normals.
+/// mean and log-std, written into `g_mean`, `g_log_std` (f32, one row). An empty `g_log_std`
+/// asks for the mean's gradient only (a state-independent std, which no input moves); the mean's
+/// is then the same bytes. `noise` holds the JS Monte-Carlo draws: `2 × JS_LOSS_SAMPLES × act`
+/// standard normals.
 #[allow(clippy::too_many_arguments)]
 pub fn gauss_grad_wrt_q(
     div: Divergence,
@@ -238,6 +240,7 @@ pub fn gauss_grad_wrt_q(
     g_log_std: &mut [f32],
 ) {
     let a = p.mean.len();
+    let want_log_std = !g_log_std.is_empty();
     match div {
         Divergence::Bhattacharyya => {
             for i in 0..a {
@@ -248,8 +251,10 @@ pub fn gauss_grad_wrt_q(
                 let v = 0.5 * (s1sq + s2sq);
                 let d = p.mean[i] as f64 - q.mean[i] as f64;
                 g_mean[i] = (-d / (4.0 * v)) as f32;
-                // s2²/(2v) − ½ written as (s2² − s1²)/(4v), exactly 0 for equal stds.
-                g_log_std[i] = ((s2sq - s1sq) / (4.0 * v) - s2sq * d * d / (8.0 * v * v)) as f32;
+                if want_log_std {
+                    // s2²/(2v) − ½ written as (s2² − s1²)/(4v), exactly 0 for equal stds.
+                    g_log_std[i] = ((s2sq - s1sq) / (4.0 * v) - s2sq * d * d / (8.0 * v * v)) as f32;
+                }
             }
         }
         Divergence::Kl => {
@@ -258,7 +263,9 @@ pub fn gauss_grad_wrt_q(
                 let d = p.mean[i] as f64 - q.mean[i] as f64;
                 let inv_v2 = memo.exp(2 * i, -2.0 * l2);
                 g_mean[i] = (-d * inv_v2) as f32;
-                g_log_std[i] = (1.0 - memo.exp(2 * i + 1, 2.0 * (l1 - l2)) - d * d * inv_v2) as f32;
+                if want_log_std {
+                    g_log_std[i] = (1.0 - memo.exp(2 * i + 1, 2.0 * (l1 - l2)) - d * d * inv_v2) as f32;
+                }
             }
         }
         Divergence::Wasserstein => {
@@ -268,7 +275,9 @@ pub fn gauss_grad_wrt_q(
                 match squash {
                     None => {
                         g_mean[i] = (2.0 * (m2 - m1)) as f32;
-                        g_log_std[i] = (2.0 * (s2 - s1) * s2) as f32;
+                        if want_log_std {
+                            g_log_std[i] = (2.0 * (s2 - s1) * s2) as f32;
+                        }
                     }
                     Some(half) => {
                         let c2 = (half[i] as f64).powi(2);
@@ -282,7 +291,9 @@ pub fn gauss_grad_wrt_q(
                             gl += common * s2 * z;
                         }
                         g_mean[i] = (c2 * gm) as f32;
-                        g_log_std[i] = (c2 * gl) as f32;
+                        if want_log_std {
+                            g_log_std[i] = (c2 * gl) as f32;
+                        }
                     }
                 }
             }
@@ -334,7 +345,9 @@ pub fn gauss_grad_wrt_q(
             }
             for i in 0..a {
                 g_mean[i] = (gm[i] / k as f64) as f32;
-                g_log_std[i] = (gl[i] / k as f64) as f32;
+                if want_log_std {
+                    g_log_std[i] = (gl[i] / k as f64) as f32;
+                }
             }
         }
     }

@@ -182,6 +182,37 @@ impl Layout {
     }
 }
 
+/// `dst = src` for the few values of a row of actions: element moves where a `copy_from_slice`
+/// would call `memcpy` (which cost more than the copy, twice per row and pass).
+#[inline(always)]
+fn copy_short(dst: &mut [f32], src: &[f32]) {
+    match (dst, src) {
+        ([d0], [s0]) => *d0 = *s0,
+        ([d0, d1], [s0, s1]) => (*d0, *d1) = (*s0, *s1),
+        ([d0, d1, d2], [s0, s1, s2]) => (*d0, *d1, *d2) = (*s0, *s1, *s2),
+        ([d0, d1, d2, d3], [s0, s1, s2, s3]) => (*d0, *d1, *d2, *d3) = (*s0, *s1, *s2, *s3),
+        (dst, src) => dst.copy_from_slice(src),
+    }
+}
+
+/// The first layer's input (`outside` with its row stride, else `buf[z0]` of stride `p0`) and
+/// `buf[write]`.
+fn read_first<'a>(
+    buf: &'a mut [f32],
+    outside: Option<(&'a [f32], usize)>,
+    z0: Range<usize>,
+    p0: usize,
+    write: Range<usize>,
+) -> (&'a [f32], usize, &'a mut [f32]) {
+    match outside {
+        Some((x, xs)) => (x, xs, &mut buf[write]),
+        None => {
+            let (x, out) = read_write(buf, z0, write);
+            (x, p0, out)
+        }
+    }
+}
+
 /// `buf[read]` to read and `buf[write]` to write: two ranges that must not overlap.
 fn read_write(buf: &mut [f32], read: Range<usize>, write: Range<usize>) -> (&[f32], &mut [f32]) {
     if read.end <= write.start {
@@ -399,31 +430,27 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     let act = p.model.act_dim();
     let p0 = p.layers[0].in_pad;
     let normalized = p.model.normalizer.is_some();
-    {
+    if normalized {
+        // z0 = the normalized input; dz0 keeps dz/dx (1/std where not clipped, else 0). Without
+        // a normalizer the first layer reads `obs` itself.
         let (z0, rest) = scratch.split_at_mut(rows * p0);
         let dz0 = &mut rest[..rows * p0];
-        // Normalize; dz0 keeps dz/dx (1/std where not clipped, else 0); without a normalizer z = x
-        // and dz0 is not used.
         let clip = p.norm_clip;
         for r in 0..rows {
             let x = &obs[r * d..(r + 1) * d];
             let z = &mut z0[r * p0..(r + 1) * p0];
-            if !normalized {
-                z[..d].copy_from_slice(x);
-            } else {
-                let dz = &mut dz0[r * p0..(r + 1) * p0];
-                // Zipped equal-length slices (no bounds checks) so the loop vectorizes.
-                for ((((z, dz), &x), &mean), &inv) in z[..d].iter_mut().zip(&mut dz[..d]).zip(x).zip(&p.norm_mean).zip(&p.norm_inv_std) {
-                    let v = (x - mean) * inv;
-                    // Comparisons and selects of values (not f32::max/min, whose NaN rules keep this
-                    // scalar; an if-else chain into `*z` became masked stores, microcoded on AMD).
-                    let inside = v >= -clip && v <= clip;
-                    let above_low = if v < -clip { -clip } else { v };
-                    *z = if above_low > clip { clip } else { above_low };
-                    *dz = if inside { inv } else { 0.0 };
-                }
-                dz[d..].fill(0.0);
+            let dz = &mut dz0[r * p0..(r + 1) * p0];
+            // Zipped equal-length slices (no bounds checks) so the loop vectorizes.
+            for ((((z, dz), &x), &mean), &inv) in z[..d].iter_mut().zip(&mut dz[..d]).zip(x).zip(&p.norm_mean).zip(&p.norm_inv_std) {
+                let v = (x - mean) * inv;
+                // Comparisons and selects of values (not f32::max/min, whose NaN rules keep this
+                // scalar; an if-else chain into `*z` became masked stores, microcoded on AMD).
+                let inside = v >= -clip && v <= clip;
+                let above_low = if v < -clip { -clip } else { v };
+                *z = if above_low > clip { clip } else { above_low };
+                *dz = if inside { inv } else { 0.0 };
             }
+            dz[d..].fill(0.0);
             z[d..].fill(0.0);
         }
     }
@@ -436,22 +463,33 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     let z0_range = 0..rows * p0;
     let last = &p.layers[n_layers - 1];
     let ls_range = rows * lay.log_std..rows * (lay.log_std + last.out_pad);
+    // The first layer's input and its row stride: the normalized z0, or the observations.
+    let z0_input = if normalized { None } else { Some((obs, d)) };
     for (li, l) in p.layers.iter().enumerate() {
-        let (input, out) = read_write(scratch, if li == 0 { z0_range.clone() } else { act_range(li - 1) }, act_range(li));
+        let (input, xs, out) = if li == 0 {
+            read_first(scratch, z0_input, z0_range.clone(), p0, act_range(0))
+        } else {
+            let (input, out) = read_write(scratch, act_range(li - 1), act_range(li));
+            (input, l.in_pad, out)
+        };
         let hidden = li + 1 < n_layers;
         if hidden && !p.relu {
-            matmul::<V, true>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
+            matmul::<V, true>(input, xs, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
         } else {
-            matmul::<V, false>(input, l.in_pad, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
+            matmul::<V, false>(input, xs, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
             if hidden {
                 out.iter_mut().for_each(|v| *v = v.max(0.0));
             }
         }
     }
-    let hidden_last = if n_layers >= 2 { act_range(n_layers - 2) } else { z0_range.clone() };
     if let Some(h) = &p.std_head {
-        let (input, out) = read_write(scratch, hidden_last, ls_range.clone());
-        matmul::<V, false>(input, h.in_pad, h.in_dim, rows, &h.wt, h.out_pad, out, Init::Bias(&h.bias));
+        let (input, xs, out) = if n_layers >= 2 {
+            let (input, out) = read_write(scratch, act_range(n_layers - 2), ls_range.clone());
+            (input, h.in_pad, out)
+        } else {
+            read_first(scratch, z0_input, z0_range.clone(), p0, ls_range.clone())
+        };
+        matmul::<V, false>(input, xs, h.in_dim, rows, &h.wt, h.out_pad, out, Init::Bias(&h.bias));
     }
 
     let gaussian = matches!(p.model.head, Head::Gaussian { .. });
@@ -460,7 +498,7 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     let out = &scratch[act_range(n_layers - 1)];
     let ls_buf = &scratch[ls_range.clone()];
     for r in 0..rows {
-        dist.primary[r * act..(r + 1) * act].copy_from_slice(&out[r * last.out_pad..r * last.out_pad + act]);
+        copy_short(&mut dist.primary[r * act..(r + 1) * act], &out[r * last.out_pad..r * last.out_pad + act]);
         if gaussian {
             let dst = &mut dist.log_std[r * act..(r + 1) * act];
             match &p.std_head {
@@ -468,10 +506,10 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
                     let head = &ls_buf[r * h.out_pad..r * h.out_pad + act];
                     match p.model.log_std_clamp() {
                         Some(c) => dst.iter_mut().zip(head).for_each(|(d, v)| *d = c.apply(*v)),
-                        None => dst.copy_from_slice(head),
+                        None => copy_short(dst, head),
                     }
                 }
-                None => dst.copy_from_slice(&p.fixed_log_std),
+                None => copy_short(dst, &p.fixed_log_std),
             }
         }
     }
@@ -483,10 +521,9 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
 
     // Backward. Layer l's gradient buffer holds dL/d(pre-activation output of layer l).
     let gl_all = &mut scratch[grad_range(n_layers - 1)];
-    for r in 0..rows {
-        let gl = &mut gl_all[r * last.out_pad..(r + 1) * last.out_pad];
-        gl.fill(0.0);
-        gl[..act].copy_from_slice(&g.primary[r * act..(r + 1) * act]);
+    gl_all.fill(0.0);
+    for (gl, gp) in gl_all.chunks_exact_mut(last.out_pad).zip(g.primary.chunks_exact(act)) {
+        copy_short(&mut gl[..act], gp);
     }
     if let Some(h) = &p.std_head {
         let ls_all = &mut scratch[ls_range.clone()];
