@@ -106,3 +106,62 @@ pub(super) unsafe fn tanh_slice_avx512(v: &mut [f32]) {
         }
     }
 }
+
+/// Outputs this few are computed by [`dot_rows_avx512`], not by a register tile padded to 16.
+pub(super) const NARROW_OUTPUTS: usize = 4;
+
+/// `y[r·ys + o] = bias[o] + x[r] · w[o]` for `o < outs` (≤ [`NARROW_OUTPUTS`]) and zero for the
+/// rest of the row's 16: an output layer of a few actions as dot products. The 16-column tile
+/// would spend 16 lanes on each of its `k` FMAs for 2 useful outputs, and at one row run a single
+/// chain of `k` dependent FMAs. Each output's sum: 16 lane sums over `k` (one FMA per 16 inputs,
+/// from zero), halved by a fixed tree (lanes l + l⁺⁸, + l⁺⁴, + l⁺², + l⁺¹), then the bias. Every
+/// row takes the same operations, so a row's bytes do not depend on its batch.
+///
+/// `x`: rows of stride `xs`, the first `k` columns read; `w`: `outs` rows of stride `ws` ≥ `k`
+/// (zero beyond `k` up to the next multiple of 16, as padded layers are).
+///
+/// # Safety
+/// The CPU must support AVX-512F. Slice bounds are asserted inside.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn dot_rows_avx512(x: &[f32], xs: usize, k: usize, rows: usize, w: &[f32], ws: usize, outs: usize, bias: &[f32], y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let nv = k.div_ceil(16);
+    assert!(outs <= NARROW_OUTPUTS && bias.len() >= outs && ws >= nv * 16);
+    assert!(rows == 0 || ((rows - 1) * xs + k <= x.len() && (outs == 0 || (outs - 1) * ws + nv * 16 <= w.len())));
+    assert!(y.len() >= rows * 16, "rows of 16 outputs (the padded width of up to 4)");
+    // The last vector's lanes past k are not read from x (they may be the next row's).
+    let tail: __mmask16 = if k.is_multiple_of(16) { 0xffff } else { (1u16 << (k % 16)) - 1 };
+    // SAFETY: every offset is bounded by the asserts above; the caller guarantees AVX-512F.
+    unsafe {
+        for r in 0..rows {
+            let xp = x.as_ptr().add(r * xs);
+            let row = &mut y[r * 16..r * 16 + 16];
+            row.fill(0.0);
+            for o in 0..outs {
+                let wp = w.as_ptr().add(o * ws);
+                let mut acc = _mm512_setzero_ps();
+                for j in 0..nv {
+                    let mask = if j + 1 == nv { tail } else { 0xffff };
+                    acc = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mask, xp.add(16 * j)), _mm512_loadu_ps(wp.add(16 * j)), acc);
+                }
+                row[o] = bias[o] + sum_lanes(acc);
+            }
+        }
+    }
+}
+
+/// The 16 lanes' sum by the fixed tree of [`dot_rows_avx512`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx")]
+#[inline]
+unsafe fn sum_lanes(v: std::arch::x86_64::__m512) -> f32 {
+    use std::arch::x86_64::*;
+    let lo8 = _mm512_castps512_ps256(v);
+    let hi8 = _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(v)));
+    let s8 = _mm256_add_ps(lo8, hi8);
+    let s4 = _mm_add_ps(_mm256_castps256_ps128(s8), _mm256_extractf128_ps::<1>(s8));
+    let s2 = _mm_add_ps(s4, _mm_movehl_ps(s4, s4));
+    _mm_cvtss_f32(_mm_add_ss(s2, _mm_shuffle_ps::<1>(s2, s2)))
+}

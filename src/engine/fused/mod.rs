@@ -14,7 +14,7 @@ use crate::error::{Error, Result};
 #[cfg(target_arch = "x86_64")]
 use avx2::{tanh_slice_avx2, tile_avx2};
 #[cfg(target_arch = "x86_64")]
-use avx512::{tanh_slice_avx512, tile_avx512};
+use avx512::{dot_rows_avx512, tanh_slice_avx512, tile_avx512, NARROW_OUTPUTS};
 use std::cell::RefCell;
 use std::ops::Range;
 use tanh::tanh_f32;
@@ -406,6 +406,20 @@ fn matmul<const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, rows: u
     }
 }
 
+/// An output layer's `y[b] = bias + x[b] · Wᵀ` (no activation): on AVX-512, a few outputs as dot
+/// products ([`dot_rows_avx512`]), else the padded tiles.
+#[inline(always)]
+fn output_product<const V: u8>(x: &[f32], xs: usize, rows: usize, l: &PaddedLayer, y: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX512 && l.out_dim <= NARROW_OUTPUTS {
+        // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside. `l.w` holds
+        // output o's weights in row o, zero-padded to `in_pad`.
+        unsafe { dot_rows_avx512(x, xs, l.in_dim, rows, &l.w, l.in_pad, l.out_dim, &l.bias, y) };
+        return;
+    }
+    matmul::<V, false>(x, xs, l.in_dim, rows, &l.wt, l.out_pad, y, Init::Bias(&l.bias));
+}
+
 /// tanh over a padded buffer (length a multiple of 16).
 #[inline(always)]
 fn tanh_slice<const V: u8>(v: &mut [f32]) {
@@ -473,13 +487,13 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
             (input, l.in_pad, out)
         };
         let hidden = li + 1 < n_layers;
-        if hidden && !p.relu {
+        if !hidden {
+            output_product::<V>(input, xs, rows, l, out);
+        } else if !p.relu {
             matmul::<V, true>(input, xs, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
         } else {
             matmul::<V, false>(input, xs, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
-            if hidden {
-                out.iter_mut().for_each(|v| *v = v.max(0.0));
-            }
+            out.iter_mut().for_each(|v| *v = v.max(0.0));
         }
     }
     if let Some(h) = &p.std_head {
@@ -489,7 +503,7 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
         } else {
             read_first(scratch, z0_input, z0_range.clone(), p0, ls_range.clone())
         };
-        matmul::<V, false>(input, xs, h.in_dim, rows, &h.wt, h.out_pad, out, Init::Bias(&h.bias));
+        output_product::<V>(input, xs, rows, h, out);
     }
 
     let gaussian = matches!(p.model.head, Head::Gaussian { .. });
@@ -691,6 +705,55 @@ mod tests {
                         _ => tanh_slice::<AVX512>(&mut want),
                     }
                     assert_eq!(bits(&got), bits(&want), "{isa:?} with tanh, rows {rows} k {k} n {n}");
+                }
+            }
+        }
+    }
+
+    /// The AVX-512 output layer of a few actions gives the bytes of its documented order: 16 lane
+    /// sums by FMA from zero, the fixed halving tree, then the bias; outputs past `outs` are zero,
+    /// and a row's columns past `k` are never read (NaNs there would show through the zero weights).
+    #[test]
+    fn narrow_output_layer_adds_in_its_documented_order() {
+        use super::*;
+        if !Isa::Avx512.supported() {
+            return;
+        }
+        let mut rng = crate::engine::rng::Rng::new(17);
+        for (rows, k, outs) in [(1, 64, 2), (7, 60, 1), (13, 5, 4), (2, 33, 3), (3, 0, 2), (0, 16, 2)] {
+            let (xs, ws) = (k + 3, pad(k).max(16));
+            let mut x: Vec<f32> = (0..rows * xs).map(|_| rng.normal() as f32).collect();
+            for r in 0..rows {
+                x[r * xs + k..r * xs + xs].fill(f32::NAN);
+            }
+            let mut w = vec![0.0f32; outs * ws];
+            for o in 0..outs {
+                for i in 0..k {
+                    w[o * ws + i] = rng.normal() as f32;
+                }
+            }
+            let bias: Vec<f32> = (0..outs).map(|_| rng.normal() as f32).collect();
+            let mut got = vec![f32::NAN; rows * 16];
+            // SAFETY: AVX-512F checked above.
+            unsafe { dot_rows_avx512(&x, xs, k, rows, &w, ws, outs, &bias, &mut got) };
+            for r in 0..rows {
+                for o in 0..16 {
+                    let want = if o >= outs {
+                        0.0
+                    } else {
+                        let mut lanes = [0.0f32; 16];
+                        for (l, lane) in lanes.iter_mut().enumerate() {
+                            for j in (0..k.div_ceil(16)).map(|j| 16 * j + l) {
+                                let xv = if j < k { x[r * xs + j] } else { 0.0 };
+                                *lane = xv.mul_add(w[o * ws + j], *lane);
+                            }
+                        }
+                        let s8: Vec<f32> = (0..8).map(|l| lanes[l] + lanes[l + 8]).collect();
+                        let s4: Vec<f32> = (0..4).map(|l| s8[l] + s8[l + 4]).collect();
+                        let s2: Vec<f32> = (0..2).map(|l| s4[l] + s4[l + 2]).collect();
+                        bias[o] + (s2[0] + s2[1])
+                    };
+                    assert_eq!(got[r * 16 + o].to_bits(), want.to_bits(), "rows {rows} k {k} row {r} output {o}");
                 }
             }
         }
