@@ -706,6 +706,15 @@ fn loss_gradient(
     memo: &mut ExpMemo,
 ) {
     let act = dist.act_dim;
+    if loss == Loss::Distribution(Divergence::Bhattacharyya) && kind == DistKind::Gaussian && !model.state_dependent_std() {
+        // DAPGD's default with a state-independent std: the whole block at once (same bytes).
+        let shared =
+            divergence::bhattacharyya_mean_grad_shared_std(&clean.primary, &dist.primary, &clean.log_std, &dist.log_std, act, memo, &mut g.primary);
+        if shared {
+            g.log_std.fill(0.0);
+            return;
+        }
+    }
     for (r, st) in state.iter_mut().enumerate() {
         let (gp, gl) = {
             let (p, l) = (&mut g.primary[r * act..(r + 1) * act], &mut g.log_std[..]);

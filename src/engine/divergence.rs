@@ -353,6 +353,50 @@ pub fn gauss_grad_wrt_q(
     }
 }
 
+/// [`gauss_grad_wrt_q`]'s Bhattacharyya mean gradient for a whole block of rows whose log-stds,
+/// clean and adversarial, are all one vector (a state-independent std): the same operations per
+/// value, so the same bytes, in one loop over the block that vectorizes (the f64 division, one
+/// per row and dimension, was most of DAPGD's divergence time). Rows whose means are equal get
+/// zero, as the attack gives a stationary point. Returns false, writing nothing, when the
+/// log-stds are not one vector or there are more than 8 dimensions.
+pub fn bhattacharyya_mean_grad_shared_std(
+    p_mean: &[f32],
+    q_mean: &[f32],
+    p_log_std: &[f32],
+    q_log_std: &[f32],
+    act: usize,
+    memo: &mut ExpMemo,
+    g_mean: &mut [f32],
+) -> bool {
+    const MAX_DIMS: usize = 8;
+    let n = p_mean.len();
+    if act == 0 || act > MAX_DIMS || n % act != 0 || [q_mean.len(), p_log_std.len(), q_log_std.len(), g_mean.len()] != [n; 4] {
+        return false;
+    }
+    let shared = &p_log_std[..act];
+    let same = |v: &[f32]| v.chunks_exact(act).all(|row| row.iter().zip(shared).all(|(a, b)| a.to_bits() == b.to_bits()));
+    if !same(p_log_std) || !same(q_log_std) {
+        return false;
+    }
+    // 4v per dimension: v = ½(s1² + s2²) with s1 = s2.
+    let mut four_v = [0.0f64; MAX_DIMS];
+    for (i, f) in four_v.iter_mut().enumerate().take(act) {
+        let s1sq = memo.exp(2 * i, 2.0 * ls(shared[i]));
+        *f = 4.0 * (0.5 * (s1sq + s1sq));
+    }
+    for ((g, p), q) in g_mean.chunks_exact_mut(act).zip(p_mean.chunks_exact(act)).zip(q_mean.chunks_exact(act)) {
+        for (((g, p), q), f) in g.iter_mut().zip(p).zip(q).zip(&four_v) {
+            *g = (-(*p as f64 - *q as f64) / f) as f32;
+        }
+    }
+    for ((g, p), q) in g_mean.chunks_exact_mut(act).zip(p_mean.chunks_exact(act)).zip(q_mean.chunks_exact(act)) {
+        if p == q {
+            g.fill(0.0);
+        }
+    }
+    true
+}
+
 /// The exponentials a divergence gradient takes of log-stds, remembered per slot (a slot per
 /// use and action dimension): a state-independent std gives every row of an attack, at every
 /// iteration, the same log-std, so the same `exp` came back thousands of times per call (6 % of a

@@ -205,3 +205,39 @@ fn categorical_divergence_gradients_match_finite_differences() {
         assert_grad(&grad, &fd, &format!("{div:?}"));
     }
 }
+
+/// The block-at-once Bhattacharyya gradient of a shared std gives, row by row, the bytes of the
+/// per-row gradient (with zero where the means are equal, as the attack's stationary point), asks
+/// only for the mean's part (which is the same with or without the log-std's), and declines when
+/// one row's log-std differs.
+#[test]
+fn shared_std_bhattacharyya_block_is_the_per_row_gradient() {
+    let mut rng = Rng::new(23);
+    let (rows, act) = (37, 3);
+    let shared = [-0.5f32, 0.2, -1.3];
+    let log_std: Vec<f32> = (0..rows).flat_map(|_| shared).collect();
+    let p_mean: Vec<f32> = (0..rows * act).map(|_| rng.normal() as f32).collect();
+    let mut q_mean: Vec<f32> = p_mean.iter().map(|m| m + 0.3 * rng.normal() as f32).collect();
+    q_mean[5 * act..6 * act].copy_from_slice(&p_mean[5 * act..6 * act]); // a stationary row
+    let mut got = vec![f32::NAN; rows * act];
+    assert!(bhattacharyya_mean_grad_shared_std(&p_mean, &q_mean, &log_std, &log_std, act, &mut ExpMemo::default(), &mut got));
+    for r in 0..rows {
+        let row = r * act..(r + 1) * act;
+        let (mut gm, mut gl) = (vec![0.0f32; act], vec![0.0f32; act]);
+        let (p, q) = (g(&p_mean[row.clone()], &shared), g(&q_mean[row.clone()], &shared));
+        gauss_grad_wrt_q(Divergence::Bhattacharyya, p, q, None, &[], &mut ExpMemo::default(), &mut gm, &mut gl);
+        let mut mean_only = vec![0.0f32; act];
+        gauss_grad_wrt_q(Divergence::Bhattacharyya, p, q, None, &[], &mut ExpMemo::default(), &mut mean_only, &mut []);
+        let want = if r == 5 { vec![0.0; act] } else { gm.clone() };
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got[row]), bits(&want), "row {r}");
+        assert_eq!(bits(&mean_only), bits(&gm), "row {r}: the mean's part alone");
+        assert!(r == 5 || gm.iter().all(|v| *v != 0.0), "row {r}: a gradient that could tell orders apart");
+    }
+    let mut other = log_std.clone();
+    other[7 * act + 1] = 0.25;
+    let mut untouched = vec![f32::NAN; rows * act];
+    assert!(!bhattacharyya_mean_grad_shared_std(&p_mean, &q_mean, &log_std, &other, act, &mut ExpMemo::default(), &mut untouched));
+    assert!(!bhattacharyya_mean_grad_shared_std(&p_mean, &q_mean, &other, &log_std, act, &mut ExpMemo::default(), &mut untouched));
+    assert!(untouched.iter().all(|v| v.is_nan()), "nothing written when declined");
+}
