@@ -370,7 +370,7 @@ pub fn bhattacharyya_mean_grad_shared_std(
 ) -> bool {
     const MAX_DIMS: usize = 8;
     let n = p_mean.len();
-    if act == 0 || act > MAX_DIMS || n % act != 0 || [q_mean.len(), p_log_std.len(), q_log_std.len(), g_mean.len()] != [n; 4] {
+    if act == 0 || act > MAX_DIMS || !n.is_multiple_of(act) || [q_mean.len(), p_log_std.len(), q_log_std.len(), g_mean.len()] != [n; 4] {
         return false;
     }
     let shared = &p_log_std[..act];
