@@ -417,6 +417,8 @@ struct Rows<'a> {
     exp_memo: ExpMemo,
     /// The pass's outputs and upstream gradient, kept across iterations.
     vjp_bufs: VjpBuffers,
+    /// Every dimension's budget scale is 1: gradients need no rescaling.
+    raw_units: bool,
 }
 
 #[inline(always)]
@@ -495,6 +497,7 @@ impl<'a> Rows<'a> {
             taps: TapsCache::default(),
             exp_memo: ExpMemo::default(),
             vjp_bufs: VjpBuffers::default(),
+            raw_units: cfg.scale.iter().all(|s| *s == 1.0),
         })
     }
 
@@ -584,7 +587,7 @@ impl<'a> Rows<'a> {
         };
         let at: &[f32] = if self.plan.probe == Probe::Current { x } else { &self.probe };
         self.policy.forward_vjp_reusing(at, self.rows, &mut upstream, &mut self.grad, &mut self.vjp_bufs)?;
-        let raw_units = self.cfg.scale.iter().all(|s| *s == 1.0);
+        let raw_units = self.raw_units;
         // Most blocks have nothing to map back or zero: one check over the whole block then.
         if transforms.is_empty() && raw_units && all_finite(&self.grad) {
             return Ok(());
