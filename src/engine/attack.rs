@@ -167,6 +167,9 @@ pub fn run_attack(
     if threads == 1 {
         return run_blocks(policy, obs, 0, rows, cfg, cancel);
     }
+    if rows.div_ceil(BLOCK_ROWS) >= SHARED_QUEUE_BLOCKS_PER_THREAD * threads {
+        return run_blocks_shared(policy, obs, rows, cfg, threads, cancel);
+    }
     let per = rows.div_ceil(threads);
     let results: Vec<Result<AttackOutput>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..threads)
@@ -199,6 +202,70 @@ pub fn run_attack(
 
 /// Rows per block: a block's activations and gradients stay in the core's caches for all iterations.
 const BLOCK_ROWS: usize = 64;
+
+/// From this many blocks per thread, threads take blocks from one queue instead of an equal share
+/// each: a call then waits for the slowest core's last block, not for its whole share (on a shared
+/// VM one core ran 20-25 % slower than the other). Below it, a block of imbalance costs more than
+/// the equal split's remainder blocks.
+const SHARED_QUEUE_BLOCKS_PER_THREAD: usize = 4;
+
+/// `threads` threads taking the blocks in order from one counter; the outputs are put back in
+/// block order, so the answer is the same bytes as one thread's. An error is the lowest failing
+/// block's: blocks are claimed in order and a claimed block always runs, so every block before it
+/// ran, whatever the timing (a thread stops at its first error; the others go on).
+fn run_blocks_shared(
+    policy: &dyn DifferentiablePolicy,
+    obs: &[f32],
+    rows: usize,
+    cfg: &AttackConfig,
+    threads: usize,
+    cancel: CancelCheck<'_>,
+) -> Result<AttackOutput> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let d = policy.model().obs_dim();
+    let blocks = rows.div_ceil(BLOCK_ROWS);
+    let next = AtomicUsize::new(0);
+    let worker = || {
+        let mut done = Vec::new();
+        loop {
+            let b = next.fetch_add(1, Ordering::Relaxed);
+            if b >= blocks {
+                return done;
+            }
+            let (start, end) = (b * BLOCK_ROWS, ((b + 1) * BLOCK_ROWS).min(rows));
+            let out = run_rows(policy, &obs[start * d..end * d], start, end - start, cfg, cancel);
+            let failed = out.is_err();
+            done.push((b, out));
+            if failed {
+                return done;
+            }
+        }
+    };
+    let mut done: Vec<(usize, Result<AttackOutput>)> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads).map(|_| std::thread::Builder::new().stack_size(WORKER_STACK_BYTES).spawn_scoped(s, worker)).collect();
+        let mut all = Vec::with_capacity(blocks);
+        for h in handles {
+            match h {
+                Ok(h) => match h.join() {
+                    Ok(part) => all.extend(part),
+                    Err(_) => all.push((0, Err(Error::internal("an attack worker thread panicked")))),
+                },
+                // The threads that did start still take every block.
+                Err(e) => all.push((0, Err(Error::internal(format!("cannot start an attack thread: {e}"))))),
+            }
+        }
+        all
+    });
+    done.sort_by_key(|(b, _)| *b);
+    if let Some(pos) = done.iter().position(|(_, r)| r.is_err()) {
+        return Err(done.swap_remove(pos).1.unwrap_err());
+    }
+    let mut out = AttackOutput::collecting(policy, rows);
+    for (_, r) in done {
+        out.append(r?);
+    }
+    Ok(out)
+}
 
 /// The spaces a budget ε can be given in: `raw` observation units, or the policy's `normalized`
 /// input units (ε times its normalizer's std per dimension).

@@ -504,3 +504,31 @@ fn the_clean_distributions_an_attack_returns_are_the_policys() {
         }
     }
 }
+
+/// Enough blocks per thread that the threads take them from one queue: the answer (adversarial
+/// rows, clean distributions, NaN counts) is one thread's, bit for bit, for every attack; and a
+/// cancel mid-call is an error, never a partial answer.
+#[test]
+fn threads_taking_blocks_from_a_queue_give_one_threads_bytes() {
+    let p = normalized_policy();
+    let d = p.model().obs_dim();
+    let rows = 9 * 64 + 5; // 10 blocks: at least 4 per thread for 2 threads
+    let obs = observations(rows, d, 13);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for name in ["dapgd", "pgd", "mifgsm"] {
+        let mut req = request(name, &obs, d);
+        req.iterations = Some(4);
+        let resolved = req.resolve(p.model(), &Limits::default()).unwrap();
+        let one = run_attack(p.fused(), &resolved.observations, rows, &resolved.config, 1, NEVER).unwrap();
+        for threads in [2, 3] {
+            let many = run_attack(p.fused(), &resolved.observations, rows, &resolved.config, threads, NEVER).unwrap();
+            assert_eq!(bits(&many.adversarial), bits(&one.adversarial), "{name} / {threads} threads");
+            assert_eq!(many.nan_gradients, one.nan_gradients, "{name} / {threads} threads");
+            assert_eq!(many.clean, one.clean, "{name} / {threads} threads");
+        }
+        let calls = std::sync::atomic::AtomicUsize::new(0);
+        let cancel_later = || calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed) > 12;
+        let e = run_attack(p.fused(), &resolved.observations, rows, &resolved.config, 2, &cancel_later).unwrap_err();
+        assert!(e.to_string().contains("cancelled"), "{name}: {e}");
+    }
+}

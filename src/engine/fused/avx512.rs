@@ -63,8 +63,9 @@ pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize>(t: &Tile<'_>, 
     }
 }
 
-/// [`super::tanh_f32`] 16 lanes at a time, with the division replaced by a refined reciprocal
-/// (rcp14 + one Newton step, relative error ~1e-8): vdivps is the slowest instruction here.
+/// [`super::tanh_f32`] 16 lanes at a time, with FMAs where the scalar rounds twice. The division
+/// stays a division: on Zen 5 it measured faster than a refined reciprocal (rcp14 and a Newton
+/// step take three of the FMA pipes' slots the products need; the divider is a unit of its own).
 ///
 /// # Safety
 /// The CPU must support AVX-512F.
@@ -96,9 +97,7 @@ pub(super) unsafe fn tanh_slice_avx512(v: &mut [f32]) {
             let two_n = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(e));
             let em1 = _mm512_fmadd_ps(two_n, q, _mm512_sub_ps(two_n, _mm512_set1_ps(1.0)));
             let den = _mm512_add_ps(_mm512_set1_ps(2.0), em1);
-            let inv0 = _mm512_rcp14_ps(den);
-            let inv = _mm512_mul_ps(inv0, _mm512_fnmadd_ps(den, inv0, _mm512_set1_ps(2.0)));
-            let y = _mm512_mul_ps(_mm512_sub_ps(_mm512_setzero_ps(), em1), inv);
+            let y = _mm512_div_ps(_mm512_sub_ps(_mm512_setzero_ps(), em1), den);
             let y = _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(y), sign));
             // NaN stays NaN.
             let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);

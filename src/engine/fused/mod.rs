@@ -615,22 +615,32 @@ mod tests {
 
     #[test]
     fn vector_tanh_matches_std() {
+        // A linear grid over the curved part and a log-spaced one from 1e-30 to 12, both signs.
         let mut v: Vec<f32> = (0..16 * 4000).map(|i| (i as f32 - 32000.0) * 0.000_37).collect();
+        v.extend((0..16 * 4000).map(|i| 10f32.powf(-30.0 + 31.08 * i as f32 / 64000.0) * if i % 2 == 0 { 1.0 } else { -1.0 }));
         v[5] = f32::NAN;
         let want: Vec<f64> = v.iter().map(|x| (*x as f64).tanh()).collect();
-        // The AVX-512 loop where the CPU has it (the portable one is `tanh_f32`, tested above).
-        if super::Isa::Avx512.supported() {
-            super::tanh_slice::<{ super::AVX512 }>(&mut v);
-        } else {
-            super::tanh_slice::<{ super::PORTABLE }>(&mut v);
-        }
-        assert!(v[5].is_nan());
-        for (i, (got, want)) in v.iter().zip(&want).enumerate() {
-            if i == 5 {
-                continue;
+        // The portable loop (`tanh_f32`, whose bits the AVX2 one gives) and the AVX-512 one.
+        let worst_of = |tanh: &dyn Fn(&mut [f32])| {
+            let mut got = v.clone();
+            tanh(&mut got);
+            assert!(got[5].is_nan());
+            // Error in units of the last place of the f32 nearest the true value.
+            let mut worst = 0.0f64;
+            for (i, (got, want)) in got.iter().zip(&want).enumerate() {
+                if i != 5 {
+                    let ulp = 2f64.powi(want.abs().max(1e-38).log2().floor() as i32 - 23);
+                    worst = worst.max((*got as f64 - want).abs() / ulp);
+                }
             }
-            let err = (*got as f64 - want).abs() / want.abs().max(1e-30);
-            assert!(err < 5e-7 || (*got as f64 - want).abs() < 1e-37, "x index {i}: {got} vs {want}");
+            worst
+        };
+        let portable = worst_of(&|v| super::tanh_slice::<{ super::PORTABLE }>(v));
+        // Measured: 2.49 ulps for both (docs/attacks.md states it).
+        assert!(portable < 2.5, "portable tanh: worst error {portable} ulps");
+        if super::Isa::Avx512.supported() {
+            let avx512 = worst_of(&|v| super::tanh_slice::<{ super::AVX512 }>(v));
+            assert!(avx512 < 2.5, "AVX-512 tanh: worst error {avx512} ulps");
         }
     }
 
@@ -699,7 +709,7 @@ mod tests {
                         _ => matmul::<AVX512, true>(&x, xs, k, rows, &m, n, &mut got, init),
                     }
                     // The AVX2 tanh is `tanh_f32` bit for bit; the AVX-512 one is its own (FMAs
-                    // and a refined reciprocal), applied to the same sums.
+                    // where the scalar rounds twice), applied to the same sums.
                     match isa {
                         Isa::Avx2 => want.iter_mut().for_each(|v| *v = tanh_f32(*v)),
                         _ => tanh_slice::<AVX512>(&mut want),
