@@ -53,9 +53,12 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
                     acc[v] = _mm256_fmadd_ps(b, _mm256_loadu_ps(row.add(8 * v)), acc[v]);
                 }
             }
+            if TANH {
+                // One vector at a time: the 8 chains side by side would spill (see `tanh8_n`).
+                acc[..2 * NV].iter_mut().for_each(|a| *a = tanh8(*a));
+            }
             for v in 0..2 * NV {
-                let out = if TANH { tanh8(acc[v]) } else { acc[v] };
-                _mm256_storeu_ps(yp.add(8 * v), out);
+                _mm256_storeu_ps(yp.add(8 * v), acc[v]);
             }
             return;
         }
@@ -84,10 +87,12 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
                     acc[r][1] = _mm256_fmadd_ps(b, w1, acc[r][1]);
                 }
             }
+            if TANH {
+                tanh_rows::<R>(&mut acc);
+            }
             for r in 0..R {
                 for h in 0..2 {
-                    let out = if TANH { tanh8(acc[r][h]) } else { acc[r][h] };
-                    _mm256_storeu_ps(yp.add(r * ys + 8 * h), out);
+                    _mm256_storeu_ps(yp.add(r * ys + 8 * h), acc[r][h]);
                 }
             }
         }
@@ -103,38 +108,85 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
 #[target_feature(enable = "avx2")]
 #[inline]
 unsafe fn tanh8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    let mut v = [[x]];
+    // SAFETY: the caller guarantees AVX2.
+    unsafe { tanh8_n(&mut v) };
+    v[0][0]
+}
+
+/// [`tanh8`] of N vectors at once, each step over all N before the next: one vector's chain is
+/// ~35 dependent operations with a division, longer than the reorder window can overlap from
+/// vectors written one after another, so N chains side by side keep the FP pipes busy. Each
+/// lane still gets [`super::tanh_f32`]'s operations in its order: the same bits.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(clippy::needless_range_loop)]
+unsafe fn tanh8_n<const N: usize, const H: usize>(v: &mut [[std::arch::x86_64::__m256; H]; N]) {
     use std::arch::x86_64::*;
     const MAGIC: f32 = 12_582_912.0;
-    let sign_mask = _mm256_set1_epi32(i32::MIN);
+    let sign_mask = _mm256_castsi256_ps(_mm256_set1_epi32(i32::MIN));
     let c = |x: f32| _mm256_set1_ps(x);
     let coeffs = [1.0 / 5040.0f32, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
-    let xi = _mm256_castps_si256(x);
-    let ax = _mm256_castsi256_ps(_mm256_andnot_si256(sign_mask, xi));
-    // min(NaN, 9) is 9 here as in f32::min (minps returns its second operand on NaN).
-    let t = _mm256_mul_ps(c(-2.0), _mm256_min_ps(ax, c(9.0)));
-    let shifted = _mm256_add_ps(_mm256_mul_ps(t, c(std::f32::consts::LOG2_E)), c(MAGIC));
-    let n = _mm256_sub_ps(shifted, c(MAGIC));
-    let r = _mm256_sub_ps(_mm256_sub_ps(t, _mm256_mul_ps(n, c(0.693_145_75))), _mm256_mul_ps(n, c(1.428_606_8e-6)));
-    let mut q = c(1.0 / 40320.0);
-    for k in coeffs {
-        q = _mm256_add_ps(_mm256_mul_ps(q, r), c(k));
+    let x = *v;
+    let x = x.as_flattened();
+    let mut shifted = [[_mm256_setzero_ps(); H]; N];
+    let mut r = [[_mm256_setzero_ps(); H]; N];
+    let mut q = [[c(1.0 / 40320.0); H]; N];
+    let (shifted, r, q, v) = (shifted.as_flattened_mut(), r.as_flattened_mut(), q.as_flattened_mut(), v.as_flattened_mut());
+    for i in 0..N * H {
+        let ax = _mm256_andnot_ps(sign_mask, x[i]);
+        // min(NaN, 9) is 9 here as in f32::min (minps returns its second operand on NaN).
+        let t = _mm256_mul_ps(c(-2.0), _mm256_min_ps(ax, c(9.0)));
+        shifted[i] = _mm256_add_ps(_mm256_mul_ps(t, c(std::f32::consts::LOG2_E)), c(MAGIC));
+        let n = _mm256_sub_ps(shifted[i], c(MAGIC));
+        r[i] = _mm256_sub_ps(_mm256_sub_ps(t, _mm256_mul_ps(n, c(0.693_145_75))), _mm256_mul_ps(n, c(1.428_606_8e-6)));
     }
-    q = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(q, r), r), r);
-    let e = _mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted), _mm256_set1_epi32(MAGIC.to_bits() as i32)), _mm256_set1_epi32(127));
-    let two_n = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e));
-    let em1 = _mm256_add_ps(_mm256_mul_ps(two_n, q), _mm256_sub_ps(two_n, c(1.0)));
-    let neg = _mm256_xor_ps(em1, _mm256_castsi256_ps(sign_mask));
-    let y = _mm256_div_ps(neg, _mm256_add_ps(c(2.0), em1));
-    // copysign(y, x)
-    let y = _mm256_or_ps(_mm256_andnot_ps(_mm256_castsi256_ps(sign_mask), y), _mm256_and_ps(_mm256_castsi256_ps(sign_mask), x));
-    let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x);
-    // An empty asm block hides that `kept` is `x`: where `x` was just loaded from the address the
-    // result goes to, LLVM made the blend and the store one masked store (microcoded on AMD,
-    // ~15 % of a pass).
-    let mut kept = x;
-    // SAFETY: the block is empty: it reads and writes only the register it is given.
-    unsafe { std::arch::asm!("/* {0} */", inout(ymm_reg) kept, options(pure, nomem, nostack, preserves_flags)) };
-    _mm256_blendv_ps(y, kept, nan)
+    for k in coeffs {
+        for i in 0..N * H {
+            q[i] = _mm256_add_ps(_mm256_mul_ps(q[i], r[i]), c(k));
+        }
+    }
+    for i in 0..N * H {
+        let q = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(q[i], r[i]), r[i]), r[i]);
+        let e =
+            _mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted[i]), _mm256_set1_epi32(MAGIC.to_bits() as i32)), _mm256_set1_epi32(127));
+        let two_n = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e));
+        let em1 = _mm256_add_ps(_mm256_mul_ps(two_n, q), _mm256_sub_ps(two_n, c(1.0)));
+        let neg = _mm256_xor_ps(em1, sign_mask);
+        let y = _mm256_div_ps(neg, _mm256_add_ps(c(2.0), em1));
+        // copysign(y, x)
+        let y = _mm256_or_ps(_mm256_andnot_ps(sign_mask, y), _mm256_and_ps(sign_mask, x[i]));
+        let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x[i], x[i]);
+        // An empty asm block hides that `kept` is `x`: where `x` was just loaded from the address
+        // the result goes to, LLVM made the blend and the store one masked store (microcoded on
+        // AMD, ~15 % of a pass).
+        let mut kept = x[i];
+        // SAFETY: the block is empty: it reads and writes only the register it is given.
+        unsafe { std::arch::asm!("/* {0} */", inout(ymm_reg) kept, options(pure, nomem, nostack, preserves_flags)) };
+        v[i] = _mm256_blendv_ps(y, kept, nan);
+    }
+}
+
+/// [`tanh8_n`] over a tile's accumulators, `TANH_GROUP` rows at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn tanh_rows<const R: usize>(acc: &mut [[std::arch::x86_64::__m256; 2]; R]) {
+    const TANH_GROUP: usize = 3;
+    let mut chunks = acc.chunks_exact_mut(TANH_GROUP);
+    for chunk in &mut chunks {
+        let group: &mut [[std::arch::x86_64::__m256; 2]; TANH_GROUP] = chunk.try_into().expect("chunks_exact");
+        // SAFETY: the caller guarantees AVX2.
+        unsafe { tanh8_n(group) };
+    }
+    for row in chunks.into_remainder() {
+        // SAFETY: as above.
+        unsafe { tanh8_n(std::array::from_mut(row)) };
+    }
 }
 
 /// [`tanh8`] over a slice, the tail by [`super::tanh_f32`]: the activation of the layers whose
