@@ -171,7 +171,9 @@ unsafe fn tanh8_n<const N: usize, const H: usize>(v: &mut [[std::arch::x86_64::_
     }
 }
 
-/// [`tanh8_n`] over a tile's accumulators, `TANH_GROUP` rows at a time.
+/// [`tanh8_n`] over a tile's accumulators, `TANH_GROUP` rows (2 vectors each) at a time: 3 rows'
+/// chains side by side measured +4–6 % at batch 64–4096 over one vector at a time, 2 rows less;
+/// a one-row tile's 8 vectors at once spilled the 16 ymm registers and lost 4 % at batch 1.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
