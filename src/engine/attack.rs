@@ -171,33 +171,35 @@ pub fn run_attack(
         return run_blocks_shared(policy, obs, rows, cfg, threads, cancel);
     }
     let per = rows.div_ceil(threads);
-    let results: Vec<Result<AttackOutput>> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..threads)
-            .map(|t| {
-                let start = (t * per).min(rows);
-                let end = ((t + 1) * per).min(rows);
-                let chunk = &obs[start * d..end * d];
-                // The same stack as the engine's workers: candle's backward pass recurses per layer.
-                std::thread::Builder::new()
-                    .stack_size(WORKER_STACK_BYTES)
-                    .spawn_scoped(s, move || run_blocks(policy, chunk, start, end - start, cfg, cancel))
-            })
-            .collect();
-        // A thread that cannot start fails the request, not the process (the scope still joins
-        // the ones that did start).
-        handles
-            .into_iter()
-            .map(|h| match h {
-                Ok(h) => h.join().unwrap_or_else(|_| Err(Error::internal("an attack worker thread panicked"))),
-                Err(e) => Err(Error::internal(format!("cannot start an attack thread: {e}"))),
-            })
-            .collect()
+    let results = on_threads(threads, |t| {
+        let start = (t * per).min(rows);
+        let end = ((t + 1) * per).min(rows);
+        run_blocks(policy, &obs[start * d..end * d], start, end - start, cfg, cancel)
     });
     let mut out = AttackOutput::collecting(policy, rows);
     for r in results {
-        out.append(r?);
+        out.append(r.and_then(|r| r)?);
     }
     Ok(out)
+}
+
+/// `work(t)` for every `t < threads`, each on a scoped thread with the engine workers' stack
+/// (candle's backward pass recurses per layer), results in thread order. A thread that panics or
+/// cannot start gives an error in its place: it fails the request, not the process (the scope
+/// still joins the ones that did start).
+fn on_threads<T: Send>(threads: usize, work: impl Fn(usize) -> T + Sync) -> Vec<Result<T>> {
+    let work = &work;
+    std::thread::scope(|s| {
+        let handles: Vec<_> =
+            (0..threads).map(|t| std::thread::Builder::new().stack_size(WORKER_STACK_BYTES).spawn_scoped(s, move || work(t))).collect();
+        handles
+            .into_iter()
+            .map(|h| match h {
+                Ok(h) => h.join().map_err(|_| Error::internal("an attack worker thread panicked")),
+                Err(e) => Err(Error::internal(format!("cannot start an attack thread: {e}"))),
+            })
+            .collect()
+    })
 }
 
 /// Rows per block: a block's activations and gradients stay in the core's caches for all iterations.
@@ -241,21 +243,14 @@ fn run_blocks_shared(
             }
         }
     };
-    let mut done: Vec<(usize, Result<AttackOutput>)> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..threads).map(|_| std::thread::Builder::new().stack_size(WORKER_STACK_BYTES).spawn_scoped(s, worker)).collect();
-        let mut all = Vec::with_capacity(blocks);
-        for h in handles {
-            match h {
-                Ok(h) => match h.join() {
-                    Ok(part) => all.extend(part),
-                    Err(_) => all.push((0, Err(Error::internal("an attack worker thread panicked")))),
-                },
-                // The threads that did start still take every block.
-                Err(e) => all.push((0, Err(Error::internal(format!("cannot start an attack thread: {e}"))))),
-            }
+    // The threads that did start still take every block; one that failed gives its error.
+    let mut done: Vec<(usize, Result<AttackOutput>)> = Vec::with_capacity(blocks);
+    for part in on_threads(threads, |_| worker()) {
+        match part {
+            Ok(part) => done.extend(part),
+            Err(e) => done.push((0, Err(e))),
         }
-        all
-    });
+    }
     done.sort_by_key(|(b, _)| *b);
     if let Some(pos) = done.iter().position(|(_, r)| r.is_err()) {
         return Err(done.swap_remove(pos).1.unwrap_err());

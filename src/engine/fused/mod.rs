@@ -195,22 +195,24 @@ fn copy_short(dst: &mut [f32], src: &[f32]) {
     }
 }
 
-/// The first layer's input (`outside` with its row stride, else `buf[z0]` of stride `p0`) and
-/// `buf[write]`.
-fn read_first<'a>(
+/// A layer's input and its row stride, and `buf[write]`: the output of the layer before
+/// (`prev`: its range and stride), or for the first layer `outside` (the observations with their
+/// stride), else `buf[z0]` of stride `p0`.
+fn read_input<'a>(
     buf: &'a mut [f32],
+    prev: Option<(Range<usize>, usize)>,
     outside: Option<(&'a [f32], usize)>,
     z0: Range<usize>,
     p0: usize,
     write: Range<usize>,
 ) -> (&'a [f32], usize, &'a mut [f32]) {
-    match outside {
-        Some((x, xs)) => (x, xs, &mut buf[write]),
-        None => {
-            let (x, out) = read_write(buf, z0, write);
-            (x, p0, out)
-        }
-    }
+    let (read, xs) = match (prev, outside) {
+        (Some(prev), _) => prev,
+        (None, Some((x, xs))) => return (x, xs, &mut buf[write]),
+        (None, None) => (z0, p0),
+    };
+    let (x, out) = read_write(buf, read, write);
+    (x, xs, out)
 }
 
 /// `buf[read]` to read and `buf[write]` to write: two ranges that must not overlap.
@@ -480,12 +482,8 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     // The first layer's input and its row stride: the normalized z0, or the observations.
     let z0_input = if normalized { None } else { Some((obs, d)) };
     for (li, l) in p.layers.iter().enumerate() {
-        let (input, xs, out) = if li == 0 {
-            read_first(scratch, z0_input, z0_range.clone(), p0, act_range(0))
-        } else {
-            let (input, out) = read_write(scratch, act_range(li - 1), act_range(li));
-            (input, l.in_pad, out)
-        };
+        let prev = (li > 0).then(|| (act_range(li - 1), l.in_pad));
+        let (input, xs, out) = read_input(scratch, prev, z0_input, z0_range.clone(), p0, act_range(li));
         let hidden = li + 1 < n_layers;
         if !hidden {
             output_product::<V>(input, xs, rows, l, out);
@@ -497,12 +495,8 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
         }
     }
     if let Some(h) = &p.std_head {
-        let (input, xs, out) = if n_layers >= 2 {
-            let (input, out) = read_write(scratch, act_range(n_layers - 2), ls_range.clone());
-            (input, h.in_pad, out)
-        } else {
-            read_first(scratch, z0_input, z0_range.clone(), p0, ls_range.clone())
-        };
+        let prev = (n_layers >= 2).then(|| (act_range(n_layers - 2), h.in_pad));
+        let (input, xs, out) = read_input(scratch, prev, z0_input, z0_range.clone(), p0, ls_range.clone());
         output_product::<V>(input, xs, rows, h, out);
     }
 
