@@ -2,7 +2,7 @@
 
 #[cfg(target_arch = "x86_64")]
 use super::tanh::tanh_f32;
-use super::tile::{Init, Tile};
+use super::tile::{Init, Tile, AVX2};
 
 /// The AVX2 tile: R rows × 16 columns (two 8-lane vectors) at a time, walked across the NV
 /// 16-column blocks of the width. With R = 6 the 12 accumulators, the 2 weight vectors and the
@@ -54,8 +54,11 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
                 }
             }
             if TANH {
-                // One vector at a time: the 8 chains side by side would spill (see `tanh8_n`).
-                acc[..2 * NV].iter_mut().for_each(|a| *a = tanh8(*a));
+                // Two vectors at a time: +4 % at batch 1 over one, and four lost (spills).
+                for pair in acc[..2 * NV].chunks_exact_mut(2) {
+                    let pair: &mut [_; 2] = pair.try_into().expect("chunks_exact");
+                    tanh8_n(std::array::from_mut(pair));
+                }
             }
             for v in 0..2 * NV {
                 _mm256_storeu_ps(yp.add(8 * v), acc[v]);
@@ -99,67 +102,59 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
     }
 }
 
-/// [`super::tanh_f32`] of 8 lanes with the same operations in the same order (no FMA, a true
-/// division), so the bits are the scalar function's; a NaN lane is returned as it came.
+/// [`super::tanh_f32`] of 8 lanes with the same operations in the same order (FMA where the
+/// scalar calls `madd`, a true division), so the bits are the scalar function's; a NaN lane is
+/// returned as it came.
 ///
 /// # Safety
-/// The CPU must support AVX2.
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn tanh8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     let mut v = [[x]];
-    // SAFETY: the caller guarantees AVX2.
+    // SAFETY: the caller guarantees AVX2 and FMA.
     unsafe { tanh8_n(&mut v) };
     v[0][0]
 }
 
-/// [`tanh8`] of N vectors at once, each step over all N before the next: one vector's chain is
-/// ~35 dependent operations with a division, longer than the reorder window can overlap from
-/// vectors written one after another, so N chains side by side keep the FP pipes busy. Each
-/// lane still gets [`super::tanh_f32`]'s operations in its order: the same bits.
+/// [`tanh8`] of N·H vectors at once, each step over all of them before the next: one vector's
+/// chain is 12 dependent operations and a division, so several chains side by side keep the FP
+/// pipes busy. Each lane still gets [`super::tanh_f32`]'s operations in its order: the same bits.
 ///
 /// # Safety
-/// The CPU must support AVX2.
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 #[inline]
 #[allow(clippy::needless_range_loop)]
 unsafe fn tanh8_n<const N: usize, const H: usize>(v: &mut [[std::arch::x86_64::__m256; H]; N]) {
+    use super::tanh::{TANH_CLAMP, TANH_P, TANH_Q};
     use std::arch::x86_64::*;
-    const MAGIC: f32 = 12_582_912.0;
-    let sign_mask = _mm256_castsi256_ps(_mm256_set1_epi32(i32::MIN));
     let c = |x: f32| _mm256_set1_ps(x);
-    let coeffs = [1.0 / 5040.0f32, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
     let x = *v;
     let x = x.as_flattened();
-    let mut shifted = [[_mm256_setzero_ps(); H]; N];
-    let mut r = [[_mm256_setzero_ps(); H]; N];
-    let mut q = [[c(1.0 / 40320.0); H]; N];
-    let (shifted, r, q, v) = (shifted.as_flattened_mut(), r.as_flattened_mut(), q.as_flattened_mut(), v.as_flattened_mut());
+    let mut xc = [[_mm256_setzero_ps(); H]; N];
+    let mut s = [[_mm256_setzero_ps(); H]; N];
+    let mut p = [[c(TANH_P[3]); H]; N];
+    let mut q = [[c(TANH_Q[3]); H]; N];
+    let (xc, s, p, q, v) = (xc.as_flattened_mut(), s.as_flattened_mut(), p.as_flattened_mut(), q.as_flattened_mut(), v.as_flattened_mut());
     for i in 0..N * H {
-        let ax = _mm256_andnot_ps(sign_mask, x[i]);
-        // min(NaN, 9) is 9 here as in f32::min (minps returns its second operand on NaN).
-        let t = _mm256_mul_ps(c(-2.0), _mm256_min_ps(ax, c(9.0)));
-        shifted[i] = _mm256_add_ps(_mm256_mul_ps(t, c(std::f32::consts::LOG2_E)), c(MAGIC));
-        let n = _mm256_sub_ps(shifted[i], c(MAGIC));
-        r[i] = _mm256_sub_ps(_mm256_sub_ps(t, _mm256_mul_ps(n, c(0.693_145_75))), _mm256_mul_ps(n, c(1.428_606_8e-6)));
+        // minps returns its second operand on NaN: the NaN goes on (and is put back below).
+        xc[i] = _mm256_max_ps(c(-TANH_CLAMP), _mm256_min_ps(c(TANH_CLAMP), x[i]));
+        s[i] = _mm256_mul_ps(xc[i], xc[i]);
     }
-    for k in coeffs {
+    for k in (0..3).rev() {
         for i in 0..N * H {
-            q[i] = _mm256_add_ps(_mm256_mul_ps(q[i], r[i]), c(k));
+            p[i] = _mm256_fmadd_ps(p[i], s[i], c(TANH_P[k]));
+            q[i] = _mm256_fmadd_ps(q[i], s[i], c(TANH_Q[k]));
         }
     }
     for i in 0..N * H {
-        let q = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(q[i], r[i]), r[i]), r[i]);
-        let e =
-            _mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted[i]), _mm256_set1_epi32(MAGIC.to_bits() as i32)), _mm256_set1_epi32(127));
-        let two_n = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(e));
-        let em1 = _mm256_add_ps(_mm256_mul_ps(two_n, q), _mm256_sub_ps(two_n, c(1.0)));
-        let neg = _mm256_xor_ps(em1, sign_mask);
-        let y = _mm256_div_ps(neg, _mm256_add_ps(c(2.0), em1));
-        // copysign(y, x)
-        let y = _mm256_or_ps(_mm256_andnot_ps(sign_mask, y), _mm256_and_ps(sign_mask, x[i]));
+        let p = _mm256_fmadd_ps(p[i], s[i], c(1.0));
+        let q = _mm256_fmadd_ps(q[i], s[i], c(1.0));
+        let y = _mm256_div_ps(_mm256_mul_ps(xc[i], p), q);
+        let y = _mm256_max_ps(c(-1.0), _mm256_min_ps(c(1.0), y));
         let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x[i], x[i]);
         // An empty asm block hides that `kept` is `x`: where `x` was just loaded from the address
         // the result goes to, LLVM made the blend and the store one masked store (microcoded on
@@ -171,18 +166,18 @@ unsafe fn tanh8_n<const N: usize, const H: usize>(v: &mut [[std::arch::x86_64::_
     }
 }
 
-/// [`tanh8_n`] over a tile's accumulators, `TANH_GROUP` rows (2 vectors each) at a time: 3 rows'
-/// chains side by side measured +4–6 % at batch 64–4096 over one vector at a time, 2 rows less;
-/// a one-row tile's 8 vectors at once spilled the 16 ymm registers and lost 4 % at batch 1.
+/// [`tanh8_n`] over a tile's accumulators, `TANH_GROUP` rows (2 vectors each) at a time: 3 rows
+/// side by side measured best at batch 64–4096 (over 1 and 2 rows by 0–6 %; all 6 rows at once
+/// spilled the 16 ymm registers and lost 36 %).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn tanh_rows<const R: usize>(acc: &mut [[std::arch::x86_64::__m256; 2]; R]) {
     const TANH_GROUP: usize = 3;
     let mut chunks = acc.chunks_exact_mut(TANH_GROUP);
     for chunk in &mut chunks {
         let group: &mut [[std::arch::x86_64::__m256; 2]; TANH_GROUP] = chunk.try_into().expect("chunks_exact");
-        // SAFETY: the caller guarantees AVX2.
+        // SAFETY: the caller guarantees AVX2 and FMA.
         unsafe { tanh8_n(group) };
     }
     for row in chunks.into_remainder() {
@@ -195,9 +190,9 @@ unsafe fn tanh_rows<const R: usize>(acc: &mut [[std::arch::x86_64::__m256; 2]; R
 /// product did not apply it (see [`tile_avx2`]).
 ///
 /// # Safety
-/// The CPU must support AVX2.
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn tanh_slice_avx2(v: &mut [f32]) {
     use std::arch::x86_64::*;
     let tail = v.len() / 8 * 8;
@@ -207,5 +202,59 @@ pub(super) unsafe fn tanh_slice_avx2(v: &mut [f32]) {
             _mm256_storeu_ps(chunk.as_mut_ptr(), tanh8(_mm256_loadu_ps(chunk.as_ptr())));
         }
     }
-    v[tail..].iter_mut().for_each(|x| *x = tanh_f32(*x));
+    v[tail..].iter_mut().for_each(|x| *x = tanh_f32::<AVX2>(*x));
+}
+
+/// `y[r·16 + o] = bias[o] + x[r] · w[o]` for `o < outs` (≤ [`super::avx512::NARROW_OUTPUTS`]) and
+/// zero for the rest of the row's 16: an output layer of a few actions as dot products, as on
+/// AVX-512 (see `dot_rows_avx512`, whose reasons hold here too). Each output's sum: 8 lane sums
+/// over `k` (one FMA per 8 inputs, from zero), halved by a fixed tree (lanes l + l⁺⁴, + l⁺², + l⁺¹),
+/// then the bias. Every row takes the same operations, so a row's bytes do not depend on its batch.
+///
+/// `x`: rows of stride `xs`, the first `k` columns read; `w`: `outs` rows of stride `ws` ≥ `k`
+/// rounded up to 8 (zero beyond `k`, as padded layers are).
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA. Slice bounds are asserted inside.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn dot_rows_avx2(x: &[f32], xs: usize, k: usize, rows: usize, w: &[f32], ws: usize, outs: usize, bias: &[f32], y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let nv = k.div_ceil(8);
+    assert!(outs <= super::avx512::NARROW_OUTPUTS && bias.len() >= outs && ws >= nv * 8);
+    assert!(rows == 0 || ((rows - 1) * xs + k <= x.len() && (outs == 0 || (outs - 1) * ws + nv * 8 <= w.len())));
+    assert!(y.len() >= rows * 16, "rows of 16 outputs (the padded width of up to 4)");
+    // The last vector's lanes past k are not read from x (they may be the next row's, or past
+    // the slice): a masked load, which neither reads nor faults there.
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let tail = _mm256_cmpgt_epi32(_mm256_set1_epi32(if k.is_multiple_of(8) { 8 } else { (k % 8) as i32 }), lanes);
+    // SAFETY: every offset is bounded by the asserts above; the caller guarantees AVX2 and FMA.
+    unsafe {
+        for r in 0..rows {
+            let xp = x.as_ptr().add(r * xs);
+            let row = &mut y[r * 16..r * 16 + 16];
+            row.fill(0.0);
+            for o in 0..outs {
+                let wp = w.as_ptr().add(o * ws);
+                let mut acc = _mm256_setzero_ps();
+                for j in 0..nv {
+                    let xv = if j + 1 == nv { _mm256_maskload_ps(xp.add(8 * j), tail) } else { _mm256_loadu_ps(xp.add(8 * j)) };
+                    acc = _mm256_fmadd_ps(xv, _mm256_loadu_ps(wp.add(8 * j)), acc);
+                }
+                row[o] = bias[o] + sum_lanes(acc);
+            }
+        }
+    }
+}
+
+/// The 8 lanes' sum by the fixed tree of [`dot_rows_avx2`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn sum_lanes(v: std::arch::x86_64::__m256) -> f32 {
+    use std::arch::x86_64::*;
+    let s4 = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+    let s2 = _mm_add_ps(s4, _mm_movehl_ps(s4, s4));
+    _mm_cvtss_f32(_mm_add_ss(s2, _mm_shuffle_ps::<1>(s2, s2)))
 }

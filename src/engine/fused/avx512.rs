@@ -63,7 +63,10 @@ pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize>(t: &Tile<'_>, 
     }
 }
 
-/// [`super::tanh_f32`] 16 lanes at a time, with FMAs where the scalar rounds twice. The division
+/// tanh 16 lanes at a time by expm1 (worst error 2.49 ulps, see the tanh tests), not the rational
+/// fit the other variants compute (not yet measured on an AVX-512 machine):
+/// tanh|x| = −expm1(−2|x|) / (2 + expm1(−2|x|)), expm1 by range reduction t = n·ln2 + r and
+/// expm1(t) = 2ⁿ·expm1(r) + (2ⁿ − 1) with a degree-8 polynomial on |r| ≤ ln2/2. The division
 /// stays a division: on Zen 5 it measured faster than a refined reciprocal (rcp14 and a Newton
 /// step take three of the FMA pipes' slots the products need; the divider is a unit of its own).
 ///

@@ -12,7 +12,7 @@
 use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel, VjpBuffers};
 use crate::error::{Error, Result};
 #[cfg(target_arch = "x86_64")]
-use avx2::{tanh_slice_avx2, tile_avx2};
+use avx2::{dot_rows_avx2, tanh_slice_avx2, tile_avx2};
 #[cfg(target_arch = "x86_64")]
 use avx512::{dot_rows_avx512, tanh_slice_avx512, tile_avx512, NARROW_OUTPUTS};
 use std::cell::RefCell;
@@ -408,8 +408,8 @@ fn matmul<const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, rows: u
     }
 }
 
-/// An output layer's `y[b] = bias + x[b] · Wᵀ` (no activation): on AVX-512, a few outputs as dot
-/// products ([`dot_rows_avx512`]), else the padded tiles.
+/// An output layer's `y[b] = bias + x[b] · Wᵀ` (no activation): on AVX-512 and AVX2, a few
+/// outputs as dot products ([`dot_rows_avx512`], [`dot_rows_avx2`]), else the padded tiles.
 #[inline(always)]
 fn output_product<const V: u8>(x: &[f32], xs: usize, rows: usize, l: &PaddedLayer, y: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
@@ -417,6 +417,13 @@ fn output_product<const V: u8>(x: &[f32], xs: usize, rows: usize, l: &PaddedLaye
         // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside. `l.w` holds
         // output o's weights in row o, zero-padded to `in_pad`.
         unsafe { dot_rows_avx512(x, xs, l.in_dim, rows, &l.w, l.in_pad, l.out_dim, &l.bias, y) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if V == AVX2 && l.out_dim <= NARROW_OUTPUTS {
+        // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first);
+        // bounds are asserted inside; `l.w` as above.
+        unsafe { dot_rows_avx2(x, xs, l.in_dim, rows, &l.w, l.in_pad, l.out_dim, &l.bias, y) };
         return;
     }
     matmul::<V, false>(x, xs, l.in_dim, rows, &l.wt, l.out_pad, y, Init::Bias(&l.bias));
@@ -437,7 +444,7 @@ fn tanh_slice<const V: u8>(v: &mut [f32]) {
         unsafe { tanh_slice_avx2(v) };
         return;
     }
-    v.iter_mut().for_each(|x| *x = tanh_f32(*x));
+    v.iter_mut().for_each(|x| *x = tanh_f32::<V>(*x));
 }
 
 #[inline(always)]
@@ -587,72 +594,112 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
 #[cfg(test)]
 mod tests {
     use super::tanh_f32;
+    use super::{AVX2, AVX512, PORTABLE};
 
-    #[test]
-    fn tanh_matches_std_to_a_few_ulps() {
-        let mut worst = 0.0f64;
-        let mut x = -12.0f32;
-        while x < 12.0 {
-            let want = (x as f64).tanh();
-            let got = tanh_f32(x) as f64;
-            let err = (got - want).abs() / want.abs().max(1e-30);
-            worst = worst.max(if want.abs() < 1e-30 { (got - want).abs() } else { err });
-            x += 0.000_37;
-        }
-        assert!(worst < 4e-7, "worst relative error {worst}");
-        assert_eq!(tanh_f32(0.0), 0.0);
-        assert_eq!(tanh_f32(1e-20), 1e-20);
-        assert_eq!(tanh_f32(50.0), 1.0);
-        assert_eq!(tanh_f32(-50.0), -1.0);
-        assert!(tanh_f32(f32::NAN).is_nan());
+    /// Every `stride`-th f32 bit pattern from 2⁻³⁰ up to 10 (each binade equally often: the
+    /// rational's region near 0, the curved part and the saturation past the clamp), then the
+    /// same values negated.
+    fn bit_walk(stride: usize) -> Vec<f32> {
+        let (lo, hi) = (2f32.powi(-30).to_bits(), 10f32.to_bits());
+        let mut pos: Vec<f32> = (lo..hi).step_by(stride).map(f32::from_bits).collect();
+        pos.truncate(pos.len() / 8 * 8); // whole 16-lane vectors for the AVX-512 loop
+        pos.iter().copied().chain(pos.iter().map(|x| -x)).collect()
     }
 
-    #[test]
-    fn vector_tanh_matches_std() {
-        // A linear grid over the curved part and a log-spaced one from 1e-30 to 12, both signs.
-        let mut v: Vec<f32> = (0..16 * 4000).map(|i| (i as f32 - 32000.0) * 0.000_37).collect();
-        v.extend((0..16 * 4000).map(|i| 10f32.powf(-30.0 + 31.08 * i as f32 / 64000.0) * if i % 2 == 0 { 1.0 } else { -1.0 }));
-        v[5] = f32::NAN;
-        let want: Vec<f64> = v.iter().map(|x| (*x as f64).tanh()).collect();
-        // The portable loop (`tanh_f32`, whose bits the AVX2 one gives) and the AVX-512 one.
-        let worst_of = |tanh: &dyn Fn(&mut [f32])| {
-            let mut got = v.clone();
-            tanh(&mut got);
-            assert!(got[5].is_nan());
-            // Error in units of the last place of the f32 nearest the true value.
-            let mut worst = 0.0f64;
-            for (i, (got, want)) in got.iter().zip(&want).enumerate() {
-                if i != 5 {
-                    let ulp = 2f64.powi(want.abs().max(1e-38).log2().floor() as i32 - 23);
-                    worst = worst.max((*got as f64 - want).abs() / ulp);
-                }
+    /// The worst error of `got` against tanh of `xs` in f64, in units of the last place of the
+    /// f32 nearest the true value, and where it is.
+    fn worst_ulps(xs: &[f32], got: &[f32]) -> (f64, f32) {
+        let mut worst = (0.0, 0.0);
+        for (x, y) in xs.iter().zip(got) {
+            let want = (*x as f64).tanh();
+            let ulp = 2f64.powi(want.abs().max(1e-38).log2().floor() as i32 - 23);
+            let err = (*y as f64 - want).abs() / ulp;
+            if err > worst.0 {
+                worst = (err, *x);
             }
-            worst
-        };
-        let portable = worst_of(&|v| super::tanh_slice::<{ super::PORTABLE }>(v));
-        // Measured: 2.49 ulps for both (docs/attacks.md states it).
-        assert!(portable < 2.5, "portable tanh: worst error {portable} ulps");
-        if super::Isa::Avx512.supported() {
-            let avx512 = worst_of(&|v| super::tanh_slice::<{ super::AVX512 }>(v));
-            assert!(avx512 < 2.5, "AVX-512 tanh: worst error {avx512} ulps");
+        }
+        worst
+    }
+
+    fn tanh_of<const V: u8>(xs: &[f32]) -> Vec<f32> {
+        let mut v = xs.to_vec();
+        super::tanh_slice::<V>(&mut v);
+        v
+    }
+
+    /// Both scalar forms (two roundings per multiply-add, and FMA as AVX2 computes it): exact at
+    /// 0 and for tiny values, ±1 from the clamp on, NaN kept as it came, odd to the bit, and
+    /// never past ±1 (the rounding can take it an ulp or two back and forth: it is not monotone).
+    #[test]
+    fn tanh_keeps_its_special_values_and_shape() {
+        for tanh in [tanh_f32::<{ PORTABLE }> as fn(f32) -> f32, tanh_f32::<{ AVX2 }>] {
+            assert_eq!(tanh(0.0).to_bits(), 0.0f32.to_bits());
+            assert_eq!(tanh(-0.0).to_bits(), (-0.0f32).to_bits());
+            for tiny in [1e-20f32, -3e-12, 1e-45, f32::MIN_POSITIVE] {
+                assert_eq!(tanh(tiny), tiny);
+            }
+            for big in [9.2f32, 9.5, 50.0, f32::MAX, f32::INFINITY] {
+                assert_eq!(tanh(big), 1.0, "{big}");
+                assert_eq!(tanh(-big), -1.0, "{big}");
+            }
+            for nan in [f32::NAN, -f32::NAN, f32::from_bits(0x7fc0_1234)] {
+                assert_eq!(tanh(nan).to_bits(), nan.to_bits());
+            }
+            let walk = bit_walk(997);
+            let half = walk.len() / 2;
+            for (x, neg) in walk[..half].iter().zip(&walk[half..]) {
+                let y = tanh(*x);
+                assert_eq!(tanh(*neg).to_bits(), (-y).to_bits(), "odd at {x}");
+                assert!(y > 0.0 && y <= 1.0, "tanh({x}) = {y}");
+            }
         }
     }
 
-    /// The AVX2 tanh loop gives `tanh_f32`'s bits: over a fine grid, at ±0, ±inf, huge and
-    /// tiny values, NaNs (kept as they came), and a tail shorter than a vector.
+    /// The worst error of every variant this CPU has over a walk of every 61st f32 (9 million
+    /// values). Over every f32 (the ignored test below) measured 5.22 ulps with FMA (at 8.789),
+    /// 5.79 portable (at 5.393); the AVX-512 kernel is its own expm1-based one: 2.49 ulps.
+    #[test]
+    fn tanh_error_is_within_its_bound() {
+        let walk = bit_walk(61);
+        let (portable, at) = worst_ulps(&walk, &tanh_of::<{ PORTABLE }>(&walk));
+        assert!(portable < 5.8, "portable tanh: worst error {portable} ulps at {at}");
+        let scalar_fma: Vec<f32> = walk.iter().map(|x| tanh_f32::<{ AVX2 }>(*x)).collect();
+        let (fma, at) = worst_ulps(&walk, &scalar_fma);
+        assert!(fma < 5.23, "tanh with FMA: worst error {fma} ulps at {at}");
+        if super::Isa::Avx512.supported() {
+            let (avx512, at) = worst_ulps(&walk, &tanh_of::<{ AVX512 }>(&walk));
+            assert!(avx512 < 2.5, "AVX-512 tanh: worst error {avx512} ulps at {at}");
+        }
+    }
+
+    /// The worst error over every f32 in [2⁻³⁰, 10] and their negations (5.7·10⁸ values, a minute):
+    /// the measurement behind the bounds above and docs/architecture.md.
+    #[test]
+    #[ignore = "a measurement over every f32: cargo test --release tanh_error_over_every_f32 -- --ignored --nocapture"]
+    fn tanh_error_over_every_f32() {
+        let walk = bit_walk(1);
+        let (portable, at) = worst_ulps(&walk, &tanh_of::<{ PORTABLE }>(&walk));
+        println!("portable: worst {portable:.3} ulps at {at}");
+        let scalar_fma: Vec<f32> = walk.iter().map(|x| tanh_f32::<{ AVX2 }>(*x)).collect();
+        let (fma, at) = worst_ulps(&walk, &scalar_fma);
+        println!("with FMA (AVX2): worst {fma:.3} ulps at {at}");
+        assert!(portable < 5.8 && fma < 5.23);
+    }
+
+    /// The AVX2 tanh loop gives the scalar FMA form's bits: over a walk of every 61st f32, at ±0,
+    /// ±inf, huge and tiny values, NaNs (kept as they came), and a tail shorter than a vector.
     #[test]
     fn avx2_tanh_is_the_scalar_tanh_bit_for_bit() {
         if !super::Isa::Avx2.supported() {
             return;
         }
-        let mut v: Vec<f32> = (0..8 * 9000).map(|i| (i as f32 - 36000.0) * 0.000_37).collect();
+        let mut v = bit_walk(61);
         v.extend([0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN, 1e-38, -1e-45, f32::NAN, -f32::NAN, 8.99, 9.01, 3.0]);
         v.push(f32::from_bits(0x7fc0_1234));
-        let want: Vec<u32> = v.iter().map(|x| tanh_f32(*x).to_bits()).collect();
-        super::tanh_slice::<{ super::AVX2 }>(&mut v);
-        let got: Vec<u32> = v.iter().map(|x| x.to_bits()).collect();
+        let want: Vec<u32> = v.iter().map(|x| tanh_f32::<{ AVX2 }>(*x).to_bits()).collect();
+        let got: Vec<u32> = tanh_of::<{ AVX2 }>(&v).iter().map(|x| x.to_bits()).collect();
         for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-            assert_eq!(g, w, "index {i}");
+            assert_eq!(g, w, "index {i}: tanh({})", v[i]);
         }
     }
 
@@ -702,10 +749,10 @@ mod tests {
                         Isa::Avx2 => matmul::<AVX2, true>(&x, xs, k, rows, &m, n, &mut got, init),
                         _ => matmul::<AVX512, true>(&x, xs, k, rows, &m, n, &mut got, init),
                     }
-                    // The AVX2 tanh is `tanh_f32` bit for bit; the AVX-512 one is its own (FMAs
+                    // The AVX2 tanh is `tanh_f32`'s FMA form bit for bit; the AVX-512 one is its own (FMAs
                     // where the scalar rounds twice), applied to the same sums.
                     match isa {
-                        Isa::Avx2 => want.iter_mut().for_each(|v| *v = tanh_f32(*v)),
+                        Isa::Avx2 => want.iter_mut().for_each(|v| *v = tanh_f32::<AVX2>(*v)),
                         _ => tanh_slice::<AVX512>(&mut want),
                     }
                     assert_eq!(bits(&got), bits(&want), "{isa:?} with tanh, rows {rows} k {k} n {n}");
@@ -714,50 +761,56 @@ mod tests {
         }
     }
 
-    /// The AVX-512 output layer of a few actions gives the bytes of its documented order: 16 lane
-    /// sums by FMA from zero, the fixed halving tree, then the bias; outputs past `outs` are zero,
-    /// and a row's columns past `k` are never read (NaNs there would show through the zero weights).
+    /// The AVX-512 and AVX2 output layers of a few actions give the bytes of their documented
+    /// order: 16 (8) lane sums by FMA from zero, the fixed halving tree, then the bias; outputs
+    /// past `outs` are zero, and a row's columns past `k` are never read (NaNs there would show
+    /// through the zero weights).
     #[test]
     fn narrow_output_layer_adds_in_its_documented_order() {
         use super::*;
-        if !Isa::Avx512.supported() {
-            return;
-        }
-        let mut rng = crate::engine::rng::Rng::new(17);
-        for (rows, k, outs) in [(1, 64, 2), (7, 60, 1), (13, 5, 4), (2, 33, 3), (3, 0, 2), (0, 16, 2)] {
-            let (xs, ws) = (k + 3, pad(k).max(16));
-            let mut x: Vec<f32> = (0..rows * xs).map(|_| rng.normal() as f32).collect();
-            for r in 0..rows {
-                x[r * xs + k..r * xs + xs].fill(f32::NAN);
+        type DotRows = unsafe fn(&[f32], usize, usize, usize, &[f32], usize, usize, &[f32], &mut [f32]);
+        let variants: [(Isa, usize, DotRows); 2] = [(Isa::Avx512, 16, dot_rows_avx512), (Isa::Avx2, 8, dot_rows_avx2)];
+        for (isa, width, dot_rows) in variants {
+            if !isa.supported() {
+                continue;
             }
-            let mut w = vec![0.0f32; outs * ws];
-            for o in 0..outs {
-                for i in 0..k {
-                    w[o * ws + i] = rng.normal() as f32;
+            let mut rng = crate::engine::rng::Rng::new(17);
+            for (rows, k, outs) in [(1, 64, 2), (7, 60, 1), (13, 5, 4), (2, 33, 3), (3, 0, 2), (0, 16, 2), (4, 8, 2)] {
+                let (xs, ws) = (k + 3, pad(k).max(16));
+                let mut x: Vec<f32> = (0..rows * xs).map(|_| rng.normal() as f32).collect();
+                for r in 0..rows {
+                    x[r * xs + k..r * xs + xs].fill(f32::NAN);
                 }
-            }
-            let bias: Vec<f32> = (0..outs).map(|_| rng.normal() as f32).collect();
-            let mut got = vec![f32::NAN; rows * 16];
-            // SAFETY: AVX-512F checked above.
-            unsafe { dot_rows_avx512(&x, xs, k, rows, &w, ws, outs, &bias, &mut got) };
-            for r in 0..rows {
-                for o in 0..16 {
-                    let want = if o >= outs {
-                        0.0
-                    } else {
-                        let mut lanes = [0.0f32; 16];
-                        for (l, lane) in lanes.iter_mut().enumerate() {
-                            for j in (0..k.div_ceil(16)).map(|j| 16 * j + l) {
-                                let xv = if j < k { x[r * xs + j] } else { 0.0 };
-                                *lane = xv.mul_add(w[o * ws + j], *lane);
+                let mut w = vec![0.0f32; outs * ws];
+                for o in 0..outs {
+                    for i in 0..k {
+                        w[o * ws + i] = rng.normal() as f32;
+                    }
+                }
+                let bias: Vec<f32> = (0..outs).map(|_| rng.normal() as f32).collect();
+                let mut got = vec![f32::NAN; rows * 16];
+                // SAFETY: the CPU's support checked above.
+                unsafe { dot_rows(&x, xs, k, rows, &w, ws, outs, &bias, &mut got) };
+                for r in 0..rows {
+                    for o in 0..16 {
+                        let want = if o >= outs {
+                            0.0
+                        } else {
+                            let mut lanes = vec![0.0f32; width];
+                            for (l, lane) in lanes.iter_mut().enumerate() {
+                                for j in (0..k.div_ceil(width)).map(|j| width * j + l) {
+                                    let xv = if j < k { x[r * xs + j] } else { 0.0 };
+                                    *lane = xv.mul_add(w[o * ws + j], *lane);
+                                }
                             }
-                        }
-                        let s8: Vec<f32> = (0..8).map(|l| lanes[l] + lanes[l + 8]).collect();
-                        let s4: Vec<f32> = (0..4).map(|l| s8[l] + s8[l + 4]).collect();
-                        let s2: Vec<f32> = (0..2).map(|l| s4[l] + s4[l + 2]).collect();
-                        bias[o] + (s2[0] + s2[1])
-                    };
-                    assert_eq!(got[r * 16 + o].to_bits(), want.to_bits(), "rows {rows} k {k} row {r} output {o}");
+                            while lanes.len() > 1 {
+                                let half = lanes.len() / 2;
+                                lanes = (0..half).map(|l| lanes[l] + lanes[l + half]).collect();
+                            }
+                            bias[o] + lanes[0]
+                        };
+                        assert_eq!(got[r * 16 + o].to_bits(), want.to_bits(), "{isa:?} rows {rows} k {k} row {r} output {o}");
+                    }
                 }
             }
         }

@@ -14,7 +14,7 @@ pub(super) const AVX2: u8 = 1;
 pub(super) const AVX512: u8 = 2;
 
 #[inline(always)]
-fn madd<const V: u8>(a: f32, b: f32, c: f32) -> f32 {
+pub(super) fn madd<const V: u8>(a: f32, b: f32, c: f32) -> f32 {
     if V != PORTABLE {
         a.mul_add(b, c)
     } else {
