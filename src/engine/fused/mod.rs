@@ -383,12 +383,25 @@ fn tile_cols<const R: usize, const V: u8, const TANH: bool>(x: &[f32], xs: usize
     }
 }
 
+/// From this many rows the AVX2 products walk the 16-column panels of `m` outermost, every row
+/// tile through one panel before the next: the panel (k × 16 floats, 4 KiB at k = 64) stays in
+/// L1 while the rows stream past it, where row tiles outermost read the whole matrix (16 KiB)
+/// once per tile beside the rows' inputs and outputs. Measured ×1.06–1.07 at batch 64–4096
+/// (DAPGD, paper shape, AVX2 Zen 3; 32-column panels ×1.04). Each output's sum is unchanged.
+const PANEL_ORDER_ROWS: usize = 12;
+
 /// `y[b] = init + x[b] · m` for every row, then tanh of it with `TANH`; `m` is `k × n` with row
 /// stride `n` (a multiple of 16).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn matmul<const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
     debug_assert!(n.is_multiple_of(LANES), "padded widths are multiples of 16");
+    if V == AVX2 && rows >= PANEL_ORDER_ROWS {
+        for col in (0..n).step_by(LANES) {
+            panel::<V, TANH>(&Tile { x, xs, k, m, n, col, init }, rows, y);
+        }
+        return;
+    }
     let mut r = 0;
     // Every row gets the same operations in the same order in each tile shape, so which tile a
     // row falls in changes no result.
@@ -404,6 +417,26 @@ fn matmul<const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, rows: u
     }
     while r < rows {
         tile_cols::<1, V, TANH>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
+        r += 1;
+    }
+}
+
+/// Columns `t.col..t.col + 16` of every row, in the row tiles of [`matmul`] (same operations).
+#[inline(always)]
+fn panel<const V: u8, const TANH: bool>(t: &Tile<'_>, rows: usize, y: &mut [f32]) {
+    let (x, xs) = (t.x, t.xs);
+    let at = |r: usize| Tile { x: &x[r * xs..], ..*t };
+    let mut r = 0;
+    while r + WIDE_ROWS <= rows {
+        tile_of_width::<16, 1, WIDE_ROWS, V, TANH>(&at(r), &mut y[r * t.n..]);
+        r += WIDE_ROWS;
+    }
+    while r + ROWS <= rows {
+        tile_of_width::<16, 1, ROWS, V, TANH>(&at(r), &mut y[r * t.n..]);
+        r += ROWS;
+    }
+    while r < rows {
+        tile_of_width::<16, 1, 1, V, TANH>(&at(r), &mut y[r * t.n..]);
         r += 1;
     }
 }
@@ -715,7 +748,8 @@ mod tests {
             if !isa.supported() {
                 continue;
             }
-            for (rows, k, n) in [(1, 7, 16), (4, 23, 32), (6, 64, 48), (13, 60, 64), (11, 5, 80), (3, 0, 16)] {
+            // From 12 rows AVX2 walks the column panels outermost (`PANEL_ORDER_ROWS`).
+            for (rows, k, n) in [(1, 7, 16), (4, 23, 32), (6, 64, 48), (13, 60, 64), (11, 5, 80), (3, 0, 16), (12, 9, 32), (27, 64, 80)] {
                 let xs = k + 3; // a row stride wider than k, as the padded layers have
                 let x: Vec<f32> = (0..rows * xs).map(|_| rng.normal() as f32).collect();
                 let m: Vec<f32> = (0..k * n).map(|_| rng.normal() as f32).collect();
