@@ -23,10 +23,10 @@ CLAMP = 9.2  # where the kernels clamp the argument (the docstring says why not 
 DEGREE = 4  # of P and of Q in s = x²
 
 
-def fit(degree: int = DEGREE, clamp: float = FIT_RANGE, points: int = 8000, iterations: int = 200):
+def fit(degree: int = DEGREE, fit_range: float = FIT_RANGE, points: int = 8000, iterations: int = 200):
     cheb = np.cos(np.pi * (np.arange(points) + 0.5) / points)
-    x = np.sort(np.concatenate([(cheb + 1) / 2 * clamp, np.linspace(1e-4, clamp, points)]))
-    u = (x / clamp) ** 2
+    x = np.sort(np.concatenate([(cheb + 1) / 2 * fit_range, np.linspace(1e-4, fit_range, points)]))
+    u = (x / fit_range) ** 2
     g = np.tanh(x) / x
     powers = np.stack([u**i for i in range(1, degree + 1)], axis=1)
     design = np.concatenate([powers, -g[:, None] * powers], axis=1)
@@ -46,18 +46,22 @@ def fit(degree: int = DEGREE, clamp: float = FIT_RANGE, points: int = 8000, iter
         weights = weights * (np.abs(err) + 1e-30)
         weights /= weights.sum()
     worst, sol = best
-    # Back from u = s/clamp² to s.
-    to_s = np.array([clamp ** (-2 * i) for i in range(1, degree + 1)])
+    # Back from u = s/fit_range² to s.
+    to_s = np.array([fit_range ** (-2 * i) for i in range(1, degree + 1)])
     return sol[:degree] * to_s, sol[degree:] * to_s, worst
 
 
 def main() -> None:
     p, q, worst = fit()
     print(f"// worst relative error of the exact-arithmetic fit on [0, {FIT_RANGE}]: {worst:.3e}")
-    print(f"const CLAMP: f32 = {CLAMP};")
-    f32 = lambda v: str(np.float32(v))  # the shortest decimal that reads back as this f32
-    print(f"const P: [f32; {DEGREE}] = [{', '.join(f32(v) for v in p)}];")
-    print(f"const Q: [f32; {DEGREE}] = [{', '.join(f32(v) for v in q)}];")
+    print(f"pub(super) const TANH_CLAMP: f32 = {CLAMP};")
+    print(f"pub(super) const TANH_P: [f32; {DEGREE}] = [{', '.join(f32(v) for v in p)}];")
+    print(f"pub(super) const TANH_Q: [f32; {DEGREE}] = [{', '.join(f32(v) for v in q)}];")
+
+
+def f32(v: float) -> str:
+    """The shortest decimal that reads back as this value rounded to f32."""
+    return str(np.float32(v))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ use super::tile::{Init, Tile, AVX2};
 ///
 /// With `TANH` the finished sums go through [`tanh8`] before they are stored: a hidden layer's
 /// activation in registers, not a second pass over memory, and its long dependency chains
-/// overlap the next block's FMAs. The bits are those of the tile followed by `tanh_f32`.
+/// overlap the next block's FMAs. The bits are those of the tile followed by `tanh_f32::<AVX2>`.
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA. Slice bounds are asserted inside.
@@ -54,7 +54,7 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
                 }
             }
             if TANH {
-                // Two vectors at a time: +4 % at batch 1 over one, and four lost (spills).
+                // Two vectors at a time: +4 % at batch 1 over one; four at a time lost (spills).
                 for pair in acc[..2 * NV].chunks_exact_mut(2) {
                     let pair: &mut [_; 2] = pair.try_into().expect("chunks_exact");
                     tanh8_n(std::array::from_mut(pair));

@@ -705,8 +705,8 @@ mod tests {
         }
     }
 
-    /// The worst error over every f32 in [2⁻³⁰, 10] and their negations (5.7·10⁸ values, a minute):
-    /// the measurement behind the bounds above and docs/architecture.md.
+    /// The worst error over every f32 in [2⁻³⁰, 10] and their negations (5.6·10⁸ values, a minute,
+    /// ≈ 4.5 GB of memory): the measurement behind the bounds above and docs/architecture.md.
     #[test]
     #[ignore = "a measurement over every f32: cargo test --release tanh_error_over_every_f32 -- --ignored --nocapture"]
     fn tanh_error_over_every_f32() {
@@ -749,7 +749,8 @@ mod tests {
                 continue;
             }
             // From 12 rows AVX2 walks the column panels outermost (`PANEL_ORDER_ROWS`).
-            for (rows, k, n) in [(1, 7, 16), (4, 23, 32), (6, 64, 48), (13, 60, 64), (11, 5, 80), (3, 0, 16), (12, 9, 32), (27, 64, 80)] {
+            for (rows, k, n) in [(1, 7, 16), (4, 23, 32), (6, 64, 48), (13, 60, 64), (11, 5, 80), (3, 0, 16), (12, 9, 32), (16, 20, 48), (27, 64, 80)]
+            {
                 let xs = k + 3; // a row stride wider than k, as the padded layers have
                 let x: Vec<f32> = (0..rows * xs).map(|_| rng.normal() as f32).collect();
                 let m: Vec<f32> = (0..k * n).map(|_| rng.normal() as f32).collect();
@@ -783,8 +784,8 @@ mod tests {
                         Isa::Avx2 => matmul::<AVX2, true>(&x, xs, k, rows, &m, n, &mut got, init),
                         _ => matmul::<AVX512, true>(&x, xs, k, rows, &m, n, &mut got, init),
                     }
-                    // The AVX2 tanh is `tanh_f32`'s FMA form bit for bit; the AVX-512 one is its own (FMAs
-                    // where the scalar rounds twice), applied to the same sums.
+                    // The AVX2 tanh is `tanh_f32`'s FMA form bit for bit; the AVX-512 one is its own
+                    // kernel, expm1-based), applied to the same sums.
                     match isa {
                         Isa::Avx2 => want.iter_mut().for_each(|v| *v = tanh_f32::<AVX2>(*v)),
                         _ => tanh_slice::<AVX512>(&mut want),
@@ -871,38 +872,40 @@ mod tests {
                 normalizer: Some((vec![0.7; 23], Some(2.0))),
                 seed: 3,
             });
-            let rows = 11; // one 6-row, one 4-row and one 1-row tile
-            let mut rng = crate::engine::rng::Rng::new(5);
-            let obs: Vec<f32> = (0..rows * 23).map(|_| 2.0 * rng.normal() as f32).collect();
-            let run = |isa: Isa| {
-                let p = match FusedMlp::with_isa(model.clone(), isa) {
-                    Ok(p) => p,
-                    Err(e) => {
-                        assert!(!isa.supported(), "{isa:?} refused although supported: {e}");
-                        return None;
-                    }
+            // 11 rows: a 6-, a 4- and a 1-row tile; 17: AVX2's panel order (6, 6, 4, 1).
+            for rows in [11usize, 17] {
+                let mut rng = crate::engine::rng::Rng::new(5);
+                let obs: Vec<f32> = (0..rows * 23).map(|_| 2.0 * rng.normal() as f32).collect();
+                let run = |isa: Isa| {
+                    let p = match FusedMlp::with_isa(model.clone(), isa) {
+                        Ok(p) => p,
+                        Err(e) => {
+                            assert!(!isa.supported(), "{isa:?} refused although supported: {e}");
+                            return None;
+                        }
+                    };
+                    assert_eq!(p.isa(), isa);
+                    let mut grad = vec![0.0; obs.len()];
+                    let mut up = |d: &DistBatch, g: &mut DistBatch| {
+                        for (i, v) in g.primary.iter_mut().enumerate() {
+                            *v = d.primary[i].sin() + 0.3;
+                        }
+                        for (i, v) in g.log_std.iter_mut().enumerate() {
+                            *v = 0.2 - 0.1 * (i % 3) as f32;
+                        }
+                    };
+                    let dist = p.forward_vjp(&obs, rows, &mut up, &mut grad).unwrap();
+                    Some((dist, grad))
                 };
-                assert_eq!(p.isa(), isa);
-                let mut grad = vec![0.0; obs.len()];
-                let mut up = |d: &DistBatch, g: &mut DistBatch| {
-                    for (i, v) in g.primary.iter_mut().enumerate() {
-                        *v = d.primary[i].sin() + 0.3;
-                    }
-                    for (i, v) in g.log_std.iter_mut().enumerate() {
-                        *v = 0.2 - 0.1 * (i % 3) as f32;
-                    }
-                };
-                let dist = p.forward_vjp(&obs, rows, &mut up, &mut grad).unwrap();
-                Some((dist, grad))
-            };
-            let (d0, g0) = run(Isa::Portable).expect("the portable kernels run everywhere");
-            for isa in [Isa::Avx2, Isa::Avx512] {
-                if let Some((d, g)) = run(isa) {
-                    for (a, b) in d0.primary.iter().chain(&d0.log_std).zip(d.primary.iter().chain(&d.log_std)) {
-                        assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{isa:?}: {a} vs {b}");
-                    }
-                    for (a, b) in g0.iter().zip(&g) {
-                        assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{isa:?} gradient: {a} vs {b}");
+                let (d0, g0) = run(Isa::Portable).expect("the portable kernels run everywhere");
+                for isa in [Isa::Avx2, Isa::Avx512] {
+                    if let Some((d, g)) = run(isa) {
+                        for (a, b) in d0.primary.iter().chain(&d0.log_std).zip(d.primary.iter().chain(&d.log_std)) {
+                            assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{isa:?}: {a} vs {b}");
+                        }
+                        for (a, b) in g0.iter().zip(&g) {
+                            assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{isa:?} gradient: {a} vs {b}");
+                        }
                     }
                 }
             }

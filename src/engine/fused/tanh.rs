@@ -14,8 +14,8 @@ pub(super) const TANH_Q: [f32; 4] = [0.4671666, 0.0258873, 0.00032897838, 7.7975
 /// tanh to within a few f32 ulps, branch-free so the loops over it vectorize: `x·P(x²)/Q(x²)`
 /// on the clamped argument, then clamped to [−1, 1] (the rounding can pass 1 by an ulp). Odd by
 /// construction, and exactly `x` for tiny `x`. Its operations in order, with FMA for the
-/// multiply-adds in the SIMD variants (`V`, see [`madd`]): the vector kernels repeat them lane
-/// by lane.
+/// multiply-adds in the AVX2 variant (`V`, see [`madd`]), whose vector kernel repeats them lane
+/// by lane (AVX-512 has a tanh of its own).
 #[inline(always)]
 pub(super) fn tanh_f32<const V: u8>(x: f32) -> f32 {
     // max(−c, min(c, x)) as the vector code orders it; a NaN is put back at the end.
