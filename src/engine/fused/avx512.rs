@@ -1,6 +1,6 @@
-//! The AVX-512 kernels: the register tile and tanh.
+//! The AVX-512 kernels: the register tile, tanh and the narrow output layer.
 
-use super::tile::{Init, Tile};
+use super::tile::{Init, Tile, NARROW_OUTPUTS};
 
 /// The hot tile: R rows × (16·NV) columns, written with AVX-512 intrinsics so the NV weight
 /// vectors are loaded once per k and reused by all R rows (LLVM otherwise re-reads them per row,
@@ -109,10 +109,7 @@ pub(super) unsafe fn tanh_slice_avx512(v: &mut [f32]) {
     }
 }
 
-/// Outputs this few are computed by [`dot_rows_avx512`], not by a register tile padded to 16.
-pub(super) const NARROW_OUTPUTS: usize = 4;
-
-/// `y[r·ys + o] = bias[o] + x[r] · w[o]` for `o < outs` (≤ [`NARROW_OUTPUTS`]) and zero for the
+/// `y[r·16 + o] = bias[o] + x[r] · w[o]` for `o < outs` (≤ [`NARROW_OUTPUTS`]) and zero for the
 /// rest of the row's 16: an output layer of a few actions as dot products. The 16-column tile
 /// would spend 16 lanes on each of its `k` FMAs for 2 useful outputs, and at one row run a single
 /// chain of `k` dependent FMAs. Each output's sum: 16 lane sums over `k` (one FMA per 16 inputs,

@@ -14,11 +14,11 @@ use crate::error::{Error, Result};
 #[cfg(target_arch = "x86_64")]
 use avx2::{dot_rows_avx2, tanh_slice_avx2, tile_avx2};
 #[cfg(target_arch = "x86_64")]
-use avx512::{dot_rows_avx512, tanh_slice_avx512, tile_avx512, NARROW_OUTPUTS};
+use avx512::{dot_rows_avx512, tanh_slice_avx512, tile_avx512};
 use std::cell::RefCell;
 use std::ops::Range;
 use tanh::tanh_f32;
-use tile::{tile, Init, Tile, AVX2, AVX512, LANES, PORTABLE, ROWS, WIDE_ROWS};
+use tile::{tile, Init, Tile, AVX2, AVX512, LANES, NARROW_OUTPUTS, PORTABLE, ROWS, WIDE_ROWS};
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;

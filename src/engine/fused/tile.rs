@@ -7,6 +7,9 @@ pub(super) const LANES: usize = 16;
 pub(super) const ROWS: usize = 4;
 /// Rows per AVX-512 and AVX2 tile where that many are left (see `avx512::tile_avx512`, `avx2::tile_avx2`).
 pub(super) const WIDE_ROWS: usize = 6;
+/// Outputs this few are computed as dot products (`avx512::dot_rows_avx512`,
+/// `avx2::dot_rows_avx2`), not by a register tile padded to 16.
+pub(super) const NARROW_OUTPUTS: usize = 4;
 
 // The variants as const-generic parameters of the kernels (enum const generics are unstable).
 pub(super) const PORTABLE: u8 = 0;
