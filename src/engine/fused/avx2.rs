@@ -2,7 +2,7 @@
 
 #[cfg(target_arch = "x86_64")]
 use super::tanh::tanh_f32;
-use super::tile::{Init, Tile, AVX2, NARROW_OUTPUTS};
+use super::tile::{dot_rows_vectors, Init, Tile, AVX2};
 
 /// The AVX2 tile: R rows × 16 columns (two 8-lane vectors) at a time, walked across the NV
 /// 16-column blocks of the width. With R = 6 the 12 accumulators, the 2 weight vectors and the
@@ -205,7 +205,7 @@ pub(super) unsafe fn tanh_slice_avx2(v: &mut [f32]) {
     v[tail..].iter_mut().for_each(|x| *x = tanh_f32::<AVX2>(*x));
 }
 
-/// `y[r·16 + o] = bias[o] + x[r] · w[o]` for `o < outs` (≤ [`NARROW_OUTPUTS`]) and
+/// `y[r·16 + o] = bias[o] + x[r] · w[o]` for `o < outs` (≤ [`super::tile::NARROW_OUTPUTS`]) and
 /// zero for the rest of the row's 16: an output layer of a few actions as dot products, as on
 /// AVX-512 (see `dot_rows_avx512`, whose reasons hold here too). Each output's sum: 8 lane sums
 /// over `k` (one FMA per 8 inputs, from zero), halved by a fixed tree (lanes l + l⁺⁴, + l⁺², + l⁺¹),
@@ -221,10 +221,7 @@ pub(super) unsafe fn tanh_slice_avx2(v: &mut [f32]) {
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn dot_rows_avx2(x: &[f32], xs: usize, k: usize, rows: usize, w: &[f32], ws: usize, outs: usize, bias: &[f32], y: &mut [f32]) {
     use std::arch::x86_64::*;
-    let nv = k.div_ceil(8);
-    assert!(outs <= NARROW_OUTPUTS && bias.len() >= outs && ws >= nv * 8);
-    assert!(rows == 0 || ((rows - 1) * xs + k <= x.len() && (outs == 0 || (outs - 1) * ws + nv * 8 <= w.len())));
-    assert!(y.len() >= rows * 16, "rows of 16 outputs (the padded width of up to 4)");
+    let nv = dot_rows_vectors(8, x, xs, k, rows, w, ws, outs, bias, y);
     // The last vector's lanes past k are not read from x (they may be the next row's, or past
     // the slice): a masked load, which neither reads nor faults there.
     let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);

@@ -1,6 +1,6 @@
 //! The AVX-512 kernels: the register tile, tanh and the narrow output layer.
 
-use super::tile::{Init, Tile, NARROW_OUTPUTS};
+use super::tile::{dot_rows_vectors, Init, Tile};
 
 /// The hot tile: R rows × (16·NV) columns, written with AVX-512 intrinsics so the NV weight
 /// vectors are loaded once per k and reused by all R rows (LLVM otherwise re-reads them per row,
@@ -109,7 +109,7 @@ pub(super) unsafe fn tanh_slice_avx512(v: &mut [f32]) {
     }
 }
 
-/// `y[r·16 + o] = bias[o] + x[r] · w[o]` for `o < outs` (≤ [`NARROW_OUTPUTS`]) and zero for the
+/// `y[r·16 + o] = bias[o] + x[r] · w[o]` for `o < outs` (≤ [`super::tile::NARROW_OUTPUTS`]) and zero for the
 /// rest of the row's 16: an output layer of a few actions as dot products. The 16-column tile
 /// would spend 16 lanes on each of its `k` FMAs for 2 useful outputs, and at one row run a single
 /// chain of `k` dependent FMAs. Each output's sum: 16 lane sums over `k` (one FMA per 16 inputs,
@@ -126,10 +126,7 @@ pub(super) unsafe fn tanh_slice_avx512(v: &mut [f32]) {
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn dot_rows_avx512(x: &[f32], xs: usize, k: usize, rows: usize, w: &[f32], ws: usize, outs: usize, bias: &[f32], y: &mut [f32]) {
     use std::arch::x86_64::*;
-    let nv = k.div_ceil(16);
-    assert!(outs <= NARROW_OUTPUTS && bias.len() >= outs && ws >= nv * 16);
-    assert!(rows == 0 || ((rows - 1) * xs + k <= x.len() && (outs == 0 || (outs - 1) * ws + nv * 16 <= w.len())));
-    assert!(y.len() >= rows * 16, "rows of 16 outputs (the padded width of up to 4)");
+    let nv = dot_rows_vectors(16, x, xs, k, rows, w, ws, outs, bias, y);
     // The last vector's lanes past k are not read from x (they may be the next row's).
     let tail: __mmask16 = if k.is_multiple_of(16) { 0xffff } else { (1u16 << (k % 16)) - 1 };
     // SAFETY: every offset is bounded by the asserts above; the caller guarantees AVX-512F.

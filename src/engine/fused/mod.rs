@@ -368,11 +368,20 @@ fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8, c
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn tile_cols<const R: usize, const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
+fn tile_cols<const R: usize, const V: u8, const TANH: bool>(
+    x: &[f32],
+    xs: usize,
+    k: usize,
+    m: &[f32],
+    n: usize,
+    cols: Range<usize>,
+    y: &mut [f32],
+    init: Init<'_>,
+) {
     let tile_at = |col| Tile { x, xs, k, m, n, col, init };
-    let mut col = 0;
-    while col < n {
-        match (n - col).min(64) {
+    let mut col = cols.start;
+    while col < cols.end {
+        match (cols.end - col).min(64) {
             64 => tile_of_width::<64, 4, R, V, TANH>(&tile_at(col), y),
             48 => tile_of_width::<48, 3, R, V, TANH>(&tile_at(col), y),
             32 => tile_of_width::<32, 2, R, V, TANH>(&tile_at(col), y),
@@ -398,45 +407,42 @@ fn matmul<const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, rows: u
     debug_assert!(n.is_multiple_of(LANES), "padded widths are multiples of 16");
     if V == AVX2 && rows >= PANEL_ORDER_ROWS {
         for col in (0..n).step_by(LANES) {
-            panel::<V, TANH>(&Tile { x, xs, k, m, n, col, init }, rows, y);
+            row_tiles::<V, TANH>(x, xs, k, rows, m, n, col..col + LANES, y, init);
         }
-        return;
+    } else {
+        row_tiles::<V, TANH>(x, xs, k, rows, m, n, 0..n, y, init);
     }
+}
+
+/// Columns `cols` of [`matmul`]'s product, row tile after row tile.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn row_tiles<const V: u8, const TANH: bool>(
+    x: &[f32],
+    xs: usize,
+    k: usize,
+    rows: usize,
+    m: &[f32],
+    n: usize,
+    cols: Range<usize>,
+    y: &mut [f32],
+    init: Init<'_>,
+) {
     let mut r = 0;
     // Every row gets the same operations in the same order in each tile shape, so which tile a
     // row falls in changes no result.
     if V != PORTABLE {
         while r + WIDE_ROWS <= rows {
-            tile_cols::<WIDE_ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
+            tile_cols::<WIDE_ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, cols.clone(), &mut y[r * n..], init);
             r += WIDE_ROWS;
         }
     }
     while r + ROWS <= rows {
-        tile_cols::<ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
+        tile_cols::<ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, cols.clone(), &mut y[r * n..], init);
         r += ROWS;
     }
     while r < rows {
-        tile_cols::<1, V, TANH>(&x[r * xs..], xs, k, m, n, &mut y[r * n..], init);
-        r += 1;
-    }
-}
-
-/// Columns `t.col..t.col + 16` of every row, in the row tiles of [`matmul`] (same operations).
-#[inline(always)]
-fn panel<const V: u8, const TANH: bool>(t: &Tile<'_>, rows: usize, y: &mut [f32]) {
-    let (x, xs) = (t.x, t.xs);
-    let at = |r: usize| Tile { x: &x[r * xs..], ..*t };
-    let mut r = 0;
-    while r + WIDE_ROWS <= rows {
-        tile_of_width::<16, 1, WIDE_ROWS, V, TANH>(&at(r), &mut y[r * t.n..]);
-        r += WIDE_ROWS;
-    }
-    while r + ROWS <= rows {
-        tile_of_width::<16, 1, ROWS, V, TANH>(&at(r), &mut y[r * t.n..]);
-        r += ROWS;
-    }
-    while r < rows {
-        tile_of_width::<16, 1, 1, V, TANH>(&at(r), &mut y[r * t.n..]);
+        tile_cols::<1, V, TANH>(&x[r * xs..], xs, k, m, n, cols.clone(), &mut y[r * n..], init);
         r += 1;
     }
 }

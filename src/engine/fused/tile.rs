@@ -11,6 +11,29 @@ pub(super) const WIDE_ROWS: usize = 6;
 /// `avx2::dot_rows_avx2`), not by a register tile padded to 16.
 pub(super) const NARROW_OUTPUTS: usize = 4;
 
+/// The vectors of `lanes` floats a row's dot products take (`k` rounded up), after asserting the
+/// bounds those output layers read and write within: `outs` ≤ [`NARROW_OUTPUTS`] rows of `w`
+/// (stride `ws`) and of the bias, `rows` rows of `x` (stride `xs`, `k` read), rows of 16 in `y`.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn dot_rows_vectors(
+    lanes: usize,
+    x: &[f32],
+    xs: usize,
+    k: usize,
+    rows: usize,
+    w: &[f32],
+    ws: usize,
+    outs: usize,
+    bias: &[f32],
+    y: &[f32],
+) -> usize {
+    let nv = k.div_ceil(lanes);
+    assert!(outs <= NARROW_OUTPUTS && bias.len() >= outs && ws >= nv * lanes);
+    assert!(rows == 0 || ((rows - 1) * xs + k <= x.len() && (outs == 0 || (outs - 1) * ws + nv * lanes <= w.len())));
+    assert!(y.len() >= rows * 16, "rows of 16 outputs (the padded width of up to 4)");
+    nv
+}
+
 // The variants as const-generic parameters of the kernels (enum const generics are unstable).
 pub(super) const PORTABLE: u8 = 0;
 pub(super) const AVX2: u8 = 1;
