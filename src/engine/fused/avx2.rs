@@ -57,7 +57,7 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
                 // Two vectors at a time: +4 % at batch 1 over one; four at a time lost (spills).
                 for pair in acc[..2 * NV].chunks_exact_mut(2) {
                     let pair: &mut [_; 2] = pair.try_into().expect("chunks_exact");
-                    tanh8_n(std::array::from_mut(pair));
+                    tanh8_n::<1, 2, false>(std::array::from_mut(pair));
                 }
             }
             for v in 0..2 * NV {
@@ -114,7 +114,7 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
 unsafe fn tanh8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     let mut v = [[x]];
     // SAFETY: the caller guarantees AVX2 and FMA.
-    unsafe { tanh8_n(&mut v) };
+    unsafe { tanh8_n::<1, 1, true>(&mut v) };
     v[0][0]
 }
 
@@ -122,13 +122,18 @@ unsafe fn tanh8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
 /// chain is 12 dependent operations and a division, so several chains side by side keep the FP
 /// pipes busy. Each lane still gets [`super::tanh_f32`]'s operations in its order: the same bits.
 ///
+/// With `EXACT_NAN` every NaN lane is put back as it came (the slice form, whose inputs may come
+/// from anywhere). Without, a quiet NaN still comes back bit for bit (each operation passes its
+/// NaN operand on) and only a signaling NaN comes back quieted: the form for the tiles, whose
+/// sums are FMA results and never signaling; the blend cost 1–2 % of a pass at batch ≥ 64.
+///
 /// # Safety
 /// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 #[allow(clippy::needless_range_loop)]
-unsafe fn tanh8_n<const N: usize, const H: usize>(v: &mut [[std::arch::x86_64::__m256; H]; N]) {
+unsafe fn tanh8_n<const N: usize, const H: usize, const EXACT_NAN: bool>(v: &mut [[std::arch::x86_64::__m256; H]; N]) {
     use super::tanh::{TANH_CLAMP, TANH_P, TANH_Q};
     use std::arch::x86_64::*;
     let c = |x: f32| _mm256_set1_ps(x);
@@ -140,7 +145,7 @@ unsafe fn tanh8_n<const N: usize, const H: usize>(v: &mut [[std::arch::x86_64::_
     let mut q = [[c(TANH_Q[3]); H]; N];
     let (xc, s, p, q, v) = (xc.as_flattened_mut(), s.as_flattened_mut(), p.as_flattened_mut(), q.as_flattened_mut(), v.as_flattened_mut());
     for i in 0..N * H {
-        // minps returns its second operand on NaN: the NaN goes on (and is put back below).
+        // minps returns its second operand on NaN: the NaN goes on.
         xc[i] = _mm256_max_ps(c(-TANH_CLAMP), _mm256_min_ps(c(TANH_CLAMP), x[i]));
         s[i] = _mm256_mul_ps(xc[i], xc[i]);
     }
@@ -155,6 +160,10 @@ unsafe fn tanh8_n<const N: usize, const H: usize>(v: &mut [[std::arch::x86_64::_
         let q = _mm256_fmadd_ps(q[i], s[i], c(1.0));
         let y = _mm256_div_ps(_mm256_mul_ps(xc[i], p), q);
         let y = _mm256_max_ps(c(-1.0), _mm256_min_ps(c(1.0), y));
+        if !EXACT_NAN {
+            v[i] = y;
+            continue;
+        }
         let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x[i], x[i]);
         // An empty asm block hides that `kept` is `x`: where `x` was just loaded from the address
         // the result goes to, LLVM made the blend and the store one masked store (microcoded on
@@ -178,11 +187,30 @@ unsafe fn tanh_rows<const R: usize>(acc: &mut [[std::arch::x86_64::__m256; 2]; R
     for chunk in &mut chunks {
         let group: &mut [[std::arch::x86_64::__m256; 2]; TANH_GROUP] = chunk.try_into().expect("chunks_exact");
         // SAFETY: the caller guarantees AVX2 and FMA.
-        unsafe { tanh8_n(group) };
+        unsafe { tanh8_n::<TANH_GROUP, 2, false>(group) };
     }
     for row in chunks.into_remainder() {
         // SAFETY: as above.
-        unsafe { tanh8_n(std::array::from_mut(row)) };
+        unsafe { tanh8_n::<1, 2, false>(std::array::from_mut(row)) };
+    }
+}
+
+/// The tiles' tanh ([`tanh8_n`] without `EXACT_NAN`) over a slice whose length is a multiple of
+/// 8, for the tests.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(test)]
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn tile_tanh_slice_avx2(v: &mut [f32]) {
+    use std::arch::x86_64::*;
+    // SAFETY: loads and stores stay inside each 8-float chunk; the caller guarantees AVX2.
+    unsafe {
+        for chunk in v.chunks_exact_mut(8) {
+            let mut x = [[_mm256_loadu_ps(chunk.as_ptr())]];
+            tanh8_n::<1, 1, false>(&mut x);
+            _mm256_storeu_ps(chunk.as_mut_ptr(), x[0][0]);
+        }
     }
 }
 
