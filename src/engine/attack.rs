@@ -10,7 +10,7 @@
 use super::divergence::{self, Divergence, ExpMemo, Gauss, JS_LOSS_SAMPLES};
 use super::math::{argmax, softmax};
 use super::model::{DifferentiablePolicy, DistBatch, DistKind, VjpBuffers};
-use super::rng::Rng;
+use super::rng::{NormalBatch, Rng};
 use crate::error::{Error, Result};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -479,6 +479,8 @@ struct Rows<'a> {
     exp_memo: ExpMemo,
     /// The pass's outputs and upstream gradient, kept across iterations.
     vjp_bufs: VjpBuffers,
+    /// Every row's normals of a step (or of the start), drawn together.
+    normals: NormalBatch,
     /// Every dimension's budget scale is 1: gradients need no rescaling.
     raw_units: bool,
 }
@@ -559,6 +561,7 @@ impl<'a> Rows<'a> {
             taps: TapsCache::default(),
             exp_memo: ExpMemo::default(),
             vjp_bufs: VjpBuffers::default(),
+            normals: NormalBatch::default(),
             raw_units: cfg.scale.iter().all(|s| *s == 1.0),
         })
     }
@@ -583,9 +586,14 @@ impl<'a> Rows<'a> {
                 }
             }
             Start::Gaussian => {
-                for (r, st) in self.state.iter_mut().enumerate() {
+                self.normals.clear();
+                for st in self.state.iter_mut() {
+                    self.normals.queue(&mut st.rng, d);
+                }
+                self.normals.compute();
+                for ((x, x0), z) in x.chunks_exact_mut(d).zip(x0.chunks_exact(d)).zip(self.normals.values().chunks_exact(d)) {
                     for i in 0..d {
-                        x[r * d + i] = x0[r * d + i] + cfg.init_scale * cfg.scale[i] * st.rng.normal() as f32;
+                        x[i] = x0[i] + cfg.init_scale * cfg.scale[i] * z[i];
                     }
                 }
             }
@@ -643,9 +651,10 @@ impl<'a> Rows<'a> {
         let model = self.policy.model();
         let kind = model.kind();
         let d = self.d;
-        let (loss, clean, state, squash_half, memo) = (self.plan.loss, &self.clean, &mut self.state, self.squash_half.as_deref(), &mut self.exp_memo);
+        let (loss, clean, state, squash_half, memo, normals) =
+            (self.plan.loss, &self.clean, &mut self.state, self.squash_half.as_deref(), &mut self.exp_memo, &mut self.normals);
         let mut upstream = |dist: &DistBatch, g: &mut DistBatch| {
-            loss_gradient(loss, model, kind, clean, dist, g, state, squash_half, memo);
+            loss_gradient(loss, model, kind, clean, dist, g, state, squash_half, memo, normals);
         };
         let at: &[f32] = if self.plan.probe == Probe::Current { x } else { &self.probe };
         self.policy.forward_vjp_reusing(at, self.rows, &mut upstream, &mut self.grad, &mut self.vjp_bufs)?;
@@ -769,8 +778,21 @@ fn loss_gradient(
     state: &mut [RowState],
     squash_half: Option<&[f32]>,
     memo: &mut ExpMemo,
+    normals: &mut NormalBatch,
 ) {
     let act = dist.act_dim;
+    // The sampled loss's normals, every row's at once: `per_row` a row, in its draws' order.
+    let per_row = match (loss, kind) {
+        (Loss::Sampled { draws }, DistKind::Gaussian) => draws * act,
+        _ => 0,
+    };
+    if per_row > 0 {
+        normals.clear();
+        for st in state.iter_mut() {
+            normals.queue(&mut st.rng, per_row);
+        }
+        normals.compute();
+    }
     if loss == Loss::Distribution(Divergence::Bhattacharyya) && kind == DistKind::Gaussian && !model.state_dependent_std() {
         // DAPGD's default with a state-independent std: the whole block at once (same bytes).
         let shared =
@@ -792,10 +814,11 @@ fn loss_gradient(
                 let ls = dist.row_log_std(r);
                 gp.fill(0.0);
                 gl.fill(0.0);
-                for _ in 0..draws {
+                let z = &normals.values()[r * per_row..(r + 1) * per_row];
+                for draw in 0..draws {
                     for i in 0..act {
                         let sd = ls[i].exp();
-                        let xi = st.rng.normal() as f32;
+                        let xi = z[draw * act + i];
                         let (a, da) = model.action_of(i, out[i] + sd * xi);
                         let dm = 2.0 / act as f32 * (a - st.a_ref[i]) * da;
                         gp[i] += dm;

@@ -2,7 +2,8 @@
 //!
 //! The xoshiro256 family (Blackman and Vigna, 2018) seeded through SplitMix64: one state
 //! transition, its output function a type parameter. The attacks draw from xoshiro256**
-//! ([`Rng`], normals by Box-Muller in f64); the racecar simulator builds its generator on
+//! ([`Rng`], normals by Box-Muller in f64 through libm; [`NormalBatch`] gives many rows' f32
+//! normals at once with the same bits); the racecar simulator builds its generator on
 //! xoshiro256++. Both byte streams are fixed: committed results depend on them.
 
 use std::marker::PhantomData;
@@ -127,22 +128,255 @@ impl Rng {
         lo + ((self.uniform() * n as f64) as usize).min(n.saturating_sub(1))
     }
 
+    /// A standard normal by Box-Muller: each pair's cosine half, then its sine half.
     pub fn normal(&mut self) -> f64 {
         if let Some(z) = self.spare_normal.take() {
             return z;
         }
+        let (u1, u2) = self.box_muller_uniforms();
+        let (r, th) = box_muller_polar(u1, u2);
+        self.spare_normal = Some(r * th.sin());
+        r * th.cos()
+    }
+
+    /// A pair's two uniforms: `u1` redrawn while it is at most the smallest normal f64.
+    fn box_muller_uniforms(&mut self) -> (f64, f64) {
         loop {
             let u1 = self.uniform();
-            if u1 <= f64::MIN_POSITIVE {
-                continue;
+            if u1 > f64::MIN_POSITIVE {
+                return (u1, self.uniform());
             }
-            let u2 = self.uniform();
-            let r = (-2.0 * u1.ln()).sqrt();
-            let th = std::f64::consts::TAU * u2;
-            self.spare_normal = Some(r * th.sin());
-            return r * th.cos();
         }
     }
+}
+
+/// Box-Muller's radius `√(−2 ln u1)` and angle `2π·u2`, by libm: what every normal's bytes are.
+#[inline]
+fn box_muller_polar(u1: f64, u2: f64) -> (f64, f64) {
+    ((-2.0 * u1.ln()).sqrt(), std::f64::consts::TAU * u2)
+}
+
+/// Many rows' normals at once, each `Rng::normal() as f32` bit for bit and drawn from its row's
+/// stream in the same order: the pairs' uniforms are drawn as [`NormalBatch::queue`] is called,
+/// and [`NormalBatch::compute`] evaluates every pair in one loop that vectorizes, a fast f64
+/// Box-Muller whose f32 rounding is checked against its error bound (libm decides the rare value
+/// the check cannot settle; see [`fast_to_f32`]). libm's log and sincos, one pair at a time, were
+/// ~5 % of a PGD attack's time.
+#[derive(Default, Debug)]
+pub struct NormalBatch {
+    values: Vec<f32>,
+    u1: Vec<f64>,
+    u2: Vec<f64>,
+    /// Where each pair's cosine and sine halves go in `values` (a sine that is not wanted goes to
+    /// the scratch slot past the end).
+    slots: Vec<(u32, u32)>,
+    halves: Vec<[f32; 2]>,
+}
+
+impl NormalBatch {
+    /// Empties the batch (keeping its memory).
+    pub fn clear(&mut self) {
+        self.values.clear();
+        self.u1.clear();
+        self.u2.clear();
+        self.slots.clear();
+    }
+
+    /// Queues `count` normals of `rng`'s stream; they are `values()[start..start + count]` after
+    /// [`Self::compute`], `start` the number queued before. A pair whose sine half is left over
+    /// keeps it as `rng`'s spare, as `normal` does.
+    pub fn queue(&mut self, rng: &mut Rng, count: usize) {
+        let mut left = count;
+        if left > 0 {
+            if let Some(z) = rng.spare_normal.take() {
+                self.values.push(z as f32);
+                left -= 1;
+            }
+        }
+        while left > 0 {
+            let (u1, u2) = rng.box_muller_uniforms();
+            let at = self.values.len() as u32;
+            if left == 1 {
+                // The sine half is the stream's next normal: kept exact, as `normal` keeps it.
+                let (r, th) = box_muller_polar(u1, u2);
+                rng.spare_normal = Some(r * th.sin());
+                self.values.push(0.0);
+                self.push_pair(u1, u2, (at, u32::MAX));
+                left = 0;
+            } else {
+                self.values.extend([0.0, 0.0]);
+                self.push_pair(u1, u2, (at, at + 1));
+                left -= 2;
+            }
+        }
+    }
+
+    fn push_pair(&mut self, u1: f64, u2: f64, slots: (u32, u32)) {
+        self.u1.push(u1);
+        self.u2.push(u2);
+        self.slots.push(slots);
+    }
+
+    /// Evaluates every queued pair.
+    pub fn compute(&mut self) {
+        let n = self.u1.len();
+        self.halves.resize(n, [0.0; 2]);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has AVX2 and FMA, just checked.
+            unsafe { fast_halves_avx2(&self.u1, &self.u2, &mut self.halves) };
+        } else {
+            fast_halves(&self.u1, &self.u2, &mut self.halves);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        fast_halves(&self.u1, &self.u2, &mut self.halves);
+        for (i, &(c, s)) in self.slots.iter().enumerate() {
+            let [hc, hs] = self.halves[i];
+            self.values[c as usize] = settle(hc, self.u1[i], self.u2[i], Half::Cosine);
+            if s != u32::MAX {
+                self.values[s as usize] = settle(hs, self.u1[i], self.u2[i], Half::Sine);
+            }
+        }
+    }
+
+    /// The queued normals, in queue order (valid after [`Self::compute`]).
+    pub fn values(&self) -> &[f32] {
+        &self.values
+    }
+}
+
+#[derive(Clone, Copy)]
+enum Half {
+    Cosine,
+    Sine,
+}
+
+/// A NaN where the fast value cannot settle the f32 (see [`fast_to_f32`]).
+const UNSETTLED: f32 = f32::NAN;
+
+/// The f32 of a pair's half: the fast one, or libm's where it is [`UNSETTLED`].
+#[inline]
+fn settle(fast: f32, u1: f64, u2: f64, half: Half) -> f32 {
+    if !fast.is_nan() {
+        return fast;
+    }
+    let (r, th) = box_muller_polar(u1, u2);
+    match half {
+        Half::Cosine => (r * th.cos()) as f32,
+        Half::Sine => (r * th.sin()) as f32,
+    }
+}
+
+/// [`fast_halves`] compiled for AVX2 and FMA (the same operations, so the same values).
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fast_halves_avx2(u1: &[f64], u2: &[f64], out: &mut [[f32; 2]]) {
+    fast_halves(u1, u2, out)
+}
+
+/// Each pair's two halves as f32, or [`UNSETTLED`]: branch-free, so the loop vectorizes.
+#[inline(always)]
+fn fast_halves(u1: &[f64], u2: &[f64], out: &mut [[f32; 2]]) {
+    for ((o, &u1), &u2) in out.iter_mut().zip(u1).zip(u2) {
+        let r = radius_fast(u1);
+        let (c, s) = cos_sin_of_turns(u2);
+        *o = [fast_to_f32(r, r * c), fast_to_f32(r, r * s)];
+    }
+}
+
+/// How far the fast `r·cos θ` (or sine) may lie from libm's, relative to `r`: 2⁻⁴⁰, hundreds of
+/// times both sides' errors together (libm's log, sin and cos are within an ulp or two; the fast
+/// polynomials' truncation is below 10⁻¹⁶ and their roundings a few ulps; rounding `2π·u2` moves
+/// libm's angle by under 10⁻¹⁵).
+const F32_MARGIN: f64 = 1.0 / (1u64 << 40) as f64;
+
+/// The f32 libm's value rounds to, when every value within `r · F32_MARGIN` of the fast `z`
+/// rounds to the same one (rounding is monotonic, so both ends agreeing settles it); else
+/// [`UNSETTLED`] (near a rounding boundary or zero: about 2 values in 10⁴).
+#[inline(always)]
+fn fast_to_f32(r: f64, z: f64) -> f32 {
+    let margin = r * F32_MARGIN;
+    let (lo, hi) = ((z - margin) as f32, (z + margin) as f32);
+    if lo.to_bits() == hi.to_bits() {
+        lo
+    } else {
+        UNSETTLED
+    }
+}
+
+/// `√(−2 ln u)` for a normal `u` in (0, 1): `ln u = e·ln 2 + 2·atanh((m − 1)/(m + 1))` with
+/// `u = m·2ᵉ`, `m` in [√½, √2) (so `m − 1` is exact and `ln u` keeps its relative accuracy near
+/// 1), the series to s²⁰ (truncation below 10⁻¹⁷ relative), by Estrin's scheme. Plain products
+/// and sums, which both compilations of [`fast_halves`] round alike.
+#[inline(always)]
+fn radius_fast(u: f64) -> f64 {
+    let bits = u.to_bits();
+    // The exponent as a float without an integer conversion: 2⁵² + (biased exponent), minus
+    // 2⁵² + 1023.
+    let biased = f64::from_bits((bits >> 52) | 0x4330_0000_0000_0000) - (1u64 << 52) as f64;
+    let m = f64::from_bits((bits & ((1u64 << 52) - 1)) | (1023u64 << 52));
+    let big = m > std::f64::consts::SQRT_2;
+    let m = if big { m * 0.5 } else { m };
+    let e = biased - 1023.0 + if big { 1.0 } else { 0.0 };
+    let s = (m - 1.0) / (m + 1.0);
+    let x = s * s;
+    let (x2, x4) = (x * x, x * x * (x * x));
+    let c = |k: u32| 1.0 / (2 * k + 1) as f64;
+    // Σ_{k=0..10} xᵏ/(2k + 1) in pairs, quadruples, and the last three.
+    let p01 = c(0) + c(1) * x;
+    let p23 = c(2) + c(3) * x;
+    let p45 = c(4) + c(5) * x;
+    let p67 = c(6) + c(7) * x;
+    let p8a = c(8) + c(9) * x + c(10) * x2;
+    let series = (p01 + p23 * x2) + x4 * ((p45 + p67 * x2) + x4 * p8a);
+    let ln = e * std::f64::consts::LN_2 + 2.0 * s * series;
+    (-2.0 * ln).sqrt()
+}
+
+/// cos and sin of `2π·u` for `u` in [0, 1): reduced exactly in turns (`4u = q + f`, `q` whole,
+/// `f` in [−½, ½]), the Taylor series of `a = f·π/2` in [−π/4, π/4] (cos to a¹⁶, sin to a¹⁵:
+/// truncation below 10⁻¹⁶), then the quadrant's swap and signs, all by selects.
+#[inline(always)]
+fn cos_sin_of_turns(u: f64) -> (f64, f64) {
+    // (−1)ⁿ/(2n)! and (−1)ⁿ/(2n + 1)!, rounded to f64.
+    const COS: [f64; 9] = [
+        1.0,
+        -0.5,
+        0.041666666666666664,
+        -0.001388888888888889,
+        2.48015873015873e-05,
+        -2.755731922398589e-07,
+        2.08767569878681e-09,
+        -1.1470745597729725e-11,
+        4.779477332387385e-14,
+    ];
+    const SIN: [f64; 8] = [
+        1.0,
+        -0.16666666666666666,
+        0.008333333333333333,
+        -0.0001984126984126984,
+        2.7557319223985893e-06,
+        -2.505210838544172e-08,
+        1.6059043836821613e-10,
+        -7.647163731819816e-13,
+    ];
+    let t = 4.0 * u;
+    let q = (t + 0.5).floor();
+    let a = (t - q) * std::f64::consts::FRAC_PI_2;
+    let x = a * a;
+    let (x2, x4) = (x * x, x * x * (x * x));
+    let cos_a = ((COS[0] + COS[1] * x) + x2 * (COS[2] + COS[3] * x)) + x4 * (((COS[4] + COS[5] * x) + x2 * (COS[6] + COS[7] * x)) + x4 * COS[8]);
+    let sin_a = a * (((SIN[0] + SIN[1] * x) + x2 * (SIN[2] + SIN[3] * x)) + x4 * ((SIN[4] + SIN[5] * x) + x2 * (SIN[6] + SIN[7] * x)));
+    // cos(qπ/2 + a) = cos a, −sin a, −cos a, sin a and sin(qπ/2 + a) = sin a, cos a, −sin a,
+    // −cos a for q = 0, 1, 2, 3 (q = 4 is 0).
+    let odd = q == 1.0 || q == 3.0;
+    let (c, s) = if odd { (sin_a, cos_a) } else { (cos_a, sin_a) };
+    let c = if q == 1.0 || q == 2.0 { -c } else { c };
+    let s = if q == 2.0 || q == 3.0 { -s } else { s };
+    (c, s)
 }
 
 #[cfg(test)]
@@ -173,6 +407,78 @@ mod tests {
         let mut r = Rng::new(42);
         let got: Vec<u64> = (0..3).map(|_| r.next_u64()).collect();
         assert_eq!(got, [1546998764402558742, 6990951692964543102, 12544586762248559009]);
+    }
+
+    /// A batch's normals are each row's `normal() as f32`, bit for bit, drawn in the same order:
+    /// counts odd and even, spares carried in and out, scalar draws between batches.
+    #[test]
+    fn batched_normals_are_the_scalar_normals_rounded() {
+        let counts = [2usize, 1, 3, 0, 7, 60, 2, 5];
+        for seed in 0..20u64 {
+            let mut rows: Vec<Rng> = (0..9).map(|r| Rng::new(seed * 100 + r)).collect();
+            let mut twins = rows.clone();
+            let mut batch = NormalBatch::default();
+            for round in 0..40usize {
+                batch.clear();
+                let mut want = vec![];
+                for (r, (rng, twin)) in rows.iter_mut().zip(&mut twins).enumerate() {
+                    let count = counts[(r + round) % counts.len()];
+                    batch.queue(rng, count);
+                    want.extend((0..count).map(|_| twin.normal() as f32));
+                }
+                batch.compute();
+                let got: Vec<u32> = batch.values().iter().map(|v| v.to_bits()).collect();
+                let want: Vec<u32> = want.iter().map(|v| v.to_bits()).collect();
+                assert_eq!(got, want, "seed {seed} round {round}");
+                if round % 3 == 1 {
+                    for (rng, twin) in rows.iter_mut().zip(&mut twins) {
+                        assert_eq!(rng.normal().to_bits(), twin.normal().to_bits());
+                    }
+                }
+            }
+        }
+    }
+
+    /// The fast radius and angle are within a few f64 ulps of libm's, far inside `F32_MARGIN`.
+    #[test]
+    fn fast_radius_and_angle_are_near_libm() {
+        let mut rng = Rng::new(3);
+        let mut us: Vec<f64> = (0..200_000).map(|_| rng.uniform()).collect();
+        // The ends and the √½ seam of the reduction, and the quadrant edges of the angle.
+        us.extend([f64::MIN_POSITIVE * 2.0, 1.0 / (1u64 << 53) as f64, 0.5, 0.25, 0.75, 1.0 - f64::EPSILON / 2.0]);
+        us.extend([std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2 / 2.0, 0.125, 0.375, 0.625, 0.875]);
+        let (mut worst_r, mut worst_angle) = (0.0f64, 0.0f64);
+        for &u in us.iter().filter(|u| **u > f64::MIN_POSITIVE) {
+            let (r, th) = box_muller_polar(u, u);
+            worst_r = worst_r.max((radius_fast(u) - r).abs() / r);
+            let (c, s) = cos_sin_of_turns(u);
+            worst_angle = worst_angle.max((c - th.cos()).abs()).max((s - th.sin()).abs());
+        }
+        assert!(worst_r < 1e-15, "radius relative error {worst_r:e}");
+        assert!(worst_angle < 2e-15, "cos/sin error {worst_angle:e}");
+        assert!(100.0 * (worst_r + worst_angle) < F32_MARGIN, "the margin covers the errors many times over");
+    }
+
+    /// Where the fast value's interval straddles a rounding boundary (here cos θ ≈ 0, where
+    /// libm's angle is not exactly π/2), libm decides; that is rare.
+    #[test]
+    fn near_a_rounding_boundary_libm_decides() {
+        let r = radius_fast(0.5);
+        let (c, _) = cos_sin_of_turns(0.25);
+        assert!(fast_to_f32(r, r * c).is_nan());
+        let (rl, th) = box_muller_polar(0.5, 0.25);
+        let exact = rl * th.cos();
+        assert!(exact > 0.0 && exact < 1e-15, "libm's cos(2π·¼) is a tiny positive {exact:e}");
+        assert_eq!(settle(UNSETTLED, 0.5, 0.25, Half::Cosine).to_bits(), (exact as f32).to_bits());
+        let mut rng = Rng::new(11);
+        let unsettled = (0..1_000_000)
+            .filter(|_| {
+                let (u1, u2) = rng.box_muller_uniforms();
+                let r = radius_fast(u1);
+                fast_to_f32(r, r * cos_sin_of_turns(u2).0).is_nan()
+            })
+            .count();
+        assert!(unsettled < 1_000, "{unsettled} of 10⁶ draws left to libm");
     }
 
     #[test]

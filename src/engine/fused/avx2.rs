@@ -19,6 +19,9 @@ use super::tile::{dot_rows_vectors, Init, Tile, AVX2};
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::needless_range_loop)]
+// Inlined into the pass: out of line, the tanh tile's k loop spilled accumulators (×0.6 of the
+// whole attack), and whether LLVM inlined it on its own changed with unrelated code elsewhere.
+#[inline]
 pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool>(t: &Tile<'_>, y: &mut [f32]) {
     use std::arch::x86_64::*;
     let Tile { x, xs, k, m, n: ms, col, init } = *t;
