@@ -71,16 +71,15 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
         for j in 0..NV {
             let c = col + 16 * j;
             let yp = y.as_mut_ptr().add(c);
-            let mut acc = [[_mm256_setzero_ps(); 2]; R];
-            for r in 0..R {
-                for h in 0..2 {
-                    acc[r][h] = match init {
-                        Init::Accumulate => _mm256_loadu_ps(yp.add(r * ys + 8 * h)),
-                        Init::Bias(b) => _mm256_loadu_ps(b.as_ptr().add(c + 8 * h)),
-                        Init::Zero => _mm256_setzero_ps(),
-                    };
-                }
-            }
+            // The start and the rows' addresses made once, before the k loop: building `acc` by
+            // a `match` per element, and each row's address inside the loop, cost 3–5 % at batch
+            // ≥ 64 (the accumulators went through the stack around the loop).
+            let mut acc: [[__m256; 2]; R] = match init {
+                Init::Accumulate => std::array::from_fn(|r| [_mm256_loadu_ps(yp.add(r * ys)), _mm256_loadu_ps(yp.add(r * ys + 8))]),
+                Init::Bias(b) => [[_mm256_loadu_ps(b.as_ptr().add(c)), _mm256_loadu_ps(b.as_ptr().add(c + 8))]; R],
+                Init::Zero => [[_mm256_setzero_ps(); 2]; R],
+            };
+            let x_rows: [*const f32; R] = std::array::from_fn(|r| xp.add(r * xs));
             // wrapping: with k == 0 nothing is read, and `c` may lie past an empty `m`.
             let mp = m.as_ptr().wrapping_add(c);
             for kk in 0..k {
@@ -88,7 +87,7 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
                 let w0 = _mm256_loadu_ps(row);
                 let w1 = _mm256_loadu_ps(row.add(8));
                 for r in 0..R {
-                    let b = _mm256_broadcast_ss(&*xp.add(r * xs + kk));
+                    let b = _mm256_broadcast_ss(&*x_rows[r].add(kk));
                     acc[r][0] = _mm256_fmadd_ps(b, w0, acc[r][0]);
                     acc[r][1] = _mm256_fmadd_ps(b, w1, acc[r][1]);
                 }
