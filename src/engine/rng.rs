@@ -167,9 +167,9 @@ pub struct NormalBatch {
     values: Vec<f32>,
     u1: Vec<f64>,
     u2: Vec<f64>,
-    /// Where each pair's cosine and sine halves go in `values` (a sine that is not wanted goes to
-    /// the scratch slot past the end).
-    slots: Vec<(u32, u32)>,
+    /// Where each pair's cosine and sine halves go in `values` (no sine slot where the sine is
+    /// left over as the row's spare).
+    slots: Vec<(usize, Option<usize>)>,
     halves: Vec<[f32; 2]>,
 }
 
@@ -195,23 +195,23 @@ impl NormalBatch {
         }
         while left > 0 {
             let (u1, u2) = rng.box_muller_uniforms();
-            let at = self.values.len() as u32;
+            let at = self.values.len();
             if left == 1 {
                 // The sine half is the stream's next normal: kept exact, as `normal` keeps it.
                 let (r, th) = box_muller_polar(u1, u2);
                 rng.spare_normal = Some(r * th.sin());
                 self.values.push(0.0);
-                self.push_pair(u1, u2, (at, u32::MAX));
+                self.push_pair(u1, u2, (at, None));
                 left = 0;
             } else {
                 self.values.extend([0.0, 0.0]);
-                self.push_pair(u1, u2, (at, at + 1));
+                self.push_pair(u1, u2, (at, Some(at + 1)));
                 left -= 2;
             }
         }
     }
 
-    fn push_pair(&mut self, u1: f64, u2: f64, slots: (u32, u32)) {
+    fn push_pair(&mut self, u1: f64, u2: f64, slots: (usize, Option<usize>)) {
         self.u1.push(u1);
         self.u2.push(u2);
         self.slots.push(slots);
@@ -232,9 +232,9 @@ impl NormalBatch {
         fast_halves(&self.u1, &self.u2, &mut self.halves);
         for (i, &(c, s)) in self.slots.iter().enumerate() {
             let [hc, hs] = self.halves[i];
-            self.values[c as usize] = settle(hc, self.u1[i], self.u2[i], Half::Cosine);
-            if s != u32::MAX {
-                self.values[s as usize] = settle(hs, self.u1[i], self.u2[i], Half::Sine);
+            self.values[c] = settle(hc, self.u1[i], self.u2[i], Half::Cosine);
+            if let Some(s) = s {
+                self.values[s] = settle(hs, self.u1[i], self.u2[i], Half::Sine);
             }
         }
     }
@@ -439,6 +439,30 @@ mod tests {
         }
     }
 
+    /// Both compilations of the fast pairs (the portable loop, and the AVX2 one where the CPU has
+    /// it) settle to libm's f32 wherever they settle, and agree with each other.
+    #[test]
+    fn fast_pairs_settle_to_libm_in_both_compilations() {
+        let mut rng = Rng::new(23);
+        let (u1, u2): (Vec<f64>, Vec<f64>) = (0..100_000).map(|_| rng.box_muller_uniforms()).unzip();
+        let mut portable = vec![[0.0f32; 2]; u1.len()];
+        fast_halves(&u1, &u2, &mut portable);
+        for (i, [c, s]) in portable.iter().enumerate() {
+            let (r, th) = box_muller_polar(u1[i], u2[i]);
+            for (fast, exact) in [(c, r * th.cos()), (s, r * th.sin())] {
+                assert!(fast.is_nan() || fast.to_bits() == (exact as f32).to_bits(), "pair {i}: {fast} vs {exact}");
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            let mut vector = vec![[0.0f32; 2]; u1.len()];
+            // SAFETY: the CPU has AVX2 and FMA, just checked.
+            unsafe { fast_halves_avx2(&u1, &u2, &mut vector) };
+            let bits = |v: &[[f32; 2]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&vector), bits(&portable));
+        }
+    }
+
     /// The fast radius and angle are within a few f64 ulps of libm's, far inside `F32_MARGIN`.
     #[test]
     fn fast_radius_and_angle_are_near_libm() {
@@ -456,7 +480,8 @@ mod tests {
         }
         assert!(worst_r < 1e-15, "radius relative error {worst_r:e}");
         assert!(worst_angle < 2e-15, "cos/sin error {worst_angle:e}");
-        assert!(100.0 * (worst_r + worst_angle) < F32_MARGIN, "the margin covers the errors many times over");
+        // Both far inside the margin the f32 check allows (2⁻⁴⁰ ≈ 9.1·10⁻¹³).
+        assert!(worst_r < F32_MARGIN / 300.0 && worst_angle < F32_MARGIN / 300.0);
     }
 
     /// Where the fast value's interval straddles a rounding boundary (here cos θ ≈ 0, where

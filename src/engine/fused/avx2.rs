@@ -79,7 +79,8 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
                 Init::Bias(b) => [[_mm256_loadu_ps(b.as_ptr().add(c)), _mm256_loadu_ps(b.as_ptr().add(c + 8))]; R],
                 Init::Zero => [[_mm256_setzero_ps(); 2]; R],
             };
-            let x_rows: [*const f32; R] = std::array::from_fn(|r| xp.add(r * xs));
+            // wrapping: with k == 0 nothing is read, and the rows may lie past an empty `x`.
+            let x_rows: [*const f32; R] = std::array::from_fn(|r| xp.wrapping_add(r * xs));
             // wrapping: with k == 0 nothing is read, and `c` may lie past an empty `m`.
             let mp = m.as_ptr().wrapping_add(c);
             for kk in 0..k {
@@ -127,7 +128,8 @@ unsafe fn tanh8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
 /// With `EXACT_NAN` every NaN lane is put back as it came (the slice form, whose inputs may come
 /// from anywhere). Without, a quiet NaN still comes back bit for bit (each operation passes its
 /// NaN operand on) and only a signaling NaN comes back quieted: the form for the tiles, whose
-/// sums are FMA results and never signaling; the blend cost 1–2 % of a pass at batch ≥ 64.
+/// sums are FMA results (every layer has k ≥ 1 inputs) and never signaling; the blend cost 1–2 %
+/// of a pass at batch ≥ 64.
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA.

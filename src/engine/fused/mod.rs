@@ -743,20 +743,26 @@ mod tests {
         }
         // The tiles' form, without the NaN blend: the same bits for every input but a signaling
         // NaN (quiet NaNs of either sign and any payload included), which comes back quieted.
-        let quiet_nans = [0x7fc0_0000u32, 0xffc0_0000, 0x7fc0_1234, 0xffff_ffff, 0x7fff_fffe];
-        v.extend(quiet_nans.map(f32::from_bits));
-        v.truncate(v.len() / 8 * 8);
-        let want: Vec<u32> = v.iter().map(|x| tanh_f32::<{ AVX2 }>(*x).to_bits()).collect();
-        let mut got = v.clone();
-        // SAFETY: AVX2 and FMA checked above.
-        unsafe { super::avx2::tile_tanh_slice_avx2(&mut got) };
-        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-            assert_eq!(g.to_bits(), *w, "index {i}: tile tanh({})", v[i]);
+        #[cfg(target_arch = "x86_64")]
+        {
+            let quiet_nans = [0x7fc0_0000u32, 0xffc0_0000, 0x7fc0_1234, 0xffff_ffff, 0x7fff_fffe];
+            // Whole vectors only, the NaNs included.
+            v.truncate(v.len() / 8 * 8);
+            v.extend(quiet_nans.map(f32::from_bits));
+            v.resize(v.len().div_ceil(8) * 8, 0.5);
+            let want: Vec<u32> = v.iter().map(|x| tanh_f32::<{ AVX2 }>(*x).to_bits()).collect();
+            let mut got = v.clone();
+            // SAFETY: AVX2 and FMA checked above.
+            unsafe { super::avx2::tile_tanh_slice_avx2(&mut got) };
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(g.to_bits(), *w, "index {i}: tile tanh({})", v[i]);
+            }
+            assert!(quiet_nans.iter().all(|n| got.iter().any(|g| g.to_bits() == *n)), "every quiet NaN came back as itself");
+            let mut signaling = [f32::from_bits(0x7f80_0001); 8];
+            // SAFETY: as above.
+            unsafe { super::avx2::tile_tanh_slice_avx2(&mut signaling) };
+            assert!(signaling.iter().all(|x| x.to_bits() == 0x7fc0_0001), "a signaling NaN comes back quieted: {:x}", signaling[0].to_bits());
         }
-        let mut signaling = [f32::from_bits(0x7f80_0001); 8];
-        // SAFETY: as above.
-        unsafe { super::avx2::tile_tanh_slice_avx2(&mut signaling) };
-        assert!(signaling.iter().all(|x| x.to_bits() == 0x7fc0_0001), "a signaling NaN comes back quieted: {:x}", signaling[0].to_bits());
     }
 
     /// Each SIMD tile this CPU has gives the bytes of the plain loop that adds every output's k
