@@ -586,11 +586,7 @@ impl<'a> Rows<'a> {
                 }
             }
             Start::Gaussian => {
-                self.normals.clear();
-                for st in self.state.iter_mut() {
-                    self.normals.queue(&mut st.rng, d);
-                }
-                self.normals.compute();
+                self.normals.draw_rows(self.state.iter_mut().map(|st| &mut st.rng), d);
                 for ((x, x0), z) in x.chunks_exact_mut(d).zip(x0.chunks_exact(d)).zip(self.normals.values().chunks_exact(d)) {
                     for i in 0..d {
                         x[i] = x0[i] + cfg.init_scale * cfg.scale[i] * z[i];
@@ -787,11 +783,7 @@ fn loss_gradient(
         _ => 0,
     };
     if per_row > 0 {
-        normals.clear();
-        for st in state.iter_mut() {
-            normals.queue(&mut st.rng, per_row);
-        }
-        normals.compute();
+        normals.draw_rows(state.iter_mut().map(|st| &mut st.rng), per_row);
     }
     if loss == Loss::Distribution(Divergence::Bhattacharyya) && kind == DistKind::Gaussian && !model.state_dependent_std() {
         // DAPGD's default with a state-independent std: the whole block at once (same bytes).

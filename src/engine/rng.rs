@@ -182,6 +182,15 @@ impl NormalBatch {
         self.slots.clear();
     }
 
+    /// `per_row` normals of each stream in `rngs`, computed: `values()[r·per_row..]` is row `r`'s.
+    pub fn draw_rows<'r>(&mut self, rngs: impl IntoIterator<Item = &'r mut Rng>, per_row: usize) {
+        self.clear();
+        for rng in rngs {
+            self.queue(rng, per_row);
+        }
+        self.compute();
+    }
+
     /// Queues `count` normals of `rng`'s stream; they are `values()[start..start + count]` after
     /// [`Self::compute`], `start` the number queued before. A pair whose sine half is left over
     /// keeps it as `rng`'s spare, as `normal` does.

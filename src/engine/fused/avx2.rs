@@ -106,18 +106,18 @@ pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool
 }
 
 /// [`super::tanh_f32`] of 8 lanes with the same operations in the same order (FMA where the
-/// scalar calls `madd`, a true division), so the bits are the scalar function's; a NaN lane is
-/// returned as it came.
+/// scalar calls `madd`, a true division), so the bits are the scalar function's; with
+/// `EXACT_NAN` a NaN lane is returned as it came (see [`tanh8_n`]).
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn tanh8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+unsafe fn tanh8<const EXACT_NAN: bool>(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     let mut v = [[x]];
     // SAFETY: the caller guarantees AVX2 and FMA.
-    unsafe { tanh8_n::<1, 1, true>(&mut v) };
+    unsafe { tanh8_n::<1, 1, EXACT_NAN>(&mut v) };
     v[0][0]
 }
 
@@ -199,39 +199,21 @@ unsafe fn tanh_rows<const R: usize>(acc: &mut [[std::arch::x86_64::__m256; 2]; R
     }
 }
 
-/// The tiles' tanh ([`tanh8_n`] without `EXACT_NAN`) over a slice whose length is a multiple of
-/// 8, for the tests.
-///
-/// # Safety
-/// The CPU must support AVX2 and FMA.
-#[cfg(test)]
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn tile_tanh_slice_avx2(v: &mut [f32]) {
-    use std::arch::x86_64::*;
-    // SAFETY: loads and stores stay inside each 8-float chunk; the caller guarantees AVX2.
-    unsafe {
-        for chunk in v.chunks_exact_mut(8) {
-            let mut x = [[_mm256_loadu_ps(chunk.as_ptr())]];
-            tanh8_n::<1, 1, false>(&mut x);
-            _mm256_storeu_ps(chunk.as_mut_ptr(), x[0][0]);
-        }
-    }
-}
-
 /// [`tanh8`] over a slice, the tail by [`super::tanh_f32`]: the activation of the layers whose
-/// product did not apply it (see [`tile_avx2`]).
+/// product did not apply it (see [`tile_avx2`]), with `EXACT_NAN`; without, the tiles' form, for
+/// the tests.
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn tanh_slice_avx2(v: &mut [f32]) {
+pub(super) unsafe fn tanh_slice_avx2<const EXACT_NAN: bool>(v: &mut [f32]) {
     use std::arch::x86_64::*;
     let tail = v.len() / 8 * 8;
     // SAFETY: loads and stores stay inside each 8-float chunk; the caller guarantees AVX2.
     unsafe {
         for chunk in v[..tail].chunks_exact_mut(8) {
-            _mm256_storeu_ps(chunk.as_mut_ptr(), tanh8(_mm256_loadu_ps(chunk.as_ptr())));
+            _mm256_storeu_ps(chunk.as_mut_ptr(), tanh8::<EXACT_NAN>(_mm256_loadu_ps(chunk.as_ptr())));
         }
     }
     v[tail..].iter_mut().for_each(|x| *x = tanh_f32::<AVX2>(*x));

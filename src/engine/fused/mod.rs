@@ -480,7 +480,7 @@ fn tanh_slice<const V: u8>(v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if V == AVX2 {
         // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first).
-        unsafe { tanh_slice_avx2(v) };
+        unsafe { tanh_slice_avx2::<true>(v) };
         return;
     }
     v.iter_mut().for_each(|x| *x = tanh_f32::<V>(*x));
@@ -753,14 +753,14 @@ mod tests {
             let want: Vec<u32> = v.iter().map(|x| tanh_f32::<{ AVX2 }>(*x).to_bits()).collect();
             let mut got = v.clone();
             // SAFETY: AVX2 and FMA checked above.
-            unsafe { super::avx2::tile_tanh_slice_avx2(&mut got) };
+            unsafe { super::avx2::tanh_slice_avx2::<false>(&mut got) };
             for (i, (g, w)) in got.iter().zip(&want).enumerate() {
                 assert_eq!(g.to_bits(), *w, "index {i}: tile tanh({})", v[i]);
             }
             assert!(quiet_nans.iter().all(|n| got.iter().any(|g| g.to_bits() == *n)), "every quiet NaN came back as itself");
             let mut signaling = [f32::from_bits(0x7f80_0001); 8];
             // SAFETY: as above.
-            unsafe { super::avx2::tile_tanh_slice_avx2(&mut signaling) };
+            unsafe { super::avx2::tanh_slice_avx2::<false>(&mut signaling) };
             assert!(signaling.iter().all(|x| x.to_bits() == 0x7fc0_0001), "a signaling NaN comes back quieted: {:x}", signaling[0].to_bits());
         }
     }
