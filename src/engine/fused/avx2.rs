@@ -234,26 +234,102 @@ pub(super) unsafe fn tanh_slice_avx2<const EXACT_NAN: bool>(v: &mut [f32]) {
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn dot_rows_avx2(x: &[f32], xs: usize, k: usize, rows: usize, w: &[f32], ws: usize, outs: usize, bias: &[f32], y: &mut [f32]) {
-    use std::arch::x86_64::*;
     let nv = dot_rows_vectors(8, x, xs, k, rows, w, ws, outs, bias, y);
-    // The last vector's lanes past k are not read from x (they may be the next row's, or past
-    // the slice): a masked load, which neither reads nor faults there.
-    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let tail = _mm256_cmpgt_epi32(_mm256_set1_epi32(if k.is_multiple_of(8) { 8 } else { (k % 8) as i32 }), lanes);
-    // SAFETY: every offset is bounded by the asserts above; the caller guarantees AVX2 and FMA.
+    // SAFETY: the caller guarantees AVX2 and FMA; bounds asserted above.
     unsafe {
+        match outs {
+            0 => y[..rows * 16].fill(0.0),
+            1 => dot_rows_n::<1>(x, xs, k, nv, rows, w, ws, bias, y),
+            2 => dot_rows_n::<2>(x, xs, k, nv, rows, w, ws, bias, y),
+            3 => dot_rows_n::<3>(x, xs, k, nv, rows, w, ws, bias, y),
+            _ => dot_rows_n::<4>(x, xs, k, nv, rows, w, ws, bias, y),
+        }
+    }
+}
+
+/// [`dot_rows_avx2`] for `OUTS` outputs: each of a row's input vectors is loaded once for all of
+/// them (their chains side by side), and only a last vector that is not whole is a masked load.
+/// Each output's chain is the one documented there.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA; the bounds are those [`dot_rows_vectors`] asserted.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn dot_rows_n<const OUTS: usize>(x: &[f32], xs: usize, k: usize, nv: usize, rows: usize, w: &[f32], ws: usize, bias: &[f32], y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    // The lanes past k are not read from x (they may be the next row's, or past the slice): a
+    // masked load, which neither reads nor faults there.
+    let whole = if k.is_multiple_of(8) { nv } else { nv - 1 };
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let tail = _mm256_cmpgt_epi32(_mm256_set1_epi32((k % 8) as i32), lanes);
+    // SAFETY: every offset is bounded by the caller's asserts; the caller guarantees AVX2 and FMA.
+    unsafe {
+        let wp: [*const f32; OUTS] = std::array::from_fn(|o| w.as_ptr().add(o * ws));
         for r in 0..rows {
             let xp = x.as_ptr().add(r * xs);
-            let row = &mut y[r * 16..r * 16 + 16];
-            row.fill(0.0);
-            for o in 0..outs {
-                let wp = w.as_ptr().add(o * ws);
-                let mut acc = _mm256_setzero_ps();
-                for j in 0..nv {
-                    let xv = if j + 1 == nv { _mm256_maskload_ps(xp.add(8 * j), tail) } else { _mm256_loadu_ps(xp.add(8 * j)) };
-                    acc = _mm256_fmadd_ps(xv, _mm256_loadu_ps(wp.add(8 * j)), acc);
+            let mut acc = [_mm256_setzero_ps(); OUTS];
+            for j in 0..whole {
+                let xv = _mm256_loadu_ps(xp.add(8 * j));
+                for o in 0..OUTS {
+                    acc[o] = _mm256_fmadd_ps(xv, _mm256_loadu_ps(wp[o].add(8 * j)), acc[o]);
                 }
-                row[o] = bias[o] + sum_lanes(acc);
+            }
+            if whole < nv {
+                let xv = _mm256_maskload_ps(xp.add(8 * whole), tail);
+                for o in 0..OUTS {
+                    acc[o] = _mm256_fmadd_ps(xv, _mm256_loadu_ps(wp[o].add(8 * whole)), acc[o]);
+                }
+            }
+            let row = &mut y[r * 16..r * 16 + 16];
+            let mut out = [0.0f32; 16];
+            for o in 0..OUTS {
+                out[o] = bias[o] + sum_lanes(acc[o]);
+            }
+            row.copy_from_slice(&out);
+        }
+    }
+}
+
+/// The output layer's backward product and the last hidden layer's activation derivative in one
+/// pass over the rows: `t[r] = (Σ_o g[r][o] · w[o]) ⊙ f'(a[r])`, for `outs` ≤
+/// [`super::tile::NARROW_OUTPUTS`] outputs, `f'` = 1 − a² (tanh, `a` the activation) or a > 0
+/// (ReLU). The same operations as the product's tile over `k = outs` (FMAs from zero, o in
+/// order) followed by the derivative's pass, so the same bits, without the tile padded to 16
+/// columns for a 2-long sum nor a second pass over `t`.
+///
+/// `g`: rows of `outs`; `w`: `outs` rows of stride `width`; `a`, `t`: rows of `width` (a multiple
+/// of 8).
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA. Slice bounds are asserted inside.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn output_backward_avx2(g: &[f32], outs: usize, rows: usize, w: &[f32], width: usize, a: &[f32], relu: bool, t: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!((1..=super::tile::NARROW_OUTPUTS).contains(&outs) && width.is_multiple_of(8));
+    assert!(g.len() >= rows * outs && w.len() >= outs * width && a.len() >= rows * width && t.len() >= rows * width);
+    // SAFETY: the asserts bound every offset; the caller guarantees AVX2 and FMA.
+    unsafe {
+        let one = _mm256_set1_ps(1.0);
+        for r in 0..rows {
+            let gr = &g[r * outs..(r + 1) * outs];
+            let ap = a.as_ptr().add(r * width);
+            let tp = t.as_mut_ptr().add(r * width);
+            for v in 0..width / 8 {
+                let mut acc = _mm256_setzero_ps();
+                for (o, &go) in gr.iter().enumerate() {
+                    acc = _mm256_fmadd_ps(_mm256_set1_ps(go), _mm256_loadu_ps(w.as_ptr().add(o * width + 8 * v)), acc);
+                }
+                let av = _mm256_loadu_ps(ap.add(8 * v));
+                let d = if relu {
+                    _mm256_and_ps(acc, _mm256_cmp_ps::<_CMP_GT_OQ>(av, _mm256_setzero_ps()))
+                } else {
+                    _mm256_mul_ps(acc, _mm256_sub_ps(one, _mm256_mul_ps(av, av)))
+                };
+                _mm256_storeu_ps(tp.add(8 * v), d);
             }
         }
     }

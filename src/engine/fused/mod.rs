@@ -12,7 +12,7 @@
 use super::model::{Activation, DifferentiablePolicy, DistBatch, Head, LogStd, Normalizer, PolicyModel, VjpBuffers};
 use crate::error::{Error, Result};
 #[cfg(target_arch = "x86_64")]
-use avx2::{dot_rows_avx2, tanh_slice_avx2, tile_avx2};
+use avx2::{dot_rows_avx2, output_backward_avx2, tanh_slice_avx2, tile_avx2};
 #[cfg(target_arch = "x86_64")]
 use avx512::{dot_rows_avx512, tanh_slice_avx512, tile_avx512};
 use std::cell::RefCell;
@@ -573,11 +573,16 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     g.reset_zeros(rows, act, gaussian);
     upstream(&bufs.outputs, g);
 
-    // Backward. Layer l's gradient buffer holds dL/d(pre-activation output of layer l).
-    let gl_all = &mut scratch[grad_range(n_layers - 1)];
-    gl_all.fill(0.0);
-    for (gl, gp) in gl_all.chunks_exact_mut(last.out_pad).zip(g.primary.chunks_exact(act)) {
-        copy_short(&mut gl[..act], gp);
+    // Backward. Layer l's gradient buffer holds dL/d(pre-activation output of layer l). A few
+    // outputs and no std head on AVX2: the output layer's product and the last hidden layer's
+    // derivative in one pass from `g` (output_backward_avx2), its buffer unused.
+    let fused_output = V == AVX2 && cfg!(target_arch = "x86_64") && n_layers >= 2 && p.std_head.is_none() && last.out_dim <= NARROW_OUTPUTS && last.out_dim == act;
+    if !fused_output {
+        let gl_all = &mut scratch[grad_range(n_layers - 1)];
+        gl_all.fill(0.0);
+        for (gl, gp) in gl_all.chunks_exact_mut(last.out_pad).zip(g.primary.chunks_exact(act)) {
+            copy_short(&mut gl[..act], gp);
+        }
     }
     if let Some(h) = &p.std_head {
         let ls_all = &mut scratch[ls_range.clone()];
@@ -595,6 +600,14 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     // z0 is no longer needed as an input; it takes dL/dz0.
     for li in (0..n_layers).rev() {
         let l = &p.layers[li];
+        #[cfg(target_arch = "x86_64")]
+        if fused_output && li == n_layers - 1 {
+            let (a, t) = read_write(scratch, act_range(li - 1), grad_range(li - 1));
+            // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first);
+            // bounds are asserted inside; `l.w` holds output o's weights in row o, stride `in_pad`.
+            unsafe { output_backward_avx2(&g.primary, act, rows, &l.w, l.in_pad, a, p.relu, t) };
+            continue;
+        }
         let target = if li == 0 { z0_range.clone() } else { grad_range(li - 1) };
         let (gout, t) = read_write(scratch, grad_range(li), target.clone());
         matmul::<V, false>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, t, Init::Zero);
@@ -874,6 +887,52 @@ mod tests {
                             bias[o] + lanes[0]
                         };
                         assert_eq!(got[r * 16 + o].to_bits(), want.to_bits(), "{isa:?} rows {rows} k {k} row {r} output {o}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// The AVX2 output layer's backward pass gives the bytes of the product's tile over its few
+    /// outputs (FMAs from zero, in order) followed by the hidden layer's derivative pass, for
+    /// tanh (g · (1 − a²)) and ReLU (g where a > 0, else 0), NaNs in the upstream included.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn output_backward_is_the_product_then_the_derivative() {
+        use super::*;
+        if !Isa::Avx2.supported() {
+            return;
+        }
+        let mut rng = crate::engine::rng::Rng::new(23);
+        for (rows, outs, width) in [(1, 2, 64), (7, 1, 16), (13, 4, 48), (3, 3, 8), (0, 2, 16)] {
+            let mut g: Vec<f32> = (0..rows * outs).map(|_| rng.normal() as f32).collect();
+            if let Some(v) = g.get_mut(1) {
+                *v = f32::NAN;
+            }
+            let w: Vec<f32> = (0..outs * width).map(|_| rng.normal() as f32).collect();
+            // Activations in (-1, 1), some exactly 0 and some negative (ReLU's zeros).
+            let a: Vec<f32> = (0..rows * width).map(|i| if i % 7 == 0 { 0.0 } else { (rng.normal() as f32).tanh() }).collect();
+            for relu in [false, true] {
+                let mut got = vec![f32::NAN; rows * width];
+                // SAFETY: AVX2 support checked above.
+                unsafe { output_backward_avx2(&g, outs, rows, &w, width, &a, relu, &mut got) };
+                for r in 0..rows {
+                    for j in 0..width {
+                        let mut acc = 0.0f32;
+                        for o in 0..outs {
+                            acc = g[r * outs + o].mul_add(w[o * width + j], acc);
+                        }
+                        let av = a[r * width + j];
+                        let want = if relu {
+                            if av > 0.0 {
+                                acc
+                            } else {
+                                0.0
+                            }
+                        } else {
+                            acc * (1.0 - av * av)
+                        };
+                        assert_eq!(got[r * width + j].to_bits(), want.to_bits(), "rows {rows} outs {outs} relu {relu} at {r},{j}");
                     }
                 }
             }
