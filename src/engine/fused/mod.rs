@@ -406,12 +406,25 @@ const PANEL_ORDER_ROWS: usize = 12;
 fn matmul<const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
     debug_assert!(n.is_multiple_of(LANES), "padded widths are multiples of 16");
     if V == AVX2 && rows >= PANEL_ORDER_ROWS {
+        // The rows left over by the multi-row tiles go after the panels, each across the whole
+        // width: inside a 16-column panel a one-row tile has 2 FMA chains, which wait on the
+        // FMA's latency (×4 the time a row takes in a 6-row tile); across 64 columns it has 8.
+        let tiled = rows_in_multi_row_tiles::<V>(rows);
         for col in (0..n).step_by(LANES) {
-            row_tiles::<V, TANH>(x, xs, k, rows, m, n, col..col + LANES, y, init);
+            row_tiles::<V, TANH>(x, xs, k, tiled, m, n, col..col + LANES, y, init);
+        }
+        if tiled < rows {
+            row_tiles::<V, TANH>(&x[tiled * xs..], xs, k, rows - tiled, m, n, 0..n, &mut y[tiled * n..], init);
         }
     } else {
         row_tiles::<V, TANH>(x, xs, k, rows, m, n, 0..n, y, init);
     }
+}
+
+/// How many of `rows` [`row_tiles`] gives to its multi-row tiles (the rest go one by one).
+fn rows_in_multi_row_tiles<const V: u8>(rows: usize) -> usize {
+    let wide = if V != PORTABLE { rows / WIDE_ROWS * WIDE_ROWS } else { 0 };
+    wide + (rows - wide) / ROWS * ROWS
 }
 
 /// Columns `cols` of [`matmul`]'s product, row tile after row tile.
