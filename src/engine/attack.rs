@@ -473,6 +473,8 @@ struct Rows<'a> {
     probe: Vec<f32>,
     /// One row's gradient mapped back through DI²-FGSM's transform.
     back: Vec<f32>,
+    /// The shrunk row of that gradient and a zero slot (see [`Taps::transpose`]).
+    window: Vec<f32>,
     /// DI²-FGSM's interpolation taps per shrunk length, built on first use.
     taps: TapsCache,
     /// The divergence gradient's exponentials of log-stds, which repeat across rows and steps.
@@ -558,6 +560,7 @@ impl<'a> Rows<'a> {
             momentum: vec![0.0; n],
             probe: vec![0.0; n],
             back: vec![0.0; d],
+            window: Vec::with_capacity(d + 1),
             taps: TapsCache::default(),
             exp_memo: ExpMemo::default(),
             vjp_bufs: VjpBuffers::default(),
@@ -662,7 +665,7 @@ impl<'a> Rows<'a> {
         let back = &mut self.back;
         for (r, (gr, nans)) in self.grad.chunks_exact_mut(d).zip(nan_gradients.iter_mut()).enumerate() {
             if let Some(Some(t)) = transforms.get(r) {
-                self.taps.get(t.len, d).transpose(t.offset, gr, back);
+                self.taps.get(t.len, d).transpose(t.offset, gr, back, &mut self.window);
                 gr.copy_from_slice(back);
             }
             if !all_finite(gr) {
@@ -679,14 +682,7 @@ impl<'a> Rows<'a> {
     /// momentum = grad / mean|grad| + decay · momentum, per row.
     #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
     fn update_momentum(&mut self) {
-        let (d, decay) = (self.d, self.cfg.decay);
-        for (gr, mr) in self.grad.chunks_exact(d).zip(self.momentum.chunks_exact_mut(d)) {
-            let mean_abs = gr.iter().map(|v| v.abs()).sum::<f32>() / d as f32;
-            let inv = if mean_abs > 0.0 { 1.0 / mean_abs } else { 0.0 };
-            for (m, g) in mr.iter_mut().zip(gr) {
-                *m = g * inv + decay * *m;
-            }
-        }
+        update_momentum(&self.grad, &mut self.momentum, self.d, self.cfg.decay);
     }
 
     /// The signed (L∞) or normalised (L2) step along the direction, projected into the box.
@@ -962,6 +958,40 @@ fn random_in_ball(x: &mut [f32], x0: &[f32], cfg: &AttackConfig, rng: &mut Rng) 
     }
 }
 
+/// Every row's momentum = grad / mean|grad| + decay · momentum (rows of `d`). Each row's sum of
+/// |g| is one chain of d dependent additions (in order, from zero): 8 rows' chains side by side,
+/// so they overlap instead of waiting on each other (MI-FGSM ×1.05 at batch 500).
+#[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
+fn update_momentum(grad: &[f32], momentum: &mut [f32], d: usize, decay: f32) {
+    const SIDE_BY_SIDE: usize = 8;
+    let mut grad_rows = grad.chunks_exact(d * SIDE_BY_SIDE);
+    let mut momentum_rows = momentum.chunks_exact_mut(d * SIDE_BY_SIDE);
+    for (g8, m8) in (&mut grad_rows).zip(&mut momentum_rows) {
+        let mut sums = [0.0f32; SIDE_BY_SIDE];
+        for i in 0..d {
+            for (r, sum) in sums.iter_mut().enumerate() {
+                *sum += g8[r * d + i].abs();
+            }
+        }
+        for ((gr, mr), sum) in g8.chunks_exact(d).zip(m8.chunks_exact_mut(d)).zip(sums) {
+            momentum_step(gr, mr, sum / d as f32, decay);
+        }
+    }
+    for (gr, mr) in grad_rows.remainder().chunks_exact(d).zip(momentum_rows.into_remainder().chunks_exact_mut(d)) {
+        let sum = gr.iter().fold(0.0f32, |s, v| s + v.abs());
+        momentum_step(gr, mr, sum / d as f32, decay);
+    }
+}
+
+/// One row's momentum = grad / mean|grad| + decay · momentum.
+#[inline(always)]
+fn momentum_step(gr: &[f32], mr: &mut [f32], mean_abs: f32, decay: f32) {
+    let inv = if mean_abs > 0.0 { 1.0 / mean_abs } else { 0.0 };
+    for (m, g) in mr.iter_mut().zip(gr) {
+        *m = g * inv + decay * *m;
+    }
+}
+
 /// DI²-FGSM's input diversity for a flat vector: shrink to length `len` by linear interpolation
 /// (align_corners = false) and zero-pad back to D at a random `offset`. Drawn per row.
 struct Diversity {
@@ -1016,25 +1046,31 @@ impl TapsCache {
 
 /// The interpolation of one shrunk length, computed once per attack block instead of per row and
 /// iteration (the float-to-index work and the transpose's scattered read-modify-writes were
-/// most of DI²-FGSM's cost). The transpose is stored as a gather: for each source index, its
-/// contributions in the order the scatter `out[i0] += (1-w)·g; out[i1] += w·g` (j ascending)
-/// adds them, so the sums round exactly as that scatter's would.
+/// most of DI²-FGSM's cost). The transpose is stored as a gather of the same number of terms
+/// for every source index (no branch on how many it has): index i's contributions in the order
+/// the scatter `out[i0] += (1-w)·g; out[i1] += w·g` (j ascending) adds them, then terms of a zero
+/// slot (weight 0 times 0: adding +0 to a sum that started at +0 changes no bit), so the sums
+/// round exactly as that scatter's would.
 struct Taps {
     /// Per output position j: the two source indices and their weights.
     i0: Vec<usize>,
     i1: Vec<usize>,
     w0: Vec<f32>,
     w1: Vec<f32>,
-    /// Source index i's contributions are `from[starts[i]..starts[i+1]]` (position j, weight).
-    starts: Vec<usize>,
-    from: Vec<(usize, f32)>,
+    /// Terms per source index (the most any index has: 2 when shrinking).
+    terms: usize,
+    /// Term k of source index i: the position `from_j[i·terms + k]` in the shrunk row (`len`, the
+    /// zero slot, for a term the index does not have) and its weight `from_w[i·terms + k]`.
+    from_j: Vec<usize>,
+    from_w: Vec<f32>,
 }
 
 impl Taps {
     fn new(len: usize, d: usize) -> Taps {
         let scale = d as f32 / len as f32;
         let (mut i0, mut i1, mut w0, mut w1) = (vec![], vec![], vec![], vec![]);
-        let mut scatter: Vec<(usize, usize, f32)> = Vec::with_capacity(2 * len);
+        // Each source index's contributions in the scatter's order (j ascending, i0 before i1).
+        let mut per_source: Vec<Vec<(usize, f32)>> = vec![Vec::new(); d];
         for j in 0..len {
             let src = ((j as f32 + 0.5) * scale - 0.5).max(0.0);
             let a = (src.floor() as usize).min(d - 1);
@@ -1044,47 +1080,54 @@ impl Taps {
             i1.push(b);
             w0.push(1.0 - w);
             w1.push(w);
-            scatter.push((a, j, 1.0 - w));
-            scatter.push((b, j, w));
+            per_source[a].push((j, 1.0 - w));
+            per_source[b].push((j, w));
         }
-        // Stable: each index keeps the scatter's order of additions.
-        scatter.sort_by_key(|&(i, _, _)| i);
-        let mut starts = vec![0; d + 1];
-        for &(i, _, _) in &scatter {
-            starts[i + 1] += 1;
+        let terms = per_source.iter().map(Vec::len).max().unwrap_or(0);
+        let (mut from_j, mut from_w) = (vec![len; terms * d], vec![0.0; terms * d]);
+        for (i, contributions) in per_source.iter().enumerate() {
+            for (k, &(j, w)) in contributions.iter().enumerate() {
+                from_j[i * terms + k] = j;
+                from_w[i * terms + k] = w;
+            }
         }
-        for i in 0..d {
-            starts[i + 1] += starts[i];
-        }
-        let from = scatter.into_iter().map(|(_, j, w)| (j, w)).collect();
-        Taps { i0, i1, w0, w1, starts, from }
+        Taps { i0, i1, w0, w1, terms, from_j, from_w }
     }
 
     /// Heap bytes held.
     fn bytes(&self) -> usize {
         use std::mem::size_of;
-        (self.i0.len() + self.i1.len() + self.starts.len()) * size_of::<usize>()
-            + (self.w0.len() + self.w1.len()) * size_of::<f32>()
-            + self.from.len() * size_of::<(usize, f32)>()
+        (self.i0.len() + self.i1.len() + self.from_j.len()) * size_of::<usize>()
+            + (self.w0.len() + self.w1.len() + self.from_w.len()) * size_of::<f32>()
     }
 
     #[inline(always)]
     fn apply(&self, offset: usize, x: &[f32], out: &mut [f32]) {
         out.fill(0.0);
         let len = self.i0.len();
-        for (j, o) in out[offset..offset + len].iter_mut().enumerate() {
-            *o = self.w0[j] * x[self.i0[j]] + self.w1[j] * x[self.i1[j]];
+        let taps = self.i0.iter().zip(&self.i1).zip(&self.w0).zip(&self.w1);
+        for (o, (((&a, &b), &w0), &w1)) in out[offset..offset + len].iter_mut().zip(taps) {
+            *o = w0 * x[a] + w1 * x[b];
         }
     }
 
-    /// `out` = the transform's transpose applied to `g` (the chain rule back to the unshrunk row).
+    /// `out` = the transform's transpose applied to `g` (the chain rule back to the unshrunk row);
+    /// `window` is scratch (the shrunk row and its zero slot).
     #[inline(always)]
-    fn transpose(&self, offset: usize, g: &[f32], out: &mut [f32]) {
-        let g = &g[offset..offset + self.i0.len()];
-        for (i, o) in out.iter_mut().enumerate() {
+    fn transpose(&self, offset: usize, g: &[f32], out: &mut [f32], window: &mut Vec<f32>) {
+        let (len, d) = (self.i0.len(), out.len());
+        window.clear();
+        window.extend_from_slice(&g[offset..offset + len]);
+        window.push(0.0);
+        if self.terms == 0 {
+            out.fill(0.0);
+            return;
+        }
+        let terms = self.from_j.chunks_exact(self.terms).zip(self.from_w.chunks_exact(self.terms));
+        for (o, (js, ws)) in out[..d].iter_mut().zip(terms) {
             let mut sum = 0.0f32;
-            for &(j, w) in &self.from[self.starts[i]..self.starts[i + 1]] {
-                sum += w * g[j];
+            for (&j, &w) in js.iter().zip(ws) {
+                sum += w * window[j];
             }
             *o = sum;
         }
@@ -1135,7 +1178,7 @@ pub fn check_budget(x: &[f32], x0: &[f32], rows: usize, d: usize, cfg: &AttackCo
 
 #[cfg(test)]
 mod tests {
-    use super::{Taps, TapsCache};
+    use super::{update_momentum, Taps, TapsCache};
 
     /// The interpolation's transpose, written as the scatter it replaced (the reference).
     fn scatter_transpose(len: usize, d: usize, offset: usize, g: &[f32]) -> Vec<f32> {
@@ -1162,7 +1205,7 @@ mod tests {
                     let x: Vec<f32> = (0..d).map(|_| rng.normal() as f32).collect();
                     let g: Vec<f32> = (0..d).map(|_| rng.normal() as f32).collect();
                     let mut back = vec![f32::NAN; d];
-                    taps.transpose(offset, &g, &mut back);
+                    taps.transpose(offset, &g, &mut back, &mut Vec::new());
                     let want = scatter_transpose(len, d, offset, &g);
                     assert_eq!(
                         back.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
@@ -1181,6 +1224,35 @@ mod tests {
         }
     }
 
+    /// The momentum of rows taken 8 at a time is each row's own, bit for bit: its sum of |g| in
+    /// order from zero, then g / mean + decay · m (13 rows: a group of 8 and 5 alone; zero rows
+    /// keep inv = 0).
+    #[test]
+    fn momentum_rows_side_by_side_are_each_rows_own() {
+        let mut rng = crate::engine::Rng::new(3);
+        for (rows, d) in [(13usize, 60usize), (8, 7), (3, 1), (17, 33)] {
+            let mut grad: Vec<f32> = (0..rows * d).map(|_| rng.normal() as f32 * 1e-3).collect();
+            grad[d..2 * d].fill(0.0);
+            let momentum: Vec<f32> = (0..rows * d).map(|_| rng.normal() as f32).collect();
+            let mut got = momentum.clone();
+            update_momentum(&grad, &mut got, d, 0.9);
+            let mut want = momentum.clone();
+            for (gr, mr) in grad.chunks_exact(d).zip(want.chunks_exact_mut(d)) {
+                let mut sum = 0.0f32;
+                for g in gr {
+                    sum += g.abs();
+                }
+                let mean = sum / d as f32;
+                let inv = if mean > 0.0 { 1.0 / mean } else { 0.0 };
+                for (m, g) in mr.iter_mut().zip(gr) {
+                    *m = g * inv + 0.9 * *m;
+                }
+            }
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "rows {rows} d {d}");
+        }
+    }
+
     #[test]
     fn the_taps_cache_stays_within_its_budget_and_gives_the_taps_of_each_length() {
         // A wide observation: each length's taps are ~200 kB, so only a few fit.
@@ -1189,8 +1261,8 @@ mod tests {
         let g: Vec<f32> = (0..d).map(|i| (i as f32 * 0.37).sin()).collect();
         for len in (d / 2..d).step_by(97).chain([d / 2, d - 1, d / 2]) {
             let (mut got, mut want) = (vec![0.0; d], vec![0.0; d]);
-            cache.get(len, d).transpose(0, &g, &mut got);
-            Taps::new(len, d).transpose(0, &g, &mut want);
+            cache.get(len, d).transpose(0, &g, &mut got, &mut Vec::new());
+            Taps::new(len, d).transpose(0, &g, &mut want, &mut Vec::new());
             assert_eq!(got, want, "len {len}");
             let largest = Taps::new(d - 1, d).bytes();
             assert!(cache.bytes <= TapsCache::MAX_BYTES + largest, "{} bytes cached", cache.bytes);
