@@ -8,7 +8,7 @@
 //! checked against the budget; a violation is an error, never a returned observation.
 
 use super::divergence::{self, Divergence, ExpMemo, Gauss, JS_LOSS_SAMPLES};
-use super::math::{argmax, softmax};
+use super::math::{argmax, softmax, softmax_into};
 use super::model::{DifferentiablePolicy, DistBatch, DistKind, VjpBuffers};
 use super::rng::{NormalBatch, Rng};
 use crate::error::{Error, Result};
@@ -306,6 +306,8 @@ struct RowState {
     js_noise: Vec<f32>,
     /// This row's learned-adversary output (SA-RL's u(s), PA-AD's unit direction v̂).
     guide: Vec<f32>,
+    /// TPGD's softmax of the clean outputs, the same every step (empty for other losses).
+    clean_probs: Vec<f32>,
 }
 
 /// Row `r`'s slice of `cfg.guide` (empty when the attack has none); PA-AD's direction is
@@ -539,7 +541,8 @@ impl<'a> Rows<'a> {
                 }
                 let js_noise = if js { (0..2 * JS_LOSS_SAMPLES * act).map(|_| rng.normal() as f32).collect() } else { vec![] };
                 let guide = guide_row(cfg, first + r);
-                RowState { rng, a_ref, label, js_noise, guide }
+                let clean_probs = if plan.loss == Loss::OutputKl { softmax(clean.row_primary(r)) } else { vec![] };
+                RowState { rng, a_ref, label, js_noise, guide, clean_probs }
             })
             .collect();
         let (lo, hi) = box_bounds(x0, rows, d, cfg);
@@ -816,15 +819,16 @@ fn loss_gradient(
             }
             (Loss::Sampled { draws }, DistKind::Categorical) => {
                 // Deterministic network: every EOT draw gives the same CE gradient.
-                let p = softmax(out);
-                for i in 0..act {
-                    gp[i] = draws as f32 * (p[i] - if i == st.label { 1.0 } else { 0.0 });
+                softmax_into(out, gp);
+                for (i, g) in gp.iter_mut().enumerate() {
+                    *g = draws as f32 * (*g - if i == st.label { 1.0 } else { 0.0 });
                 }
             }
             (Loss::OutputKl, _) => {
-                let (p, q) = (softmax(clean.row_primary(r)), softmax(out));
-                for i in 0..act {
-                    gp[i] = q[i] - p[i];
+                // q = softmax(out) in place, then q − p (p computed once, in `Rows::new`).
+                softmax_into(out, gp);
+                for (g, p) in gp.iter_mut().zip(&st.clean_probs) {
+                    *g -= p;
                 }
                 gl.fill(0.0);
             }
