@@ -10,12 +10,17 @@ use super::tile::{dot_rows_vectors, Init, Tile};
 /// reads each weight row once per 6 rows. Every width and row count does the same FMAs in the
 /// same order as the generic [`super::tile`], so which path a product takes changes no result.
 ///
+/// With `TANH` the stored sums go through [`tanh16_n`] a row at a time while they are in L1: a
+/// hidden layer's activation in the product, not a second pass over the layer. The bits are those
+/// of the tile followed by `tanh_f32::<AVX2>`.
+///
 /// # Safety
 /// The CPU must support AVX-512F. Slice bounds are asserted inside.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::needless_range_loop)]
-pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize>(t: &Tile<'_>, y: &mut [f32]) {
+#[inline]
+pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize, const TANH: bool>(t: &Tile<'_>, y: &mut [f32]) {
     use std::arch::x86_64::*;
     let Tile { x, xs, k, m, n: ms, col, init } = *t;
     let ys = ms;
@@ -26,30 +31,26 @@ pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize>(t: &Tile<'_>, 
         assert!(R >= 1 && (1..=4).contains(&NV) && (k == 0 || ((R - 1) * xs + k <= x.len() && (k - 1) * ms + col + w <= m.len())));
         assert!((R - 1) * ys + col + w <= y.len());
         let yp = y.as_mut_ptr().add(col);
-        let mut acc = [[_mm512_setzero_ps(); NV]; R];
-        for r in 0..R {
-            for j in 0..NV {
-                acc[r][j] = match init {
-                    Init::Accumulate => _mm512_loadu_ps(yp.add(r * ys + 16 * j)),
-                    Init::Bias(b) => {
-                        assert!(col + w <= b.len());
-                        _mm512_loadu_ps(b.as_ptr().add(col + 16 * j))
-                    }
-                    Init::Zero => _mm512_setzero_ps(),
-                };
+        // The start made once, from registers, and the rows' addresses before the k loop (as the
+        // AVX2 tile does): a `match` per element put the accumulators through the stack.
+        let mut acc: [[__m512; NV]; R] = match init {
+            Init::Accumulate => std::array::from_fn(|r| std::array::from_fn(|j| _mm512_loadu_ps(yp.add(r * ys + 16 * j)))),
+            Init::Bias(b) => {
+                assert!(col + w <= b.len());
+                [std::array::from_fn(|j| _mm512_loadu_ps(b.as_ptr().add(col + 16 * j))); R]
             }
-        }
+            Init::Zero => [[_mm512_setzero_ps(); NV]; R],
+        };
         let xp = x.as_ptr();
+        // wrapping: with k == 0 nothing is read, and the rows may lie past an empty `x`.
+        let x_rows: [*const f32; R] = std::array::from_fn(|r| xp.wrapping_add(r * xs));
         // wrapping: with k == 0 nothing is read, and `col` may lie past an empty `m`.
         let mp = m.as_ptr().wrapping_add(col);
         for kk in 0..k {
             let row = mp.add(kk * ms);
-            let mut wv = [_mm512_setzero_ps(); NV];
-            for j in 0..NV {
-                wv[j] = _mm512_loadu_ps(row.add(16 * j));
-            }
+            let wv: [__m512; NV] = std::array::from_fn(|j| _mm512_loadu_ps(row.add(16 * j)));
             for r in 0..R {
-                let b = _mm512_set1_ps(*xp.add(r * xs + kk));
+                let b = _mm512_set1_ps(*x_rows[r].add(kk));
                 for j in 0..NV {
                     acc[r][j] = _mm512_fmadd_ps(b, wv[j], acc[r][j]);
                 }
@@ -60,51 +61,87 @@ pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize>(t: &Tile<'_>, 
                 _mm512_storeu_ps(yp.add(r * ys + 16 * j), acc[r][j]);
             }
         }
+        if TANH {
+            // From the stored rows (in L1), not from `acc`: a row index into `acc` in a loop LLVM
+            // does not unroll put the accumulators in memory, stored at every k (×0.6).
+            for r in 0..R {
+                let rp = yp.add(r * ys);
+                let mut v: [__m512; NV] = std::array::from_fn(|j| _mm512_loadu_ps(rp.add(16 * j)));
+                tanh16_n::<NV, false>(&mut v);
+                for (j, v) in v.iter().enumerate() {
+                    _mm512_storeu_ps(rp.add(16 * j), *v);
+                }
+            }
+        }
     }
 }
 
-/// tanh 16 lanes at a time by expm1 (worst error 2.49 ulps, see the tanh tests), not the rational
-/// fit the other variants compute (not yet measured on an AVX-512 machine):
-/// tanh|x| = −expm1(−2|x|) / (2 + expm1(−2|x|)), expm1 by range reduction t = n·ln2 + r and
-/// expm1(t) = 2ⁿ·expm1(r) + (2ⁿ − 1) with a degree-8 polynomial on |r| ≤ ln2/2. The division
-/// stays a division: on Zen 5 it measured faster than a refined reciprocal (rcp14 and a Newton
-/// step take three of the FMA pipes' slots the products need; the divider is a unit of its own).
+/// [`super::tanh_f32`] of N vectors of 16 lanes, each step over all of them before the next (one
+/// vector's chain is 12 dependent operations and a division, so several side by side keep the FP
+/// pipes busy), with the same operations in the same order as the scalar function (FMA where it
+/// calls `madd`, a true division): the bits of `tanh_f32::<AVX2>`, as the AVX2 kernel gives.
+/// With `EXACT_NAN` every NaN lane is put back as it came (the slice form); without, only a
+/// signaling NaN comes back quieted (the tiles' form: their sums are FMA results, never
+/// signaling; see `avx2::tanh8_n`).
 ///
 /// # Safety
 /// The CPU must support AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-pub(super) unsafe fn tanh_slice_avx512(v: &mut [f32]) {
+#[inline]
+pub(super) unsafe fn tanh16_n<const N: usize, const EXACT_NAN: bool>(v: &mut [std::arch::x86_64::__m512; N]) {
+    use super::tanh::{TANH_CLAMP, TANH_P, TANH_Q};
     use std::arch::x86_64::*;
-    // SAFETY: loads and stores stay inside each 16-float chunk; the caller guarantees AVX-512F.
+    let c = |x: f32| _mm512_set1_ps(x);
+    let x = *v;
+    let mut xc = [_mm512_setzero_ps(); N];
+    let mut s = [_mm512_setzero_ps(); N];
+    let mut p = [c(TANH_P[3]); N];
+    let mut q = [c(TANH_Q[3]); N];
+    for i in 0..N {
+        // vminps returns its second operand on NaN: the NaN goes on.
+        xc[i] = _mm512_max_ps(c(-TANH_CLAMP), _mm512_min_ps(c(TANH_CLAMP), x[i]));
+        s[i] = _mm512_mul_ps(xc[i], xc[i]);
+    }
+    for k in (0..3).rev() {
+        for i in 0..N {
+            p[i] = _mm512_fmadd_ps(p[i], s[i], c(TANH_P[k]));
+            q[i] = _mm512_fmadd_ps(q[i], s[i], c(TANH_Q[k]));
+        }
+    }
+    for i in 0..N {
+        let p = _mm512_fmadd_ps(p[i], s[i], c(1.0));
+        let q = _mm512_fmadd_ps(q[i], s[i], c(1.0));
+        let y = _mm512_div_ps(_mm512_mul_ps(xc[i], p), q);
+        let y = _mm512_max_ps(c(-1.0), _mm512_min_ps(c(1.0), y));
+        v[i] = if EXACT_NAN { _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x[i], x[i]), y, x[i]) } else { y };
+    }
+}
+
+/// [`tanh16_n`] over a slice (a multiple of 16 long) with `EXACT_NAN`, two vectors at a time: the
+/// activation of the layers whose product did not apply it; without, the tiles' form, for the tests.
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn tanh_slice_avx512<const EXACT_NAN: bool>(v: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(v.len().is_multiple_of(16));
+    // SAFETY: loads and stores stay inside each chunk; the caller guarantees AVX-512F.
     unsafe {
-        assert!(v.len().is_multiple_of(16));
-        let magic = _mm512_set1_ps(12_582_912.0);
-        let magic_bits = _mm512_set1_epi32(12_582_912.0f32.to_bits() as i32);
-        let sign_mask = _mm512_set1_epi32(i32::MIN);
-        let coeffs = [1.0 / 40320.0f32, 1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
-        for chunk in v.chunks_exact_mut(16) {
-            let x = _mm512_loadu_ps(chunk.as_ptr());
-            let sign = _mm512_and_si512(_mm512_castps_si512(x), sign_mask);
-            let ax = _mm512_castsi512_ps(_mm512_andnot_si512(sign_mask, _mm512_castps_si512(x)));
-            let t = _mm512_mul_ps(_mm512_set1_ps(-2.0), _mm512_min_ps(ax, _mm512_set1_ps(9.0)));
-            let shifted = _mm512_fmadd_ps(t, _mm512_set1_ps(std::f32::consts::LOG2_E), magic);
-            let n = _mm512_sub_ps(shifted, magic);
-            let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), t));
-            let mut q = _mm512_set1_ps(coeffs[0]);
-            for c in &coeffs[1..] {
-                q = _mm512_fmadd_ps(q, r, _mm512_set1_ps(*c));
-            }
-            q = _mm512_fmadd_ps(_mm512_mul_ps(q, r), r, r);
-            let e = _mm512_add_epi32(_mm512_sub_epi32(_mm512_castps_si512(shifted), magic_bits), _mm512_set1_epi32(127));
-            let two_n = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(e));
-            let em1 = _mm512_fmadd_ps(two_n, q, _mm512_sub_ps(two_n, _mm512_set1_ps(1.0)));
-            let den = _mm512_add_ps(_mm512_set1_ps(2.0), em1);
-            let y = _mm512_div_ps(_mm512_sub_ps(_mm512_setzero_ps(), em1), den);
-            let y = _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(y), sign));
-            // NaN stays NaN.
-            let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
-            _mm512_storeu_ps(chunk.as_mut_ptr(), _mm512_mask_blend_ps(nan, y, x));
+        let mut pairs = v.chunks_exact_mut(32);
+        for chunk in &mut pairs {
+            let p = chunk.as_mut_ptr();
+            let mut x = [_mm512_loadu_ps(p), _mm512_loadu_ps(p.add(16))];
+            tanh16_n::<2, EXACT_NAN>(&mut x);
+            _mm512_storeu_ps(p, x[0]);
+            _mm512_storeu_ps(p.add(16), x[1]);
+        }
+        for chunk in pairs.into_remainder().chunks_exact_mut(16) {
+            let mut x = [_mm512_loadu_ps(chunk.as_ptr())];
+            tanh16_n::<1, EXACT_NAN>(&mut x);
+            _mm512_storeu_ps(chunk.as_mut_ptr(), x[0]);
         }
     }
 }
@@ -125,24 +162,88 @@ pub(super) unsafe fn tanh_slice_avx512(v: &mut [f32]) {
 #[target_feature(enable = "avx512f,avx")]
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn dot_rows_avx512(x: &[f32], xs: usize, k: usize, rows: usize, w: &[f32], ws: usize, outs: usize, bias: &[f32], y: &mut [f32]) {
-    use std::arch::x86_64::*;
     let nv = dot_rows_vectors(16, x, xs, k, rows, w, ws, outs, bias, y);
-    // The last vector's lanes past k are not read from x (they may be the next row's).
-    let tail: __mmask16 = if k.is_multiple_of(16) { 0xffff } else { (1u16 << (k % 16)) - 1 };
-    // SAFETY: every offset is bounded by the asserts above; the caller guarantees AVX-512F.
+    // SAFETY: the caller guarantees AVX-512F; bounds asserted above.
     unsafe {
+        match outs {
+            0 => y[..rows * 16].fill(0.0),
+            1 => dot_rows_n::<1>(x, xs, k, nv, rows, w, ws, bias, y),
+            2 => dot_rows_n::<2>(x, xs, k, nv, rows, w, ws, bias, y),
+            3 => dot_rows_n::<3>(x, xs, k, nv, rows, w, ws, bias, y),
+            _ => dot_rows_n::<4>(x, xs, k, nv, rows, w, ws, bias, y),
+        }
+    }
+}
+
+/// [`dot_rows_avx512`] for `OUTS` outputs: each of a row's input vectors is loaded once for all of
+/// them (their chains side by side). Each output's chain is the one documented there.
+///
+/// # Safety
+/// The CPU must support AVX-512F; the bounds are those [`dot_rows_vectors`] asserted.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn dot_rows_n<const OUTS: usize>(x: &[f32], xs: usize, k: usize, nv: usize, rows: usize, w: &[f32], ws: usize, bias: &[f32], y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    // The last vector's lanes past k are not read from x (they may be the next row's, or past
+    // the slice): a masked load, which neither reads nor faults there.
+    let tail: __mmask16 = if k.is_multiple_of(16) { 0xffff } else { (1u16 << (k % 16)) - 1 };
+    // SAFETY: every offset is bounded by the caller's asserts; the caller guarantees AVX-512F.
+    unsafe {
+        let wp: [*const f32; OUTS] = std::array::from_fn(|o| w.as_ptr().add(o * ws));
         for r in 0..rows {
             let xp = x.as_ptr().add(r * xs);
-            let row = &mut y[r * 16..r * 16 + 16];
-            row.fill(0.0);
-            for o in 0..outs {
-                let wp = w.as_ptr().add(o * ws);
-                let mut acc = _mm512_setzero_ps();
-                for j in 0..nv {
-                    let mask = if j + 1 == nv { tail } else { 0xffff };
-                    acc = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mask, xp.add(16 * j)), _mm512_loadu_ps(wp.add(16 * j)), acc);
+            let mut acc = [_mm512_setzero_ps(); OUTS];
+            for j in 0..nv {
+                let mask = if j + 1 == nv { tail } else { 0xffff };
+                let xv = _mm512_maskz_loadu_ps(mask, xp.add(16 * j));
+                for o in 0..OUTS {
+                    acc[o] = _mm512_fmadd_ps(xv, _mm512_loadu_ps(wp[o].add(16 * j)), acc[o]);
                 }
-                row[o] = bias[o] + sum_lanes(acc);
+            }
+            let mut out = [0.0f32; 16];
+            for o in 0..OUTS {
+                out[o] = bias[o] + sum_lanes(acc[o]);
+            }
+            y[r * 16..r * 16 + 16].copy_from_slice(&out);
+        }
+    }
+}
+
+/// The output layer's backward product and the last hidden layer's activation derivative in one
+/// pass over the rows, 16 lanes at a time: `avx2::output_backward_avx2`'s operations (the product's
+/// tile over `k = outs` from zero, then the derivative's pass), so the same bits. `width` is a
+/// multiple of 16.
+///
+/// # Safety
+/// The CPU must support AVX-512F. Slice bounds are asserted inside.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn output_backward_avx512(g: &[f32], outs: usize, rows: usize, w: &[f32], width: usize, a: &[f32], relu: bool, t: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!((1..=super::tile::NARROW_OUTPUTS).contains(&outs) && width.is_multiple_of(16));
+    assert!(g.len() >= rows * outs && w.len() >= outs * width && a.len() >= rows * width && t.len() >= rows * width);
+    // SAFETY: the asserts bound every offset; the caller guarantees AVX-512F.
+    unsafe {
+        let one = _mm512_set1_ps(1.0);
+        for r in 0..rows {
+            let gr = &g[r * outs..(r + 1) * outs];
+            let ap = a.as_ptr().add(r * width);
+            let tp = t.as_mut_ptr().add(r * width);
+            for v in 0..width / 16 {
+                let mut acc = _mm512_setzero_ps();
+                for (o, &go) in gr.iter().enumerate() {
+                    acc = _mm512_fmadd_ps(_mm512_set1_ps(go), _mm512_loadu_ps(w.as_ptr().add(o * width + 16 * v)), acc);
+                }
+                let av = _mm512_loadu_ps(ap.add(16 * v));
+                let d = if relu {
+                    _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(av, _mm512_setzero_ps()), acc)
+                } else {
+                    _mm512_mul_ps(acc, _mm512_sub_ps(one, _mm512_mul_ps(av, av)))
+                };
+                _mm512_storeu_ps(tp.add(16 * v), d);
             }
         }
     }

@@ -14,7 +14,7 @@ use crate::error::{Error, Result};
 #[cfg(target_arch = "x86_64")]
 use avx2::{dot_rows_avx2, output_backward_avx2, tanh_slice_avx2, tile_avx2};
 #[cfg(target_arch = "x86_64")]
-use avx512::{dot_rows_avx512, tanh_slice_avx512, tile_avx512};
+use avx512::{dot_rows_avx512, output_backward_avx512, tanh_slice_avx512, tile_avx512};
 use std::cell::RefCell;
 use std::ops::Range;
 use tanh::tanh_f32;
@@ -354,9 +354,13 @@ fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8, c
             unsafe { tile_avx2::<R, NV, TANH>(t, y) };
             return;
         }
-        // SAFETY: V is AVX512 only inside `pass_avx512`; bounds are asserted inside.
         #[cfg(target_arch = "x86_64")]
-        AVX512 => unsafe { tile_avx512::<R, NV>(t, y) },
+        AVX512 => {
+            // SAFETY: V is AVX512 only inside `pass_avx512` (and in tests that check the CPU
+            // first); bounds are asserted inside.
+            unsafe { tile_avx512::<R, NV, TANH>(t, y) };
+            return;
+        }
         _ => tile::<W, R, V>(t, y),
     }
     if TANH {
@@ -487,7 +491,7 @@ fn tanh_slice<const V: u8>(v: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if V == AVX512 {
         // SAFETY: V is AVX512 only inside `pass_avx512`; the buffer length is a multiple of 16 (padded layers).
-        unsafe { tanh_slice_avx512(v) };
+        unsafe { tanh_slice_avx512::<true>(v) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
@@ -590,7 +594,7 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     // outputs and no std head on AVX2: the output layer's product and the last hidden layer's
     // derivative in one pass from `g` (output_backward_avx2), its buffer unused.
     let fused_output =
-        V == AVX2 && cfg!(target_arch = "x86_64") && n_layers >= 2 && p.std_head.is_none() && last.out_dim <= NARROW_OUTPUTS && last.out_dim == act;
+        (V == AVX2 || V == AVX512) && cfg!(target_arch = "x86_64") && n_layers >= 2 && p.std_head.is_none() && last.out_dim <= NARROW_OUTPUTS && last.out_dim == act;
     if !fused_output {
         let gl_all = &mut scratch[grad_range(n_layers - 1)];
         gl_all.fill(0.0);
@@ -617,9 +621,16 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
         #[cfg(target_arch = "x86_64")]
         if fused_output && li == n_layers - 1 {
             let (a, t) = read_write(scratch, act_range(li - 1), grad_range(li - 1));
-            // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first);
-            // bounds are asserted inside; `l.w` holds output o's weights in row o, stride `in_pad`.
-            unsafe { output_backward_avx2(&g.primary, act, rows, &l.w, l.in_pad, a, p.relu, t) };
+            // SAFETY: V is AVX2 only inside `pass_avx2` and AVX512 only inside `pass_avx512` (and
+            // in tests that check the CPU first); bounds are asserted inside; `l.w` holds output
+            // o's weights in row o, stride `in_pad`.
+            unsafe {
+                if V == AVX512 {
+                    output_backward_avx512(&g.primary, act, rows, &l.w, l.in_pad, a, p.relu, t)
+                } else {
+                    output_backward_avx2(&g.primary, act, rows, &l.w, l.in_pad, a, p.relu, t)
+                }
+            };
             continue;
         }
         let target = if li == 0 { z0_range.clone() } else { grad_range(li - 1) };
@@ -723,7 +734,7 @@ mod tests {
 
     /// The worst error of every variant this CPU has over a walk of every 61st f32 (9 million
     /// values). Over every f32 (the ignored test below) measured 5.22 ulps with FMA (at 8.789),
-    /// 5.79 portable (at 5.393); the AVX-512 kernel is its own expm1-based one: 2.49 ulps.
+    /// 5.79 portable (at 5.393); the AVX-512 and AVX2 kernels give the FMA form's bits.
     #[test]
     fn tanh_error_is_within_its_bound() {
         let walk = bit_walk(61);
@@ -734,7 +745,7 @@ mod tests {
         assert!(fma < 5.23, "tanh with FMA: worst error {fma} ulps at {at}");
         if super::Isa::Avx512.supported() {
             let (avx512, at) = worst_ulps(&walk, &tanh_of::<{ AVX512 }>(&walk));
-            assert!(avx512 < 2.5, "AVX-512 tanh: worst error {avx512} ulps at {at}");
+            assert!(avx512 < 5.23, "AVX-512 tanh: worst error {avx512} ulps at {at}");
         }
     }
 
@@ -752,11 +763,14 @@ mod tests {
         assert!(portable < 5.8 && fma < 5.23);
     }
 
-    /// The AVX2 tanh loop gives the scalar FMA form's bits: over a walk of every 61st f32, at ±0,
-    /// ±inf, huge and tiny values, NaNs (kept as they came), and a tail shorter than a vector; so
-    /// does the tiles' form, but for a signaling NaN.
+    /// The AVX2 and AVX-512 tanh loops give the scalar FMA form's bits: over a walk of every 61st
+    /// f32, at ±0, ±inf, huge and tiny values, NaNs (kept as they came), and (AVX2) a tail shorter
+    /// than a vector; so do the tiles' forms, but for a signaling NaN.
     #[test]
-    fn avx2_tanh_is_the_scalar_tanh_bit_for_bit() {
+    fn simd_tanh_is_the_scalar_tanh_bit_for_bit() {
+        if super::Isa::Avx512.supported() {
+            avx512_tanh_is_the_scalar_tanh_bit_for_bit();
+        }
         if !super::Isa::Avx2.supported() {
             return;
         }
@@ -789,6 +803,32 @@ mod tests {
             // SAFETY: as above.
             unsafe { super::avx2::tanh_slice_avx2::<false>(&mut signaling) };
             assert!(signaling.iter().all(|x| x.to_bits() == 0x7fc0_0001), "a signaling NaN comes back quieted: {:x}", signaling[0].to_bits());
+        }
+    }
+
+    /// [`simd_tanh_is_the_scalar_tanh_bit_for_bit`] for the AVX-512 loops (whole vectors: their
+    /// slices are padded layers), the slice form and the tiles' form.
+    fn avx512_tanh_is_the_scalar_tanh_bit_for_bit() {
+        let mut v = bit_walk(61);
+        v.extend([0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN, 1e-38, -1e-45, f32::NAN, -f32::NAN, 8.99, 9.01, 3.0]);
+        v.extend([0x7fc0_1234u32, 0x7f80_0001, 0xffc0_0000, 0xffff_ffff].map(f32::from_bits));
+        // 16 whole vectors and one more: the loop's pairs and its single vector.
+        v.resize(v.len().div_ceil(32) * 32 + 16, 0.25);
+        let want: Vec<u32> = v.iter().map(|x| tanh_f32::<{ AVX2 }>(*x).to_bits()).collect();
+        let got: Vec<u32> = tanh_of::<{ AVX512 }>(&v).iter().map(|x| x.to_bits()).collect();
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert_eq!(g, w, "index {i}: tanh({})", v[i]);
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            let mut tiles = v.clone();
+            // SAFETY: AVX-512F checked by the caller.
+            unsafe { super::avx512::tanh_slice_avx512::<false>(&mut tiles) };
+            for (i, (g, w)) in tiles.iter().zip(&want).enumerate() {
+                let signaling = v[i].is_nan() && v[i].to_bits() & 0x0040_0000 == 0;
+                let w = if signaling { v[i].to_bits() | 0x0040_0000 } else { *w };
+                assert_eq!(g.to_bits(), w, "index {i}: tile tanh({})", v[i]);
+            }
         }
     }
 
@@ -840,12 +880,8 @@ mod tests {
                         Isa::Avx2 => matmul::<AVX2, true>(&x, xs, k, rows, &m, n, &mut got, init),
                         _ => matmul::<AVX512, true>(&x, xs, k, rows, &m, n, &mut got, init),
                     }
-                    // The AVX2 tanh is `tanh_f32`'s FMA form bit for bit; the AVX-512 one is its own
-                    // kernel, expm1-based), applied to the same sums.
-                    match isa {
-                        Isa::Avx2 => want.iter_mut().for_each(|v| *v = tanh_f32::<AVX2>(*v)),
-                        _ => tanh_slice::<AVX512>(&mut want),
-                    }
+                    // Both tanh kernels are `tanh_f32`'s FMA form bit for bit.
+                    want.iter_mut().for_each(|v| *v = tanh_f32::<AVX2>(*v));
                     assert_eq!(bits(&got), bits(&want), "{isa:?} with tanh, rows {rows} k {k} n {n}");
                 }
             }
@@ -907,18 +943,29 @@ mod tests {
         }
     }
 
-    /// The AVX2 output layer's backward pass gives the bytes of the product's tile over its few
-    /// outputs (FMAs from zero, in order) followed by the hidden layer's derivative pass, for
-    /// tanh (g · (1 − a²)) and ReLU (g where a > 0, else 0), NaNs in the upstream included.
+    /// The AVX-512 and AVX2 output layers' backward passes give the bytes of the product's tile
+    /// over its few outputs (FMAs from zero, in order) followed by the hidden layer's derivative
+    /// pass, for tanh (g · (1 − a²)) and ReLU (g where a > 0, else 0), NaNs in the upstream included.
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn output_backward_is_the_product_then_the_derivative() {
         use super::*;
-        if !Isa::Avx2.supported() {
-            return;
+        type OutputBackward = unsafe fn(&[f32], usize, usize, &[f32], usize, &[f32], bool, &mut [f32]);
+        let variants: [(Isa, usize, OutputBackward); 2] = [(Isa::Avx512, 16, output_backward_avx512), (Isa::Avx2, 8, output_backward_avx2)];
+        for (isa, lanes, output_backward) in variants {
+            if isa.supported() {
+                output_backward_matches(output_backward, lanes);
+            }
         }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn output_backward_matches(output_backward: unsafe fn(&[f32], usize, usize, &[f32], usize, &[f32], bool, &mut [f32]), lanes: usize) {
         let mut rng = crate::engine::rng::Rng::new(23);
         for (rows, outs, width) in [(1, 2, 64), (7, 1, 16), (13, 4, 48), (3, 3, 8), (0, 2, 16)] {
+            if width % lanes != 0 {
+                continue;
+            }
             let mut g: Vec<f32> = (0..rows * outs).map(|_| rng.normal() as f32).collect();
             if let Some(v) = g.get_mut(1) {
                 *v = f32::NAN;
@@ -928,8 +975,8 @@ mod tests {
             let a: Vec<f32> = (0..rows * width).map(|i| if i % 7 == 0 { 0.0 } else { (rng.normal() as f32).tanh() }).collect();
             for relu in [false, true] {
                 let mut got = vec![f32::NAN; rows * width];
-                // SAFETY: AVX2 support checked above.
-                unsafe { output_backward_avx2(&g, outs, rows, &w, width, &a, relu, &mut got) };
+                // SAFETY: the caller checked the variant's support.
+                unsafe { output_backward(&g, outs, rows, &w, width, &a, relu, &mut got) };
                 for r in 0..rows {
                     for j in 0..width {
                         let mut acc = 0.0f32;
