@@ -340,8 +340,8 @@ enum Loss {
     ActionDirection,
 }
 
-/// The attack loop, compiled with AVX2 where the CPU has it (the per-row loops are plain +, ×,
-/// comparisons: the same results either way, only wider).
+/// The attack loop, compiled with AVX-512 or AVX2 where the CPU has it (the per-row loops are
+/// plain +, ×, comparisons: the same results either way, only wider).
 fn run_rows(
     policy: &dyn DifferentiablePolicy,
     obs: &[f32],
@@ -350,6 +350,11 @@ fn run_rows(
     cfg: &AttackConfig,
     cancel: CancelCheck<'_>,
 ) -> Result<AttackOutput> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
+        // SAFETY: AVX-512F/VL were detected on this CPU.
+        return unsafe { run_rows_avx512(policy, obs, first, rows, cfg, cancel) };
+    }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: AVX2 was detected on this CPU.
@@ -363,6 +368,21 @@ fn run_rows(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn run_rows_avx2(
+    policy: &dyn DifferentiablePolicy,
+    obs: &[f32],
+    first: usize,
+    rows: usize,
+    cfg: &AttackConfig,
+    cancel: CancelCheck<'_>,
+) -> Result<AttackOutput> {
+    run_rows_impl(policy, obs, first, rows, cfg, cancel)
+}
+
+/// # Safety
+/// The CPU must support AVX-512F/VL (the caller checks `is_x86_feature_detected!`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2")]
+unsafe fn run_rows_avx512(
     policy: &dyn DifferentiablePolicy,
     obs: &[f32],
     first: usize,
@@ -521,7 +541,7 @@ fn run_rows_impl(
 impl<'a> Rows<'a> {
     /// The clean forward pass and each row's stream and labels: the stream draws the clean
     /// sample (continuous) before anything else, then the JS loss's fixed draws.
-    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
+    #[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
     fn new(policy: &'a dyn DifferentiablePolicy, x0: &'a [f32], first: usize, rows: usize, cfg: &'a AttackConfig, plan: Plan) -> Result<Self> {
         let model = policy.model();
         let (d, act) = (model.obs_dim(), model.act_dim());
@@ -574,7 +594,7 @@ impl<'a> Rows<'a> {
 
     /// Puts `x` at the plan's start point, projected into the box.
     #[allow(clippy::needless_range_loop)] // index loops over rows × dims mirror the math and vectorize
-    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
+    #[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
     fn start(&mut self, x: &mut [f32]) {
         let (d, cfg, x0) = (self.d, self.cfg, self.x0);
         match self.plan.start {
@@ -604,7 +624,7 @@ impl<'a> Rows<'a> {
     }
 
     /// One step: the gradient at the probe point, the direction, the step and its projection.
-    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
+    #[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
     fn iterate(&mut self, out: &mut AttackOutput) -> Result<()> {
         let transforms = self.set_probe(&out.adversarial);
         self.gradient(&out.adversarial, &transforms, &mut out.nan_gradients)?;
@@ -617,7 +637,7 @@ impl<'a> Rows<'a> {
 
     /// Fills `self.probe` where the probe is not s* itself; returns DI²-FGSM's per-row transforms.
     #[allow(clippy::needless_range_loop)]
-    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
+    #[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
     fn set_probe(&mut self, x: &[f32]) -> Vec<Option<Diversity>> {
         let (d, cfg) = (self.d, self.cfg);
         match self.plan.probe {
@@ -648,7 +668,7 @@ impl<'a> Rows<'a> {
 
     /// `self.grad` = the loss's input gradient at the probe point, in budget coordinates; a row
     /// whose gradient is not finite gets zero (and its count goes up).
-    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
+    #[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
     fn gradient(&mut self, x: &[f32], transforms: &[Option<Diversity>], nan_gradients: &mut [u32]) -> Result<()> {
         let model = self.policy.model();
         let kind = model.kind();
@@ -683,14 +703,14 @@ impl<'a> Rows<'a> {
     }
 
     /// momentum = grad / mean|grad| + decay · momentum, per row.
-    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
+    #[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
     fn update_momentum(&mut self) {
         update_momentum(&self.grad, &mut self.momentum, self.d, self.cfg.decay);
     }
 
     /// The signed (L∞) or normalised (L2) step along the direction, projected into the box.
     #[allow(clippy::needless_range_loop)]
-    #[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
+    #[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
     fn step(&self, x: &mut [f32]) {
         let d = self.d;
         let step_raw = &self.plan.step_raw;
@@ -965,7 +985,7 @@ fn random_in_ball(x: &mut [f32], x0: &[f32], cfg: &AttackConfig, rng: &mut Rng) 
 /// Every row's momentum = grad / mean|grad| + decay · momentum (rows of `d`). Each row's sum of
 /// |g| is one chain of d dependent additions (in order, from zero): 8 rows' chains side by side,
 /// so they overlap instead of waiting on each other (MI-FGSM ×1.05 at batch 500).
-#[inline(always)] // into the AVX2 copy of the loop (`run_rows_avx2`)
+#[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
 fn update_momentum(grad: &[f32], momentum: &mut [f32], d: usize, decay: f32) {
     const SIDE_BY_SIDE: usize = 8;
     let mut grad_rows = grad.chunks_exact(d * SIDE_BY_SIDE);

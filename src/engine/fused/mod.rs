@@ -593,8 +593,12 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
     // Backward. Layer l's gradient buffer holds dL/d(pre-activation output of layer l). A few
     // outputs and no std head on AVX2: the output layer's product and the last hidden layer's
     // derivative in one pass from `g` (output_backward_avx2), its buffer unused.
-    let fused_output =
-        (V == AVX2 || V == AVX512) && cfg!(target_arch = "x86_64") && n_layers >= 2 && p.std_head.is_none() && last.out_dim <= NARROW_OUTPUTS && last.out_dim == act;
+    let fused_output = (V == AVX2 || V == AVX512)
+        && cfg!(target_arch = "x86_64")
+        && n_layers >= 2
+        && p.std_head.is_none()
+        && last.out_dim <= NARROW_OUTPUTS
+        && last.out_dim == act;
     if !fused_output {
         let gl_all = &mut scratch[grad_range(n_layers - 1)];
         gl_all.fill(0.0);
