@@ -548,9 +548,10 @@ impl<'a> Rows<'a> {
         let kind = model.kind();
         let clean = policy.forward(x0, rows)?;
         let js = plan.loss == Loss::Distribution(Divergence::Js) && kind == DistKind::Gaussian;
-        let state = (0..rows)
-            .map(|r| {
-                let mut rng = Rng::for_values(cfg.seed, 0, &x0[r * d..(r + 1) * d]);
+        let state = Rng::for_rows(cfg.seed, 0, &x0[..rows * d], d)
+            .into_iter()
+            .enumerate()
+            .map(|(r, mut rng)| {
                 let (mut a_ref, mut label) = (vec![], 0);
                 match kind {
                     DistKind::Gaussian => {

@@ -84,6 +84,28 @@ impl<O: Scrambler> Xoshiro256<O> {
     }
 }
 
+const FNV_PRIME: u64 = 0x100_0000_01b3;
+
+/// FNV-1a's start, salted.
+fn fnv_start(salt: u64) -> u64 {
+    0xcbf2_9ce4_8422_2325 ^ salt.wrapping_mul(FNV_PRIME)
+}
+
+/// FNV-1a over the bit patterns of `len` values into each of the N hashes, `value(k, i)` the
+/// i-th value of hash k: the N chains interleaved.
+#[inline(always)]
+fn fnv_add<const N: usize>(h: &mut [u64; N], value: impl Fn(usize, usize) -> f32, len: usize) {
+    for i in 0..len {
+        let bytes: [[u8; 4]; N] = std::array::from_fn(|k| value(k, i).to_bits().to_le_bytes());
+        for b in 0..4 {
+            for k in 0..N {
+                h[k] ^= bytes[k][b] as u64;
+                h[k] = h[k].wrapping_mul(FNV_PRIME);
+            }
+        }
+    }
+}
+
 /// The attacks' generator: xoshiro256** with a spare Box-Muller normal.
 #[derive(Clone, Debug)]
 pub struct Rng {
@@ -99,14 +121,31 @@ impl Rng {
     /// A stream that depends only on the seed and the given values (e.g. one observation row), so a
     /// row's noise does not depend on its position in a batch.
     pub fn for_values(seed: u64, salt: u64, values: &[f32]) -> Self {
-        // FNV-1a over the bit patterns, then mixed with the seed.
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ salt.wrapping_mul(0x100_0000_01b3);
-        for v in values {
-            for b in v.to_bits().to_le_bytes() {
-                h ^= b as u64;
-                h = h.wrapping_mul(0x100_0000_01b3);
-            }
+        let mut h = [fnv_start(salt)];
+        fnv_add(&mut h, |_, i| values[i], values.len());
+        Rng::from_hash(seed, h[0])
+    }
+
+    /// [`Rng::for_values`] of each of the `values.len() / width` rows of `width` values: the same
+    /// streams, the rows' hashes computed four side by side (one row's is a chain of dependent
+    /// multiplications, ≈ 1 000 cycles for 60 values).
+    pub fn for_rows(seed: u64, salt: u64, values: &[f32], width: usize) -> Vec<Self> {
+        const SIDE_BY_SIDE: usize = 4;
+        let rows = values.len().checked_div(width).unwrap_or(0);
+        let mut out = Vec::with_capacity(rows);
+        let mut r = 0;
+        while r + SIDE_BY_SIDE <= rows {
+            let mut h = [fnv_start(salt); SIDE_BY_SIDE];
+            fnv_add(&mut h, |k, i| values[(r + k) * width + i], width);
+            out.extend(h.map(|h| Rng::from_hash(seed, h)));
+            r += SIDE_BY_SIDE;
         }
+        out.extend((r..rows).map(|r| Rng::for_values(seed, salt, &values[r * width..(r + 1) * width])));
+        out
+    }
+
+    /// The stream of a values' hash, mixed with the seed.
+    fn from_hash(seed: u64, h: u64) -> Self {
         let mut st = seed ^ h.rotate_left(17);
         Rng::new(splitmix64(&mut st))
     }
@@ -535,5 +574,19 @@ mod tests {
         assert_eq!(a, b);
         assert_ne!(a, c);
         assert_ne!(a, d);
+    }
+
+    /// The rows' streams computed side by side are each row's own, for row counts around the
+    /// groups of four and an empty width.
+    #[test]
+    fn streams_of_rows_side_by_side_are_each_rows_own() {
+        let mut r = Rng::new(3);
+        for (rows, width) in [(0, 5), (1, 60), (3, 7), (4, 1), (9, 60), (13, 2)] {
+            let values: Vec<f32> = (0..rows * width).map(|_| r.normal() as f32).collect();
+            let got: Vec<u64> = Rng::for_rows(11, 2, &values, width).iter_mut().map(Rng::next_u64).collect();
+            let want: Vec<u64> = (0..rows).map(|i| Rng::for_values(11, 2, &values[i * width..(i + 1) * width]).next_u64()).collect();
+            assert_eq!(got, want, "rows {rows} width {width}");
+        }
+        assert!(Rng::for_rows(1, 0, &[], 0).is_empty());
     }
 }
