@@ -94,6 +94,7 @@ fn fnv_start(salt: u64) -> u64 {
 /// FNV-1a over the bit patterns of `len` values into each of the N hashes, `value(k, i)` the
 /// i-th value of hash k: the N chains interleaved.
 #[inline(always)]
+#[allow(clippy::needless_range_loop)]
 fn fnv_add<const N: usize>(h: &mut [u64; N], value: impl Fn(usize, usize) -> f32, len: usize) {
     for i in 0..len {
         let bytes: [[u8; 4]; N] = std::array::from_fn(|k| value(k, i).to_bits().to_le_bytes());

@@ -24,7 +24,7 @@ use super::tile::{dot_rows_vectors, Init, Tile, AVX2};
 #[inline]
 pub(super) unsafe fn tile_avx2<const R: usize, const NV: usize, const TANH: bool>(t: &Tile<'_>, y: &mut [f32]) {
     use std::arch::x86_64::*;
-    let Tile { x, xs, k, m, n: ms, col, init } = *t;
+    let Tile { x, xs, k, m, n: ms, col, init, .. } = *t;
     let ys = ms;
     let w = 16 * NV;
     // SAFETY: the asserts bound every pointer offset below by the slices' lengths; the caller

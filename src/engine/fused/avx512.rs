@@ -10,6 +10,7 @@ use super::tile::{dot_rows_vectors, Init, Tile};
 /// reads each weight row once per 6 rows. Every width and row count does the same FMAs in the
 /// same order as the generic [`super::tile`], so which path a product takes changes no result.
 ///
+/// With `times`, the sums are multiplied by the derivative in registers before they are stored.
 /// With `TANH` the stored sums go through [`tanh16_n`] a row at a time while they are in L1: a
 /// hidden layer's activation in the product, not a second pass over the layer. The bits are those
 /// of the tile followed by `tanh_f32::<AVX2>`.
@@ -22,7 +23,7 @@ use super::tile::{dot_rows_vectors, Init, Tile};
 #[inline]
 pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize, const TANH: bool>(t: &Tile<'_>, y: &mut [f32]) {
     use std::arch::x86_64::*;
-    let Tile { x, xs, k, m, n: ms, col, init } = *t;
+    let Tile { x, xs, k, m, n: ms, col, init, times } = *t;
     let ys = ms;
     let w = 16 * NV;
     // SAFETY: the asserts bound every pointer offset below by the slices' lengths; the caller
@@ -53,6 +54,21 @@ pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize, const TANH: bo
                 let b = _mm512_set1_ps(*x_rows[r].add(kk));
                 for j in 0..NV {
                     acc[r][j] = _mm512_fmadd_ps(b, wv[j], acc[r][j]);
+                }
+            }
+        }
+        if let Some(d) = times {
+            // In registers: the derivative's operations on each sum (see `Derivative`).
+            assert!((R - 1) * ys + col + w <= d.a.len());
+            let ap = d.a.as_ptr().add(col);
+            for r in 0..R {
+                for j in 0..NV {
+                    let a = _mm512_loadu_ps(ap.add(r * ys + 16 * j));
+                    acc[r][j] = if d.relu {
+                        _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, _mm512_setzero_ps()), acc[r][j])
+                    } else {
+                        _mm512_mul_ps(acc[r][j], _mm512_sub_ps(_mm512_set1_ps(1.0), _mm512_mul_ps(a, a)))
+                    };
                 }
             }
         }

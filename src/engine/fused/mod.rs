@@ -18,7 +18,7 @@ use avx512::{dot_rows_avx512, output_backward_avx512, tanh_slice_avx512, tile_av
 use std::cell::RefCell;
 use std::ops::Range;
 use tanh::tanh_f32;
-use tile::{tile, Init, Tile, AVX2, AVX512, LANES, NARROW_OUTPUTS, PORTABLE, ROWS, WIDE_ROWS};
+use tile::{tile, Derivative, Init, Tile, AVX2, AVX512, LANES, NARROW_OUTPUTS, PORTABLE, ROWS, WIDE_ROWS};
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -215,6 +215,23 @@ fn read_input<'a>(
     (x, xs, out)
 }
 
+/// `buf[r1]` and `buf[r2]` to read and `buf[write]` to write: each read range must not overlap
+/// the written one.
+fn reads_and_write(buf: &mut [f32], r1: Range<usize>, r2: Range<usize>, write: Range<usize>) -> (&[f32], &[f32], &mut [f32]) {
+    let (before, rest) = buf.split_at_mut(write.start);
+    let (out, after) = rest.split_at_mut(write.end - write.start);
+    let (before, after): (&[f32], &[f32]) = (before, after);
+    let read = |r: Range<usize>| -> &[f32] {
+        if r.end <= write.start {
+            &before[r]
+        } else {
+            assert!(r.start >= write.end, "overlapping scratch ranges");
+            &after[r.start - write.end..r.end - write.end]
+        }
+    };
+    (read(r1), read(r2), out)
+}
+
 /// `buf[read]` to read and `buf[write]` to write: two ranges that must not overlap.
 fn read_write(buf: &mut [f32], read: Range<usize>, write: Range<usize>) -> (&[f32], &mut [f32]) {
     if read.end <= write.start {
@@ -343,7 +360,8 @@ unsafe fn pass_avx2(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32],
 }
 
 /// One tile of width `W` = 16·`NV`: the intrinsics of the pass's ISA, else the generic tile;
-/// with `TANH` the tile's outputs then go through tanh (in registers on AVX2).
+/// with `TANH` the tile's outputs then go through tanh (in registers on AVX2), with `t.times`
+/// they are multiplied by the derivative (in registers on AVX-512 and in the generic tile).
 #[inline(always)]
 fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8, const TANH: bool>(t: &Tile<'_>, y: &mut [f32]) {
     match V {
@@ -352,6 +370,12 @@ fn tile_of_width<const W: usize, const NV: usize, const R: usize, const V: u8, c
             // SAFETY: V is AVX2 only inside `pass_avx2` (and in tests that check the CPU first);
             // bounds are asserted inside.
             unsafe { tile_avx2::<R, NV, TANH>(t, y) };
+            if let Some(d) = t.times {
+                for r in 0..R {
+                    let at = r * t.n + t.col;
+                    d.apply(at, &mut y[at..at + W]);
+                }
+            }
             return;
         }
         #[cfg(target_arch = "x86_64")]
@@ -381,8 +405,9 @@ fn tile_cols<const R: usize, const V: u8, const TANH: bool>(
     cols: Range<usize>,
     y: &mut [f32],
     init: Init<'_>,
+    times: Option<Derivative<'_>>,
 ) {
-    let tile_at = |col| Tile { x, xs, k, m, n, col, init };
+    let tile_at = |col| Tile { x, xs, k, m, n, col, init, times };
     let mut col = cols.start;
     while col < cols.end {
         match (cols.end - col).min(64) {
@@ -403,11 +428,21 @@ fn tile_cols<const R: usize, const V: u8, const TANH: bool>(
 /// (DAPGD, paper shape, AVX2 Zen 3; 32-column panels ×1.04). Each output's sum is unchanged.
 const PANEL_ORDER_ROWS: usize = 12;
 
-/// `y[b] = init + x[b] · m` for every row, then tanh of it with `TANH`; `m` is `k × n` with row
-/// stride `n` (a multiple of 16).
+/// `y[b] = init + x[b] · m` for every row, then tanh of it with `TANH`, or times the derivative
+/// `times` (laid out as `y`); `m` is `k × n` with row stride `n` (a multiple of 16).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn matmul<const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, rows: usize, m: &[f32], n: usize, y: &mut [f32], init: Init<'_>) {
+fn matmul<const V: u8, const TANH: bool>(
+    x: &[f32],
+    xs: usize,
+    k: usize,
+    rows: usize,
+    m: &[f32],
+    n: usize,
+    y: &mut [f32],
+    init: Init<'_>,
+    times: Option<Derivative<'_>>,
+) {
     debug_assert!(n.is_multiple_of(LANES), "padded widths are multiples of 16");
     if V == AVX2 && rows >= PANEL_ORDER_ROWS {
         // The rows left over by the multi-row tiles go after the panels, each across the whole
@@ -415,13 +450,14 @@ fn matmul<const V: u8, const TANH: bool>(x: &[f32], xs: usize, k: usize, rows: u
         // FMA's latency (×4 the time a row takes in a 6-row tile); across 64 columns it has 8.
         let tiled = rows_in_multi_row_tiles::<V>(rows);
         for col in (0..n).step_by(LANES) {
-            row_tiles::<V, TANH>(x, xs, k, tiled, m, n, col..col + LANES, y, init);
+            row_tiles::<V, TANH>(x, xs, k, tiled, m, n, col..col + LANES, y, init, times);
         }
         if tiled < rows {
-            row_tiles::<V, TANH>(&x[tiled * xs..], xs, k, rows - tiled, m, n, 0..n, &mut y[tiled * n..], init);
+            let times = times.map(|d| d.rows_from(tiled, n));
+            row_tiles::<V, TANH>(&x[tiled * xs..], xs, k, rows - tiled, m, n, 0..n, &mut y[tiled * n..], init, times);
         }
     } else {
-        row_tiles::<V, TANH>(x, xs, k, rows, m, n, 0..n, y, init);
+        row_tiles::<V, TANH>(x, xs, k, rows, m, n, 0..n, y, init, times);
     }
 }
 
@@ -444,22 +480,24 @@ fn row_tiles<const V: u8, const TANH: bool>(
     cols: Range<usize>,
     y: &mut [f32],
     init: Init<'_>,
+    times: Option<Derivative<'_>>,
 ) {
     let mut r = 0;
+    let from = |r: usize| times.map(|d| d.rows_from(r, n));
     // Every row gets the same operations in the same order in each tile shape, so which tile a
     // row falls in changes no result.
     if V != PORTABLE {
         while r + WIDE_ROWS <= rows {
-            tile_cols::<WIDE_ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, cols.clone(), &mut y[r * n..], init);
+            tile_cols::<WIDE_ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, cols.clone(), &mut y[r * n..], init, from(r));
             r += WIDE_ROWS;
         }
     }
     while r + ROWS <= rows {
-        tile_cols::<ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, cols.clone(), &mut y[r * n..], init);
+        tile_cols::<ROWS, V, TANH>(&x[r * xs..], xs, k, m, n, cols.clone(), &mut y[r * n..], init, from(r));
         r += ROWS;
     }
     while r < rows {
-        tile_cols::<1, V, TANH>(&x[r * xs..], xs, k, m, n, cols.clone(), &mut y[r * n..], init);
+        tile_cols::<1, V, TANH>(&x[r * xs..], xs, k, m, n, cols.clone(), &mut y[r * n..], init, from(r));
         r += 1;
     }
 }
@@ -482,7 +520,7 @@ fn output_product<const V: u8>(x: &[f32], xs: usize, rows: usize, l: &PaddedLaye
         unsafe { dot_rows_avx2(x, xs, l.in_dim, rows, &l.w, l.in_pad, l.out_dim, &l.bias, y) };
         return;
     }
-    matmul::<V, false>(x, xs, l.in_dim, rows, &l.wt, l.out_pad, y, Init::Bias(&l.bias));
+    matmul::<V, false>(x, xs, l.in_dim, rows, &l.wt, l.out_pad, y, Init::Bias(&l.bias), None);
 }
 
 /// tanh over a padded buffer (length a multiple of 16).
@@ -551,9 +589,9 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
         if !hidden {
             output_product::<V>(input, xs, rows, l, out);
         } else if !p.relu {
-            matmul::<V, true>(input, xs, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
+            matmul::<V, true>(input, xs, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias), None);
         } else {
-            matmul::<V, false>(input, xs, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias));
+            matmul::<V, false>(input, xs, l.in_dim, rows, &l.wt, l.out_pad, out, Init::Bias(&l.bias), None);
             out.iter_mut().for_each(|v| *v = v.max(0.0));
         }
     }
@@ -638,22 +676,23 @@ fn pass<const V: u8>(p: &FusedMlp, obs: &[f32], rows: usize, scratch: &mut [f32]
             continue;
         }
         let target = if li == 0 { z0_range.clone() } else { grad_range(li - 1) };
+        let std_head_adds = li == n_layers - 1 && p.std_head.is_some();
+        if li > 0 && !std_head_adds {
+            // Through the activation of layer li-1 in the product's tiles.
+            let (gout, a, t) = reads_and_write(scratch, grad_range(li), act_range(li - 1), target);
+            matmul::<V, false>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, t, Init::Zero, Some(Derivative { a, relu: p.relu }));
+            continue;
+        }
         let (gout, t) = read_write(scratch, grad_range(li), target.clone());
-        matmul::<V, false>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, t, Init::Zero);
-        if li == n_layers - 1 {
-            if let Some(h) = &p.std_head {
-                let (ls_grad, t) = read_write(scratch, ls_range.clone(), target.clone());
-                matmul::<V, false>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, t, Init::Accumulate);
-            }
+        matmul::<V, false>(gout, l.out_pad, l.out_dim, rows, &l.w, l.in_pad, t, Init::Zero, None);
+        if let (true, Some(h)) = (std_head_adds, &p.std_head) {
+            let (ls_grad, t) = read_write(scratch, ls_range.clone(), target.clone());
+            matmul::<V, false>(ls_grad, h.out_pad, h.out_dim, rows, &h.w, h.in_pad, t, Init::Accumulate, None);
         }
         if li > 0 {
-            // Through the activation of layer li-1.
+            // Through the activation of layer li-1, after the log-std head's product added in.
             let (a, t) = read_write(scratch, act_range(li - 1), target);
-            if p.relu {
-                t.iter_mut().zip(a).for_each(|(g, a)| *g = if *a > 0.0 { *g } else { 0.0 });
-            } else {
-                t.iter_mut().zip(a).for_each(|(g, a)| *g *= 1.0 - a * a);
-            }
+            Derivative { a, relu: p.relu }.apply(0, t);
         }
     }
     assert_eq!(grad_obs.len(), rows * d, "the gradient buffer holds every row");
@@ -873,20 +912,70 @@ mod tests {
                     }
                     let mut got = y0.clone();
                     match isa {
-                        Isa::Avx2 => matmul::<AVX2, false>(&x, xs, k, rows, &m, n, &mut got, init),
-                        _ => matmul::<AVX512, false>(&x, xs, k, rows, &m, n, &mut got, init),
+                        Isa::Avx2 => matmul::<AVX2, false>(&x, xs, k, rows, &m, n, &mut got, init, None),
+                        _ => matmul::<AVX512, false>(&x, xs, k, rows, &m, n, &mut got, init, None),
                     }
                     let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
                     assert_eq!(bits(&got), bits(&want), "{isa:?} rows {rows} k {k} n {n}");
                     // With the activation applied by the product: the sums' scalar tanh, bit for bit.
                     let mut got = y0.clone();
                     match isa {
-                        Isa::Avx2 => matmul::<AVX2, true>(&x, xs, k, rows, &m, n, &mut got, init),
-                        _ => matmul::<AVX512, true>(&x, xs, k, rows, &m, n, &mut got, init),
+                        Isa::Avx2 => matmul::<AVX2, true>(&x, xs, k, rows, &m, n, &mut got, init, None),
+                        _ => matmul::<AVX512, true>(&x, xs, k, rows, &m, n, &mut got, init, None),
                     }
                     // Both tanh kernels are `tanh_f32`'s FMA form bit for bit.
                     want.iter_mut().for_each(|v| *v = tanh_f32::<AVX2>(*v));
                     assert_eq!(bits(&got), bits(&want), "{isa:?} with tanh, rows {rows} k {k} n {n}");
+                }
+            }
+        }
+    }
+
+    /// A product with the derivative applied in its tiles gives the bytes of the product followed
+    /// by the derivative's pass over its output, on every variant this CPU has, for tanh and ReLU,
+    /// every row-tile shape and width, and in AVX2's panel order.
+    #[test]
+    fn products_times_the_derivative_are_the_product_then_its_pass() {
+        use super::*;
+        let mut rng = crate::engine::rng::Rng::new(29);
+        for isa in Isa::ALL {
+            if !isa.supported() {
+                continue;
+            }
+            for (rows, k, n) in [(1, 7, 16), (6, 64, 64), (11, 5, 80), (13, 60, 64), (27, 64, 48)] {
+                let x: Vec<f32> = (0..rows * k).map(|_| rng.normal() as f32).collect();
+                let m: Vec<f32> = (0..k * n).map(|_| rng.normal() as f32).collect();
+                // Activations in (-1, 1), some exactly 0 (ReLU's zeros) and some negative.
+                let a: Vec<f32> = (0..rows * n).map(|i| if i % 5 == 0 { 0.0 } else { (rng.normal() as f32).tanh() }).collect();
+                for relu in [false, true] {
+                    let times = Some(Derivative { a: &a, relu });
+                    let (mut want, mut got) = (vec![0.0f32; rows * n], vec![f32::NAN; rows * n]);
+                    match isa {
+                        Isa::Avx512 => {
+                            matmul::<AVX512, false>(&x, k, k, rows, &m, n, &mut want, Init::Zero, None);
+                            matmul::<AVX512, false>(&x, k, k, rows, &m, n, &mut got, Init::Zero, times);
+                        }
+                        Isa::Avx2 => {
+                            matmul::<AVX2, false>(&x, k, k, rows, &m, n, &mut want, Init::Zero, None);
+                            matmul::<AVX2, false>(&x, k, k, rows, &m, n, &mut got, Init::Zero, times);
+                        }
+                        Isa::Portable => {
+                            matmul::<PORTABLE, false>(&x, k, k, rows, &m, n, &mut want, Init::Zero, None);
+                            matmul::<PORTABLE, false>(&x, k, k, rows, &m, n, &mut got, Init::Zero, times);
+                        }
+                    }
+                    for (i, (g, av)) in want.iter_mut().zip(&a).enumerate() {
+                        *g = if relu {
+                            if *av > 0.0 {
+                                *g
+                            } else {
+                                0.0
+                            }
+                        } else {
+                            *g * (1.0 - av * av)
+                        };
+                        assert_eq!(got[i].to_bits(), g.to_bits(), "{isa:?} relu {relu} rows {rows} k {k} n {n} at {i}");
+                    }
                 }
             }
         }
@@ -954,7 +1043,6 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     fn output_backward_is_the_product_then_the_derivative() {
         use super::*;
-        type OutputBackward = unsafe fn(&[f32], usize, usize, &[f32], usize, &[f32], bool, &mut [f32]);
         let variants: [(Isa, usize, OutputBackward); 2] = [(Isa::Avx512, 16, output_backward_avx512), (Isa::Avx2, 8, output_backward_avx2)];
         for (isa, lanes, output_backward) in variants {
             if isa.supported() {
@@ -963,8 +1051,12 @@ mod tests {
         }
     }
 
+    /// An output layer's backward pass: `output_backward_avx512` or `output_backward_avx2`.
     #[cfg(target_arch = "x86_64")]
-    fn output_backward_matches(output_backward: unsafe fn(&[f32], usize, usize, &[f32], usize, &[f32], bool, &mut [f32]), lanes: usize) {
+    type OutputBackward = unsafe fn(&[f32], usize, usize, &[f32], usize, &[f32], bool, &mut [f32]);
+
+    #[cfg(target_arch = "x86_64")]
+    fn output_backward_matches(output_backward: OutputBackward, lanes: usize) {
         let mut rng = crate::engine::rng::Rng::new(23);
         for (rows, outs, width) in [(1, 2, 64), (7, 1, 16), (13, 4, 48), (3, 3, 8), (0, 2, 16)] {
             if width % lanes != 0 {

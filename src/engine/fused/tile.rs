@@ -53,7 +53,7 @@ pub(super) fn madd<const V: u8>(a: f32, b: f32, c: f32) -> f32 {
 #[inline(always)]
 #[allow(clippy::needless_range_loop)]
 pub(super) fn tile<const W: usize, const R: usize, const V: u8>(t: &Tile<'_>, y: &mut [f32]) {
-    let Tile { x, xs, k, m, n: ms, col, init } = *t;
+    let Tile { x, xs, k, m, n: ms, col, init, .. } = *t;
     let ys = ms;
     let mut acc = [[0f32; W]; R];
     for r in 0..R {
@@ -73,13 +73,18 @@ pub(super) fn tile<const W: usize, const R: usize, const V: u8>(t: &Tile<'_>, y:
         }
     }
     for r in 0..R {
-        y[r * ys + col..r * ys + col + W].copy_from_slice(&acc[r]);
+        let out = &mut y[r * ys + col..r * ys + col + W];
+        out.copy_from_slice(&acc[r]);
+        if let Some(d) = t.times {
+            d.apply(r * ys + col, out);
+        }
     }
 }
 
 /// One register tile's operands: rows of `x` (row stride `xs`, the first `k` columns used) times
 /// the `k × n` matrix `m` (row stride `n`), into the same rows of `y` (row stride `n`), columns
-/// `col..`; the accumulators start at `init`.
+/// `col..`; the accumulators start at `init`, and with `times` the sums are multiplied by an
+/// activation's derivative before they are stored.
 #[derive(Clone, Copy)]
 pub(super) struct Tile<'a> {
     pub(super) x: &'a [f32],
@@ -89,6 +94,34 @@ pub(super) struct Tile<'a> {
     pub(super) n: usize,
     pub(super) col: usize,
     pub(super) init: Init<'a>,
+    pub(super) times: Option<Derivative<'a>>,
+}
+
+/// A backward product's sums times the derivative of the activation that made `a` (laid out as
+/// the product's output: the same rows, stride and columns): `g · (1 − a²)` for tanh, `g` where
+/// `a > 0` else 0 for ReLU; the operations of the pass over the product's output they replace
+/// (a product, a difference and a product; a comparison), so the same bits.
+#[derive(Clone, Copy)]
+pub(super) struct Derivative<'a> {
+    pub(super) a: &'a [f32],
+    pub(super) relu: bool,
+}
+
+impl<'a> Derivative<'a> {
+    /// The same derivative for the rows from `row` on (stride `n`).
+    pub(super) fn rows_from(self, row: usize, n: usize) -> Self {
+        Derivative { a: &self.a[row * n..], ..self }
+    }
+
+    /// `g[i] ·= f'(a[offset + i])`, the scalar form every variant's matches.
+    pub(super) fn apply(&self, offset: usize, g: &mut [f32]) {
+        let a = &self.a[offset..offset + g.len()];
+        if self.relu {
+            g.iter_mut().zip(a).for_each(|(g, a)| *g = if *a > 0.0 { *g } else { 0.0 });
+        } else {
+            g.iter_mut().zip(a).for_each(|(g, a)| *g *= 1.0 - a * a);
+        }
+    }
 }
 
 /// Where a product's accumulators start.
