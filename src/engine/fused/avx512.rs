@@ -63,12 +63,7 @@ pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize, const TANH: bo
             let ap = d.a.as_ptr().add(col);
             for r in 0..R {
                 for j in 0..NV {
-                    let a = _mm512_loadu_ps(ap.add(r * ys + 16 * j));
-                    acc[r][j] = if d.relu {
-                        _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, _mm512_setzero_ps()), acc[r][j])
-                    } else {
-                        _mm512_mul_ps(acc[r][j], _mm512_sub_ps(_mm512_set1_ps(1.0), _mm512_mul_ps(a, a)))
-                    };
+                    acc[r][j] = times_derivative(acc[r][j], _mm512_loadu_ps(ap.add(r * ys + 16 * j)), d.relu);
                 }
             }
         }
@@ -105,7 +100,7 @@ pub(super) unsafe fn tile_avx512<const R: usize, const NV: usize, const TANH: bo
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-pub(super) unsafe fn tanh16_n<const N: usize, const EXACT_NAN: bool>(v: &mut [std::arch::x86_64::__m512; N]) {
+unsafe fn tanh16_n<const N: usize, const EXACT_NAN: bool>(v: &mut [std::arch::x86_64::__m512; N]) {
     use super::tanh::{TANH_CLAMP, TANH_P, TANH_Q};
     use std::arch::x86_64::*;
     let c = |x: f32| _mm512_set1_ps(x);
@@ -243,7 +238,6 @@ pub(super) unsafe fn output_backward_avx512(g: &[f32], outs: usize, rows: usize,
     assert!(g.len() >= rows * outs && w.len() >= outs * width && a.len() >= rows * width && t.len() >= rows * width);
     // SAFETY: the asserts bound every offset; the caller guarantees AVX-512F.
     unsafe {
-        let one = _mm512_set1_ps(1.0);
         for r in 0..rows {
             let gr = &g[r * outs..(r + 1) * outs];
             let ap = a.as_ptr().add(r * width);
@@ -253,15 +247,26 @@ pub(super) unsafe fn output_backward_avx512(g: &[f32], outs: usize, rows: usize,
                 for (o, &go) in gr.iter().enumerate() {
                     acc = _mm512_fmadd_ps(_mm512_set1_ps(go), _mm512_loadu_ps(w.as_ptr().add(o * width + 16 * v)), acc);
                 }
-                let av = _mm512_loadu_ps(ap.add(16 * v));
-                let d = if relu {
-                    _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(av, _mm512_setzero_ps()), acc)
-                } else {
-                    _mm512_mul_ps(acc, _mm512_sub_ps(one, _mm512_mul_ps(av, av)))
-                };
-                _mm512_storeu_ps(tp.add(16 * v), d);
+                _mm512_storeu_ps(tp.add(16 * v), times_derivative(acc, _mm512_loadu_ps(ap.add(16 * v)), relu));
             }
         }
+    }
+}
+
+/// `g` times the derivative of the activation that gave `a`, 16 lanes: `g · (1 − a²)` (tanh) or
+/// `g` where `a > 0`, else 0 (ReLU); the operations of `tile::Derivative::apply`, so its bits.
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn times_derivative(g: std::arch::x86_64::__m512, a: std::arch::x86_64::__m512, relu: bool) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    if relu {
+        _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, _mm512_setzero_ps()), g)
+    } else {
+        _mm512_mul_ps(g, _mm512_sub_ps(_mm512_set1_ps(1.0), _mm512_mul_ps(a, a)))
     }
 }
 
