@@ -1130,9 +1130,12 @@ impl Taps {
     fn apply(&self, offset: usize, x: &[f32], out: &mut [f32]) {
         out.fill(0.0);
         let len = self.i0.len();
+        // Every index is below x's length (`new` clamps them to d − 1); the `min` says so to
+        // the compiler, which then gathers without a bounds check per element.
+        let last = x.len() - 1;
         let taps = self.i0.iter().zip(&self.i1).zip(&self.w0).zip(&self.w1);
         for (o, (((&a, &b), &w0), &w1)) in out[offset..offset + len].iter_mut().zip(taps) {
-            *o = w0 * x[a] + w1 * x[b];
+            *o = w0 * x[a.min(last)] + w1 * x[b.min(last)];
         }
     }
 
@@ -1146,6 +1149,20 @@ impl Taps {
         window.push(0.0);
         if self.terms == 0 {
             out.fill(0.0);
+            return;
+        }
+        // Every position is at most `len` (the zero slot), which the `min` tells the compiler.
+        let window = &window[..len + 1];
+        if self.terms == 2 {
+            // The shrinking transforms' case, with the general loop's operations (from zero,
+            // the terms in order): as fixed pairs it vectorizes.
+            let pairs = self.from_j.chunks_exact(2).zip(self.from_w.chunks_exact(2));
+            for (o, (js, ws)) in out[..d].iter_mut().zip(pairs) {
+                let mut sum = 0.0f32;
+                sum += ws[0] * window[js[0].min(len)];
+                sum += ws[1] * window[js[1].min(len)];
+                *o = sum;
+            }
             return;
         }
         let terms = self.from_j.chunks_exact(self.terms).zip(self.from_w.chunks_exact(self.terms));
