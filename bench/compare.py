@@ -14,8 +14,9 @@ two comparisons:
         --jax-python /tmp/venv-peers/bin/python --attacks dapgd,pgd --batch 1,64,1024,4096 --rounds 3
 
 Each round runs every side of both comparisons in turn, so every side sees the same background
-load; the tables give the medians over rounds and their ratios. Standard library only. A peer
-whose python is not given is left out. Pinning uses sched_setaffinity (Linux).
+load; the tables give the medians over rounds and their ratios, and the median of each round's
+own ratio (its two samples taken within a minute, so a slow spell of the host slows both).
+Standard library only. A peer whose python is not given is left out. Pinning uses sched_setaffinity (Linux).
 """
 
 import argparse
@@ -56,6 +57,12 @@ def fmt(v):
 
 def ratio(a, b):
     return f"**{a / b:.2f}×**" if a and b else "–"
+
+
+def spread(ratios):
+    if not ratios:
+        return "–"
+    return f"**{statistics.median(ratios):.2f}×** [{min(ratios):.2f}–{max(ratios):.2f}]"
 
 
 def main():
@@ -110,6 +117,13 @@ def main():
         procs = row["rlattack_procs"]  # the machine comparison's N single-thread processes; None per core
         row["procs_vs_torch"] = procs / row["torch"] if procs and row["torch"] else None
         row["procs_vs_jax"] = procs / row["jax"] if procs and row["jax"] else None
+    # Each round's ratio from that round's two samples (taken within a minute of each other), so
+    # the host's slow and fast spells, which last longer than that, cancel out of each one.
+    for row in rows:
+        key = lambda side: samples.get((row["comparison"], side, row["attack"], row["batch"]))
+        for side, name in (("rlattack", "vs_jax_rounds"), ("rlattack_procs", "procs_vs_jax_rounds")):
+            ours, jax = key(side), key("jax")
+            row[name] = [a / b for a, b in zip(ours, jax)] if ours and jax else None
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"rows": rows, "rounds": args.rounds, "iterations": args.iterations, "policy": args.policy, "cores": cores,
@@ -133,6 +147,15 @@ def main():
             print(f"| {r['attack']} | {r['batch']} | {fmt(r['rlattack'])} | {fmt(r['rlattack_procs'])} | {fmt(r['torch'])} | "
                   f"{fmt(r['jax'])} | {ratio(r['rlattack'], r['torch'])} | {ratio(r['rlattack'], r['jax'])} | "
                   f"{ratio(r['rlattack_procs'], r['jax'])} |")
+    if any(r["vs_jax_rounds"] for r in rows):
+        print(f"\nRatios to JAX round by round (each round's two samples): median [lowest–highest] of {args.rounds}\n")
+        print(f"| attack | batch | per core | per machine, {n} thr | per machine, {n} × 1 thr |")
+        print("|---|---:|---:|---:|---:|")
+        for r in rows:
+            if r["comparison"] == "core":
+                m = next(x for x in rows if x["comparison"] == "machine" and x["attack"] == r["attack"] and x["batch"] == r["batch"])
+                print(f"| {r['attack']} | {r['batch']} | {spread(r['vs_jax_rounds'])} | {spread(m['vs_jax_rounds'])} | "
+                      f"{spread(m['procs_vs_jax_rounds'])} |")
 
 if __name__ == "__main__":
     main()
