@@ -13,6 +13,10 @@ two comparisons:
     python3 bench/compare.py --torch-python /tmp/venv-peers/bin/python \\
         --jax-python /tmp/venv-peers/bin/python --attacks dapgd,pgd --batch 1,64,1024,4096 --rounds 3
 
+rlattack computes every step of every row in both (`bench --every-step`), as the peers' loops of N
+steps do; a third table gives its default, where rows whose iterates repeat stop stepping (the
+same answers, `steps_computed` of the work).
+
 Each round runs every side of both comparisons in turn, so every side sees the same background
 load; the tables give the medians over rounds and their ratios, and the median of each round's
 own ratio (its two samples taken within a minute, so a slow spell of the host slows both).
@@ -87,6 +91,7 @@ def main():
     peers = [(name, [py, script, "--threads", "1"]) for name, py, script in
              (("torch", args.torch_python, "bench/pytorch_dapgd.py"), ("jax", args.jax_python, "bench/jax_attack.py")) if py]
     samples = {}  # (comparison, side, attack, batch) -> [obs-iter/s]
+    steps_computed = {}  # (attack, batch) -> [share of the row-steps the settled runs computed]
 
     def add(comparison, side, attack, results_list):
         for b in batches:
@@ -98,8 +103,14 @@ def main():
               "--min-seconds", str(args.min_seconds), "--json"]
     for r in range(args.rounds):
         for attack in attacks:
-            rl = [args.rlattack, "bench", "--attack", attack] + common
+            # Every step of every row, as the peers' loops of N steps run (like for like).
+            rl = [args.rlattack, "bench", "--attack", attack, "--every-step"] + common
             add("core", "rlattack", attack, [run(rl + ["--threads", "1"], env, cores[0])])
+            # The answers' rate, rows that settle stepping no further (the same answers).
+            settled = run([args.rlattack, "bench", "--attack", attack, "--threads", "1"] + common, env, cores[0])
+            add("core", "rlattack_settled", attack, [settled])
+            for res in settled["results"]:
+                steps_computed.setdefault((attack, res["batch"]), []).append(res.get("steps_computed", 1.0))
             for side, cmd in peers:
                 add("core", side, attack, [run(cmd + ["--attack", attack] + common, env, cores[0])])
             add("machine", "rlattack", attack, [run(rl + ["--threads", str(len(cores))], env)])
@@ -109,8 +120,12 @@ def main():
         print(f"round {r + 1}/{args.rounds} done", file=sys.stderr)
 
     med = {k: statistics.median(v) for k, v in samples.items()}
-    rows = [{"comparison": c, "attack": a, "batch": b, **{s: med.get((c, s, a, b)) for s in ("rlattack", "rlattack_procs", "torch", "jax")}}
+    sides = ("rlattack", "rlattack_procs", "rlattack_settled", "torch", "jax")
+    rows = [{"comparison": c, "attack": a, "batch": b, **{s: med.get((c, s, a, b)) for s in sides}}
             for c in ("core", "machine") for a in attacks for b in batches]
+    for row in rows:
+        share = steps_computed.get((row["attack"], row["batch"])) if row["comparison"] == "core" else None
+        row["steps_computed"] = statistics.median(share) if share else None
     for row in rows:
         row["vs_torch"] = row["rlattack"] / row["torch"] if row["torch"] else None
         row["vs_jax"] = row["rlattack"] / row["jax"] if row["jax"] else None
@@ -131,14 +146,24 @@ def main():
                                    for (c, s, a, b), v in samples.items()]}, f, indent=1)
 
     n = len(cores)
-    print(f"\nPer core (one thread each, pinned to one core), obs-iterations/s (median of {args.rounds} rounds)\n")
+    print(f"\nPer core (one thread each, pinned to one core), obs-iterations/s (median of {args.rounds} rounds); "
+          "rlattack computes every step (`--every-step`), as the peers do\n")
     print("| attack | batch | rlattack 1 thr | PyTorch 1 thr | JAX 1 thr | vs PyTorch | vs JAX |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         if r["comparison"] == "core":
             print(f"| {r['attack']} | {r['batch']} | {fmt(r['rlattack'])} | {fmt(r['torch'])} | {fmt(r['jax'])} | "
                   f"{ratio(r['rlattack'], r['torch'])} | {ratio(r['rlattack'], r['jax'])} |")
-    print(f"\nPer machine ({n} cores), obs-iterations/s (median of {args.rounds} rounds)\n")
+    print(f"\nThe same answers with settled rows stepping no further (rlattack's default), per core: batch × N "
+          f"per second, the share of the row-steps computed\n")
+    print("| attack | batch | rlattack 1 thr | steps computed | vs every step | vs JAX |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        if r["comparison"] == "core":
+            share = f"{r['steps_computed']:.2f}" if r["steps_computed"] is not None else "–"
+            print(f"| {r['attack']} | {r['batch']} | {fmt(r['rlattack_settled'])} | {share} | "
+                  f"{ratio(r['rlattack_settled'], r['rlattack'])} | {ratio(r['rlattack_settled'], r['jax'])} |")
+    print(f"\nPer machine ({n} cores), obs-iterations/s (median of {args.rounds} rounds), every step\n")
     print(f"| attack | batch | rlattack {n} thr | rlattack {n} × 1 thr | PyTorch {n} × 1 thr | JAX {n} × 1 thr | "
           f"vs PyTorch ({n} thr) | vs JAX ({n} thr) | vs JAX ({n} × 1) |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")

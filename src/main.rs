@@ -105,6 +105,11 @@ enum Command {
         /// Keep calling the attack for at least this long per batch size.
         #[arg(long, default_value_t = 2.0)]
         min_seconds: f64,
+        /// Compute every step of every row, also of rows that have settled (their iterates
+        /// repeating; the answer is the same either way): the kernels' speed per step, as a
+        /// peer's loop of N steps runs.
+        #[arg(long)]
+        every_step: bool,
         #[arg(long)]
         json: bool,
         #[command(flatten)]
@@ -210,15 +215,23 @@ fn describe(m: &engine::model::PolicyModel) -> serde_json::Value {
     })
 }
 
+/// How `rlattack bench` runs each batch size.
+struct BenchTiming {
+    threads: usize,
+    min_seconds: f64,
+    /// Every row's every step computed (no settling).
+    every_step: bool,
+}
+
 fn bench(
     policy: &LoadedPolicy,
     attack_name: &str,
     iterations: u64,
     batches: &[usize],
     backend: engine::Backend,
-    threads: usize,
-    min_seconds: f64,
+    timing: &BenchTiming,
 ) -> Result<serde_json::Value, Error> {
+    let BenchTiming { threads, min_seconds, every_step } = *timing;
     let d = policy.model().obs_dim();
     let mut results = Vec::new();
     for &b in batches {
@@ -234,15 +247,16 @@ fn bench(
             ..Default::default()
         };
         let limits = request::Limits { max_rows: usize::MAX, max_iterations: u64::MAX, max_work: u64::MAX };
-        let resolved = req.resolve(policy.model(), &limits)?;
+        let mut resolved = req.resolve(policy.model(), &limits)?;
+        resolved.config.settle = !every_step;
         let net = policy.backend(backend);
         let never = || false;
         // Warm-up (page faults, thread-local scratch).
         attack::run_attack(net, &resolved.observations, b, &resolved.config, threads, &never)?;
         let start = Instant::now();
-        let mut calls = 0u64;
+        let (mut calls, mut row_steps) = (0u64, 0u64);
         while calls == 0 || start.elapsed().as_secs_f64() < min_seconds {
-            attack::run_attack(net, &resolved.observations, b, &resolved.config, threads, &never)?;
+            row_steps += attack::run_attack(net, &resolved.observations, b, &resolved.config, threads, &never)?.row_steps;
             calls += 1;
         }
         let secs = start.elapsed().as_secs_f64();
@@ -253,12 +267,15 @@ fn bench(
             "calls": calls,
             "ms_per_call": secs * 1e3 / calls as f64,
             "obs_iters_per_s": (b as u64 * steps * calls) as f64 / secs,
+            // The share of the b × N row-steps a call computed (below 1 where rows settled).
+            "steps_computed": if steps > 0 { row_steps as f64 / (b as u64 * steps * calls) as f64 } else { 1.0 },
         }));
     }
     Ok(json!({
         "attack": attack_name,
         "backend": match backend { engine::Backend::Fused => "fused", engine::Backend::Candle => "candle" },
         "threads": threads,
+        "every_step": every_step,
         "rayon_num_threads": std::env::var("RAYON_NUM_THREADS").ok(),
         "obs_dim": d,
         "hidden": policy.model().hidden_sizes(),
@@ -358,13 +375,14 @@ fn run(cli: Cli) -> Result<(), Error> {
             }
             Ok(())
         }
-        Command::Bench { policy, attack, iterations, batch, backend, threads, min_seconds, json, read } => {
+        Command::Bench { policy, attack, iterations, batch, backend, threads, min_seconds, every_step, json, read } => {
             let policy = LoadedPolicy::new(read.load(&policy)?.0)?;
             let backend = match backend {
                 BackendArg::Fused => engine::Backend::Fused,
                 BackendArg::Candle => engine::Backend::Candle,
             };
-            let v = bench(&policy, &attack, iterations, &batch, backend, threads.unwrap_or_else(threads_default), min_seconds)?;
+            let timing = BenchTiming { threads: threads.unwrap_or_else(threads_default), min_seconds, every_step };
+            let v = bench(&policy, &attack, iterations, &batch, backend, &timing)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&v).unwrap());
             } else {

@@ -537,6 +537,7 @@ impl AttackRequest {
             seed,
             guide_width: if guide.is_empty() { 0 } else { guide_width },
             guide,
+            settle: true,
         };
         let parameters = ResolvedParameters {
             epsilon: budget.epsilon,
@@ -760,6 +761,7 @@ impl AttackConfig {
             seed: 0,
             guide: Vec::new(),
             guide_width: 0,
+            settle: true,
         };
         let iterations = if takes.iterative { catalogue::DEFAULT_ITERATIONS } else { 1 };
         AttackConfigBuilder { config, epsilon: catalogue::DEFAULT_EPSILON, alpha: catalogue::DEFAULT_ALPHA, iterations }

@@ -98,6 +98,9 @@ pub struct AttackConfig {
     pub guide: Vec<f32>,
     /// Values per row in `guide`.
     pub guide_width: usize,
+    /// Stop stepping a row once its steps repeat (see [`Plan::steps_are_a_map`]): the same
+    /// answer from fewer passes. Off only to time every step (`rlattack bench --every-step`).
+    pub settle: bool,
 }
 
 /// What an attack produced.
@@ -109,6 +112,8 @@ pub struct AttackOutput {
     /// The policy's distributions at the clean observations, which every attack but `none`
     /// computes first; whoever reports on the attack reuses them instead of a second pass.
     pub clean: Option<DistBatch>,
+    /// Row-steps computed: rows × iterations, less those of rows that settled early.
+    pub row_steps: u64,
 }
 
 impl AttackOutput {
@@ -119,6 +124,7 @@ impl AttackOutput {
             adversarial: Vec::with_capacity(rows * d),
             nan_gradients: Vec::with_capacity(rows),
             clean: Some(DistBatch::empty(policy.model().act_dim())),
+            row_steps: 0,
         }
     }
 
@@ -126,6 +132,7 @@ impl AttackOutput {
     fn append(&mut self, next: AttackOutput) {
         self.adversarial.extend(next.adversarial);
         self.nan_gradients.extend(next.nan_gradients);
+        self.row_steps += next.row_steps;
         self.clean = match (self.clean.take(), next.clean) {
             (Some(mut a), Some(b)) => {
                 a.rows += b.rows;
@@ -200,6 +207,24 @@ fn on_threads<T: Send>(threads: usize, work: impl Fn(usize) -> T + Sync) -> Vec<
             })
             .collect()
     })
+}
+
+/// How many of a block's `waiting` settled rows (of `rows`) leave it now, `left` steps before
+/// the end: as many as leave the rest a whole number of the kernels' 6-row tiles or one 4-row
+/// tile over (a row left to a 1-row tile costs several rows of a wide one), and none unless the
+/// steps they save outweigh the copying (about a step of the whole block). All go when all
+/// have settled.
+fn rows_to_leave(rows: usize, waiting: usize, left: usize) -> usize {
+    if waiting == rows {
+        return rows;
+    }
+    let fits = |rest: usize| matches!(rest % 6, 0 | 4);
+    let leaving = (1..=waiting).rev().find(|&k| fits(rows - k)).unwrap_or(0);
+    if leaving * left >= rows {
+        leaving
+    } else {
+        0
+    }
 }
 
 /// Rows per block: a block's activations and gradients stay in the core's caches for all iterations.
@@ -440,6 +465,19 @@ struct Plan {
 }
 
 impl Plan {
+    /// Whether a row's next iterate is a function of its current one alone: the gradient taken
+    /// at s* itself, of a loss that draws nothing per step (a divergence or TPGD's KL from the
+    /// fixed clean outputs, PA-AD's fixed direction, a discrete policy's cross-entropy), stepped
+    /// along without momentum by a fixed step. Each row's bits do not depend on its block's
+    /// other rows, so a row can leave the block once its iterates repeat.
+    fn steps_are_a_map(&self, kind: DistKind) -> bool {
+        let loss_draws = match self.loss {
+            Loss::Sampled { .. } => kind == DistKind::Gaussian,
+            Loss::OutputKl | Loss::Distribution(_) | Loss::ActionDirection => false,
+        };
+        self.probe == Probe::Current && self.direction == Direction::Gradient && !loss_draws
+    }
+
     /// `None` for the attack that does nothing.
     fn of(cfg: &AttackConfig) -> Option<Plan> {
         use AttackKind as K;
@@ -484,7 +522,8 @@ struct Rows<'a> {
     plan: Plan,
     rows: usize,
     d: usize,
-    x0: &'a [f32],
+    /// The clean rows: the caller's, or this block's own once settled rows have left it.
+    x0: std::borrow::Cow<'a, [f32]>,
     lo: Vec<f32>,
     hi: Vec<f32>,
     clean: DistBatch,
@@ -518,7 +557,7 @@ fn run_rows_impl(
     cfg: &AttackConfig,
     cancel: CancelCheck<'_>,
 ) -> Result<AttackOutput> {
-    let mut out = AttackOutput { adversarial: obs.to_vec(), nan_gradients: vec![0; rows], clean: None };
+    let mut out = AttackOutput { adversarial: obs.to_vec(), nan_gradients: vec![0; rows], clean: None, row_steps: 0 };
     let Some(plan) = Plan::of(cfg) else { return Ok(out) };
     if rows == 0 {
         // An empty share of a thread split: no rows, and no clean distributions missing.
@@ -527,15 +566,51 @@ fn run_rows_impl(
     }
     let mut block = Rows::new(policy, obs, first, rows, cfg, plan)?;
     block.start(&mut out.adversarial);
-    for _ in 0..block.plan.steps {
-        if cancel() {
-            return Err(Error::Cancelled { message: "the attack was cancelled".into() });
+    let clean = if cfg.settle && block.plan.steps_are_a_map(policy.model().kind()) {
+        block.iterate_until_settled(&mut out, cancel)?
+    } else {
+        for _ in 0..block.plan.steps {
+            check_cancel(cancel)?;
+            block.iterate(&mut out)?;
         }
-        block.iterate(&mut out)?;
-    }
+        out.row_steps = (rows * block.plan.steps) as u64;
+        block.clean
+    };
     let mut out = finish(out, obs, rows, block.d, cfg)?;
-    out.clean = Some(block.clean);
+    out.clean = Some(clean);
     Ok(out)
+}
+
+fn check_cancel(cancel: CancelCheck<'_>) -> Result<()> {
+    if cancel() {
+        return Err(Error::Cancelled { message: "the attack was cancelled".into() });
+    }
+    Ok(())
+}
+
+/// A row whose iterate came back to where it was two steps before (`x_{t+1} = x_{t−1}`, a fixed
+/// point included) under steps that are a map: it alternates between `x_{t+1}` and `x_t` to the
+/// end, and so do its gradients' finiteness. Its answer after `left` more steps: `x_{t+1}` when
+/// `left` is even, else `x_t`, and its NaN count grown by `n_{t−1}` for the even ones of those
+/// steps and `n_t` for the odd ones (`n_s`: whether step s's gradient was not finite).
+fn settled_end(left: usize, nan_two_back: u32, nan_now: u32) -> (bool, u32) {
+    let (even, odd) = (left.div_ceil(2) as u32, (left / 2) as u32);
+    (left.is_multiple_of(2), nan_two_back * even + nan_now * odd)
+}
+
+/// Keeps the rows of `v` (rows of `width`) whose `keep` is set, in order, moved down in place.
+fn keep_rows<T: Copy>(v: &mut Vec<T>, width: usize, keep: &[bool]) {
+    let mut to = 0;
+    for (r, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
+        v.copy_within(r * width..(r + 1) * width, to * width);
+        to += 1;
+    }
+    v.truncate(to * width);
+}
+
+/// The bits of two rows are the same (so is every later step of a map).
+fn same_bits(a: &[f32], b: &[f32]) -> bool {
+    a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits())
 }
 
 impl<'a> Rows<'a> {
@@ -574,7 +649,7 @@ impl<'a> Rows<'a> {
             plan,
             rows,
             d,
-            x0,
+            x0: std::borrow::Cow::Borrowed(x0),
             lo,
             hi,
             clean,
@@ -597,7 +672,7 @@ impl<'a> Rows<'a> {
     #[allow(clippy::needless_range_loop)] // index loops over rows × dims mirror the math and vectorize
     #[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
     fn start(&mut self, x: &mut [f32]) {
-        let (d, cfg, x0) = (self.d, self.cfg, self.x0);
+        let (d, cfg, x0) = (self.d, self.cfg, &*self.x0);
         match self.plan.start {
             Start::Clean => {}
             Start::Learned => {
@@ -622,6 +697,97 @@ impl<'a> Rows<'a> {
             }
         }
         project(x, x0, &self.lo, &self.hi, self.rows, d, cfg);
+    }
+
+    /// The plan's steps for a plan whose steps are a map ([`Plan::steps_are_a_map`]): after each
+    /// step a row whose iterate came back to where it was two steps before has its answer and
+    /// NaN count written from [`settled_end`], and settled rows leave the block in groups (a
+    /// smaller block is fewer passes; a group at a time keeps the copying rare). The answer is
+    /// the same bits as every step's. Gives the clean distributions of all the block's rows.
+    #[inline(always)] // into the AVX-512 and AVX2 copies of the loop (`run_rows_avx512`, `run_rows_avx2`)
+    fn iterate_until_settled(&mut self, out: &mut AttackOutput, cancel: CancelCheck<'_>) -> Result<DistBatch> {
+        let (d, steps) = (self.d, self.plan.steps);
+        let mut live = AttackOutput { adversarial: out.adversarial.clone(), nan_gradients: vec![0; self.rows], clean: None, row_steps: 0 };
+        // Live row i is the block's row ids[i].
+        let mut ids: Vec<usize> = (0..self.rows).collect();
+        let (mut two_back, mut one_back) = (live.adversarial.clone(), live.adversarial.clone());
+        let mut nan_two_back = vec![0u32; self.rows];
+        let mut nan_before = vec![0u32; self.rows];
+        let mut settled = vec![false; self.rows];
+        let mut waiting = 0;
+        let mut all_clean = None;
+        for t in 0..steps {
+            check_cancel(cancel)?;
+            one_back.copy_from_slice(&live.adversarial);
+            nan_before.copy_from_slice(&live.nan_gradients);
+            self.iterate(&mut live)?;
+            out.row_steps += self.rows as u64;
+            let left = steps - 1 - t;
+            for i in 0..self.rows {
+                let nan_now = live.nan_gradients[i] - nan_before[i];
+                let row = i * d..(i + 1) * d;
+                if !settled[i] && t >= 1 && left > 0 && same_bits(&live.adversarial[row.clone()], &two_back[row.clone()]) {
+                    let (ends_here, more_nans) = settled_end(left, nan_two_back[i], nan_now);
+                    let end = if ends_here { &live.adversarial[row] } else { &one_back[row] };
+                    out.adversarial[ids[i] * d..(ids[i] + 1) * d].copy_from_slice(end);
+                    out.nan_gradients[ids[i]] = live.nan_gradients[i] + more_nans;
+                    settled[i] = true;
+                    waiting += 1;
+                }
+                nan_two_back[i] = nan_now;
+            }
+            std::mem::swap(&mut two_back, &mut one_back);
+            let leaving = rows_to_leave(self.rows, waiting, left);
+            if leaving > 0 {
+                // The first `leaving` settled rows go; any others stay (settled, still stepped).
+                let mut to_go = leaving;
+                let keep: Vec<bool> = settled
+                    .iter()
+                    .map(|&s| {
+                        let goes = s && to_go > 0;
+                        to_go -= goes as usize;
+                        !goes
+                    })
+                    .collect();
+                all_clean.get_or_insert_with(|| self.clean.clone());
+                self.retain_rows(&keep);
+                keep_rows(&mut live.adversarial, d, &keep);
+                keep_rows(&mut live.nan_gradients, 1, &keep);
+                keep_rows(&mut two_back, d, &keep);
+                one_back.truncate(two_back.len());
+                keep_rows(&mut nan_two_back, 1, &keep);
+                nan_before.truncate(self.rows);
+                keep_rows(&mut ids, 1, &keep);
+                keep_rows(&mut settled, 1, &keep);
+                waiting -= leaving;
+                if self.rows == 0 {
+                    break;
+                }
+            }
+        }
+        for (i, &id) in ids.iter().enumerate() {
+            if !settled[i] {
+                out.adversarial[id * d..(id + 1) * d].copy_from_slice(&live.adversarial[i * d..(i + 1) * d]);
+                out.nan_gradients[id] = live.nan_gradients[i];
+            }
+        }
+        Ok(all_clean.unwrap_or_else(|| std::mem::replace(&mut self.clean, DistBatch::empty(0))))
+    }
+
+    /// Keeps the rows whose `keep` is set (in order), and their state.
+    fn retain_rows(&mut self, keep: &[bool]) {
+        let d = self.d;
+        keep_rows(self.x0.to_mut(), d, keep);
+        keep_rows(&mut self.lo, d, keep);
+        keep_rows(&mut self.hi, d, keep);
+        self.clean.retain_rows(keep);
+        let mut kept = keep.iter();
+        self.state.retain(|_| *kept.next().expect("a flag per row"));
+        self.rows = self.state.len();
+        let n = self.rows * d;
+        self.grad.truncate(n);
+        self.momentum.truncate(n);
+        self.probe.truncate(n);
     }
 
     /// One step: the gradient at the probe point, the direction, the step and its projection.
@@ -746,7 +912,7 @@ impl<'a> Rows<'a> {
             }
         }
         if self.cfg.norm == Norm::L2 {
-            project(x, self.x0, &self.lo, &self.hi, self.rows, d, self.cfg);
+            project(x, &self.x0, &self.lo, &self.hi, self.rows, d, self.cfg);
         }
     }
 }
@@ -1220,7 +1386,57 @@ pub fn check_budget(x: &[f32], x0: &[f32], rows: usize, d: usize, cfg: &AttackCo
 
 #[cfg(test)]
 mod tests {
-    use super::{update_momentum, Taps, TapsCache};
+    use super::{keep_rows, rows_to_leave, settled_end, update_momentum, Taps, TapsCache};
+
+    /// A period-2 orbit a, b, a, b, … with NaN flags n_a, n_b, stepped `steps` times from a:
+    /// the end and the count of NaN steps, step by step (the reference for `settled_end`).
+    fn orbit_by_steps(steps: usize, nan_a: u32, nan_b: u32) -> (char, u32) {
+        let (mut at, mut nans) = ('a', 0);
+        for _ in 0..steps {
+            nans += if at == 'a' { nan_a } else { nan_b };
+            at = if at == 'a' { 'b' } else { 'a' };
+        }
+        (at, nans)
+    }
+
+    #[test]
+    fn a_settled_row_ends_where_its_orbit_does() {
+        // Settled after step t: x_{t+1} = x_{t-1} = a, x_t = b; step t's gradient (at b) had
+        // flag n_t, step t−1's (at a) n_{t−1}. The remaining `left` steps start at a.
+        for left in 0..9 {
+            for (nan_a, nan_b) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                let (ends_at_current, more) = settled_end(left, nan_a, nan_b);
+                let (end, nans) = orbit_by_steps(left, nan_a, nan_b);
+                assert_eq!((if ends_at_current { 'a' } else { 'b' }, more), (end, nans), "left {left}, flags {nan_a} {nan_b}");
+            }
+        }
+    }
+
+    #[test]
+    fn settled_rows_leave_in_whole_tiles_and_only_when_it_pays() {
+        assert_eq!(rows_to_leave(64, 8, 50), 6, "58 rows: nine 6-row tiles and a 4-row one");
+        assert_eq!(rows_to_leave(64, 4, 50), 4, "60 rows: ten 6-row tiles");
+        assert_eq!(rows_to_leave(64, 3, 50), 0, "61, 62 or 63 rows would leave 1-row tiles");
+        assert_eq!(rows_to_leave(64, 6, 5), 0, "6 rows × 5 steps is less than a step of the block");
+        assert_eq!(rows_to_leave(64, 64, 1), 64, "all settled: all go");
+        assert_eq!(rows_to_leave(1, 1, 1), 1);
+        assert_eq!(rows_to_leave(10, 0, 50), 0);
+        for rows in 1..80 {
+            for waiting in 0..=rows {
+                let k = rows_to_leave(rows, waiting, 100);
+                assert!(k <= waiting && (k == 0 || k == rows || matches!((rows - k) % 6, 0 | 4)), "{rows} rows, {waiting} waiting: {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn keep_rows_keeps_the_flagged_rows_in_order() {
+        let mut v: Vec<u32> = (0..12).collect();
+        keep_rows(&mut v, 3, &[false, true, false, true]);
+        assert_eq!(v, vec![3, 4, 5, 9, 10, 11]);
+        keep_rows(&mut v, 3, &[false, false]);
+        assert!(v.is_empty());
+    }
 
     /// The interpolation's transpose, written as the scatter it replaced (the reference).
     fn scatter_transpose(len: usize, d: usize, offset: usize, g: &[f32]) -> Vec<f32> {

@@ -469,6 +469,21 @@ impl DistBatch {
         self.log_std.clear();
         self.log_std.resize(if with_log_std { rows * act_dim } else { 0 }, 0.0);
     }
+    /// Keeps the rows whose `keep` is set, in order.
+    pub fn retain_rows(&mut self, keep: &[bool]) {
+        let a = self.act_dim;
+        let mut to = 0;
+        for (r, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
+            self.primary.copy_within(r * a..(r + 1) * a, to * a);
+            if !self.log_std.is_empty() {
+                self.log_std.copy_within(r * a..(r + 1) * a, to * a);
+            }
+            to += 1;
+        }
+        self.primary.truncate(to * a);
+        self.log_std.truncate(if self.log_std.is_empty() { 0 } else { to * a });
+        self.rows = to;
+    }
     pub fn row_primary(&self, r: usize) -> &[f32] {
         &self.primary[r * self.act_dim..(r + 1) * self.act_dim]
     }

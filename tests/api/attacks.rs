@@ -532,3 +532,83 @@ fn threads_taking_blocks_from_a_queue_give_one_threads_bytes() {
         assert!(e.to_string().contains("cancelled"), "{name}: {e}");
     }
 }
+
+/// A policy whose input gradient is NaN for a row wherever that row's first value has some
+/// bits (about one value in seven): a pure function of the input, as every backend is.
+struct NanWhere<'a> {
+    inner: &'a dyn DifferentiablePolicy,
+}
+
+impl DifferentiablePolicy for NanWhere<'_> {
+    fn model(&self) -> &PolicyModel {
+        self.inner.model()
+    }
+    fn forward(&self, obs: &[f32], rows: usize) -> rlattack::Result<DistBatch> {
+        self.inner.forward(obs, rows)
+    }
+    fn forward_vjp(&self, obs: &[f32], rows: usize, up: &mut dyn FnMut(&DistBatch, &mut DistBatch), g: &mut [f32]) -> rlattack::Result<DistBatch> {
+        let out = self.inner.forward_vjp(obs, rows, up, g)?;
+        let d = self.inner.model().obs_dim();
+        for r in 0..rows {
+            if obs[r * d].to_bits().is_multiple_of(7) {
+                g[r * d + 1] = f32::NAN;
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// Rows whose steps came back to where they were two steps before stop being stepped
+/// (`AttackConfig::settle`): the same bytes, NaN counts and clean outputs as every step computed,
+/// for the attacks whose steps are a map (every divergence, TPGD, a discrete policy's PGD), on
+/// every architecture, both norms, in blocks and over threads; fewer row-steps where rows
+/// settled; every step for the attacks that draw per step or carry momentum.
+#[test]
+fn settled_rows_give_the_answer_of_every_step() {
+    let mut settled_somewhere = 0;
+    for (arch, model) in architectures() {
+        let p = LoadedPolicy::new(model).unwrap();
+        let d = p.model().obs_dim();
+        let categorical = p.model().kind() == rlattack::engine::model::DistKind::Categorical;
+        let rows = 150; // three blocks of the attack loop, the last one partial
+        let obs = observations(rows, d, 5);
+        let mut cases: Vec<(&str, Option<&str>, bool)> =
+            vec![("dapgd", Some("bhattacharyya"), true), ("dapgd", Some("kl"), true), ("tpgd", None, true), ("mifgsm", None, false)];
+        if !categorical {
+            cases.extend([("dapgd", Some("wasserstein"), true), ("dapgd", Some("js"), true), ("pgd", None, false)]);
+        } else {
+            cases.push(("pgd", None, true));
+        }
+        for (name, divergence, a_map) in cases {
+            for norm in ["linf", "l2"] {
+                let mut req = request(name, &obs, d);
+                req.iterations = Some(60);
+                req.norm = Some(norm.into());
+                req.divergence = divergence.map(String::from);
+                let what = format!("{arch} / {name} {divergence:?} {norm}");
+                let mut cfg = req.resolve(p.model(), &Limits::default()).unwrap_or_else(|e| panic!("{what}: {e}")).config;
+                assert!(cfg.settle, "settling is the default");
+                let poisoned = NanWhere { inner: p.fused() };
+                let fused: &dyn DifferentiablePolicy = p.fused();
+                for (policy, threads) in [(fused, 1), (fused, 2), (&poisoned as &dyn DifferentiablePolicy, 1)] {
+                    cfg.settle = true;
+                    let settled = run_attack(policy, &obs, rows, &cfg, threads, NEVER).unwrap_or_else(|e| panic!("{what}: {e}"));
+                    cfg.settle = false;
+                    let every = run_attack(policy, &obs, rows, &cfg, threads, NEVER).unwrap();
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&settled.adversarial), bits(&every.adversarial), "{what}, {threads} threads");
+                    assert_eq!(settled.nan_gradients, every.nan_gradients, "{what}, {threads} threads");
+                    let (sc, ec) = (settled.clean.unwrap(), every.clean.unwrap());
+                    assert_eq!((bits(&sc.primary), bits(&sc.log_std), sc.rows), (bits(&ec.primary), bits(&ec.log_std), ec.rows), "{what}");
+                    assert_eq!(every.row_steps, rows as u64 * 60, "{what}");
+                    if a_map {
+                        settled_somewhere += (settled.row_steps < every.row_steps) as usize;
+                    } else {
+                        assert_eq!(settled.row_steps, every.row_steps, "{what}: not a map, so every step");
+                    }
+                }
+            }
+        }
+    }
+    assert!(settled_somewhere >= 20, "rows settled in only {settled_somewhere} of the cases");
+}

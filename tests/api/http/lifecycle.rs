@@ -9,7 +9,7 @@ use super::*;
 fn overload_sheds_with_429_and_the_service_recovers() {
     let paper = common::paper_policy();
     let s = TestServer::start(&[("paper", &paper)], &["--workers", "1", "--max-concurrent", "2"]);
-    let body = json!({"policy": "paper", "observations": rows(256, 60, 2), "attack": "dapgd", "iterations": 3000}).to_string();
+    let body = json!({"policy": "paper", "observations": rows(256, 60, 2), "attack": "pgd", "iterations": 3000}).to_string();
     let url = s.url("/v1/attack");
     // Each answer's place in the order the answers arrived (an event order, not a clock).
     let arrived = AtomicU64::new(0);
@@ -90,7 +90,7 @@ fn shutdown_finishes_requests_in_flight() {
     let paper = common::paper_policy();
     let mut s = TestServer::start(&[("paper", &paper)], &["--workers", "2"]);
     let url = s.url("/v1/attack");
-    let body = json!({"policy": "paper", "observations": rows(512, 60, 3), "attack": "dapgd", "iterations": 2000}).to_string();
+    let body = json!({"policy": "paper", "observations": rows(512, 60, 3), "attack": "pgd", "iterations": 2000}).to_string();
     let clients: Vec<_> = (0..2)
         .map(|_| {
             let (url, body) = (url.clone(), body.clone());
@@ -129,7 +129,7 @@ fn the_binary_serves_and_exits_0_on_sigterm() {
     let info = get(&s, "/info").json();
     assert_eq!(info["limits"]["rayon_num_threads"], "1", "serve defaults RAYON_NUM_THREADS to 1");
     let url = s.url("/v1/attack");
-    let body = json!({"policy": "paper", "observations": rows(512, 60, 3), "attack": "dapgd", "iterations": 2000}).to_string();
+    let body = json!({"policy": "paper", "observations": rows(512, 60, 3), "attack": "pgd", "iterations": 2000}).to_string();
     let client = std::thread::spawn(move || to_answer(agent().post(&url).header("content-type", "application/json").send(body.as_bytes())));
     wait_until("the attack to run", Duration::from_secs(20), || metric(&s, "rlattack_in_flight") == Some(1.0));
     let killed = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();

@@ -179,9 +179,9 @@ pub(crate) fn rows(n: usize, d: usize, seed: u64) -> Vec<Vec<f64>> {
 }
 
 /// A request that keeps one worker busy for seconds on the paper-shape policy (1024 × 10 000
-/// obs-iterations), unless cancelled.
+/// obs-iterations), unless cancelled: PGD, whose loss draws every step, so no row settles early.
 pub(crate) fn heavy_attack(policy: &str) -> Value {
-    json!({"policy": policy, "observations": rows(1024, 60, 5), "attack": "dapgd", "iterations": 10000})
+    json!({"policy": policy, "observations": rows(1024, 60, 5), "attack": "pgd", "iterations": 10000})
 }
 
 pub(crate) fn metric(s: &TestServer, name_and_labels: &str) -> Option<f64> {
