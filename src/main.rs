@@ -268,7 +268,7 @@ fn bench(
             "ms_per_call": secs * 1e3 / calls as f64,
             "obs_iters_per_s": (b as u64 * steps * calls) as f64 / secs,
             // The share of the b × N row-steps a call computed (below 1 where rows settled).
-            "steps_computed": if steps > 0 { row_steps as f64 / (b as u64 * steps * calls) as f64 } else { 1.0 },
+            "steps_computed": if kind.iterative() { row_steps as f64 / (b as u64 * steps * calls) as f64 } else { 1.0 },
         }));
     }
     Ok(json!({

@@ -784,10 +784,11 @@ impl<'a> Rows<'a> {
         let mut kept = keep.iter();
         self.state.retain(|_| *kept.next().expect("a flag per row"));
         self.rows = self.state.len();
-        let n = self.rows * d;
-        self.grad.truncate(n);
-        self.momentum.truncate(n);
-        self.probe.truncate(n);
+        // Per step, but compacted all the same: no plan that settles reads them across steps
+        // today, and a wider `steps_are_a_map` should not find them shifted.
+        self.grad.truncate(self.rows * d);
+        keep_rows(&mut self.momentum, d, keep);
+        keep_rows(&mut self.probe, d, keep);
     }
 
     /// One step: the gradient at the probe point, the direction, the step and its projection.

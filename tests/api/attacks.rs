@@ -579,18 +579,27 @@ fn settled_rows_give_the_answer_of_every_step() {
         } else {
             cases.push(("pgd", None, true));
         }
+        let normalized = p.model().normalizer.is_some();
         for (name, divergence, a_map) in cases {
-            for norm in ["linf", "l2"] {
+            for (norm, space) in [("linf", "raw"), ("l2", "raw"), ("linf", "normalized")] {
+                if space == "normalized" && !normalized {
+                    continue;
+                }
                 let mut req = request(name, &obs, d);
                 req.iterations = Some(60);
                 req.norm = Some(norm.into());
+                req.budget_space = Some(space.into());
                 req.divergence = divergence.map(String::from);
-                let what = format!("{arch} / {name} {divergence:?} {norm}");
+                let what = format!("{arch} / {name} {divergence:?} {norm} {space}");
                 let mut cfg = req.resolve(p.model(), &Limits::default()).unwrap_or_else(|e| panic!("{what}: {e}")).config;
                 assert!(cfg.settle, "settling is the default");
                 let poisoned = NanWhere { inner: p.fused() };
-                let fused: &dyn DifferentiablePolicy = p.fused();
-                for (policy, threads) in [(fused, 1), (fused, 2), (&poisoned as &dyn DifferentiablePolicy, 1)] {
+                let (fused, candle): (&dyn DifferentiablePolicy, &dyn DifferentiablePolicy) = (p.fused(), p.backend(Backend::Candle));
+                let mut runs = vec![(fused, 1), (fused, 2), (&poisoned as &dyn DifferentiablePolicy, 1)];
+                if name == "dapgd" && norm == "linf" && space == "raw" {
+                    runs.push((candle, 1));
+                }
+                for (policy, threads) in runs {
                     cfg.settle = true;
                     let settled = run_attack(policy, &obs, rows, &cfg, threads, NEVER).unwrap_or_else(|e| panic!("{what}: {e}"));
                     cfg.settle = false;
@@ -611,4 +620,28 @@ fn settled_rows_give_the_answer_of_every_step() {
         }
     }
     assert!(settled_somewhere >= 20, "rows settled in only {settled_somewhere} of the cases");
+}
+
+/// PA-AD's actor (its steps a map of the iterate: the direction is fixed per row) settles too,
+/// with every step's answer.
+#[test]
+fn pa_ad_actor_settles_with_every_steps_answer() {
+    let p = normalized_policy();
+    let (d, act, rows) = (p.model().obs_dim(), p.model().act_dim(), 70);
+    let obs = observations(rows, d, 21);
+    let guide: Vec<f32> = (0..rows)
+        .flat_map(|r| {
+            let a = r as f32 * 0.7;
+            [a.cos(), a.sin()]
+        })
+        .collect();
+    assert_eq!(act, 2);
+    let mut cfg = AttackConfig::builder(AttackKind::PaAd, d).iterations(80).guide(guide, act).build().unwrap();
+    let settled = run_attack(p.fused(), &obs, rows, &cfg, 1, NEVER).unwrap();
+    cfg.settle = false;
+    let every = run_attack(p.fused(), &obs, rows, &cfg, 1, NEVER).unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&settled.adversarial), bits(&every.adversarial));
+    assert_eq!(settled.nan_gradients, every.nan_gradients);
+    assert!(settled.row_steps < every.row_steps, "no PA-AD row settled in 80 steps ({} row-steps)", settled.row_steps);
 }
