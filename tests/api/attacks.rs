@@ -216,13 +216,14 @@ fn zero_gradient_start() {
     }
 }
 
-/// A policy wrapper that poisons the gradient on some calls.
-struct NanEvery<'a> {
+/// A policy whose input gradient `poison` spoils after each pass (given the pass's inputs, its
+/// row count and the gradient).
+struct Poisoned<'a, F: Fn(&[f32], usize, &mut [f32]) + Send + Sync> {
     inner: &'a dyn DifferentiablePolicy,
-    calls: std::sync::atomic::AtomicUsize,
+    poison: F,
 }
 
-impl DifferentiablePolicy for NanEvery<'_> {
+impl<F: Fn(&[f32], usize, &mut [f32]) + Send + Sync> DifferentiablePolicy for Poisoned<'_, F> {
     fn model(&self) -> &PolicyModel {
         self.inner.model()
     }
@@ -231,12 +232,22 @@ impl DifferentiablePolicy for NanEvery<'_> {
     }
     fn forward_vjp(&self, obs: &[f32], rows: usize, up: &mut dyn FnMut(&DistBatch, &mut DistBatch), g: &mut [f32]) -> rlattack::Result<DistBatch> {
         let out = self.inner.forward_vjp(obs, rows, up, g)?;
-        let n = self.calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        if n.is_multiple_of(3) {
-            let d = self.inner.model().obs_dim();
-            g[d + 2] = f32::NAN; // row 1 only
-        }
+        (self.poison)(obs, rows, g);
         Ok(out)
+    }
+}
+
+/// Row 1's gradient NaN on every third call.
+fn nan_every_third_call(inner: &dyn DifferentiablePolicy) -> Poisoned<'_, impl Fn(&[f32], usize, &mut [f32]) + Send + Sync> {
+    let d = inner.model().obs_dim();
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    Poisoned {
+        inner,
+        poison: move |_: &[f32], _: usize, g: &mut [f32]| {
+            if calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed).is_multiple_of(3) {
+                g[d + 2] = f32::NAN; // row 1 only
+            }
+        },
     }
 }
 
@@ -245,7 +256,7 @@ fn nan_gradients_are_counted_and_skipped() {
     let p = normalized_policy();
     let obs = observations(3, 9, 9);
     for name in ["pgd", "mifgsm", "dapgd"] {
-        let poisoned = NanEvery { inner: p.fused(), calls: Default::default() };
+        let poisoned = nan_every_third_call(p.fused());
         let req = request(name, &obs, 9);
         let resolved = req.resolve(p.model(), &Limits::default()).unwrap();
         let out = run_attack(&poisoned, &resolved.observations, 3, &resolved.config, 1, NEVER).unwrap();
@@ -535,26 +546,17 @@ fn threads_taking_blocks_from_a_queue_give_one_threads_bytes() {
 
 /// A policy whose input gradient is NaN for a row wherever that row's first value has some
 /// bits (about one value in seven): a pure function of the input, as every backend is.
-struct NanWhere<'a> {
-    inner: &'a dyn DifferentiablePolicy,
-}
-
-impl DifferentiablePolicy for NanWhere<'_> {
-    fn model(&self) -> &PolicyModel {
-        self.inner.model()
-    }
-    fn forward(&self, obs: &[f32], rows: usize) -> rlattack::Result<DistBatch> {
-        self.inner.forward(obs, rows)
-    }
-    fn forward_vjp(&self, obs: &[f32], rows: usize, up: &mut dyn FnMut(&DistBatch, &mut DistBatch), g: &mut [f32]) -> rlattack::Result<DistBatch> {
-        let out = self.inner.forward_vjp(obs, rows, up, g)?;
-        let d = self.inner.model().obs_dim();
-        for r in 0..rows {
-            if obs[r * d].to_bits().is_multiple_of(7) {
-                g[r * d + 1] = f32::NAN;
+fn nan_where_first_value(inner: &dyn DifferentiablePolicy) -> Poisoned<'_, impl Fn(&[f32], usize, &mut [f32]) + Send + Sync> {
+    let d = inner.model().obs_dim();
+    Poisoned {
+        inner,
+        poison: move |obs: &[f32], rows: usize, g: &mut [f32]| {
+            for r in 0..rows {
+                if obs[r * d].to_bits().is_multiple_of(7) {
+                    g[r * d + 1] = f32::NAN;
+                }
             }
-        }
-        Ok(out)
+        },
     }
 }
 
@@ -593,7 +595,7 @@ fn settled_rows_give_the_answer_of_every_step() {
                 let what = format!("{arch} / {name} {divergence:?} {norm} {space}");
                 let mut cfg = req.resolve(p.model(), &Limits::default()).unwrap_or_else(|e| panic!("{what}: {e}")).config;
                 assert!(cfg.settle, "settling is the default");
-                let poisoned = NanWhere { inner: p.fused() };
+                let poisoned = nan_where_first_value(p.fused());
                 let (fused, candle): (&dyn DifferentiablePolicy, &dyn DifferentiablePolicy) = (p.fused(), p.backend(Backend::Candle));
                 let mut runs = vec![(fused, 1), (fused, 2), (&poisoned as &dyn DifferentiablePolicy, 1)];
                 if name == "dapgd" && norm == "linf" && space == "raw" {
