@@ -9,7 +9,7 @@
 
 use super::divergence::{self, Divergence, ExpMemo, Gauss, JS_LOSS_SAMPLES};
 use super::math::{argmax, softmax, softmax_into};
-use super::model::{DifferentiablePolicy, DistBatch, DistKind, VjpBuffers};
+use super::model::{keep_rows, DifferentiablePolicy, DistBatch, DistKind, VjpBuffers};
 use super::rng::{NormalBatch, Rng};
 use crate::error::{Error, Result};
 
@@ -596,16 +596,6 @@ fn check_cancel(cancel: CancelCheck<'_>) -> Result<()> {
 fn settled_end(left: usize, nan_two_back: u32, nan_now: u32) -> (bool, u32) {
     let (even, odd) = (left.div_ceil(2) as u32, (left / 2) as u32);
     (left.is_multiple_of(2), nan_two_back * even + nan_now * odd)
-}
-
-/// Keeps the rows of `v` (rows of `width`) whose `keep` is set, in order, moved down in place.
-fn keep_rows<T: Copy>(v: &mut Vec<T>, width: usize, keep: &[bool]) {
-    let mut to = 0;
-    for (r, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
-        v.copy_within(r * width..(r + 1) * width, to * width);
-        to += 1;
-    }
-    v.truncate(to * width);
 }
 
 /// The bits of two rows are the same (so is every later step of a map).

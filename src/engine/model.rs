@@ -452,6 +452,16 @@ pub struct DistBatch {
     pub log_std: Vec<f32>,
 }
 
+/// Keeps the rows of `v` (rows of `width`) whose `keep` is set, in order, moved down in place.
+pub(crate) fn keep_rows<T: Copy>(v: &mut Vec<T>, width: usize, keep: &[bool]) {
+    let mut to = 0;
+    for (r, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
+        v.copy_within(r * width..(r + 1) * width, to * width);
+        to += 1;
+    }
+    v.truncate(to * width);
+}
+
 impl DistBatch {
     /// No rows yet, of a policy with `act_dim` outputs (to append blocks of rows to).
     pub fn empty(act_dim: usize) -> DistBatch {
@@ -471,18 +481,11 @@ impl DistBatch {
     }
     /// Keeps the rows whose `keep` is set, in order.
     pub fn retain_rows(&mut self, keep: &[bool]) {
-        let a = self.act_dim;
-        let mut to = 0;
-        for (r, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
-            self.primary.copy_within(r * a..(r + 1) * a, to * a);
-            if !self.log_std.is_empty() {
-                self.log_std.copy_within(r * a..(r + 1) * a, to * a);
-            }
-            to += 1;
+        keep_rows(&mut self.primary, self.act_dim, keep);
+        if !self.log_std.is_empty() {
+            keep_rows(&mut self.log_std, self.act_dim, keep);
         }
-        self.primary.truncate(to * a);
-        self.log_std.truncate(if self.log_std.is_empty() { 0 } else { to * a });
-        self.rows = to;
+        self.rows = keep.iter().filter(|k| **k).count();
     }
     pub fn row_primary(&self, r: usize) -> &[f32] {
         &self.primary[r * self.act_dim..(r + 1) * self.act_dim]
